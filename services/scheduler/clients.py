@@ -1,0 +1,102 @@
+"""Bus clients of the services a job drives (learning, planning, vision, quality, drivers).
+
+Request/reply models are not hard-coded here: they are looked up in the service's own ``api.py``
+(``drivers/api.py`` for devices) by method name, so a job step says ``ctx.call("planning", "ik", pose=...)``
+and gets the typed reply. A method the service does not offer yet fails with :class:`ServiceMissing`
+("service planning has no method plan_winding yet ...") instead of a made-up result.
+
+Lookup order in the API module: a table ``RPC_METHODS``/``METHODS``/``RPCS`` = ``{method: (Req, Reply)}``
+if the module has one, else the classes ``<Method>Request`` and ``<Method>Reply`` (CamelCase of the
+method name).
+"""
+
+from __future__ import annotations
+
+import importlib
+import threading
+from contextlib import contextmanager
+from typing import Any, Iterator
+
+from pydantic import ValidationError
+
+from services.scheduler.context import ServiceMissing
+from shared.errors import Unreachable, ValidationFailed
+from shared.messages import Message, keys
+
+#: services whose models live in drivers/api.py (the key's service segment is the device name)
+DEVICES = ("arm", "ft", "tension", "toolchanger", "camera_left", "camera_right", "camera_depth", "sim", "operator")
+
+
+def api_module_name(service: str) -> str:
+    return "drivers.api" if service in DEVICES or service == "drivers" else f"services.{service}.api"
+
+
+def _camel(method: str) -> str:
+    return "".join(part[:1].upper() + part[1:] for part in method.split("_"))
+
+
+def resolve(service: str, method: str) -> tuple[type[Message], type[Message]]:
+    """(Request, Reply) model classes of ``service.method``, or ServiceMissing saying what is absent."""
+    module = api_module_name(service)
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name and module.startswith(exc.name):
+            raise ServiceMissing(f"service {service} has no API yet ({module} does not exist), "
+                                 f"so it has no method {method}") from None
+        raise
+    for table_name in ("RPC_METHODS", "METHODS", "RPCS"):
+        table = getattr(mod, table_name, None)
+        if isinstance(table, dict) and method in table:
+            entry = table[method]
+            if isinstance(entry, dict):
+                return entry["request"], entry["reply"]
+            return entry[0], entry[1]
+    camel = _camel(method)
+    req, rep = getattr(mod, f"{camel}Request", None), getattr(mod, f"{camel}Reply", None)
+    if req is None or rep is None:
+        missing = [n for n, c in ((f"{camel}Request", req), (f"{camel}Reply", rep)) if c is None]
+        raise ServiceMissing(f"service {service} has no method {method} yet ({module} defines no {', '.join(missing)})")
+    return req, rep
+
+
+class Clients:
+    """RPC calls and stream recordings over one bus (``bus`` may be None: every call is Unreachable)."""
+
+    def __init__(self, bus: Any | None, cell: str) -> None:
+        self.bus = bus
+        self.cell = cell
+
+    def call(self, service: str, method: str, timeout: float = 30.0, **fields: Any) -> Any:
+        req_cls, rep_cls = resolve(service, method)
+        try:
+            req = req_cls(**fields)
+        except ValidationError as exc:
+            raise ValidationFailed(f"{service}.{method}: the job built a bad {req_cls.__name__}: {exc}") from None
+        if self.bus is None:
+            raise Unreachable(f"{service}.{method}: the scheduler has no bus connection")
+        return self.bus.call(keys.rpc(self.cell, service, method), req, rep_cls, timeout=timeout)
+
+    def publish(self, key: str, msg: Message) -> None:
+        if self.bus is not None:
+            self.bus.publish(key, msg)
+
+    @contextmanager
+    def record(self, key: str, msg_type: type[Message]) -> Iterator[list[Message]]:
+        """Collect every ``msg_type`` message on ``key`` while the block runs."""
+        if self.bus is None:
+            raise Unreachable(f"cannot record {key}: the scheduler has no bus connection")
+        out: list[Message] = []
+        lock = threading.Lock()
+
+        def _cb(msg: Message) -> None:
+            with lock:
+                out.append(msg)
+
+        sub = self.bus.subscribe(key, msg_type, _cb)
+        try:
+            yield out
+        finally:
+            close = getattr(sub, "close", None) or getattr(sub, "undeclare", None)
+            if close is not None:
+                close()

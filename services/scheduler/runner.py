@@ -1,0 +1,288 @@
+"""The scheduler core: validates submissions, runs one job at a time step by step, obeys safety stops.
+
+No bus here: events go to a ``publish(JobEvent)`` callback and services are reached through
+:class:`services.scheduler.clients.Clients`, so the runner works in a test without a router as well as in
+the scheduler process (services/scheduler/main.py).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from services.scheduler import queue as q
+from services.scheduler.clients import Clients
+from services.scheduler.context import JobCancelled, JobContext, JobControl, OperatorNeeded, PauseRequested
+from services.scheduler.jobs import job_class
+from shared.errors import FlexcellError, SafetyStop, ValidationFailed
+from shared.messages import JobEvent, SafetyState
+
+log = logging.getLogger("flexcell.scheduler")
+
+
+class Scheduler:
+    """Owns the queue and the single worker thread that runs jobs."""
+
+    def __init__(self, queue: q.JobQueue, clients: Clients | None = None,
+                 publish: Callable[[JobEvent], None] | None = None, data_dir: Path | None = None,
+                 poll_s: float = 0.2, logger: logging.Logger | None = None) -> None:
+        self.queue = queue
+        self.clients = clients or Clients(None, "sim")
+        self._publish = publish
+        self.data_dir = data_dir or queue.path.parent
+        self.poll_s = poll_s
+        self.log = logger or log
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self._running: tuple[int, JobControl] | None = None
+        self._safety: SafetyState | None = None
+        self.interrupted_at_start = self.queue.recover()
+        for job_id in self.interrupted_at_start:
+            self._emit(self.queue.get(job_id))
+
+    # ----------------------------------------------------------------------------------------- lifecycle
+
+    def start(self) -> "Scheduler":
+        self._thread = threading.Thread(target=self._loop, name="scheduler-worker", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """Stop taking jobs; a running job is paused at its next checkpoint (resumable later)."""
+        self._stop.set()
+        self._wake.set()
+        with self._lock:
+            if self._running is not None:
+                self._running[1].request_pause("scheduler shutting down")
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    @property
+    def running_job(self) -> int | None:
+        with self._lock:
+            return self._running[0] if self._running else None
+
+    # ---------------------------------------------------------------------------------------- commands
+
+    def submit(self, kind: str, params: dict[str, Any] | None = None) -> list[int]:
+        """Validate and queue; returns the new job ids (a batch kind such as ``stator`` gives several)."""
+        cls = job_class(kind)
+        parsed = cls.validate(params)
+        plan = []
+        for sub_kind, sub_params in cls.expand(parsed):
+            sub_cls = job_class(sub_kind)
+            names = sub_cls(sub_params).step_names()
+            plan.append((sub_kind, sub_params.model_dump(mode="json"), names, cls.batch_id(parsed)))
+        ids = [self.queue.submit(k, p, names, batch=b) for k, p, names, b in plan]
+        for job_id in ids:
+            self._emit(self.queue.get(job_id))
+        self._wake.set()
+        return ids
+
+    def cancel(self, job_id: int) -> q.JobRecord:
+        with self._lock:
+            if self._running and self._running[0] == job_id:
+                self._running[1].request_cancel("cancelled by operator")
+                return self.queue.get(job_id)
+        job = self.queue.cancel(job_id)
+        self._emit(job)
+        self._wake.set()
+        return job
+
+    def abort(self, job_id: int) -> q.JobRecord:
+        with self._lock:
+            if self._running and self._running[0] == job_id:
+                self._running[1].request_cancel("aborted by operator")
+                return self.queue.get(job_id)
+        job = self.queue.abort(job_id)
+        self._emit(job)
+        self._wake.set()
+        return job
+
+    def pause(self, job_id: int) -> q.JobRecord:
+        with self._lock:
+            if self._running and self._running[0] == job_id:
+                self._running[1].request_pause("paused by operator")
+                return self.queue.get(job_id)
+        job = self.queue.pause(job_id)
+        self._emit(job)
+        return job
+
+    def resume(self, job_id: int) -> q.JobRecord:
+        """Queue a paused/waiting/interrupted job again; refused while the danger zone is not clear."""
+        safety = self._safety
+        if safety is not None and (safety.stop or not safety.zone_clear):
+            raise SafetyStop(f"cannot resume job {job_id}: the danger zone is not clear"
+                             f"{' (' + safety.reason + ')' if safety.reason else ''}; wait until it is")
+        with self._lock:
+            if self._running and self._running[0] == job_id:
+                raise ValidationFailed(f"job {job_id} is still stopping the step it was in; resume it once "
+                                       "`flexcell job show` says paused and no step is running")
+        job = self.queue.resume(job_id)
+        self._emit(job)
+        self._wake.set()
+        return job
+
+    def on_safety(self, state: SafetyState) -> None:
+        """Safety stream callback: a stop pauses the running job at once."""
+        self._safety = state
+        if not state.stop:
+            return
+        with self._lock:
+            running = self._running
+            if running is None or running[1].safety_stop is not None:
+                return
+            job_id, control = running
+            control.safety_stop = state.reason or "person in the danger zone"
+            control.wake.set()
+        self.queue.set_state(job_id, q.PAUSED, f"safety stop: {control.safety_stop}")
+        self._emit(self.queue.get(job_id))
+        self.log.warning("job %d paused by a safety stop (%s)", job_id, control.safety_stop)
+
+    # ------------------------------------------------------------------------------------------ worker
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                job = self.queue.claim_next()
+            except Exception:  # a broken database must not kill the process silently
+                self.log.exception("claiming the next job failed")
+                job = None
+            if job is None:
+                self._wake.wait(self.poll_s)
+                self._wake.clear()
+                continue
+            try:
+                self._run(job)
+            except Exception as exc:  # last resort: record, never crash the worker
+                self.log.exception("job %d crashed the runner", job.id)
+                self.queue.finish(job.id, q.FAILED, error=f"scheduler error: {type(exc).__name__}: {exc}")
+                self._emit(self.queue.get(job.id))
+            finally:
+                with self._lock:
+                    self._running = None
+
+    def _run(self, job: q.JobRecord) -> None:
+        control = JobControl()
+        safety = self._safety
+        if safety is not None and safety.stop:
+            control.safety_stop = safety.reason or "person in the danger zone"
+        with self._lock:
+            self._running = (job.id, control)
+        self._emit(self.queue.get(job.id))
+        try:
+            cls = job_class(job.kind)
+            params = cls.validate(job.params)
+            instance = cls(params)
+            steps = instance.steps()
+        except FlexcellError as exc:
+            self.queue.finish(job.id, q.FAILED, error=str(exc))
+            self._emit(self.queue.get(job.id))
+            return
+        if [s.name for s in steps] != [s.name for s in job.steps]:
+            self.queue.finish(job.id, q.FAILED, error=f"the {job.kind} job's steps changed since it was queued "
+                              f"({[s.name for s in job.steps]} -> {[s.name for s in steps]}); resubmit it")
+            self._emit(self.queue.get(job.id))
+            return
+        results = job.results
+        for idx in range(job.step_index, len(steps)):
+            step = steps[idx]
+            if self._stop_before_step(job.id, idx, control):
+                return
+            self.queue.step_started(job.id, idx)
+            current = self.queue.get(job.id)
+            self._emit(current)
+            ctx = JobContext(
+                job_id=job.id, kind=job.kind, params=params, results=results, step_index=idx, step_name=step.name,
+                n_steps=len(steps), queue=self.queue, control=control, clients=self.clients,
+                publish_progress=lambda f, m, i=idx, n=step.name: self._emit_progress(job, i, n, len(steps), f, m),
+                checkpoint=self.queue.load_checkpoint(job.id, idx), data_dir=self.data_dir, log=self.log,
+            )
+            t0 = time.monotonic()
+            try:
+                out = step.fn(ctx)
+                if out is None:
+                    out = {}
+                if not isinstance(out, dict):
+                    raise TypeError(f"step {step.name} returned {type(out).__name__}, expected a dict")
+            except PauseRequested as exc:
+                self._hold(job.id, idx, q.PAUSED, str(exc))
+                return
+            except SafetyStop as exc:  # a device refused or stopped because of the safety zone
+                self._hold(job.id, idx, q.PAUSED, f"safety stop: {exc}")
+                return
+            except OperatorNeeded as exc:
+                self._hold(job.id, idx, q.WAITING_OPERATOR, str(exc))
+                return
+            except JobCancelled as exc:
+                self.queue.step_stopped(job.id, idx, q.STEP_INTERRUPTED, str(exc))
+                self.queue.finish(job.id, q.CANCELLED, message=f"{exc} at step {idx + 1}/{len(steps)} ({step.name})")
+                self._emit(self.queue.get(job.id))
+                return
+            except Exception as exc:
+                detail = str(exc) if isinstance(exc, FlexcellError) else f"{type(exc).__name__}: {exc}"
+                if not isinstance(exc, FlexcellError):
+                    self.log.exception("job %d step %s raised", job.id, step.name)
+                self.queue.step_stopped(job.id, idx, q.STEP_FAILED, detail)
+                self.queue.finish(job.id, q.FAILED, error=f"step {idx + 1}/{len(steps)} {step.name}: {detail}",
+                                  result={"failed_step": step.name, **_code_of(exc)})
+                self._emit(self.queue.get(job.id))
+                return
+            out.setdefault("step_s", round(time.monotonic() - t0, 4))
+            self.queue.step_done(job.id, idx, out)
+            results = {**results, step.name: out}
+            self._emit(self.queue.get(job.id))
+        summary = instance.summarize(results)
+        self.queue.finish(job.id, q.DONE, result=summary)
+        self._emit(self.queue.get(job.id))
+
+    def _stop_before_step(self, job_id: int, idx: int, control: JobControl) -> bool:
+        if control.cancel_reason is not None:
+            self.queue.finish(job_id, q.CANCELLED, message=f"{control.cancel_reason} before step {idx + 1}")
+            self._emit(self.queue.get(job_id))
+            return True
+        reason = (f"safety stop: {control.safety_stop}" if control.safety_stop is not None
+                  else control.pause_reason)
+        if reason is not None:
+            self.queue.set_state(job_id, q.PAUSED, reason)
+            self._emit(self.queue.get(job_id))
+            return True
+        return False
+
+    def _hold(self, job_id: int, idx: int, state: str, reason: str) -> None:
+        self.queue.step_stopped(job_id, idx, q.STEP_INTERRUPTED, reason)
+        self.queue.set_state(job_id, state, reason)
+        self._emit(self.queue.get(job_id))
+
+    # ------------------------------------------------------------------------------------------ events
+
+    def _emit(self, job: q.JobRecord, message: str | None = None) -> None:
+        if self._publish is None:
+            return
+        try:
+            self._publish(JobEvent(
+                job_id=job.id, kind=job.kind, state=job.state, step=job.current_step, step_index=job.step_index,
+                n_steps=job.n_steps, progress=job.progress, message=message if message is not None else (job.error or job.message),
+                result=job.result if job.state in q.FINAL_STATES else {},
+            ))
+        except Exception:
+            self.log.exception("publishing a job event failed")
+
+    def _emit_progress(self, job: q.JobRecord, idx: int, name: str, n: int, fraction: float, message: str) -> None:
+        if self._publish is None:
+            return
+        try:
+            self._publish(JobEvent(job_id=job.id, kind=job.kind, state=q.RUNNING, step=name, step_index=idx,
+                                   n_steps=n, progress=min(1.0, (idx + fraction) / max(1, n)), message=message))
+        except Exception:
+            self.log.exception("publishing a job progress event failed")
+
+
+def _code_of(exc: BaseException) -> dict[str, str]:
+    code = getattr(exc, "code", None)
+    return {"error_code": code} if isinstance(code, str) else {}
