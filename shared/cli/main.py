@@ -1,0 +1,308 @@
+"""The `flexcell` command.
+
+Core commands live here; each package's own commands are a typer app registered in SUBCOMMANDS and
+imported only when used, so `flexcell status` does not pay for importing MuJoCo or Pinocchio.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from shared.errors import FlexcellError
+
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "learn": ("services.learning.cli:app", "Fit, update, predict and evaluate GMM/GMR models on files."),
+    "poles": ("services.planning.cli:app", "Pole selection (Fig. 14) on tracked tool trajectories."),
+    "plan": ("services.planning.cli:plan_app", "Kinematics and motion planning utilities."),
+    "vision": ("services.vision.cli:app", "Camera calibration and demonstration tracking."),
+    "job": ("services.scheduler.cli:app", "Submit, list, show, cancel, resume and watch jobs."),
+    "quality": ("services.quality.cli:app", "Quality inspection reports."),
+    "sim": ("drivers.sim.cli:app", "The simulated cell: inspect, render, demonstrate."),
+}
+
+DEFAULT_DEPLOY = "deploy/sim.toml"
+
+app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
+                  help="flexcell: a robot cell taught by demonstration (Zenoh microservices).")
+console = Console()
+err_console = Console(stderr=True)
+
+
+def fail(message: str, code: int = 2) -> None:
+    err_console.print(f"[red]error:[/red] {message}")
+    raise typer.Exit(code)
+
+
+def _deployment(path: str):
+    from shared.settings import load_deployment
+
+    try:
+        return load_deployment(path)
+    except FlexcellError as exc:
+        fail(str(exc))
+
+
+def _client(dep, name: str):
+    from shared.bus import Bus
+
+    try:
+        return Bus.open(dep.zenoh, cell=dep.cell.name, process=f"{name}-{int(time.time() * 1000) % 100000}",
+                        alive=False, timeout=3.0)
+    except FlexcellError as exc:
+        fail(str(exc))
+
+
+@app.command()
+def router(
+    listen: list[str] = typer.Option(["tcp/127.0.0.1:7447"], "--listen", "-l", help="endpoint(s) to listen on"),
+    cell: str = typer.Option("sim", help="cell name (for the router's liveliness token)"),
+) -> None:
+    """Run a Zenoh router (a zenoh session in router mode) until Ctrl-C."""
+    import signal
+    import threading
+
+    from shared.bus import Bus
+    from shared.settings import ZenohConfig, check_endpoint
+
+    try:
+        eps = [check_endpoint(e) for e in listen]
+    except ValueError as exc:
+        fail(str(exc))
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        with Bus.open(ZenohConfig(connect=[]), cell=cell, process="router", mode="router", listen=eps):
+            console.print(f"router listening on {', '.join(eps)} (multicast scouting off); Ctrl-C stops it")
+            stop.wait()
+    except FlexcellError as exc:
+        fail(str(exc))
+
+
+@app.command()
+def up(
+    deploy: Path = typer.Argument(Path(DEFAULT_DEPLOY), help="deployment file"),
+    host: Optional[str] = typer.Option(None, help="which host of the deployment this machine is"),
+    grace: float = typer.Option(5.0, help="seconds a process gets to stop before it is killed"),
+) -> None:
+    """Start and supervise every process the deployment assigns to this host; Ctrl-C stops them all."""
+    from shared.launcher import Supervisor
+
+    try:
+        sup = Supervisor(deploy, host, grace_s=grace)
+        names = ", ".join(c.cfg.name for c in sup.children)
+        console.print(f"[bold]flexcell up[/bold] {deploy} host={sup.host}: {names}")
+        sup.run_forever()
+    except FlexcellError as exc:
+        fail(str(exc))
+    console.print("all processes stopped")
+
+
+@app.command()
+def status(
+    deploy: str = typer.Option(DEFAULT_DEPLOY, "--deploy", "-d", help="deployment file (router endpoints, cell)"),
+    wait: float = typer.Option(1.5, help="seconds to listen for supervisor reports"),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """List the live processes of the cell (liveliness tokens) and what their supervisors report."""
+    from shared.messages import ProcessStatus, keys
+
+    dep = _deployment(deploy)
+    bus = _client(dep, "status")
+    reports: dict[str, ProcessStatus] = {}
+    bus.subscribe(keys.process_status_all(dep.cell.name), ProcessStatus, lambda m: reports.__setitem__(m.process, m))
+    time.sleep(wait)
+    alive = [a for a in bus.alive(timeout=1.0) if not a.startswith("launcher-")]
+    bus.close()
+    names = sorted(set(alive) | set(reports))
+    rows = []
+    for n in names:
+        r = reports.get(n)
+        rows.append({"process": n, "alive": n in alive, "kind": r.kind if r else None, "host": r.host if r else None,
+                     "state": r.state if r else None, "pid": r.pid if r else None,
+                     "restarts": r.restarts if r else None, "last_exit": r.last_exit if r else None})
+    if as_json:
+        print(json.dumps(rows))
+        return
+    t = Table(title=f"cell {dep.cell.name} via {', '.join(dep.zenoh.connect)}")
+    for col in ("process", "alive", "kind", "host", "state", "pid", "restarts", "last exit"):
+        t.add_column(col)
+    for r in rows:
+        t.add_row(r["process"], "[green]yes[/green]" if r["alive"] else "[red]no[/red]", str(r["kind"] or "-"),
+                  str(r["host"] or "-"), str(r["state"] or "-"), str(r["pid"] or "-"), str(r["restarts"] if r["restarts"] is not None else "-"),
+                  str(r["last_exit"] if r["last_exit"] is not None else "-"))
+    console.print(t)
+    if not rows:
+        console.print("no live process found: is `flexcell up` running?")
+
+
+def _jsonable(value: Any) -> Any:
+    import numpy as np
+
+    if isinstance(value, np.ndarray):
+        return {"dtype": value.dtype.str, "shape": list(value.shape)}
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, bytes):
+        return f"<{len(value)} bytes>"
+    if hasattr(value, "value") and not isinstance(value, (int, float, str)):
+        return value.value
+    return value
+
+
+@app.command()
+def echo(
+    keyexpr: str = typer.Argument(..., help="key expression, e.g. 'flexcell/sim/**' or 'flexcell/sim/arm/state'"),
+    deploy: str = typer.Option(DEFAULT_DEPLOY, "--deploy", "-d"),
+    as_json: bool = typer.Option(False, "--json", help="one JSON object per line"),
+    count: int = typer.Option(0, "-n", "--count", help="stop after N messages (0: until Ctrl-C)"),
+    timeout: float = typer.Option(0.0, help="stop after this many seconds (0: never)"),
+) -> None:
+    """Subscribe to KEYEXPR and print every decoded message."""
+    import threading
+
+    from shared.errors import DecodeError
+    from shared.messages import all_message_types, decode_any
+
+    all_message_types()
+    dep = _deployment(deploy)
+    bus = _client(dep, "echo")
+    done = threading.Event()
+    n = [0]
+    lock = threading.Lock()
+
+    def on_raw(key: str, payload: bytes) -> None:
+        try:
+            msg = decode_any(payload)
+            body = _jsonable(msg.model_dump(mode="python"))
+            rec = {"key": key, "schema": msg.schema_name, "body": body}
+        except DecodeError as exc:
+            rec = {"key": key, "error": str(exc), "bytes": len(payload)}
+        with lock:
+            if done.is_set():
+                return
+            if as_json:
+                print(json.dumps(rec, default=str), flush=True)
+            else:
+                console.print(f"[cyan]{key}[/cyan] {rec.get('schema', '?')} {json.dumps(rec.get('body', rec.get('error')), default=str)[:400]}")
+            n[0] += 1
+            if count and n[0] >= count:
+                done.set()
+
+    try:
+        bus.subscribe_raw(keyexpr, on_raw)
+    except Exception as exc:  # noqa: BLE001 - zenoh rejects malformed key expressions
+        bus.close()
+        fail(f"expected a key expression like 'flexcell/sim/**', got {keyexpr!r} ({exc})")
+    try:
+        done.wait(timeout if timeout > 0 else None)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        bus.close()
+
+
+@app.command()
+def schema(out: Path = typer.Option(Path("schema"), "--out", "-o", help="directory to write into")) -> None:
+    """Write JSON Schema for every message and a table of key expressions (keys.md, index.json)."""
+    from shared.messages import export_schemas
+
+    written = export_schemas(out)
+    console.print(f"wrote {len(written)} files to {out}/ ({len(written) - 2} message schemas, keys.md, index.json)")
+
+
+@app.command()
+def bench(
+    area: str = typer.Argument(..., help="bus | learning | planning | vision | sim | cell"),
+    as_json: bool = typer.Option(False, "--json"),
+    quick: bool = typer.Option(False, help="smaller sizes, for a smoke run"),
+) -> None:
+    """Run a benchmark area; figures beside the established library measured in the same run."""
+    import difflib
+
+    from shared.benchmark import BENCH_AREAS, machine_info, pin_threads
+
+    if area not in BENCH_AREAS:
+        close = difflib.get_close_matches(area, BENCH_AREAS, n=1)
+        fail(f"unknown benchmark area {area!r}: expected one of {sorted(BENCH_AREAS)}" + (f"; did you mean {close[0]!r}?" if close else ""))
+    pin_threads(1)
+    module, _, func = BENCH_AREAS[area].partition(":")
+    try:
+        run = getattr(importlib.import_module(module), func)
+    except ModuleNotFoundError as exc:
+        fail(f"benchmark {area!r} is not available: {exc}")
+    try:
+        figures = run(quick=quick)
+    except FlexcellError as exc:
+        fail(str(exc))
+    result = {"area": area, "machine": machine_info(), "figures": {k: f.as_dict() for k, f in figures.items()}}
+    if as_json:
+        print(json.dumps(result, default=float))
+        return
+    t = Table(title=f"flexcell bench {area} (BLAS threads pinned to 1)")
+    for col in ("figure", "value", "unit", "anchor", "anchor value", "ratio", "goal"):
+        t.add_column(col)
+    for k, f in figures.items():
+        d = f.as_dict()
+        fmt = lambda v: "-" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))  # noqa: E731
+        t.add_row(k, fmt(d["value"]), d["unit"], d.get("anchor") or "-", fmt(d.get("anchor_value")),
+                  fmt(d.get("ratio")), d.get("goal") or "-")
+    console.print(t)
+
+
+@app.command()
+def demo(
+    deploy: Path = typer.Option(Path(DEFAULT_DEPLOY), "--deploy", "-d"),
+    quick: bool = typer.Option(False, help="a shorter run"),
+) -> None:
+    """Run the whole simulated cell: start every process, run the demonstration, stop everything."""
+    from shared.demo import run_demo
+
+    try:
+        code = run_demo(deploy, quick=quick)
+    except FlexcellError as exc:
+        fail(str(exc))
+    raise typer.Exit(code)
+
+
+def _placeholder(name: str, help_text: str) -> None:
+    @app.command(name=name, help=help_text, context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+    def _cmd() -> None:  # pragma: no cover - only shown in --help
+        fail(f"`flexcell {name}` could not be loaded")
+
+
+def _register(name: str) -> None:
+    target, help_text = SUBCOMMANDS[name]
+    module, _, attr = target.partition(":")
+    try:
+        sub = getattr(importlib.import_module(module), attr)
+    except (ModuleNotFoundError, AttributeError) as exc:
+        _placeholder(name, help_text)
+        err_console.print(f"[red]error:[/red] `flexcell {name}` is not available in this installation ({exc})")
+        raise SystemExit(2) from exc
+    app.add_typer(sub, name=name, help=help_text)
+
+
+def main() -> None:
+    first = next((a for a in sys.argv[1:] if not a.startswith("-")), None)
+    for name, (_, help_text) in SUBCOMMANDS.items():
+        if name == first:
+            _register(name)
+        else:
+            _placeholder(name, help_text)
+    app()
+
+
+if __name__ == "__main__":
+    main()

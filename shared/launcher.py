@@ -1,0 +1,250 @@
+"""`flexcell up`: start, supervise and stop the processes a deployment assigns to one host.
+
+Each process is a separate OS process (``python -m shared.runner``). Its output is streamed with a
+``[name]`` prefix. A process that exits unexpectedly is restarted with exponential back-off (0.5 s
+doubling to 10 s; reset after 30 s of good running) according to its ``restart`` policy. The
+supervisor publishes a :class:`ProcessStatus` for each process once a second, which `flexcell status`
+shows beside the liveliness tokens. SIGINT/SIGTERM stop everything: SIGTERM to each child, SIGKILL
+after ``grace_s``; the router goes last.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Callable
+
+from shared.errors import ConfigError
+from shared.messages import ProcessStatus, keys
+from shared.settings import Deployment, ProcessConfig, load_deployment
+
+_COLORS = ["cyan", "green", "magenta", "yellow", "blue", "bright_cyan", "bright_green", "bright_magenta"]
+
+
+@dataclass
+class Child:
+    cfg: ProcessConfig
+    color: str
+    popen: subprocess.Popen[bytes] | None = None
+    state: str = "starting"
+    restarts: int = 0
+    last_exit: int | None = None
+    started_at: float = 0.0
+    next_start: float = 0.0
+    backoff: float = 0.5
+    threads: list[threading.Thread] = field(default_factory=list)
+
+
+def pick_host(dep: Deployment, host: str | None) -> str | None:
+    hosts = sorted({p.host for p in dep.process})
+    if host is not None:
+        if host not in hosts:
+            raise ConfigError(f"no process is assigned to host {host!r}; the deployment's hosts are {hosts}")
+        return host
+    if len(hosts) > 1:
+        raise ConfigError(f"this deployment spans hosts {hosts}: pass --host NAME to say which one this is")
+    return hosts[0] if hosts else None
+
+
+def _endpoint_port(ep: str) -> tuple[str, int] | None:
+    if not ep.startswith("tcp/"):
+        return None
+    host, _, port = ep[4:].rpartition(":")
+    return host.strip("[]"), int(port)
+
+
+def wait_port(ep: str, timeout: float) -> bool:
+    hp = _endpoint_port(ep)
+    if hp is None:
+        time.sleep(0.5)
+        return True
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection(hp, timeout=0.3):
+                return True
+        except OSError:
+            time.sleep(0.1)
+    return False
+
+
+class Supervisor:
+    def __init__(
+        self,
+        deploy_path: str | os.PathLike[str],
+        host: str | None = None,
+        *,
+        grace_s: float = 5.0,
+        echo: Callable[[str, str, str], None] | None = None,
+    ) -> None:
+        self.path = Path(deploy_path)
+        self.dep = load_deployment(self.path)
+        self.host = pick_host(self.dep, host)
+        procs = self.dep.processes_for(self.host)
+        if not procs:
+            raise ConfigError(f"{self.path}: no [[process]] entries for host {self.host!r}")
+        # routers first, so that clients find them
+        procs.sort(key=lambda p: p.kind != "router")
+        self.children = [Child(p, _COLORS[i % len(_COLORS)]) for i, p in enumerate(procs)]
+        self.grace_s = grace_s
+        self.stopping = threading.Event()
+        self._echo = echo or self._default_echo
+        self._bus = None
+        self._lock = threading.Lock()
+
+    # -------------------------------------------------------------- output
+
+    @staticmethod
+    def _default_echo(name: str, color: str, line: str) -> None:
+        from rich.console import Console
+        from rich.markup import escape
+
+        Console(highlight=False, soft_wrap=True).print(f"[{color}]\\[{name}][/{color}] {escape(line)}")
+
+    def _pump(self, child: Child, stream: IO[bytes]) -> None:
+        for raw in iter(stream.readline, b""):
+            line = raw.decode(errors="replace").rstrip()
+            if "nanobind: leaked" in line or line.startswith("nanobind: "):
+                continue
+            if line:
+                self._echo(child.cfg.name, child.color, line)
+        stream.close()
+
+    # -------------------------------------------------------------- process control
+
+    def _spawn(self, child: Child) -> None:
+        env = dict(os.environ)
+        env.update(child.cfg.env)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        env.setdefault("MUJOCO_GL", "egl")
+        cmd = [sys.executable, "-m", "shared.runner", "--deploy", str(self.path.resolve()), "--process", child.cfg.name]
+        child.popen = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, start_new_session=True,
+            cwd=str(Path(__file__).resolve().parent.parent),
+        )
+        child.started_at = time.monotonic()
+        child.state = "running"
+        t = threading.Thread(target=self._pump, args=(child, child.popen.stdout), daemon=True)
+        t.start()
+        child.threads = [t]
+
+    def start(self) -> None:
+        for child in self.children:
+            self._spawn(child)
+            if child.cfg.kind == "router":
+                listen = child.cfg.options.get("listen") or self.dep.router.listen
+                if not wait_port(listen[0], 10.0):
+                    raise ConfigError(f"router {child.cfg.name} did not start listening on {listen[0]}")
+        self._connect_status_bus()
+
+    def _connect_status_bus(self) -> None:
+        try:
+            from shared.bus import Bus
+
+            self._bus = Bus.open(self.dep.zenoh, cell=self.dep.cell.name,
+                                 process=f"launcher-{self.host or 'local'}", timeout=10.0)
+        except Exception as exc:  # noqa: BLE001 - status publishing is best effort
+            self._echo("launcher", "red", f"cannot publish process status: {exc}")
+
+    def poll(self) -> None:
+        now = time.monotonic()
+        for child in self.children:
+            p = child.popen
+            if child.state == "running" and p is not None and p.poll() is not None:
+                child.last_exit = p.returncode
+                policy = child.cfg.restart
+                failed = p.returncode != 0
+                if policy == "always" or (policy == "on-failure" and failed):
+                    if now - child.started_at > 30.0:
+                        child.backoff = 0.5
+                    child.state = "backoff"
+                    child.next_start = now + child.backoff
+                    self._echo("launcher", "red", f"{child.cfg.name} exited with {p.returncode}; restarting in {child.backoff:.1f} s")
+                    child.backoff = min(child.backoff * 2, 10.0)
+                else:
+                    child.state = "failed" if failed else "stopped"
+                    self._echo("launcher", "red" if failed else "white", f"{child.cfg.name} exited with {p.returncode}")
+            elif child.state == "backoff" and now >= child.next_start:
+                child.restarts += 1
+                self._spawn(child)
+                self._echo("launcher", "yellow", f"{child.cfg.name} restarted (restart #{child.restarts})")
+
+    def publish_status(self) -> None:
+        if self._bus is None:
+            return
+        for child in self.children:
+            p = child.popen
+            try:
+                self._bus.publish(
+                    keys.process_status(self.dep.cell.name, child.cfg.name),
+                    ProcessStatus(process=child.cfg.name, kind=child.cfg.kind, host=self.host or "local",
+                                  pid=p.pid if p and p.poll() is None else None, state=child.state,  # type: ignore[arg-type]
+                                  restarts=child.restarts, last_exit=child.last_exit),
+                )
+            except Exception:  # noqa: BLE001
+                pass
+
+    def stop(self) -> None:
+        self.stopping.set()
+        if self._bus is not None:
+            self.publish_status()
+            self._bus.close()
+            self._bus = None
+        self._stop_group([c for c in self.children if c.cfg.kind != "router"])
+        self._stop_group([c for c in self.children if c.cfg.kind == "router"])
+        for c in self.children:
+            for t in c.threads:
+                t.join(timeout=1.0)
+
+    def _stop_group(self, group: list[Child]) -> None:
+        live = [c for c in group if c.popen is not None and c.popen.poll() is None]
+        for c in live:
+            try:
+                os.killpg(c.popen.pid, signal.SIGTERM)  # type: ignore[union-attr]
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + self.grace_s
+        for c in live:
+            assert c.popen is not None
+            try:
+                c.popen.wait(max(0.05, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                self._echo("launcher", "red", f"{c.cfg.name} did not stop in {self.grace_s:.0f} s; killing it")
+                try:
+                    os.killpg(c.popen.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                c.popen.wait(2.0)
+        for c in group:
+            c.state = "stopped"
+            if c.popen is not None:
+                c.last_exit = c.popen.returncode
+
+    def run_forever(self, until: Callable[[], bool] | None = None) -> None:
+        """Supervise until SIGINT/SIGTERM (or ``until()`` returns true), then stop all."""
+        def on_signal(signum: int, _frame: object) -> None:
+            self.stopping.set()
+
+        old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            self.start()
+            last_status = 0.0
+            while not self.stopping.is_set():
+                self.poll()
+                if time.monotonic() - last_status > 1.0:
+                    self.publish_status()
+                    last_status = time.monotonic()
+                if until is not None and until():
+                    break
+                self.stopping.wait(0.1)
+        finally:
+            self.stop()
+            for s, h in old.items():
+                signal.signal(s, h)

@@ -1,0 +1,508 @@
+"""Every message flexcell puts on the wire, and every key expression it uses.
+
+Wire format (documented for outside dashboards; `flexcell schema` exports it as JSON Schema)::
+
+    msgpack map {"schema": "<schema_name>", "v": <schema_version>, "body": {<fields>}}
+
+numpy arrays inside a body are msgpack maps ``{"dtype": "<f4", "shape": [h, w, 3], "data": <bin>}``
+(C order, numpy dtype string). Every body has ``stamp_ns`` (wall clock, ns) and ``seq`` (per publisher).
+
+Service RPC request/reply models live in ``services/<name>/api.py`` and ``drivers/api.py``; they subclass
+:class:`Message` too and are collected by :func:`all_message_types` through :data:`API_MODULES`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import time
+from dataclasses import dataclass
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Any, ClassVar, Literal, TypeVar
+
+import msgpack
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, PlainSerializer, PlainValidator, ValidationError, WithJsonSchema
+
+from shared.errors import DecodeError
+
+# ----------------------------------------------------------------------------------------------- arrays
+
+_NDARRAY_SCHEMA = {
+    "type": "object",
+    "title": "NDArray",
+    "description": "numpy array: dtype is a numpy dtype string such as '<f8' or '|u1', shape the array "
+    "shape, data the raw C-order bytes (msgpack bin).",
+    "properties": {
+        "dtype": {"type": "string"},
+        "shape": {"type": "array", "items": {"type": "integer", "minimum": 0}},
+        "data": {"type": "string", "contentEncoding": "binary"},
+    },
+    "required": ["dtype", "shape", "data"],
+}
+
+_ALLOWED_KINDS = set("biufc")
+
+
+def _to_ndarray(value: Any) -> np.ndarray:
+    if isinstance(value, np.ndarray):
+        return value
+    if isinstance(value, dict) and {"dtype", "shape", "data"} <= value.keys():
+        try:
+            dtype = np.dtype(value["dtype"])
+        except TypeError as exc:
+            raise ValueError(f"expected a numpy dtype string such as '<f8', got {value['dtype']!r}") from exc
+        if dtype.kind not in _ALLOWED_KINDS:
+            raise ValueError(f"expected a numeric dtype, got {dtype.str!r}")
+        shape = tuple(int(s) for s in value["shape"])
+        if any(s < 0 for s in shape):
+            raise ValueError(f"expected non-negative shape, got {shape}")
+        data = value["data"]
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            raise ValueError("expected 'data' to be bytes")
+        expected = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        if len(data) != expected:
+            raise ValueError(f"expected {expected} bytes for dtype {dtype.str} shape {list(shape)}, got {len(data)}")
+        return np.frombuffer(data, dtype=dtype).reshape(shape)
+    if isinstance(value, (list, tuple)):
+        arr = np.asarray(value)
+        if arr.dtype.kind not in _ALLOWED_KINDS:
+            raise ValueError("expected a numeric array")
+        return arr
+    raise ValueError("expected an array: a map {dtype, shape, data}, a list of numbers or a numpy array")
+
+
+def _from_ndarray(arr: np.ndarray) -> dict[str, Any]:
+    arr = np.ascontiguousarray(arr)
+    return {"dtype": arr.dtype.str, "shape": list(arr.shape), "data": memoryview(arr).cast("B")}
+
+
+NDArray = Annotated[
+    np.ndarray,
+    PlainValidator(_to_ndarray),
+    PlainSerializer(_from_ndarray, when_used="always"),
+    WithJsonSchema(_NDARRAY_SCHEMA),
+]
+
+# --------------------------------------------------------------------------------------------- the base
+
+_REGISTRY: dict[str, type["Message"]] = {}
+
+M = TypeVar("M", bound="Message")
+
+
+def _default(obj: Any) -> Any:
+    if isinstance(obj, memoryview):
+        return obj.tobytes()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Enum):
+        return obj.value
+    raise TypeError(f"cannot encode {type(obj).__name__}")
+
+
+class Message(BaseModel):
+    """Base of every wire message. Subclasses set ``schema_name`` and ``schema_version``."""
+
+    model_config = ConfigDict(arbitrary_types_allowed=True, extra="forbid", frozen=False)
+
+    schema_name: ClassVar[str] = "flexcell.Message"
+    schema_version: ClassVar[int] = 1
+
+    stamp_ns: int = Field(default_factory=time.time_ns, description="wall-clock time stamp, ns since epoch")
+    seq: int = Field(default=0, ge=0, description="sequence number per publisher and key")
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        name = cls.__dict__.get("schema_name")
+        if name is None:
+            return  # intermediate base without its own schema
+        other = _REGISTRY.get(name)
+        if other is not None and other.__qualname__ != cls.__qualname__:
+            raise TypeError(f"schema name {name!r} is used by {other.__module__}.{other.__qualname__} already")
+        _REGISTRY[name] = cls
+
+    def encode(self) -> bytes:
+        body = self.model_dump(mode="python")
+        return msgpack.packb(
+            {"schema": self.schema_name, "v": self.schema_version, "body": body},
+            default=_default,
+            use_bin_type=True,
+        )
+
+    @classmethod
+    def decode(cls: type[M], payload: bytes | bytearray | memoryview, expected: type[M] | None = None) -> M:
+        """Decode ``payload`` into ``expected`` (default: this class), or raise DecodeError saying why."""
+        target = expected or cls
+        try:
+            env = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+        except Exception as exc:
+            raise DecodeError(f"expected a msgpack message envelope for {target.schema_name}, got undecodable bytes ({exc})") from exc
+        if not isinstance(env, dict) or not {"schema", "v", "body"} <= env.keys():
+            raise DecodeError(f"expected a map with keys schema, v, body for {target.schema_name}")
+        name, version = env["schema"], env["v"]
+        if target is not Message and name != target.schema_name:
+            raise DecodeError(f"expected schema {target.schema_name}, got {name!r}")
+        if target is Message:
+            target = _REGISTRY.get(name)  # type: ignore[assignment]
+            if target is None:
+                raise DecodeError(f"unknown schema {name!r}")
+        if not isinstance(version, int) or version > target.schema_version:
+            raise DecodeError(f"expected {target.schema_name} version <= {target.schema_version}, got {version!r}")
+        try:
+            return target.model_validate(env["body"])  # type: ignore[return-value]
+        except ValidationError as exc:
+            raise DecodeError(f"bad {target.schema_name} body: {_short(exc)}") from exc
+
+
+def _short(exc: ValidationError) -> str:
+    parts = []
+    for err in exc.errors()[:3]:
+        loc = ".".join(str(p) for p in err["loc"]) or "<body>"
+        parts.append(f"{loc}: {err['msg']}")
+    more = "" if len(exc.errors()) <= 3 else f" (+{len(exc.errors()) - 3} more)"
+    return "; ".join(parts) + more
+
+
+def decode_any(payload: bytes | bytearray | memoryview) -> Message:
+    """Decode a payload of any registered schema."""
+    return Message.decode(payload, expected=Message)
+
+
+# ------------------------------------------------------------------------------------------- generic RPC
+
+
+class Empty(Message):
+    schema_name: ClassVar[str] = "flexcell.Empty"
+
+
+class Ack(Message):
+    schema_name: ClassVar[str] = "flexcell.Ack"
+    ok: bool = True
+    detail: str = ""
+
+
+class RpcError(Message):
+    """Error reply of an RPC; ``code`` names the class in shared.errors."""
+
+    schema_name: ClassVar[str] = "flexcell.RpcError"
+    code: str
+    message: str
+    details: dict[str, Any] = Field(default_factory=dict)
+
+
+# ------------------------------------------------------------------------------------------ device streams
+
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Pose7 = Annotated[list[float], Field(min_length=7, max_length=7, description="x, y, z [m], qx, qy, qz, qw")]
+
+
+class ArmState(Message):
+    """UR10 state, published at the controller rate (125 Hz CB3, 500 Hz e-Series)."""
+
+    schema_name: ClassVar[str] = "flexcell.ArmState"
+    joint_names: list[str]
+    q: list[float] = Field(description="joint positions [rad]")
+    dq: list[float] = Field(description="joint velocities [rad/s]")
+    tau: list[float] = Field(description="joint efforts [N m]")
+    tcp_pose: Pose7 = Field(description="flange/TCP pose in the robot base frame")
+    robot_mode: Literal["disconnected", "idle", "running", "freedrive", "moving"] = "running"
+    safety_mode: Literal["normal", "protective_stop", "safety_stop", "emergency_stop"] = "normal"
+    speed_scaling: float = Field(default=1.0, ge=0.0, le=1.0)
+    tool: str | None = Field(default=None, description="tool mounted on the changer, if any")
+
+
+class ServoTarget(Message):
+    """A streamed joint target (like UR servoj); the arm driver's watchdog stops the arm when these stop."""
+
+    schema_name: ClassVar[str] = "flexcell.ServoTarget"
+    q: list[float]
+    dq: list[float] | None = None
+
+
+class Wrench(Message):
+    schema_name: ClassVar[str] = "flexcell.Wrench"
+    force: Vec3 = Field(description="N, in the sensor frame")
+    torque: Vec3 = Field(description="N m, in the sensor frame")
+    frame: str = "ft_sensor"
+
+
+class WireState(str, Enum):
+    slack = "slack"
+    in_range = "in_range"
+    over_limit = "over_limit"
+    broken = "broken"
+
+
+class TensionReading(Message):
+    schema_name: ClassVar[str] = "flexcell.TensionReading"
+    tension_n: float = Field(description="wire tension [N]")
+    state: WireState
+    wire_out_m: float = Field(default=0.0, description="wire paid out from the spool [m]")
+    range_n: tuple[float, float] | None = Field(default=None, description="prescribed tension range [N]")
+
+
+class CameraFrame(Message):
+    """One camera image; ``data`` is HxWx3 uint8 RGB or HxW float32 depth in metres."""
+
+    schema_name: ClassVar[str] = "flexcell.CameraFrame"
+    camera: str
+    encoding: Literal["rgb8", "depth32f", "mono8"]
+    data: NDArray
+    K: Annotated[list[float], Field(min_length=9, max_length=9, description="3x3 intrinsics, row major")]
+    world_T_camera: Annotated[
+        list[float], Field(min_length=16, max_length=16, description="4x4 camera pose in world, row major; "
+                           "camera frame is OpenCV's (x right, y down, z forward)")
+    ]
+    frame_index: int = 0
+
+
+class ToolChangerState(Message):
+    schema_name: ClassVar[str] = "flexcell.ToolChangerState"
+    locked: bool
+    tool_present: bool
+    tool: str | None = None
+    vacuum_on: bool = False
+    vacuum_level: float = Field(default=0.0, description="0 (none) .. 1 (full vacuum)")
+    part_held: bool = False
+    screwdriver_running: bool = False
+    screwdriver_torque_nm: float = 0.0
+    screwdriver_turns: float = 0.0
+
+
+# ------------------------------------------------------------------------------------------ service events
+
+
+class SafetyState(Message):
+    schema_name: ClassVar[str] = "flexcell.SafetyState"
+    stop: bool = Field(description="true while a person is in the danger zone (or until reset)")
+    zone_clear: bool
+    reason: str = ""
+    min_distance_m: float | None = None
+    source_frame_stamp_ns: int | None = Field(default=None, description="stamp of the frame that decided it")
+
+
+class ModelEvent(Message):
+    schema_name: ClassVar[str] = "flexcell.ModelEvent"
+    model_id: str
+    event: Literal["created", "updated", "deleted"]
+    n_components: int
+    dims: list[str]
+    n_samples: int = 0
+    update_s: float | None = None
+
+
+class JobEvent(Message):
+    schema_name: ClassVar[str] = "flexcell.JobEvent"
+    job_id: int
+    kind: str
+    state: str
+    step: str | None = None
+    step_index: int = 0
+    n_steps: int = 0
+    progress: float = Field(default=0.0, ge=0.0, le=1.0)
+    message: str = ""
+    result: dict[str, Any] = Field(default_factory=dict)
+
+
+class QualityVerdict(Message):
+    schema_name: ClassVar[str] = "flexcell.QualityVerdict"
+    item_id: str
+    kind: Literal["coil", "assembly"]
+    passed: bool
+    reasons: list[str] = Field(default_factory=list)
+    metrics: dict[str, float] = Field(default_factory=dict)
+
+
+class ProcessStatus(Message):
+    """Published by the launcher for each process it supervises."""
+
+    schema_name: ClassVar[str] = "flexcell.ProcessStatus"
+    process: str
+    kind: str
+    host: str
+    pid: int | None
+    state: Literal["starting", "running", "backoff", "stopped", "failed"]
+    restarts: int = 0
+    last_exit: int | None = None
+
+
+class Ping(Message):
+    schema_name: ClassVar[str] = "flexcell.Ping"
+    payload: bytes = b""
+
+
+# ------------------------------------------------------------------------------------------ key expressions
+
+
+@dataclass(frozen=True)
+class KeySpec:
+    pattern: str
+    message: str
+    kind: Literal["pub", "rpc", "liveliness"]
+    description: str
+
+
+KEY_TABLE: list[KeySpec] = []
+
+
+def _spec(pattern: str, message: str, kind: Literal["pub", "rpc", "liveliness"], description: str) -> None:
+    KEY_TABLE.append(KeySpec(pattern, message, kind, description))
+
+
+def _seg(name: str, what: str) -> str:
+    if not name or any(c in name for c in "/*$?#") or name != name.strip():
+        raise ValueError(f"expected a {what} without '/', '*', '$', '?', '#' or spaces, got {name!r}")
+    return name
+
+
+class keys:  # noqa: N801 - a namespace of key-expression builders
+    ROOT = "flexcell"
+
+    @staticmethod
+    def topic(cell: str, source: str, topic: str) -> str:
+        return f"{keys.ROOT}/{_seg(cell, 'cell name')}/{_seg(source, 'source name')}/{topic}"
+
+    @staticmethod
+    def rpc(cell: str, service: str, method: str) -> str:
+        return f"{keys.ROOT}/{_seg(cell, 'cell name')}/{_seg(service, 'service name')}/rpc/{_seg(method, 'method')}"
+
+    @staticmethod
+    def alive(cell: str, process: str) -> str:
+        return f"{keys.ROOT}/{_seg(cell, 'cell name')}/alive/{_seg(process, 'process name')}"
+
+    @staticmethod
+    def alive_all(cell: str) -> str:
+        return f"{keys.ROOT}/{_seg(cell, 'cell name')}/alive/*"
+
+    @staticmethod
+    def everything(cell: str) -> str:
+        return f"{keys.ROOT}/{_seg(cell, 'cell name')}/**"
+
+    # named streams
+    @staticmethod
+    def arm_state(cell: str, arm: str = "arm") -> str:
+        return keys.topic(cell, arm, "state")
+
+    @staticmethod
+    def arm_servo(cell: str, arm: str = "arm") -> str:
+        return keys.topic(cell, arm, "servo")
+
+    @staticmethod
+    def wrench(cell: str, sensor: str = "ft") -> str:
+        return keys.topic(cell, sensor, "wrench")
+
+    @staticmethod
+    def tension(cell: str, sensor: str = "tension") -> str:
+        return keys.topic(cell, sensor, "reading")
+
+    @staticmethod
+    def camera(cell: str, camera: str, stream: Literal["rgb", "depth"] = "rgb") -> str:
+        return keys.topic(cell, f"camera_{_seg(camera, 'camera name')}", stream)
+
+    @staticmethod
+    def toolchanger(cell: str, device: str = "toolchanger") -> str:
+        return keys.topic(cell, device, "state")
+
+    @staticmethod
+    def safety(cell: str) -> str:
+        return keys.topic(cell, "vision", "safety")
+
+    @staticmethod
+    def model_events(cell: str) -> str:
+        return keys.topic(cell, "learning", "models")
+
+    @staticmethod
+    def job_events(cell: str) -> str:
+        return keys.topic(cell, "scheduler", "jobs")
+
+    @staticmethod
+    def quality(cell: str) -> str:
+        return keys.topic(cell, "quality", "verdicts")
+
+    @staticmethod
+    def process_status(cell: str, process: str) -> str:
+        return keys.topic(cell, "launcher", f"status/{_seg(process, 'process name')}")
+
+    @staticmethod
+    def process_status_all(cell: str) -> str:
+        return keys.topic(cell, "launcher", "status/*")
+
+
+_spec("flexcell/<cell>/<arm>/state", "flexcell.ArmState", "pub", "arm joint state, 125 or 500 Hz")
+_spec("flexcell/<cell>/<arm>/servo", "flexcell.ServoTarget", "pub", "streamed joint targets to the arm driver")
+_spec("flexcell/<cell>/<ft>/wrench", "flexcell.Wrench", "pub", "force-torque at the flange, >= 100 Hz")
+_spec("flexcell/<cell>/<tension>/reading", "flexcell.TensionReading", "pub", "wire tension and wire state")
+_spec("flexcell/<cell>/camera_<name>/rgb", "flexcell.CameraFrame", "pub", "RGB frames (left, right, depth cameras)")
+_spec("flexcell/<cell>/camera_<name>/depth", "flexcell.CameraFrame", "pub", "depth frames in metres")
+_spec("flexcell/<cell>/<toolchanger>/state", "flexcell.ToolChangerState", "pub", "tool changer and mounted tool")
+_spec("flexcell/<cell>/vision/safety", "flexcell.SafetyState", "pub", "danger-zone state; stop=true halts the arm")
+_spec("flexcell/<cell>/learning/models", "flexcell.ModelEvent", "pub", "a model was created or updated")
+_spec("flexcell/<cell>/scheduler/jobs", "flexcell.JobEvent", "pub", "job progress and results")
+_spec("flexcell/<cell>/quality/verdicts", "flexcell.QualityVerdict", "pub", "inspection verdicts")
+_spec("flexcell/<cell>/launcher/status/<process>", "flexcell.ProcessStatus", "pub", "supervised process state")
+_spec("flexcell/<cell>/<service>/rpc/<method>", "<Request> -> <Reply> | flexcell.RpcError", "rpc",
+      "RPC over a Zenoh queryable; the reply's schema is the method's reply or RpcError")
+_spec("flexcell/<cell>/alive/<process>", "-", "liveliness", "liveliness token of every live process")
+
+# ------------------------------------------------------------------------------------------ schema export
+
+API_MODULES: list[str] = [
+    "drivers.api",
+    "services.learning.api",
+    "services.planning.api",
+    "services.vision.api",
+    "services.quality.api",
+    "services.scheduler.api",
+]
+
+
+def all_message_types() -> dict[str, type[Message]]:
+    """Every registered message, after importing the service API modules that exist."""
+    for mod in API_MODULES:
+        try:
+            importlib.import_module(mod)
+        except ModuleNotFoundError as exc:
+            if exc.name is None or not mod.startswith(exc.name):
+                raise
+    return dict(sorted(_REGISTRY.items()))
+
+
+def envelope_schema(cls: type[Message]) -> dict[str, Any]:
+    body = cls.model_json_schema(mode="serialization")
+    defs = body.pop("$defs", {})
+    schema: dict[str, Any] = {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "$id": f"{cls.schema_name}.v{cls.schema_version}",
+        "title": cls.schema_name,
+        "description": (cls.__doc__ or "").strip() + "\nmsgpack envelope {schema, v, body}.",
+        "type": "object",
+        "properties": {
+            "schema": {"const": cls.schema_name},
+            "v": {"const": cls.schema_version},
+            "body": body,
+        },
+        "required": ["schema", "v", "body"],
+    }
+    if defs:
+        schema["$defs"] = defs
+    return schema
+
+
+def export_schemas(out_dir: Path) -> list[Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    index = {}
+    for name, cls in all_message_types().items():
+        path = out_dir / f"{name}.schema.json"
+        path.write_text(json.dumps(envelope_schema(cls), indent=2, default=str) + "\n")
+        index[name] = {"version": cls.schema_version, "file": path.name}
+        written.append(path)
+    keys_json = [spec.__dict__ for spec in KEY_TABLE]
+    (out_dir / "index.json").write_text(json.dumps({"messages": index, "keys": keys_json}, indent=2) + "\n")
+    lines = ["| key expression | message | kind | description |", "|---|---|---|---|"]
+    lines += [f"| `{s.pattern}` | {s.message} | {s.kind} | {s.description} |" for s in KEY_TABLE]
+    (out_dir / "keys.md").write_text("\n".join(lines) + "\n")
+    written += [out_dir / "index.json", out_dir / "keys.md"]
+    return written

@@ -1,0 +1,65 @@
+"""Entry point of one supervised process: ``python -m shared.runner --deploy FILE --process NAME``.
+
+Loads the deployment, opens the bus (the router opens its own session), and calls the process kind's
+``run(ctx)`` until SIGTERM/SIGINT sets ``ctx.stop``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+import threading
+
+from shared.bus import Bus
+from shared.errors import FlexcellError
+from shared.processes import ProcessContext, resolve_kind
+from shared.settings import load_deployment
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m shared.runner")
+    ap.add_argument("--deploy", required=True)
+    ap.add_argument("--process", required=True)
+    args = ap.parse_args(argv)
+    logging.basicConfig(
+        level=os.environ.get("FLEXCELL_LOG_LEVEL", "INFO"),
+        format="%(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    log = logging.getLogger(f"flexcell.{args.process}")
+    try:
+        dep = load_deployment(args.deploy)
+        proc = dep.process_named(args.process)
+        run = resolve_kind(proc.kind)
+    except FlexcellError as exc:
+        log.error("%s", exc)
+        return 2
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        log.info("stopping on %s", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    bus = None
+    try:
+        if proc.kind != "router":
+            bus = Bus.open(dep.zenoh, cell=dep.cell.name, process=proc.name, timeout=max(dep.zenoh.timeout_s, 15.0))
+        ctx = ProcessContext(deployment=dep, process=proc, bus=bus, stop=stop, log=log)
+        log.info("started (kind %s, pid %d)", proc.kind, os.getpid())
+        run(ctx)
+        return 0
+    except FlexcellError as exc:
+        log.error("%s", exc)
+        return 2
+    finally:
+        if bus is not None:
+            bus.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

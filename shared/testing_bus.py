@@ -1,0 +1,120 @@
+"""Helpers for tests that need real processes over a real router on loopback."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import tomllib
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from shared.launcher import wait_port
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(type(v))
+
+
+def write_deployment(
+    path: Path,
+    port: int,
+    processes: list[dict[str, Any]],
+    *,
+    cell: str = "test",
+    devices: dict[str, str] | None = None,
+    data_dir: Path | None = None,
+) -> Path:
+    """Write a deployment TOML for tests: a router on 127.0.0.1:port, the given processes."""
+    ep = f"tcp/127.0.0.1:{port}"
+    lines = [
+        "[cell]", f"name = {_toml_value(cell)}", f"data_dir = {_toml_value(str(data_dir or path.parent / 'data'))}",
+        "[zenoh]", 'mode = "client"', f"connect = [{_toml_value(ep)}]", "multicast_scouting = false",
+        "[router]", f"listen = [{_toml_value(ep)}]",
+        "[devices]",
+    ]
+    lines += [f"{k} = {_toml_value(v)}" for k, v in (devices or {}).items()]
+    for p in processes:
+        lines.append("[[process]]")
+        p = {"host": "test", **p}
+        lines += [f"{k} = {_toml_value(v)}" for k, v in p.items()]
+    path.write_text("\n".join(lines) + "\n")
+    tomllib.loads(path.read_text())
+    return path
+
+
+@contextmanager
+def router_process(port: int | None = None) -> Iterator[str]:
+    """A `flexcell router` OS process on 127.0.0.1:port; yields its endpoint."""
+    port = port or free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    p = subprocess.Popen([sys.executable, "-m", "shared.cli.main", "router", "--listen", ep], cwd=REPO,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        if not wait_port(ep, 15.0):
+            raise RuntimeError(f"router did not listen on {ep}: {p.stderr.read().decode() if p.poll() is not None else ''}")
+        yield ep
+    finally:
+        stop_process(p)
+
+
+def start_process(deploy: Path, name: str, env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
+    """Start one deployment process as `python -m shared.runner` (output to a log beside the file)."""
+    e = dict(os.environ, PYTHONUNBUFFERED="1", MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), **(env or {}))
+    log = open(deploy.parent / f"{name}.log", "ab")  # noqa: SIM115 - lives as long as the process
+    return subprocess.Popen([sys.executable, "-m", "shared.runner", "--deploy", str(deploy), "--process", name],
+                            cwd=REPO, stdout=log, stderr=subprocess.STDOUT, env=e, start_new_session=True)
+
+
+def _signal(p: subprocess.Popen[Any], sig: int) -> None:
+    try:
+        if os.getpgid(p.pid) == p.pid:
+            os.killpg(p.pid, sig)  # the process leads its own group: reach its children too
+        else:
+            p.send_signal(sig)
+    except ProcessLookupError:
+        pass
+
+
+def stop_process(p: subprocess.Popen[Any], timeout: float = 5.0) -> int | None:
+    """SIGTERM, then SIGKILL after ``timeout``; returns the exit code."""
+    if p.poll() is None:
+        _signal(p, signal.SIGTERM)
+        try:
+            p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            _signal(p, signal.SIGKILL)
+            p.wait(5)
+    return p.returncode
+
+
+def wait_until(pred: Any, timeout: float = 10.0, period: float = 0.05) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(period)
+    return bool(pred())
