@@ -1,0 +1,83 @@
+import json
+
+import jsonschema
+import msgpack
+import numpy as np
+import pytest
+
+from shared.errors import DecodeError
+from shared.messages import (
+    ArmState, CameraFrame, Message, TensionReading, WireState, all_message_types, decode_any, envelope_schema,
+    export_schemas, keys,
+)
+
+
+def test_roundtrip_keeps_arrays_exact():
+    depth = np.random.default_rng(1).random((48, 64), dtype=np.float32)
+    m = CameraFrame(camera="depth", encoding="depth32f", data=depth, K=[500, 0, 32, 0, 500, 24, 0, 0, 1],
+                    world_T_camera=list(np.eye(4).ravel()))
+    back = CameraFrame.decode(m.encode())
+    assert back.data.dtype == np.float32 and back.data.shape == (48, 64)
+    assert np.array_equal(back.data, depth)
+    assert isinstance(decode_any(m.encode()), CameraFrame)
+
+
+@pytest.mark.parametrize("payload, needle", [
+    (b"\xc1", "undecodable"),
+    (msgpack.packb([1, 2, 3]), "keys schema, v, body"),
+    (msgpack.packb({"schema": "flexcell.ArmState", "v": 99, "body": {}}), "version <= 1"),
+    (msgpack.packb({"schema": "flexcell.ArmState", "v": 1, "body": {"q": "x"}}), "bad flexcell.ArmState body"),
+    (msgpack.packb({"schema": "flexcell.Nope", "v": 1, "body": {}}), "expected schema flexcell.ArmState"),
+])
+def test_bad_payloads_raise_decode_error_naming_what_was_expected(payload, needle):
+    with pytest.raises(DecodeError, match=needle):
+        ArmState.decode(payload)
+
+
+def test_array_with_wrong_byte_count_is_refused():
+    good = CameraFrame(camera="l", encoding="mono8", data=np.zeros((2, 2), np.uint8), K=[0] * 9,
+                       world_T_camera=[0] * 16)
+    env = msgpack.unpackb(good.encode())
+    env["body"]["data"]["data"] = b"\x00"
+    with pytest.raises(DecodeError, match="expected 4 bytes"):
+        CameraFrame.decode(msgpack.packb(env, use_bin_type=True))
+
+
+def test_every_message_has_schema_name_version_stamp_and_seq():
+    types = all_message_types()
+    assert "flexcell.ArmState" in types and "flexcell.RpcError" in types
+    for name, cls in types.items():
+        assert cls.schema_name == name
+        assert isinstance(cls.schema_version, int)
+        assert {"stamp_ns", "seq"} <= set(cls.model_fields)
+
+
+def test_exported_schema_validates_the_wire_form(tmp_path):
+    written = export_schemas(tmp_path)
+    assert (tmp_path / "keys.md").read_text().count("flexcell/<cell>") >= 10
+    index = json.loads((tmp_path / "index.json").read_text())
+    assert index["messages"]["flexcell.TensionReading"]["version"] == 1
+    assert len(written) == len(index["messages"]) + 2
+    msg = TensionReading(tension_n=2.5, state=WireState.in_range, range_n=(1.0, 4.0))
+    wire = msgpack.unpackb(msg.encode(), raw=False)
+    schema = json.loads((tmp_path / "flexcell.TensionReading.schema.json").read_text())
+    jsonschema.validate(wire, schema)
+    wire["body"]["state"] = "melted"
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(wire, schema)
+
+
+def test_duplicate_schema_names_are_refused():
+    with pytest.raises(TypeError, match="already"):
+        class Other(Message):
+            schema_name = "flexcell.ArmState"  # type: ignore[assignment]
+
+
+def test_key_builders_refuse_bad_segments():
+    assert keys.arm_state("sim") == "flexcell/sim/arm/state"
+    assert keys.rpc("sim", "learning", "fit") == "flexcell/sim/learning/rpc/fit"
+    assert keys.alive("sim", "vision") == "flexcell/sim/alive/vision"
+    for bad in ["", "a/b", "*", "x y ", "a$"]:
+        with pytest.raises(ValueError, match="expected a cell name"):
+            keys.arm_state(bad)
+    assert envelope_schema(ArmState)["properties"]["schema"]["const"] == "flexcell.ArmState"
