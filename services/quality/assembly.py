@@ -1,0 +1,75 @@
+"""Door-module assembly inspection (Sec. 3.1): the module seated on all its pins, three screws driven to torque.
+
+Inputs are measurements the cell makes at the end of the job:
+
+- per coupling pin, the residual offset [mm] between the module's pin and its seat in the door (from the
+  simulated world's ground truth, or the vision service's pose of the module against the door model);
+- per screw, what the screwdriver reported: final torque [N m], turns driven, and whether it stopped on
+  torque (the driver's clutch) rather than on a timeout.
+"""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from services.quality.coil import Verdict
+from shared.errors import ValidationFailed
+
+
+class ScrewResult(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    torque_nm: float = Field(ge=0, description="final torque [N m]")
+    turns: float = Field(ge=0, description="turns driven")
+    stopped_on_torque: bool = True
+
+
+class AssemblySpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    n_pins: int = Field(default=4, ge=1)
+    seat_tolerance_mm: float = Field(default=1.0, gt=0, description="max pin-to-seat offset of a seated pin")
+    n_screws: int = Field(default=3, ge=0)
+    torque_nm: float = Field(default=2.0, gt=0, description="target torque")
+    torque_tolerance_nm: float = Field(default=0.3, ge=0)
+    min_turns: float = Field(default=3.0, ge=0, description="turns a screw needs to be fully driven")
+
+    @model_validator(mode="after")
+    def _tol(self) -> "AssemblySpec":
+        if self.torque_tolerance_nm >= self.torque_nm:
+            raise ValueError(f"torque tolerance {self.torque_tolerance_nm} N m must be below the target "
+                             f"torque {self.torque_nm} N m")
+        return self
+
+
+def inspect_assembly(spec: AssemblySpec, pin_offsets_mm: list[float], screws: list[ScrewResult]) -> Verdict:
+    """Judge one assembled door; each failed pin or screw adds a reason naming its index and numbers."""
+    if any(o != o or o < 0 for o in pin_offsets_mm):  # NaN or negative
+        raise ValidationFailed(f"pin offsets must be non-negative distances in mm, got {pin_offsets_mm}")
+    reasons: list[str] = []
+    if len(pin_offsets_mm) != spec.n_pins:
+        reasons.append(f"pins: {len(pin_offsets_mm)} measured, expected {spec.n_pins}")
+    unseated = [i for i, o in enumerate(pin_offsets_mm) if o > spec.seat_tolerance_mm]
+    for i in unseated:
+        reasons.append(f"pin {i + 1} not seated: {pin_offsets_mm[i]:.2f} mm from its seat, "
+                       f"expected <= {spec.seat_tolerance_mm:g} mm")
+    if len(screws) != spec.n_screws:
+        reasons.append(f"screws: {len(screws)} driven, expected {spec.n_screws}")
+    lo, hi = spec.torque_nm - spec.torque_tolerance_nm, spec.torque_nm + spec.torque_tolerance_nm
+    bad_screws = 0
+    for i, s in enumerate(screws):
+        problems = []
+        if not lo <= s.torque_nm <= hi:
+            problems.append(f"torque {s.torque_nm:.2f} N m outside [{lo:g}, {hi:g}]")
+        if s.turns < spec.min_turns:
+            problems.append(f"{s.turns:.1f} turns < {spec.min_turns:g}")
+        if not s.stopped_on_torque:
+            problems.append("did not stop on torque")
+        if problems:
+            bad_screws += 1
+            reasons.append(f"screw {i + 1}: " + ", ".join(problems))
+    metrics = {
+        "pins_seated": float(len(pin_offsets_mm) - len(unseated)),
+        "pin_offset_max_mm": float(max(pin_offsets_mm, default=0.0)),
+        "screws_ok": float(len(screws) - bad_screws),
+        "screw_torque_min_nm": float(min((s.torque_nm for s in screws), default=0.0)),
+    }
+    return Verdict(passed=not reasons, reasons=reasons, metrics=metrics)

@@ -1,0 +1,222 @@
+"""Coil inspection (Sec. 4.1.3 and 4.3.2 of the paper): turns count, tension trace, round distribution, CFF.
+
+Inputs are what the winding produced, in the coil frame's own coordinates (winding axis = z, the winding
+window runs from z = 0 to z = h along the pole):
+
+- the wound path: the wire's lay-down points (nozzle positions) as an (N, 3) array, in metres;
+- the tension trace: times [s] and tension [N] of the wire-tension sensor during the winding.
+
+Definitions (each one is what the verdict's metric of the same name holds):
+
+- ``turns``: the total angle the path sweeps around the winding axis, unwrapped, divided by 2 pi and
+  rounded to the nearest whole turn (``turns_exact`` keeps the fraction). The axis is the centre of the
+  path's bounding box in the (x, y) plane, so a rectangular coil frame is handled like a round one.
+- ``tension_in_range``: the time-weighted share of the trace inside the prescribed range [lo, hi];
+  ``tension_peaks``: the number of separate excursions above hi (each a peak that could break the wire;
+  noise wiggling around hi inside one excursion counts once); ``tension_slack``: the number of excursions below lo.
+- ``round_uniformity``: how evenly the turns are spread over the window: the window [0, h] is cut into
+  bins one wire diameter wide, the turns (by the mean axial position of each turn) are counted per bin,
+  and uniformity = 1 - (standard deviation / mean) of those counts, clipped to [0, 1]. A coil wound
+  layer by layer gives ~1, turns piled in one place give ~0.
+- ``cff``: copper fill factor CFF = n S / (b h) with n the counted turns, S = pi d^2 / 4 the copper area
+  of one conductor of diameter d, and b x h the cross-section of the coil slot (b across the layers,
+  h along the pole), Sec. 4.3.2.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from shared.errors import ValidationFailed
+
+
+class CoilSpec(BaseModel):
+    """What a coil must be: the winding job's parameters plus the acceptance thresholds."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    turns: int = Field(gt=0, description="prescribed number of turns")
+    wire_diameter_mm: float = Field(gt=0, description="copper conductor diameter [mm]")
+    slot_base_mm: float = Field(gt=0, description="b: coil slot cross-section across the layers [mm]")
+    slot_height_mm: float = Field(gt=0, description="h: coil slot cross-section along the pole [mm]")
+    tension_min_n: float = Field(ge=0, description="lower end of the allowed wire tension [N]")
+    tension_max_n: float = Field(gt=0, description="upper end of the allowed wire tension [N]")
+    min_in_range_share: float = Field(default=0.95, ge=0, le=1)
+    max_peaks: int = Field(default=0, ge=0, description="tension excursions above the range allowed")
+    min_uniformity: float = Field(default=0.7, ge=0, le=1)
+    turns_tolerance: int = Field(default=0, ge=0)
+
+    @model_validator(mode="after")
+    def _ranges(self) -> "CoilSpec":
+        if self.tension_min_n >= self.tension_max_n:
+            raise ValueError(f"tension range inverted or empty: expected tension_min_n < tension_max_n, got "
+                             f"[{self.tension_min_n}, {self.tension_max_n}] N")
+        return self
+
+    @property
+    def nominal_cff(self) -> float:
+        return copper_fill_factor(self.turns, self.wire_diameter_mm, self.slot_base_mm, self.slot_height_mm)
+
+
+@dataclass
+class Verdict:
+    """An inspection outcome: passed iff no reason was found; metrics by name."""
+
+    passed: bool
+    reasons: list[str] = field(default_factory=list)
+    metrics: dict[str, float] = field(default_factory=dict)
+
+
+def copper_fill_factor(n_turns: float, wire_diameter_mm: float, slot_base_mm: float, slot_height_mm: float) -> float:
+    """CFF = n S / (b h), S = pi d^2 / 4 (Sec. 4.3.2)."""
+    if min(wire_diameter_mm, slot_base_mm, slot_height_mm) <= 0 or n_turns < 0:
+        raise ValidationFailed(f"CFF needs n >= 0 and d, b, h > 0; got n={n_turns}, d={wire_diameter_mm}, "
+                               f"b={slot_base_mm}, h={slot_height_mm}")
+    s = math.pi * wire_diameter_mm**2 / 4.0
+    return float(n_turns * s / (slot_base_mm * slot_height_mm))
+
+
+def _as_path(path: np.ndarray) -> np.ndarray:
+    p = np.asarray(path, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValidationFailed(f"expected the wound path as an (N, 3) array of points in metres, got shape {p.shape}")
+    if p.shape[0] < 3:
+        raise ValidationFailed(f"expected at least 3 path points to count turns, got {p.shape[0]}")
+    if not np.all(np.isfinite(p)):
+        raise ValidationFailed("the wound path contains NaN or infinite values")
+    return p
+
+
+def turn_angles(path: np.ndarray) -> np.ndarray:
+    """Unwrapped angle [rad] of every path point around the winding axis (z through the bbox centre)."""
+    p = _as_path(path)
+    centre = 0.5 * (p[:, :2].min(axis=0) + p[:, :2].max(axis=0))
+    rel = p[:, :2] - centre
+    radius = np.hypot(rel[:, 0], rel[:, 1])
+    if np.max(radius) <= 1e-9:
+        raise ValidationFailed("the wound path does not go around an axis (all points on the axis)")
+    return np.unwrap(np.arctan2(rel[:, 1], rel[:, 0]))
+
+
+def count_turns(path: np.ndarray) -> tuple[float, np.ndarray]:
+    """(exact number of turns, mean axial position z of each complete turn [m])."""
+    p = _as_path(path)
+    ang = turn_angles(p)
+    swept = ang - ang[0]
+    if swept[-1] < 0:
+        swept = -swept
+    exact = float(swept[-1] / (2 * math.pi))
+    idx = np.floor(np.clip(swept, 0, None) / (2 * math.pi)).astype(int)
+    n_full = int(math.floor(exact + 1e-9))
+    z = np.array([p[idx == k, 2].mean() for k in range(n_full) if np.any(idx == k)])
+    return exact, z
+
+
+def tension_stats(t: np.ndarray, tension: np.ndarray, lo: float, hi: float) -> dict[str, float]:
+    """Share in range (time-weighted), peaks above ``hi``, slack excursions below ``lo``, max, mean."""
+    t = np.asarray(t, dtype=float)
+    f = np.asarray(tension, dtype=float)
+    if t.ndim != 1 or f.ndim != 1 or t.shape != f.shape:
+        raise ValidationFailed(f"expected tension times and values as two 1-D arrays of equal length, got "
+                               f"{t.shape} and {f.shape}")
+    if t.size < 2:
+        raise ValidationFailed(f"expected at least 2 tension samples, got {t.size}")
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(f))):
+        raise ValidationFailed("the tension trace contains NaN or infinite values")
+    if np.any(np.diff(t) < 0):
+        raise ValidationFailed("tension sample times must not decrease")
+    if lo >= hi:
+        raise ValidationFailed(f"tension range inverted: expected lo < hi, got [{lo}, {hi}]")
+    dt = np.diff(t)
+    w = np.concatenate([dt, dt[-1:]]) if dt.sum() > 0 else np.ones_like(f)
+    inside = (f >= lo) & (f <= hi)
+    share = float(np.sum(w * inside) / np.sum(w))
+    above = f > hi
+    excursions_above = int(np.sum(above[1:] & ~above[:-1]) + (1 if above[0] else 0))
+    below = f < lo
+    slack = int(np.sum(below[1:] & ~below[:-1]) + (1 if below[0] else 0))
+    return {
+        "tension_in_range": share,
+        "tension_peaks": float(excursions_above),
+        "tension_slack": float(slack),
+        "tension_max_n": float(f.max()),
+        "tension_mean_n": float(f.mean()),
+    }
+
+
+def round_uniformity(turn_z_m: np.ndarray, wire_diameter_mm: float, window_mm: float) -> tuple[float, int]:
+    """(uniformity in [0, 1], number of turns outside the window [0, h])."""
+    z_mm = np.asarray(turn_z_m, dtype=float) * 1000.0
+    if z_mm.size == 0:
+        return 0.0, 0
+    tol = 0.5 * wire_diameter_mm
+    outside = int(np.sum((z_mm < -tol) | (z_mm > window_mm + tol)))
+    n_bins = max(1, int(math.floor(window_mm / wire_diameter_mm + 1e-9)))
+    n_bins = min(n_bins, max(1, z_mm.size))  # fewer turns than positions: one turn per used position at best
+    edges = np.linspace(0.0, window_mm, n_bins + 1)
+    counts, _ = np.histogram(np.clip(z_mm, 0.0, window_mm), bins=edges)
+    mean = counts.mean()
+    cv = counts.std() / mean if mean > 0 else 1.0
+    return float(np.clip(1.0 - cv, 0.0, 1.0)), outside
+
+
+def inspect_coil(spec: CoilSpec, path: np.ndarray, t: np.ndarray, tension: np.ndarray) -> Verdict:
+    """Judge one wound coil against ``spec``; every failed check adds a reason that names its numbers."""
+    exact, turn_z = count_turns(path)
+    turns = int(round(exact))
+    stats = tension_stats(t, tension, spec.tension_min_n, spec.tension_max_n)
+    uniformity, outside = round_uniformity(turn_z, spec.wire_diameter_mm, spec.slot_height_mm)
+    cff = copper_fill_factor(turns, spec.wire_diameter_mm, spec.slot_base_mm, spec.slot_height_mm)
+    reasons: list[str] = []
+    if abs(turns - spec.turns) > spec.turns_tolerance:
+        reasons.append(f"turns: counted {turns} ({exact:.2f}), expected {spec.turns}"
+                       + (f" +- {spec.turns_tolerance}" if spec.turns_tolerance else ""))
+    if stats["tension_in_range"] < spec.min_in_range_share:
+        reasons.append(f"tension in [{spec.tension_min_n:g}, {spec.tension_max_n:g}] N for "
+                       f"{100 * stats['tension_in_range']:.1f}% of the time, expected >= {100 * spec.min_in_range_share:.0f}%")
+    if stats["tension_peaks"] > spec.max_peaks:
+        reasons.append(f"tension peaks above {spec.tension_max_n:g} N: {int(stats['tension_peaks'])} "
+                       f"(max {stats['tension_max_n']:.2f} N), expected <= {spec.max_peaks}")
+    if uniformity < spec.min_uniformity:
+        reasons.append(f"round distribution uniformity {uniformity:.2f}, expected >= {spec.min_uniformity:.2f}")
+    if outside:
+        reasons.append(f"{outside} turns outside the winding window (0..{spec.slot_height_mm:g} mm)")
+    metrics = {"turns": float(turns), "turns_exact": exact, **stats, "round_uniformity": uniformity,
+               "turns_outside_window": float(outside), "cff": cff, "cff_nominal": spec.nominal_cff}
+    return Verdict(passed=not reasons, reasons=reasons, metrics=metrics)
+
+
+def synthetic_coil(spec: CoilSpec, *, frame_w_m: float = 0.012, frame_d_m: float = 0.02, points_per_turn: int = 72,
+                   tension_noise: float = 0.05, rng: np.random.Generator | None = None,
+                   layered: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """An ideal layer-by-layer winding of ``spec`` around a rectangular frame: (path, t, tension).
+
+    For tests and for checking the inspection itself: turns advance one wire diameter along the pole per
+    turn, layer after layer; tension sits mid-range with small noise.
+    """
+    rng = rng or np.random.default_rng(0)
+    d = spec.wire_diameter_mm / 1000.0
+    per_layer = max(1, int(spec.slot_height_mm / spec.wire_diameter_mm))
+    n = spec.turns * points_per_turn
+    s = np.arange(n + 1) / points_per_turn  # turns done at each point
+    k = np.minimum(np.floor(s).astype(int), spec.turns - 1)
+    layer = k // per_layer
+    pos = k % per_layer
+    if not layered:
+        pos = np.zeros_like(pos)
+    z = (pos + 0.5) * d
+    ang = 2 * math.pi * s
+    half_w, half_d = frame_w_m / 2 + (layer + 0.5) * d, frame_d_m / 2 + (layer + 0.5) * d
+    # a rounded rectangle: the unit circle pushed out to the rectangle
+    c, si = np.cos(ang), np.sin(ang)
+    scale = 1.0 / np.maximum(np.abs(c) / half_w, np.abs(si) / half_d)
+    path = np.column_stack([c * scale, si * scale, z])
+    t = np.linspace(0.0, spec.turns * 1.0, n + 1)
+    mid = 0.5 * (spec.tension_min_n + spec.tension_max_n)
+    span = spec.tension_max_n - spec.tension_min_n
+    tension = mid + tension_noise * span * rng.standard_normal(n + 1)
+    return path, t, tension

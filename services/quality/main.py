@@ -1,0 +1,23 @@
+"""The quality process: RPCs inspect_coil, inspect_assembly, report; verdicts published on keys.quality."""
+
+from __future__ import annotations
+
+from services.quality.api import RPC_METHODS
+from services.quality.service import QualityService
+from shared.messages import keys
+from shared.processes import ProcessContext
+
+
+def run(ctx: ProcessContext) -> None:
+    bus = ctx.bus
+    if bus is None:
+        raise RuntimeError("the quality process needs a bus")
+    db = ctx.data_dir / str(ctx.options.get("db", "quality.db"))
+    svc = QualityService(db, publish=lambda v: bus.publish(keys.quality(ctx.cell), v))
+    for method, (req_type, _reply) in RPC_METHODS.items():
+        bus.serve(keys.rpc(ctx.cell, "quality", method), req_type, getattr(svc, method))
+    ctx.log.info("quality: serving %s, verdicts in %s", sorted(RPC_METHODS), db)
+    try:
+        ctx.stop.wait()
+    finally:
+        svc.close()

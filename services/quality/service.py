@@ -1,0 +1,45 @@
+"""The quality service's logic without the bus: inspect, store, and hand back what to publish."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+from services.quality import api
+from services.quality.assembly import inspect_assembly
+from services.quality.coil import Verdict, inspect_coil
+from services.quality.report import batch_report
+from services.quality.store import VerdictStore
+from shared.messages import QualityVerdict
+
+
+class QualityService:
+    def __init__(self, db_path: Path, publish: Callable[[QualityVerdict], None] | None = None) -> None:
+        self.store = VerdictStore(db_path)
+        self._publish = publish
+
+    def _record(self, item_id: str, kind: str, batch: str | None, v: Verdict, extra: dict) -> int:
+        vid = self.store.add(item_id, kind, v.passed, v.reasons, v.metrics, batch=batch, extra=extra)
+        if self._publish is not None:
+            self._publish(QualityVerdict(item_id=item_id, kind=kind, passed=v.passed,  # type: ignore[arg-type]
+                                         reasons=v.reasons, metrics=v.metrics))
+        return vid
+
+    def inspect_coil(self, req: api.InspectCoilRequest) -> api.InspectCoilReply:
+        v = inspect_coil(req.spec, req.path, req.t, req.tension)
+        vid = self._record(req.item_id, "coil", req.batch, v, req.extra)
+        return api.InspectCoilReply(verdict_id=vid, item_id=req.item_id, kind="coil", passed=v.passed,
+                                    reasons=v.reasons, metrics=v.metrics)
+
+    def inspect_assembly(self, req: api.InspectAssemblyRequest) -> api.InspectAssemblyReply:
+        v = inspect_assembly(req.spec, req.pin_offsets_mm, req.screws)
+        vid = self._record(req.item_id, "assembly", req.batch, v, req.extra)
+        return api.InspectAssemblyReply(verdict_id=vid, item_id=req.item_id, kind="assembly", passed=v.passed,
+                                        reasons=v.reasons, metrics=v.metrics)
+
+    def report(self, req: api.ReportRequest) -> api.ReportReply:
+        rep = batch_report(self.store.list(batch=req.batch), req.coils_per_stator, req.overhead_s, batch=req.batch)
+        return api.ReportReply(report=rep.as_dict(), table3=[list(r) for r in rep.table3()])
+
+    def close(self) -> None:
+        self.store.close()
