@@ -1,0 +1,158 @@
+"""Joint-space RRT-Connect through OMPL's Python bindings, with our collision checker as the validity
+checker, OMPL's path simplifier, and a motion-validity resolution given in radians.
+
+OMPL's motion validator checks straight joint-space segments at ``resolution`` (a fraction of the
+space's maximum extent in OMPL's API; we convert from radians of joint-space distance so that the
+setting does not depend on the joint ranges). With the obstacles inflated by the checker's margin a
+0.02 rad step keeps the swept arm clear; tests re-check plans at 0.005 rad without margin.
+
+OMPL's nanobind bindings print "nanobind: leaked ..." lines at interpreter exit; importing this module
+installs :func:`silence_nanobind_leak_report` so that users never see them.
+"""
+
+from __future__ import annotations
+
+import atexit
+import os
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.planning.collision import CollisionChecker
+from shared.errors import InCollision, LimitViolation, PlanningTimeout, ValidationFailed
+
+_SILENCED = False
+
+
+def silence_nanobind_leak_report() -> None:
+    """Route the process's stderr to /dev/null at the very end of interpreter shutdown.
+
+    nanobind reports leaked instances of OMPL types from its own finaliser, after Python's atexit
+    handlers. We register a handler that flushes stderr and then points file descriptor 2 at /dev/null,
+    so the report is dropped while every error printed earlier is kept.
+    """
+    global _SILENCED
+    if _SILENCED:
+        return
+    _SILENCED = True
+
+    def _mute() -> None:
+        try:
+            sys.stderr.flush()
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, 2)
+        except OSError:
+            pass
+
+    atexit.register(_mute)
+
+
+silence_nanobind_leak_report()
+
+from ompl import base as ob  # noqa: E402  (after the silencer is installed)
+from ompl import geometric as og  # noqa: E402
+from ompl import util as ou  # noqa: E402
+
+ou.setLogLevel(ou.LogLevel.LOG_WARN)
+_SEEDED = False
+
+
+def set_seed(seed: int) -> None:
+    """Seed OMPL's global RNG once per process (OMPL refuses reseeding after sampling started)."""
+    global _SEEDED
+    if not _SEEDED:
+        ou.RNG.setSeed(int(seed))
+        _SEEDED = True
+
+
+@dataclass
+class PlanResult:
+    """A collision-free joint path (waypoints, first = start, last = goal) and how it was found."""
+
+    path: np.ndarray
+    planning_time_s: float
+    raw_waypoints: int
+    checks: int
+
+
+class RrtConnectPlanner:
+    """RRT-Connect in the arm's joint space within its joint limits (or tighter ``bounds``)."""
+
+    def __init__(self, checker: CollisionChecker, resolution_rad: float = 0.02, range_rad: float | None = None,
+                 bounds: tuple[np.ndarray, np.ndarray] | None = None, simplify_s: float = 0.05,
+                 seed: int | None = None) -> None:
+        if seed is not None:
+            set_seed(seed)
+        self.checker = checker
+        kin = checker.kin
+        self.nq = kin.nq
+        lo, hi = (kin.lower, kin.upper) if bounds is None else (np.asarray(bounds[0], float), np.asarray(bounds[1], float))
+        self.lower, self.upper = lo, hi
+        self.space = ob.RealVectorStateSpace(self.nq)
+        b = ob.RealVectorBounds(self.nq)
+        for i in range(self.nq):
+            b.setLow(i, float(lo[i]))
+            b.setHigh(i, float(hi[i]))
+        self.space.setBounds(b)
+        self.setup = og.SimpleSetup(self.space)
+        nq = self.nq
+        check = checker.in_collision
+
+        def valid(state) -> bool:  # OMPL calls this for every sampled and interpolated state
+            return not check(np.fromiter((state[i] for i in range(nq)), float, nq))
+
+        self._valid = valid
+        self.setup.setStateValidityChecker(valid)
+        si = self.setup.getSpaceInformation()
+        si.setStateValidityCheckingResolution(resolution_rad / self.space.getMaximumExtent())
+        self.planner = og.RRTConnect(si)
+        if range_rad is not None:
+            self.planner.setRange(range_rad)
+        self.setup.setPlanner(self.planner)
+        self.simplify_s = simplify_s
+
+    def _state(self, q: np.ndarray):
+        s = self.space.allocState()
+        for i in range(self.nq):
+            s[i] = float(q[i])
+        return s
+
+    def _check_endpoint(self, q: np.ndarray, what: str) -> np.ndarray:
+        q = self.checker.kin.check_q(q)
+        if np.any(q < self.lower - 1e-9) or np.any(q > self.upper + 1e-9):
+            raise LimitViolation(f"{what} configuration {np.round(q, 4).tolist()} is outside the joint limits")
+        if self.checker.in_collision(q):
+            raise InCollision(f"{what} configuration is in collision: {self.checker.contacts(q)}",
+                              contacts=self.checker.contacts(q))
+        return q
+
+    def plan(self, q_start: np.ndarray, q_goal: np.ndarray, timeout_s: float = 1.0, simplify: bool = True) -> PlanResult:
+        """Collision-free joint path from q_start to q_goal, or PlanningTimeout / InCollision."""
+        if timeout_s <= 0:
+            raise ValidationFailed(f"expected a positive planning timeout, got {timeout_s}")
+        qs = self._check_endpoint(q_start, "start")
+        qg = self._check_endpoint(q_goal, "goal")
+        n0 = self.checker.n_checks
+        t0 = time.perf_counter()
+        if self.checker.segment_free(qs, qg, step=0.02):
+            # the straight segment is free: OMPL would find it too, after building its trees
+            return PlanResult(np.array([qs, qg]), time.perf_counter() - t0, 2, self.checker.n_checks - n0)
+        self.setup.clear()
+        self.setup.setStartAndGoalStates(self._state(qs), self._state(qg))
+        status = self.setup.solve(timeout_s)
+        if not self.setup.haveExactSolutionPath():
+            raise PlanningTimeout(f"RRT-Connect found no path within {timeout_s} s ({status})", timeout_s=timeout_s)
+        raw = self.setup.getSolutionPath().getStateCount()
+        if simplify:
+            self.setup.simplifySolution(self.simplify_s)
+        p = self.setup.getSolutionPath()
+        path = np.array([[p.getState(k)[i] for i in range(self.nq)] for k in range(p.getStateCount())])
+        path[0], path[-1] = qs, qg
+        return PlanResult(path, time.perf_counter() - t0, raw, self.checker.n_checks - n0)
+
+
+def path_is_free(checker: CollisionChecker, path: np.ndarray, step: float = 0.005) -> bool:
+    """Re-check a waypoint path segment by segment at ``step`` rad (max joint displacement)."""
+    return all(checker.segment_free(a, b, step) for a, b in zip(path[:-1], path[1:]))

@@ -1,0 +1,92 @@
+"""Time parameterisation of joint paths within velocity and acceleration limits (toppra).
+
+A waypoint path (straight joint-space segments, e.g. from RRT-Connect) is densified every
+``densify_step`` rad so that toppra's cubic spline through the points stays within millimetres of the
+checked polyline, then toppra (TOPP-RA, time-optimal path parameterisation by reachability analysis)
+finds the fastest timing under the limits. toppra enforces the constraints on its grid only and
+overshoots acceleration limits by 2-11 % between grid points, so it is given limits tightened by
+``acc_safety`` (default 0.85); :func:`check_limits` verifies the sampled result against the real limits.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.errors import LimitViolation, ValidationFailed
+
+logging.getLogger("toppra").setLevel(logging.WARNING)
+
+
+@dataclass
+class TimedTrajectory:
+    """Joint trajectory sampled every ``dt`` seconds: times (n,), positions, velocities, accelerations (n, nq)."""
+
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1]) if len(self.t) else 0.0
+
+
+def densify(path: np.ndarray, step: float) -> np.ndarray:
+    """Insert points along each straight segment so that no joint moves more than ``step`` between points."""
+    out = [path[0]]
+    for a, b in zip(path[:-1], path[1:]):
+        n = max(1, int(np.ceil(np.max(np.abs(b - a)) / step)))
+        for s in np.linspace(0.0, 1.0, n + 1)[1:]:
+            out.append(a + s * (b - a))
+    return np.array(out)
+
+
+def time_parameterize(path: np.ndarray, vel_limits: np.ndarray, acc_limits: np.ndarray, dt: float = 0.008,
+                      acc_safety: float = 0.85, vel_safety: float = 0.98, densify_step: float = 0.05) -> TimedTrajectory:
+    """Time-optimal trajectory along ``path`` (n, nq) starting and ending at rest, sampled every ``dt``."""
+    import toppra as ta
+    import toppra.algorithm as algo
+    import toppra.constraint as constraint
+
+    path = np.asarray(path, dtype=float)
+    if path.ndim != 2 or len(path) < 1 or not np.all(np.isfinite(path)):
+        raise ValidationFailed(f"expected a finite (n, nq) waypoint array, got shape {path.shape}")
+    if not (0 < acc_safety <= 1 and 0 < vel_safety <= 1 and dt > 0):
+        raise ValidationFailed("expected 0 < acc_safety, vel_safety <= 1 and dt > 0")
+    # drop repeated waypoints (zero-length segments break the spline's parameter)
+    keep = [0] + [i for i in range(1, len(path)) if np.max(np.abs(path[i] - path[i - 1])) > 1e-9]
+    path = path[keep]
+    nq = path.shape[1]
+    if len(path) == 1:
+        z = np.zeros((1, nq))
+        return TimedTrajectory(np.zeros(1), path.copy(), z, z.copy())
+    dense = densify(path, densify_step)
+    seg = np.linalg.norm(np.diff(dense, axis=0), axis=1)
+    ss = np.r_[0.0, np.cumsum(seg)]
+    spline = ta.SplineInterpolator(ss, dense, bc_type="clamped")
+    vmax = np.asarray(vel_limits, dtype=float) * vel_safety
+    amax = np.asarray(acc_limits, dtype=float) * acc_safety
+    pc_vel = constraint.JointVelocityConstraint(np.c_[-vmax, vmax])
+    pc_acc = constraint.JointAccelerationConstraint(np.c_[-amax, amax])
+    n_grid = int(min(2000, max(100, 4 * len(dense))))
+    inst = algo.TOPPRA([pc_vel, pc_acc], spline, gridpoints=np.linspace(0, ss[-1], n_grid),
+                       parametrizer="ParametrizeConstAccel")
+    traj = inst.compute_trajectory(0.0, 0.0)
+    if traj is None:
+        raise LimitViolation("toppra found no feasible time parameterisation for this path")
+    T = float(traj.duration)
+    ts = np.r_[np.arange(0.0, T, dt), T]
+    return TimedTrajectory(ts, np.asarray(traj(ts)), np.asarray(traj(ts, 1)), np.asarray(traj(ts, 2)))
+
+
+def check_limits(traj: TimedTrajectory, vel_limits: np.ndarray, acc_limits: np.ndarray, tol: float = 1e-6) -> None:
+    """Raise LimitViolation naming the joint and time if a sampled velocity/acceleration exceeds its limit."""
+    for name, arr, lim in (("velocity", traj.qd, vel_limits), ("acceleration", traj.qdd, acc_limits)):
+        over = np.abs(arr) - np.asarray(lim)[None, :]
+        if np.any(over > tol):
+            i, j = np.unravel_index(np.argmax(over), over.shape)
+            raise LimitViolation(f"joint {j + 1} {name} {abs(arr[i, j]):.4f} exceeds its limit {lim[j]:.4f} "
+                                 f"at t = {traj.t[i]:.3f} s")
