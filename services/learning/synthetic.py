@@ -1,0 +1,153 @@
+"""Realistic synthetic demonstrations until the simulated cell records real ones.
+
+Two generators, both returning a :class:`services.learning.demos.DemonstrationSet`:
+
+* :func:`pick_and_insert` - Sec. 3.2.1 / Eq. 12: kinesthetic demonstrations of the UR10 picking the door
+  module and inserting it diagonally, recorded at the UR controller rate (125 Hz) as six joint angles
+  (rad). Each subject has a personal way of doing it (via-point offsets of a few degrees, own speed,
+  per-segment timing jitter), rests before starting and after finishing (still periods, removed by
+  preprocessing), pauses while the suction cups grip, and the recording carries encoder noise plus a
+  small low-frequency hand tremor while the arm is guided. Via-points stay inside the UR10's working
+  ranges (base +-pi, shoulder -pi..0, elbow within +-2.8 rad, wrists +-2pi).
+* :func:`winding_entry_exit` - Sec. 4.2.2 / Eq. 18: samples ``{alpha_w, alpha_h, beta_w, beta_h,
+  gamma_x, gamma_y, lambda_x, lambda_y}`` from operators winding a stator: previous-position size,
+  current pole size, exit point (leaving the previous position) and entrance point (arriving at the
+  current pole), in millimetres in the stator frame. The fictitious ``pos -1`` (robot start) and
+  ``pos +inf`` (final goal) have their own sizes, so ``N = S * T * (P + 1)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.learning.demos import DemonstrationSet
+
+UR10_JOINTS = ["shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3"]
+UR10_LIMITS = np.array([[-np.pi, np.pi], [-np.pi, 0.0], [-2.8, 2.8],
+                        [-2 * np.pi, 2 * np.pi], [-2 * np.pi, 2 * np.pi], [-2 * np.pi, 2 * np.pi]])
+
+# Nominal via-points (rad) of the pick-and-insert motion; durations (s) of the segments between them.
+_VIA = np.array([
+    [0.00, -1.57, 1.57, -1.57, -1.57, 0.00],   # start (reference position)
+    [0.55, -1.25, 1.80, -2.10, -1.40, 0.45],   # above the module
+    [0.58, -1.02, 1.95, -2.45, -1.40, 0.50],   # suction cups on the module
+    [0.50, -1.35, 1.60, -1.85, -1.55, 0.35],   # lift
+    [-0.65, -1.50, 1.35, -1.45, -1.75, -0.60],  # in front of the door
+    [-0.78, -1.28, 1.62, -1.95, -1.95, -0.95],  # diagonal: first coupling pin in
+    [-0.74, -1.18, 1.78, -2.20, -1.62, -0.70],  # straightened, all pins in
+])
+_SEG_S = np.array([1.6, 0.9, 0.9, 2.0, 1.2, 1.0])
+_DWELL_AT = 2  # index of the via-point where the suction cups grip (a pause)
+
+
+def _min_jerk(s: np.ndarray) -> np.ndarray:
+    return s**3 * (10 - 15 * s + 6 * s * s)
+
+
+def _lowpass_noise(rng: np.random.Generator, n: int, d: int, sigma: float, width: int) -> np.ndarray:
+    white = rng.standard_normal((n + 4 * width, d))
+    kernel = np.hanning(2 * width + 1)
+    kernel /= np.sqrt((kernel**2).sum())
+    out = np.stack([np.convolve(white[:, j], kernel, mode="same") for j in range(d)], axis=1)
+    return sigma * out[2 * width:2 * width + n]
+
+
+def pick_and_insert_trial(rng: np.random.Generator, *, rate_hz: float = 125.0, subject_offset: np.ndarray | None = None,
+                          speed: float = 1.0, noise_rad: float = 2e-4, tremor_rad: float = 1.5e-3,
+                          still_s: tuple[float, float] = (0.4, 1.5)) -> np.ndarray:
+    """One demonstration as a (T, 6) array of joint angles sampled at ``rate_hz``."""
+    via = _VIA + (subject_offset if subject_offset is not None else 0.0)
+    via = via + rng.normal(0.0, 0.008, via.shape)  # trial-to-trial variation of the same person
+    via = np.clip(via, UR10_LIMITS[:, 0], UR10_LIMITS[:, 1])
+    seg = _SEG_S / speed * rng.uniform(0.9, 1.1, len(_SEG_S))
+    pieces = [np.repeat(via[:1], int(rng.uniform(*still_s) * rate_hz), axis=0)]
+    moving = [np.zeros(len(pieces[0]), bool)]
+    for i, dur in enumerate(seg):
+        n = max(int(round(dur * rate_hz)), 2)
+        s = _min_jerk(np.arange(1, n + 1) / n)[:, None]
+        pieces.append(via[i] + s * (via[i + 1] - via[i]))
+        moving.append(np.ones(n, bool))
+        if i + 1 == _DWELL_AT:
+            nd = int(rng.uniform(0.3, 0.8) * rate_hz)
+            pieces.append(np.repeat(via[i + 1:i + 2], nd, axis=0))
+            moving.append(np.zeros(nd, bool))
+    nd = int(rng.uniform(*still_s) * rate_hz)
+    pieces.append(np.repeat(via[-1:], nd, axis=0))
+    moving.append(np.zeros(nd, bool))
+    q = np.concatenate(pieces)
+    mv = np.concatenate(moving)
+    tremor = _lowpass_noise(rng, len(q), 6, tremor_rad, width=int(0.15 * rate_hz))
+    q = q + tremor * mv[:, None] + rng.normal(0.0, noise_rad, q.shape)
+    return q
+
+
+def pick_and_insert(n_subjects: int = 10, trials_per_subject: int = 1, *, rate_hz: float = 125.0,
+                    seed: int = 0, subject_spread_rad: float = 0.035) -> DemonstrationSet:
+    """Ten subjects (by default) each demonstrating the pick-and-insert motion (Sec. 3.2.1)."""
+    rng = np.random.default_rng(seed)
+    trials, subjects = [], []
+    for s in range(n_subjects):
+        offset = rng.normal(0.0, subject_spread_rad, _VIA.shape)
+        offset[0] = 0.0  # every subject starts from the same reference position
+        speed = rng.uniform(0.8, 1.25)
+        for _ in range(trials_per_subject):
+            trials.append(pick_and_insert_trial(rng, rate_hz=rate_hz, subject_offset=offset, speed=speed))
+            subjects.append(f"subject{s + 1:02d}")
+    return DemonstrationSet(
+        trials=trials, subjects=subjects, channels=list(UR10_JOINTS), units=["rad"] * 6, rate_hz=rate_hz,
+        task="pick_and_insert", meta={"generator": "synthetic.pick_and_insert", "seed": seed},
+    )
+
+
+# ------------------------------------------------------------------------------------------ winding
+
+WINDING_CHANNELS = ["alpha_w", "alpha_h", "beta_w", "beta_h", "gamma_x", "gamma_y", "lambda_x", "lambda_y"]
+
+
+def _stator(n_poles: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pole centres (mm) on a circle of radius 60 mm, and distinct pole sizes (w, h) in mm."""
+    ang = 2 * np.pi * np.arange(n_poles) / n_poles
+    centres = 60.0 * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    sizes = np.stack([14.0 + 2.0 * np.arange(n_poles), 30.0 - 1.5 * np.arange(n_poles)], axis=1)
+    return centres, sizes
+
+
+def winding_entry_exit(n_subjects: int = 8, n_tasks: int = 5, n_poles: int = 6, *, seed: int = 0
+                       ) -> DemonstrationSet:
+    """Entry/exit samples (Eq. 18); one trial = one task of P windings, P + 1 rows.
+
+    Geometry: the wire leaves the previous position on its side facing the current pole, at a
+    clearance the operator chooses (subject-specific, 3-7 mm), and enters the current pole on the side
+    facing where it came from, slightly rotated in the winding direction by a subject-specific angle.
+    ``pos -1`` is the robot start at (-150, 0) with size (5, 5); ``pos +inf`` the goal at (150, 0),
+    size (80, 80).
+    """
+    rng = np.random.default_rng(seed)
+    centres, sizes = _stator(n_poles)
+    start_c, start_s = np.array([-150.0, 0.0]), np.array([5.0, 5.0])
+    goal_c, goal_s = np.array([150.0, 0.0]), np.array([80.0, 80.0])
+    trials, subjects = [], []
+    for s in range(n_subjects):
+        clearance = rng.uniform(3.0, 7.0)
+        twist = rng.normal(0.0, 0.12)
+        for _ in range(n_tasks):
+            order = rng.permutation(n_poles)
+            path_c = [start_c] + [centres[p] for p in order] + [goal_c]
+            path_s = [start_s] + [sizes[p] for p in order] + [goal_s]
+            rows = []
+            for i in range(1, len(path_c)):
+                pc, ps, cc, cs = path_c[i - 1], path_s[i - 1], path_c[i], path_s[i]
+                u = (cc - pc) / np.linalg.norm(cc - pc)
+                rot = np.array([[np.cos(twist), -np.sin(twist)], [np.sin(twist), np.cos(twist)]])
+                exit_pt = pc + u * (0.5 * np.abs(u) @ ps + clearance)
+                entry_pt = cc - rot @ u * (0.5 * np.abs(u) @ cs + clearance)
+                exit_pt = exit_pt + rng.normal(0.0, 0.8, 2)
+                entry_pt = entry_pt + rng.normal(0.0, 0.8, 2)
+                rows.append(np.concatenate([ps, cs, exit_pt, entry_pt]))
+            trials.append(np.array(rows))
+            subjects.append(f"operator{s + 1:02d}")
+    return DemonstrationSet(
+        trials=trials, subjects=subjects, channels=list(WINDING_CHANNELS), units=["mm"] * 8, rate_hz=None,
+        task="winding_entry_exit", meta={"generator": "synthetic.winding_entry_exit", "seed": seed,
+                                          "n_poles": n_poles},
+    )
