@@ -141,9 +141,9 @@ class VisionScene:
         self._mocap = {b: int(self.model.body(b).mocapid[0]) for b in self.BODIES}
         for b in ("tool", "person", "chessboard"):
             self.set_object_pose(b, se3.make_T(np.eye(3), FAR))
-        self.set_object_pose("door", se3.make_T(np.eye(3), [0.0, 0.0, DOOR_SIZE[2] / 2]))
-        self.set_object_pose("module", se3.make_T(np.eye(3), [0.45, 0.0, MODULE_SIZE[2] / 2]))
-        self.set_rig_pose(se3.look_at(np.array([0.0, -0.05, 0.45]), np.zeros(3), up=np.array([0, 1.0, 0])))
+        self.set_object_pose("door", se3.make_T(np.eye(3), [0.0, 0.0, 0.12]))
+        self.set_object_pose("module", se3.make_T(np.eye(3), [0.45, 0.0, 0.12]))
+        self.set_rig_pose(se3.look_at(np.array([0.0, -0.05, 0.57]), np.array([0.0, 0.0, 0.12]), up=np.array([0, 1.0, 0])))
 
     # ---------------------------------------------------------------------------------------------- build
     def _xml(self) -> str:
