@@ -1,0 +1,65 @@
+"""The scheduler process: the job queue, the worker, RPCs and job events on the bus.
+
+Options (the process's table in the deployment file): ``db`` (file name under the data directory,
+default ``jobs.db``), ``poll_s`` (worker poll period, default 0.2).
+"""
+
+from __future__ import annotations
+
+from services.scheduler import api
+from services.scheduler.clients import Clients
+from services.scheduler.jobs import JOB_KINDS, job_class
+from services.scheduler.queue import JobQueue
+from services.scheduler.runner import Scheduler
+from shared.messages import SafetyState, keys
+from shared.processes import ProcessContext
+
+
+def serve(bus, sched: Scheduler) -> None:  # noqa: ANN001 - shared.bus.Bus
+    """Declare the scheduler's RPCs and its safety subscription on ``bus``."""
+    cell = bus.cell
+
+    def submit(req: api.SubmitRequest) -> api.SubmitReply:
+        return api.SubmitReply(job_ids=sched.submit(req.kind, req.params))
+
+    def list_(req: api.ListRequest) -> api.ListReply:
+        jobs = sched.queue.list(states=req.states or None, kind=req.kind, batch=req.batch, limit=req.limit)
+        return api.ListReply(jobs=[api.JobInfo.from_record(j, with_steps=False) for j in jobs],
+                             running=sched.running_job)
+
+    def one(fn):  # noqa: ANN001, ANN202
+        return lambda req: api.JobReply(job=api.JobInfo.from_record(fn(req.job_id)))
+
+    def kinds(_req: object) -> api.KindsReply:
+        out = {}
+        for kind in JOB_KINDS:
+            cls = job_class(kind)
+            out[kind] = {"description": cls.description, "params": cls.Params.model_json_schema()}
+        return api.KindsReply(kinds=out)
+
+    handlers = {"kinds": kinds, "submit": submit, "list": list_, "show": one(sched.queue.get), "cancel": one(sched.cancel),
+                "pause": one(sched.pause), "resume": one(sched.resume), "abort": one(sched.abort)}
+    for method, (req_type, _reply) in api.RPC_METHODS.items():
+        bus.serve(keys.rpc(cell, "scheduler", method), req_type, handlers[method])
+    bus.subscribe(keys.safety(cell), SafetyState, sched.on_safety)
+
+
+def run(ctx: ProcessContext) -> None:
+    bus = ctx.bus
+    if bus is None:
+        raise RuntimeError("the scheduler process needs a bus")
+    db = ctx.data_dir / str(ctx.options.get("db", "jobs.db"))
+    sched = Scheduler(JobQueue(db), clients=Clients(bus, ctx.cell),
+                      publish=lambda ev: bus.publish(keys.job_events(ctx.cell), ev),
+                      data_dir=ctx.data_dir, poll_s=float(ctx.options.get("poll_s", 0.2)), logger=ctx.log)
+    if sched.interrupted_at_start:
+        ctx.log.warning("jobs %s were running when the scheduler stopped: shown as interrupted; "
+                        "`flexcell job resume ID` or `flexcell job abort ID`", sched.interrupted_at_start)
+    serve(bus, sched)
+    sched.start()
+    ctx.log.info("scheduler: jobs in %s", db)
+    try:
+        ctx.stop.wait()
+    finally:
+        sched.stop()
+        sched.queue.close()
