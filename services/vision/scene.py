@@ -285,3 +285,34 @@ class VisionScene:
     def close(self) -> None:
         self._renderer.close()
         self._depth_renderer.close()
+
+
+def winding_demo_path(poles: list[int], duration_s: float, fps: float, height_m: float = 0.055,
+                      loop_radius_m: float = 0.012, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A simulated winding demonstration above the 5x5 peg grid: (t (N,), tool-tip xyz (N, 3)).
+
+    The tool moves from the grid's corner through the chosen poles (1-based, row-major like the cell's
+    PegGrid), rolling the wire twice around each one, with short still periods; smooth (cosine-eased)
+    segments with a little hand jitter.
+    """
+    rng = np.random.default_rng(seed)
+    r, c = np.meshgrid(np.arange(5), np.arange(5), indexing="ij")
+    grid = np.column_stack([PEG_CENTER[0] + (c.ravel() - 2) * PEG_PITCH, PEG_CENTER[1] + (r.ravel() - 2) * PEG_PITCH])
+    if any(not 1 <= k <= 25 for k in poles):
+        raise ValidationFailed(f"expected poles in 1..25, got {poles}")
+    n = int(round(duration_s * fps))
+    t = np.arange(n) / fps
+    # key points: start, for each pole an approach point, two loops, then leave
+    pts: list[np.ndarray] = [grid[0] - PEG_PITCH * 0.6]
+    for k in poles:
+        p = grid[k - 1]
+        ang = np.linspace(0, 4 * np.pi, 24)
+        pts.extend(p + loop_radius_m * 1.6 * np.column_stack([np.cos(ang), np.sin(ang)]))
+    pts.append(grid[-1] + PEG_PITCH * 0.6)
+    P = np.array(pts)
+    s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
+    u = 0.5 - 0.5 * np.cos(np.pi * np.clip(t / duration_s, 0, 1))  # slow start and stop
+    xy = np.column_stack([np.interp(u * s[-1], s, P[:, 0]), np.interp(u * s[-1], s, P[:, 1])])
+    xy += np.cumsum(rng.normal(0, 2e-5, size=xy.shape), axis=0).clip(-0.001, 0.001)
+    z = np.full((n, 1), height_m) + 0.003 * np.sin(2 * np.pi * t / 3.0)[:, None]
+    return t, np.hstack([xy, z])

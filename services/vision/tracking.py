@@ -1,0 +1,114 @@
+"""Marker-free tool tracking for winding demonstrations (Sec. 4.2.1): stereo frames -> (t, x, y) rows.
+
+Per view: the tool is the moving foreground above the static cell. Background subtraction runs on a
+frame subsampled by ``1/scale`` to find the foreground box cheaply; inside that box, at full resolution,
+the foreground pixels nearest the peg-grid plane (extreme along the image direction of world "down")
+form the tool tip. Left and right tips are triangulated and the point is projected onto the peg-grid
+plane, giving (t, x, y) in cell coordinates, ready for pole selection.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from shared.errors import NotFound, ValidationFailed
+from services.vision.camera import PinholeCamera, StereoRig
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    scale: float = 0.25  # detection resolution factor
+    diff_threshold: int = 40  # summed |RGB - background| that counts as foreground
+    min_pixels: int = 20  # full-resolution foreground pixels needed in a view
+    tip_radius_m: float = 0.012  # size of the tool's tip (sets the band of "lowest" pixels used)
+    max_epipolar_px: float = 6.0  # left/right tip consistency; above: the frame's sample is dropped
+
+
+_SUM3 = np.ones((1, 3), np.float32)
+
+
+def _diff_sum(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Per-pixel sum over channels of |a - b| (float32), with OpenCV's vectorised kernels."""
+    return cv2.transform(cv2.absdiff(a, b), _SUM3)
+
+
+def _fg_small(img: np.ndarray, bg_small: np.ndarray, step: int, thr: int) -> np.ndarray:
+    return _diff_sum(np.ascontiguousarray(img[::step, ::step]), bg_small) > thr
+
+
+class ToolTracker:
+    """Tracks the demonstration tool seen by a fixed stereo pair against empty-cell background frames."""
+
+    def __init__(self, rig: StereoRig, background_left: np.ndarray, background_right: np.ndarray,
+                 plane_point: np.ndarray, plane_normal: np.ndarray = np.array([0.0, 0.0, 1.0]),
+                 config: TrackerConfig | None = None) -> None:
+        self.rig, self.cfg = rig, config or TrackerConfig()
+        for name, bg, cam in (("left", background_left, rig.left), ("right", background_right, rig.right)):
+            if bg.shape != (cam.height, cam.width, 3) or bg.dtype != np.uint8:
+                raise ValidationFailed(f"expected a {cam.width}x{cam.height} RGB uint8 {name} background, got {bg.shape} {bg.dtype}")
+        self.bg = (background_left, background_right)
+        self.step = max(1, int(round(1.0 / self.cfg.scale)))
+        self.bg_small = tuple(np.ascontiguousarray(b[::self.step, ::self.step]) for b in self.bg)
+        self.plane_point = np.asarray(plane_point, float)
+        self.plane_normal = np.asarray(plane_normal, float) / np.linalg.norm(plane_normal)
+        self.world_T_left = rig.left.world_T_camera
+
+    def _tip(self, img: np.ndarray, view: int, cam: PinholeCamera) -> np.ndarray | None:
+        cfg = self.cfg
+        fg = _fg_small(img, self.bg_small[view], self.step, cfg.diff_threshold)
+        ys, xs = np.nonzero(fg)
+        if len(xs) < 2:
+            return None
+        inv = self.step
+        pad = 3
+        x0, x1 = int(max((xs.min() - pad) * inv, 0)), int(min((xs.max() + 1 + pad) * inv, cam.width))
+        y0, y1 = int(max((ys.min() - pad) * inv, 0)), int(min((ys.max() + 1 + pad) * inv, cam.height))
+        roi = _diff_sum(np.ascontiguousarray(img[y0:y1, x0:x1]), np.ascontiguousarray(self.bg[view][y0:y1, x0:x1]))
+        vs, us = np.nonzero(roi > cfg.diff_threshold)
+        if len(us) < cfg.min_pixels:
+            return None
+        us = us + x0
+        vs = vs + y0
+        # image direction of world "down" (towards the plane) near the blob
+        c = np.array([[us.mean(), vs.mean()]])
+        p = cam.intersect_plane(c, self.plane_point, self.plane_normal)[0]
+        a, b = cam.project(np.stack([p + 0.1 * self.plane_normal, p]))
+        down = (b - a) / max(np.linalg.norm(b - a), 1e-9)
+        depth = float((cam.camera_T_world[:3, :3] @ p + cam.camera_T_world[:3, 3])[2])
+        band = 2.0 * cfg.tip_radius_m * cam.K[0, 0] / max(depth, 1e-3)
+        proj = us * down[0] + vs * down[1]
+        sel = proj >= proj.max() - band
+        return np.array([us[sel].mean(), vs[sel].mean()])
+
+    def locate(self, left: np.ndarray, right: np.ndarray) -> np.ndarray | None:
+        """Tool point (x, y, z) in the world for one stereo pair, or None when not seen in both views."""
+        pl = self._tip(left, 0, self.rig.left)
+        pr = self._tip(right, 1, self.rig.right) if pl is not None else None
+        if pl is None or pr is None:
+            return None
+        if self.rig.epipolar_distance(pl[None], pr[None])[0] > self.cfg.max_epipolar_px:
+            return None
+        P = self.rig.triangulate(pl[None], pr[None])[0]
+        return self.world_T_left[:3, :3] @ P + self.world_T_left[:3, 3]
+
+    def project_to_plane(self, xyz: np.ndarray) -> np.ndarray:
+        """Orthogonal projection onto the peg-grid plane; returns the world (x, y) of the projected point."""
+        n = self.plane_normal
+        q = xyz - ((xyz - self.plane_point) @ n) * n
+        return q[:2]
+
+    def track(self, frames: Iterable[tuple[float, np.ndarray, np.ndarray]]) -> np.ndarray:
+        """(N, 3) rows (t, x, y) for the stereo pairs in which the tool was seen."""
+        rows = []
+        for t, left, right in frames:
+            p = self.locate(left, right)
+            if p is not None:
+                rows.append((t, *self.project_to_plane(p)))
+        if not rows:
+            raise NotFound("expected the tool in the demonstration frames, no stereo pair showed a foreground tool",
+                           reason="tool")
+        return np.asarray(rows, float)
