@@ -30,13 +30,14 @@ from shared.errors import ValidationFailed
 
 def _as_2d(x: np.ndarray, what: str) -> tuple[np.ndarray, bool]:
     arr = np.asarray(x, dtype=np.float64)
-    if arr.ndim == 1:
-        return arr[:, None], True
+    flat = arr.ndim == 1
+    if flat:
+        arr = arr[:, None]
     if arr.ndim != 2:
         raise ValidationFailed(f"expected {what} as a (T,) or (T, C) array, got shape {arr.shape}")
     if not np.isfinite(arr).all():
         raise ValidationFailed(f"expected finite {what}, found NaN/inf")
-    return arr, False
+    return arr, flat
 
 
 def moving_average(x: np.ndarray, window: int) -> np.ndarray:
