@@ -1,0 +1,234 @@
+"""Winding geometry (paper Sec. 4.2.2 and 4.3): entry/exit points, winding paths around chosen poles,
+and coil winding paths from coil parameters.
+
+Entry and exit points. The paper learns them with a GMM over Eq. 18 features
+``zeta = (alpha_w, alpha_h, beta_w, beta_h, gamma_x, gamma_y, lambda_x, lambda_y)`` and predicts
+``(gamma, lambda)`` (exit, entry) from ``(alpha, beta)`` by GMR (Eq. 19-20). Here ``alpha`` is the
+previous tool position relative to the object centre and ``beta`` the object's width and height;
+outputs are relative to the object centre. Anything with the :class:`EntryExitProvider` signature can
+be plugged in (the learning service's GMR called over the bus, or a local model); the default,
+:class:`GeometricEntryExit`, puts the entry on the side facing the previous position ("if the previous
+pole is above on the left, the tool comes from the left") and the exit where whole turns end.
+
+Pole winding (lab scenario): from a start position the tool goes to each chosen pole's entry point,
+winds ``turns`` times around it (counter-clockwise by default) and leaves from its exit point towards
+the next pole, then to the end position.
+
+Coil winding (industrial scenario): a rectangular core of ``tooth_width`` x ``depth`` is wound over a
+winding height ``height`` with a slot-section base ``width`` available for the build-up. Turns are laid
+side by side along the height (turns per layer = floor(height / d)), layers stack outwards (each layer
+adds one wire diameter to the loop's offset from the core), direction alternating per layer. The
+copper fill factor of the section is ``CFF = n S / (b h)`` with S = pi d^2 / 4 (paper Sec. 4.3.2).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.planning.poles import Grid
+from shared.errors import ValidationFailed
+
+EntryExitProvider = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+"""(alpha: previous position rel. to the object (2,), beta: object width/height (2,)) -> (entry, exit) rel. xy."""
+
+
+@dataclass(frozen=True)
+class GeometricEntryExit:
+    """Entry on the circle of radius ``radius`` facing the previous position; exit at the same point."""
+
+    radius: float
+
+    def __call__(self, alpha: np.ndarray, beta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        alpha = np.asarray(alpha, float)
+        n = float(np.linalg.norm(alpha))
+        u = alpha / n if n > 1e-9 else np.array([-1.0, 0.0])
+        r = max(self.radius, 0.5 * float(np.max(beta)) + 1e-3)
+        p = r * u
+        return p, p.copy()
+
+
+class GmrEntryExit:
+    """Adapter for a regression model predicting Eq. 19's ``(gamma_x, gamma_y, lambda_x, lambda_y)``.
+
+    ``predict`` maps the 4 inputs ``(alpha_w, alpha_h, beta_w, beta_h)`` to the 4 outputs (exit first,
+    as in Eq. 18); e.g. ``lambda f: gmr.predict([0, 1, 2, 3], f[None])[0]`` with the ``gmr`` package, or
+    a bus call to the learning service. Predicted points closer to the object than ``min_radius`` are
+    pushed out to it (the wire must not cross the pole).
+    """
+
+    def __init__(self, predict: Callable[[np.ndarray], np.ndarray], min_radius: float = 0.0) -> None:
+        self.predict = predict
+        self.min_radius = min_radius
+
+    def __call__(self, alpha: np.ndarray, beta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        out = np.asarray(self.predict(np.r_[np.asarray(alpha, float), np.asarray(beta, float)]), float).ravel()
+        if out.shape != (4,) or not np.all(np.isfinite(out)):
+            raise ValidationFailed(f"entry/exit model must return 4 finite numbers (gx, gy, lx, ly), got {out}")
+        exit_, entry = out[:2], out[2:]
+        fix = [p if np.linalg.norm(p) >= self.min_radius or np.linalg.norm(p) < 1e-12
+               else p / np.linalg.norm(p) * self.min_radius for p in (entry, exit_)]
+        return fix[0], fix[1]
+
+
+def _line(a: np.ndarray, b: np.ndarray, step: float) -> np.ndarray:
+    n = max(1, int(math.ceil(float(np.linalg.norm(b - a)) / step)))
+    s = np.linspace(0.0, 1.0, n + 1)[1:, None]
+    return a + s * (b - a)
+
+
+def _arc(center: np.ndarray, r0: float, a0: float, r1: float, a1: float, sweep: float, step: float) -> np.ndarray:
+    """Arc around ``center`` sweeping ``sweep`` rad from angle a0 (radius r0 blending linearly to r1)."""
+    r_mean = 0.5 * (r0 + r1)
+    n = max(8, int(math.ceil(abs(sweep) * r_mean / step)))
+    s = np.linspace(0.0, 1.0, n + 1)[1:]
+    ang = a0 + s * sweep
+    rad = r0 + s * (r1 - r0)
+    return center + np.c_[rad * np.cos(ang), rad * np.sin(ang)]
+
+
+@dataclass
+class PoleWindingPath:
+    """xy path of the tool and, per chosen pole, the sample range where it winds."""
+
+    xy: np.ndarray
+    segments: list[tuple[int, int, int]]  # (pole, first index, last index) of each winding
+
+
+def pole_winding_path(grid: Grid, sequence: Sequence[int], start_xy: Sequence[float], end_xy: Sequence[float],
+                      radius: float | None = None, turns: float = 2.0, ccw: bool = True, step: float = 0.002,
+                      provider: EntryExitProvider | None = None, object_size: float | None = None) -> PoleWindingPath:
+    """Tool path winding ``turns`` times around each pole of ``sequence`` in order (two turns by default)."""
+    if not sequence:
+        raise ValidationFailed("expected at least one pole to wind around")
+    if len(set(sequence)) != len(sequence):
+        raise ValidationFailed(f"each pole can be visited once, got {list(sequence)}")
+    if turns <= 0:
+        raise ValidationFailed(f"expected a positive number of turns, got {turns}")
+    radius = 0.33 * grid.pitch if radius is None else radius
+    if not 0 < radius < 0.5 * grid.pitch:
+        raise ValidationFailed(f"winding radius must be in (0, pitch/2 = {grid.pitch / 2}), got {radius}")
+    provider = provider or GeometricEntryExit(radius)
+    beta = np.full(2, 2 * radius if object_size is None else object_size)
+    pos = np.asarray(start_xy, float)
+    pts = [pos[None]]
+    segments = []
+    sign = 1.0 if ccw else -1.0
+    n = 1
+    for p in sequence:
+        c = grid.pole_xy(p)
+        entry, exit_ = provider(pos - c, beta)
+        a0, r0 = math.atan2(entry[1], entry[0]), float(np.linalg.norm(entry))
+        a1, r1 = math.atan2(exit_[1], exit_[0]), float(np.linalg.norm(exit_))
+        extra = ((a1 - a0) * sign) % (2 * math.pi)
+        sweep = sign * (2 * math.pi * turns + extra)
+        approach = _line(pos, c + entry, step)
+        arc = _arc(c, r0, a0, r1, a1, sweep, step)
+        pts += [approach, arc]
+        first = n + len(approach)
+        n += len(approach) + len(arc)
+        segments.append((int(p), first, n - 1))
+        pos = c + exit_
+    pts.append(_line(pos, np.asarray(end_xy, float), step))
+    return PoleWindingPath(np.vstack(pts), segments)
+
+
+# ------------------------------------------------------------------------------------------- coils
+
+
+@dataclass(frozen=True)
+class CoilGeometry:
+    """Inputs of a coil winding: core tooth_width x depth, winding height, section base width, turns, wire."""
+
+    height: float
+    width: float
+    depth: float
+    turns: int
+    wire_diameter: float
+    tooth_width: float
+
+    def __post_init__(self) -> None:
+        for name in ("height", "width", "depth", "wire_diameter", "tooth_width"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValidationFailed(f"coil {name} must be a positive length in metres, got {v!r}")
+        if not isinstance(self.turns, int) or self.turns < 1:
+            raise ValidationFailed(f"coil turns must be a positive integer, got {self.turns!r}")
+        if self.wire_diameter > min(self.height, self.width):
+            raise ValidationFailed(f"wire diameter {self.wire_diameter} m does not fit a {self.height} x "
+                                   f"{self.width} m section")
+
+
+@dataclass
+class CoilPlan:
+    """Turn layout and tool path of one coil."""
+
+    turns_per_layer: int
+    layers: int
+    turn_layer: np.ndarray  # (n,) layer index of each turn
+    turn_height: np.ndarray  # (n,) position along the winding height of each turn's centre [m]
+    turn_offset: np.ndarray  # (n,) distance of each turn's centre from the core surface [m]
+    cff: float  # copper fill factor of this coil, n S / (b h)
+    cff_max: float  # fill factor of the fullest layout this section allows with this wire
+    wire_length: float  # metres of wire for all turns
+    path: np.ndarray  # (m, 3) tool path in the coil frame (x across the tooth, y along depth, z height)
+
+
+def coil_plan(geo: CoilGeometry, samples_per_turn: int = 64, clearance: float = 0.0) -> CoilPlan:
+    """Turn and layer positions, CFF and the helical tool path for a coil (raises if the turns do not fit)."""
+    d = geo.wire_diameter
+    tpl = int(math.floor(geo.height / d + 1e-9))
+    max_layers = int(math.floor(geo.width / d + 1e-9))
+    layers = int(math.ceil(geo.turns / tpl))
+    if layers > max_layers:
+        raise ValidationFailed(f"{geo.turns} turns of {d * 1e3:.2f} mm wire need {layers} layers of {tpl} but the "
+                               f"{geo.width * 1e3:.2f} mm section holds {max_layers} (at most {tpl * max_layers} turns)")
+    i = np.arange(geo.turns)
+    layer = i // tpl
+    j = i % tpl
+    j = np.where(layer % 2 == 0, j, tpl - 1 - j)  # back and forth
+    height = (j + 0.5) * d
+    offset = (layer + 0.5) * d
+    S = math.pi * d * d / 4
+    cff = geo.turns * S / (geo.width * geo.height)
+    cff_max = tpl * max_layers * S / (geo.width * geo.height)
+    # loop length around the rectangle (rounded corners of radius = offset)
+    loop = 2 * (geo.tooth_width + geo.depth) + 2 * math.pi * offset
+    path = []
+    hw, hd = geo.tooth_width / 2, geo.depth / 2
+    u = np.linspace(0.0, 1.0, samples_per_turn, endpoint=False)
+    for k in range(geo.turns):
+        o = offset[k] + clearance
+        z0 = height[k]
+        z1 = height[k + 1] if k + 1 < geo.turns else z0
+        path.append(np.c_[_rounded_rect(hw, hd, o, u), z0 + u * (z1 - z0)])
+    return CoilPlan(tpl, layers, layer, height, offset, float(cff), float(cff_max), float(loop.sum()),
+                    np.vstack(path))
+
+
+def _rounded_rect(hw: float, hd: float, r: float, u: np.ndarray) -> np.ndarray:
+    """Points at fractions ``u`` of the perimeter of a hw x hd half-size rectangle grown by r (rounded)."""
+    sides = [2 * hd, 0.5 * math.pi * r, 2 * hw, 0.5 * math.pi * r, 2 * hd, 0.5 * math.pi * r, 2 * hw, 0.5 * math.pi * r]
+    total = sum(sides)
+    out = np.empty((len(u), 2))
+    cum = np.cumsum([0.0] + sides)
+    for n, s in enumerate(u * total):
+        k = min(int(np.searchsorted(cum, s, side="right") - 1), 7)
+        f = (s - cum[k]) / sides[k] if sides[k] > 0 else 0.0
+        if k == 0:
+            out[n] = (hw + r, -hd + f * 2 * hd)
+        elif k == 2:
+            out[n] = (hw - f * 2 * hw, hd + r)
+        elif k == 4:
+            out[n] = (-hw - r, hd - f * 2 * hd)
+        elif k == 6:
+            out[n] = (-hw + f * 2 * hw, -hd - r)
+        else:
+            cx, cy, a0 = {1: (hw, hd, 0.0), 3: (-hw, hd, 0.5 * math.pi), 5: (-hw, -hd, math.pi),
+                          7: (hw, -hd, 1.5 * math.pi)}[k]
+            a = a0 + f * 0.5 * math.pi
+            out[n] = (cx + r * math.cos(a), cy + r * math.sin(a))
+    return out
