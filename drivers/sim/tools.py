@@ -1,0 +1,278 @@
+"""Tool changer, vacuum gripper and screwdriver of the simulated cell.
+
+* **Tool changer**: each tool is a free body held in the rack by a weld (``rack_<tool>``). Locking with the
+  flange within 5 mm / 5 degrees of a tool's coupling switches that weld off and the flange weld
+  (``mount_<tool>``, relpose identity: the coupling cone pulls the tool into place) on, at run time through
+  ``data.eq_active``. Unlocking drops the tool; near its rack pose it is taken by the rack weld again.
+* **Vacuum gripper**: six suction cups, one MuJoCo adhesion actuator over the cup body; the command is
+  ramped (a step tears parts off). Once at least four cups touch the module it is also welded to the
+  gripper (``grip_module``) so that its weight reaches the flange and the FT sensor (a site sensor does
+  not see adhesion forces). Releasing near the door's module mount engages the coupling pins
+  (``mount_module``).
+* **Screwdriver**: the magnetic bit picks up a screw it touches; running it over a hole (door or module
+  top) drives the screw in: turns accumulate at the tool's speed, torque rises when the head seats and the
+  clutch stops at the maximum torque; the screw is then fastened to the door (``fasten_screw_i``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import mujoco
+import numpy as np
+
+from drivers.sim.geometry import pose_of_body, rel_pose_to_eq, rot_angle
+
+if TYPE_CHECKING:
+    from drivers.sim.world import World
+
+LOCK_TOL_M = 0.005
+LOCK_TOL_RAD = np.deg2rad(5.0)
+RACK_TOL_M = 0.01
+VACUUM_RAMP_S = 0.3
+SCREW_PITCH_M = 0.0005
+
+
+@dataclass
+class ScrewJob:
+    screw: int  # 1..3
+    hole: int | None  # door hole index 0..2 when engaged
+    turns_needed: float
+    turns: float = 0.0
+    torque: float = 0.0
+    done: bool = False
+
+
+class ToolRig:
+    """Everything on and around the flange that switches constraints: changer, vacuum, screwdriver."""
+
+    def __init__(self, world: "World") -> None:
+        self.world = world
+        m = world.model
+        self.cell = world.cell
+        eq = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, n)  # noqa: E731
+        body = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)  # noqa: E731
+        self.tool_names = list(self.cell.tools)
+        self.tool_body = {t: body(f"tool_{t}") for t in self.tool_names}
+        self.eq_rack = {t: eq(f"rack_{t}") for t in self.tool_names}
+        self.eq_mount = {t: eq(f"mount_{t}") for t in self.tool_names}
+        self.eq_grip = eq("grip_module")
+        self.eq_mount_module = eq("mount_module")
+        self.eq_hold = [eq(f"hold_screw_{i}") for i in (1, 2, 3)]
+        self.eq_bit = [eq(f"bit_screw_{i}") for i in (1, 2, 3)]
+        self.eq_fasten = [eq(f"fasten_screw_{i}") for i in (1, 2, 3)]
+        self.flange = body("tool0")
+        self.module = body("module")
+        self.door = body("door")
+        self.screws = [body(f"screw_{i}") for i in (1, 2, 3)]
+        self.cup_body = body("tool_vacuum_gripper_cups")
+        self.vacuum_act = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, "vacuum")
+        self.cup_geoms = {mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"suction_cup_{i}") for i in range(1, 7)}
+        self.module_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "module_box")
+        self.tcp_site = {t: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"tcp_{t}") for t in self.tool_names}
+        self.locked = False
+        self.mounted: str | None = None
+        self.vacuum_cmd = False
+        self.vacuum_level = 0.0
+        self.cups_sealed = 0
+        self.screw_on_bit: int | None = None
+        self.screw_job: ScrewJob | None = None
+        self.screw_fastened = [False, False, False]
+
+    # ------------------------------------------------------------------------------------------ helpers
+    @property
+    def data(self) -> mujoco.MjData:
+        return self.world.data
+
+    def _set_eq(self, i: int, on: bool) -> None:
+        self.data.eq_active[i] = 1 if on else 0
+
+    def _weld_here(self, i: int, b1: int, b2: int) -> None:
+        """Activate weld ``i`` at the bodies' current relative pose."""
+        rel_pose_to_eq(self.world.model, i, np.linalg.inv(pose_of_body(self.data, b1)) @ pose_of_body(self.data, b2))
+        self._set_eq(i, True)
+
+    def flange_pose(self) -> np.ndarray:
+        return pose_of_body(self.data, self.flange)
+
+    def tcp_pose(self) -> np.ndarray:
+        """World pose of the TCP of the mounted tool (the flange when none is mounted)."""
+        if self.mounted is None:
+            return self.flange_pose()
+        s = self.tcp_site[self.mounted]
+        T = np.eye(4)
+        T[:3, :3] = self.data.site_xmat[s].reshape(3, 3)
+        T[:3, 3] = self.data.site_xpos[s]
+        return T
+
+    def payload_bodies(self) -> list[int]:
+        out: list[int] = []
+        if self.mounted is not None:
+            out.append(self.tool_body[self.mounted])
+            if self.mounted == "vacuum_gripper":
+                out.append(self.cup_body)
+                if self.data.eq_active[self.eq_grip]:
+                    out.append(self.module)
+            if self.screw_on_bit is not None:
+                out.append(self.screws[self.screw_on_bit - 1])
+        return out
+
+    # ------------------------------------------------------------------------------------- tool changer
+    def lock(self) -> str | None:
+        """Close the changer; takes the tool whose coupling is at the flange. Returns the tool or None."""
+        F = self.flange_pose()
+        best = None
+        for t in self.tool_names:
+            T = pose_of_body(self.data, self.tool_body[t])
+            dp = float(np.linalg.norm(T[:3, 3] - F[:3, 3]))
+            da = rot_angle(F[:3, :3].T @ T[:3, :3])
+            if dp <= LOCK_TOL_M and da <= LOCK_TOL_RAD:
+                best = t
+        self.locked = True
+        if best is not None:
+            self._set_eq(self.eq_rack[best], False)
+            self._set_eq(self.eq_mount[best], True)
+            self.mounted = best
+        return best
+
+    def unlock(self) -> str | None:
+        """Open the changer; the tool drops, or is taken by the rack if it hangs at its rack pose."""
+        self.locked = False
+        t = self.mounted
+        if t is None:
+            return None
+        self.vacuum(False)
+        self.screw_job = None
+        if self.screw_on_bit is not None:
+            self._set_eq(self.eq_bit[self.screw_on_bit - 1], False)
+            self.screw_on_bit = None
+        self._set_eq(self.eq_mount[t], False)
+        T = pose_of_body(self.data, self.tool_body[t])
+        R = self.cell.tools[t].rack_pose
+        if np.linalg.norm(T[:3, 3] - R[:3, 3]) <= RACK_TOL_M and rot_angle(R[:3, :3].T @ T[:3, :3]) <= LOCK_TOL_RAD:
+            # rack weld: body1 = tool, body2 = world; relpose = world in tool frame at the exact rack pose
+            rel_pose_to_eq(self.world.model, self.eq_rack[t], np.linalg.inv(R))
+            self._set_eq(self.eq_rack[t], True)
+        self.mounted = None
+        return t
+
+    def tool_in_rack(self, t: str) -> bool:
+        return bool(self.data.eq_active[self.eq_rack[t]])
+
+    # ------------------------------------------------------------------------------------------- vacuum
+    def vacuum(self, on: bool) -> None:
+        self.vacuum_cmd = bool(on)
+        if not on and self.data.eq_active[self.eq_grip]:
+            self._set_eq(self.eq_grip, False)
+
+    @property
+    def part_held(self) -> bool:
+        return bool(self.data.eq_active[self.eq_grip])
+
+    def _vacuum_step(self, dt: float) -> None:
+        active = self.vacuum_cmd and self.mounted == "vacuum_gripper"
+        target = 1.0 if active else 0.0
+        step = dt / VACUUM_RAMP_S
+        cur = float(self.data.ctrl[self.vacuum_act])
+        cur = min(target, cur + step) if target > cur else max(target, cur - 4 * step)
+        self.data.ctrl[self.vacuum_act] = cur
+        # which cups touch something (within 2 mm) and which touch the module
+        sealed, on_module = set(), set()
+        d = self.data
+        for c in d.contact[: d.ncon]:
+            g1, g2 = int(c.geom1), int(c.geom2)
+            for cup, other in ((g1, g2), (g2, g1)):
+                if cup in self.cup_geoms and c.dist < 0.002:
+                    sealed.add(cup)
+                    if other == self.module_geom:
+                        on_module.add(cup)
+        self.cups_sealed = len(sealed)
+        self.vacuum_level = cur * len(sealed) / 6.0
+        if active and cur > 0.5 and len(on_module) >= 4 and not self.part_held:
+            self._set_eq(self.eq_mount_module, False)
+            self._weld_here(self.eq_grip, self.tool_body["vacuum_gripper"], self.module)
+        if not self.part_held and not d.eq_active[self.eq_mount_module]:
+            self._maybe_mount_module()
+
+    def _maybe_mount_module(self) -> None:
+        """Coupling pins engage when the module is released close to its mount on the door."""
+        D = pose_of_body(self.data, self.door) @ self.cell.door.door_T_module_mount
+        M = pose_of_body(self.data, self.module)
+        if np.linalg.norm(M[:3, 3] - D[:3, 3]) < 0.012 and rot_angle(D[:3, :3].T @ M[:3, :3]) < np.deg2rad(6):
+            rel_pose_to_eq(self.world.model, self.eq_mount_module, self.cell.door.door_T_module_mount)
+            self._set_eq(self.eq_mount_module, True)
+
+    @property
+    def module_mounted(self) -> bool:
+        return bool(self.data.eq_active[self.eq_mount_module])
+
+    # --------------------------------------------------------------------------------------- screwdriver
+    def _bit_tip(self) -> np.ndarray:
+        return self.tcp_pose()
+
+    def _screwdriver_step(self, dt: float) -> None:
+        if self.mounted != "screwdriver":
+            return
+        tip = self._bit_tip()
+        if self.screw_on_bit is None:
+            for i, b in enumerate(self.screws):
+                if self.screw_fastened[i]:
+                    continue
+                S = pose_of_body(self.data, b)
+                if np.linalg.norm(S[:3, 3] - tip[:3, 3]) < 0.003:
+                    self._set_eq(self.eq_hold[i], False)
+                    rel = np.eye(4)  # the screw head top sits on the bit tip, axis along the bit
+                    rel[:3, :3] = np.diag([1.0, -1.0, -1.0])
+                    rel_pose_to_eq(self.world.model, self.eq_bit[i], self.cell.tools["screwdriver"].flange_T_tcp @ rel)
+                    self._set_eq(self.eq_bit[i], True)
+                    self.screw_on_bit = i + 1
+                    break
+        job = self.screw_job
+        if job is None or job.done:
+            return
+        spec = self.cell.tools["screwdriver"].extra
+        job.turns += spec["speed_rps"] * dt
+        if job.hole is None:
+            job.torque = 0.02  # free spinning
+            if job.turns >= job.turns_needed:
+                job.done = True
+            return
+        if job.turns < job.turns_needed:
+            job.torque = 0.15 + 0.1 * job.turns / job.turns_needed  # thread friction
+            return
+        job.torque = min(spec["max_torque_nm"], job.torque + 40.0 * dt)  # head seated: torque climbs
+        if job.torque >= spec["max_torque_nm"]:
+            i = job.screw - 1
+            self._set_eq(self.eq_bit[i], False)
+            seat = np.eye(4)
+            seat[:3, 3] = self.cell.door.screw_holes[job.hole]
+            seat[2, 3] += (self.cell.door.door_T_module_mount[2, 3] if self.module_mounted else 0.0) + \
+                self.cell.door.screw_head_height
+            rel_pose_to_eq(self.world.model, self.eq_fasten[i], seat)
+            self._set_eq(self.eq_fasten[i], True)
+            self.screw_fastened[i] = True
+            self.screw_on_bit = None
+            job.done = True
+
+    def run_screwdriver(self, turns: float | None = None) -> ScrewJob:
+        """Start the screwdriver; drives the screw on the bit into the hole below it, if any."""
+        hole = None
+        if self.screw_on_bit is not None:
+            tip = self._bit_tip()[:3, 3]
+            D = pose_of_body(self.data, self.door)
+            surface = self.cell.door.door_T_module_mount[2, 3] if self.module_mounted else 0.0
+            for k, h in enumerate(self.cell.door.screw_holes):
+                p = D[:3, :3] @ (h + np.array([0.0, 0.0, surface])) + D[:3, 3]
+                # the screw tip (below the bit by head height + shaft length) must be in the hole mouth
+                tip_z = tip[2] - self.cell.door.screw_head_height - self.cell.door.screw_shaft_length
+                if np.linalg.norm(tip[:2] - p[:2]) < 0.002 and -0.004 < tip_z - p[2] < 0.004:
+                    hole = k
+        needed = turns if turns is not None else self.cell.door.screw_shaft_length / SCREW_PITCH_M
+        self.screw_job = ScrewJob(screw=self.screw_on_bit or 0, hole=hole, turns_needed=float(needed))
+        return self.screw_job
+
+    # ---------------------------------------------------------------------------------------- the step
+    def post_step(self, dt: float) -> None:
+        self._vacuum_step(dt)
+        self._screwdriver_step(dt)

@@ -1,0 +1,346 @@
+"""One MuJoCo world per simulated cell, shared by every sim backend of the cell.
+
+The arm backend writes servo targets, the FT backend reads the flange wrench, the cameras render it, the
+tension backend reads the wire model driven by the nozzle, the tool changer switches welds, all on the
+same ``MjModel``/``MjData``. Access from several threads goes through :attr:`World.lock` (an RLock).
+
+Stepping: :meth:`World.step` runs ``mj_step1``, the arm servo (targets + feed-forward), ``mj_step2``,
+then the tool rig (vacuum, screwdriver), the wire model and the person. With ``realtime=True`` stepping
+is paced to the wall clock; otherwise it runs as fast as it can. Everything random draws from one
+``numpy`` generator seeded at construction, so a seed gives the same episode every run.
+
+Rendering uses MuJoCo's offscreen renderer (``MUJOCO_GL=egl`` works on CPU-only machines); shadows are
+off (70 ms -> ~12 ms per 640x480 frame). Renderers are created lazily per thread and closed in
+:meth:`close`. Cameras follow OpenCV's convention in :meth:`camera_spec`: x right, y down, z forward.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import math  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+from typing import Callable  # noqa: E402
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from drivers.sim.geometry import pose_from, pose_of_body, rel_pose_to_eq  # noqa: E402
+from drivers.sim.plant import ArmServo  # noqa: E402
+from drivers.sim.scene import JOINT_NAMES, build_model  # noqa: E402
+from drivers.sim.tools import ToolRig  # noqa: E402
+from drivers.sim.wire import Post, Wire  # noqa: E402
+from shared.cell import Cell, CameraSpec, load_cell, make_pose  # noqa: E402
+from shared.errors import NotFound, ValidationFailed  # noqa: E402
+
+OBJECT_NAMES_DOC = "door, module, screw_1..3, coil_frame_<motor>, stator, person, winding_stage, tool_<tool>"
+
+
+@dataclass
+class _Walk:
+    target: np.ndarray
+    speed: float
+
+
+class Person:
+    """A simple person model (mocap body) that walks in straight lines at a set speed."""
+
+    def __init__(self, world: "World") -> None:
+        self.world = world
+        self.body = mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_BODY, "person")
+        self.mocap = int(world.model.body_mocapid[self.body])
+        self._walk: _Walk | None = None
+
+    @property
+    def position(self) -> np.ndarray:
+        """Floor position (x, y) of the person."""
+        return self.world.data.mocap_pos[self.mocap, :2].copy()
+
+    def move_to(self, xy: np.ndarray | list[float], speed: float | None = None) -> None:
+        """Walk to ``xy`` at ``speed`` m/s (default: the cell's walking speed); 0 or inf teleports."""
+        xy = np.asarray(xy, dtype=float)
+        if xy.shape != (2,) or not np.all(np.isfinite(xy)):
+            raise ValidationFailed(f"expected a floor position [x, y], got {xy.tolist()}")
+        s = self.world.cell.person.walk_speed if speed is None else float(speed)
+        if s < 0:
+            raise ValidationFailed(f"expected a walking speed >= 0 m/s, got {s}")
+        if s == 0 or math.isinf(s):
+            with self.world.lock:
+                self.world.data.mocap_pos[self.mocap, :2] = xy
+            self._walk = None
+        else:
+            self._walk = _Walk(xy, s)
+
+    @property
+    def walking(self) -> bool:
+        return self._walk is not None
+
+    def step(self, dt: float) -> None:
+        if self._walk is None:
+            return
+        p = self.world.data.mocap_pos[self.mocap, :2]
+        d = self._walk.target - p
+        dist = float(np.linalg.norm(d))
+        stepl = self._walk.speed * dt
+        if dist <= stepl:
+            p[:] = self._walk.target
+            self._walk = None
+        else:
+            p += d / dist * stepl
+
+
+class World:
+    """The simulated cell: one MuJoCo model + data, the arm servo, tools, wire and person."""
+
+    def __init__(self, cell: Cell | None = None, seed: int = 0, realtime: bool = False) -> None:
+        self.cell = cell or load_cell()
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        self.realtime = realtime
+        self.model = build_model(self.cell)
+        self.data = mujoco.MjData(self.model)
+        self.lock = threading.RLock()
+        self.dt = float(self.model.opt.timestep)
+        self.arm = ArmServo(self)
+        self.tools = ToolRig(self)
+        self.person = Person(self)
+        self.wire = Wire(self.cell.wire, self._wire_posts())
+        self._nozzle_site = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, "tcp_winding_nozzle")
+        self._pre: list[Callable[[], None]] = []
+        self._post: list[Callable[[float], None]] = []
+        self._renderers: dict[tuple[int, int, int, bool], mujoco.Renderer] = {}
+        self._render_lock = threading.Lock()
+        self._wall_anchor: tuple[float, float] | None = None
+        self._closed = False
+        self.steps = 0
+        self.arm.teleport(self.cell.home_q)
+        mujoco.mj_forward(self.model, self.data)
+
+    # ------------------------------------------------------------------------------------------ stepping
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    def add_pre_step(self, fn: Callable[[], None]) -> None:
+        """Call ``fn()`` every step before the physics (after mj_step1); backends set targets here."""
+        self._pre.append(fn)
+
+    def add_post_step(self, fn: Callable[[float], None]) -> None:
+        """Call ``fn(dt)`` after every physics step (world lock held)."""
+        self._post.append(fn)
+
+    def remove_hook(self, fn: Callable) -> None:
+        for lst in (self._pre, self._post):
+            if fn in lst:
+                lst.remove(fn)
+
+    def step(self, n: int = 1) -> None:
+        """Advance ``n`` physics steps (``n * dt`` seconds)."""
+        if n < 0:
+            raise ValidationFailed(f"expected n >= 0 steps, got {n}")
+        m, d = self.model, self.data
+        for _ in range(n):
+            with self.lock:
+                mujoco.mj_step1(m, d)
+                for fn in self._pre:
+                    fn()
+                self.arm.pre_step()
+                mujoco.mj_step2(m, d)
+                self.tools.post_step(self.dt)
+                self._wire_step()
+                self.person.step(self.dt)
+                for fn2 in self._post:
+                    fn2(self.dt)
+                self.steps += 1
+            if self.realtime:
+                self._pace()
+
+    def advance(self, seconds: float) -> None:
+        """Advance the simulation by ``seconds`` (rounded to whole steps)."""
+        if seconds < 0 or not math.isfinite(seconds):
+            raise ValidationFailed(f"expected a duration >= 0 s, got {seconds}")
+        self.step(int(round(seconds / self.dt)))
+
+    def _pace(self) -> None:
+        now = time.perf_counter()
+        if self._wall_anchor is None:
+            self._wall_anchor = (now, self.time)
+            return
+        w0, s0 = self._wall_anchor
+        ahead = (self.time - s0) - (now - w0)
+        if ahead > 0.002:
+            time.sleep(ahead)
+        elif ahead < -0.2:  # fell behind (e.g. a pause): re-anchor instead of racing to catch up
+            self._wall_anchor = (now, self.time)
+
+    # ---------------------------------------------------------------------------------------------- wire
+    def _wire_posts(self) -> list[Post]:
+        g = self.cell.peg_grid
+        posts = [Post(f"pole_{k}", g.pole_xy(k), g.peg_radius, g.plane_z, g.plane_z - g.peg_height)
+                 for k in range(1, g.n_poles + 1)]
+        return posts
+
+    def nozzle_tip(self) -> np.ndarray:
+        return self.data.site_xpos[self._nozzle_site].copy()
+
+    def _wire_step(self) -> None:
+        self.wire.update(self.data.site_xpos[self._nozzle_site], self.dt)
+
+    def wire_clamp(self, point: np.ndarray | None = None) -> None:
+        """Clamp the wire's free end at ``point`` (default: right at the nozzle tip)."""
+        with self.lock:
+            tip = self.nozzle_tip()
+            self.wire.clamp(tip if point is None else np.asarray(point, dtype=float), tip)
+
+    # --------------------------------------------------------------------------------------------- arm
+    def set_arm_q(self, q: np.ndarray | list[float]) -> None:
+        """Teleport the arm to ``q`` at rest (tests, resets); the servo then holds it there."""
+        q = np.asarray(q, dtype=float)
+        if q.shape != (6,):
+            raise ValidationFailed(f"expected 6 joint positions {list(JOINT_NAMES)}, got shape {q.shape}")
+        with self.lock:
+            self.arm.teleport(q)
+            mujoco.mj_forward(self.model, self.data)
+
+    def arm_q(self) -> np.ndarray:
+        with self.lock:
+            return self.arm.q()
+
+    def flange_pose(self) -> np.ndarray:
+        """World pose of the UR10 flange (tool0)."""
+        with self.lock:
+            return self.tools.flange_pose()
+
+    def tcp_pose(self) -> np.ndarray:
+        """World pose of the TCP of the mounted tool (the flange when no tool is mounted)."""
+        with self.lock:
+            return self.tools.tcp_pose()
+
+    # ------------------------------------------------------------------------------------------ objects
+    def _body(self, name: str) -> int:
+        b = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name)
+        if b < 0:
+            raise NotFound(f"no object {name!r} in the sim; expected one of {OBJECT_NAMES_DOC}")
+        return b
+
+    def object_pose(self, name: str) -> np.ndarray:
+        """World pose (4x4) of a named body's frame."""
+        b = self._body(name)
+        with self.lock:
+            return pose_of_body(self.data, b)
+
+    def set_object_pose(self, name: str, T: np.ndarray) -> None:
+        """Place a named object at world pose ``T`` at rest (mocap or free body)."""
+        T = np.asarray(T, dtype=float)
+        if T.shape != (4, 4) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6):
+            raise ValidationFailed(f"expected a 4x4 rigid transform for {name}, got {T.tolist()}")
+        b = self._body(name)
+        m, d = self.model, self.data
+        q = np.zeros(4)
+        mujoco.mju_mat2Quat(q, np.ascontiguousarray(T[:3, :3]).reshape(9))
+        with self.lock:
+            mid = int(m.body_mocapid[b])
+            if mid >= 0:
+                d.mocap_pos[mid] = T[:3, 3]
+                d.mocap_quat[mid] = q
+            else:
+                jnt = int(m.body_jntadr[b])
+                if jnt < 0 or m.jnt_type[jnt] != mujoco.mjtJoint.mjJNT_FREE:
+                    raise ValidationFailed(f"{name} is not a movable object")
+                a, v = m.jnt_qposadr[jnt], m.jnt_dofadr[jnt]
+                d.qpos[a:a + 3] = T[:3, 3]
+                d.qpos[a + 3:a + 7] = q
+                d.qvel[v:v + 6] = 0.0
+                # a weld that holds the object to the world (rack, feeder) follows it
+                for i in range(m.neq):
+                    if m.eq_type[i] == mujoco.mjtEq.mjEQ_WELD and m.eq_obj1id[i] == b and m.eq_obj2id[i] == 0:
+                        rel_pose_to_eq(m, i, np.linalg.inv(T))
+            mujoco.mj_forward(m, d)
+
+    def randomize_episode(self) -> dict[str, np.ndarray]:
+        """Displace door and module by a few cm and degrees (cell.toml ``randomize``); returns their poses."""
+        c = self.cell.door
+        r = self.rng
+
+        def jitter(nominal: np.ndarray, xy: float, yaw: float, tilt: float = 0.0) -> np.ndarray:
+            d = make_pose([r.uniform(-xy, xy), r.uniform(-xy, xy), 0.0],
+                          [r.uniform(-tilt, tilt), r.uniform(-tilt, tilt), r.uniform(-yaw, yaw)])
+            T = nominal.copy()
+            T[:3, 3] += d[:3, 3]
+            T[:3, :3] = d[:3, :3] @ nominal[:3, :3]
+            return T
+
+        rd, rm = c.door_randomize, c.module_randomize
+        door = jitter(c.door_nominal_pose, rd["xy_m"], rd["yaw_deg"], rd["tilt_deg"])
+        module = jitter(c.module_nominal_pose, rm["xy_m"], rm["yaw_deg"])
+        with self.lock:
+            self.tools.vacuum(False)
+            self.data.eq_active[self.tools.eq_mount_module] = 0
+            self.set_object_pose("door", door)
+            self.set_object_pose("module", module)
+        return {"door": door, "module": module}
+
+    def ground_truth(self) -> dict[str, np.ndarray]:
+        """World poses of every named object (for tests, vision checks and the scheduler)."""
+        names = ["door", "module", "stator", "person", "winding_stage", "screw_1", "screw_2", "screw_3"]
+        names += [f"coil_frame_{n}" for n in self.cell.winding.motors]
+        names += [f"tool_{t}" for t in self.cell.tools]
+        with self.lock:
+            return {n: pose_of_body(self.data, self._body(n)) for n in names}
+
+    # ----------------------------------------------------------------------------------------- cameras
+    def _camera_id(self, camera: str) -> int:
+        cid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if cid < 0:
+            raise NotFound(f"no camera {camera!r}; expected one of {sorted(self.cell.cameras)}")
+        return cid
+
+    def camera_spec(self, name: str) -> CameraSpec:
+        """Intrinsics and OpenCV-convention extrinsics of camera ``name`` exactly as MuJoCo renders it."""
+        cid = self._camera_id(name)
+        m = self.model
+        w, h = (int(x) for x in m.cam_resolution[cid])
+        with self.lock:
+            T = pose_from(self.data.cam_xpos[cid], self.data.cam_xmat[cid])
+        T[:3, :3] = T[:3, :3] @ np.diag([1.0, -1.0, -1.0])  # MuJoCo (y up, -z forward) -> OpenCV
+        return CameraSpec(name=name, world_T_camera=T, width=w, height=h, fovy_deg=float(m.cam_fovy[cid]))
+
+    def render(self, camera: str, depth: bool = False) -> np.ndarray:
+        """RGB uint8 (H, W, 3) or depth float32 metres (H, W) from camera ``camera``."""
+        if self._closed:
+            raise ValidationFailed("the world is closed")
+        cid = self._camera_id(camera)
+        w, h = (int(x) for x in self.model.cam_resolution[cid])
+        key = (threading.get_ident(), w, h, depth)
+        r = self._renderers.get(key)
+        if r is None:
+            with self._render_lock:
+                r = mujoco.Renderer(self.model, height=h, width=w)
+                if depth:
+                    r.enable_depth_rendering()
+                self._renderers[key] = r
+        with self.lock:
+            r.update_scene(self.data, camera=cid)
+        out = r.render()
+        return out.astype(np.float32, copy=False) if depth else out
+
+    def close(self) -> None:
+        """Free the renderers (their GL contexts); the world can still step but not render."""
+        self._closed = True
+        with self._render_lock:
+            for r in self._renderers.values():
+                try:
+                    r.close()
+                except Exception:  # noqa: BLE001 - a renderer of another thread may refuse; keep closing
+                    pass
+            self._renderers.clear()
+
+    def __enter__(self) -> "World":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
