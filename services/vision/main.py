@@ -1,0 +1,289 @@
+"""The vision service process: thin bus wiring around the vision algorithms.
+
+Subscribes to the camera drivers' frames (``keys.camera(cell, name, "rgb"|"depth")``), keeps the latest
+per camera, serves the RPCs of ``services.vision.api`` under ``keys.rpc(cell, "vision", <method>)`` and
+publishes ``SafetyState`` on ``keys.safety(cell)`` for every depth frame (and at ``safety_hz`` when
+frames are missing). Options (deployment process table): ``stereo = ["left", "right"]``, ``depth =
+"depth"``, ``safety_hz = 10``, ``zone_radius_m`` (default: the cell's danger zone), ``stale_stop_s = 1.0``.
+
+Servoing needs a camera that moves with the arm; ``servo_to_object`` moves it by calling the RPC named by
+option ``servo_move_rpc = "<service>/<method>"`` (e.g. "planning/move_camera") with
+``api.MoveCameraRequest`` (displacement in the current camera frame) and waits for a fresh frame after each
+move; without that option it answers Unreachable naming what is missing.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shared.errors import NotFound, Unreachable, ValidationFailed
+from shared.messages import Ack, CameraFrame, SafetyState, keys
+from services.vision import api, se3
+from services.vision.camera import PinholeCamera, StereoRig
+from services.vision.locate import locate_object
+from services.vision.safety import SafetyMonitor, Zone
+from services.vision.servo import servo
+from services.vision.stereo_model import ObjectModel, train_object
+from services.vision.templates import find_templates
+from services.vision.tracking import ToolTracker
+
+
+def _flat(T: np.ndarray) -> list[float]:
+    return [float(v) for v in np.asarray(T, float).reshape(16)]
+
+
+class VisionService:
+    """State of the running service: latest frames, trained models, safety monitor, tracking session."""
+
+    def __init__(self, bus: Any, data_dir: Path, options: dict[str, Any], zone: Zone | None, log: Any) -> None:
+        self.bus, self.log, self.opts = bus, log, options
+        self.stereo = tuple(options.get("stereo", ("left", "right")))
+        self.depth_name = str(options.get("depth", "depth"))
+        self.stale_stop_s = float(options.get("stale_stop_s", 1.0))
+        self.model_dir = Path(data_dir) / "vision" / "models"
+        self.model_dir.mkdir(parents=True, exist_ok=True)
+        self.models: dict[str, ObjectModel] = {}
+        for p in sorted(self.model_dir.glob("*.npz")):
+            try:
+                self.models[p.stem] = ObjectModel.load(p)
+            except Exception as exc:  # noqa: BLE001 - a corrupt file must not take the service down
+                log.warning("skipping unreadable model %s: %s", p, exc)
+        self.lock = threading.Lock()
+        self.latest: dict[tuple[str, str], CameraFrame] = {}
+        self.zone = zone
+        self.monitor: SafetyMonitor | None = None
+        self.last_depth_t = 0.0
+        self.last_state: SafetyState | None = None
+        self.tracker: ToolTracker | None = None
+        self.track_rows: list[tuple[float, float, float]] = []
+        self.track_pairs = 0
+        self.track_t0: int | None = None
+        self.pending: dict[int, CameraFrame] = {}
+
+    # ----------------------------------------------------------------------------------------- frames
+    def on_frame(self, stream: str, msg: CameraFrame) -> None:
+        with self.lock:
+            self.latest[(msg.camera, stream)] = msg
+        if stream == "depth" and msg.camera == self.depth_name:
+            self.on_depth(msg)
+        elif stream == "rgb" and self.tracker is not None and msg.camera in self.stereo:
+            self.on_tracking_frame(msg)
+
+    def frame(self, camera: str, stream: str = "rgb") -> CameraFrame:
+        with self.lock:
+            f = self.latest.get((camera, stream))
+        if f is None:
+            raise NotFound(f"expected a {stream} frame from camera {camera!r} on the bus, none received yet",
+                           camera=camera)
+        return f
+
+    # ----------------------------------------------------------------------------------------- safety
+    def on_depth(self, msg: CameraFrame) -> None:
+        if msg.encoding != "depth32f" or msg.data.ndim != 2:
+            return
+        self.last_depth_t = time.monotonic()
+        if self.monitor is None:
+            self.capture_background(msg)
+        assert self.monitor is not None
+        d = self.monitor.update(np.asarray(msg.data, np.float32), msg.stamp_ns)
+        self.publish_safety(SafetyState(stop=d.stop, zone_clear=d.zone_clear, reason=d.reason,
+                                        min_distance_m=d.min_distance_m, source_frame_stamp_ns=msg.stamp_ns))
+
+    def capture_background(self, msg: CameraFrame | None = None) -> None:
+        msg = msg or self.frame(self.depth_name, "depth")
+        cam = PinholeCamera.from_frame(msg)
+        if self.zone is None:
+            raise ValidationFailed("expected a danger zone (cell description or option zone_radius_m)")
+        self.monitor = SafetyMonitor(cam, np.asarray(msg.data, np.float32), self.zone)
+        self.log.info("safety reference captured from %s frame %d", msg.camera, msg.frame_index)
+
+    def publish_safety(self, state: SafetyState) -> None:
+        self.last_state = state
+        self.bus.publish(keys.safety(self.bus.cell), state)
+
+    def safety_tick(self) -> None:
+        """Periodic state: repeat the last decision, or stop when the depth stream went silent."""
+        if self.monitor is None:
+            self.publish_safety(SafetyState(stop=False, zone_clear=False, reason="waiting for depth frames"))
+        elif time.monotonic() - self.last_depth_t > self.stale_stop_s:
+            self.monitor.stopped = True
+            self.publish_safety(SafetyState(stop=True, zone_clear=False,
+                                            reason=f"no depth frame for {self.stale_stop_s:.1f} s"))
+        elif self.last_state is not None:
+            s = self.last_state
+            self.publish_safety(SafetyState(stop=s.stop, zone_clear=s.zone_clear, reason=s.reason,
+                                            min_distance_m=s.min_distance_m, source_frame_stamp_ns=s.source_frame_stamp_ns))
+
+    def resume_safety(self, req: api.ResumeSafetyRequest) -> Ack:
+        if self.monitor is None:
+            return Ack(ok=False, detail="no safety reference yet")
+        ok = self.monitor.resume()
+        return Ack(ok=ok, detail="resumed" if ok else "zone not clear")
+
+    # ----------------------------------------------------------------------------------------- objects
+    def rig(self) -> tuple[StereoRig, CameraFrame, CameraFrame]:
+        fl, fr = self.frame(self.stereo[0]), self.frame(self.stereo[1])
+        return StereoRig(PinholeCamera.from_frame(fl), PinholeCamera.from_frame(fr)), fl, fr
+
+    def train(self, req: api.TrainObjectRequest) -> api.TrainObjectReply:
+        rig, fl, fr = self.rig()
+        left = req.left if req.left is not None else fl.data
+        right = req.right if req.right is not None else fr.data
+        model = train_object(req.name, np.asarray(left), np.asarray(right), rig, tuple(req.roi))  # type: ignore[arg-type]
+        model.save(self.model_dir / f"{req.name}.npz")
+        self.models[req.name] = model
+        return api.TrainObjectReply(name=req.name, n_points=len(model.points_o), cd_T_o=_flat(model.cd_T_o),
+                                    world_T_cd=_flat(model.world_T_cd), vvs_rms_px=model.vvs_rms_px)
+
+    def model(self, name: str) -> ObjectModel:
+        m = self.models.get(name)
+        if m is None:
+            raise NotFound(f"expected a trained object named {name!r}, known: {sorted(self.models)}", name=name)
+        return m
+
+    def locate(self, req: api.LocateObjectRequest) -> api.LocateObjectReply:
+        m = self.model(req.name)
+        f = self.frame(req.camera)
+        img = np.asarray(req.image) if req.image is not None else f.data
+        loc = locate_object(img, np.asarray(f.K).reshape(3, 3), m)
+        world_T_c = np.asarray(f.world_T_camera).reshape(4, 4)
+        t, r = loc.residual
+        return api.LocateObjectReply(name=req.name, c_T_o=_flat(loc.c_T_o), c_T_cd=_flat(loc.c_T_cd),
+                                     world_T_object=_flat(world_T_c @ loc.c_T_o), residual_mm=t * 1e3,
+                                     residual_deg=r, n_matches=loc.n_matches, n_inliers=loc.n_inliers,
+                                     rms_px=loc.rms_px, template_score=loc.template_score)
+
+    def servo_to(self, req: api.ServoToObjectRequest) -> api.ServoToObjectReply:
+        m = self.model(req.name)
+        rpc = str(self.opts.get("servo_move_rpc", ""))
+        if "/" not in rpc:
+            raise Unreachable("expected option servo_move_rpc = '<service>/<method>' naming the RPC that moves the "
+                              "servoing camera by a displacement (MoveCameraRequest -> Ack); none configured")
+        service, method = rpc.split("/", 1)
+        svc = self
+
+        class BusPlant:
+            def grab(self) -> np.ndarray:
+                before = svc.frame(req.camera).seq
+                t_end = time.monotonic() + 2.0
+                while time.monotonic() < t_end:  # a frame taken after the move
+                    f = svc.frame(req.camera)
+                    if f.seq > before:
+                        return f.data
+                    time.sleep(0.01)
+                raise NotFound(f"expected a new frame from {req.camera!r} after the move, none within 2 s")
+
+            def move(self, c_T_target: np.ndarray) -> None:
+                svc.bus.call(keys.rpc(svc.bus.cell, service, method),
+                             api.MoveCameraRequest(camera=req.camera, c_T_target=_flat(c_T_target)), Ack,
+                             timeout=float(svc.opts.get("servo_move_timeout_s", 30.0)))
+
+        K = np.asarray(self.frame(req.camera).K).reshape(3, 3)
+        res = servo(BusPlant(), m, K, req.tol_mm * 1e-3, req.tol_deg, req.max_iter)
+        return api.ServoToObjectReply(name=req.name, converged=res.converged, iterations=res.iterations,
+                                      residual_mm=res.residual_m * 1e3, residual_deg=res.residual_deg,
+                                      residuals_mm=[s.trans_m * 1e3 for s in res.steps])
+
+    def templates(self, req: api.FindTemplatesRequest) -> api.FindTemplatesReply:
+        f = self.frame(req.camera) if req.image is None else None
+        cam_frame = f or self.latest.get((req.camera, "rgb"))
+        if cam_frame is None:
+            raise NotFound(f"expected camera {req.camera!r} intrinsics from its frames, none received yet")
+        cam = PinholeCamera.from_frame(cam_frame)
+        img = np.asarray(req.image) if req.image is not None else cam_frame.data
+        plane = None
+        if req.plane_point is not None and req.plane_normal is not None:
+            plane = (np.asarray(req.plane_point), np.asarray(req.plane_normal))
+        depth = np.asarray(req.depth, np.float32) if req.depth is not None else None
+        if plane is None and depth is None:
+            raise ValidationFailed("expected plane_point + plane_normal or a depth image registered to the camera")
+        hits = find_templates(img, np.asarray(req.template), cam, depth=depth, plane=plane,
+                              threshold=req.threshold, expected=req.expected)
+        return api.FindTemplatesReply(hits=[api.TemplateHitMsg(u=h.u, v=h.v, score=h.score,
+                                                               xyz=None if h.xyz is None else [float(v) for v in h.xyz])
+                                            for h in hits])
+
+    # ----------------------------------------------------------------------------------------- tracking
+    def track(self, req: api.TrackDemonstrationRequest) -> api.TrackDemonstrationReply:
+        if req.action == "start":
+            rig, fl, fr = self.rig()
+            tracker = ToolTracker(rig, np.asarray(fl.data), np.asarray(fr.data), np.array([0.0, 0.0, req.plane_z]))
+            with self.lock:
+                self.track_rows, self.track_pairs, self.track_t0, self.pending = [], 0, None, {}
+                self.tracker = tracker
+            return api.TrackDemonstrationReply(action="start")
+        t0 = time.perf_counter()
+        with self.lock:
+            if self.tracker is None:
+                raise ValidationFailed("expected a tracking session started with action='start'")
+            self.tracker = None
+            rows = np.asarray(self.track_rows, float).reshape(-1, 3)
+            n_pairs = self.track_pairs
+        if len(rows) == 0:
+            raise NotFound(f"expected the tool in the demonstration, it was not seen in any of {n_pairs} stereo pairs")
+        return api.TrackDemonstrationReply(action="stop", rows=rows, n_pairs=n_pairs, n_tracked=len(rows),
+                                           extraction_s=time.perf_counter() - t0)
+
+    def on_tracking_frame(self, msg: CameraFrame) -> None:
+        with self.lock:
+            other = self.pending.pop(msg.frame_index, None)
+            if other is None or other.camera == msg.camera:
+                self.pending[msg.frame_index] = msg
+                if len(self.pending) > 8:
+                    self.pending.pop(min(self.pending))
+                return
+            tracker = self.tracker
+        if tracker is None:
+            return
+        left, right = (msg, other) if msg.camera == self.stereo[0] else (other, msg)
+        p = tracker.locate(np.asarray(left.data), np.asarray(right.data))
+        with self.lock:
+            self.track_pairs += 1
+            if self.track_t0 is None:
+                self.track_t0 = left.stamp_ns
+            if p is not None:
+                xy = tracker.project_to_plane(p)
+                self.track_rows.append(((left.stamp_ns - self.track_t0) * 1e-9, float(xy[0]), float(xy[1])))
+
+
+def _zone(options: dict[str, Any]) -> Zone | None:
+    if "zone_radius_m" in options:
+        c = options.get("zone_center_xy", [0.0, 0.0])
+        return Zone(np.asarray(c, float), float(options["zone_radius_m"]))
+    try:
+        from shared.cell import load_cell
+        return Zone.from_cell(load_cell().danger_zone)
+    except Exception:  # noqa: BLE001 - the service still serves RPCs without a zone
+        return None
+
+
+def wire(bus: Any, service: VisionService) -> None:
+    """Subscriptions and RPC handlers of the service on an open bus."""
+    cams = set(service.stereo) | {service.depth_name}
+    for cam in sorted(cams):
+        bus.subscribe(keys.camera(bus.cell, cam, "rgb"), CameraFrame, lambda m: service.on_frame("rgb", m))
+        bus.subscribe(keys.camera(bus.cell, cam, "depth"), CameraFrame, lambda m: service.on_frame("depth", m))
+    rpc = lambda method: keys.rpc(bus.cell, "vision", method)  # noqa: E731
+    bus.serve(rpc("train_object"), api.TrainObjectRequest, service.train)
+    bus.serve(rpc("locate_object"), api.LocateObjectRequest, service.locate)
+    bus.serve(rpc("servo_to_object"), api.ServoToObjectRequest, service.servo_to)
+    bus.serve(rpc("find_templates"), api.FindTemplatesRequest, service.templates)
+    bus.serve(rpc("track_demonstration"), api.TrackDemonstrationRequest, service.track)
+    bus.serve(rpc("resume_safety"), api.ResumeSafetyRequest, service.resume_safety)
+    bus.serve(rpc("capture_background"), api.CaptureBackgroundRequest,
+              lambda req: (service.capture_background(), Ack(ok=True))[1])
+
+
+def run(ctx: Any) -> None:
+    """Process entry point (``kind = "vision"``); returns soon after ``ctx.stop`` is set."""
+    service = VisionService(ctx.bus, ctx.data_dir, dict(ctx.options), _zone(dict(ctx.options)), ctx.log)
+    wire(ctx.bus, service)
+    period = 1.0 / float(ctx.options.get("safety_hz", 10.0))
+    ctx.log.info("vision service up: %d trained objects", len(service.models))
+    while not ctx.stop.wait(period):
+        service.safety_tick()

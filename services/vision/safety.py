@@ -1,0 +1,131 @@
+"""Danger-zone monitor (Sec. 4.1.1): a person entering the zone around the robot stops the arm.
+
+Depth frames from the 3D camera are compared with an empty-cell reference: pixels clearly closer than
+the reference are foreground; they are back-projected to the world (vectorised, on a pixel grid
+subsampled by ``stride``), points belonging to the robot itself can be excluded by a filter, and the
+remaining points inside the zone (a vertical cylinder, ``shared.cell.DangerZone`` plus a height range)
+are counted. Enough points -> stop. The stop is latched: it clears only when the zone has been empty for
+``clear_frames`` frames *and* the operator resumes (or immediately on emptiness with ``auto_resume``).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.errors import ValidationFailed
+from services.vision.camera import PinholeCamera
+
+
+@dataclass(frozen=True)
+class Zone:
+    """Vertical cylinder around the robot: centre (x, y), radius, and the heights watched."""
+
+    center_xy: np.ndarray
+    radius: float
+    z_min: float = 0.1
+    z_max: float = 2.5
+
+    @classmethod
+    def from_cell(cls, danger_zone: "object", z_min: float = 0.1, z_max: float = 2.5) -> "Zone":
+        """From ``shared.cell.Cell.danger_zone`` (center_xy, radius)."""
+        return cls(np.asarray(danger_zone.center_xy, float), float(danger_zone.radius), z_min, z_max)  # type: ignore[attr-defined]
+
+    def inside(self, P: np.ndarray) -> np.ndarray:
+        d = np.hypot(P[:, 0] - self.center_xy[0], P[:, 1] - self.center_xy[1])
+        return (d <= self.radius) & (P[:, 2] >= self.z_min) & (P[:, 2] <= self.z_max)
+
+
+@dataclass(frozen=True)
+class Decision:
+    stop: bool
+    zone_clear: bool
+    n_points: int
+    min_distance_m: float | None  # horizontal distance from the zone centre of the nearest intruding point
+    reason: str
+    compute_s: float
+    frame_stamp_ns: int | None = None
+
+
+def sphere_filter(centers: np.ndarray, radii: np.ndarray | float) -> Callable[[np.ndarray], np.ndarray]:
+    """A robot self-filter: True for points inside any of the spheres (e.g. around the arm's links)."""
+    C = np.asarray(centers, float).reshape(-1, 3)
+    r = np.broadcast_to(np.asarray(radii, float), (len(C),))
+
+    def f(P: np.ndarray) -> np.ndarray:
+        if len(C) == 0 or len(P) == 0:
+            return np.zeros(len(P), bool)
+        d2 = ((P[:, None, :] - C[None, :, :]) ** 2).sum(axis=2)
+        return (d2 <= r[None, :] ** 2).any(axis=1)
+    return f
+
+
+class SafetyMonitor:
+    """Turns depth frames into stop decisions; thread-compatible (call ``update`` from one thread)."""
+
+    def __init__(self, camera: PinholeCamera, background: np.ndarray, zone: Zone, diff_m: float = 0.08,
+                 min_points: int = 40, stride: int = 2, clear_frames: int = 5, auto_resume: bool = False) -> None:
+        if background.shape != (camera.height, camera.width):
+            raise ValidationFailed(f"expected a {camera.height}x{camera.width} background depth image, got {background.shape}")
+        if min_points < 1 or stride < 1 or clear_frames < 1:
+            raise ValidationFailed("expected min_points, stride and clear_frames >= 1")
+        self.camera, self.zone = camera, zone
+        self.diff_m, self.min_points, self.stride = diff_m, min_points, stride
+        self.clear_frames, self.auto_resume = clear_frames, auto_resume
+        bg = np.asarray(background, np.float32)[::stride, ::stride]
+        self._bg = np.where(np.isfinite(bg) & (bg > 0), bg, np.inf)
+        H, W = self._bg.shape
+        vs, us = np.mgrid[0:H, 0:W]
+        K = camera.K
+        self._xn = ((us * stride - K[0, 2]) / K[0, 0]).astype(np.float32)
+        self._yn = ((vs * stride - K[1, 2]) / K[1, 1]).astype(np.float32)
+        self.exclude: Callable[[np.ndarray], np.ndarray] | None = None
+        self.stopped = False
+        self._clear_run = 0
+        self.reason = ""
+
+    def points(self, depth: np.ndarray) -> np.ndarray:
+        """World points of the foreground (closer than the empty-cell reference by ``diff_m``)."""
+        if depth.shape != (self.camera.height, self.camera.width):
+            raise ValidationFailed(f"expected a {self.camera.height}x{self.camera.width} depth image, got {depth.shape}")
+        d = depth[::self.stride, ::self.stride]
+        fg = (d > 0) & (d < self._bg - self.diff_m)
+        z = d[fg]
+        Pc = np.column_stack([self._xn[fg] * z, self._yn[fg] * z, z])
+        T = self.camera.world_T_camera
+        return Pc @ T[:3, :3].T + T[:3, 3]
+
+    def update(self, depth: np.ndarray, frame_stamp_ns: int | None = None) -> Decision:
+        """One depth frame -> the current (latched) decision."""
+        t0 = time.perf_counter()
+        P = self.points(depth)
+        if self.exclude is not None and len(P):
+            P = P[~self.exclude(P)]
+        inside = P[self.zone.inside(P)] if len(P) else P
+        n = len(inside)
+        intrusion = n >= self.min_points
+        dist = None
+        if n:
+            dist = float(np.min(np.hypot(inside[:, 0] - self.zone.center_xy[0], inside[:, 1] - self.zone.center_xy[1])))
+        if intrusion:
+            self.stopped, self._clear_run = True, 0
+            self.reason = f"person in danger zone ({n} points, nearest {dist:.2f} m from the robot)"
+        else:
+            self._clear_run += 1
+            if self.stopped and self.auto_resume and self._clear_run >= self.clear_frames:
+                self.stopped, self.reason = False, ""
+        zone_clear = not intrusion and self._clear_run >= self.clear_frames
+        reason = self.reason if self.stopped else ""
+        if self.stopped and zone_clear:
+            reason = "zone clear, waiting for the operator to resume"
+        return Decision(self.stopped, zone_clear, n, dist, reason, time.perf_counter() - t0, frame_stamp_ns)
+
+    def resume(self) -> bool:
+        """Operator resume: clears the stop only if the zone has been empty long enough; returns the result."""
+        if self.stopped and self._clear_run >= self.clear_frames:
+            self.stopped, self.reason = False, ""
+            return True
+        return not self.stopped
