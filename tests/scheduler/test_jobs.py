@@ -1,0 +1,100 @@
+"""Job kinds: parameter validation before anything moves, the registry, service resolution."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+
+from services.scheduler import queue as q
+from services.scheduler.clients import resolve
+from services.scheduler.context import ServiceMissing
+from services.scheduler.jobs import JOB_KINDS, job_class
+from services.scheduler.queue import JobQueue
+from services.scheduler.runner import Scheduler
+from shared.errors import ValidationFailed
+
+COIL = dict(height_mm=30, width_mm=12, depth_mm=20, turns=40, wire_diameter_mm=0.8, tension_min_n=2, tension_max_n=6)
+
+
+@pytest.fixture
+def sched(tmp_path: Path) -> Scheduler:
+    return Scheduler(JobQueue(tmp_path / "jobs.db"), poll_s=0.02)
+
+
+@pytest.mark.parametrize("kind, params, match", [
+    ("winding_industrial", {"motor": "M9"}, r"unknown motor type 'M9'; expected one of \['M1', 'M2'"),
+    ("winding_industrial", {"coil": {**COIL, "turns": -5}}, r"coil.turns: Input should be greater than 0"),
+    ("winding_industrial", {"coil": {**COIL, "tension_min_n": 6, "tension_max_n": 2}}, r"tension range inverted"),
+    ("winding_industrial", {}, r"expected a motor type"),
+    ("winding_industrial", {"motor": "M3", "speed": 3}, r"speed: Extra inputs are not permitted"),
+    ("stator", {"motor": "m3"}, r"unknown motor type 'm3'.*did you mean 'M3'"),
+    ("stator", {"motor": "M3", "coils": 0}, r"coils: Input should be greater than or equal to 1"),
+    ("changeover", {"from_motor": "M3", "to_motor": "M3"}, r"nothing to change over"),
+    ("changeover", {"from_motor": "M3"}, r"to_motor: Field required"),
+    ("winding_lab", {"path": 6}, r"path: Input should be less than or equal to 5"),
+    ("winding_lab", {"poles": [1, 30]}, r"poles are numbered 1..25"),
+    ("winding_lab", {"poles": [1, 2, 1]}, r"repeats a pole"),
+    ("winding_lab", {"path": 1, "tension_min_n": 9}, r"tension range inverted"),
+    ("winding_lab", {}, r"expected path"),
+    ("door_assembly", {"screws": -1}, r"screws: Input should be greater than or equal to 0"),
+    ("door_assembly", {"torque_nm": 0}, r"torque_nm: Input should be greater than 0"),
+    ("teach", {"task": "../etc"}, r"task: String should match pattern"),
+])
+def test_bad_params_refused_before_anything_moves(sched: Scheduler, kind: str, params: dict, match: str) -> None:
+    with pytest.raises(ValidationFailed, match=match) as info:
+        sched.submit(kind, params)
+    assert f"bad parameters for a {kind} job" in str(info.value)
+    assert sched.queue.list() == [], "nothing is queued"
+
+
+def test_unknown_kind_suggests(sched: Scheduler) -> None:
+    with pytest.raises(ValidationFailed, match=r"unknown job kind 'door_asembly'.*did you mean 'door_assembly'"):
+        sched.submit("door_asembly", {})
+
+
+def test_good_params_give_ordered_steps(sched: Scheduler) -> None:
+    ids = sched.submit("winding_industrial", {"coil": COIL, "slot": 3})
+    job = sched.queue.get(ids[0])
+    assert [s.name for s in job.steps] == ["pick_frame", "place_on_stage", "clamp_wire", "wind", "cut", "inspect",
+                                           "place_in_stator"]
+    assert job.params["coil"]["turns"] == 40 and job.params["slot"] == 3
+    lab = sched.queue.get(sched.submit("winding_lab", {"path": 3})[0])
+    assert lab.params["path"] == 3 and lab.n_steps == 6
+    for kind in JOB_KINDS:
+        assert job_class(kind).description, f"{kind} has no description"
+
+
+def test_stator_batch_is_a_job_per_coil(sched: Scheduler) -> None:
+    ids = sched.submit("stator", {"motor": "M1", "stator_id": "s7"})
+    assert len(ids) == 14, "M1 has 14 poles (Table 1)"
+    jobs = [sched.queue.get(i) for i in ids]
+    assert {j.kind for j in jobs} == {"winding_industrial"} and {j.batch for j in jobs} == {"s7"}
+    assert [j.params["slot"] for j in jobs] == list(range(14))
+    assert len(sched.submit("stator", {"motor": "M3", "coils": 2, "first_slot": 5})) == 2
+
+
+def test_missing_service_method_is_named() -> None:
+    with pytest.raises(ServiceMissing, match=r"service nosuch has no API yet \(services.nosuch.api does not exist\)"):
+        resolve("nosuch", "go")
+    with pytest.raises(ServiceMissing, match=r"service quality has no method frobnicate yet.*FrobnicateRequest"):
+        resolve("quality", "frobnicate")
+    req, rep = resolve("quality", "inspect_coil")
+    assert req.__name__ == "InspectCoilRequest" and rep.__name__ == "InspectCoilReply"
+
+
+def test_job_without_services_fails_clearly_at_its_first_step(sched: Scheduler) -> None:
+    job_id = sched.submit("teach", {})[0]
+    sched.start()
+    try:
+        deadline = time.monotonic() + 10
+        while sched.queue.get(job_id).state not in q.FINAL_STATES and time.monotonic() < deadline:
+            time.sleep(0.02)
+        job = sched.queue.get(job_id)
+        assert job.state == q.FAILED
+        assert job.error.startswith("step 1/6 freedrive_on: ")
+        assert ("has no" in job.error) or ("no bus connection" in job.error), job.error
+        assert job.steps[0].state == q.STEP_FAILED and job.steps[1].state == q.STEP_PENDING
+    finally:
+        sched.stop()
