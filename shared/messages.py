@@ -93,12 +93,19 @@ M = TypeVar("M", bound="Message")
 
 
 def _default(obj: Any) -> Any:
-    if isinstance(obj, memoryview):
-        return obj.tobytes()
+    """msgpack fallback for what ``Message.encode`` hands over unconverted."""
+    if isinstance(obj, np.ndarray):
+        return _from_ndarray(obj)
+    if isinstance(obj, BaseModel):
+        return obj.__dict__
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, Enum):
         return obj.value
+    if isinstance(obj, (set, frozenset)):
+        return sorted(obj)
+    if isinstance(obj, Path):
+        return str(obj)
     raise TypeError(f"cannot encode {type(obj).__name__}")
 
 
@@ -124,9 +131,10 @@ class Message(BaseModel):
         _REGISTRY[name] = cls
 
     def encode(self) -> bytes:
-        body = self.model_dump(mode="python")
+        # The validated field values are packed as they are (no model_dump copy): lists, numbers, str
+        # enums and None pack natively; arrays and nested models go through _default.
         return msgpack.packb(
-            {"schema": self.schema_name, "v": self.schema_version, "body": body},
+            {"schema": self.schema_name, "v": self.schema_version, "body": self.__dict__},
             default=_default,
             use_bin_type=True,
         )

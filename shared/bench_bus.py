@@ -1,0 +1,309 @@
+"""`flexcell bench bus`: flexcell's bus against raw zenoh-python, same payloads, same run.
+
+The raw anchor is what a careful hand-written zenoh user would do for the same data: pack the same
+msgpack envelope per message (plain msgpack.packb of a dict) and put the bytes; its peer echoes bytes
+untouched, where flexcell's peer decodes and validates the typed message and re-publishes it.
+
+Topology: a router process, this process (driver side) and a peer process, both clients of the router, on
+loopback. Each figure is measured for flexcell (typed pydantic messages + msgpack through shared.bus)
+and for raw zenoh-python publishing the same encoded bytes (the anchor).
+
+- rtt: ping -> peer echoes -> pong, a 6-joint ArmState; median and p99 over N round trips.
+- one_way_p99_us: ArmState at 500 Hz, the peer records receive time - stamp (one clock: same host).
+- throughput_msgs_s: small messages (a 6-joint state) published back to back, counted by the peer.
+- camera_frames_dropped: three 640x480 RGB streams at 30 fps, frames sent - frames received.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+
+import msgpack
+import numpy as np
+
+from shared.benchmark import Figure, percentile
+from shared.testing_bus import REPO, free_port, router_process, stop_process
+
+CELL = "bench"
+
+
+def _state():
+    from shared.messages import ArmState
+
+    return ArmState(joint_names=[f"joint_{i}" for i in range(6)], q=[0.1 * i for i in range(6)], dq=[0.0] * 6,
+                    tau=[1.0] * 6, tcp_pose=[0.5, 0.1, 0.4, 0, 0, 0, 1])
+
+
+def _raw_state(template: dict) -> bytes:
+    """What a hand-written raw zenoh user sends: the same envelope, stamped now, packed with msgpack."""
+    template["body"]["stamp_ns"] = time.time_ns()
+    template["body"]["seq"] += 1
+    return msgpack.packb(template, use_bin_type=True)
+
+
+# ------------------------------------------------------------------------------------------ peer side
+
+
+def peer_main(endpoint: str, impl: str, test: str, arg: float) -> None:
+    """Run in the peer process; prints one JSON line of results when done."""
+    import zenoh
+
+    from shared.messages import ArmState, CameraFrame, keys
+    from shared.settings import ZenohConfig
+
+    ping, pong = keys.topic(CELL, "bench", f"{impl}/ping"), keys.topic(CELL, "bench", f"{impl}/pong")
+    stats: dict[str, object] = {}
+    lat: list[float] = []
+    count = [0]
+    span: list[float] = []
+    per_cam: dict[str, int] = {}
+    done = threading.Event()
+    if impl == "flexcell":
+        from shared.bus import Bus
+
+        bus = Bus.open(ZenohConfig(connect=[endpoint]), cell=CELL, process=f"peer-{test}", alive=False)
+        if test == "rtt":
+            bus.subscribe(ping, ArmState, lambda m: bus.publish(pong, m))
+        elif test == "oneway":
+            bus.subscribe(ping, ArmState, lambda m: lat.append((time.time_ns() - m.stamp_ns) / 1e3))
+        elif test == "throughput":
+            def on_tp(m: ArmState) -> None:
+                count[0] += 1
+                span.append(time.perf_counter())
+            bus.subscribe(ping, ArmState, on_tp)
+        elif test == "camera":
+            def on_frame(m: CameraFrame) -> None:
+                per_cam[m.camera] = per_cam.get(m.camera, 0) + 1
+            bus.subscribe(keys.topic(CELL, "bench", "cam/*"), CameraFrame, on_frame)
+        close = bus.close
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        session = zenoh.open(conf)
+        if test == "rtt":
+            pub = session.declare_publisher(pong, congestion_control=zenoh.CongestionControl.BLOCK)
+            session.declare_subscriber(ping, lambda s: pub.put(s.payload))
+        elif test == "oneway":
+            import msgpack
+
+            def on(s: zenoh.Sample) -> None:
+                env = msgpack.unpackb(s.payload.to_bytes())
+                lat.append((time.time_ns() - env["body"]["stamp_ns"]) / 1e3)
+            session.declare_subscriber(ping, on)
+        elif test == "throughput":
+            import msgpack as _mp
+
+            def on_tp_raw(s: zenoh.Sample) -> None:
+                _mp.unpackb(s.payload.to_bytes())  # a raw user decodes too
+                count[0] += 1
+                span.append(time.perf_counter())
+            session.declare_subscriber(ping, on_tp_raw)
+        elif test == "camera":
+            def on_raw(s: zenoh.Sample) -> None:
+                k = str(s.key_expr).rsplit("/", 1)[-1]
+                per_cam[k] = per_cam.get(k, 0) + 1
+            session.declare_subscriber(keys.topic(CELL, "bench", "cam/*"), on_raw)
+        close = session.close
+    print("ready", flush=True)
+    sys.stdin.readline()  # the driver says "done" when it has sent everything
+    time.sleep(0.5)
+    rate = (len(span) - 1) / (span[-1] - span[0]) if len(span) > 1 and span[-1] > span[0] else 0.0
+    stats.update(latencies_us=lat, count=count[0], per_cam=per_cam, rate=rate)
+    print(json.dumps(stats), flush=True)
+    close()
+
+
+# ------------------------------------------------------------------------------------------ driver side
+
+
+class _Peer:
+    def __init__(self, endpoint: str, impl: str, test: str) -> None:
+        self.p = subprocess.Popen(
+            [sys.executable, "-c", f"from shared.bench_bus import peer_main; peer_main({endpoint!r}, {impl!r}, {test!r}, 0)"],
+            cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, start_new_session=True)
+        assert self.p.stdout is not None
+        line = self.p.stdout.readline()
+        if "ready" not in line:
+            raise RuntimeError(f"bench peer failed to start: {line}")
+        time.sleep(0.5)
+
+    def finish(self) -> dict:
+        assert self.p.stdin is not None and self.p.stdout is not None
+        self.p.stdin.write("done\n")
+        self.p.stdin.flush()
+        out = json.loads(self.p.stdout.readline())
+        stop_process(self.p)
+        return out
+
+
+class _Side:
+    """Publisher + subscriber for one implementation in this process."""
+
+    def __init__(self, endpoint: str, impl: str) -> None:
+        import zenoh
+
+        from shared.settings import ZenohConfig
+
+        self.impl = impl
+        if impl == "flexcell":
+            from shared.bus import Bus
+
+            self.bus = Bus.open(ZenohConfig(connect=[endpoint]), cell=CELL, process=f"bench-{impl}", alive=False)
+            self.session = None
+        else:
+            conf = zenoh.Config()
+            conf.insert_json5("mode", '"client"')
+            conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+            conf.insert_json5("scouting/multicast/enabled", "false")
+            self.session = zenoh.open(conf)
+            self.pubs: dict[str, object] = {}
+
+    def publish(self, key: str, msg) -> None:  # noqa: ANN001
+        if self.session is None:
+            self.bus.publish(key, msg)
+        else:
+            import zenoh
+
+            pub = self.pubs.get(key)
+            if pub is None:
+                pub = self.pubs[key] = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            pub.put(msg)  # type: ignore[attr-defined]  # raw: msg is already bytes
+
+    def subscribe(self, key: str, cb) -> None:  # noqa: ANN001
+        from shared.messages import ArmState
+
+        if self.session is None:
+            self.bus.subscribe(key, ArmState, cb)
+        else:
+            self.session.declare_subscriber(key, lambda s: cb(s.payload.to_bytes()))
+
+    def close(self) -> None:
+        (self.bus.close if self.session is None else self.session.close)()
+
+
+def _rtt_pair(endpoint: str, n: int) -> tuple[list[float], list[float]]:
+    """Round trips of flexcell and raw, alternating ping by ping, so both see the same machine noise."""
+    from shared.messages import keys
+
+    peers = [_Peer(endpoint, impl, "rtt") for impl in ("flexcell", "raw")]
+    sides = [_Side(endpoint, impl) for impl in ("flexcell", "raw")]
+    events = [threading.Event(), threading.Event()]
+    for impl, side, ev in zip(("flexcell", "raw"), sides, events):
+        side.subscribe(keys.topic(CELL, "bench", f"{impl}/pong"), lambda _m, ev=ev: ev.set())
+    msg = _state()
+    template = msgpack.unpackb(msg.encode())
+    pings = [keys.topic(CELL, "bench", "flexcell/ping"), keys.topic(CELL, "bench", "raw/ping")]
+    out: tuple[list[float], list[float]] = ([], [])
+    for i in range(n + 50):
+        for j in (0, 1) if i % 2 == 0 else (1, 0):
+            events[j].clear()
+            t0 = time.perf_counter()
+            sides[j].publish(pings[j], msg if j == 0 else _raw_state(template))
+            if events[j].wait(2.0) and i >= 50:
+                out[j].append((time.perf_counter() - t0) * 1e6)
+    for side in sides:
+        side.close()
+    for peer in peers:
+        peer.finish()
+    return out
+
+
+def _oneway(endpoint: str, impl: str, seconds: float, rate: float = 500.0) -> list[float]:
+    from shared.messages import keys
+
+    peer = _Peer(endpoint, impl, "oneway")
+    side = _Side(endpoint, impl)
+    ping = keys.topic(CELL, "bench", f"{impl}/ping")
+    template = msgpack.unpackb(_state().encode())
+    period = 1.0 / rate
+    t_next = time.perf_counter()
+    end = t_next + seconds
+    while t_next < end:
+        side.publish(ping, _state() if impl == "flexcell" else _raw_state(template))
+        t_next += period
+        delay = t_next - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+    side.close()
+    return peer.finish()["latencies_us"][int(rate * 0.2):]  # skip the first 200 ms (connection warm-up)
+
+
+def _throughput(endpoint: str, impl: str, n: int) -> float:
+    from shared.messages import keys
+
+    peer = _Peer(endpoint, impl, "throughput")
+    side = _Side(endpoint, impl)
+    ping = keys.topic(CELL, "bench", f"{impl}/ping")
+    msg = _state()
+    template = msgpack.unpackb(msg.encode())
+    for _ in range(n):
+        side.publish(ping, msg if impl == "flexcell" else _raw_state(template))
+    side.close()
+    return float(peer.finish()["rate"])  # messages per second as the receiver saw them
+
+
+def _camera(endpoint: str, seconds: float, fps: float = 30.0) -> tuple[int, int]:
+    from shared.messages import CameraFrame, keys
+
+    peer = _Peer(endpoint, "flexcell", "camera")
+    side = _Side(endpoint, "flexcell")
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 255, (480, 640, 3), dtype=np.uint8) for _ in range(3)]
+    cams = ["left", "right", "depth"]
+    sent = 0
+    period = 1.0 / fps
+    t_next = time.perf_counter()
+    end = t_next + seconds
+    i = 0
+    while t_next < end:
+        for cam, img in zip(cams, frames):
+            side.publish(keys.topic(CELL, "bench", f"cam/{cam}"),
+                         CameraFrame(camera=cam, encoding="rgb8", data=img, K=[1.0] * 9, world_T_camera=[0.0] * 16,
+                                     frame_index=i))
+            sent += 1
+        i += 1
+        t_next += period
+        delay = t_next - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+    side.close()
+    got = sum(peer.finish()["per_cam"].values())
+    return sent, got
+
+
+def run(quick: bool = False) -> dict[str, Figure]:
+    n_rtt = 300 if quick else 2000
+    n_tp = 5000 if quick else 50000
+    t_oneway = 2.0 if quick else 10.0
+    t_cam = 5.0 if quick else 30.0
+    with router_process(free_port()) as ep:
+        # alternate the two implementations in rounds so that both see the same machine noise
+        rtt_f, rtt_r = _rtt_pair(ep, n_rtt)
+        ow_f: list[float] = []
+        ow_r: list[float] = []
+        tp_f: list[float] = []
+        tp_r: list[float] = []
+        for _ in range(3):
+            ow_f += _oneway(ep, "flexcell", t_oneway / 3)
+            ow_r += _oneway(ep, "raw", t_oneway / 3)
+            tp_f.append(_throughput(ep, "flexcell", n_tp // 3))
+            tp_r.append(_throughput(ep, "raw", n_tp // 3))
+        sent, got = _camera(ep, t_cam)
+    anchor = "raw zenoh-python (same bytes)"
+    return {
+        "rtt_median_us": Figure(float(np.median(rtt_f)), "us", anchor, float(np.median(rtt_r)), "ratio <= 1.5"),
+        "rtt_p99_us": Figure(percentile(rtt_f, 99), "us", anchor, percentile(rtt_r, 99), "ratio <= 1.5"),
+        "one_way_p99_us": Figure(percentile(ow_f, 99), "us", anchor, percentile(ow_r, 99),
+                                 "< 1000 us at 500 Hz", notes={"samples": len(ow_f)}),
+        "throughput_msgs_s": Figure(float(np.median(tp_f)), "msg/s", anchor, float(np.median(tp_r)), "ratio >= 0.7",
+                                    notes={"rounds_flexcell": tp_f, "rounds_raw": tp_r}),
+        "camera_frames_dropped": Figure(float(sent - got), "frames", goal="0 of 3 x 640x480 RGB @ 30 fps",
+                                        notes={"sent": sent, "received": got, "seconds": t_cam}),
+    }
+
