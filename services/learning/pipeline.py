@@ -20,6 +20,7 @@ from services.learning.gmm import fit_gmm
 from services.learning.model_io import LearnedModel
 from services.learning.preprocess import PreprocessConfig, prepare
 from services.learning.selection import select_n_components
+from services.learning.threads import single_blas_thread
 from shared.errors import ValidationFailed
 
 
@@ -59,6 +60,12 @@ def _split(dims: list[str], config: TrainConfig) -> tuple[list[str], list[str]]:
 def train(demos: DemonstrationSet, config: TrainConfig | None = None,
           progress: Callable[[int, float], None] | None = None) -> LearnedModel:
     """Preprocess ``demos`` and fit a GMM (fixed K, or K by BIC/AIC)."""
+    with single_blas_thread():
+        return _train(demos, config, progress)
+
+
+def _train(demos: DemonstrationSet, config: TrainConfig | None,
+           progress: Callable[[int, float], None] | None) -> LearnedModel:
     config = config or TrainConfig()
     t0 = time.perf_counter()
     prep = prepare(demos, config.preprocess)
@@ -92,6 +99,12 @@ def train(demos: DemonstrationSet, config: TrainConfig | None = None,
 def update(model: LearnedModel, demos: DemonstrationSet, method: Literal["auto", "generative", "direct"] = "auto",
            n: int | None = None, seed: int = 0) -> tuple[LearnedModel, igmm.UpdateResult]:
     """Incremental update of ``model`` with new demonstrations (Sec. 2.3), preprocessed like the training set."""
+    with single_blas_thread():
+        return _update(model, demos, method, n, seed)
+
+
+def _update(model: LearnedModel, demos: DemonstrationSet, method: str, n: int | None, seed: int
+            ) -> tuple[LearnedModel, igmm.UpdateResult]:
     expected = [d for d in model.dims if d != model.preprocess.time_channel]
     if list(demos.channels) != expected:
         raise ValidationFailed(f"expected demonstrations with channels {expected}, got {demos.channels}")

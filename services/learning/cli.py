@@ -1,0 +1,282 @@
+"""`flexcell learn`: fit, update, predict and evaluate models on files.
+
+Demonstration files (``.npz``, see FORMAT.md) go in, model files (``.npz``) come out::
+
+    flexcell learn synth pick-and-insert -o demos.npz            # synthetic data to try it on
+    flexcell learn fit demos.npz -o model.npz                    # K by BIC over 1..15
+    flexcell learn fit demos.npz -o model.npz --k 10 --samples 1000
+    flexcell learn update model.npz new_demo.npz -o model2.npz   # IGMM (generative for time models)
+    flexcell learn predict model.npz --x 0.25 --x 0.5            # JSON on stdout
+    flexcell learn predict model.npz --steps 200 --csv traj.csv  # the generalised trajectory as CSV
+    flexcell learn evaluate demos.npz --json                     # leave-one-subject-out, Eq. 10/11
+
+Bad files or arguments print one ``error:`` line and exit with code 2 (no traceback).
+"""
+
+from __future__ import annotations
+
+import csv
+import functools
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Optional, TypeVar
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from shared.errors import FlexcellError
+
+app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
+                  help="Fit, update, predict and evaluate GMM/GMR models on files.")
+console = Console()
+err_console = Console(stderr=True)
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def _clean_errors(fn: F) -> F:
+    """Turn flexcell errors and unreadable files into one line on stderr and exit code 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except FlexcellError as exc:
+            err_console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
+            raise typer.Exit(2) from None
+        except OSError as exc:
+            err_console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
+            raise typer.Exit(2) from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+def _load_demos(paths: list[Path]):
+    from services.learning.demos import load_demonstrations
+
+    if not paths:
+        raise typer.BadParameter("expected at least one demonstration file")
+    demos = load_demonstrations(paths[0])
+    for p in paths[1:]:
+        demos = demos.extend(load_demonstrations(p))
+    return demos
+
+
+def _names(value: Optional[str]) -> list[str]:
+    return [v.strip() for v in value.split(",") if v.strip()] if value else []
+
+
+def _train_config(k: Optional[int], k_max: int, criterion: str, samples: int, smoothing: str, window: int,
+                  still: bool, normalise: Optional[str], inputs: Optional[str], outputs: Optional[str],
+                  cov_mode: str, no_time: bool, seed: int):
+    from services.learning.pipeline import TrainConfig
+    from services.learning.preprocess import PreprocessConfig
+    from shared.errors import ValidationFailed
+
+    if criterion not in ("bic", "aic"):
+        raise ValidationFailed(f"expected --criterion bic or aic, got {criterion!r}")
+    if cov_mode not in ("paper", "linear", "total"):
+        raise ValidationFailed(f"expected --cov-mode paper, linear or total, got {cov_mode!r}")
+    pre = PreprocessConfig(smoothing=smoothing, window=window, remove_still=still,  # type: ignore[arg-type]
+                           n_samples=samples if samples > 0 else None, time_channel=None if no_time else "t",
+                           normalise=_names(normalise))
+    return TrainConfig(preprocess=pre, inputs=_names(inputs) or None, outputs=_names(outputs) or None,
+                       n_components=k, k_max=k_max, criterion=criterion, cov_mode=cov_mode,  # type: ignore[arg-type]
+                       seed=seed)
+
+
+def _emit(obj: dict[str, Any]) -> None:
+    """One JSON line on stdout (never wrapped, unlike rich console output)."""
+    sys.stdout.write(json.dumps(obj) + "\n")
+
+
+def _progress() -> Progress:
+    return Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                    TimeElapsedColumn(), console=err_console, transient=True)
+
+
+@app.command()
+@_clean_errors
+def fit(
+    demos: list[Path] = typer.Argument(..., help="demonstration files (.npz)"),
+    out: Path = typer.Option(..., "--out", "-o", help="model file to write (.npz)"),
+    k: Optional[int] = typer.Option(None, "--k", help="number of components (default: choose by BIC)"),
+    k_max: int = typer.Option(15, help="largest K tried when choosing"),
+    criterion: str = typer.Option("bic", help="bic or aic"),
+    samples: int = typer.Option(200, help="resample every trial to this many samples (0: keep)"),
+    smoothing: str = typer.Option("loess", help="none, moving_average or loess"),
+    window: int = typer.Option(15, help="smoothing window / loess span in samples"),
+    still: bool = typer.Option(True, "--remove-still/--keep-still", help="drop periods where all joints are still"),
+    normalise: Optional[str] = typer.Option(None, help="comma-separated channels to normalise by maxima"),
+    inputs: Optional[str] = typer.Option(None, help="comma-separated input dims (default: t)"),
+    outputs: Optional[str] = typer.Option(None, help="comma-separated output dims (default: the rest)"),
+    cov_mode: str = typer.Option("paper", help="GMR covariance: paper (beta^2), linear or total"),
+    no_time: bool = typer.Option(False, "--no-time", help="samples are not time-indexed (e.g. winding, Eq. 18)"),
+    seed: int = typer.Option(0, help="random seed"),
+) -> None:
+    """Fit a GMM to demonstrations (Sec. 2.1-2.2) and write a model file."""
+    from services.learning.model_io import save_model
+    from services.learning.pipeline import train
+
+    data = _load_demos(demos)
+    cfg = _train_config(k, k_max, criterion, samples, smoothing, window, still, normalise, inputs, outputs,
+                        cov_mode, no_time, seed)
+    total = 1 if k is not None else k_max - cfg.k_min + 1
+    with _progress() as bar:
+        task = bar.add_task(f"fitting {len(data)} trials", total=total)
+        model = train(data, cfg, progress=lambda kk, score: bar.update(task, advance=1,
+                                                                       description=f"K={kk} {criterion}={score:.1f}"))
+    save_model(model, out)
+    _emit({"model": str(out), "n_components": model.gmm.n_components, "dims": model.dims,
+                              "log_likelihood": model.training["log_likelihood"],
+                              "fit_s": round(model.training["fit_s"], 4)})
+
+
+@app.command()
+@_clean_errors
+def update(
+    model: Path = typer.Argument(..., help="model file to update"),
+    demos: list[Path] = typer.Argument(..., help="new demonstration files"),
+    out: Path = typer.Option(..., "--out", "-o", help="updated model file to write"),
+    method: str = typer.Option("auto", help="auto, generative (Calinon & Billard) or direct"),
+    n: Optional[int] = typer.Option(None, help="trials in the generative update set (default: old + new)"),
+    seed: int = typer.Option(0),
+) -> None:
+    """Incrementally update a model with new demonstrations (IGMM, Sec. 2.3)."""
+    from services.learning import pipeline
+    from services.learning.model_io import load_model, save_model
+
+    m = load_model(model)
+    new, res = pipeline.update(m, _load_demos(demos), method=method, n=n, seed=seed)  # type: ignore[arg-type]
+    save_model(new, out)
+    _emit({"model": str(out), "method": res.method, "alpha": res.alpha, "n1": res.n1,
+                              "n2": res.n2, "n_iter": res.n_iter, "update_s": round(res.elapsed_s, 4)})
+
+
+@app.command()
+@_clean_errors
+def predict(
+    model: Path = typer.Argument(..., help="model file"),
+    x: list[str] = typer.Option([], "--x", help="one query: comma-separated input values (repeatable)"),
+    inputs_csv: Optional[Path] = typer.Option(None, "--inputs-csv", help="CSV with a header naming the inputs"),
+    steps: int = typer.Option(0, help="time models: reproduce the trajectory at this many time steps"),
+    csv_out: Optional[Path] = typer.Option(None, "--csv", help="write means (and variances) as CSV here"),
+    cov_mode: Optional[str] = typer.Option(None, help="override the GMR covariance mode"),
+) -> None:
+    """GMR prediction (Eq. 7-8): JSON on stdout, or a CSV file with --csv."""
+    from services.learning.model_io import load_model
+    from shared.errors import ValidationFailed
+
+    m = load_model(model)
+    if cov_mode is not None:
+        m.cov_mode = cov_mode
+    n_in = len(m.inputs)
+    if steps > 0:
+        if m.time_dim is None:
+            raise ValidationFailed("--steps needs a time-indexed model; give --x or --inputs-csv")
+        q = np.linspace(0.0, 1.0, steps)[:, None]
+    elif inputs_csv is not None:
+        with open(inputs_csv, newline="") as fh:
+            rows = list(csv.reader(fh))
+        if not rows or [h.strip() for h in rows[0]] != m.inputs:
+            raise ValidationFailed(f"expected a CSV header {','.join(m.inputs)} in {inputs_csv}")
+        try:
+            q = np.array([[float(v) for v in r] for r in rows[1:] if r], dtype=np.float64).reshape(-1, n_in)
+        except ValueError as exc:
+            raise ValidationFailed(f"expected numbers in {inputs_csv}: {exc}") from exc
+    elif x:
+        try:
+            q = np.array([[float(v) for v in s.split(",")] for s in x], dtype=np.float64)
+        except ValueError as exc:
+            raise ValidationFailed(f"expected comma-separated numbers for --x, got {x}") from exc
+        if q.shape[1] != n_in:
+            raise ValidationFailed(f"expected {n_in} values per --x ({','.join(m.inputs)}), got {q.shape[1]}")
+    else:
+        raise ValidationFailed("expected --x, --inputs-csv or --steps")
+    mean, cov = m.predict(q)
+    if csv_out is not None:
+        var = np.diagonal(cov, axis1=1, axis2=2)
+        with open(csv_out, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(m.inputs + m.outputs + [f"var_{o}" for o in m.outputs])
+            for a, b, c in zip(q, mean, var):
+                w.writerow([f"{v:.9g}" for v in (*a, *b, *c)])
+        _emit({"csv": str(csv_out), "rows": int(len(q))})
+        return
+    out = {"inputs": m.inputs, "outputs": m.outputs, "x": q.tolist(), "mean": mean.tolist(), "cov": cov.tolist()}
+    sys.stdout.write(json.dumps(out) + "\n")
+
+
+@app.command()
+@_clean_errors
+def evaluate(
+    demos: list[Path] = typer.Argument(..., help="demonstration files"),
+    k: Optional[int] = typer.Option(None, "--k", help="number of components (default: choose by BIC)"),
+    k_max: int = typer.Option(15),
+    criterion: str = typer.Option("bic"),
+    samples: int = typer.Option(200),
+    smoothing: str = typer.Option("loess"),
+    window: int = typer.Option(15),
+    still: bool = typer.Option(True, "--remove-still/--keep-still"),
+    normalise: Optional[str] = typer.Option(None),
+    inputs: Optional[str] = typer.Option(None),
+    outputs: Optional[str] = typer.Option(None),
+    no_time: bool = typer.Option(False, "--no-time"),
+    as_json: bool = typer.Option(False, "--json", help="one JSON object instead of a table"),
+) -> None:
+    """Leave-one-subject-out evaluation (Sec. 2.5): correlation (Eq. 10) and NMSE (Eq. 11)."""
+    from services.learning.metrics import leave_one_subject_out
+
+    data = _load_demos(demos)
+    cfg = _train_config(k, k_max, criterion, samples, smoothing, window, still, normalise, inputs, outputs,
+                        "paper", no_time, 0)
+    with _progress() as bar:
+        bar.add_task(f"leave-one-subject-out over {len(data.unique_subjects())} subjects", total=None)
+        res = leave_one_subject_out(data, cfg)
+    if as_json:
+        sys.stdout.write(json.dumps(res.to_dict()) + "\n")
+        return
+    table = Table(title="leave-one-subject-out")
+    table.add_column("subject")
+    table.add_column("K", justify="right")
+    table.add_column("correlation (mean)", justify="right")
+    table.add_column("NMSE (mean)", justify="right")
+    for s in res.subjects:
+        table.add_row(s.subject, str(s.n_components), f"{np.nanmean(s.correlation):.4f}", f"{np.nanmean(s.nmse):.4f}")
+    table.add_row("all", "", f"{res.mean_correlation:.4f}", f"{res.mean_nmse:.4f}")
+    console.print(table)
+
+
+@app.command()
+@_clean_errors
+def synth(
+    kind: str = typer.Argument(..., help="pick-and-insert or winding"),
+    out: Path = typer.Option(..., "--out", "-o", help="demonstration file to write"),
+    subjects: int = typer.Option(10, help="number of subjects"),
+    trials: int = typer.Option(1, help="trials per subject (pick-and-insert) / tasks per subject (winding)"),
+    seed: int = typer.Option(0),
+) -> None:
+    """Write synthetic demonstrations (Sec. 3 pick-and-insert, Sec. 4 winding entry/exit)."""
+    from services.learning import synthetic
+    from services.learning.demos import save_demonstrations
+    from shared.errors import ValidationFailed
+
+    if subjects < 1 or trials < 1:
+        raise ValidationFailed("expected --subjects and --trials >= 1")
+    if kind == "pick-and-insert":
+        d = synthetic.pick_and_insert(subjects, trials, seed=seed)
+    elif kind == "winding":
+        d = synthetic.winding_entry_exit(subjects, trials, seed=seed)
+    else:
+        raise ValidationFailed(f"expected kind pick-and-insert or winding, got {kind!r}")
+    save_demonstrations(d, out)
+    _emit({"demonstrations": str(out), "trials": len(d), "channels": d.channels})
+
+
+if __name__ == "__main__":
+    app()
