@@ -15,7 +15,7 @@ from services.scheduler.queue import JobQueue
 from services.scheduler.runner import Scheduler
 from shared.errors import ValidationFailed
 
-COIL = dict(height_mm=30, width_mm=12, depth_mm=20, turns=40, wire_diameter_mm=0.8, tension_min_n=2, tension_max_n=6)
+COIL = dict(height_mm=14, width_mm=5, depth_mm=30, turns=40, wire_diameter_mm=0.8, tension_min_n=2, tension_max_n=6)
 
 
 @pytest.fixture
@@ -68,11 +68,23 @@ def test_good_params_give_ordered_steps(sched: Scheduler) -> None:
 
 def test_stator_batch_is_a_job_per_coil(sched: Scheduler) -> None:
     ids = sched.submit("stator", {"motor": "M1", "stator_id": "s7"})
-    assert len(ids) == 14, "M1 has 14 poles (Table 1)"
+    assert len(ids) == 12, "M1 (14 poles, Table 1) has 12 slots: one coil per tooth (shared.motors)"
     jobs = [sched.queue.get(i) for i in ids]
     assert {j.kind for j in jobs} == {"winding_industrial"} and {j.batch for j in jobs} == {"s7"}
-    assert [j.params["slot"] for j in jobs] == list(range(14))
+    assert [j.params["slot"] for j in jobs] == list(range(12))
     assert len(sched.submit("stator", {"motor": "M3", "coils": 2, "first_slot": 5})) == 2
+
+
+def test_motor_coils_come_from_the_motor_table() -> None:
+    from services.scheduler.jobs.common import coil_for_motor
+    from shared.motors import coil_spec
+
+    c = coil_for_motor("M3")
+    assert c.turns == coil_spec("M3").turns and c.height_mm == pytest.approx(coil_spec("M3").height * 1000)
+    with pytest.raises(ValueError, match="does not fit"):
+        from services.scheduler.jobs.common import CoilParams
+
+        CoilParams(**{**COIL, "width_mm": 3.0, "wire_diameter_mm": 4.0})
 
 
 def test_missing_service_method_is_named() -> None:

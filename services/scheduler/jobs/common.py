@@ -9,7 +9,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from services.scheduler.context import JobContext, ServiceMissing
+from services.scheduler.context import JobContext
 
 
 @lru_cache(maxsize=1)
@@ -31,36 +31,55 @@ def check_motor(name: str) -> str:
 
 
 class CoilParams(BaseModel):
-    """Explicit coil parameters (Sec. 4.1.3): the frame (pole) size, turns, wire, allowed tension."""
+    """Explicit coil parameters (Sec. 4.1.3), in the terms of shared.motors.CoilSpec but in mm.
+
+    The coil section is ``width_mm`` (b, across the layers) x ``height_mm`` (h, along the tooth), so
+    CFF = n S / (b h); ``depth_mm`` is the core (stack) depth the turns go around with the tooth width.
+    """
 
     model_config = ConfigDict(extra="forbid")
-    height_mm: float = Field(gt=0, le=500, description="coil frame height along the pole axis")
-    width_mm: float = Field(gt=0, le=500, description="coil frame width (tangential)")
-    depth_mm: float = Field(gt=0, le=500, description="coil frame depth (radial)")
+    height_mm: float = Field(gt=0, le=500, description="h: winding height along the tooth")
+    width_mm: float = Field(gt=0, le=500, description="b: section base available to the coil")
+    depth_mm: float = Field(gt=0, le=500, description="core depth (active length)")
+    tooth_width_mm: float | None = Field(default=None, gt=0, le=500, description="core width the turns go around")
     turns: int = Field(gt=0, le=10000, description="number of turns")
     wire_diameter_mm: float = Field(gt=0, le=5, description="copper wire diameter")
     tension_min_n: float = Field(ge=0, description="lower end of the allowed wire tension [N]")
     tension_max_n: float = Field(gt=0, description="upper end of the allowed wire tension [N]")
-    slot_base_mm: float | None = Field(default=None, gt=0, description="b of CFF = nS/(bh); default: from the frame")
 
     @model_validator(mode="after")
     def _tension(self) -> "CoilParams":
         if self.tension_min_n >= self.tension_max_n:
             raise ValueError(f"tension range inverted or empty: expected tension_min_n < tension_max_n, got "
                              f"[{self.tension_min_n}, {self.tension_max_n}] N")
+        if self.wire_diameter_mm > min(self.height_mm, self.width_mm):
+            raise ValueError(f"a {self.wire_diameter_mm} mm wire does not fit a {self.width_mm} x "
+                             f"{self.height_mm} mm coil section")
         return self
+
+    def quality_spec(self) -> dict[str, float]:
+        """The fields of services.quality.coil.CoilSpec for this coil."""
+        return {"turns": self.turns, "wire_diameter_mm": self.wire_diameter_mm, "slot_base_mm": self.width_mm,
+                "slot_height_mm": self.height_mm, "tension_min_n": self.tension_min_n,
+                "tension_max_n": self.tension_max_n}
 
 
 def coil_for_motor(motor: str) -> CoilParams:
-    """The coil parameters of a motor type, from the planning package's motor table (shared.motors)."""
-    try:
-        from shared import motors  # written by the planning engineer: Table 1 motors and their coil specs
-    except ImportError:
-        raise ServiceMissing("shared.motors (the motor table with coil specs) does not exist yet: give the "
-                             "coil parameters explicitly (params.coil)") from None
-    spec = motors.coil_spec(motor) if hasattr(motors, "coil_spec") else motors.MOTORS[motor]
-    fields = {k: getattr(spec, k) for k in CoilParams.model_fields if hasattr(spec, k)}
-    return CoilParams.model_validate(fields)
+    """The coil of a motor type, from shared.motors.coil_spec (Table 1 + the documented derivation)."""
+    from shared import motors
+
+    spec = motors.coil_spec(motor)
+    return CoilParams(height_mm=spec.height * 1e3, width_mm=spec.width * 1e3, depth_mm=spec.depth * 1e3,
+                      tooth_width_mm=spec.tooth_width * 1e3, turns=spec.turns,
+                      wire_diameter_mm=spec.wire_diameter * 1e3, tension_min_n=spec.tension_min_n,
+                      tension_max_n=spec.tension_max_n)
+
+
+def coils_per_stator(motor: str) -> int:
+    """One coil per tooth: the motor's slot count (shared.motors)."""
+    from shared import motors
+
+    return motors.coil_spec(motor).slots
 
 
 class MotorOrCoil(BaseModel):

@@ -25,7 +25,7 @@ from pydantic import Field, field_validator, model_validator
 
 from services.scheduler.context import JobContext
 from services.scheduler.jobs.base import Job, JobParams, Step
-from services.scheduler.jobs.common import CoilParams, call, check_motor, reply_dict
+from services.scheduler.jobs.common import CoilParams, call, check_motor, coils_per_stator, reply_dict
 from shared.errors import DeviceError as _NoTrace
 from shared.messages import ArmState, TensionReading, keys
 
@@ -111,9 +111,7 @@ class WindingIndustrialJob(Job):
     def inspect(self, ctx: JobContext) -> dict[str, Any]:
         coil = self.p.coil_params()
         tr = np.load(ctx.results["wind"]["trace"])
-        spec = {"turns": coil.turns, "wire_diameter_mm": coil.wire_diameter_mm,
-                "slot_base_mm": coil.slot_base_mm or coil.depth_mm, "slot_height_mm": coil.height_mm,
-                "tension_min_n": coil.tension_min_n, "tension_max_n": coil.tension_max_n}
+        spec = coil.quality_spec()
         cycle_s = sum(float(r.get("sim_s", r.get("step_s", 0.0))) for r in ctx.results.values())
         rep = call(ctx, "quality", "inspect_coil", item_id=f"{self.p.stator_id}-slot{self.p.slot}-job{ctx.job_id}",
                    batch=self.p.batch or self.p.stator_id, spec=spec, path=tr["path"], t=tr["t"], tension=tr["tension"],
@@ -134,7 +132,7 @@ class WindingIndustrialJob(Job):
 class StatorParams(JobParams):
     motor: str = Field(description="motor type of Table 1 (M1..M5)")
     stator_id: str = Field(default="stator-1", pattern=r"^[A-Za-z0-9_\-]+$")
-    coils: int | None = Field(default=None, ge=1, le=99, description="coils to wind; default: the motor's poles")
+    coils: int | None = Field(default=None, ge=1, le=99, description="coils to wind; default: the motor's slots")
     first_slot: int = Field(default=0, ge=0, le=99)
 
     @field_validator("motor")
@@ -152,9 +150,7 @@ class StatorBatch(Job):
 
     @classmethod
     def expand(cls, params: StatorParams) -> list[tuple[str, JobParams]]:  # type: ignore[override]
-        from shared.cell import load_cell
-
-        n = params.coils or load_cell().winding.motors[params.motor].poles
+        n = params.coils or coils_per_stator(params.motor)
         return [("winding_industrial", WindingIndustrialParams(motor=params.motor, slot=params.first_slot + k,
                                                                stator_id=params.stator_id, batch=params.stator_id))
                 for k in range(n)]
