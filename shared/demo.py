@@ -1,0 +1,145 @@
+"""`flexcell demo` (the README's main command): the whole simulated cell, end to end.
+
+1. starts every process of the deployment as supervised OS processes (their logs go to
+   ``<data_dir>/logs/<process>.log``; errors are echoed to the console),
+2. waits until every process is alive on the bus and shows which keys are talking,
+3. runs the production demonstration through the scheduler (``services.scheduler.demo``): teaching,
+   door assembly, the lab winding of the paper's five paths, a stator of one motor type, a changeover
+   and the final report,
+4. stops everything cleanly. The jobs stay in the scheduler's database (``flexcell job list``).
+"""
+
+from __future__ import annotations
+
+import importlib
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+from typing import IO
+
+from rich.console import Console
+from rich.table import Table
+
+from shared.bus import Bus
+from shared.launcher import Supervisor
+
+console = Console()
+
+
+class _LogSink:
+    """Per-process log files; lines that look like errors are echoed to the console as well."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        folder.mkdir(parents=True, exist_ok=True)
+        self.files: dict[str, IO[str]] = {}
+        self.lock = threading.Lock()
+        self.echo_all = False
+
+    def __call__(self, name: str, color: str, line: str) -> None:
+        with self.lock:
+            f = self.files.get(name)
+            if f is None:
+                f = self.files[name] = open(self.folder / f"{name}.log", "a", buffering=1)  # noqa: SIM115
+            f.write(line + "\n")
+        if self.echo_all or name == "launcher" or line.startswith(("ERROR", "CRITICAL", "Traceback")):
+            from rich.markup import escape
+
+            console.print(f"[{color}]\\[{name}][/{color}] {escape(line)}", highlight=False)
+
+    def close(self) -> None:
+        for f in self.files.values():
+            f.close()
+
+
+def _wait_alive(bus: Bus, names: list[str], timeout: float) -> list[str]:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(TextColumn("[bold]starting the cell[/bold]"), BarColumn(), TextColumn("{task.completed}/{task.total} alive"),
+                  TextColumn("{task.description}"), TimeElapsedColumn(), console=console, transient=True) as prog:
+        task = prog.add_task("", total=len(names))
+        deadline = time.monotonic() + timeout
+        missing = list(names)
+        while missing and time.monotonic() < deadline:
+            live = set(bus.alive(timeout=0.5))
+            missing = [n for n in names if n not in live]
+            prog.update(task, completed=len(names) - len(missing), description="waiting for " + ", ".join(missing))
+            if missing:
+                time.sleep(0.3)
+    return missing
+
+
+def _talking(bus: Bus, seconds: float) -> Counter[str]:
+    from shared.messages import keys
+
+    seen: Counter[str] = Counter()
+    sub = bus.subscribe_raw(keys.everything(bus.cell), lambda k, _p: seen.update([k]))
+    time.sleep(seconds)
+    sub.close()
+    return seen
+
+
+def _sequence(sup: Supervisor, quick: bool, result: list[int], done: threading.Event) -> None:
+    dep = sup.dep
+    try:
+        with Bus.open(dep.zenoh, cell=dep.cell.name, process="demo", timeout=30.0) as bus:
+            names = [c.cfg.name for c in sup.children]
+            missing = _wait_alive(bus, names, timeout=240.0)
+            if missing:
+                console.print(f"[red]these processes did not come up: {missing}; see {sup_logs(sup)}[/red]")
+                result.append(1)
+                return
+            seen = _talking(bus, 2.0)
+            t = Table(title=f"cell '{dep.cell.name}': {len(names)} processes alive; keys heard in 2 s")
+            t.add_column("key expression")
+            t.add_column("messages", justify="right")
+            for k, n in sorted(seen.items()):
+                t.add_row(k, str(n))
+            console.print(t)
+            try:
+                demo = importlib.import_module("services.scheduler.demo")
+            except ModuleNotFoundError:
+                console.print("the scheduler's demonstration is not installed: the cell is up and talking; stopping")
+                result.append(0)
+                return
+            result.append(int(demo.run(bus=bus, deployment=dep, console=console, quick=quick) or 0))
+    except Exception as exc:  # noqa: BLE001 - report and stop the cell
+        console.print_exception()
+        console.print(f"[red]demo failed: {exc}[/red]")
+        result.append(1)
+    finally:
+        done.set()
+
+
+def sup_logs(sup: Supervisor) -> Path:
+    return sup.dep.data_dir / "logs"
+
+
+def run_demo(deploy: str | Path, *, quick: bool = False) -> int:
+    sink: _LogSink | None = None
+    sup = Supervisor(deploy, None, grace_s=5.0)
+    sink = _LogSink(sup_logs(sup))
+    sup._echo = sink  # the demo keeps the console for its progress view
+    console.print(f"[bold]flexcell demo[/bold]: {len(sup.children)} processes from {deploy}; "
+                  f"logs in {sup_logs(sup)}; router at {', '.join(sup.dep.router.listen)}")
+    done = threading.Event()
+    result: list[int] = []
+    worker = threading.Thread(target=_sequence, args=(sup, quick, result, done), daemon=True)
+    started = threading.Event()
+
+    def until() -> bool:
+        if not started.is_set():
+            started.set()
+            worker.start()
+        return done.is_set()
+
+    try:
+        sup.run_forever(until=until)
+    finally:
+        sink.close()
+    if not done.is_set():
+        console.print("interrupted; all processes stopped")
+        return 130
+    console.print("all processes stopped")
+    return result[0] if result else 1
