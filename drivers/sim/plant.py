@@ -4,8 +4,9 @@ Each physics step (between ``mj_step1`` and ``mj_step2``) it writes
 
 * the position targets of the MuJoCo position actuators (stiff PD, implicit in the integrator), and
 * a feed-forward joint torque into ``qfrc_applied``: the model's bias forces (gravity, Coriolis) of the arm,
-  the gravity of the payload welded to the flange (tool + held part, like UR's ``set_payload``), the
-  velocity feed-forward ``kv * dq_target`` and the inertial feed-forward ``M(q) ddq_target``.
+  the gravity of the payload welded to the flange (tool + held part, like UR's ``set_payload``) and the
+  inertial feed-forward ``M(q) ddq_target``; the velocity feed-forward ``kv * dq_target`` goes through the
+  actuator target (``ctrl = q_t + kv/kp dq_t``) so that the motor torque limits clamp it.
 
 With these the TCP follows a smooth servo stream within well under a millimetre. In freedrive the
 position gains drop to zero, gravity and payload stay compensated and a little damping remains, so the
@@ -45,7 +46,8 @@ class ArmServo:
         self.ddq_target = np.zeros(6)
         self.freedrive = False
         self._jacp = np.zeros((3, m.nv))
-        self._Mfull = np.zeros((m.nv, m.nv))
+        self._acc = np.zeros(m.nv)
+        self._Macc = np.zeros(m.nv)
 
     # --------------------------------------------------------------------------------------------- state
     def q(self) -> np.ndarray:
@@ -104,9 +106,12 @@ class ArmServo:
         if self.freedrive:
             d.ctrl[self.act_ids] = 0.0
         else:
-            d.ctrl[self.act_ids] = self.q_target
-            ff += self.kv * self.dq_target
+            # velocity feed-forward through the actuator (so it is clamped with the rest of the motor
+            # torque): kp (q_t + kv/kp dq_t - q) - kv dq = kp (q_t - q) + kv (dq_t - dq)
+            d.ctrl[self.act_ids] = self.q_target + (self.kv / self.kp) * self.dq_target
             if np.any(self.ddq_target):
-                mujoco.mj_fullM(m, self._Mfull, d.qM)
-                ff += self._Mfull[np.ix_(self.dofadr, self.dofadr)] @ self.ddq_target
+                self._acc[:] = 0.0
+                self._acc[self.dofadr] = self.ddq_target
+                mujoco.mj_mulM(m, d, self._Macc, self._acc)
+                ff += self._Macc[self.dofadr]
         d.qfrc_applied[self.dofadr] = ff
