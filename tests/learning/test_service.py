@@ -1,0 +1,134 @@
+"""The learning service: its logic in-process, then as a real OS process over a real router."""
+
+from __future__ import annotations
+
+import os
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.learning import api
+from services.learning.service import LearningService
+from services.learning.synthetic import pick_and_insert
+from shared.bus import Bus
+from shared.errors import NotFound, ValidationFailed
+from shared.messages import ModelEvent, keys
+from shared.settings import load_deployment
+from shared.testing_bus import free_port, router_process, start_process, stop_process, wait_until, write_deployment
+
+CELL = "learntest"
+
+
+def _add_all(svc_call, demos, task="pick_and_insert"):
+    ids = []
+    for trial, subject in zip(demos.trials, demos.subjects):
+        rep = svc_call("add_demonstration", api.AddDemonstrationRequest(
+            task=task, subject=subject, channels=demos.channels, units=demos.units, rate_hz=demos.rate_hz, data=trial))
+        ids.append(rep.demo_id)
+    return ids
+
+
+def test_service_logic_persists_across_restart(tmp_path: Path):
+    events: list[ModelEvent] = []
+    svc = LearningService(tmp_path / "learning", publish=events.append)
+    demos = pick_and_insert(n_subjects=5, seed=4)
+    ids = _add_all(lambda m, r: getattr(svc, m)(r), demos)
+    assert ids == [1, 2, 3, 4, 5]
+    fit = svc.fit(api.FitRequest(task="pick_and_insert", subjects=demos.subjects[:4], n_components=6,
+                                 preprocess={"n_samples": 120}))
+    assert fit.model.version == 1 and fit.model.n_trials == 4 and events[-1].event == "created"
+    upd = svc.update(api.UpdateRequest(model_id="pick_and_insert"))  # the fifth demo, not yet seen
+    assert upd.model.version == 2 and upd.model.n_trials == 5 and upd.method == "generative"
+    assert events[-1].event == "updated" and events[-1].update_s is not None
+    pred = svc.predict(api.PredictRequest(model_id="pick_and_insert", x=np.array([[0.2], [0.8]])))
+    svc.close()
+
+    svc2 = LearningService(tmp_path / "learning")  # a restart: everything is still there
+    listed = svc2.list_models(api.ListModelsRequest()).models
+    assert [(m.model_id, m.version) for m in listed] == [("pick_and_insert", 2)]
+    again = svc2.predict(api.PredictRequest(model_id="pick_and_insert", x=np.array([[0.2], [0.8]])))
+    np.testing.assert_allclose(again.mean, pred.mean)
+    v1 = svc2.predict(api.PredictRequest(model_id="pick_and_insert", version=1, x=np.array([0.2])))
+    assert v1.version == 1 and v1.mean.shape == (1, 6)
+    got = svc2.get_model(api.GetModelRequest(model_id="pick_and_insert"))
+    assert got.means.shape == (6, 7) and got.meta["demo_ids"] == [1, 2, 3, 4, 5]
+    # a split other than the model's: the elbow from time and the shoulder lift
+    alt = svc2.predict(api.PredictRequest(model_id="pick_and_insert", x=np.array([[0.5, -1.3]]),
+                                          inputs=["t", "shoulder_lift"], outputs=["elbow"], cov_mode="total"))
+    assert alt.mean.shape == (1, 1) and alt.cov.shape == (1, 1, 1)
+    with pytest.raises(NotFound):
+        svc2.predict(api.PredictRequest(model_id="nope", x=np.array([0.1])))
+    with pytest.raises(ValidationFailed, match="shape"):
+        svc2.predict(api.PredictRequest(model_id="pick_and_insert", x=np.zeros((2, 3))))
+    with pytest.raises(ValidationFailed, match="channels"):
+        svc2.add_demonstration(api.AddDemonstrationRequest(task="pick_and_insert", subject="x", channels=["a"],
+                                                           rate_hz=125.0, data=np.zeros((10, 1))))
+    with pytest.raises(ValidationFailed, match="no new demonstrations"):
+        svc2.update(api.UpdateRequest(model_id="pick_and_insert"))
+    with pytest.raises(ValidationFailed, match="unknown preprocess"):
+        svc2.fit(api.FitRequest(task="pick_and_insert", preprocess={"bogus": 1}))
+    with pytest.raises(ValidationFailed, match="model_id"):
+        svc2.fit(api.FitRequest(task="pick_and_insert", model_id="../etc"))
+    svc2.close()
+
+
+@pytest.fixture
+def deployment(tmp_path: Path):
+    port = free_port()
+    path = write_deployment(tmp_path / "deploy.toml", port, [{"name": "learning", "kind": "learning"}],
+                            cell=CELL, data_dir=tmp_path / "data")
+    with router_process(port):
+        yield path
+
+
+def _call(bus: Bus, method: str, req, timeout: float = 30.0):
+    return bus.call(keys.rpc(CELL, "learning", method), req, api.RPC_METHODS[method][1], timeout=timeout)
+
+
+def _up(bus: Bus) -> bool:
+    try:
+        _call(bus, "list_models", api.ListModelsRequest(), timeout=2.0)
+        return True
+    except Exception:  # noqa: BLE001 - not up yet
+        return False
+
+
+def test_learning_process_over_the_bus(deployment: Path):
+    dep = load_deployment(deployment)
+    proc = start_process(deployment, "learning")
+    try:
+        with Bus.open(dep.zenoh, cell=CELL, process="test", alive=False) as bus:
+            events: list[ModelEvent] = []
+            bus.subscribe(keys.model_events(CELL), ModelEvent, events.append)
+            assert wait_until(lambda: _up(bus), 60, 0.2), "learning process did not come up"
+            demos = pick_and_insert(n_subjects=4, seed=8)
+            ids = _add_all(lambda m, r: _call(bus, m, r), demos)
+            assert len(ids) == 4
+            fit = _call(bus, "fit", api.FitRequest(task="pick_and_insert", k_max=8, preprocess={"n_samples": 120}))
+            assert fit.model.model_id == "pick_and_insert" and fit.selection["criterion"] == "bic"
+            assert wait_until(lambda: any(e.event == "created" for e in events), 10)
+            pred = _call(bus, "predict", api.PredictRequest(model_id="pick_and_insert", x=np.linspace(0, 1, 50)[:, None]))
+            assert pred.mean.shape == (50, 6) and pred.cov.shape == (50, 6, 6)
+            with pytest.raises(NotFound, match="no model 'ghost'"):
+                _call(bus, "get_model", api.GetModelRequest(model_id="ghost"))
+            with pytest.raises(ValidationFailed, match="shape"):
+                _call(bus, "add_demonstration", api.AddDemonstrationRequest(
+                    task="pick_and_insert", subject="s", channels=["a", "b"], data=np.zeros((5, 3))))
+
+            os.killpg(proc.pid, signal.SIGKILL)  # a crash: nothing may be lost
+            proc.wait(5)
+            proc = start_process(deployment, "learning")
+            assert wait_until(lambda: _up(bus), 60, 0.2), "learning process did not come back"
+            listed = _call(bus, "list_models", api.ListModelsRequest(task="pick_and_insert")).models
+            assert [m.version for m in listed] == [1]
+            again = _call(bus, "predict", api.PredictRequest(model_id="pick_and_insert", x=np.linspace(0, 1, 50)[:, None]))
+            np.testing.assert_allclose(again.mean, pred.mean)
+            new = pick_and_insert(n_subjects=1, seed=21)
+            _add_all(lambda m, r: _call(bus, m, r), new)
+            upd = _call(bus, "update", api.UpdateRequest(model_id="pick_and_insert"))
+            assert upd.model.version == 2 and upd.n1 >= 1
+            assert wait_until(lambda: any(e.event == "updated" for e in events), 10)
+    finally:
+        stop_process(proc)
