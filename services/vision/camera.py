@@ -209,7 +209,8 @@ class StereoRig:
         T = self.right_T_left
         size = (self.left.width, self.left.height)
         R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(self.left.K, self.left.dist, self.right.K, self.right.dist,
-                                                    size, T[:3, :3], T[:3, 3], alpha=alpha)
+                                                    size, np.ascontiguousarray(T[:3, :3]),
+                                                    np.ascontiguousarray(T[:3, 3]).reshape(3, 1), alpha=alpha)
         ml = cv2.initUndistortRectifyMap(self.left.K, self.left.dist, R1, P1, size, cv2.CV_32FC1)
         mr = cv2.initUndistortRectifyMap(self.right.K, self.right.dist, R2, P2, size, cv2.CV_32FC1)
         return Rectification(R1, R2, P1, P2, Q, ml, mr)

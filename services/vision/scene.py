@@ -139,6 +139,10 @@ class VisionScene:
         self._depth_renderer = mujoco.Renderer(self.model, height, width)
         self._depth_renderer.enable_depth_rendering()
         self._mocap = {b: int(self.model.body(b).mocapid[0]) for b in self.BODIES}
+        self.reset()
+
+    def reset(self) -> None:
+        """Default poses: door and module on their stands (z = 0.12), rig above the door, others parked."""
         for b in ("tool", "person", "chessboard"):
             self.set_object_pose(b, se3.make_T(np.eye(3), FAR))
         self.set_object_pose("door", se3.make_T(np.eye(3), [0.0, 0.0, 0.12]))
@@ -201,6 +205,10 @@ class VisionScene:
         self.data.mocap_quat[i] = _quat(T[:3, :3])
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
+
+    def hide(self, name: str) -> None:
+        """Park a body out of every camera's view."""
+        self.set_object_pose(name, se3.make_T(np.eye(3), FAR))
 
     def object_pose(self, name: str) -> np.ndarray:
         """World pose of a body (4x4)."""
@@ -316,3 +324,28 @@ def winding_demo_path(poles: list[int], duration_s: float, fps: float, height_m:
     xy += np.cumsum(rng.normal(0, 2e-5, size=xy.shape), axis=0).clip(-0.001, 0.001)
     z = np.full((n, 1), height_m) + 0.003 * np.sin(2 * np.pi * t / 3.0)[:, None]
     return t, np.hstack([xy, z])
+
+
+def view_pose(obj: str) -> np.ndarray:
+    """The rig pose used to train on (and servo to) ``obj``, or to watch the peg grid (``"grid"``)."""
+    if obj == "door":
+        return se3.look_at(np.array([0.0, -0.05, 0.57]), np.array([0.0, 0.0, 0.12]), up=np.array([0, 1.0, 0]))
+    if obj == "module":
+        return se3.look_at(np.array([0.45, -0.04, 0.45]), np.array([0.45, 0.0, 0.12]), up=np.array([0, 1.0, 0]))
+    if obj == "grid":
+        return se3.look_at(np.array([-0.04, PEG_CENTER[1] - 0.45, 0.6]), np.array([0.0, PEG_CENTER[1], 0.0]),
+                           up=np.array([0, 0, 1.0]))
+    if obj == "calibration":  # looking horizontally at free space, where the chessboard is shown
+        return se3.look_at(np.array([0.0, -1.5, 1.5]), np.array([0.0, 0.0, 1.5]), up=np.array([0, 0, 1.0]))
+    raise ValidationFailed(f"expected 'door', 'module', 'grid' or 'calibration', got {obj!r}")
+
+
+def top_corners(scene: VisionScene, obj: str) -> np.ndarray:
+    """World coordinates (4, 3) of the corners of an object's top face."""
+    size = {"door": DOOR_SIZE, "module": MODULE_SIZE}.get(obj)
+    if size is None:
+        raise ValidationFailed(f"expected 'door' or 'module', got {obj!r}")
+    dx, dy, dz = (s / 2 for s in size)
+    T = scene.object_pose(obj)
+    c = np.array([[-dx, -dy, dz], [dx, -dy, dz], [dx, dy, dz], [-dx, dy, dz]])
+    return c @ T[:3, :3].T + T[:3, 3]

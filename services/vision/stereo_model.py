@@ -181,6 +181,9 @@ def train_object(name: str, left: np.ndarray, right: np.ndarray, rig: StereoRig,
     P, pl, pr, desc = P[good], pl[good], pr[good], kl.desc[pairs[good, 0]]
     if len(P) < MIN_MODEL_POINTS:
         raise TooFewMatches(f"expected at least {MIN_MODEL_POINTS} triangulated points, got {len(P)}", points=len(P))
+    # snap each point onto its left viewing ray (keeping the stereo depth): the model then reprojects exactly
+    # onto the training keypoints, so the single-camera query at the desired pose reads a zero residual
+    P = rig.left.rays_camera(pl) * P[:, 2:3]
     T0 = object_frame(P)
     P_o = (P - T0[:3, 3]) @ T0[:3, :3]
     cd_T_o, rms = vvs_stereo(P_o, pl, pr, rig, T0)

@@ -1,0 +1,40 @@
+import os
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from services.vision.scene import VisionScene  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def scene():
+    """One MuJoCo test scene for the whole session (building it costs ~1 s); reset around each use."""
+    s = VisionScene(seed=0)
+    yield s
+    s.close()
+
+
+@pytest.fixture
+def fresh(scene):
+    scene.reset()
+    yield scene
+    scene.reset()
+
+
+@pytest.fixture(scope="session")
+def door_model(scene):
+    from services.vision.scenarios import train_in_scene
+    scene.reset()
+    m = train_in_scene(scene, "door")
+    scene.reset()
+    return m
+
+
+@pytest.fixture(scope="session")
+def module_model(scene):
+    from services.vision.scenarios import train_in_scene
+    scene.reset()
+    m = train_in_scene(scene, "module")
+    scene.reset()
+    return m
