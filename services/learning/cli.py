@@ -21,7 +21,7 @@ import json
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Optional, TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 import typer
@@ -67,12 +67,12 @@ def _load_demos(paths: list[Path]):
     return demos
 
 
-def _names(value: Optional[str]) -> list[str]:
+def _names(value: str | None) -> list[str]:
     return [v.strip() for v in value.split(",") if v.strip()] if value else []
 
 
-def _train_config(k: Optional[int], k_max: int, criterion: str, samples: int, smoothing: str, window: int,
-                  still: bool, normalise: Optional[str], inputs: Optional[str], outputs: Optional[str],
+def _train_config(k: int | None, k_max: int, criterion: str, samples: int, smoothing: str, window: int,
+                  still: bool, normalise: str | None, inputs: str | None, outputs: str | None,
                   cov_mode: str, no_time: bool, seed: int):
     from services.learning.pipeline import TrainConfig
     from services.learning.preprocess import PreprocessConfig
@@ -105,16 +105,16 @@ def _progress() -> Progress:
 def fit(
     demos: list[Path] = typer.Argument(..., help="demonstration files (.npz)"),
     out: Path = typer.Option(..., "--out", "-o", help="model file to write (.npz)"),
-    k: Optional[int] = typer.Option(None, "--k", help="number of components (default: choose by BIC)"),
+    k: int | None = typer.Option(None, "--k", help="number of components (default: choose by BIC)"),
     k_max: int = typer.Option(15, help="largest K tried when choosing"),
     criterion: str = typer.Option("bic", help="bic or aic"),
     samples: int = typer.Option(200, help="resample every trial to this many samples (0: keep)"),
     smoothing: str = typer.Option("loess", help="none, moving_average or loess"),
     window: int = typer.Option(15, help="smoothing window / loess span in samples"),
     still: bool = typer.Option(True, "--remove-still/--keep-still", help="drop periods where all joints are still"),
-    normalise: Optional[str] = typer.Option(None, help="comma-separated channels to normalise by maxima"),
-    inputs: Optional[str] = typer.Option(None, help="comma-separated input dims (default: t)"),
-    outputs: Optional[str] = typer.Option(None, help="comma-separated output dims (default: the rest)"),
+    normalise: str | None = typer.Option(None, help="comma-separated channels to normalise by maxima"),
+    inputs: str | None = typer.Option(None, help="comma-separated input dims (default: t)"),
+    outputs: str | None = typer.Option(None, help="comma-separated output dims (default: the rest)"),
     cov_mode: str = typer.Option("paper", help="GMR covariance: paper (beta^2), linear or total"),
     no_time: bool = typer.Option(False, "--no-time", help="samples are not time-indexed (e.g. winding, Eq. 18)"),
     seed: int = typer.Option(0, help="random seed"),
@@ -144,7 +144,7 @@ def update(
     demos: list[Path] = typer.Argument(..., help="new demonstration files"),
     out: Path = typer.Option(..., "--out", "-o", help="updated model file to write"),
     method: str = typer.Option("auto", help="auto, generative (Calinon & Billard) or direct"),
-    n: Optional[int] = typer.Option(None, help="trials in the generative update set (default: old + new)"),
+    n: int | None = typer.Option(None, help="trials in the generative update set (default: old + new)"),
     seed: int = typer.Option(0),
 ) -> None:
     """Incrementally update a model with new demonstrations (IGMM, Sec. 2.3)."""
@@ -163,10 +163,10 @@ def update(
 def predict(
     model: Path = typer.Argument(..., help="model file"),
     x: list[str] = typer.Option([], "--x", help="one query: comma-separated input values (repeatable)"),
-    inputs_csv: Optional[Path] = typer.Option(None, "--inputs-csv", help="CSV with a header naming the inputs"),
+    inputs_csv: Path | None = typer.Option(None, "--inputs-csv", help="CSV with a header naming the inputs"),
     steps: int = typer.Option(0, help="time models: reproduce the trajectory at this many time steps"),
-    csv_out: Optional[Path] = typer.Option(None, "--csv", help="write means (and variances) as CSV here"),
-    cov_mode: Optional[str] = typer.Option(None, help="override the GMR covariance mode"),
+    csv_out: Path | None = typer.Option(None, "--csv", help="write means (and variances) as CSV here"),
+    cov_mode: str | None = typer.Option(None, help="override the GMR covariance mode"),
 ) -> None:
     """GMR prediction (Eq. 7-8): JSON on stdout, or a CSV file with --csv."""
     from services.learning.model_io import load_model
@@ -206,7 +206,7 @@ def predict(
             w.writerow(m.inputs + m.outputs + [f"var_{o}" for o in m.outputs])
             for a, b, c in zip(q, mean, var):
                 w.writerow([f"{v:.9g}" for v in (*a, *b, *c)])
-        _emit({"csv": str(csv_out), "rows": int(len(q))})
+        _emit({"csv": str(csv_out), "rows": len(q)})
         return
     out = {"inputs": m.inputs, "outputs": m.outputs, "x": q.tolist(), "mean": mean.tolist(), "cov": cov.tolist()}
     sys.stdout.write(json.dumps(out) + "\n")
@@ -216,16 +216,16 @@ def predict(
 @_clean_errors
 def evaluate(
     demos: list[Path] = typer.Argument(..., help="demonstration files"),
-    k: Optional[int] = typer.Option(None, "--k", help="number of components (default: choose by BIC)"),
+    k: int | None = typer.Option(None, "--k", help="number of components (default: choose by BIC)"),
     k_max: int = typer.Option(15),
     criterion: str = typer.Option("bic"),
     samples: int = typer.Option(200),
     smoothing: str = typer.Option("loess"),
     window: int = typer.Option(15),
     still: bool = typer.Option(True, "--remove-still/--keep-still"),
-    normalise: Optional[str] = typer.Option(None),
-    inputs: Optional[str] = typer.Option(None),
-    outputs: Optional[str] = typer.Option(None),
+    normalise: str | None = typer.Option(None),
+    inputs: str | None = typer.Option(None),
+    outputs: str | None = typer.Option(None),
     no_time: bool = typer.Option(False, "--no-time"),
     as_json: bool = typer.Option(False, "--json", help="one JSON object instead of a table"),
 ) -> None:

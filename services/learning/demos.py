@@ -96,7 +96,7 @@ class DemonstrationSet:
     def unique_subjects(self) -> list[str]:
         return list(dict.fromkeys(self.subjects))
 
-    def select(self, keep: list[int]) -> "DemonstrationSet":
+    def select(self, keep: list[int]) -> DemonstrationSet:
         return DemonstrationSet(
             trials=[self.trials[i] for i in keep], subjects=[self.subjects[i] for i in keep],
             channels=list(self.channels), units=list(self.units), rate_hz=self.rate_hz, task=self.task,
@@ -104,7 +104,7 @@ class DemonstrationSet:
             trial_rates=None if self.trial_rates is None else [self.trial_rates[i] for i in keep],
         )
 
-    def by_subject(self, subject: str, exclude: bool = False) -> "DemonstrationSet":
+    def by_subject(self, subject: str, exclude: bool = False) -> DemonstrationSet:
         return self.select([i for i, s in enumerate(self.subjects) if (s == subject) != exclude])
 
     def channel_index(self, names: list[str]) -> list[int]:
@@ -113,7 +113,7 @@ class DemonstrationSet:
             raise ValidationFailed(f"unknown channels {missing}; this set has {self.channels}")
         return [self.channels.index(n) for n in names]
 
-    def extend(self, other: "DemonstrationSet") -> "DemonstrationSet":
+    def extend(self, other: DemonstrationSet) -> DemonstrationSet:
         if other.channels != self.channels:
             raise ValidationFailed(f"expected channels {self.channels}, got {other.channels}")
         rates = [self.rate_of(i) for i in range(len(self))] + [other.rate_of(i) for i in range(len(other))]

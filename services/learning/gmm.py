@@ -128,11 +128,11 @@ class GaussianMixture:
         z = rng.standard_normal((n, self.n_dims))
         return self.means[comp] + np.einsum("nij,nj->ni", chol[comp], z)
 
-    def marginal(self, dims: list[int] | np.ndarray) -> "GaussianMixture":
+    def marginal(self, dims: list[int] | np.ndarray) -> GaussianMixture:
         idx = np.asarray(dims, dtype=int)
         return GaussianMixture(self.weights.copy(), self.means[:, idx], self.covariances[np.ix_(range(self.n_components), idx, idx)])
 
-    def copy(self) -> "GaussianMixture":
+    def copy(self) -> GaussianMixture:
         return GaussianMixture(self.weights.copy(), self.means.copy(), self.covariances.copy())
 
 

@@ -28,7 +28,8 @@ operations; :meth:`GMR.predict` handles a batch with a few GEMMs.
 from __future__ import annotations
 
 import math
-from typing import Literal, Sequence
+from collections.abc import Sequence
+from typing import Literal
 
 import numpy as np
 

@@ -99,7 +99,7 @@ class LosoResult:
                 "subjects": [s.__dict__ for s in self.subjects]}
 
 
-def leave_one_subject_out(demos: DemonstrationSet, config: "object | None" = None) -> LosoResult:
+def leave_one_subject_out(demos: DemonstrationSet, config: object | None = None) -> LosoResult:
     """For each subject h: train on the others (``pipeline.train``), predict h's preprocessed trials from
     their inputs, score with Eq. 10 and Eq. 11."""
     from services.learning.pipeline import TrainConfig, train

@@ -9,7 +9,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import Any, Literal
 
 import numpy as np
@@ -89,7 +89,7 @@ def _train(demos: DemonstrationSet, config: TrainConfig | None,
         "n_samples": int(prep.data.shape[0]), "n_trials": len(demos), "subjects": demos.unique_subjects(),
         "task": demos.task, "duration_s": prep.duration_s, "log_likelihood": fit.log_likelihood,
         "n_iter": fit.n_iter, "converged": fit.converged, "fit_s": time.perf_counter() - t0,
-        "selection": selection, "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "selection": selection, "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
         "config": config.to_dict(), "updates": [],
     }
     return LearnedModel(fit.model, prep.dims, inputs, outputs, config.preprocess, normalise, training,
@@ -138,7 +138,7 @@ def _update(model: LearnedModel, demos: DemonstrationSet, method: str, n: int | 
     training["updates"] = list(training.get("updates", [])) + [{
         "method": res.method, "alpha": res.alpha, "n1": res.n1, "n2": res.n2, "n_iter": res.n_iter,
         "update_s": res.elapsed_s, "n_new_trials": len(demos),
-        "at_utc": datetime.now(timezone.utc).isoformat(timespec="seconds")}]
+        "at_utc": datetime.now(UTC).isoformat(timespec="seconds")}]
     new = LearnedModel(res.model, list(model.dims), list(model.inputs), list(model.outputs), model.preprocess,
                        normalise, training, model.cov_mode)
     return new, res

@@ -54,7 +54,7 @@ def moving_average(x: np.ndarray, window: int) -> np.ndarray:
     return out[:, 0] if flat else out
 
 
-def loess(y: np.ndarray, span: int | float = 0.05, x: np.ndarray | None = None) -> np.ndarray:
+def loess(y: np.ndarray, span: float = 0.05, x: np.ndarray | None = None) -> np.ndarray:
     """Quadratic local regression with tricube weights (MATLAB 'loess').
 
     ``span`` is a number of samples (int >= 4) or a fraction of the trial length (float in (0, 1]).
@@ -155,7 +155,7 @@ class Normaliser:
         return np.where(m > 0, m, 1.0)
 
     @classmethod
-    def fit(cls, trials: list[np.ndarray], channels: list[int]) -> "Normaliser":
+    def fit(cls, trials: list[np.ndarray], channels: list[int]) -> Normaliser:
         if not channels:
             return cls([], np.zeros(0))
         maxima = np.stack([cls.trial_maxima(t, channels) for t in trials])
@@ -193,7 +193,7 @@ class PreprocessConfig:
         return dict(self.__dict__)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "PreprocessConfig":
+    def from_dict(cls, d: dict) -> PreprocessConfig:
         known = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
         return cls(**known)
 

@@ -96,7 +96,7 @@ def select_n_components(
     """Fit every K in ``k_range`` (ascending), score by BIC and AIC, return the best by ``criterion``."""
     X = check_data(X, "training data")
     n, d = X.shape
-    ks = sorted(set(int(k) for k in k_range))
+    ks = sorted({int(k) for k in k_range})
     if not ks or ks[0] < 1:
         raise ValidationFailed(f"expected a range of K >= 1, got {ks}")
     if criterion not in ("bic", "aic"):

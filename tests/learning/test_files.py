@@ -1,7 +1,6 @@
 """Model and demonstration files: round trips and clear errors on bad files."""
 
 import json
-import zipfile
 
 import numpy as np
 import pytest
@@ -90,7 +89,7 @@ def test_update_and_reproduce(model):
     upd, res = update(model, new)
     assert res.method == "generative" and upd.training["n_trials"] == 5
     assert len(upd.training["updates"]) == 1
-    t, mean, cov = reproduce(upd, 50)
+    _t, mean, cov = reproduce(upd, 50)
     assert mean.shape == (50, 6) and cov.shape == (50, 6, 6)
     with pytest.raises(ValidationFailed, match="channels"):
         update(model, winding_entry_exit(n_subjects=1, n_tasks=1))
@@ -104,5 +103,5 @@ def test_winding_model_direct_update():
     assert m.outputs == ["gamma_x", "gamma_y", "lambda_x", "lambda_y"]
     mean, cov = m.predict(np.array([[14.0, 30.0, 16.0, 28.5]]))
     assert mean.shape == (1, 4) and np.isfinite(cov).all()
-    upd, res = update(m, winding_entry_exit(n_subjects=1, n_tasks=1, seed=5))
+    _upd, res = update(m, winding_entry_exit(n_subjects=1, n_tasks=1, seed=5))
     assert res.method == "direct"

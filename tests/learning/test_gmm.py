@@ -108,7 +108,7 @@ def test_bad_parameters_and_dimensions():
     with pytest.raises(ValidationFailed, match="weights"):
         GaussianMixture(np.array([0.5, 0.6]), np.zeros((2, 2)), np.stack([np.eye(2)] * 2))
     with pytest.raises(ValidationFailed, match="positive definite"):
-        GaussianMixture(np.array([1.0]), np.zeros((1, 2)), -np.eye(2)[None]).precision_cholesky
+        _ = GaussianMixture(np.array([1.0]), np.zeros((1, 2)), -np.eye(2)[None]).precision_cholesky
     gm = GaussianMixture(np.array([1.0]), np.zeros((1, 2)), np.eye(2)[None])
     with pytest.raises(ValidationFailed, match="2 dimensions"):
         gm.score_samples(np.zeros((3, 3)))

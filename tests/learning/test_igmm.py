@@ -59,13 +59,13 @@ def test_generative_update_adapts_without_forgetting(base):
 
 
 def test_default_n_gives_alpha_share(base):
-    model, old, new, *_ = base
+    model, _old, new, *_ = base
     res = generative_update(model, new * 5, n_samples_old=2000, n_trials_old=10)
     assert res.n1 == round(15 * 1000 / 3000) and res.n1 + res.n2 == 15
 
 
 def test_direct_update_moves_towards_new_data(base):
-    model, old, new, test_old, test_new = base
+    model, _old, new, test_old, test_new = base
     res = direct_update(model, new, n_samples_old=2000)
     assert res.model.log_likelihood(test_new) > model.log_likelihood(test_new)
     assert res.model.log_likelihood(test_old) > 0.5 * model.log_likelihood(test_old)

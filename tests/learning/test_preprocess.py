@@ -3,8 +3,16 @@
 import numpy as np
 import pytest
 
-from services.learning.preprocess import (Normaliser, PreprocessConfig, loess, moving_average, prepare,
-                                          remove_still, resample, still_mask)
+from services.learning.preprocess import (
+    Normaliser,
+    PreprocessConfig,
+    loess,
+    moving_average,
+    prepare,
+    remove_still,
+    resample,
+    still_mask,
+)
 from services.learning.synthetic import pick_and_insert
 from shared.errors import ValidationFailed
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from sklearn.mixture import GaussianMixture as SkGMM
 
-from services.learning.selection import aic, bic, n_parameters, select_n_components, split_component
 from services.learning.gmm import GaussianMixture
+from services.learning.selection import aic, bic, n_parameters, select_n_components, split_component
 
 
 def test_n_parameters_matches_paper_and_sklearn():

@@ -16,7 +16,14 @@ from shared.bus import Bus
 from shared.errors import NotFound, ValidationFailed
 from shared.messages import ModelEvent, keys
 from shared.settings import load_deployment
-from shared.testing_bus import free_port, router_process, start_process, stop_process, wait_until, write_deployment
+from shared.testing_bus import (
+    free_port,
+    router_process,
+    start_process,
+    stop_process,
+    wait_until,
+    write_deployment,
+)
 
 CELL = "learntest"
 
