@@ -7,7 +7,7 @@ and gets the typed reply. A method the service does not offer yet fails with :cl
 
 Lookup order in the API module: a table ``RPC_METHODS``/``METHODS``/``RPCS`` = ``{method: (Req, Reply)}``
 if the module has one, else the classes ``<Method>Request`` and ``<Method>Reply`` (CamelCase of the
-method name).
+method name); a method with a request model but no reply model replies :class:`shared.messages.Ack`.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from pydantic import ValidationError
 
 from services.scheduler.context import ServiceMissing
 from shared.errors import Unreachable, ValidationFailed
-from shared.messages import Message, keys
+from shared.messages import Ack, Message, keys
 
 #: services whose models live in drivers/api.py (the key's service segment is the device name)
 DEVICES = ("arm", "ft", "tension", "toolchanger", "camera_left", "camera_right", "camera_depth", "sim", "operator")
@@ -54,6 +54,8 @@ def resolve(service: str, method: str) -> tuple[type[Message], type[Message]]:
             return entry[0], entry[1]
     camel = _camel(method)
     req, rep = getattr(mod, f"{camel}Request", None), getattr(mod, f"{camel}Reply", None)
+    if req is not None and rep is None:
+        rep = Ack  # methods documented as replying flexcell.Ack (e.g. vision.resume_safety)
     if req is None or rep is None:
         missing = [n for n, c in ((f"{camel}Request", req), (f"{camel}Reply", rep)) if c is None]
         raise ServiceMissing(f"service {service} has no method {method} yet ({module} defines no {', '.join(missing)})")

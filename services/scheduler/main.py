@@ -11,6 +11,8 @@ from services.scheduler.clients import Clients
 from services.scheduler.jobs import JOB_KINDS, job_class
 from services.scheduler.queue import JobQueue
 from services.scheduler.runner import Scheduler
+from services.scheduler.context import ServiceMissing
+from shared.errors import FlexcellError, RpcTimeout
 from shared.messages import SafetyState, keys
 from shared.processes import ProcessContext
 
@@ -49,7 +51,19 @@ def run(ctx: ProcessContext) -> None:
     if bus is None:
         raise RuntimeError("the scheduler process needs a bus")
     db = ctx.data_dir / str(ctx.options.get("db", "jobs.db"))
-    sched = Scheduler(JobQueue(db), clients=Clients(bus, ctx.cell),
+    clients = Clients(bus, ctx.cell)
+
+    def reset_safety() -> tuple[bool | None, str]:
+        """The operator's resume also resets the vision service's latched safety stop (None: no monitor)."""
+        try:
+            ack = clients.call("vision", "resume_safety", timeout=3.0, operator="flexcell job resume")
+        except (RpcTimeout, ServiceMissing) as exc:
+            return None, str(exc)
+        except FlexcellError as exc:
+            return False, f"vision.resume_safety: {exc}"
+        return bool(ack.ok), ack.detail
+
+    sched = Scheduler(JobQueue(db), clients=clients, reset_safety=reset_safety,
                       publish=lambda ev: bus.publish(keys.job_events(ctx.cell), ev),
                       data_dir=ctx.data_dir, poll_s=float(ctx.options.get("poll_s", 0.2)), logger=ctx.log)
     if sched.interrupted_at_start:

@@ -28,13 +28,15 @@ class Scheduler:
 
     def __init__(self, queue: q.JobQueue, clients: Clients | None = None,
                  publish: Callable[[JobEvent], None] | None = None, data_dir: Path | None = None,
-                 poll_s: float = 0.2, logger: logging.Logger | None = None) -> None:
+                 poll_s: float = 0.2, logger: logging.Logger | None = None,
+                 reset_safety: Callable[[], tuple[bool | None, str]] | None = None) -> None:
         self.queue = queue
         self.clients = clients or Clients(None, "sim")
         self._publish = publish
         self.data_dir = data_dir or queue.path.parent
         self.poll_s = poll_s
         self.log = logger or log
+        self._reset_safety = reset_safety
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._thread: threading.Thread | None = None
@@ -116,6 +118,13 @@ class Scheduler:
     def resume(self, job_id: int) -> q.JobRecord:
         """Queue a paused/waiting/interrupted job again; refused while the danger zone is not clear."""
         safety = self._safety
+        if safety is not None and safety.stop and self._reset_safety is not None:
+            # the safety monitor latches its stop until an operator resets it: this resume is that reset
+            ok, detail = self._reset_safety()
+            if ok:
+                safety = self._safety = SafetyState(stop=False, zone_clear=True, reason=f"reset by operator: {detail}")
+            elif ok is False:
+                raise SafetyStop(f"cannot resume job {job_id}: the safety monitor refused the reset ({detail})")
         if safety is not None and (safety.stop or not safety.zone_clear):
             raise SafetyStop(f"cannot resume job {job_id}: the danger zone is not clear"
                              f"{' (' + safety.reason + ')' if safety.reason else ''}; wait until it is")
@@ -130,6 +139,10 @@ class Scheduler:
 
     def on_safety(self, state: SafetyState) -> None:
         """Safety stream callback: a stop pauses the running job at once."""
+        prev = self._safety
+        if prev is not None and prev.reason.startswith("reset by operator") and state.stop \
+                and state.stamp_ns < prev.stamp_ns:
+            return  # a stop published before the operator's reset, arriving late
         self._safety = state
         if not state.stop:
             return

@@ -227,3 +227,19 @@ def test_sigkill_then_abort(tmp_path: Path) -> None:
     finally:
         proc2.send_signal(signal.SIGKILL)
         proc2.wait(5)
+
+
+def test_resume_resets_a_latched_safety_stop_through_the_hook(tmp_path: Path) -> None:
+    answers = [(False, "zone not clear"), (True, "resumed")]
+    sched = Scheduler(JobQueue(tmp_path / "jobs.db"), poll_s=0.02, reset_safety=lambda: answers.pop(0)).start()
+    try:
+        job_id = sched.submit("wait", {"steps": 1, "seconds": 0.5})[0]
+        wait_for(lambda: sched.queue.get(job_id).state == q.RUNNING, what="running")
+        sched.on_safety(SafetyState(stop=True, zone_clear=False, reason="person"))
+        wait_for(lambda: sched.running_job is None, what="paused")
+        with pytest.raises(SafetyStop, match="refused the reset \\(zone not clear\\)"):
+            sched.resume(job_id)
+        sched.resume(job_id)  # the monitor accepts: the latched stop is reset
+        wait_for(lambda: sched.queue.get(job_id).state == q.DONE, what="done")
+    finally:
+        sched.stop()

@@ -1,34 +1,40 @@
 """``teach``: record a kinesthetic demonstration and update the task model with it (Sec. 2.3, 3.2.1).
 
 Steps:
-1. ``freedrive_on``      arm.freedrive(enable=True): the arm can be guided by hand.
-2. ``demonstrate``       the (simulated) operator guides the arm through the task; the arm's own joint
-                         stream is recorded (drivers: operator.demonstrate returns the recorded trial).
-3. ``freedrive_off``     arm.freedrive(enable=False).
-4. ``store_demo``        learning.add_demo: the trial is stored (SQLite index + file) under the task.
-5. ``update_model``      learning.update (IGMM) with the new trial; ``update_s`` is the paper's Metric II
-                         (2.20 s in the paper). A task without a model yet is fitted (learning.fit).
-6. ``check_model``       learning.evaluate: does the updated model reproduce the demonstrated task
-                         (correlation >= ``min_correlation`` between the model's GMR output and the trial)?
-                         Metric III = the additional demonstrations needed: if it does not, steps 1-6 are
-                         repeated (up to ``max_extra_demos`` times) inside this step.
+1. ``freedrive_on``   arm.freedrive(enable=True): the arm can be guided by hand.
+2. ``demonstrate``    the (simulated) operator guides the arm through the task (operator.demonstrate);
+                      the arm's own joint stream (keys.arm_state) is recorded meanwhile and saved under
+                      the data directory (``demos/job<id>.npz``).
+3. ``freedrive_off``  arm.freedrive(enable=False).
+4. ``store_demo``     learning.add_demonstration: the trial (channels q1..q6 at the arm's rate) is stored.
+5. ``update_model``   learning.update (IGMM) with the new trial; ``update_s`` is the paper's Metric II
+                      (2.20 s in the paper). A task without a model yet is fitted instead (learning.fit).
+6. ``check_model``    does the updated model reproduce the demonstrated task? The model's GMR output
+                      (learning.predict over normalised time) against the trial preprocessed the same way
+                      (services.learning.preprocess.prepare_trial), mean correlation over the joints
+                      >= ``min_correlation``. Metric III = additional demonstrations needed: if it does
+                      not reproduce, steps 1-5 are repeated inside this step, up to ``max_extra_demos``.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 from pydantic import Field
 
 from services.scheduler.context import JobContext
 from services.scheduler.jobs.base import Job, JobParams, Step
 from services.scheduler.jobs.common import call, reply_dict
-from shared.errors import NotConverged as _NotReproduced
+from shared.errors import DeviceError, NotConverged
+from shared.messages import ArmState, keys
+
+JOINTS = ["q1", "q2", "q3", "q4", "q5", "q6"]
 
 
 class TeachParams(JobParams):
     task: str = Field(default="pick_insert", pattern=r"^[A-Za-z0-9_\-]+$", description="task (model) name")
-    subject: str | None = Field(default=None, description="simulated operator's subject id (variability)")
+    subject: str = Field(default="operator", pattern=r"^[A-Za-z0-9_\-]+$", description="who demonstrates")
     duration_s: float = Field(default=8.0, gt=0, le=600, description="length of the demonstration")
     min_correlation: float = Field(default=0.95, gt=0, le=1, description="reproduction test threshold")
     max_extra_demos: int = Field(default=3, ge=0, le=20)
@@ -53,53 +59,88 @@ class TeachJob(Job):
         call(ctx, "arm", "freedrive", enable=True)
         return {"freedrive": True}
 
-    def demonstrate(self, ctx: JobContext, attempt: int = 0) -> dict[str, Any]:
-        rep = call(ctx, "operator", "demonstrate", timeout=self.p.duration_s * 4 + 30, task=self.p.task,
-                   subject=self.p.subject, duration_s=self.p.duration_s,
-                   seed=None if self.p.seed is None else self.p.seed + attempt)
-        return reply_dict(rep)
-
     def freedrive_off(self, ctx: JobContext) -> dict[str, Any]:
         call(ctx, "arm", "freedrive", enable=False)
         return {"freedrive": False}
 
+    def demonstrate(self, ctx: JobContext, attempt: int = 0) -> dict[str, Any]:
+        with ctx.clients.record(keys.arm_state(ctx.clients.cell), ArmState) as states:
+            rep = reply_dict(call(ctx, "operator", "demonstrate", timeout=self.p.duration_s * 4 + 30,
+                                  task=self.p.task, subject=self.p.subject, duration_s=self.p.duration_s,
+                                  seed=None if self.p.seed is None else self.p.seed + attempt))
+        if len(states) < 10:
+            raise DeviceError(f"recorded {len(states)} arm states during the demonstration; expected the arm's "
+                              "joint stream (is the arm driver publishing?)")
+        t = np.array([m.stamp_ns for m in states], dtype=float) * 1e-9
+        q = np.array([m.q[:6] for m in states], dtype=float)
+        rate = float((len(t) - 1) / (t[-1] - t[0])) if t[-1] > t[0] else 125.0
+        out_dir = ctx.data_dir / "demos"
+        out_dir.mkdir(parents=True, exist_ok=True)
+        path = out_dir / f"job{ctx.job_id}_{attempt}.npz"
+        np.savez_compressed(path, t=t - t[0], q=q)
+        return {"file": str(path), "samples": len(t), "rate_hz": round(rate, 2), "duration_s": float(t[-1] - t[0]),
+                "operator": {k: v for k, v in rep.items() if isinstance(v, (int, float, str, bool))}}
+
     def store_demo(self, ctx: JobContext, demo: dict[str, Any] | None = None) -> dict[str, Any]:
         demo = demo or ctx.results["demonstrate"]
-        rep = call(ctx, "learning", "add_demo", task=self.p.task, demo=demo)
+        data = np.load(demo["file"])
+        rep = call(ctx, "learning", "add_demonstration", task=self.p.task, subject=self.p.subject,
+                   channels=JOINTS, units=["rad"] * 6, rate_hz=demo["rate_hz"], data=data["q"],
+                   meta={"job_id": ctx.job_id, "source": "kinesthetic"})
         return reply_dict(rep)
 
-    def update_model(self, ctx: JobContext, demo_id: Any = None) -> dict[str, Any]:
-        demo_id = demo_id if demo_id is not None else ctx.results["store_demo"].get("demo_id")
-        rep = call(ctx, "learning", "update", timeout=120, model_id=self.p.task, demo_ids=[demo_id])
-        return reply_dict(rep)
+    def update_model(self, ctx: JobContext, demo_id: int | None = None) -> dict[str, Any]:
+        demo_id = demo_id if demo_id is not None else int(ctx.results["store_demo"]["demo_id"])
+        models = call(ctx, "learning", "list_models", task=self.p.task).models
+        if not any(m.model_id == self.p.task for m in models):
+            rep = call(ctx, "learning", "fit", timeout=300, task=self.p.task, model_id=self.p.task)
+            return {"fitted": True, "update_s": rep.fit_s, "n_components": rep.model.n_components,
+                    "version": rep.model.version, "demo_id": demo_id}
+        rep = call(ctx, "learning", "update", timeout=300, model_id=self.p.task, demo_ids=[demo_id])
+        return {"fitted": False, "update_s": rep.update_s, "n_components": rep.model.n_components,
+                "version": rep.model.version, "method": rep.method, "alpha": rep.alpha, "demo_id": demo_id}
+
+    def reproduction(self, ctx: JobContext, demo_file: str) -> float:
+        """Mean correlation over the joints between the model's GMR output and the preprocessed trial."""
+        from services.learning.metrics import correlation
+        from services.learning.preprocess import PreprocessConfig, prepare_trial
+
+        model = call(ctx, "learning", "get_model", model_id=self.p.task)
+        config = PreprocessConfig.from_dict(model.meta.get("preprocess", {}) or {})
+        d = np.load(demo_file)
+        rate = float((len(d["t"]) - 1) / (d["t"][-1] - d["t"][0]))
+        trial, _ = prepare_trial(d["q"], rate, config)
+        tgrid = np.linspace(0.0, 1.0, trial.shape[0])
+        pred = call(ctx, "learning", "predict", model_id=self.p.task, x=tgrid[:, None], return_cov=False)
+        names = list(pred.outputs)
+        cols = [names.index(j) for j in JOINTS if j in names]
+        if len(cols) != len(JOINTS):
+            raise NotConverged(f"the {self.p.task} model outputs {names}, expected the joints {JOINTS}")
+        return float(np.mean(correlation(trial, np.asarray(pred.mean)[:, cols])))
 
     def check_model(self, ctx: JobContext) -> dict[str, Any]:
         extra = int(ctx.checkpoint_data.get("extra_demos", 0))
-        demo_id = ctx.checkpoint_data.get("demo_id", ctx.results["store_demo"].get("demo_id"))
+        demo_file = ctx.checkpoint_data.get("demo_file", ctx.results["demonstrate"]["file"])
         while True:
-            ev = reply_dict(call(ctx, "learning", "evaluate", timeout=120, model_id=self.p.task, demo_ids=[demo_id]))
-            corr = float(ev.get("correlation", 0.0))
+            corr = self.reproduction(ctx, demo_file)
             if corr >= self.p.min_correlation:
-                return {"correlation": corr, "reproduces": True, "metric3_extra_demos": extra, **_pick(ev)}
+                return {"correlation": corr, "reproduces": True, "metric3_extra_demos": extra}
             if extra >= self.p.max_extra_demos:
-                raise _NotReproduced(f"the model reproduces the task with correlation {corr:.3f} < "
-                                     f"{self.p.min_correlation} after {extra} additional demonstrations")
+                raise NotConverged(f"the model reproduces the task with correlation {corr:.3f} < "
+                                   f"{self.p.min_correlation} after {extra} additional demonstrations")
             extra += 1
             ctx.progress(0.0, f"model does not reproduce the task (r={corr:.3f}); additional demonstration {extra}")
             self.freedrive_on(ctx)
             demo = self.demonstrate(ctx, attempt=extra)
             self.freedrive_off(ctx)
-            demo_id = self.store_demo(ctx, demo).get("demo_id")
+            demo_id = int(self.store_demo(ctx, demo)["demo_id"])
             self.update_model(ctx, demo_id)
-            ctx.save_checkpoint({"extra_demos": extra, "demo_id": demo_id})
+            demo_file = demo["file"]
+            ctx.save_checkpoint({"extra_demos": extra, "demo_file": demo_file})
 
     def summarize(self, results: dict[str, dict[str, Any]]) -> dict[str, Any]:
         upd = results.get("update_model", {})
         chk = results.get("check_model", {})
-        return {"task": self.p.task, "metric2_s": upd.get("update_s"), "metric3_demos": chk.get("metric3_extra_demos"),
-                "correlation": chk.get("correlation"), "n_components": upd.get("n_components")}
-
-
-def _pick(d: dict[str, Any]) -> dict[str, Any]:
-    return {k: d[k] for k in ("nmse", "n_components") if k in d}
-
+        return {"task": self.p.task, "metric2_s": upd.get("update_s"), "fitted": upd.get("fitted"),
+                "metric3_demos": chk.get("metric3_extra_demos"), "correlation": chk.get("correlation"),
+                "n_components": upd.get("n_components")}
