@@ -14,6 +14,11 @@ way MoveIt's setup assistant does it, by :func:`derive_self_pairs`:
 Pairs that never collided in the samples are KEPT (MoveIt drops them to save time; with meshes this
 cheap we prefer safety). The same rule handles the held tool (it is a body on the flange joint).
 
+Link geometry: by default each link mesh is replaced by its convex hull (``convex_links``). The hull
+contains the mesh, so a configuration the hulls find free is free for the meshes too (conservative:
+the sim's meshes never touch where planning says free), and GJK on hulls is ~100x faster than BVH
+mesh-mesh tests (self-collision between link meshes cost ~2.7 ms per configuration).
+
 Robot-vs-obstacle pairs are all link/obstacle pairs except those of geometries fixed to the base
 (``base_link`` does not move, so an obstacle it touches is its mounting, e.g. the pedestal).
 Obstacles can be inflated by ``margin`` metres so that a discretised motion check keeps clearance.
@@ -72,6 +77,24 @@ def make_shape(prim: PrimitiveLike, margin: float = 0.0) -> coal.CollisionGeomet
     raise ValidationFailed(f"primitive {prim.name!r}: shape must be 'box', 'cylinder' or 'sphere', got {prim.shape!r}")
 
 
+_HULLS: dict[tuple[str, str], coal.CollisionGeometry] = {}
+
+
+def _convex_hull(robot: str, name: str, geo: coal.CollisionGeometry) -> coal.CollisionGeometry:
+    """Convex hull (qhull, through coal) of a robot link mesh, cached per (robot, geometry name)."""
+    if not isinstance(geo, coal.BVHModelBase):
+        return geo
+    key = (robot, name)
+    if key not in _HULLS:
+        # coal's BVHModel.buildConvexRepresentation(True) gave hulls whose GJK distances exceeded the
+        # mesh distances (not conservative) in our tests; the static qhull builder is correct.
+        pts = coal.StdVec_Vec3s()
+        for p in np.asarray(geo.vertices(), dtype=float):
+            pts.append(p)
+        _HULLS[key] = coal.Convex.convexHull(pts, False, "Qt")
+    return _HULLS[key]
+
+
 def _se3(T: np.ndarray) -> pin.SE3:
     T = np.asarray(T, dtype=float)
     if T.shape != (4, 4):
@@ -84,11 +107,14 @@ class CollisionChecker:
 
     def __init__(self, kin: Kinematics | None = None, obstacles: Iterable[PrimitiveLike] = (),
                  attached: Iterable[PrimitiveLike] = (), margin: float = 0.0,
-                 self_pairs: Sequence[tuple[str, str]] | None = None) -> None:
+                 self_pairs: Sequence[tuple[str, str]] | None = None, convex_links: bool = True) -> None:
         self.kin = kin if kin is not None else Kinematics()
         self.margin = float(margin)
         robot = load_robot(self.kin.robot_name)
         gm = robot.collision_model.copy()
+        if convex_links:
+            for g in gm.geometryObjects:
+                g.geometry = _convex_hull(self.kin.robot_name, g.name, g.geometry)
         self.robot_geoms = [g.name for g in gm.geometryObjects]
         self.fixed_geoms = {g.name for g in gm.geometryObjects if g.parentJoint == 0}
         flange = self.kin.model.frames[self.kin.flange_id]

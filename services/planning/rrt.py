@@ -78,25 +78,27 @@ class PlanResult:
 
 
 class RrtConnectPlanner:
-    """RRT-Connect in the arm's joint space within its joint limits (or tighter ``bounds``)."""
+    """RRT-Connect in the arm's joint space.
 
-    def __init__(self, checker: CollisionChecker, resolution_rad: float = 0.02, range_rad: float | None = None,
-                 bounds: tuple[np.ndarray, np.ndarray] | None = None, simplify_s: float = 0.05,
-                 seed: int | None = None) -> None:
+    Each query samples within the joint limits intersected with a window of ``window_rad`` around the
+    start and goal (default pi: no joint needs more than a half turn beyond its start/goal interval;
+    the UR10's +/-2 pi ranges would otherwise double the space the trees must fill). ``range_rad`` is
+    the longest edge RRT-Connect adds (1 rad; OMPL's default of 20 % of the extent wastes checks on
+    long edges that fail).
+    """
+
+    def __init__(self, checker: CollisionChecker, resolution_rad: float = 0.02, range_rad: float | None = 1.0,
+                 window_rad: float | None = np.pi, simplify_s: float = 0.05, seed: int | None = None) -> None:
         if seed is not None:
             set_seed(seed)
+        if resolution_rad <= 0:
+            raise ValidationFailed(f"expected a positive motion-check resolution, got {resolution_rad}")
         self.checker = checker
-        kin = checker.kin
-        self.nq = kin.nq
-        lo, hi = (kin.lower, kin.upper) if bounds is None else (np.asarray(bounds[0], float), np.asarray(bounds[1], float))
-        self.lower, self.upper = lo, hi
-        self.space = ob.RealVectorStateSpace(self.nq)
-        b = ob.RealVectorBounds(self.nq)
-        for i in range(self.nq):
-            b.setLow(i, float(lo[i]))
-            b.setHigh(i, float(hi[i]))
-        self.space.setBounds(b)
-        self.setup = og.SimpleSetup(self.space)
+        self.nq = checker.kin.nq
+        self.resolution_rad = resolution_rad
+        self.range_rad = range_rad
+        self.window_rad = window_rad
+        self.simplify_s = simplify_s
         nq = self.nq
         check = checker.in_collision
 
@@ -104,50 +106,62 @@ class RrtConnectPlanner:
             return not check(np.fromiter((state[i] for i in range(nq)), float, nq))
 
         self._valid = valid
-        self.setup.setStateValidityChecker(valid)
-        si = self.setup.getSpaceInformation()
-        si.setStateValidityCheckingResolution(resolution_rad / self.space.getMaximumExtent())
-        self.planner = og.RRTConnect(si)
-        if range_rad is not None:
-            self.planner.setRange(range_rad)
-        self.setup.setPlanner(self.planner)
-        self.simplify_s = simplify_s
 
-    def _state(self, q: np.ndarray):
-        s = self.space.allocState()
+    def _setup(self, qs: np.ndarray, qg: np.ndarray):
+        kin = self.checker.kin
+        lo, hi = kin.lower.copy(), kin.upper.copy()
+        if self.window_rad is not None:
+            lo = np.maximum(lo, np.minimum(qs, qg) - self.window_rad)
+            hi = np.minimum(hi, np.maximum(qs, qg) + self.window_rad)
+        space = ob.RealVectorStateSpace(self.nq)
+        b = ob.RealVectorBounds(self.nq)
         for i in range(self.nq):
-            s[i] = float(q[i])
-        return s
+            b.setLow(i, float(lo[i]))
+            b.setHigh(i, float(hi[i]))
+        space.setBounds(b)
+        setup = og.SimpleSetup(space)
+        setup.setStateValidityChecker(self._valid)
+        si = setup.getSpaceInformation()
+        si.setStateValidityCheckingResolution(self.resolution_rad / space.getMaximumExtent())
+        planner = og.RRTConnect(si)
+        if self.range_rad is not None:
+            planner.setRange(self.range_rad)
+        setup.setPlanner(planner)
+        return space, setup
 
     def _check_endpoint(self, q: np.ndarray, what: str) -> np.ndarray:
-        q = self.checker.kin.check_q(q)
-        if np.any(q < self.lower - 1e-9) or np.any(q > self.upper + 1e-9):
+        kin = self.checker.kin
+        q = kin.check_q(q)
+        if not kin.within_limits(q):
             raise LimitViolation(f"{what} configuration {np.round(q, 4).tolist()} is outside the joint limits")
         if self.checker.in_collision(q):
-            raise InCollision(f"{what} configuration is in collision: {self.checker.contacts(q)}",
-                              contacts=self.checker.contacts(q))
+            contacts = self.checker.contacts(q)
+            raise InCollision(f"{what} configuration is in collision: {contacts}", contacts=contacts)
         return q
 
     def plan(self, q_start: np.ndarray, q_goal: np.ndarray, timeout_s: float = 1.0, simplify: bool = True) -> PlanResult:
         """Collision-free joint path from q_start to q_goal, or PlanningTimeout / InCollision."""
-        if timeout_s <= 0:
+        if not timeout_s > 0:
             raise ValidationFailed(f"expected a positive planning timeout, got {timeout_s}")
         qs = self._check_endpoint(q_start, "start")
         qg = self._check_endpoint(q_goal, "goal")
         n0 = self.checker.n_checks
         t0 = time.perf_counter()
-        if self.checker.segment_free(qs, qg, step=0.02):
-            # the straight segment is free: OMPL would find it too, after building its trees
+        if self.checker.segment_free(qs, qg, step=self.resolution_rad):
+            # the straight segment is free: OMPL would return it too, after building its trees
             return PlanResult(np.array([qs, qg]), time.perf_counter() - t0, 2, self.checker.n_checks - n0)
-        self.setup.clear()
-        self.setup.setStartAndGoalStates(self._state(qs), self._state(qg))
-        status = self.setup.solve(timeout_s)
-        if not self.setup.haveExactSolutionPath():
+        space, setup = self._setup(qs, qg)
+        start, goal = space.allocState(), space.allocState()
+        for i in range(self.nq):
+            start[i], goal[i] = float(qs[i]), float(qg[i])
+        setup.setStartAndGoalStates(start, goal)
+        status = setup.solve(timeout_s)
+        if not setup.haveExactSolutionPath():
             raise PlanningTimeout(f"RRT-Connect found no path within {timeout_s} s ({status})", timeout_s=timeout_s)
-        raw = self.setup.getSolutionPath().getStateCount()
+        raw = setup.getSolutionPath().getStateCount()
         if simplify:
-            self.setup.simplifySolution(self.simplify_s)
-        p = self.setup.getSolutionPath()
+            setup.simplifySolution(self.simplify_s)
+        p = setup.getSolutionPath()
         path = np.array([[p.getState(k)[i] for i in range(self.nq)] for k in range(p.getStateCount())])
         path[0], path[-1] = qs, qg
         return PlanResult(path, time.perf_counter() - t0, raw, self.checker.n_checks - n0)
