@@ -22,6 +22,7 @@ from services.vision.stereo_model import ObjectModel
 
 MIN_TEMPLATE_SCORE = 0.4
 MIN_INLIERS = 20
+REFINE_HALF_PX = 7  # half size of the NCC patch refining query keypoints against the training image
 TEMPLATE_SCALES = (0.8, 0.9, 1.0, 1.12, 1.25)
 TEMPLATE_ANGLES = (0.0, -3.0, 3.0, -6.0, 6.0, -9.0, 9.0, -12.0, 12.0)
 
@@ -111,7 +112,7 @@ def locate_object(image: np.ndarray, K: np.ndarray, model: ObjectModel, dist: np
     inl = inl.ravel()
     # sub-pixel refinement of the inliers against the training image, then LM on the refined set
     src = model.pts_left[pairs[inl, 0]]
-    ref, good = refine_subpixel(model.train_gray, src, gray, uv[inl], half=7, search=2, min_score=0.7)
+    ref, good = refine_subpixel(model.train_gray, src, gray, uv[inl], half=REFINE_HALF_PX, search=2, min_score=0.7)
     P_in, uv_in = (P[inl][good], ref[good]) if good.sum() >= min_inliers else (P[inl], uv[inl])
     rvec, tvec = cv2.solvePnPRefineLM(P_in, uv_in, K, dist, rvec, tvec)
     proj, _ = cv2.projectPoints(P_in, rvec, tvec, K, dist)

@@ -60,8 +60,16 @@ def clamp_step(T: np.ndarray, max_trans_m: float, max_rot_deg: float) -> np.ndar
 
 def servo(plant: CameraPlant, model: ObjectModel, K: np.ndarray, tol_m: float = 1e-3, tol_deg: float = 0.2,
           max_iter: int = 12, max_step_m: float = 0.15, max_step_deg: float = 20.0,
-          locate: Callable[..., Location] = locate_object, raise_on_failure: bool = True) -> ServoResult:
-    """Look, compute Eq. 15, move, until the measured residual satisfies Eq. 17 (``tol_m`` and ``tol_deg``)."""
+          locate: Callable[..., Location] = locate_object, raise_on_failure: bool = True,
+          accept_frac: float = 0.5) -> ServoResult:
+    """Look, compute Eq. 15, move, until the residual satisfies Eq. 17 (``tol_m`` and ``tol_deg``).
+
+    The measured residual carries the pose estimate's own error (about 0.3 mm / 0.04 deg here), so the
+    loop accepts a measured residual within ``accept_frac`` of the tolerance; that keeps the *true*
+    residual inside the tolerance at the cost of an occasional extra move.
+    """
+    if not 0 < accept_frac <= 1:
+        raise ValidationFailed(f"expected accept_frac in (0, 1], got {accept_frac}")
     if tol_m <= 0 or tol_deg <= 0 or max_iter < 1:
         raise ValidationFailed(f"expected positive tolerances and max_iter >= 1, got {tol_m}, {tol_deg}, {max_iter}")
     steps: list[ServoStep] = []
@@ -70,7 +78,7 @@ def servo(plant: CameraPlant, model: ObjectModel, K: np.ndarray, tol_m: float = 
         loc = locate(plant.grab(), K, model)
         t, r = loc.residual
         steps.append(ServoStep(t, r, loc.n_inliers, loc.rms_px))
-        if t <= tol_m and r <= tol_deg:
+        if t <= tol_m * accept_frac and r <= tol_deg * accept_frac:
             return ServoResult(True, it, t, r, steps, loc)
         if it == max_iter:
             break
