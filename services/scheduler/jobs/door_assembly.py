@@ -2,8 +2,9 @@
 
 Steps:
 1. ``locate``            vision.servo_to_object for the module and the door (stereo model, Eq. 15-17) until
-                         the residual is within 1 mm / 0.2 deg; their poses for the motions below. With
-                         ``teach_new`` the objects are first trained on the spot (vision.train_object).
+                         the residual is within 1 mm / 0.2 deg, then vision.locate_object for their cell
+                         poses. With ``teach_new`` the pair is first trained on the spot
+                         (vision.train_object with the given image regions).
 2. ``mount_gripper``     tool changer: fetch the vacuum gripper from the rack.
 3. ``pick_module``       approach the module's pose (planning), suction on, lift.
 4. ``insert_module``     the learned final motion (GMR over time, Eq. 13-14) transposed to the door's pose,
@@ -19,11 +20,12 @@ from __future__ import annotations
 
 from typing import Any
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from services.scheduler.context import JobContext
 from services.scheduler.jobs.base import Job, JobParams, Step
 from services.scheduler.jobs.common import call, reply_dict
+from shared.errors import NotConverged
 
 
 class DoorAssemblyParams(JobParams):
@@ -36,6 +38,19 @@ class DoorAssemblyParams(JobParams):
     tolerance_mm: float = Field(default=1.0, gt=0, le=10, description="servoing residual, translation")
     tolerance_deg: float = Field(default=0.2, gt=0, le=10, description="servoing residual, rotation")
     item_id: str | None = None
+    rois: dict[str, list[int]] = Field(default_factory=dict,
+                                       description="teach_new: object -> image region [x, y, w, h] to train on")
+
+    @model_validator(mode="after")
+    def _rois(self) -> "DoorAssemblyParams":
+        if self.teach_new:
+            missing = [o for o in (self.module, self.door) if o not in self.rois]
+            if missing:
+                raise ValueError(f"teach_new needs an image region rois[{missing[0]!r}] = [x, y, w, h] for {missing}")
+        for name, roi in self.rois.items():
+            if len(roi) != 4 or roi[2] <= 0 or roi[3] <= 0 or min(roi[:2]) < 0:
+                raise ValueError(f"rois[{name!r}]: expected [x, y, w, h] with w, h > 0, got {roi}")
+        return self
 
 
 class DoorAssemblyJob(Job):
@@ -54,13 +69,23 @@ class DoorAssemblyJob(Job):
                 Step("drive_screws", self.drive_screws), Step("inspect", self.inspect)]
 
     def locate(self, ctx: JobContext) -> dict[str, Any]:
-        out: dict[str, Any] = {}
+        out: dict[str, Any] = dict(ctx.checkpoint_data.get("located", {}))
         for obj in (self.p.module, self.p.door):
+            if obj in out:
+                continue
             if self.p.teach_new:
-                call(ctx, "vision", "train_object", timeout=120, object=obj)
-            rep = reply_dict(call(ctx, "vision", "servo_to_object", timeout=120, object=obj,
-                                  tolerance_mm=self.p.tolerance_mm, tolerance_deg=self.p.tolerance_deg))
-            out[obj] = rep
+                call(ctx, "vision", "train_object", timeout=120, name=obj, roi=self.p.rois[obj])
+            servo = call(ctx, "vision", "servo_to_object", timeout=300, name=obj,
+                         tol_mm=self.p.tolerance_mm, tol_deg=self.p.tolerance_deg)
+            if not servo.converged:
+                raise NotConverged(f"servoing to {obj} stopped after {servo.iterations} iterations at "
+                                   f"{servo.residual_mm:.2f} mm / {servo.residual_deg:.2f} deg, expected "
+                                   f"{self.p.tolerance_mm} mm / {self.p.tolerance_deg} deg")
+            loc = call(ctx, "vision", "locate_object", timeout=60, name=obj)
+            out[obj] = {"object_pose": list(loc.world_T_object), "iterations": servo.iterations,
+                        "residual_mm": servo.residual_mm, "residual_deg": servo.residual_deg,
+                        "n_inliers": loc.n_inliers}
+            ctx.save_checkpoint({"located": out})
         return out
 
     def mount_gripper(self, ctx: JobContext) -> dict[str, Any]:

@@ -1,10 +1,12 @@
 """``winding_lab`` (Sec. 4.1.2): wind the wire through the poles the operator showed, in the same order.
 
 Steps:
-1. ``demonstrate``   the (simulated) operator winds the wire over the peg grid, twice around each chosen
-                     pole, seen by the cameras; the ground-truth pole sequence is kept beside it.
-2. ``track``         vision.track_demonstration: the tool's (t, x, y) on the grid plane, marker-free; the
-                     time it takes after the demonstration stops is the paper's Metric I (56.24 s).
+1. ``demonstrate``   vision.track_demonstration(start) on the peg-grid plane, then the (simulated) operator
+                     winds the wire over the peg grid, twice around each chosen pole, seen by the cameras
+                     (operator.demonstrate_winding); the ground-truth pole sequence is the job's parameter.
+2. ``track``         vision.track_demonstration(stop): the tool's (t, x, y) on the grid plane, marker-free;
+                     the time it takes after the demonstration stops is the paper's Metric I (56.24 s).
+                     The rows are saved under the data directory (``lab/job<id>.npz``).
 3. ``select_poles``  planning.select_poles: the consensus algorithm of Fig. 14.
 4. ``plan``          planning.plan_winding: entry/exit points from the learned model (Eq. 18) and a path
                      around the selected poles (two turns each).
@@ -16,6 +18,8 @@ from __future__ import annotations
 
 import time
 from typing import Any
+
+import numpy as np
 
 from pydantic import Field, field_validator, model_validator
 
@@ -87,20 +91,29 @@ class WindingLabJob(Job):
                 Step("verify", self.verify)]
 
     def demonstrate(self, ctx: JobContext) -> dict[str, Any]:
+        from shared.cell import load_cell
+
+        call(ctx, "vision", "track_demonstration", timeout=30, action="start", plane_z=load_cell().peg_grid.plane_z)
         rep = call(ctx, "operator", "demonstrate_winding", timeout=self.p.duration_s * 4 + 30,
                    poles=self.p.sequence(), duration_s=self.p.duration_s, seed=self.p.seed)
-        return reply_dict(rep)
+        return {k: v for k, v in reply_dict(rep).items() if isinstance(v, (int, float, str, bool, list))}
 
     def track(self, ctx: JobContext) -> dict[str, Any]:
         t0 = time.monotonic()
-        demo = ctx.results["demonstrate"]
-        rep = reply_dict(call(ctx, "vision", "track_demonstration", timeout=300, recording=demo.get("recording")))
-        rep["metric1_s"] = time.monotonic() - t0
-        return rep
+        rep = call(ctx, "vision", "track_demonstration", timeout=300, action="stop")
+        wall = time.monotonic() - t0
+        rows = np.asarray(rep.rows, dtype=float)
+        out_dir = ctx.data_dir / "lab"
+        out_dir.mkdir(parents=True, exist_ok=True)
+        path = out_dir / f"job{ctx.job_id}.npz"
+        np.savez_compressed(path, rows=rows)
+        return {"file": str(path), "n_pairs": rep.n_pairs, "n_tracked": rep.n_tracked,
+                "metric1_s": float(rep.extraction_s), "rpc_s": wall}
 
     def select_poles(self, ctx: JobContext) -> dict[str, Any]:
-        tr = ctx.results["track"]
-        return reply_dict(call(ctx, "planning", "select_poles", timeout=60, t=tr["t"], x=tr["x"], y=tr["y"]))
+        rows = np.load(ctx.results["track"]["file"])["rows"]
+        rep = reply_dict(call(ctx, "planning", "select_poles", timeout=60, t=rows[:, 0], x=rows[:, 1], y=rows[:, 2]))
+        return {k: v for k, v in rep.items() if k in ("poles", "counts", "threshold")} | {"poles": list(rep["poles"])}
 
     def plan(self, ctx: JobContext) -> dict[str, Any]:
         poles = ctx.results["select_poles"]["poles"]

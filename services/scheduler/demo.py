@@ -1,0 +1,157 @@
+"""The main demonstration: the whole production story of the paper submitted to a running cell.
+
+Sequence (each a job in the scheduler, so `flexcell job list` shows the run afterwards):
+teach (kinesthetic demonstration + IGMM update) -> door assembly -> lab winding of the paper's 5 paths ->
+a stator of one motor type (a coil job per slot) -> changeover to another motor type -> the first coil of
+it -> the report (the paper's Tables 2 and 3 side by side with this run).
+
+`flexcell demo` starts the simulated cell and then calls :func:`run`; against a cell already up,
+``python -m services.scheduler.demo --deploy deploy/sim.toml [--quick]`` does the same.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from services.quality.report import PAPER_TABLE2
+from services.scheduler.session import CellSession, Submitted, job_results, safe
+from services.scheduler.watch import live_until
+
+
+@dataclass
+class Step:
+    label: str
+    kind: str
+    params: dict[str, Any]
+
+
+def sequence(quick: bool = False, motor_a: str = "M3", motor_b: str = "M1", tag: str | None = None) -> list[Step]:
+    """The demonstration's jobs in order; ``quick`` shortens demonstrations and winds 2 coils, not a stator."""
+    tag = tag or time.strftime("%Y%m%d-%H%M%S")
+    steps = [Step("teach", "teach", {"task": "pick_insert", "duration_s": 4.0 if quick else 8.0}),
+             Step("door assembly", "door_assembly", {"item_id": f"door-{tag}"})]
+    steps += [Step(f"lab path {i}", "winding_lab", {"path": i, "duration_s": 20.0 if quick else 60.0})
+              for i in range(1, 6)]
+    steps.append(Step(f"stator {motor_a}", "stator",
+                      {"motor": motor_a, "stator_id": f"{tag}-{motor_a}", **({"coils": 2} if quick else {})}))
+    steps.append(Step(f"changeover {motor_a}->{motor_b}", "changeover", {"from_motor": motor_a, "to_motor": motor_b}))
+    steps.append(Step(f"first {motor_b} coil", "winding_industrial",
+                      {"motor": motor_b, "slot": 0, "stator_id": f"{tag}-{motor_b}"}))
+    return steps
+
+
+@dataclass
+class Outcome:
+    submitted: list[Submitted]
+    jobs: dict[int, Any]
+    reports: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return bool(self.jobs) and all(j.state == "done" for j in self.jobs.values())
+
+    def results_of(self, kind: str) -> list[dict[str, Any]]:
+        ids = [i for s in self.submitted if s.kind == kind or (kind == "winding_industrial" and s.kind == "stator")
+               for i in s.job_ids]
+        return [r for r in job_results({i: self.jobs[i] for i in ids if i in self.jobs})]
+
+
+def run_sequence(session: CellSession, steps: list[Step], console: Console | None = None,
+                 timeout_s: float = 6 * 3600) -> Outcome:
+    """Submit every step, show the live board until all are final, gather results and quality reports."""
+    submitted = [session.submit(s.label, s.kind, s.params) for s in steps]
+    ids = [i for s in submitted for i in s.job_ids]
+    if console is not None:
+        live_until(session.board, ids, console=console, timeout=timeout_s)
+    jobs = session.wait_all(ids, timeout=timeout_s)
+    out = Outcome(submitted, jobs)
+    from shared.motors import coil_spec
+
+    for s in submitted:
+        if s.kind == "stator":
+            rep, err = safe(session.quality_report, s.params["stator_id"], coil_spec(s.params["motor"]).slots)
+            out.reports[s.params["stator_id"]] = rep if rep is not None else {"error": err}
+    return out
+
+
+def summary(out: Outcome) -> dict[str, Any]:
+    """The run's figures in the paper's terms (Table 2 lab metrics, Table 3 industrial metrics)."""
+    teach = [r for r in out.results_of("teach") if r["state"] == "done"]
+    lab = out.results_of("winding_lab")
+    change = [r for r in out.results_of("changeover") if r["state"] == "done"]
+    s: dict[str, Any] = {
+        "jobs": {str(j.id): j.state for j in out.jobs.values()},
+        "metric1_s": _mean([r.get("metric1_s") for r in lab]),
+        "metric2_s": _mean([r.get("metric2_s") for r in teach]),
+        "metric3_demos": _mean([r.get("metric3_demos") for r in teach]),
+        "lab_paths_correct": sum(1 for r in lab if r.get("correct")),
+        "lab_paths": len(lab),
+        "changeover_s": _mean([r.get("changeover_s") for r in change]),
+        "stators": out.reports,
+    }
+    return s
+
+
+def _mean(xs: list[Any]) -> float | None:
+    vals = [float(x) for x in xs if isinstance(x, (int, float))]
+    return sum(vals) / len(vals) if vals else None
+
+
+def print_summary(console: Console, out: Outcome) -> None:
+    s = summary(out)
+    t = Table(title="lab scenario (paper's Table 2)")
+    for c in ("metric", "paper", "this run"):
+        t.add_column(c)
+    fmt = lambda v, f=".2f": "-" if v is None else format(v, f)  # noqa: E731
+    t.add_row("Metric I: trajectory extraction [s]", f"{PAPER_TABLE2['metric1_s']}", fmt(s["metric1_s"]))
+    t.add_row("Metric II: model update [s]", f"{PAPER_TABLE2['metric2_s']}", fmt(s["metric2_s"]))
+    t.add_row("Metric III: additional demonstrations", "0", fmt(s["metric3_demos"], ".0f"))
+    t.add_row("lab paths reproduced", "5/5", f"{s['lab_paths_correct']}/{s['lab_paths']}")
+    t.add_row("changeover [s]", "~900", fmt(s["changeover_s"], ".1f"))
+    console.print(t)
+    from services.quality.cli import print_report
+
+    for stator, rep in out.reports.items():
+        if "error" in rep:
+            console.print(f"[red]stator {stator}: no report ({rep['error']})[/red]")
+        else:
+            print_report(rep["report"], rep["table3"], title=f"stator {stator} (paper's Table 3)")
+    failed = [j for j in out.jobs.values() if j.state != "done"]
+    for j in failed:
+        console.print(f"[red]job {j.id} {j.kind} {j.state}:[/red] {j.error or j.message}")
+
+
+def run(deploy: str = "deploy/sim.toml", quick: bool = False, console: Console | None = None) -> int:
+    """Run the demonstration against the cell of ``deploy`` (already up); 0 if every job ended done."""
+    from shared.bus import Bus
+    from shared.settings import load_deployment
+
+    console = console or Console()
+    dep = load_deployment(deploy)
+    with Bus.open(dep.zenoh, cell=dep.cell.name, process=f"demo-{int(time.time()) % 100000}", alive=False) as bus:
+        session = CellSession(bus)
+        session.wait_ready()
+        out = run_sequence(session, sequence(quick), console=console)
+        print_summary(console, out)
+        record = dep.data_dir / "demo" / f"run-{time.strftime('%Y%m%d-%H%M%S')}.json"
+        record.parent.mkdir(parents=True, exist_ok=True)
+        record.write_text(json.dumps(summary(out), indent=2, default=str))
+        console.print(f"summary stored in {record}; `flexcell job list` shows the jobs")
+    return 0 if out.ok else 1
+
+
+if __name__ == "__main__":  # pragma: no cover - manual entry point
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--deploy", default="deploy/sim.toml")
+    ap.add_argument("--quick", action="store_true")
+    a = ap.parse_args()
+    raise SystemExit(run(a.deploy, a.quick))
