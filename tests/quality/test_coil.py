@@ -193,3 +193,22 @@ def test_quality_service_over_router(router, zcfg, tmp_path) -> None:
         assert got and got[0].item_id == "coil-1" and got[0].passed
         pctx.stop.set()
         th.join(5)
+
+
+@pytest.mark.parametrize("motor", ["M1", "M3", "M5"])
+def test_planned_coil_of_every_motor_passes_inspection(motor: str) -> None:
+    """The planning service's coil path for a Table 1 motor, with an in-range tension trace, passes."""
+    from services.planning.winding import CoilGeometry, coil_plan
+    from shared.motors import coil_spec
+
+    c = coil_spec(motor)
+    plan = coil_plan(CoilGeometry(c.height, c.width, c.depth, c.turns, c.wire_diameter, c.tooth_width))
+    q = CoilSpec(turns=c.turns, wire_diameter_mm=c.wire_diameter * 1e3, slot_base_mm=c.width * 1e3,
+                 slot_height_mm=c.height * 1e3, tension_min_n=c.tension_min_n, tension_max_n=c.tension_max_n)
+    t = np.linspace(0, 60, 600)
+    f = np.full_like(t, 0.5 * (c.tension_min_n + c.tension_max_n))
+    v = inspect_coil(q, plan.path, t, f)
+    assert v.passed, v.reasons
+    assert v.metrics["turns"] == c.turns
+    assert v.metrics["cff"] == pytest.approx(plan.cff, rel=1e-6), "quality and planning agree on CFF = nS/(bh)"
+    assert v.metrics["round_uniformity"] > 0.7
