@@ -97,8 +97,8 @@ def _convex_hull(robot: str, name: str, geo: coal.CollisionGeometry) -> coal.Col
 
 def _se3(T: np.ndarray) -> pin.SE3:
     T = np.asarray(T, dtype=float)
-    if T.shape != (4, 4):
-        raise ValidationFailed(f"expected a 4x4 pose, got shape {T.shape}")
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValidationFailed(f"expected a finite 4x4 pose, got shape {T.shape}")
     return pin.SE3(T[:3, :3], T[:3, 3])
 
 
@@ -127,7 +127,7 @@ class CollisionChecker:
         self.obstacle_names: list[str] = []
         for prim in obstacles:
             name = f"obstacle:{prim.name}"
-            place = _se3(self.kin.base_T_world @ np.asarray(prim.pose, dtype=float))
+            place = _se3(self.kin.base_T_world @ _se3(prim.pose).homogeneous)
             gm.addGeometryObject(pin.GeometryObject(name, 0, place, make_shape(prim, self.margin)))
             self.obstacle_names.append(name)
         self.geom_model = gm

@@ -5,7 +5,9 @@ A waypoint path (straight joint-space segments, e.g. from RRT-Connect) is densif
 checked polyline, then toppra (TOPP-RA, time-optimal path parameterisation by reachability analysis)
 finds the fastest timing under the limits. toppra enforces the constraints on its grid only and
 overshoots acceleration limits by 2-11 % between grid points, so it is given limits tightened by
-``acc_safety`` (default 0.85); :func:`check_limits` verifies the sampled result against the real limits.
+``acc_safety`` (default 0.85); :func:`check_limits` verifies the sampled result against the real limits
+and, if a sample still exceeds them (sharp corners), the acceleration limits are tightened by another
+10 % and toppra runs again (at most three more times).
 """
 
 from __future__ import annotations
@@ -67,19 +69,31 @@ def time_parameterize(path: np.ndarray, vel_limits: np.ndarray, acc_limits: np.n
     seg = np.linalg.norm(np.diff(dense, axis=0), axis=1)
     ss = np.r_[0.0, np.cumsum(seg)]
     spline = ta.SplineInterpolator(ss, dense, bc_type="clamped")
-    vmax = np.asarray(vel_limits, dtype=float) * vel_safety
-    amax = np.asarray(acc_limits, dtype=float) * acc_safety
-    pc_vel = constraint.JointVelocityConstraint(np.c_[-vmax, vmax])
-    pc_acc = constraint.JointAccelerationConstraint(np.c_[-amax, amax])
-    n_grid = int(min(2000, max(100, 4 * len(dense))))
-    inst = algo.TOPPRA([pc_vel, pc_acc], spline, gridpoints=np.linspace(0, ss[-1], n_grid),
-                       parametrizer="ParametrizeConstAccel")
-    traj = inst.compute_trajectory(0.0, 0.0)
-    if traj is None:
-        raise LimitViolation("toppra found no feasible time parameterisation for this path")
-    T = float(traj.duration)
-    ts = np.r_[np.arange(0.0, T, dt), T]
-    return TimedTrajectory(ts, np.asarray(traj(ts)), np.asarray(traj(ts, 1)), np.asarray(traj(ts, 2)))
+    vel_limits = np.asarray(vel_limits, dtype=float)
+    acc_limits = np.asarray(acc_limits, dtype=float)
+    n_grid = int(min(3000, max(100, 4 * len(dense))))
+    last: LimitViolation | None = None
+    for attempt in range(4):
+        # toppra can still overshoot the tightened limits near sharp corners; tighten further and retry
+        vmax = vel_limits * vel_safety
+        amax = acc_limits * acc_safety * 0.9 ** attempt
+        pc_vel = constraint.JointVelocityConstraint(np.c_[-vmax, vmax])
+        pc_acc = constraint.JointAccelerationConstraint(np.c_[-amax, amax])
+        inst = algo.TOPPRA([pc_vel, pc_acc], spline, gridpoints=np.linspace(0, ss[-1], n_grid),
+                           parametrizer="ParametrizeConstAccel")
+        traj = inst.compute_trajectory(0.0, 0.0)
+        if traj is None:
+            raise LimitViolation("toppra found no feasible time parameterisation for this path")
+        T = float(traj.duration)
+        ts = np.r_[np.arange(0.0, T, dt), T]
+        out = TimedTrajectory(ts, np.asarray(traj(ts)), np.asarray(traj(ts, 1)), np.asarray(traj(ts, 2)))
+        try:
+            check_limits(out, vel_limits, acc_limits)
+            return out
+        except LimitViolation as exc:
+            last = exc
+    assert last is not None
+    raise last
 
 
 def check_limits(traj: TimedTrajectory, vel_limits: np.ndarray, acc_limits: np.ndarray, tol: float = 1e-6) -> None:
