@@ -38,6 +38,15 @@ def _data() -> tuple[np.ndarray, np.ndarray]:
     return prep.data[: 10 * T], prep.data[10 * T:]
 
 
+def _version(dist: str) -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(dist)
+    except PackageNotFoundError:
+        return "?"
+
+
 def _median_time(fn: Callable[[], object], repeats: int) -> tuple[float, object]:
     times, out = [], None
     for _ in range(repeats):
@@ -64,9 +73,10 @@ def run(quick: bool = False) -> dict[str, Figure]:
         sk = SkGMM(K, covariance_type="full", random_state=seed).fit(X)
         sk_times.append(time.perf_counter() - t0)
         sk_ll.append(float(sk.score(X)) * n)
-    sk_name = f"scikit-learn {sklearn.__version__} GaussianMixture"
+    sk_name = f"scikit-learn {sklearn.__version__}"
     figures["em_fit_s"] = Figure(ours_t, "s", sk_name, statistics.median(sk_times), "ratio <= 0.5",
-                                 notes={"n_iter": ours.n_iter, "init": "time bins", "N": n, "D": X.shape[1], "K": K})
+                                 notes={"n_iter": ours.n_iter, "init": "time bins", "N": n, "D": X.shape[1], "K": K,
+                                        "anchor_call": "GaussianMixture(K, 'full').fit"})
     figures["em_loglik"] = Figure(ours.log_likelihood, "nats", sk_name, statistics.mean(sk_ll),
                                   "value >= anchor_value", notes={"sklearn_min": min(sk_ll), "sklearn_max": max(sk_ll)})
 
@@ -79,15 +89,15 @@ def run(quick: bool = False) -> dict[str, Figure]:
         return int(np.argmin(scores)) + 1
 
     sk_sweep_t, sk_best = _median_time(sk_sweep, 1 if quick else 2)
-    figures["bic_sweep_s"] = Figure(sweep_t, "s", f"scikit-learn {sklearn.__version__} K=1..15 fits + bic()",
-                                    sk_sweep_t, "ratio <= 0.3",
-                                    notes={"best_k": sel.best_k, "sklearn_best_k": sk_best})
+    figures["bic_sweep_s"] = Figure(sweep_t, "s", sk_name, sk_sweep_t, "ratio <= 0.3",
+                                    notes={"best_k": sel.best_k, "sklearn_best_k": sk_best,
+                                           "anchor_call": "GaussianMixture(k).fit(X).bic(X) for k in 1..15"})
 
     # ------------------------------------------------------------------ IGMM update with one new demonstration
     base = ours.model
     upd_t, upd = _median_time(lambda: igmm.generative_update(base, [new], n_samples_old=n, n_trials_old=10,
                                                              time_dim=0), reps)
-    figures["igmm_update_s"] = Figure(upd_t, "s", "paper Metric II (model update)", 2.2, "value < 0.05",
+    figures["igmm_update_s"] = Figure(upd_t, "s", "paper Metric II", 2.2, "value < 0.05",
                                       notes={"n_iter": upd.n_iter, "n1": upd.n1, "n2": upd.n2})
 
     # ------------------------------------------------------------------ GMR
@@ -114,13 +124,16 @@ def run(quick: bool = False) -> dict[str, Figure]:
         cond = gmr_pkg.condition([0], x1)
         cond.to_mvn()
     pkg_single_us = (time.perf_counter() - t0) / n_pkg * 1e6
-    figures["gmr_single_us"] = Figure(single_us, "us", "gmr GMM.condition().to_mvn()", pkg_single_us, "value < 20",
+    gmr_name = f"gmr {_version('gmr')}"
+    figures["gmr_single_us"] = Figure(single_us, "us", gmr_name, pkg_single_us, "value < 20",
                                       notes={"cov_mode": "paper", "total_cov_us": single_total_us,
+                                             "anchor_call": "GMM.condition([0], x).to_mvn()",
                                              "inputs": 1, "outputs": 6})
 
     xb = np.linspace(0.0, 1.0, 1000)[:, None]
     batch_t, _ = _median_time(lambda: reg.predict(xb), 20 if quick else 200)
     pkg_batch_t, _ = _median_time(lambda: gmr_pkg.predict([0], xb), 3 if quick else 20)
-    figures["gmr_batch1000_ms"] = Figure(batch_t * 1e3, "ms", "gmr GMM.predict() (means only)", pkg_batch_t * 1e3,
-                                         "value < 1", notes={"ours_returns": "means and covariances"})
+    figures["gmr_batch1000_ms"] = Figure(batch_t * 1e3, "ms", gmr_name, pkg_batch_t * 1e3, "value < 1",
+                                         notes={"ours_returns": "means and covariances",
+                                                "anchor_call": "GMM.predict([0], X) (means only)"})
     return figures

@@ -55,6 +55,7 @@ class SelectionResult:
     aic: dict[int, float] = field(default_factory=dict)
     log_likelihood: dict[int, float] = field(default_factory=dict)
     n_iter: dict[int, int] = field(default_factory=dict)
+    skipped: list[int] = field(default_factory=list)
     elapsed_s: float = 0.0
 
     @property
@@ -101,12 +102,17 @@ def select_n_components(
         raise ValidationFailed(f"expected a range of K >= 1, got {ks}")
     if criterion not in ("bic", "aic"):
         raise ValidationFailed(f"expected criterion 'bic' or 'aic', got {criterion!r}")
-    ks = [k for k in ks if n >= 2 * k]
+    # a full covariance needs more than D samples per component; larger K only fit singular components
+    # whose likelihood grows without bound, which no penalty of Eq. 4 can outweigh
+    k_cap = max(1, n // (d + 1))
+    skipped = [k for k in ks if k > k_cap]
+    ks = [k for k in ks if k <= k_cap]
     if not ks:
-        raise ValidationFailed(f"too few samples ({n}) for any K in the range")
+        raise ValidationFailed(f"too few samples ({n}) for any K in the range: K components in {d} dimensions "
+                               f"need at least K * {d + 1} samples")
     rng = np.random.default_rng(rng)
     t0 = time.perf_counter()
-    out = SelectionResult(best_k=ks[0], criterion=criterion, best=None)  # type: ignore[arg-type]
+    out = SelectionResult(best_k=ks[0], criterion=criterion, best=None, skipped=skipped)  # type: ignore[arg-type]
     fits: dict[int, FitResult] = {}
     best_score, since_best, previous = math.inf, 0, None
     for k in ks:

@@ -112,15 +112,16 @@ def _stator(n_poles: int) -> tuple[np.ndarray, np.ndarray]:
     return centres, sizes
 
 
-def winding_entry_exit(n_subjects: int = 8, n_tasks: int = 5, n_poles: int = 6, *, seed: int = 0
-                       ) -> DemonstrationSet:
+def winding_entry_exit(n_subjects: int = 8, n_tasks: int = 5, n_poles: int = 6, *, seed: int = 0,
+                       size_noise_mm: float = 0.3) -> DemonstrationSet:
     """Entry/exit samples (Eq. 18); one trial = one task of P windings, P + 1 rows.
 
     Geometry: the wire leaves the previous position on its side facing the current pole, at a
     clearance the operator chooses (subject-specific, 3-7 mm), and enters the current pole on the side
     facing where it came from, slightly rotated in the winding direction by a subject-specific angle.
     ``pos -1`` is the robot start at (-150, 0) with size (5, 5); ``pos +inf`` the goal at (150, 0),
-    size (80, 80).
+    size (80, 80). Sizes carry the measurement noise of the camera tracking (``size_noise_mm``), the
+    points the operator's variability (0.8 mm).
     """
     rng = np.random.default_rng(seed)
     centres, sizes = _stator(n_poles)
@@ -143,7 +144,9 @@ def winding_entry_exit(n_subjects: int = 8, n_tasks: int = 5, n_poles: int = 6, 
                 entry_pt = cc - rot @ u * (0.5 * np.abs(u) @ cs + clearance)
                 exit_pt = exit_pt + rng.normal(0.0, 0.8, 2)
                 entry_pt = entry_pt + rng.normal(0.0, 0.8, 2)
-                rows.append(np.concatenate([ps, cs, exit_pt, entry_pt]))
+                # sizes are measured by the cameras from the tracked tool path: +-0.3 mm noise
+                measured = np.concatenate([ps, cs]) + rng.normal(0.0, size_noise_mm, 4)
+                rows.append(np.concatenate([measured, exit_pt, entry_pt]))
             trials.append(np.array(rows))
             subjects.append(f"operator{s + 1:02d}")
     return DemonstrationSet(

@@ -7,6 +7,7 @@ import pytest
 from sklearn.mixture import GaussianMixture as SkGMM
 
 from services.learning.gmm import GaussianMixture
+from shared.errors import ValidationFailed
 from services.learning.selection import aic, bic, n_parameters, select_n_components, split_component
 
 
@@ -52,3 +53,12 @@ def test_split_preserves_moments():
     cov = sum(w * (c + np.outer(m - mean, m - mean)) for w, m, c in zip(s.weights, s.means, s.covariances))
     np.testing.assert_allclose(mean, 0, atol=1e-12)
     np.testing.assert_allclose(cov, gm.covariances[0], atol=1e-12)
+
+
+def test_k_range_capped_by_samples_per_dimension():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(40, 4))  # at most 40 // 5 = 8 full-rank components
+    res = select_n_components(x, range(1, 16))
+    assert max(res.bic) == 8 and res.skipped == list(range(9, 16))
+    with pytest.raises(ValidationFailed, match="too few samples"):
+        select_n_components(x[:4], range(2, 4))
