@@ -7,8 +7,8 @@ import pytest
 from sklearn.mixture import GaussianMixture as SkGMM
 
 from services.learning.gmm import GaussianMixture
-from shared.errors import ValidationFailed
 from services.learning.selection import aic, bic, n_parameters, select_n_components, split_component
+from shared.errors import ValidationFailed
 
 
 def test_n_parameters_matches_paper_and_sklearn():
