@@ -15,7 +15,7 @@ Definitions (each one is what the verdict's metric of the same name holds):
   ``tension_peaks``: the number of separate excursions above hi (each a peak that could break the wire;
   noise wiggling around hi inside one excursion counts once); ``tension_slack``: the number of excursions below lo.
 - ``round_uniformity``: how evenly the turns are spread over the window: the window [0, h] is cut into
-  bins one wire diameter wide, the turns (by the mean axial position of each turn) are counted per bin,
+  bins one wire diameter wide, the turns (by the axial position where each was laid) are counted per bin,
   and uniformity = 1 - (standard deviation / mean) of those counts, clipped to [0, 1]. A coil wound
   layer by layer gives ~1, turns piled in one place give ~0.
 - ``cff``: copper fill factor CFF = n S / (b h) with n the counted turns, S = pi d^2 / 4 the copper area
@@ -103,7 +103,11 @@ def turn_angles(path: np.ndarray) -> np.ndarray:
 
 
 def count_turns(path: np.ndarray) -> tuple[float, np.ndarray]:
-    """(exact number of turns, mean axial position z of each complete turn [m])."""
+    """(exact number of turns, axial position z of each complete turn [m]).
+
+    A turn's position is the median z over its first quarter: a helical or layer-changing turn moves
+    along the axis towards the next turn's place, so its mean would sit between two positions.
+    """
     p = _as_path(path)
     ang = turn_angles(p)
     swept = ang - ang[0]
@@ -112,8 +116,12 @@ def count_turns(path: np.ndarray) -> tuple[float, np.ndarray]:
     exact = float(swept[-1] / (2 * math.pi))
     idx = np.floor(np.clip(swept, 0, None) / (2 * math.pi)).astype(int)
     n_full = int(math.floor(exact + 1e-9))
-    z = np.array([p[idx == k, 2].mean() for k in range(n_full) if np.any(idx == k)])
-    return exact, z
+    z = []
+    for k in range(n_full):
+        zk = p[idx == k, 2]
+        if zk.size:  # where the turn was laid: the median height over its first quarter (before it moves on)
+            z.append(float(np.median(zk[: max(1, zk.size // 4)])))
+    return exact, np.array(z)
 
 
 def tension_stats(t: np.ndarray, tension: np.ndarray, lo: float, hi: float) -> dict[str, float]:
@@ -157,8 +165,11 @@ def round_uniformity(turn_z_m: np.ndarray, wire_diameter_mm: float, window_mm: f
     outside = int(np.sum((z_mm < -tol) | (z_mm > window_mm + tol)))
     n_bins = max(1, int(math.floor(window_mm / wire_diameter_mm + 1e-9)))
     n_bins = min(n_bins, max(1, z_mm.size))  # fewer turns than positions: one turn per used position at best
-    edges = np.linspace(0.0, window_mm, n_bins + 1)
-    counts, _ = np.histogram(np.clip(z_mm, 0.0, window_mm), bins=edges)
+    # bins one wire diameter wide from the window's start (the positions a layer can hold); the spare
+    # fraction of a diameter at the window's end belongs to the last bin
+    width = window_mm / n_bins if n_bins < int(math.floor(window_mm / wire_diameter_mm + 1e-9)) else wire_diameter_mm
+    idx = np.clip(np.floor(np.clip(z_mm, 0.0, None) / width).astype(int), 0, n_bins - 1)
+    counts = np.bincount(idx, minlength=n_bins)
     mean = counts.mean()
     cv = counts.std() / mean if mean > 0 else 1.0
     return float(np.clip(1.0 - cv, 0.0, 1.0)), outside

@@ -211,4 +211,4 @@ def test_planned_coil_of_every_motor_passes_inspection(motor: str) -> None:
     assert v.passed, v.reasons
     assert v.metrics["turns"] == c.turns
     assert v.metrics["cff"] == pytest.approx(plan.cff, rel=1e-6), "quality and planning agree on CFF = nS/(bh)"
-    assert v.metrics["round_uniformity"] > 0.7
+    assert v.metrics["round_uniformity"] > 0.9
