@@ -26,6 +26,7 @@ from services.learning.gmm import fit_gmm
 from services.learning.gmr import GMR
 from services.learning.preprocess import PreprocessConfig, prepare
 from services.learning.selection import select_n_components
+from services.learning.threads import single_blas_thread
 from shared.benchmark import Figure
 
 K = 10
@@ -57,6 +58,12 @@ def _median_time(fn: Callable[[], object], repeats: int) -> tuple[float, object]
 
 
 def run(quick: bool = False) -> dict[str, Figure]:
+    """All figures; BLAS is held to one thread for ours and the baselines alike."""
+    with single_blas_thread():
+        return _run(quick)
+
+
+def _run(quick: bool) -> dict[str, Figure]:
     import sklearn
     from sklearn.mixture import GaussianMixture as SkGMM
 

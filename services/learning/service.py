@@ -21,6 +21,9 @@ from shared.errors import NotFound, ValidationFailed
 from shared.messages import ModelEvent
 
 
+UNORDERED_DEFAULTS = {"smoothing": "none", "remove_still": False, "n_samples": None, "time_channel": None}
+
+
 class LearningService:
     """Demonstrations in, models out; ``publish`` receives a ModelEvent whenever a model changes."""
 
@@ -90,9 +93,10 @@ class LearningService:
             raise ValidationFailed(f"unknown preprocess settings {sorted(unknown)}; expected some of "
                                    f"{sorted(PreprocessConfig.__dataclass_fields__)}")
         demos = self.store.load_demonstrations(rows)
-        pre = PreprocessConfig.from_dict(req.preprocess)
-        if demos.rate_hz is None and "remove_still" not in req.preprocess:
-            pre.remove_still = False
+        settings = dict(req.preprocess)
+        if demos.rate_hz is None:  # unordered samples (e.g. winding, Eq. 18): no time axis to smooth along
+            settings = {**UNORDERED_DEFAULTS, **settings}
+        pre = PreprocessConfig.from_dict(settings)
         cfg = pipeline.TrainConfig(preprocess=pre, inputs=req.inputs, outputs=req.outputs,
                                    n_components=req.n_components, k_min=req.k_min, k_max=req.k_max,
                                    criterion=req.criterion, cov_mode=req.cov_mode, seed=req.seed)

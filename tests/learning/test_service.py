@@ -139,3 +139,20 @@ def test_learning_process_over_the_bus(deployment: Path):
             assert wait_until(lambda: any(e.event == "updated" for e in events), 10)
     finally:
         stop_process(proc)
+
+
+def test_unordered_samples_fit_without_time(tmp_path: Path):
+    from services.learning.synthetic import winding_entry_exit
+
+    svc = LearningService(tmp_path / "learning")
+    d = winding_entry_exit(n_subjects=4, n_tasks=3)
+    for trial, subject in zip(d.trials, d.subjects):
+        svc.add_demonstration(api.AddDemonstrationRequest(task="winding", subject=subject, channels=d.channels,
+                                                          data=trial))
+    fit = svc.fit(api.FitRequest(task="winding", inputs=["alpha_w", "alpha_h", "beta_w", "beta_h"], k_max=6))
+    assert fit.model.dims == d.channels and fit.model.n_samples == 4 * 3 * 7
+    pred = svc.predict(api.PredictRequest(model_id="winding", x=np.array([14.0, 30.0, 16.0, 28.5])))
+    assert pred.mean.shape == (1, 4) and pred.outputs == ["gamma_x", "gamma_y", "lambda_x", "lambda_y"]
+    upd = svc.update(api.UpdateRequest(model_id="winding", demo_ids=[1]))
+    assert upd.method == "direct"
+    svc.close()
