@@ -34,6 +34,7 @@ KP = (30000.0, 30000.0, 15000.0, 4000.0, 4000.0, 4000.0)
 KV = (1200.0, 1200.0, 500.0, 80.0, 80.0, 80.0)
 ARMATURE = (1.0, 1.0, 0.5, 0.1, 0.1, 0.1)
 DAMPING = (2.0, 2.0, 1.0, 0.3, 0.3, 0.3)
+CUP_MARGIN = 0.002  # m, see _add_tools
 TIMESTEP = 0.002  # 500 Hz: one physics step per e-Series controller cycle
 
 
@@ -298,11 +299,14 @@ def _add_tools(wb: ET.Element, cell: Cell) -> None:
         if tname == "vacuum_gripper":
             cups = ET.SubElement(body, "body", name="tool_vacuum_gripper_cups")
             r, hgt = tool.extra["cup_radius"], tool.extra["cup_height"]
-            tcp_z = tool.flange_T_tcp[2, 3]
+            # MuJoCo 4 makes contacts active anywhere within the margin (gap is not subtracted), and
+            # adhesion needs a margin to act: the cup geoms stop CUP_MARGIN short of the TCP so that the
+            # active contact surface (geom + margin) is the cup rim at the TCP.
+            tcp_z = tool.flange_T_tcp[2, 3] - CUP_MARGIN
             for i, (x, y) in enumerate(tool.extra["cups"], start=1):
                 ET.SubElement(cups, "geom", name=f"suction_cup_{i}", type="cylinder", size=f"{r:.6g} {hgt / 2:.6g}",
                               pos=f"{x:.6g} {y:.6g} {tcp_z - hgt / 2:.6g}", material="cup",
-                              mass=f"{tool.mass * 0.15 / 6:.6g}", margin="0.01", gap="0.01", friction="1.5 0.02 0.002")
+                              mass=f"{tool.mass * 0.15 / 6:.6g}", margin=str(CUP_MARGIN), friction="1.5 0.02 0.002")
 
 
 def _volume(p: Primitive) -> float:

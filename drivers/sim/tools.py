@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 import mujoco
 import numpy as np
 
+from drivers.sim.scene import CUP_MARGIN
 from drivers.sim.geometry import pose_of_body, rel_pose_to_eq, rot_angle
 
 if TYPE_CHECKING:
@@ -39,6 +40,7 @@ class ScrewJob:
     screw: int  # 1..3
     hole: int | None  # door hole index 0..2 when engaged
     turns_needed: float
+    clutch_nm: float = 2.0
     turns: float = 0.0
     torque: float = 0.0
     done: bool = False
@@ -180,13 +182,15 @@ class ToolRig:
         # which cups touch something (within 2 mm) and which touch the module
         sealed, on_module = set(), set()
         d = self.data
-        for c in d.contact[: d.ncon]:
-            g1, g2 = int(c.geom1), int(c.geom2)
-            for cup, other in ((g1, g2), (g2, g1)):
-                if cup in self.cup_geoms and c.dist < 0.002:
-                    sealed.add(cup)
-                    if other == self.module_geom:
-                        on_module.add(cup)
+        n = d.ncon
+        if n:
+            g1s, g2s, dist = d.contact.geom1[:n], d.contact.geom2[:n], d.contact.dist[:n]
+            for g1, g2, dd in zip(g1s.tolist(), g2s.tolist(), dist.tolist()):
+                for cup, other in ((g1, g2), (g2, g1)):
+                    if cup in self.cup_geoms and dd < CUP_MARGIN + 0.001:
+                        sealed.add(cup)
+                        if other == self.module_geom:
+                            on_module.add(cup)
         self.cups_sealed = len(sealed)
         self.vacuum_level = cur * len(sealed) / 6.0
         if active and cur > 0.5 and len(on_module) >= 4 and not self.part_held:
@@ -241,8 +245,8 @@ class ToolRig:
         if job.turns < job.turns_needed:
             job.torque = 0.15 + 0.1 * job.turns / job.turns_needed  # thread friction
             return
-        job.torque = min(spec["max_torque_nm"], job.torque + 40.0 * dt)  # head seated: torque climbs
-        if job.torque >= spec["max_torque_nm"]:
+        job.torque = min(job.clutch_nm, job.torque + 40.0 * dt)  # head seated: torque climbs
+        if job.torque >= job.clutch_nm:
             i = job.screw - 1
             self._set_eq(self.eq_bit[i], False)
             seat = np.eye(4)
@@ -255,8 +259,11 @@ class ToolRig:
             self.screw_on_bit = None
             job.done = True
 
-    def run_screwdriver(self, turns: float | None = None) -> ScrewJob:
-        """Start the screwdriver; drives the screw on the bit into the hole below it, if any."""
+    def run_screwdriver(self, turns: float | None = None, torque_nm: float | None = None) -> ScrewJob:
+        """Start the screwdriver; drives the screw on the bit into the hole below it, if any.
+
+        ``turns``: free-running turns (default: as many as the thread needs); ``torque_nm``: clutch torque
+        (default: the tool's maximum)."""
         hole = None
         if self.screw_on_bit is not None:
             tip = self._bit_tip()[:3, 3]
@@ -269,7 +276,9 @@ class ToolRig:
                 if np.linalg.norm(tip[:2] - p[:2]) < 0.002 and -0.004 < tip_z - p[2] < 0.004:
                     hole = k
         needed = turns if turns is not None else self.cell.door.screw_shaft_length / SCREW_PITCH_M
-        self.screw_job = ScrewJob(screw=self.screw_on_bit or 0, hole=hole, turns_needed=float(needed))
+        clutch = torque_nm if torque_nm is not None else self.cell.tools["screwdriver"].extra["max_torque_nm"]
+        self.screw_job = ScrewJob(screw=self.screw_on_bit or 0, hole=hole, turns_needed=float(needed),
+                                  clutch_nm=float(clutch))
         return self.screw_job
 
     # ---------------------------------------------------------------------------------------- the step

@@ -1,0 +1,1 @@
+"""The arm device: base class and backends."""

@@ -1,0 +1,143 @@
+"""The UR10 in the shared MuJoCo world (``sim://ur10``).
+
+Each physics step (a pre-step hook of the World, world lock held) turns the current command into joint
+targets for :class:`drivers.sim.plant.ArmServo`: a trajectory spline sampled at the step's time, a servo
+target extrapolated by its velocity for at most one controller period, or a braking ramp. The ``_send_*``
+methods only set attributes (they never take the world lock), so commands from bus threads cannot
+deadlock with the physics thread. The watchdog runs on simulated time.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from drivers.arm.base import Arm, ArmStateData
+from drivers.sim.hub import shared_world
+from drivers.sim.world import World
+
+STOP_DECEL = np.array([4.0, 4.0, 6.0, 8.0, 8.0, 8.0])  # rad/s^2, a category-2 stop
+PROTECTIVE_DECEL = np.array([12.0, 12.0, 15.0, 20.0, 20.0, 20.0])  # rad/s^2
+
+
+class SimArm(Arm):
+    address_form = "sim://ur10[?rate_hz=500|125&watchdog_s=0.1]"
+
+    def __init__(self, address: Any, world: World | None = None, **kwargs: Any) -> None:
+        super().__init__(address, **kwargs)
+        self._world_arg = world
+        self.world: World | None = None
+        self._mode = "idle"
+        self._spline: CubicSpline | None = None
+        self._t0 = 0.0
+        self._dur = 0.0
+        self._servo_q = np.zeros(6)
+        self._servo_dq = np.zeros(6)
+        self._servo_t = 0.0
+        self._brake_q = np.zeros(6)
+        self._brake_v = np.zeros(6)
+        self._brake_a = STOP_DECEL
+        self._pending_freedrive: bool | None = None
+        self.watchdog_fired = 0
+
+    # ------------------------------------------------------------------------------------- lifecycle
+    def _connect(self) -> None:
+        self.world = self._world_arg or shared_world()
+        with self.world.lock:
+            self.world.arm.hold()
+            self._mode = "idle"
+            self.world.add_pre_step(self._tick)
+
+    def _close(self) -> None:
+        assert self.world is not None
+        with self.world.lock:
+            self.world.remove_hook(self._tick)
+            if self._mode != "freedrive":
+                self.world.arm.hold()
+
+    def _now(self) -> float:
+        return self.world.time if self.world is not None else 0.0
+
+    # ------------------------------------------------------------------------------------------ state
+    def _read_state(self) -> ArmStateData:
+        w = self.world
+        assert w is not None
+        with w.lock:
+            T = w.cell.base_T_world @ w.tools.flange_pose()
+            mode = {"trajectory": "moving", "braking": "moving", "servo": "moving"}.get(self._mode, self._mode)
+            return ArmStateData(q=w.arm.q(), dq=w.arm.dq(), tau=w.arm.tau(), tcp_pose=T, robot_mode=mode,
+                                safety_mode="normal", speed_scaling=1.0, tool=w.tools.mounted, time_s=w.time)
+
+    # --------------------------------------------------------------------------------------- commands
+    def _send_trajectory(self, spline: CubicSpline, duration: float) -> None:
+        self._spline, self._t0, self._dur = spline, self._now(), duration
+        self._mode = "trajectory"
+
+    def _send_servo(self, q: np.ndarray, dq: np.ndarray | None) -> None:
+        now = self._now()
+        if dq is None:
+            period = now - self._servo_t
+            if self._mode == "servo" and 0.0 < period < 4.0 / self.features.rate_hz:
+                dq = (q - self._servo_q) / period
+            else:
+                dq = np.zeros(6)
+        self._servo_q, self._servo_dq, self._servo_t = q.copy(), np.asarray(dq, dtype=float).copy(), now
+        self._mode = "servo"
+
+    def _start_brake(self, decel: np.ndarray) -> None:
+        w = self.world
+        assert w is not None
+        self._brake_q = w.arm.q_target.copy() if self._mode != "idle" else w.arm.q()
+        self._brake_v = w.arm.dq_target.copy() if self._mode != "idle" else np.zeros(6)
+        self._brake_a = decel
+        self._mode = "braking"
+
+    def _send_stop(self) -> None:
+        if self._mode in ("trajectory", "servo", "braking"):
+            self._start_brake(STOP_DECEL)
+
+    def _send_protective_stop(self) -> None:
+        if self._mode in ("trajectory", "servo", "braking"):
+            self._start_brake(PROTECTIVE_DECEL)
+
+    def _send_reset_protective_stop(self) -> None:
+        pass
+
+    def _send_freedrive(self, on: bool) -> None:
+        self._pending_freedrive = on
+
+    # ------------------------------------------------------------------------------------ physics tick
+    def _tick(self) -> None:
+        w = self.world
+        assert w is not None
+        if self._pending_freedrive is not None:
+            on, self._pending_freedrive = self._pending_freedrive, None
+            w.arm.set_freedrive(on)
+            self._mode = "freedrive" if on else "idle"
+        if self._mode == "servo":
+            self.watchdog_tick()
+            if self._mode == "servo":
+                ahead = min(w.time - self._servo_t, 1.0 / self.features.rate_hz)
+                w.arm.set_target(self._servo_q + self._servo_dq * max(ahead, 0.0), self._servo_dq)
+            else:
+                self.watchdog_fired += 1
+        if self._mode == "trajectory":
+            assert self._spline is not None
+            tau = w.time - self._t0
+            if tau >= self._dur:
+                w.arm.set_target(self._spline(self._dur))
+                self._mode = "idle"
+            else:
+                w.arm.set_target(self._spline(tau), self._spline(tau, 1), self._spline(tau, 2))
+        if self._mode == "braking":
+            dt = w.dt
+            v = self._brake_v
+            dv = np.minimum(np.abs(v), self._brake_a * dt) * np.sign(v)
+            acc = -dv / dt
+            self._brake_v = v - dv
+            self._brake_q = self._brake_q + self._brake_v * dt
+            w.arm.set_target(self._brake_q, self._brake_v, acc)
+            if not np.any(self._brake_v):
+                self._mode = "idle"

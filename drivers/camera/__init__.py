@@ -1,0 +1,1 @@
+"""The camera device: base class and backends."""

@@ -1,0 +1,66 @@
+"""Cameras: RGB and depth frames with intrinsics (K) and extrinsics (world_T_camera, OpenCV frame).
+
+The base class checks every frame a backend returns (shape, dtype, finite depth in metres) and stamps a
+frame index, so consumers can rely on the layout whatever the backend. Backends implement ``_grab``.
+"""
+
+from __future__ import annotations
+
+from abc import abstractmethod
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivers.arm.base import positive_float
+from drivers.base import Driver, Option
+from shared.errors import DeviceError, ValidationFailed
+
+
+@dataclass(frozen=True)
+class CameraFeatures:
+    name: str
+    width: int
+    height: int
+    has_rgb: bool
+    has_depth: bool
+    fps: float
+    units: dict[str, str] = field(default_factory=lambda: {"rgb": "uint8 RGB", "depth": "float32 m"})
+
+
+@dataclass
+class Frame:
+    camera: str
+    encoding: str  # rgb8 | depth32f
+    data: np.ndarray
+    K: np.ndarray
+    world_T_camera: np.ndarray
+    time_s: float
+    index: int
+
+
+class Camera(Driver):
+    kind = "camera"
+    options_spec = {"fps": Option(positive_float, 15.0, "a positive frame rate")}
+
+    def __init__(self, *args, **kwargs) -> None:  # noqa: ANN002, ANN003
+        super().__init__(*args, **kwargs)
+        self._index = 0
+
+    def read(self, depth: bool = False) -> Frame:
+        self._require()
+        f = self.features
+        if depth and not f.has_depth:
+            raise ValidationFailed(f"camera {f.name} has no depth stream")
+        if not depth and not f.has_rgb:
+            raise ValidationFailed(f"camera {f.name} has no RGB stream")
+        img, K, T, t = self._grab(depth)
+        want = (f.height, f.width) if depth else (f.height, f.width, 3)
+        if img.shape != want or img.dtype != (np.float32 if depth else np.uint8):
+            raise DeviceError(f"camera {f.name}: expected a {want} {'float32' if depth else 'uint8'} frame, "
+                              f"got {img.shape} {img.dtype}")
+        self._index += 1
+        return Frame(f.name, "depth32f" if depth else "rgb8", img, K, T, t, self._index)
+
+    @abstractmethod
+    def _grab(self, depth: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """(image, K 3x3, world_T_camera 4x4, time stamp s)."""

@@ -1,0 +1,49 @@
+"""Cameras of the shared world (``sim://camera/left``, ``.../right``, ``.../depth``), rendered offscreen.
+
+All three render RGB and depth (the stereo pair's depth is ground truth the vision tests can use); K and
+world_T_camera come from the model exactly as rendered (:meth:`drivers.sim.world.World.camera_spec`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from drivers.camera.base import Camera, CameraFeatures
+from drivers.sim.hub import shared_world
+from drivers.sim.world import World
+from shared.cell import load_cell
+from shared.errors import ConfigError
+
+
+class SimCamera(Camera):
+    address_form = "sim://camera/<left|right|depth>[?fps=15]"
+
+    def __init__(self, address: Any, world: World | None = None, **kwargs: Any) -> None:
+        self._world_arg = world
+        self.world: World | None = None
+        super().__init__(address, **kwargs)
+
+    def _features(self) -> CameraFeatures:
+        seg = self.address.segments
+        cell = self._world_arg.cell if self._world_arg is not None else load_cell()
+        if len(seg) != 2 or seg[1] not in cell.cameras:
+            raise ConfigError(f"{self.address}: expected {self.address_form} with a camera of the cell "
+                              f"({sorted(cell.cameras)})")
+        spec = cell.cameras[seg[1]]
+        return CameraFeatures(spec.name, spec.width, spec.height, True, True, self.options["fps"])
+
+    def _connect(self) -> None:
+        self.world = self._world_arg or shared_world()
+        self._spec = self.world.camera_spec(self.features.name)
+
+    def _close(self) -> None:
+        pass
+
+    def _grab(self, depth: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        w = self.world
+        assert w is not None
+        t = w.time
+        img = w.render(self.features.name, depth=depth)
+        return img, self._spec.K, self._spec.world_T_camera, t

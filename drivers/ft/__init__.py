@@ -1,0 +1,1 @@
+"""The ft device: base class and backends."""

@@ -1,0 +1,1 @@
+"""The tension device: base class and backends."""

@@ -1,0 +1,1 @@
+"""The toolchanger device: base class and backends."""

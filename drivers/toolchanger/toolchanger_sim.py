@@ -1,0 +1,65 @@
+"""The tool changer of the shared world (``sim://toolchanger``): drives :class:`drivers.sim.tools.ToolRig`.
+
+Commands are applied under the world lock between physics steps (weld switches via ``data.eq_active``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from drivers.sim.hub import shared_world
+from drivers.sim.world import World
+from drivers.toolchanger.base import ToolChanger, ToolChangerFeatures, ToolChangerStatus
+from shared.cell import load_cell
+
+
+class SimToolChanger(ToolChanger):
+    address_form = "sim://toolchanger"
+
+    def __init__(self, address: Any, world: World | None = None, **kwargs: Any) -> None:
+        self._world_arg = world
+        self.world: World | None = None
+        super().__init__(address, **kwargs)
+
+    def _features(self) -> ToolChangerFeatures:
+        cell = self._world_arg.cell if self._world_arg is not None else load_cell()
+        return ToolChangerFeatures(tools=tuple(cell.tools),
+                                   screwdriver_max_torque_nm=cell.tools["screwdriver"].extra["max_torque_nm"])
+
+    def _connect(self) -> None:
+        self.world = self._world_arg or shared_world()
+
+    def _close(self) -> None:
+        pass
+
+    def _read_state(self) -> ToolChangerStatus:
+        w = self.world
+        assert w is not None
+        with w.lock:
+            r = w.tools
+            job = r.screw_job
+            return ToolChangerStatus(
+                locked=r.locked, tool_present=r.mounted is not None, tool=r.mounted, vacuum_on=r.vacuum_cmd,
+                vacuum_level=r.vacuum_level, part_held=r.part_held,
+                screwdriver_running=job is not None and not job.done,
+                screwdriver_torque_nm=job.torque if job is not None else 0.0,
+                screwdriver_turns=job.turns if job is not None else 0.0, time_s=w.time)
+
+    def _send_lock(self, lock: bool) -> None:
+        w = self.world
+        assert w is not None
+        with w.lock:
+            if lock:
+                w.tools.lock()
+            else:
+                w.tools.unlock()
+
+    def _send_vacuum(self, on: bool) -> None:
+        assert self.world is not None
+        with self.world.lock:
+            self.world.tools.vacuum(on)
+
+    def _send_screwdriver(self, turns: float | None, torque_nm: float | None) -> None:
+        assert self.world is not None
+        with self.world.lock:
+            self.world.tools.run_screwdriver(turns, torque_nm)
