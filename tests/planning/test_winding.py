@@ -1,0 +1,117 @@
+"""Winding paths around poles and coils; Table 1 motors and derived coil specs."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.planning.poles import Grid
+from services.planning.winding import CoilGeometry, GeometricEntryExit, GmrEntryExit, coil_plan, pole_winding_path
+from shared.errors import NotFound, ValidationFailed
+from shared.motors import TABLE_1, CoilSpec, coil_spec, motor
+
+
+def _swept_turns(xy, c):
+    a = np.unwrap(np.arctan2(xy[:, 1] - c[1], xy[:, 0] - c[0]))
+    return abs(a[-1] - a[0]) / (2 * math.pi)
+
+
+def test_two_turns_around_each_pole_entering_from_the_previous_side():
+    g = Grid(5, 5, 0.06)
+    p = pole_winding_path(g, [7, 9, 19], start_xy=(-0.1, 0.06), end_xy=(0.4, 0.4))
+    assert [s[0] for s in p.segments] == [7, 9, 19]
+    prev = np.array([-0.1, 0.06])
+    for pole, i0, i1 in p.segments:
+        c = g.pole_xy(pole)
+        seg = p.xy[i0:i1 + 1]
+        assert _swept_turns(seg, c) == pytest.approx(2.0, abs=0.05)
+        r = np.linalg.norm(seg - c, axis=1)
+        assert np.all(r > 0.3 * g.pitch) and np.all(r < 0.5 * g.pitch)
+        entry = seg[0] - c
+        u = (prev - c) / np.linalg.norm(prev - c)
+        assert entry @ u / np.linalg.norm(entry) > 0.99  # comes in from the side of the previous position
+        prev = p.xy[i1]
+
+
+def test_gmr_provider_is_used_and_validated():
+    g = Grid(3, 3, 0.06)
+    calls = []
+
+    def predict(f):
+        calls.append(f)
+        return np.array([0.0, -0.02, 0.02, 0.0])  # exit below, entry to the right
+
+    p = pole_winding_path(g, [5], (0.3, 0.06), (0.3, -0.2), provider=GmrEntryExit(predict))
+    _, i0, i1 = p.segments[0]
+    assert np.allclose(p.xy[i0] - g.pole_xy(5), (0.02, 0.0), atol=2e-3)
+    assert np.allclose(p.xy[i1] - g.pole_xy(5), (0.0, -0.02), atol=1e-9)
+    assert len(calls) == 1 and calls[0].shape == (4,)
+    with pytest.raises(ValidationFailed):
+        pole_winding_path(g, [5], (0, 0), (1, 1), provider=GmrEntryExit(lambda f: np.zeros(3)))
+
+
+def test_bad_pole_sequences():
+    g = Grid(3, 3, 0.06)
+    with pytest.raises(ValidationFailed):
+        pole_winding_path(g, [1, 1], (0, 0), (1, 1))
+    with pytest.raises(ValidationFailed):
+        pole_winding_path(g, [10], (0, 0), (1, 1))
+    with pytest.raises(ValidationFailed):
+        pole_winding_path(g, [], (0, 0), (1, 1))
+    with pytest.raises(ValidationFailed):
+        pole_winding_path(g, [2], (0, 0), (1, 1), radius=0.05)
+    assert GeometricEntryExit(0.02)(np.zeros(2), np.zeros(2))[0].shape == (2,)
+
+
+def test_coil_layers_and_cff():
+    geo = CoilGeometry(height=0.010, width=0.004, depth=0.03, turns=25, wire_diameter=0.001, tooth_width=0.01)
+    plan = coil_plan(geo)
+    assert plan.turns_per_layer == 10 and plan.layers == 3
+    assert plan.turn_layer.tolist() == [0] * 10 + [1] * 10 + [2] * 5
+    # back and forth along the height, each layer one wire further out
+    assert plan.turn_height[9] == pytest.approx(0.0095) and plan.turn_height[10] == pytest.approx(0.0095)
+    assert plan.turn_height[19] == pytest.approx(0.0005)
+    assert plan.turn_offset[10] == pytest.approx(0.0015)
+    assert plan.cff == pytest.approx(25 * math.pi * 0.001 ** 2 / 4 / (0.004 * 0.010))
+    assert plan.cff_max == pytest.approx(40 * math.pi * 0.001 ** 2 / 4 / (0.004 * 0.010))
+    assert plan.path.shape[1] == 3 and len(plan.path) == 25 * 64
+    # the first turn loops around the core at half a wire from it
+    xy = plan.path[:64, :2]
+    assert np.max(np.abs(xy[:, 0])) == pytest.approx(0.005 + 0.0005, abs=1e-6)
+    assert np.max(np.abs(xy[:, 1])) == pytest.approx(0.015 + 0.0005, abs=1e-6)
+    with pytest.raises(ValidationFailed, match="at most 40 turns"):
+        coil_plan(CoilGeometry(0.010, 0.004, 0.03, 41, 0.001, 0.01))
+    with pytest.raises(ValidationFailed):
+        CoilGeometry(0.010, 0.004, 0.03, -3, 0.001, 0.01)
+
+
+def test_table1_and_motor_lookup():
+    assert set(TABLE_1) == {"M1", "M2", "M3", "M4", "M5"}
+    m3 = motor("m3")
+    assert (m3.ext_diam_mm, m3.inner_diam_mm, m3.act_length_mm, m3.rated_power_w, m3.poles) == (178, 120, 30, 3100, 20)
+    assert motor("M1").inertia_kgm2 == 0.09 and motor("M5").weight_kg == 10
+    with pytest.raises(NotFound, match="did you mean 'M3'"):
+        motor("M33")
+
+
+@pytest.mark.parametrize("name", list(TABLE_1))
+def test_coil_specs_are_windable(name):
+    c = coil_spec(name)
+    assert c.slots == (12 if motor(name).poles == 14 else 18)
+    assert c.depth == pytest.approx(motor(name).act_length_mm / 1000)
+    assert 0.3 < c.cff <= 0.5
+    plan = coil_plan(CoilGeometry(c.height, c.width, c.depth, c.turns, c.wire_diameter, c.tooth_width))
+    assert plan.cff == pytest.approx(c.cff)
+
+
+def test_coilspec_validation():
+    good = coil_spec("M1")
+    fields = dict(good.__dict__)
+    with pytest.raises(ValidationFailed, match="turns"):
+        CoilSpec(**{**fields, "turns": -5})
+    with pytest.raises(ValidationFailed, match="tension"):
+        CoilSpec(**{**fields, "tension_min_n": 10.0, "tension_max_n": 5.0})
+    with pytest.raises(ValidationFailed, match="height"):
+        CoilSpec(**{**fields, "height": 0.0})
