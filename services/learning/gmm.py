@@ -302,12 +302,17 @@ def fit_gmm(
     min_iter: int = 2,
     reg_covar: float = 1e-6,
     rng: np.random.Generator | int | None = 0,
+    kernel: Literal["auto", "features", "cholesky"] = "auto",
 ) -> FitResult:
     """Fit a full-covariance GMM to ``X`` (N, D) by EM.
 
     ``init="auto"`` uses time bins when ``time_dim`` is given and k-means++ otherwise; ``warm_start``
     overrides the initialisation with given parameters (its K must equal ``n_components``). Stops when
     ``|L(t+1)/L(t) - 1| < tol`` (the paper's rule) or after ``max_iter`` EM iterations.
+
+    ``kernel``: ``"features"`` (two GEMMs per iteration on quadratic features, fastest for the small D of
+    the paper), ``"cholesky"`` (per-component whitening, memory O(N K D)), ``"auto"`` picks features
+    unless its (N, 1 + D + D(D+1)/2) matrix would exceed ~64 MB.
     """
     X = check_data(X, "training data")
     n, d = X.shape
@@ -340,7 +345,11 @@ def fit_gmm(
         else:
             raise ValidationFailed(f"expected init 'auto', 'time' or 'kmeans++', got {init!r}")
 
-    em = _FeatureEM(X, reg_covar)
+    if kernel == "auto":
+        kernel = "features" if n * (1 + d + d * (d + 1) // 2) <= 8_000_000 else "cholesky"
+    if kernel not in ("features", "cholesky"):
+        raise ValidationFailed(f"expected kernel 'auto', 'features' or 'cholesky', got {kernel!r}")
+    em: _FeatureEM | _CholeskyEM = _FeatureEM(X, reg_covar) if kernel == "features" else _CholeskyEM(X, reg_covar)
     weights, means, cov = em.to_scaled(model)
     prec = precision_cholesky(cov)
     history: list[float] = []
@@ -441,6 +450,33 @@ class _FeatureEM:
             means[dead] = prev_means[dead]
             cov[dead] = prev_cov[dead]
         return nk / nk.sum(), means, cov
+
+
+class _CholeskyEM:
+    """The textbook kernel on centred data: whitening by each component's precision factor (Eq. 2-3)."""
+
+    def __init__(self, X: np.ndarray, reg_covar: float) -> None:
+        self.mu = X.mean(axis=0)
+        self.x = X - self.mu
+        self.reg = reg_covar
+
+    def to_scaled(self, model: GaussianMixture) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return model.weights.copy(), model.means - self.mu, model.covariances.copy()
+
+    def to_original(self, weights: np.ndarray, means: np.ndarray, cov: np.ndarray) -> GaussianMixture:
+        return GaussianMixture(weights / weights.sum(), means + self.mu, cov)
+
+    def e_step(self, weights: np.ndarray, means: np.ndarray, prec: np.ndarray) -> tuple[np.ndarray, float]:
+        lp = _weighted_log_prob(self.x, weights, means, prec)
+        norm = _logsumexp_rows(lp)
+        lp -= norm[:, None]
+        return np.exp(lp).T, float(norm.sum())
+
+    def m_step(self, resp_t: np.ndarray, prev_means: np.ndarray, prev_cov: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        prev = GaussianMixture.__new__(GaussianMixture)
+        prev.means, prev.covariances = prev_means, prev_cov
+        return _m_step(self.x, np.ascontiguousarray(resp_t.T), self.reg, prev)
 
 
 def _converged(previous: float, current: float, tol: float) -> bool:

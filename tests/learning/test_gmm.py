@@ -116,3 +116,13 @@ def test_bad_parameters_and_dimensions():
         fit_gmm(np.random.default_rng(0).normal(size=(50, 3)), 1, warm_start=gm)
     with pytest.raises(ValidationFailed, match="time_dim"):
         fit_gmm(np.zeros((50, 2)) + np.arange(50)[:, None], 2, time_dim=5)
+
+
+def test_both_em_kernels_agree(traj):
+    a = fit_gmm(traj, 5, time_dim=0, tol=1e-300, max_iter=15, kernel="features")
+    b = fit_gmm(traj, 5, time_dim=0, tol=1e-300, max_iter=15, kernel="cholesky")
+    assert a.log_likelihood == pytest.approx(b.log_likelihood, rel=1e-9)
+    np.testing.assert_allclose(a.model.means, b.model.means, atol=1e-8)
+    np.testing.assert_allclose(a.model.covariances, b.model.covariances, atol=1e-10)
+    with pytest.raises(ValidationFailed, match="kernel"):
+        fit_gmm(traj, 2, kernel="gpu")  # type: ignore[arg-type]
