@@ -126,3 +126,11 @@ def test_both_em_kernels_agree(traj):
     np.testing.assert_allclose(a.model.covariances, b.model.covariances, atol=1e-10)
     with pytest.raises(ValidationFailed, match="kernel"):
         fit_gmm(traj, 2, kernel="gpu")  # type: ignore[arg-type]
+
+
+def test_identical_trials_with_a_frozen_joint():
+    t = np.linspace(0, 1, 200)
+    x = np.vstack([np.c_[t, np.sin(3 * t), np.zeros_like(t)]] * 5)  # five copies, third joint never moves
+    res = fit_gmm(x, 6, time_dim=0)
+    assert np.isfinite(res.log_likelihood) and np.isfinite(res.model.covariances).all()
+    assert res.model.covariances[:, 2, 2].min() >= 1e-6 * 0.99  # the regulariser keeps it positive
