@@ -168,17 +168,23 @@ class VisionService:
         svc = self
 
         class BusPlant:
+            """Moves through the configured RPC; each look uses the first frame taken after the last move."""
+
+            def __init__(self) -> None:
+                self.after: int | None = None
+
             def grab(self) -> np.ndarray:
-                before = svc.frame(req.camera).seq
                 t_end = time.monotonic() + 2.0
-                while time.monotonic() < t_end:  # a frame taken after the move
+                while True:
                     f = svc.frame(req.camera)
-                    if f.seq > before:
+                    if self.after is None or f.seq > self.after:
                         return f.data
+                    if time.monotonic() > t_end:
+                        raise NotFound(f"expected a new frame from {req.camera!r} after the move, none within 2 s")
                     time.sleep(0.01)
-                raise NotFound(f"expected a new frame from {req.camera!r} after the move, none within 2 s")
 
             def move(self, c_T_target: np.ndarray) -> None:
+                self.after = svc.frame(req.camera).seq
                 svc.bus.call(keys.rpc(svc.bus.cell, service, method),
                              api.MoveCameraRequest(camera=req.camera, c_T_target=_flat(c_T_target)), Ack,
                              timeout=float(svc.opts.get("servo_move_timeout_s", 30.0)))

@@ -14,6 +14,7 @@ fixed top-down ``depth`` camera watches the cell.
 from __future__ import annotations
 
 import os
+import threading
 from dataclasses import dataclass
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -28,7 +29,8 @@ from shared.errors import NotFound, ValidationFailed  # noqa: E402
 
 WIDTH, HEIGHT = 640, 480
 PX_PER_M = 4000.0  # texture resolution of the plates (0.25 mm per texel)
-FAR = np.array([5.0, 5.0, -3.0])  # where unused bodies are parked (below the table, out of view)
+FAR = np.array([5.0, 5.0, -3.0])
+_FOREIGN_RENDERERS: list[mujoco.Renderer] = []  # where unused bodies are parked (below the table, out of view)
 
 # plate sizes (full extents, metres) and local feature positions (plate frame: x right, y up, z out of the top)
 DOOR_SIZE = (0.30, 0.20, 0.01)
@@ -135,9 +137,8 @@ class VisionScene:
                   "chess.png": _png(chess), "table.png": _png(table)}
         self.model = mujoco.MjModel.from_xml_string(self._xml(), assets)
         self.data = mujoco.MjData(self.model)
-        self._renderer = mujoco.Renderer(self.model, height, width)
-        self._depth_renderer = mujoco.Renderer(self.model, height, width)
-        self._depth_renderer.enable_depth_rendering()
+        self._renderers: dict[tuple[int, bool], mujoco.Renderer] = {}  # per thread: GL contexts are thread-bound
+        self._lock = threading.RLock()
         self._mocap = {b: int(self.model.body(b).mocapid[0]) for b in self.BODIES}
         self.reset()
 
@@ -201,10 +202,11 @@ class VisionScene:
         if name not in self._mocap:
             raise NotFound(f"expected one of {self.BODIES}, got body {name!r}")
         i = self._mocap[name]
-        self.data.mocap_pos[i] = T[:3, 3]
-        self.data.mocap_quat[i] = _quat(T[:3, :3])
-        mujoco.mj_kinematics(self.model, self.data)
-        mujoco.mj_camlight(self.model, self.data)
+        with self._lock:
+            self.data.mocap_pos[i] = T[:3, 3]
+            self.data.mocap_quat[i] = _quat(T[:3, :3])
+            mujoco.mj_kinematics(self.model, self.data)
+            mujoco.mj_camlight(self.model, self.data)
 
     def hide(self, name: str) -> None:
         """Park a body out of every camera's view."""
@@ -251,8 +253,15 @@ class VisionScene:
         """RGB uint8 HxWx3, or depth float32 HxW in metres (z along the optical axis)."""
         if camera not in ("left", "right", "depth"):
             raise NotFound(f"expected camera 'left', 'right' or 'depth', got {camera!r}")
-        r = self._depth_renderer if depth else self._renderer
-        r.update_scene(self.data, camera)
+        key = (threading.get_ident(), depth)
+        r = self._renderers.get(key)
+        if r is None:
+            r = mujoco.Renderer(self.model, self.height, self.width)
+            if depth:
+                r.enable_depth_rendering()
+            self._renderers[key] = r
+        with self._lock:
+            r.update_scene(self.data, camera)
         out = r.render()
         return out.astype(np.float32) if depth else out.copy()
 
@@ -291,8 +300,15 @@ class VisionScene:
         return g
 
     def close(self) -> None:
-        self._renderer.close()
-        self._depth_renderer.close()
+        """Free this thread's renderers; those of other threads cannot be made current here, so they are
+        kept alive until exit (closing or collecting them from this thread raises EGL_BAD_ACCESS)."""
+        me = threading.get_ident()
+        for (tid, _), r in self._renderers.items():
+            if tid == me:
+                r.close()
+            else:
+                _FOREIGN_RENDERERS.append(r)
+        self._renderers.clear()
 
 
 def winding_demo_path(poles: list[int], duration_s: float, fps: float, height_m: float = 0.055,

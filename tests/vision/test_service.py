@@ -1,0 +1,208 @@
+"""The vision service over a real router: frames in, RPCs, SafetyState out; then as a real OS process."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from services.vision import api, se3
+from services.vision.main import run
+from services.vision.scenarios import displace_object
+from services.vision.scene import top_corners, view_pose
+from services.vision.stereo_model import roi_of_points
+from shared.bus import Bus
+from shared.errors import NotFound, Unreachable, ValidationFailed
+from shared.messages import Ack, CameraFrame, SafetyState, keys
+from shared.settings import load_deployment
+from shared.testing_bus import free_port, router_process, start_process, stop_process, wait_until, write_deployment
+
+CELL = "visiontest"
+
+
+class Cameras:
+    """Publishes the test scene's cameras as the camera drivers would."""
+
+    def __init__(self, bus: Bus, scene) -> None:
+        self.bus, self.scene, self.index = bus, scene, 0
+
+    def frame(self, name: str, depth: bool = False) -> CameraFrame:
+        cam = self.scene.camera(name)
+        data = self.scene.render(name, depth=depth)
+        return CameraFrame(camera=name, encoding="depth32f" if depth else "rgb8", data=data,
+                           K=cam.K.reshape(9).tolist(), world_T_camera=cam.world_T_camera.reshape(16).tolist(),
+                           frame_index=self.index)
+
+    def publish_stereo(self) -> None:
+        self.index += 1
+        for name in ("left", "right"):
+            self.bus.publish(keys.camera(CELL, name, "rgb"), self.frame(name))
+
+    def publish_depth(self) -> None:
+        self.index += 1
+        self.bus.publish(keys.camera(CELL, "depth", "depth"), self.frame("depth", depth=True))
+
+
+@pytest.fixture
+def service(zcfg, tmp_path: Path):
+    """run(ctx) of the vision service in a thread, with a servo-move RPC served by the test."""
+    with Bus.open(zcfg, cell=CELL, process="vision") as vbus, Bus.open(zcfg, cell=CELL, process="tester") as tbus:
+        ctx = SimpleNamespace(bus=vbus, data_dir=tmp_path, log=logging.getLogger("vision-test"), stop=threading.Event(),
+                              options={"zone_radius_m": 0.9, "servo_move_rpc": "tester/move_camera", "safety_hz": 20})
+        th = threading.Thread(target=run, args=(ctx,), daemon=True)
+        th.start()
+        yield tbus
+        ctx.stop.set()
+        th.join(5)
+        assert not th.is_alive(), "run(ctx) did not return after stop"
+
+
+def call(bus: Bus, method: str, req, reply, timeout: float = 20.0):
+    return bus.call(keys.rpc(CELL, "vision", method), req, reply, timeout=timeout)
+
+
+def test_rpcs_over_the_bus(service: Bus, fresh):
+    bus, scene = service, fresh
+    cams = Cameras(bus, scene)
+    states: list[SafetyState] = []
+    bus.subscribe(keys.safety(CELL), SafetyState, states.append)
+    assert wait_until(lambda: len(states) > 0, 10), "no SafetyState published"
+    assert states[-1].reason == "waiting for depth frames" and not states[-1].stop
+
+    with pytest.raises(NotFound, match="frame from camera 'left'"):
+        call(bus, "train_object", api.TrainObjectRequest(name="door", roi=[0, 0, 100, 100]), api.TrainObjectReply)
+
+    # train on the door from the published stereo pair
+    scene.set_rig_pose(view_pose("door"))
+    roi = list(roi_of_points(scene.camera("left"), top_corners(scene, "door"), 6))
+    cams.publish_stereo()
+    time.sleep(0.3)
+    tr = call(bus, "train_object", api.TrainObjectRequest(name="door", roi=roi), api.TrainObjectReply)
+    assert tr.n_points > 300 and tr.vvs_rms_px < 0.5
+
+    # locate after a known displacement: the reported world pose moves with the door
+    base = scene.object_pose("door")
+    moved = displace_object(scene, "door", se3.from_rvec(np.radians([0, 0, 3.0]), [0.02, -0.01, 0.0]), base)
+    cams.publish_stereo()
+    time.sleep(0.3)
+    loc = call(bus, "locate_object", api.LocateObjectRequest(name="door"), api.LocateObjectReply)
+    world_T_o_train = np.array(tr.world_T_cd).reshape(4, 4) @ np.array(tr.cd_T_o).reshape(4, 4)
+    want = moved @ se3.inv(base) @ world_T_o_train
+    te, re = se3.pose_error(np.array(loc.world_T_object).reshape(4, 4), want)
+    assert te < 0.002 and re < 0.5
+    with pytest.raises(NotFound, match="trained object named 'ghost'"):
+        call(bus, "locate_object", api.LocateObjectRequest(name="ghost"), api.LocateObjectReply)
+
+    # servoing through the bus: the test plays the planning service moving the camera
+    def move(req: api.MoveCameraRequest) -> Ack:
+        scene.set_rig_pose(scene.rig_pose() @ np.array(req.c_T_target).reshape(4, 4))
+        cams.publish_stereo()
+        return Ack(ok=True)
+    bus.serve(keys.rpc(CELL, "tester", "move_camera"), api.MoveCameraRequest, move)
+    time.sleep(0.3)
+    sv = call(bus, "servo_to_object", api.ServoToObjectRequest(name="door"), api.ServoToObjectReply, timeout=60)
+    assert sv.converged and 1 <= sv.iterations <= 6 and sv.residual_mm <= 1.0
+    te, re = se3.pose_error(scene.rig_pose(), moved @ se3.inv(base) @ view_pose("door"))
+    assert te < 0.001 and re < 0.2
+
+    # templates: holes on the door's face
+    scene.set_object_pose("door", base)
+    scene.set_rig_pose(view_pose("door"))
+    cams.publish_stereo()
+    time.sleep(0.3)
+    cam = scene.camera("left")
+    hole = next(f for f in scene.features() if f.kind == "hole")
+    from services.vision.templates import crop_template
+    img = scene.render("left")
+    tmpl = crop_template(img, cam.project(base[:3, :3] @ hole.local + base[:3, 3])[0], 9)
+    p0, n = scene.top_plane("door")
+    ft = call(bus, "find_templates", api.FindTemplatesRequest(template=tmpl, expected=4, plane_point=p0.tolist(),
+                                                              plane_normal=n.tolist()), api.FindTemplatesReply)
+    truth = np.array([base[:3, :3] @ f.local + base[:3, 3] for f in scene.features() if f.kind == "hole"])
+    found = np.array([h.xyz for h in ft.hits])
+    assert np.linalg.norm(found[:, None] - truth[None], axis=2).min(axis=1).max() < 0.002
+    with pytest.raises(ValidationFailed, match="plane_point"):
+        call(bus, "find_templates", api.FindTemplatesRequest(template=tmpl), api.FindTemplatesReply)
+
+
+def test_safety_and_tracking_over_the_bus(service: Bus, fresh):
+    bus, scene = service, fresh
+    cams = Cameras(bus, scene)
+    states: list[SafetyState] = []
+    bus.subscribe(keys.safety(CELL), SafetyState, states.append)
+    time.sleep(0.3)
+    cams.publish_depth()  # first depth frame: the empty-cell reference
+    assert wait_until(lambda: any(s.source_frame_stamp_ns for s in states), 5)
+    scene.set_object_pose("person", se3.make_T(np.eye(3), [0.6, 0.2, 0.0]))
+    t0 = time.perf_counter()
+    cams.publish_depth()
+    assert wait_until(lambda: states[-1].stop, 5), "no stop with a person in the zone"
+    assert time.perf_counter() - t0 < 1.0
+    nack = call(bus, "resume_safety", api.ResumeSafetyRequest(), Ack)
+    assert not nack.ok
+    scene.hide("person")
+    for _ in range(6):
+        cams.publish_depth()
+        time.sleep(0.03)
+    assert wait_until(lambda: states[-1].zone_clear, 5)
+    assert states[-1].stop  # latched until the operator resumes
+    assert call(bus, "resume_safety", api.ResumeSafetyRequest(operator="ann"), Ack).ok
+    cams.publish_depth()
+    assert wait_until(lambda: not states[-1].stop, 5)
+
+    # tracking: start on the empty grid, stream a short demonstration, stop
+    from services.vision.scene import winding_demo_path
+    scene.set_rig_pose(view_pose("grid"))
+    scene.hide("tool")
+    cams.publish_stereo()
+    time.sleep(0.3)
+    with pytest.raises(ValidationFailed, match="tracking session"):
+        call(bus, "track_demonstration", api.TrackDemonstrationRequest(action="stop"), api.TrackDemonstrationReply)
+    call(bus, "track_demonstration", api.TrackDemonstrationRequest(action="start"), api.TrackDemonstrationReply)
+    t, xyz = winding_demo_path([7, 13], 3.0, 10.0)
+    for p in xyz:
+        scene.set_object_pose("tool", se3.make_T(np.eye(3), p))
+        cams.publish_stereo()
+        time.sleep(0.02)
+    time.sleep(0.5)
+    rep = call(bus, "track_demonstration", api.TrackDemonstrationRequest(action="stop"), api.TrackDemonstrationReply)
+    assert rep.n_tracked >= 0.9 * len(xyz) and rep.extraction_s < 0.5
+    # rows are in time order and on the demonstrated path
+    d = np.linalg.norm(rep.rows[:, None, 1:] - xyz[None, :, :2], axis=2).min(axis=1)
+    assert d.max() < 0.005
+
+
+def test_servo_without_a_mover_is_unreachable(zcfg, tmp_path):
+    with Bus.open(zcfg, cell=CELL, process="vision") as vbus, Bus.open(zcfg, cell=CELL, process="tester") as tbus:
+        ctx = SimpleNamespace(bus=vbus, data_dir=tmp_path, log=logging.getLogger("t"), stop=threading.Event(),
+                              options={"zone_radius_m": 0.9})
+        th = threading.Thread(target=run, args=(ctx,), daemon=True)
+        th.start()
+        try:
+            time.sleep(0.3)
+            with pytest.raises((Unreachable, NotFound)):
+                call(tbus, "servo_to_object", api.ServoToObjectRequest(name="door"), api.ServoToObjectReply)
+        finally:
+            ctx.stop.set()
+            th.join(5)
+
+
+def test_vision_process_starts_and_publishes_safety(tmp_path: Path):
+    port = free_port()
+    path = write_deployment(tmp_path / "deploy.toml", port, [{"name": "vision", "kind": "vision"}], cell=CELL,
+                            data_dir=tmp_path / "data")
+    with router_process(port):
+        dep = load_deployment(path)
+        proc = start_process(path, "vision")
+        try:
+            with Bus.open(dep.zenoh, cell=CELL, process="probe", alive=False) as bus:
+                states: list[SafetyState] = []
+                bus.subscribe(keys.safety(CELL), SafetyState, states.append)
+                assert wait_until(lambda: len(states) >= 2, 60), "the vision process published no SafetyState"
+        finally:
+            stop_process(proc)
