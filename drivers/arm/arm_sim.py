@@ -36,6 +36,7 @@ class SimArm(Arm):
         self._servo_q = np.zeros(6)
         self._servo_dq = np.zeros(6)
         self._servo_t = 0.0
+        self._servo_ddq = np.zeros(6)
         self._brake_q = np.zeros(6)
         self._brake_v = np.zeros(6)
         self._brake_a = STOP_DECEL
@@ -77,13 +78,14 @@ class SimArm(Arm):
 
     def _send_servo(self, q: np.ndarray, dq: np.ndarray | None) -> None:
         now = self._now()
+        period = now - self._servo_t
+        streaming = self._mode == "servo" and 0.0 < period < 4.0 / self.features.rate_hz
         if dq is None:
-            period = now - self._servo_t
-            if self._mode == "servo" and 0.0 < period < 4.0 / self.features.rate_hz:
-                dq = (q - self._servo_q) / period
-            else:
-                dq = np.zeros(6)
-        self._servo_q, self._servo_dq, self._servo_t = q.copy(), np.asarray(dq, dtype=float).copy(), now
+            dq = (q - self._servo_q) / period if streaming else np.zeros(6)
+        dq = np.asarray(dq, dtype=float)
+        # acceleration of the stream (backward difference), for the inertial feed-forward
+        self._servo_ddq = (dq - self._servo_dq) / period if streaming else np.zeros(6)
+        self._servo_q, self._servo_dq, self._servo_t = q.copy(), dq.copy(), now
         self._mode = "servo"
 
     def _start_brake(self, decel: np.ndarray) -> None:
@@ -119,8 +121,11 @@ class SimArm(Arm):
         if self._mode == "servo":
             self.watchdog_tick()
             if self._mode == "servo":
-                ahead = min(w.time - self._servo_t, 1.0 / self.features.rate_hz)
-                w.arm.set_target(self._servo_q + self._servo_dq * max(ahead, 0.0), self._servo_dq)
+                # extrapolate the stream by at most one controller period (servoj-like lookahead)
+                ahead = max(min(w.time - self._servo_t, 1.0 / self.features.rate_hz), 0.0)
+                a = self._servo_ddq
+                w.arm.set_target(self._servo_q + self._servo_dq * ahead + 0.5 * a * ahead * ahead,
+                                 self._servo_dq + a * ahead, a)
             else:
                 self.watchdog_fired += 1
         if self._mode == "trajectory":

@@ -140,6 +140,10 @@ def build_mjcf(cell: Cell) -> str:
     _add_tools(wb, cell)
     _add_person(wb, cell)
     _add_cameras(wb, cell)
+    # a calibration marker (mocap, parked under the floor): tests place it to check camera models
+    marker = ET.SubElement(wb, "body", name="marker", mocap="true", pos="0 0 -1")
+    ET.SubElement(marker, "geom", {"class": "visual"}, name="marker", type="sphere", size="0.008",
+                  rgba="1 0 0 1", group="0")
 
     act = ET.SubElement(root, "actuator")
     for j, kp, kv in zip(JOINT_NAMES, KP, KV):

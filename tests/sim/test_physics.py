@@ -1,0 +1,172 @@
+"""Physics of the simulated cell: servo tracking, tool changer, suction, FT payload, wire tension."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from drivers.sim.motion import go_linear, go_to
+
+
+def _mount(rig, tool: str) -> None:  # noqa: ANN001
+    R = rig.world.cell.tools[tool].rack_pose
+    above = R.copy()
+    above[2, 3] += 0.15
+    go_to(rig.world, rig.arm, above, 2.0, kin=rig.kin)
+    go_linear(rig.world, rig.arm, R, 1.5, kin=rig.kin)
+    st = rig.tc.lock()
+    assert st.tool == tool, st
+    go_linear(rig.world, rig.arm, above, 1.5, kin=rig.kin)
+
+
+def test_arm_tracks_servo_stream_within_1mm(rig) -> None:  # noqa: ANN001
+    w, arm, kin = rig.world, rig.arm, rig.kin
+    q0 = w.cell.home_q.copy()
+    A = np.array([0.3, -0.15, 0.2, 0.3, 0.3, 0.5])
+    W = 2 * np.pi * 0.3
+    period = 1.0 / arm.features.rate_hz
+    steps = int(round(period / w.dt))
+    errs = []
+    for i in range(1, int(3.0 / period)):
+        t = i * period
+        arm.servo(q0 + A * (1 - np.cos(W * t)))  # positions only, as a servoj stream
+        for _ in range(steps):
+            w.step()
+            # compare with the commanded stream at the same instant
+            errs.append(np.linalg.norm(kin.fk(q0 + A * (1 - np.cos(W * w.time)))[:3, 3] - w.flange_pose()[:3, 3]))
+    assert max(errs[50:]) < 1e-3, f"max TCP error {1000 * max(errs[50:]):.3f} mm"
+
+
+def test_tool_follows_flange_and_is_released_in_rack(rig) -> None:  # noqa: ANN001
+    w = rig.world
+    _mount(rig, "screwdriver")
+    for dz in (0.1, 0.2):
+        T = w.flange_pose()
+        T[:3, 3] += [0.1, -0.1, dz]
+        go_linear(w, rig.arm, T, 1.5, kin=rig.kin)
+        F, Tt = w.flange_pose(), w.object_pose("tool_screwdriver")
+        assert np.linalg.norm(F[:3, 3] - Tt[:3, 3]) < 1e-3
+        assert np.allclose(F[:3, :3], Tt[:3, :3], atol=2e-3)
+    R = w.cell.tools["screwdriver"].rack_pose
+    above = R.copy()
+    above[2, 3] += 0.15
+    go_to(w, rig.arm, above, 2.0, kin=rig.kin)
+    go_linear(w, rig.arm, R, 1.5, kin=rig.kin)
+    st = rig.tc.unlock()
+    assert not st.tool_present and rig.world.tools.tool_in_rack("screwdriver")
+    go_linear(w, rig.arm, above, 1.5, kin=rig.kin)
+    w.advance(0.5)
+    assert np.linalg.norm(w.object_pose("tool_screwdriver")[:3, 3] - R[:3, 3]) < 1e-3
+
+
+def test_unlock_away_from_rack_drops_the_tool(rig) -> None:  # noqa: ANN001
+    _mount(rig, "winding_nozzle")
+    z0 = rig.world.object_pose("tool_winding_nozzle")[2, 3]
+    rig.tc.unlock()
+    rig.world.advance(1.0)
+    assert rig.world.object_pose("tool_winding_nozzle")[2, 3] < z0 - 0.05
+
+
+def _pick_module(rig):  # noqa: ANN001, ANN202
+    w = rig.world
+    tcp = w.cell.tools["vacuum_gripper"].flange_T_tcp
+    M = w.object_pose("module") @ np.diag([1.0, -1.0, -1.0, 1.0])  # TCP z down onto the module top
+    touch = M @ np.linalg.inv(tcp)
+    touch[2, 3] -= 0.002
+    above = touch.copy()
+    above[2, 3] += 0.10
+    go_to(w, rig.arm, above, 2.0, kin=rig.kin)
+    go_linear(w, rig.arm, touch, 1.5, kin=rig.kin)
+    rig.tc.vacuum(True)
+    w.advance(0.5)
+    return above
+
+
+def test_suction_lifts_module_and_drops_it(rig) -> None:  # noqa: ANN001
+    w = rig.world
+    _mount(rig, "vacuum_gripper")
+    z_rest = w.object_pose("module")[2, 3]
+    above = _pick_module(rig)
+    assert rig.tc.state().part_held
+    go_linear(w, rig.arm, above, 2.0, kin=rig.kin)
+    assert w.object_pose("module")[2, 3] > z_rest + 0.09
+    st = rig.tc.vacuum(False)
+    assert not st.part_held
+    w.advance(1.0)
+    assert abs(w.object_pose("module")[2, 3] - z_rest) < 0.005  # fell back onto its tray
+
+
+def test_ft_reads_held_payload_within_5_percent(rig) -> None:  # noqa: ANN001
+    w = rig.world
+    _mount(rig, "vacuum_gripper")
+    rig.world.advance(0.3)
+    rig.ft.zero()
+    above = _pick_module(rig)
+    go_linear(w, rig.arm, above, 2.0, kin=rig.kin)
+    w.advance(0.5)
+    f = rig.ft.read().force
+    weight = w.cell.door.module_mass * 9.81
+    assert abs(np.linalg.norm(f) - weight) / weight < 0.05, f
+    # the force points along gravity, expressed in the sensor (flange) frame
+    g_sensor = w.flange_pose()[:3, :3].T @ np.array([0.0, 0.0, -1.0])
+    assert np.dot(f / np.linalg.norm(f), g_sensor) > 0.99
+
+
+def test_ft_sees_the_tool_weight(rig) -> None:  # noqa: ANN001
+    rig.world.advance(0.2)
+    rig.ft.zero()
+    _mount(rig, "screwdriver")
+    rig.world.advance(0.5)
+    m = rig.world.cell.tools["screwdriver"].mass
+    assert abs(np.linalg.norm(rig.ft.read().force) - m * 9.81) / (m * 9.81) < 0.05
+
+
+def test_tension_rises_when_nozzle_pulls_and_wire_breaks(rig) -> None:  # noqa: ANN001
+    w = rig.world
+    _mount(rig, "winding_nozzle")
+    w.wire_clamp()
+    assert rig.tension.read().state == "slack"
+    T = w.flange_pose()
+    T[:3, 3] += [0.0, 0.0, 0.10]  # pull slowly: 10 cm in 2 s
+    go_linear(w, rig.arm, T, 2.0, n=20, kin=rig.kin, settle=0.0)
+    slow_max = w.wire.max_tension
+    brake = w.cell.wire.brake_tension_n
+    assert brake < slow_max < w.cell.wire.breaking_load_n
+    w.advance(1.0)
+    assert rig.tension.read().tension_n <= brake + 0.01  # brake holds the settled wire at <= brake tension
+    T[:3, 3] += [0.0, 0.0, -0.05]  # move back: the wire goes slack
+    go_linear(w, rig.arm, T, 1.0, kin=rig.kin)
+    assert rig.tension.read().state == "slack"
+    w.wire.brake_locked = True  # a jammed spool: pulling now stretches the wire until it breaks
+    T[:3, 3] += [0.0, 0.0, 0.10]
+    go_linear(w, rig.arm, T, 1.5, kin=rig.kin)
+    r = rig.tension.read()
+    assert r.state == "broken" and w.wire.max_tension > w.cell.wire.breaking_load_n
+
+
+def test_fast_pull_breaks_the_wire(rig) -> None:  # noqa: ANN001
+    w = rig.world
+    _mount(rig, "winding_nozzle")
+    w.wire_clamp()
+    T = w.flange_pose()
+    T[:3, 3] += [0.0, -0.35, 0.0]
+    go_linear(w, rig.arm, T, 0.5, n=10, kin=rig.kin)
+    assert rig.tension.read().state == "broken"
+
+
+def test_seed_makes_episodes_deterministic() -> None:
+    from drivers.sim.world import World
+
+    a, b, c = World(seed=7), World(seed=7), World(seed=8)
+    pa, pb, pc = a.randomize_episode(), b.randomize_episode(), c.randomize_episode()
+    assert np.allclose(pa["door"], pb["door"]) and np.allclose(pa["module"], pb["module"])
+    assert not np.allclose(pa["module"], pc["module"])
+    a.advance(0.5)
+    b.advance(0.5)
+    assert np.array_equal(a.data.qpos, b.data.qpos)
+    nominal = a.cell.door.module_nominal_pose
+    d = pa["module"][:3, 3] - nominal[:3, 3]
+    assert 0 < np.linalg.norm(d[:2]) <= a.cell.door.module_randomize["xy_m"] * np.sqrt(2) + 1e-9
+    # the module rests where it was put (on its tray), the door stays on its fixture
+    assert np.linalg.norm(a.object_pose("module")[:3, 3] - pa["module"][:3, 3]) < 0.003
+    for w in (a, b, c):
+        w.close()
