@@ -142,7 +142,7 @@ def build_mjcf(cell: Cell) -> str:
     _add_cameras(wb, cell)
     # a calibration marker (mocap, parked under the floor): tests place it to check camera models
     marker = ET.SubElement(wb, "body", name="marker", mocap="true", pos="0 0 -1")
-    ET.SubElement(marker, "geom", {"class": "visual"}, name="marker", type="sphere", size="0.008",
+    ET.SubElement(marker, "geom", {"class": "visual"}, name="marker", type="sphere", size="0.015",
                   rgba="1 0 0 1", group="0")
 
     act = ET.SubElement(root, "actuator")
