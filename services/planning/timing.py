@@ -37,13 +37,53 @@ class TimedTrajectory:
 
 
 def densify(path: np.ndarray, step: float) -> np.ndarray:
-    """Insert points along each straight segment so that no joint moves more than ``step`` between points."""
+    """Points along the polyline spaced between step/2 and step (max joint displacement): long segments
+    are subdivided, runs of closer points (e.g. a Cartesian path sampled every few mm) are thinned.
+    Even spacing keeps the spline's curvature resolvable by toppra's grid (mixed spacing made toppra
+    overshoot acceleration limits 2x at the junction of an RRT path and a dense Cartesian tail)."""
     out = [path[0]]
     for a, b in zip(path[:-1], path[1:]):
         n = max(1, int(np.ceil(np.max(np.abs(b - a)) / step)))
         for s in np.linspace(0.0, 1.0, n + 1)[1:]:
             out.append(a + s * (b - a))
-    return np.array(out)
+    kept = [out[0]]
+    for p in out[1:-1]:
+        if np.max(np.abs(p - kept[-1])) >= 0.5 * step:
+            kept.append(p)
+    if len(out) > 1:
+        if len(kept) > 1 and np.max(np.abs(out[-1] - kept[-1])) < 0.5 * step:
+            kept[-1] = out[-1]
+        else:
+            kept.append(out[-1])
+    return np.array(kept)
+
+
+def concatenate(parts: list[TimedTrajectory]) -> TimedTrajectory:
+    """One trajectory from pieces that each start and end at rest (the arm stops at each junction)."""
+    if not parts:
+        raise ValidationFailed("expected at least one trajectory piece")
+    ts, qs, qds, qdds = [parts[0].t], [parts[0].q], [parts[0].qd], [parts[0].qdd]
+    t_end = parts[0].duration
+    for p in parts[1:]:
+        ts.append(p.t[1:] + t_end)
+        qs.append(p.q[1:])
+        qds.append(p.qd[1:])
+        qdds.append(p.qdd[1:])
+        t_end += p.duration
+    return TimedTrajectory(np.concatenate(ts), np.vstack(qs), np.vstack(qds), np.vstack(qdds))
+
+
+def time_parameterize_segments(paths: list[np.ndarray], vel_limits: np.ndarray, acc_limits: np.ndarray,
+                               steps: list[float] | None = None, dt: float = 0.008) -> TimedTrajectory:
+    """Time each path separately (rest to rest, e.g. transfer, approach, insertion) and join them.
+
+    ``steps`` are the densify steps per path (finer for paths that follow curves closely)."""
+    steps = steps or [0.05] * len(paths)
+    if len(steps) != len(paths):
+        raise ValidationFailed(f"expected one densify step per path, got {len(steps)} for {len(paths)}")
+    parts = [time_parameterize(p, vel_limits, acc_limits, dt=dt, densify_step=s)
+             for p, s in zip(paths, steps) if len(p) > 1]
+    return concatenate(parts)
 
 
 def time_parameterize(path: np.ndarray, vel_limits: np.ndarray, acc_limits: np.ndarray, dt: float = 0.008,

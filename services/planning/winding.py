@@ -38,7 +38,9 @@ EntryExitProvider = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndar
 
 @dataclass(frozen=True)
 class GeometricEntryExit:
-    """Entry on the circle of radius ``radius`` facing the previous position; exit at the same point."""
+    """Entry on the circle of radius ``radius`` facing the previous position; exit at the same point.
+
+    (:func:`pole_winding_path` moves the exit of this default to the side facing the next pole.)"""
 
     radius: float
 
@@ -101,7 +103,12 @@ class PoleWindingPath:
 def pole_winding_path(grid: Grid, sequence: Sequence[int], start_xy: Sequence[float], end_xy: Sequence[float],
                       radius: float | None = None, turns: float = 2.0, ccw: bool = True, step: float = 0.002,
                       provider: EntryExitProvider | None = None, object_size: float | None = None) -> PoleWindingPath:
-    """Tool path winding ``turns`` times around each pole of ``sequence`` in order (two turns by default)."""
+    """Tool path winding ``turns`` times around each pole of ``sequence`` in order (two turns by default).
+
+    With the default (geometric) provider the exit is on the side facing the next pole (or the end
+    position), so the transit leaves tangentially between the poles instead of crossing the pole just
+    wound; the sweep is ``turns`` full turns plus the arc from entry to exit in the winding sense.
+    """
     if not sequence:
         raise ValidationFailed("expected at least one pole to wind around")
     if len(set(sequence)) != len(sequence):
@@ -111,6 +118,7 @@ def pole_winding_path(grid: Grid, sequence: Sequence[int], start_xy: Sequence[fl
     radius = 0.33 * grid.pitch if radius is None else radius
     if not 0 < radius < 0.5 * grid.pitch:
         raise ValidationFailed(f"winding radius must be in (0, pitch/2 = {grid.pitch / 2}), got {radius}")
+    geometric = provider is None
     provider = provider or GeometricEntryExit(radius)
     beta = np.full(2, 2 * radius if object_size is None else object_size)
     pos = np.asarray(start_xy, float)
@@ -118,9 +126,12 @@ def pole_winding_path(grid: Grid, sequence: Sequence[int], start_xy: Sequence[fl
     segments = []
     sign = 1.0 if ccw else -1.0
     n = 1
-    for p in sequence:
+    targets = [grid.pole_xy(p) for p in sequence[1:]] + [np.asarray(end_xy, float)]
+    for p, nxt in zip(sequence, targets):
         c = grid.pole_xy(p)
         entry, exit_ = provider(pos - c, beta)
+        if geometric:
+            exit_ = provider(nxt - c, beta)[0]
         a0, r0 = math.atan2(entry[1], entry[0]), float(np.linalg.norm(entry))
         a1, r1 = math.atan2(exit_[1], exit_[0]), float(np.linalg.norm(exit_))
         extra = ((a1 - a0) * sign) % (2 * math.pi)

@@ -23,10 +23,14 @@ def test_two_turns_around_each_pole_entering_from_the_previous_side():
     p = pole_winding_path(g, [7, 9, 19], start_xy=(-0.1, 0.06), end_xy=(0.4, 0.4))
     assert [s[0] for s in p.segments] == [7, 9, 19]
     prev = np.array([-0.1, 0.06])
-    for pole, i0, i1 in p.segments:
+    nexts = [g.pole_xy(9), g.pole_xy(19), np.array([0.4, 0.4])]
+    for (pole, i0, i1), nxt in zip(p.segments, nexts):
         c = g.pole_xy(pole)
         seg = p.xy[i0:i1 + 1]
-        assert _swept_turns(seg, c) == pytest.approx(2.0, abs=0.05)
+        assert 2.0 - 0.02 <= _swept_turns(seg, c) < 3.0  # two full turns, then on to the exit side
+        ex = seg[-1] - c
+        v = (nxt - c) / np.linalg.norm(nxt - c)
+        assert ex @ v / np.linalg.norm(ex) > 0.99  # leaves from the side facing the next pole
         r = np.linalg.norm(seg - c, axis=1)
         assert np.all(r > 0.3 * g.pitch) and np.all(r < 0.5 * g.pitch)
         entry = seg[0] - c

@@ -1,0 +1,145 @@
+"""RPC request/reply models of the planning service.
+
+Keys: ``keys.rpc(cell, "planning", method)`` for the methods in :data:`RPC_METHODS`; execution progress
+is published as :class:`ExecuteProgress` on :func:`progress_key`. Poses are 4x4 homogeneous matrices in
+the cell's world frame (``NDArray``), joint vectors are lists of 6 radians. Errors come back as the
+caller-side ``shared.errors`` classes: ``Unreachable`` (IK has no solution; ``details.residual``),
+``InCollision`` (start/goal/segment collides; ``details.contacts``), ``PlanningTimeout``,
+``LimitViolation``, ``ValidationFailed`` (bad request), ``NotFound`` (unknown tool or plan id).
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar, Literal
+
+from pydantic import Field
+
+from shared.messages import Message, NDArray, keys
+
+Joints = list[float]
+
+
+class IkRequest(Message):
+    """Joint configuration placing the TCP of ``tool`` (or the flange) at ``pose``, nearest ``q_seed``."""
+
+    schema_name: ClassVar[str] = "flexcell.planning.IkRequest"
+    pose: NDArray = Field(description="4x4 world_T_tcp")
+    q_seed: Joints | None = Field(default=None, description="stay near this configuration (default: home)")
+    tool: str | None = Field(default=None, description="tool whose TCP is meant; default: the mounted tool")
+    check_collision: bool = True
+
+
+class IkReply(Message):
+    schema_name: ClassVar[str] = "flexcell.planning.IkReply"
+    q: Joints
+    n_solutions: int = Field(description="how many of the 8 closed-form solutions exist within limits")
+
+
+class TrajectoryMsg(Message):
+    """A timed joint trajectory sampled every ``dt`` (positions, velocities) and the waypoints it follows."""
+
+    schema_name: ClassVar[str] = "flexcell.planning.Trajectory"
+    plan_id: str
+    t: NDArray = Field(description="(n,) seconds from the start")
+    q: NDArray = Field(description="(n, 6) joint positions [rad]")
+    qd: NDArray = Field(description="(n, 6) joint velocities [rad/s]")
+    waypoints: NDArray = Field(description="(m, 6) the collision-checked joint path")
+    duration_s: float
+    planning_time_s: float
+
+
+class PlanRequest(Message):
+    """Plan from ``q_start`` to a joint goal or a TCP pose goal (exactly one of them)."""
+
+    schema_name: ClassVar[str] = "flexcell.planning.PlanRequest"
+    q_start: Joints
+    q_goal: Joints | None = None
+    pose_goal: NDArray | None = Field(default=None, description="4x4 world_T_tcp goal")
+    tool: str | None = None
+    timeout_s: float = Field(default=2.0, gt=0, le=60)
+    approach_m: float = Field(default=0.0, ge=0, le=0.3,
+                              description="if > 0 and a pose goal: RRT to this far above it, then a straight line down")
+
+
+class PlanReply(Message):
+    schema_name: ClassVar[str] = "flexcell.planning.PlanReply"
+    trajectory: TrajectoryMsg
+
+
+class PlanWindingRequest(Message):
+    """Wind the wire around ``poles`` of the cell's peg grid in order (two turns each by default)."""
+
+    schema_name: ClassVar[str] = "flexcell.planning.PlanWindingRequest"
+    q_start: Joints
+    poles: list[int] = Field(min_length=1)
+    turns: float = Field(default=2.0, gt=0, le=10)
+    radius_m: float | None = Field(default=None, gt=0, description="winding radius (default 1/3 of the pitch)")
+    height_m: float = Field(default=-0.015, ge=-0.045, le=0.1,
+                            description="TCP height relative to the peg tops while winding")
+    tool: str = "winding_nozzle"
+    timeout_s: float = Field(default=5.0, gt=0, le=60)
+
+
+class PlanWindingReply(Message):
+    schema_name: ClassVar[str] = "flexcell.planning.PlanWindingReply"
+    trajectory: TrajectoryMsg
+    xy: NDArray = Field(description="(n, 2) the TCP path over the grid, world frame")
+
+
+class SelectPolesRequest(Message):
+    """Fig. 14 pole selection on a tracked (x, y) trajectory; grid from the request or the cell."""
+
+    schema_name: ClassVar[str] = "flexcell.planning.SelectPolesRequest"
+    xy: NDArray = Field(description="(n, 2) tool positions [m]")
+    rows: int | None = Field(default=None, ge=1)
+    cols: int | None = Field(default=None, ge=1)
+    pitch: float | None = Field(default=None, gt=0)
+    origin_xy: list[float] | None = Field(default=None, min_length=2, max_length=2)
+    method: Literal["paper", "circling"] = "paper"
+
+
+class SelectPolesReply(Message):
+    schema_name: ClassVar[str] = "flexcell.planning.SelectPolesReply"
+    poles: list[int]
+    threshold: int
+    counts: list[int] = Field(description="samples per pole 1..n after still-point removal")
+
+
+class ExecuteRequest(Message):
+    """Stream a planned trajectory (by ``plan_id``) to the arm driver."""
+
+    schema_name: ClassVar[str] = "flexcell.planning.ExecuteRequest"
+    plan_id: str
+    speed_scale: float = Field(default=1.0, gt=0, le=1.0, description="slow the trajectory down (time scaling)")
+
+
+class ExecuteReply(Message):
+    schema_name: ClassVar[str] = "flexcell.planning.ExecuteReply"
+    plan_id: str
+    completed: bool
+    duration_s: float
+    samples_sent: int
+
+
+class ExecuteProgress(Message):
+    """Published while a plan executes."""
+
+    schema_name: ClassVar[str] = "flexcell.planning.ExecuteProgress"
+    plan_id: str
+    fraction: float = Field(ge=0, le=1)
+    t: float
+    state: Literal["running", "done", "stopped"]
+
+
+RPC_METHODS: dict[str, tuple[type[Message], type[Message]]] = {
+    "ik": (IkRequest, IkReply),
+    "plan": (PlanRequest, PlanReply),
+    "plan_winding": (PlanWindingRequest, PlanWindingReply),
+    "select_poles": (SelectPolesRequest, SelectPolesReply),
+    "execute": (ExecuteRequest, ExecuteReply),
+}
+
+
+def progress_key(cell: str) -> str:
+    """``flexcell/<cell>/planning/progress``."""
+    return keys.topic(cell, "planning", "progress")

@@ -1,0 +1,38 @@
+"""The planning process: RPCs ik, plan, plan_winding, select_poles, execute on
+``keys.rpc(cell, "planning", method)``; execution streams ServoTarget to ``keys.arm_servo(cell)`` and
+publishes :class:`services.planning.api.ExecuteProgress` on ``api.progress_key(cell)``; the arm's state
+(``keys.arm_state(cell)``) tells it where the arm is and which tool it holds.
+
+Options (the process's table in the deployment file): ``cell`` - path of the cell description
+(default deploy/cell.toml), ``margin_m`` - obstacle inflation for joint plans (default 0.01).
+"""
+
+from __future__ import annotations
+
+from services.planning.api import RPC_METHODS, progress_key
+from services.planning.service import PlanningService
+from shared.cell import load_cell
+from shared.messages import ArmState, keys
+from shared.processes import ProcessContext
+
+
+def run(ctx: ProcessContext) -> None:
+    bus = ctx.bus
+    if bus is None:
+        raise RuntimeError("the planning process needs a bus")
+    cell = load_cell(ctx.options.get("cell"))
+    svc = PlanningService(
+        cell,
+        margin=float(ctx.options.get("margin_m", 0.01)),
+        send_servo=lambda m: bus.publish(keys.arm_servo(ctx.cell), m, reliable=False),
+        publish_progress=lambda m: bus.publish(progress_key(ctx.cell), m),
+    )
+    sub = bus.subscribe(keys.arm_state(ctx.cell), ArmState, svc.on_arm_state)
+    for method, (req_type, _reply) in RPC_METHODS.items():
+        bus.serve(keys.rpc(ctx.cell, "planning", method), req_type, getattr(svc, method))
+    ctx.log.info("planning: serving %s", sorted(RPC_METHODS))
+    try:
+        ctx.stop.wait()
+    finally:
+        svc.stop_event.set()
+        sub.close()

@@ -1,0 +1,246 @@
+"""The planning service's logic, independent of the bus: ik, plan, plan_winding, select_poles, execute.
+
+:mod:`services.planning.main` wires it to Zenoh. Collision checkers are built per held tool (the tool's
+geometry on the flange) and cached; joint plans use obstacles inflated by ``margin`` (1 cm), the
+winding motion between the pegs a tighter ``winding_margin`` (3 mm) because the nozzle works close to
+the pegs by design. Plans are kept (most recent ``keep_plans``) so that ``execute`` can refer to them
+by id.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+from collections import OrderedDict
+from collections.abc import Callable
+
+import numpy as np
+
+from services.planning import api
+from services.planning.cartesian import cartesian_line
+from services.planning.collision import CollisionChecker
+from services.planning.ik_ur import UrAnalyticIK
+from services.planning.kinematics import Kinematics
+from services.planning.poles import Grid, pole_stats, select_poles, select_poles_circling
+from services.planning.rrt import PlanResult, RrtConnectPlanner
+from services.planning.timing import TimedTrajectory, time_parameterize_segments
+from services.planning.winding import pole_winding_path
+from shared.errors import DeviceError, InCollision, NotFound, Unreachable, ValidationFailed
+from shared.messages import ArmState, ServoTarget
+
+TOOL_DOWN = np.diag([1.0, -1.0, -1.0])
+
+
+def tool_down_pose(x: float, y: float, z: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = TOOL_DOWN
+    T[:3, 3] = (x, y, z)
+    return T
+
+
+class PlanningService:
+    """Holds the cell's kinematics, collision models per tool, the planner and recent plans."""
+
+    def __init__(self, cell, margin: float = 0.01, winding_margin: float = 0.003, keep_plans: int = 32,
+                 send_servo: Callable[[ServoTarget], None] | None = None,
+                 publish_progress: Callable[[api.ExecuteProgress], None] | None = None) -> None:
+        self.cell = cell
+        self.kin = Kinematics(world_T_base=cell.robot_base)
+        self.ik_solver = UrAnalyticIK(self.kin)
+        self.margin, self.winding_margin = margin, winding_margin
+        self._checkers: dict[tuple[str | None, float], CollisionChecker] = {}
+        self._plans: OrderedDict[str, TimedTrajectory] = OrderedDict()
+        self.keep_plans = keep_plans
+        self.send_servo = send_servo
+        self.publish_progress = publish_progress
+        self.arm_state: ArmState | None = None
+        self.stop_event = threading.Event()
+        self._lock = threading.Lock()
+        self.grid = Grid.from_peg_grid(cell.peg_grid)
+
+    # ------------------------------------------------------------------ helpers
+    def on_arm_state(self, msg: ArmState) -> None:
+        self.arm_state = msg
+
+    def _tool(self, name: str | None) -> str | None:
+        if name is None and self.arm_state is not None:
+            name = self.arm_state.tool
+        if name is not None and name not in self.cell.tools:
+            raise NotFound(f"unknown tool {name!r}: expected one of {sorted(self.cell.tools)}", tool=name)
+        return name
+
+    def _tcp(self, tool: str | None) -> np.ndarray:
+        return np.eye(4) if tool is None else self.cell.tools[tool].flange_T_tcp
+
+    def checker(self, tool: str | None, margin: float | None = None) -> CollisionChecker:
+        m = self.margin if margin is None else margin
+        key = (tool, m)
+        with self._lock:
+            if key not in self._checkers:
+                geo = [] if tool is None else self.cell.tools[tool].geometry
+                self._checkers[key] = CollisionChecker(self.kin, self.cell.obstacles, geo, margin=m)
+            return self._checkers[key]
+
+    def _pose(self, pose: np.ndarray, what: str) -> np.ndarray:
+        T = np.asarray(pose, dtype=float)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValidationFailed(f"{what}: expected a finite 4x4 pose, got shape {T.shape}")
+        R = T[:3, :3]
+        if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            raise ValidationFailed(f"{what}: the rotation part is not a rotation matrix")
+        return T
+
+    def _store(self, traj: TimedTrajectory) -> str:
+        pid = uuid.uuid4().hex[:12]
+        with self._lock:
+            self._plans[pid] = traj
+            while len(self._plans) > self.keep_plans:
+                self._plans.popitem(last=False)
+        return pid
+
+    def _traj_msg(self, paths: list[np.ndarray], planning_time: float, steps: list[float] | None = None) -> api.TrajectoryMsg:
+        """Time the pieces (rest to rest at each junction), keep the plan, build the reply."""
+        traj = time_parameterize_segments(paths, self.kin.vel_limits, self.kin.acc_limits, steps)
+        pid = self._store(traj)
+        waypoints = np.vstack([paths[0]] + [p[1:] for p in paths[1:]])
+        return api.TrajectoryMsg(plan_id=pid, t=traj.t, q=traj.q, qd=traj.qd, waypoints=waypoints,
+                                 duration_s=traj.duration, planning_time_s=planning_time)
+
+    def solve_ik(self, world_T_tcp: np.ndarray, q_seed: np.ndarray, tool: str | None,
+                 checker: CollisionChecker | None) -> tuple[np.ndarray, int]:
+        """Nearest collision-free IK solution (all 8 are tried in order of distance)."""
+        tcp = self._tcp(tool)
+        base_T_flange = self.kin.to_base(world_T_tcp) @ np.linalg.inv(tcp)
+        sols = self.ik_solver.solutions(base_T_flange, q_seed)
+        if len(sols) == 0:
+            self.ik_solver.solve(base_T_flange, q_seed)  # raises Unreachable with the residual
+            raise Unreachable("no IK solution within the joint limits", residual=0.0)
+        if checker is None:
+            return sols[0], len(sols)
+        for s in sols:
+            if not checker.in_collision(s):
+                return s, len(sols)
+        raise InCollision(f"all {len(sols)} IK solutions are in collision, e.g. {checker.contacts(sols[0])}",
+                          contacts=checker.contacts(sols[0]))
+
+    # ------------------------------------------------------------------ RPCs
+    def ik(self, req: api.IkRequest) -> api.IkReply:
+        tool = self._tool(req.tool)
+        seed = self.kin.check_q(req.q_seed) if req.q_seed is not None else self.cell.home_q
+        q, n = self.solve_ik(self._pose(req.pose, "pose"), seed, tool,
+                             self.checker(tool) if req.check_collision else None)
+        return api.IkReply(q=q.tolist(), n_solutions=n)
+
+    def plan(self, req: api.PlanRequest) -> api.PlanReply:
+        if (req.q_goal is None) == (req.pose_goal is None):
+            raise ValidationFailed("expected exactly one of q_goal or pose_goal")
+        tool = self._tool(req.tool)
+        cc = self.checker(tool)
+        q0 = self.kin.check_q(req.q_start)
+        t0 = time.perf_counter()
+        planner = RrtConnectPlanner(cc)
+        tail: np.ndarray | None = None
+        if req.q_goal is not None:
+            qg = self.kin.check_q(req.q_goal)
+        else:
+            goal = self._pose(req.pose_goal, "pose_goal")
+            if req.approach_m > 0:
+                pre = goal.copy()
+                pre[:3, 3] -= req.approach_m * goal[:3, 2]  # back off along the tool axis
+                qg, _ = self.solve_ik(pre, q0, tool, cc)
+                tail = cartesian_line(self.ik_solver, self.checker(tool, self.winding_margin), qg, goal,
+                                      self._tcp(tool))
+            else:
+                qg, _ = self.solve_ik(goal, q0, tool, cc)
+        res: PlanResult = planner.plan(q0, qg, timeout_s=req.timeout_s)
+        paths = [res.path] if tail is None else [res.path, tail]
+        return api.PlanReply(trajectory=self._traj_msg(paths, time.perf_counter() - t0, [0.05, 0.01][:len(paths)]))
+
+    def plan_winding(self, req: api.PlanWindingRequest) -> api.PlanWindingReply:
+        tool = self._tool(req.tool)
+        if tool is None:
+            raise ValidationFailed("winding needs a tool (e.g. 'winding_nozzle')")
+        bad = [p for p in req.poles if not 1 <= p <= self.grid.n_poles]
+        if bad:
+            raise ValidationFailed(f"poles {bad} are not on the {self.grid.rows}x{self.grid.cols} grid "
+                                   f"(expected 1..{self.grid.n_poles})")
+        t0 = time.perf_counter()
+        q0 = self.kin.check_q(req.q_start)
+        tcp = self._tcp(tool)
+        pg = self.cell.peg_grid
+        z_wind = pg.plane_z + req.height_m
+        z_safe = pg.plane_z + 0.06
+        half = 0.5 * np.array([self.grid.pitch, self.grid.pitch])  # between four pegs, clear of all
+        start_xy = self.grid.pole_xy(req.poles[0]) - half
+        end_xy = self.grid.pole_xy(req.poles[-1]) + half
+        wp = pole_winding_path(self.grid, req.poles, start_xy, end_xy, radius=req.radius_m, turns=req.turns)
+        cc, cw = self.checker(tool), self.checker(tool, self.winding_margin)
+        q_above, _ = self.solve_ik(tool_down_pose(*wp.xy[0], z_safe), q0, tool, cc)
+        to_start = RrtConnectPlanner(cc).plan(q0, q_above, timeout_s=req.timeout_s).path
+        down = cartesian_line(self.ik_solver, cw, q_above, tool_down_pose(*wp.xy[0], z_wind), tcp)
+        qs = [down[-1]]
+        for x, y in wp.xy[1:]:
+            q = self.ik_solver.solve_world(tool_down_pose(x, y, z_wind), qs[-1], tcp)
+            if np.max(np.abs(q - qs[-1])) > 0.1:
+                raise Unreachable(f"winding path needs a joint jump of {np.max(np.abs(q - qs[-1])):.3f} rad near "
+                                  f"({x:.3f}, {y:.3f})", residual=float(np.max(np.abs(q - qs[-1]))))
+            qs.append(q)
+        wind = np.array(qs)
+        for a, b in zip(wind[:-1], wind[1:]):
+            if not cw.segment_free(a, b, 0.01):
+                raise InCollision(f"winding path collides: {cw.contacts(b)}", contacts=cw.contacts(b))
+        up = cartesian_line(self.ik_solver, cw, wind[-1], tool_down_pose(*wp.xy[-1], z_safe), tcp)
+        traj = self._traj_msg([to_start, down, wind, up], time.perf_counter() - t0, [0.05, 0.01, 0.004, 0.01])
+        return api.PlanWindingReply(trajectory=traj, xy=wp.xy)
+
+    def select_poles(self, req: api.SelectPolesRequest) -> api.SelectPolesReply:
+        g = self.grid
+        grid = Grid(req.rows or g.rows, req.cols or g.cols, req.pitch or g.pitch,
+                    tuple(req.origin_xy) if req.origin_xy is not None else g.origin_xy)
+        xy = np.asarray(req.xy, dtype=float)
+        fn = select_poles if req.method == "paper" else select_poles_circling
+        poles = fn(xy, grid)
+        st = pole_stats(xy, grid)
+        return api.SelectPolesReply(poles=poles, threshold=st.threshold, counts=st.count_visits[1:].tolist())
+
+    def execute(self, req: api.ExecuteRequest) -> api.ExecuteReply:
+        with self._lock:
+            traj = self._plans.get(req.plan_id)
+        if traj is None:
+            raise NotFound(f"no plan {req.plan_id!r} (plans are kept for the last {self.keep_plans} requests)")
+        if self.send_servo is None:
+            raise DeviceError("no arm to stream to (the service runs without a bus)")
+        if self.arm_state is None:
+            raise DeviceError("no arm state received yet; is the arm driver running?")
+        err = float(np.max(np.abs(np.asarray(self.arm_state.q) - traj.q[0])))
+        if err > 0.05:
+            raise ValidationFailed(f"the arm is {err:.3f} rad away from the plan's start; plan from its current "
+                                   f"configuration")
+        scale = req.speed_scale
+        n = len(traj.t)
+        t_start = time.perf_counter()
+        sent = 0
+        last_report = -1.0
+        self.stop_event.clear()
+        for i in range(n):
+            if self.stop_event.is_set():
+                self._progress(req.plan_id, i / n, traj.t[i], "stopped")
+                return api.ExecuteReply(plan_id=req.plan_id, completed=False, duration_s=time.perf_counter() - t_start,
+                                        samples_sent=sent)
+            target = t_start + traj.t[i] / scale
+            delay = target - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            self.send_servo(ServoTarget(q=traj.q[i].tolist(), dq=(traj.qd[i] * scale).tolist()))
+            sent += 1
+            frac = (i + 1) / n
+            if frac - last_report >= 0.1 or i == n - 1:
+                last_report = frac
+                self._progress(req.plan_id, frac, float(traj.t[i]), "done" if i == n - 1 else "running")
+        return api.ExecuteReply(plan_id=req.plan_id, completed=True, duration_s=time.perf_counter() - t_start,
+                                samples_sent=sent)
+
+    def _progress(self, pid: str, frac: float, t: float, state: str) -> None:
+        if self.publish_progress is not None:
+            self.publish_progress(api.ExecuteProgress(plan_id=pid, fraction=min(1.0, frac), t=t, state=state))

@@ -1,0 +1,108 @@
+"""The planning service's RPC logic without the bus: typed errors, joint/pose goals, winding, execute."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.planning import api
+from services.planning.pole_demos import LAB_PATHS, generate_demo
+from services.planning.rrt import path_is_free
+from services.planning.service import PlanningService, tool_down_pose
+from services.planning.timing import check_limits
+from shared.errors import InCollision, NotFound, Unreachable, ValidationFailed
+from shared.messages import ArmState
+
+
+@pytest.fixture(scope="module")
+def svc(cell):
+    return PlanningService(cell)
+
+
+def test_ik_rpc(svc, cell):
+    r = svc.ik(api.IkRequest(pose=tool_down_pose(0.6, 0.2, 1.0), tool="winding_nozzle"))
+    q = np.array(r.q)
+    T = svc.kin.fk_world(q, cell.tools["winding_nozzle"].flange_T_tcp)
+    assert np.allclose(T[:3, 3], (0.6, 0.2, 1.0), atol=1e-6) and r.n_solutions >= 1
+    assert not svc.checker("winding_nozzle").in_collision(q)
+    with pytest.raises(Unreachable):
+        svc.ik(api.IkRequest(pose=tool_down_pose(2.5, 0.0, 1.0)))
+    with pytest.raises(InCollision):
+        svc.ik(api.IkRequest(pose=tool_down_pose(0.6, 0.2, 0.70), tool="winding_nozzle"))  # inside the table
+    with pytest.raises(NotFound, match="unknown tool"):
+        svc.ik(api.IkRequest(pose=tool_down_pose(0.6, 0.2, 1.0), tool="hammer"))
+    with pytest.raises(ValidationFailed, match="rotation"):
+        svc.ik(api.IkRequest(pose=np.diag([2.0, 1.0, 1.0, 1.0])))
+
+
+def test_plan_joint_and_pose_goal(svc, cell, kin):
+    q0 = cell.home_q
+    r = svc.plan(api.PlanRequest(q_start=q0.tolist(), q_goal=(q0 + [0.8, 0.2, -0.3, 0.1, 0.2, 0.5]).tolist()))
+    tr = r.trajectory
+    assert np.allclose(tr.q[0], q0) and tr.duration_s > 0
+    goal = tool_down_pose(0.7, 0.4, 0.86)
+    r = svc.plan(api.PlanRequest(q_start=q0.tolist(), pose_goal=goal, tool="vacuum_gripper", approach_m=0.1))
+    tcp = cell.tools["vacuum_gripper"].flange_T_tcp
+    end = kin.fk_world(r.trajectory.q[-1], tcp)
+    assert np.allclose(end[:3, 3], goal[:3, 3], atol=1e-5)
+    # the last 10 cm are a straight line down
+    tail = np.array([kin.fk_world(q, tcp)[:3, 3] for q in r.trajectory.waypoints[-15:]])
+    assert np.allclose(tail[:, :2], goal[:2, 3], atol=1e-5)
+    with pytest.raises(ValidationFailed, match="exactly one"):
+        svc.plan(api.PlanRequest(q_start=q0.tolist()))
+
+
+def test_plan_winding_follows_the_poles(svc, cell, kin):
+    r = svc.plan_winding(api.PlanWindingRequest(q_start=cell.home_q.tolist(), poles=[7, 13, 9]))
+    tr = r.trajectory
+    tcp = cell.tools["winding_nozzle"].flange_T_tcp
+    from services.planning.timing import TimedTrajectory
+
+    check_limits(TimedTrajectory(tr.t, tr.q, tr.qd, np.zeros_like(tr.q)), kin.vel_limits, np.full(6, np.inf))
+    P = np.array([kin.fk_world(q, tcp)[:3, 3] for q in tr.q])
+    low = P[:, 2] < cell.peg_grid.plane_z
+    assert low.sum() > 100  # winds below the peg tops
+    # while low, the TCP stays within 2 mm of the planned winding path
+    d = np.min(np.linalg.norm(P[low, None, :2] - r.xy[None], axis=2), axis=1)
+    assert d.max() < 0.002
+    # two turns around each chosen pole
+    for pole in (7, 13, 9):
+        c = svc.grid.pole_xy(pole)
+        near = P[low][np.linalg.norm(P[low, :2] - c, axis=1) < 0.5 * svc.grid.pitch, :2]
+        a = np.unwrap(np.arctan2(near[:, 1] - c[1], near[:, 0] - c[0]))
+        assert abs(a[-1] - a[0]) / (2 * np.pi) > 1.8
+    assert path_is_free(svc.checker("winding_nozzle", svc.winding_margin), tr.q, step=0.005)
+    with pytest.raises(ValidationFailed, match="not on the 5x5 grid"):
+        svc.plan_winding(api.PlanWindingRequest(q_start=cell.home_q.tolist(), poles=[26]))
+
+
+def test_select_poles_rpc(svc):
+    d = generate_demo(LAB_PATHS[0], np.random.default_rng(2))
+    r = svc.select_poles(api.SelectPolesRequest(xy=d.xy, rows=5, cols=5, pitch=0.06, origin_xy=[0, 0]))
+    assert tuple(r.poles) == d.sequence and len(r.counts) == 25 and r.threshold <= 40
+    # the cell's own grid by default: the same demo shifted onto it
+    shifted = d.xy + svc.grid.origin_xy
+    assert tuple(svc.select_poles(api.SelectPolesRequest(xy=shifted, method="circling")).poles) == d.sequence
+    with pytest.raises(ValidationFailed):
+        svc.select_poles(api.SelectPolesRequest(xy=np.zeros((3, 3))))
+
+
+def test_execute_streams_and_reports(cell):
+    sent, progress = [], []
+    s = PlanningService(cell, send_servo=sent.append, publish_progress=progress.append)
+    q0 = cell.home_q
+    r = s.plan(api.PlanRequest(q_start=q0.tolist(), q_goal=(q0 + [0.05, 0, 0, 0, 0, 0.05]).tolist()))
+    pid = r.trajectory.plan_id
+    with pytest.raises(Exception, match="no arm state"):
+        s.execute(api.ExecuteRequest(plan_id=pid))
+    s.on_arm_state(ArmState(joint_names=[], q=(q0 + 0.5).tolist(), dq=[0] * 6, tau=[0] * 6, tcp_pose=[0] * 7))
+    with pytest.raises(ValidationFailed, match="away from the plan's start"):
+        s.execute(api.ExecuteRequest(plan_id=pid))
+    s.on_arm_state(ArmState(joint_names=[], q=q0.tolist(), dq=[0] * 6, tau=[0] * 6, tcp_pose=[0] * 7))
+    rep = s.execute(api.ExecuteRequest(plan_id=pid))
+    assert rep.completed and rep.samples_sent == len(r.trajectory.t) == len(sent)
+    assert np.allclose(sent[-1].q, r.trajectory.q[-1])
+    assert rep.duration_s >= r.trajectory.duration_s * 0.9
+    assert progress[-1].state == "done" and progress[-1].fraction == 1.0
+    with pytest.raises(NotFound):
+        s.execute(api.ExecuteRequest(plan_id="nope"))
