@@ -4,7 +4,8 @@ Subscribes to the camera drivers' frames (``keys.camera(cell, name, "rgb"|"depth
 per camera, serves the RPCs of ``services.vision.api`` under ``keys.rpc(cell, "vision", <method>)`` and
 publishes ``SafetyState`` on ``keys.safety(cell)`` for every depth frame (and at ``safety_hz`` when
 frames are missing). Options (deployment process table): ``stereo = ["left", "right"]``, ``depth =
-"depth"``, ``safety_hz = 10``, ``zone_radius_m`` (default: the cell's danger zone), ``stale_stop_s = 1.0``.
+"depth"``, ``safety_hz = 10``, ``zone_radius_m`` (default: the cell's danger zone), ``stale_stop_s = 1.0``,
+``arm_filter = true`` (points near the arm, from ``ArmState`` and the UR10 model, are not a person).
 
 Servoing needs a camera that moves with the arm; ``servo_to_object`` moves it by calling the RPC named by
 option ``servo_move_rpc = "<service>/<method>"`` (e.g. "planning/move_camera") with
@@ -22,11 +23,11 @@ from typing import Any
 import numpy as np
 
 from shared.errors import NotFound, Unreachable, ValidationFailed
-from shared.messages import Ack, CameraFrame, SafetyState, keys
+from shared.messages import Ack, ArmState, CameraFrame, SafetyState, keys
 from services.vision import api, se3
 from services.vision.camera import PinholeCamera, StereoRig
 from services.vision.locate import locate_object
-from services.vision.safety import SafetyMonitor, Zone
+from services.vision.safety import SafetyMonitor, Zone, arm_filter
 from services.vision.servo import servo
 from services.vision.stereo_model import ObjectModel, train_object
 from services.vision.templates import find_templates
@@ -64,6 +65,24 @@ class VisionService:
         self.track_pairs = 0
         self.track_t0: int | None = None
         self.pending: dict[int, CameraFrame] = {}
+        self.arm_q: np.ndarray | None = None
+        self._kin: Any = None
+        self.use_arm_filter = bool(options.get("arm_filter", True))
+
+    # ----------------------------------------------------------------------------------------- arm
+    def on_arm(self, msg: ArmState) -> None:
+        """Keep the arm's joint positions: the safety monitor must not take the arm for a person."""
+        if len(msg.q) == 6:
+            self.arm_q = np.asarray(msg.q, float)
+
+    def _exclude(self) -> Any:
+        if not self.use_arm_filter or self.arm_q is None:
+            return None
+        if self._kin is None:
+            from services.planning.kinematics import Kinematics
+            from shared.cell import load_cell
+            self._kin = Kinematics(world_T_base=load_cell().robot_base)
+        return arm_filter(self._kin, self.arm_q)
 
     # ----------------------------------------------------------------------------------------- frames
     def on_frame(self, stream: str, msg: CameraFrame) -> None:
@@ -90,6 +109,7 @@ class VisionService:
         if self.monitor is None:
             self.capture_background(msg)
         assert self.monitor is not None
+        self.monitor.exclude = self._exclude()
         d = self.monitor.update(np.asarray(msg.data, np.float32), msg.stamp_ns)
         self.publish_safety(SafetyState(stop=d.stop, zone_clear=d.zone_clear, reason=d.reason,
                                         min_distance_m=d.min_distance_m, source_frame_stamp_ns=msg.stamp_ns))
@@ -274,6 +294,7 @@ def wire(bus: Any, service: VisionService) -> None:
     for cam in sorted(cams):
         bus.subscribe(keys.camera(bus.cell, cam, "rgb"), CameraFrame, lambda m: service.on_frame("rgb", m))
         bus.subscribe(keys.camera(bus.cell, cam, "depth"), CameraFrame, lambda m: service.on_frame("depth", m))
+    bus.subscribe(keys.arm_state(bus.cell), ArmState, service.on_arm)
     rpc = lambda method: keys.rpc(bus.cell, "vision", method)  # noqa: E731
     bus.serve(rpc("train_object"), api.TrainObjectRequest, service.train)
     bus.serve(rpc("locate_object"), api.LocateObjectRequest, service.locate)

@@ -129,3 +129,27 @@ class SafetyMonitor:
             self.stopped, self.reason = False, ""
             return True
         return not self.stopped
+
+
+def arm_filter(kinematics: "object", q: np.ndarray, radius_m: float = 0.2, spacing_m: float = 0.05,
+               tool_length_m: float = 0.25) -> Callable[[np.ndarray], np.ndarray]:
+    """Self-filter for the arm at joint positions ``q``: spheres along the segments joining the model's
+    frame origins (and the flange plus ``tool_length_m`` along its z), in the world frame.
+
+    ``kinematics`` is ``services.planning.kinematics.Kinematics`` (Pinocchio model + world_T_base).
+    """
+    import pinocchio as pin
+
+    kin = kinematics
+    pin.framesForwardKinematics(kin.model, kin.data, np.asarray(q, float))  # type: ignore[attr-defined]
+    W = kin.world_T_base  # type: ignore[attr-defined]
+    # every frame of the (serial) model in tree order: joint and link frames, so the links' lateral
+    # offsets (shoulder, elbow) are covered, not only the joint axes
+    pts = [W[:3, :3] @ kin.data.oMf[i].translation + W[:3, 3] for i in range(len(kin.model.frames))]  # type: ignore[attr-defined]
+    F = kin.fk_world(q)  # type: ignore[attr-defined]
+    pts += [F[:3, 3], F[:3, 3] + F[:3, 2] * tool_length_m]
+    centers = []
+    for a, b in zip(pts[:-1], pts[1:]):
+        n = max(int(np.ceil(np.linalg.norm(b - a) / spacing_m)), 1)
+        centers.extend(a + (b - a) * s for s in np.linspace(0, 1, n + 1))
+    return sphere_filter(np.array(centers), radius_m)

@@ -132,3 +132,69 @@ def find_templates(image: np.ndarray, template: np.ndarray, camera: PinholeCamer
     if expected is not None:
         hits = hits[:expected]
     return locate_hits(hits, camera, depth, plane)
+
+
+def projected_disc_template(camera: PinholeCamera, center: np.ndarray, normal: np.ndarray, radius_m: float,
+                            margin_px: int = 3, inside: int = 15, outside: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """A drawn template of a circular hole as the camera sees it (an ellipse under perspective).
+
+    Returns (template, offset) where offset is the pixel of the hole centre inside the template.
+    """
+    n = np.asarray(normal, float) / np.linalg.norm(normal)
+    a = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+    a /= np.linalg.norm(a)
+    b = np.cross(n, a)
+    ang = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+    rim = center + radius_m * (np.outer(np.cos(ang), a) + np.outer(np.sin(ang), b))
+    uv = camera.project(rim)
+    c_uv = camera.project(center[None])[0]
+    if np.isnan(uv).any():
+        raise ValidationFailed("expected the hole in front of the camera")
+    lo = np.floor(uv.min(axis=0)).astype(int) - margin_px
+    hi = np.ceil(uv.max(axis=0)).astype(int) + margin_px
+    size = hi - lo + 1
+    t = np.full((size[1], size[0]), outside, np.uint8)
+    # 8x supersampled polygon for a smooth rim
+    S = 8
+    big = np.full((size[1] * S, size[0] * S), outside, np.uint8)
+    pts = np.round((uv - lo + 0.5) * S - 0.5).astype(np.int32)
+    cv2.fillPoly(big, [pts], inside, cv2.LINE_AA)
+    t = cv2.resize(big, (size[0], size[1]), interpolation=cv2.INTER_AREA)
+    return t, c_uv - lo
+
+
+def refine_near(image: np.ndarray, template: np.ndarray, offset: np.ndarray, predicted_uv: np.ndarray,
+                search_px: int = 8, threshold: float = 0.6) -> TemplateHit:
+    """Best NCC match of ``template`` within ``search_px`` of a predicted position (coarse-to-fine:
+    the object pose predicts where a screw or hole is, the template fixes it to sub-pixel)."""
+    gray = to_gray(image)
+    th, tw = template.shape
+    x0 = int(round(predicted_uv[0] - offset[0])) - search_px
+    y0 = int(round(predicted_uv[1] - offset[1])) - search_px
+    if x0 < 0 or y0 < 0 or x0 + tw + 2 * search_px > gray.shape[1] or y0 + th + 2 * search_px > gray.shape[0]:
+        raise NotFound(f"expected the predicted feature at ({predicted_uv[0]:.0f}, {predicted_uv[1]:.0f}) inside the image",
+                       reason="outside")
+    win = gray[y0:y0 + th + 2 * search_px, x0:x0 + tw + 2 * search_px]
+    res = cv2.matchTemplate(win, template, cv2.TM_CCOEFF_NORMED)
+    _, score, _, (bx, by) = cv2.minMaxLoc(res)
+    if score < threshold:
+        raise NotFound(f"expected the template near ({predicted_uv[0]:.0f}, {predicted_uv[1]:.0f}) with NCC >= "
+                       f"{threshold:.2f}, best {score:.2f}", reason="template", score=float(score))
+    sx, sy = _subpixel(res, bx, by)
+    return TemplateHit(x0 + sx + offset[0], y0 + sy + offset[1], float(score), 1.0)
+
+
+def find_holes_on_object(image: np.ndarray, camera: PinholeCamera, world_T_object: np.ndarray,
+                         holes_local: np.ndarray, radius_m: float, search_px: int = 8,
+                         threshold: float = 0.6) -> list[TemplateHit]:
+    """Screw holes of a located object: predicted from its pose, fixed by a drawn hole template, placed in
+    the cell on the object's face (holes_local: (N, 3) in the object frame, on its z = const face)."""
+    T = np.asarray(world_T_object, float)
+    n = T[:3, 2]
+    out = []
+    for h in np.asarray(holes_local, float).reshape(-1, 3):
+        c = T[:3, :3] @ h + T[:3, 3]
+        tmpl, off = projected_disc_template(camera, c, n, radius_m)
+        hit = refine_near(image, tmpl, off, camera.project(c[None])[0], search_px, threshold)
+        out.extend(locate_hits([hit], camera, plane=(c, n)))
+    return out
