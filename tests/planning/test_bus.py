@@ -1,0 +1,95 @@
+"""The planning process over a real Zenoh router on loopback: RPCs, typed errors, execute streaming."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.planning import api
+from services.planning.pole_demos import LAB_PATHS, generate_demo
+from services.planning.service import tool_down_pose
+from shared.bus import Bus
+from shared.cell import load_cell
+from shared.errors import InCollision, Unreachable, ValidationFailed
+from shared.messages import ArmState, ServoTarget, keys
+from shared.settings import load_deployment
+from shared.testing_bus import free_port, router_process, start_process, stop_process, wait_until, write_deployment
+
+CELL = "plantest"
+
+
+@pytest.fixture
+def deployment(tmp_path: Path):
+    port = free_port()
+    path = write_deployment(tmp_path / "deploy.toml", port, [{"name": "planning", "kind": "planning"}],
+                            cell=CELL, data_dir=tmp_path / "data")
+    with router_process(port):
+        yield path
+
+
+def _call(bus: Bus, method: str, req, timeout: float = 30.0):
+    return bus.call(keys.rpc(CELL, "planning", method), req, api.RPC_METHODS[method][1], timeout=timeout)
+
+
+def test_planning_process_over_the_bus(deployment: Path):
+    dep = load_deployment(deployment)
+    cell = load_cell()
+    home = cell.home_q
+    proc = start_process(deployment, "planning")
+    try:
+        with Bus.open(dep.zenoh, cell=CELL, process="fake-arm", alive=False) as bus:
+            servo: list[ServoTarget] = []
+            progress: list[api.ExecuteProgress] = []
+            bus.subscribe(keys.arm_servo(CELL), ServoTarget, servo.append)
+            bus.subscribe(api.progress_key(CELL), api.ExecuteProgress, progress.append)
+            state = {"q": home.tolist()}
+            stop = threading.Event()
+
+            def publish_state() -> None:  # a stand-in arm driver: reports where the last target put it
+                while not stop.is_set():
+                    q = servo[-1].q if servo else state["q"]
+                    bus.publish(keys.arm_state(CELL), ArmState(joint_names=[], q=q, dq=[0.0] * 6, tau=[0.0] * 6,
+                                                               tcp_pose=[0.0] * 7, tool="winding_nozzle"))
+                    time.sleep(0.02)
+
+            t = threading.Thread(target=publish_state, daemon=True)
+            t.start()
+
+            def up() -> bool:
+                try:
+                    _call(bus, "ik", api.IkRequest(pose=tool_down_pose(0.6, 0.2, 1.0)), timeout=2.0)
+                    return True
+                except Exception:  # noqa: BLE001 - not up yet
+                    return False
+
+            assert wait_until(up, 90, 0.3), "planning process did not come up"
+            ik = _call(bus, "ik", api.IkRequest(pose=tool_down_pose(0.6, 0.2, 1.0)))
+            assert len(ik.q) == 6
+            with pytest.raises(Unreachable, match="residual"):
+                _call(bus, "ik", api.IkRequest(pose=tool_down_pose(2.5, 0.0, 1.0)))
+            with pytest.raises(InCollision):
+                _call(bus, "ik", api.IkRequest(pose=tool_down_pose(0.6, 0.2, 0.7)))
+            with pytest.raises(ValidationFailed):
+                _call(bus, "plan", api.PlanRequest(q_start=home.tolist()))
+
+            d = generate_demo(LAB_PATHS[3], np.random.default_rng(4))
+            sel = _call(bus, "select_poles", api.SelectPolesRequest(xy=d.xy, rows=5, cols=5, pitch=0.06, origin_xy=[0, 0]))
+            assert tuple(sel.poles) == d.sequence
+
+            goal = (home + np.array([0.4, 0.1, -0.1, 0.0, 0.1, 0.3])).tolist()
+            plan = _call(bus, "plan", api.PlanRequest(q_start=home.tolist(), q_goal=goal))
+            tr = plan.trajectory
+            assert tr.q.shape[1] == 6 and np.allclose(tr.q[-1], goal, atol=1e-6)
+            rep = _call(bus, "execute", api.ExecuteRequest(plan_id=tr.plan_id), timeout=tr.duration_s + 20)
+            assert rep.completed and rep.samples_sent == len(tr.t)
+            assert wait_until(lambda: len(servo) >= 0.9 * len(tr.t), 5)
+            assert np.allclose(servo[-1].q, goal, atol=1e-6)
+            assert wait_until(lambda: any(p.state == "done" for p in progress), 5)
+            stop.set()
+            t.join(2)
+    finally:
+        stop_process(proc)
