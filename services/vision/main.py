@@ -64,7 +64,7 @@ class VisionService:
         self.track_rows: list[tuple[float, float, float]] = []
         self.track_pairs = 0
         self.track_t0: int | None = None
-        self.pending: dict[int, CameraFrame] = {}
+        self.pending: dict[str, list[CameraFrame]] = {}
         self.arm_q: np.ndarray | None = None
         self._kin: Any = None
         self.use_arm_filter = bool(options.get("arm_filter", True))
@@ -256,17 +256,25 @@ class VisionService:
                                            extraction_s=time.perf_counter() - t0)
 
     def on_tracking_frame(self, msg: CameraFrame) -> None:
+        """Pair left and right frames (same frame_index, else stamps within ``pair_tol_ms``) and track."""
+        tol_ns = int(float(self.opts.get("pair_tol_ms", 30.0)) * 1e6)
         with self.lock:
-            other = self.pending.pop(msg.frame_index, None)
-            if other is None or other.camera == msg.camera:
-                self.pending[msg.frame_index] = msg
-                if len(self.pending) > 8:
-                    self.pending.pop(min(self.pending))
+            other_name = self.stereo[1] if msg.camera == self.stereo[0] else self.stereo[0]
+            others = self.pending.setdefault(other_name, [])  # type: ignore[arg-type]
+            match = next((o for o in others if o.frame_index == msg.frame_index), None)
+            if match is None:
+                near = [o for o in others if abs(o.stamp_ns - msg.stamp_ns) <= tol_ns]
+                match = min(near, key=lambda o: abs(o.stamp_ns - msg.stamp_ns)) if near else None
+            if match is None:
+                mine = self.pending.setdefault(msg.camera, [])  # type: ignore[arg-type]
+                mine.append(msg)
+                del mine[:-4]
                 return
+            others.remove(match)
             tracker = self.tracker
         if tracker is None:
             return
-        left, right = (msg, other) if msg.camera == self.stereo[0] else (other, msg)
+        left, right = (msg, match) if msg.camera == self.stereo[0] else (match, msg)
         p = tracker.locate(np.asarray(left.data), np.asarray(right.data))
         with self.lock:
             self.track_pairs += 1
