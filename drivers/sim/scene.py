@@ -140,6 +140,13 @@ def build_mjcf(cell: Cell) -> str:
     _add_tools(wb, cell)
     _add_person(wb, cell)
     _add_cameras(wb, cell)
+    # the hand-held winding tool of the operator's winding demonstrations (mocap, parked off the table)
+    demo = ET.SubElement(wb, "body", name="demo_tool", mocap="true", pos="-1.5 -1.5 0.05")
+    ET.SubElement(demo, "geom", {"class": "visual"}, name="demo_tool_body", type="cylinder", size="0.014 0.06",
+                  pos="0 0 0.075", rgba="0.95 0.55 0.1 1")
+    ET.SubElement(demo, "geom", {"class": "visual"}, name="demo_tool_tip", type="cylinder", size="0.005 0.0075",
+                  pos="0 0 0.0075", rgba="0.1 0.1 0.9 1")
+    ET.SubElement(demo, "site", name="demo_tool_tip", pos="0 0 0", size="0.003", group="4")
     # a calibration marker (mocap, parked under the floor): tests place it to check camera models
     marker = ET.SubElement(wb, "body", name="marker", mocap="true", pos="0 0 -1")
     ET.SubElement(marker, "geom", {"class": "visual"}, name="marker", type="sphere", size="0.015",

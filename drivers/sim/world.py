@@ -37,7 +37,8 @@ from drivers.sim.wire import Post, Wire  # noqa: E402
 from shared.cell import Cell, CameraSpec, load_cell, make_pose  # noqa: E402
 from shared.errors import NotFound, ValidationFailed  # noqa: E402
 
-OBJECT_NAMES_DOC = "door, module, screw_1..3, coil_frame_<motor>, stator, person, winding_stage, tool_<tool>"
+OBJECT_NAMES_DOC = ("door, module, screw_1..3, coil_frame_<motor>, stator, person, winding_stage, tool_<tool>, "
+                    "demo_tool, marker")
 
 
 @dataclass

@@ -1,0 +1,450 @@
+"""The driver node: serves devices over the bus (process kind ``drivers``).
+
+Deployment options of the process (``[[process]] kind = "drivers"``)::
+
+    devices = ["arm", "ft", "tension", "camera_left", "camera_right", "camera_depth", "toolchanger"]
+    seed = 0                  # sim: episode randomization seed
+    realtime_factor = 1.0     # sim: 1.0 = wall clock; 0 = as fast as possible
+    camera_fps = 15           # publish rate of camera frames (each camera's own fps option wins)
+    depth_cameras = ["camera_depth"]   # which cameras also publish depth frames
+
+For each device (address from ``[devices]``): its stream is published on the key from
+:mod:`shared.messages` at the device rate (ArmState, Wrench, TensionReading, CameraFrame rgb/depth,
+ToolChangerState), its commands are served as RPC on ``keys.rpc(cell, <device name>, <method>)`` with the
+models of :mod:`drivers.api`, and limit violations come back as ``LimitViolation``. The arm follows the
+ServoTarget stream on ``keys.arm_servo`` and stops when it goes quiet (watchdog); a ``SafetyState`` with
+``stop=true`` on ``keys.safety`` puts every arm into a protective stop at once, and a reset is refused while
+the danger zone is not clear. All sim devices share one World that a runner thread steps; with a World
+the node also serves the sim controls (``sim/*``) and the simulated operator (``operator/*``).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from drivers.address import parse_address
+from drivers.api import (ClampWireRequest, CutWireRequest, DemonstrateRequest, DemonstrateWindingRequest, FreedriveRequest,
+                         GetGroundTruthRequest, GetStateRequest, GrabRequest, GroundTruthReply, LockRequest,
+                         ModulePinOffsetsReply, ModulePinOffsetsRequest, MountRequest, MoveJointsReply,
+                         MoveJointsRequest, PersonMoveRequest, ProtectiveStopRequest, RandomizeEpisodeReply,
+                         RandomizeEpisodeRequest, ResetProtectiveStopRequest, ScrewdriverRunReply,
+                         ScrewdriverRunRequest, SetArmQRequest, SetObjectPoseRequest, SetRangeRequest,
+                         SetSpeedScalingRequest, StopRequest, UnlockRequest, UnmountRequest, VacuumRequest,
+                         ZeroReply, ZeroRequest)
+from drivers.arm.base import Arm, ArmStateData
+from drivers.base import Driver
+from drivers.camera.base import Camera, Frame
+from drivers.ft.base import FTSensor
+from drivers.registry import kind_of, open_device
+from drivers.sim.geometry import pose7
+from drivers.tension.base import TensionSensor
+from drivers.toolchanger.base import ToolChanger, ToolChangerStatus
+from shared.errors import ConfigError, DeviceError, FlexcellError, SafetyStop, ValidationFailed
+from shared.messages import (Ack, ArmState, CameraFrame, Message, SafetyState, ServoTarget, TensionReading,
+                             ToolChangerState, WireState, Wrench, keys)
+
+log = logging.getLogger("flexcell.drivers")
+
+
+# ------------------------------------------------------------------------------------------ conversions
+
+
+def arm_state_msg(s: ArmStateData, names: tuple[str, ...]) -> ArmState:
+    return ArmState(joint_names=list(names), q=s.q.tolist(), dq=s.dq.tolist(), tau=s.tau.tolist(),
+                    tcp_pose=pose7(s.tcp_pose), robot_mode=s.robot_mode, safety_mode=s.safety_mode,
+                    speed_scaling=s.speed_scaling, tool=s.tool)
+
+
+def toolchanger_msg(s: ToolChangerStatus) -> ToolChangerState:
+    return ToolChangerState(locked=s.locked, tool_present=s.tool_present, tool=s.tool, vacuum_on=s.vacuum_on,
+                            vacuum_level=float(s.vacuum_level), part_held=s.part_held,
+                            screwdriver_running=s.screwdriver_running,
+                            screwdriver_torque_nm=float(s.screwdriver_torque_nm),
+                            screwdriver_turns=float(s.screwdriver_turns))
+
+
+def frame_msg(f: Frame) -> CameraFrame:
+    return CameraFrame(camera=f.camera, encoding=f.encoding, data=f.data, K=np.asarray(f.K).reshape(9).tolist(),
+                       world_T_camera=np.asarray(f.world_T_camera).reshape(16).tolist(), frame_index=f.index)
+
+
+# ------------------------------------------------------------------------------------------- publishing
+
+
+class Periodic(threading.Thread):
+    """Calls ``fn`` every ``period`` s (wall clock) until stopped; errors are counted and logged once."""
+
+    def __init__(self, name: str, period: float, fn: Callable[[], None]) -> None:
+        super().__init__(name=name, daemon=True)
+        self.period, self.fn = period, fn
+        self.stop_event = threading.Event()
+        self.count = 0
+        self.errors = 0
+
+    def run(self) -> None:
+        nxt = time.perf_counter()
+        while not self.stop_event.is_set():
+            try:
+                self.fn()
+                self.count += 1
+            except Exception as exc:  # noqa: BLE001 - a failing device read must not kill the node
+                self.errors += 1
+                if self.errors in (1, 10, 100, 1000):
+                    log.warning("%s: %s (%d errors)", self.name, exc, self.errors)
+            nxt += self.period
+            delay = nxt - time.perf_counter()
+            if delay > 0:
+                self.stop_event.wait(delay)
+            elif delay < -10 * self.period:
+                nxt = time.perf_counter()  # fell far behind: skip instead of bursting
+
+
+# ------------------------------------------------------------------------------------------------- node
+
+
+class DriverNode:
+    """Opens the devices of a deployment and serves them over one bus."""
+
+    def __init__(self, bus: Any, deployment: Any, options: dict[str, Any]) -> None:
+        self.bus = bus
+        self.cell_name = bus.cell
+        self.deployment = deployment
+        self.options = dict(options)
+        self.devices: dict[str, Driver] = {}
+        self.kinds: dict[str, str] = {}
+        self.world = None
+        self.runner = None
+        self.threads: list[Periodic] = []
+        self.safety_stop = False
+        self.servo_errors = 0
+        self.operator = None
+        self._open()
+
+    # --------------------------------------------------------------------------------------- opening
+    def _open(self) -> None:
+        names = self.options.get("devices") or list(self.deployment.devices)
+        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+            raise ConfigError(f"drivers: option 'devices' must be a list of device names, got {names!r}")
+        addrs = {}
+        for n in names:
+            if n not in self.deployment.devices:
+                raise ConfigError(f"drivers: device {n!r} has no address in [devices] "
+                                  f"(known: {sorted(self.deployment.devices)})")
+            addrs[n] = parse_address(self.deployment.devices[n])
+        if any(a.scheme == "sim" for a in addrs.values()):
+            from drivers.sim.hub import set_shared_world
+            from drivers.sim.runner import WorldRunner
+            from drivers.sim.world import World
+            from shared.cell import load_cell
+
+            cell = load_cell(self.options.get("cell_file"))
+            self.world = World(cell=cell, seed=int(self.options.get("seed", 0)))
+            set_shared_world(self.world)
+            rtf = float(self.options.get("realtime_factor", 1.0))
+            self.runner = WorldRunner(self.world, rtf=None if rtf <= 0 else rtf)
+        for n, a in addrs.items():
+            kind = kind_of(a)
+            kw = {"world": self.world} if a.scheme == "sim" else {}
+            drv = open_device(a, kind=kind, **kw)
+            drv.connect()
+            self.devices[n], self.kinds[n] = drv, kind
+            log.info("opened %s %s (%s)", kind, n, a)
+
+    def _first(self, kind: str) -> Any:
+        for n, k in self.kinds.items():
+            if k == kind:
+                return self.devices[n]
+        raise DeviceError(f"this driver node has no {kind} device")
+
+    # -------------------------------------------------------------------------------------- serving
+    def start(self) -> None:
+        if self.runner is not None:
+            self.runner.start()
+        for name, drv in self.devices.items():
+            getattr(self, f"_serve_{self.kinds[name]}")(name, drv)
+        self.bus.subscribe(keys.safety(self.cell_name), SafetyState, self._on_safety)
+        if self.world is not None:
+            self._serve_sim()
+        for t in self.threads:
+            t.start()
+
+    def _rpc(self, device: str, method: str, req: type[Message], handler: Callable[[Any], Message]) -> None:
+        self.bus.serve(keys.rpc(self.cell_name, device, method), req, handler)
+
+    def _every(self, name: str, rate_hz: float, fn: Callable[[], None]) -> None:
+        self.threads.append(Periodic(name, 1.0 / rate_hz, fn))
+
+    # arm ---------------------------------------------------------------------------------------------
+    def _serve_arm(self, name: str, arm: Arm) -> None:
+        key = keys.arm_state(self.cell_name, name)
+        names = arm.features.joint_names
+        self._every(f"{name}-state", arm.features.rate_hz,
+                    lambda: self.bus.publish(key, arm_state_msg(arm.read_state(), names), reliable=False))
+        if parse_address(str(arm.address)).scheme != "sim":  # the sim runs its watchdog on simulated time
+            self._every(f"{name}-watchdog", 100.0, arm.watchdog_tick)
+
+        def on_servo(msg: ServoTarget) -> None:
+            try:
+                arm.servo(msg.q, msg.dq)
+            except FlexcellError as exc:
+                self.servo_errors += 1
+                if self.servo_errors in (1, 10, 100, 1000):
+                    log.warning("%s: servo target refused: %s (%d refused)", name, exc, self.servo_errors)
+
+        self.bus.subscribe(keys.arm_servo(self.cell_name, name), ServoTarget, on_servo)
+
+        def move(r: MoveJointsRequest) -> MoveJointsReply:
+            if self.safety_stop:
+                raise SafetyStop("the danger zone is not clear; motion refused")
+            dur = arm.move_joints(r.times, r.waypoints)
+            if r.wait:
+                arm.wait_until_idle(timeout=dur + 10.0)
+                return MoveJointsReply(duration_s=dur, q_final=arm.read_state().q.tolist())
+            return MoveJointsReply(duration_s=dur)
+
+        def reset(_: ResetProtectiveStopRequest) -> Ack:
+            if self.safety_stop:
+                raise SafetyStop("the danger zone is not clear (SafetyState.stop is true); reset refused")
+            arm.reset_protective_stop()
+            return Ack()
+
+        self._rpc(name, "move_joints", MoveJointsRequest, move)
+        self._rpc(name, "stop", StopRequest, lambda r: (arm.stop(), Ack())[1])
+        self._rpc(name, "protective_stop", ProtectiveStopRequest, lambda r: (arm.protective_stop(r.reason), Ack())[1])
+        self._rpc(name, "reset_protective_stop", ResetProtectiveStopRequest, reset)
+        self._rpc(name, "freedrive", FreedriveRequest, lambda r: (arm.freedrive(r.enable), Ack())[1])
+        self._rpc(name, "set_speed_scaling", SetSpeedScalingRequest,
+                  lambda r: (arm.set_speed_scaling(r.value), Ack())[1])
+        self._rpc(name, "state", GetStateRequest, lambda r: arm_state_msg(arm.read_state(), names))
+
+    def _on_safety(self, msg: SafetyState) -> None:
+        self.safety_stop = bool(msg.stop)
+        if msg.stop:
+            for n, k in self.kinds.items():
+                if k == "arm":
+                    arm = self.devices[n]
+                    if not arm.in_protective_stop:  # type: ignore[attr-defined]
+                        arm.protective_stop(msg.reason or "danger zone")  # type: ignore[attr-defined]
+                        log.warning("%s: protective stop (%s)", n, msg.reason or "danger zone")
+
+    # ft / tension -----------------------------------------------------------------------------------
+    def _serve_ft(self, name: str, ft: FTSensor) -> None:
+        key = keys.wrench(self.cell_name, name)
+
+        def pub() -> None:
+            w = ft.read()
+            self.bus.publish(key, Wrench(force=w.force.tolist(), torque=w.torque.tolist(), frame=ft.features.frame),
+                             reliable=False)
+
+        self._every(f"{name}-wrench", ft.features.rate_hz, pub)
+        self._rpc(name, "zero", ZeroRequest, lambda r: ZeroReply(bias=ft.zero(r.samples).tolist()))
+        self._rpc(name, "state", GetStateRequest,
+                  lambda r: (lambda w: Wrench(force=w.force.tolist(), torque=w.torque.tolist()))(ft.read()))
+
+    def _serve_tension(self, name: str, ts: TensionSensor) -> None:
+        key = keys.tension(self.cell_name, name)
+
+        def reading() -> TensionReading:
+            r = ts.read()
+            return TensionReading(tension_n=r.tension_n, state=WireState(r.state), wire_out_m=r.wire_out_m,
+                                  range_n=r.range_n)
+
+        self._every(f"{name}-reading", ts.features.rate_hz, lambda: self.bus.publish(key, reading(), reliable=False))
+        self._rpc(name, "set_range", SetRangeRequest, lambda r: (ts.set_range(r.low_n, r.high_n), Ack())[1])
+        self._rpc(name, "state", GetStateRequest, lambda r: reading())
+
+    # cameras ----------------------------------------------------------------------------------------
+    def _serve_camera(self, name: str, cam: Camera) -> None:
+        cam_name = cam.features.name
+        rgb_key = keys.camera(self.cell_name, cam_name, "rgb")
+        depth_key = keys.camera(self.cell_name, cam_name, "depth")
+        depth_on = name in self.options.get("depth_cameras", ["camera_depth"]) and cam.features.has_depth
+        fps = float(cam.address.options.get("fps", self.options.get("camera_fps", cam.features.fps)))
+        if fps <= 0:
+            raise ConfigError(f"drivers: camera_fps must be positive, got {fps}")
+
+        def pub() -> None:
+            self.bus.publish(rgb_key, frame_msg(cam.read(depth=False)), reliable=False)
+            if depth_on:
+                self.bus.publish(depth_key, frame_msg(cam.read(depth=True)), reliable=False)
+
+        self._every(f"{name}-frames", fps, pub)
+        self._rpc(name, "grab", GrabRequest, lambda r: frame_msg(cam.read(depth=r.depth)))
+
+    # tool changer -----------------------------------------------------------------------------------
+    def _serve_toolchanger(self, name: str, tc: ToolChanger) -> None:
+        key = keys.toolchanger(self.cell_name, name)
+        self._every(f"{name}-state", 20.0, lambda: self.bus.publish(key, toolchanger_msg(tc.state()), reliable=False))
+
+        def vacuum(r: VacuumRequest) -> ToolChangerState:
+            tc.vacuum(r.on)
+            if r.wait_s:
+                time.sleep(r.wait_s)
+            return toolchanger_msg(tc.state())
+
+        def run_screwdriver(r: ScrewdriverRunRequest) -> ScrewdriverRunReply:
+            tc.screwdriver_run(r.turns, r.torque_nm)
+            st = tc.state()
+            if r.wait:
+                end = time.monotonic() + r.timeout_s
+                while st.screwdriver_running:
+                    if time.monotonic() > end:
+                        raise DeviceError(f"screwdriver still running after {r.timeout_s} s")
+                    time.sleep(0.01)
+                    st = tc.state()
+            hole = None
+            stopped = False
+            if self.world is not None:
+                job = self.world.tools.screw_job
+                if job is not None:
+                    hole, stopped = job.hole, job.done and job.hole is not None and job.torque >= job.clutch_nm
+            return ScrewdriverRunReply(turns=st.screwdriver_turns, torque_nm=st.screwdriver_torque_nm,
+                                       stopped_on_torque=stopped, engaged_hole=hole)
+
+        def mount(r: MountRequest) -> ToolChangerState:
+            from drivers.macros import mount_tool
+            from drivers.sim.kin import ArmKinematics
+
+            cell = self._cell()
+            return toolchanger_msg(mount_tool(self._first("arm"), tc, cell, ArmKinematics(cell), r.tool, r.duration_s))
+
+        def unmount(r: UnmountRequest) -> ToolChangerState:
+            from drivers.macros import unmount_tool
+            from drivers.sim.kin import ArmKinematics
+
+            cell = self._cell()
+            return toolchanger_msg(unmount_tool(self._first("arm"), tc, cell, ArmKinematics(cell), r.duration_s))
+
+        def clamp(r: ClampWireRequest) -> Ack:
+            w = self._need_world("clamp_wire")
+            w.wire_clamp(None if r.point is None else np.asarray(r.point))
+            return Ack()
+
+        def cut(_: CutWireRequest) -> Ack:
+            w = self._need_world("cut_wire")
+            with w.lock:
+                w.wire.release()
+            return Ack()
+
+        self._rpc(name, "lock", LockRequest, lambda r: toolchanger_msg(tc.lock()))
+        self._rpc(name, "unlock", UnlockRequest, lambda r: toolchanger_msg(tc.unlock(force=r.force)))
+        self._rpc(name, "vacuum", VacuumRequest, vacuum)
+        self._rpc(name, "screwdriver_run", ScrewdriverRunRequest, run_screwdriver)
+        self._rpc(name, "mount", MountRequest, mount)
+        self._rpc(name, "unmount", UnmountRequest, unmount)
+        self._rpc(name, "clamp_wire", ClampWireRequest, clamp)
+        self._rpc(name, "cut_wire", CutWireRequest, cut)
+        self._rpc(name, "state", GetStateRequest, lambda r: toolchanger_msg(tc.state()))
+
+    def _cell(self) -> Any:
+        if self.world is not None:
+            return self.world.cell
+        from shared.cell import load_cell
+
+        return load_cell(self.options.get("cell_file"))
+
+    def _need_world(self, what: str) -> Any:
+        if self.world is None:
+            raise DeviceError(f"{what}: only the simulated cell has this control (no sim devices in this node)")
+        return self.world
+
+    # sim controls and operator ----------------------------------------------------------------------
+    def _serve_sim(self) -> None:
+        w = self.world
+        assert w is not None
+
+        def truth(cls: type[GroundTruthReply] = GroundTruthReply) -> GroundTruthReply:
+            with w.lock:
+                poses = {k: v.reshape(16).tolist() for k, v in w.ground_truth().items()}
+                return cls(poses=poses, sim_time_s=w.time, module_mounted=w.tools.module_mounted,
+                           screws_fastened=list(w.tools.screw_fastened), tool=w.tools.mounted)
+
+        def randomize(_: RandomizeEpisodeRequest) -> RandomizeEpisodeReply:
+            w.randomize_episode()
+            return truth(RandomizeEpisodeReply)  # type: ignore[return-value]
+
+        def person(r: PersonMoveRequest) -> Ack:
+            w.person.move_to([r.x, r.y], r.speed_mps)
+            return Ack()
+
+        def set_q(r: SetArmQRequest) -> Ack:
+            arm = self._first("arm")
+            if arm.read_state().robot_mode == "moving":
+                raise ValidationFailed("set_arm_q: the arm is moving; stop it first")
+            w.set_arm_q(np.asarray(r.q))
+            return Ack()
+
+        def set_pose(r: SetObjectPoseRequest) -> Ack:
+            w.set_object_pose(r.name, np.asarray(r.pose).reshape(4, 4))
+            return Ack()
+
+        def pins(_: ModulePinOffsetsRequest) -> ModulePinOffsetsReply:
+            with w.lock:
+                D = w.object_pose("door")
+                M = w.object_pose("module")
+                d = w.cell.door
+                rel = np.linalg.inv(D) @ M
+                offs = []
+                for (px, py), (sx, sy) in zip(d.module_pins, d.slots):
+                    p = rel @ np.array([px, py, 0.0, 1.0])
+                    offs.append(1000.0 * float(np.hypot(p[0] - sx, p[1] - sy)))
+                height = 1000.0 * float(rel[2, 3] - d.door_T_module_mount[2, 3])
+                return ModulePinOffsetsReply(offsets_mm=offs, height_mm=height, mounted=w.tools.module_mounted)
+
+        sim = "sim"
+        self._rpc(sim, "randomize_episode", RandomizeEpisodeRequest, randomize)
+        self._rpc(sim, "get_ground_truth", GetGroundTruthRequest, lambda r: truth())
+        self._rpc(sim, "person_move", PersonMoveRequest, person)
+        self._rpc(sim, "set_arm_q", SetArmQRequest, set_q)
+        self._rpc(sim, "set_object_pose", SetObjectPoseRequest, set_pose)
+        self._rpc(sim, "module_pin_offsets", ModulePinOffsetsRequest, pins)
+        if "arm" in self.kinds.values():
+            from drivers.sim.operator import Operator
+
+            self.operator = Operator(w, self._first("arm"))
+            self._rpc("operator", "demonstrate", DemonstrateRequest, self.operator.demonstrate_rpc)
+            self._rpc("operator", "demonstrate_winding", DemonstrateWindingRequest, self.operator.demonstrate_winding_rpc)
+
+    # -------------------------------------------------------------------------------------- closing
+    def close(self) -> None:
+        for t in self.threads:
+            t.stop_event.set()
+        for t in self.threads:
+            if t.is_alive():
+                t.join(timeout=2.0)
+        for name, drv in self.devices.items():
+            try:
+                if self.kinds[name] == "arm":
+                    drv.stop()  # type: ignore[attr-defined]
+            except FlexcellError:
+                pass
+        if self.runner is not None:
+            self.runner.stop()
+        for drv in self.devices.values():
+            try:
+                drv.close()
+            except Exception as exc:  # noqa: BLE001 - keep closing the others
+                log.warning("closing %s: %s", drv, exc)
+        if self.world is not None:
+            from drivers.sim.hub import set_shared_world
+
+            self.world.close()
+            set_shared_world(None)
+
+
+def run(ctx: Any) -> None:
+    """Process entry point (``kind = "drivers"``): serve the devices until ``ctx.stop`` is set."""
+    node = DriverNode(ctx.bus, ctx.deployment, ctx.options)
+    try:
+        node.start()
+        ctx.log.info("drivers: serving %s", ", ".join(f"{n} ({k})" for n, k in node.kinds.items()))
+        while not ctx.stop.wait(0.5):
+            pass
+    finally:
+        node.close()
