@@ -36,7 +36,7 @@ def sched(tmp_path: Path) -> Scheduler:
     ("winding_lab", {"path": 6}, r"path: Input should be less than or equal to 5"),
     ("winding_lab", {"poles": [1, 30]}, r"poles are numbered 1..25"),
     ("winding_lab", {"poles": [1, 2, 1]}, r"repeats a pole"),
-    ("winding_lab", {"path": 1, "tension_min_n": 9}, r"tension range inverted"),
+    ("winding_lab", {"path": 1, "tension_min_n": 13}, r"tension range inverted"),
     ("winding_lab", {}, r"expected path"),
     ("door_assembly", {"screws": -1}, r"screws: Input should be greater than or equal to 0"),
     ("door_assembly", {"torque_nm": 0}, r"torque_nm: Input should be greater than 0"),
@@ -61,7 +61,7 @@ def test_good_params_give_ordered_steps(sched: Scheduler) -> None:
                                            "place_in_stator"]
     assert job.params["coil"]["turns"] == 40 and job.params["slot"] == 3
     lab = sched.queue.get(sched.submit("winding_lab", {"path": 3})[0])
-    assert lab.params["path"] == 3 and lab.n_steps == 6
+    assert lab.params["path"] == 3 and lab.n_steps == 7
     for kind in JOB_KINDS:
         assert job_class(kind).description, f"{kind} has no description"
 
@@ -105,7 +105,7 @@ def test_job_without_services_fails_clearly_at_its_first_step(sched: Scheduler) 
             time.sleep(0.02)
         job = sched.queue.get(job_id)
         assert job.state == q.FAILED
-        assert job.error.startswith("step 1/6 freedrive_on: ")
+        assert job.error.startswith("step 1/7 freedrive_on: ")
         assert ("has no" in job.error) or ("no bus connection" in job.error), job.error
         assert job.steps[0].state == q.STEP_FAILED and job.steps[1].state == q.STEP_PENDING
     finally:

@@ -2,18 +2,19 @@
 
 Steps:
 1. ``freedrive_on``   arm.freedrive(enable=True): the arm can be guided by hand.
-2. ``demonstrate``    the (simulated) operator guides the arm through the task (operator.demonstrate);
-                      the arm's own joint stream (keys.arm_state) is recorded meanwhile and saved under
-                      the data directory (``demos/job<id>.npz``).
-3. ``freedrive_off``  arm.freedrive(enable=False).
-4. ``store_demo``     learning.add_demonstration: the trial (channels q1..q6 at the arm's rate) is stored.
-5. ``update_model``   learning.update (IGMM) with the new trial; ``update_s`` is the paper's Metric II
+2. ``initial_model``  only for a task without a model: ``initial_demos`` demonstrations by different
+                      subjects, stored and fitted (learning.fit), so that step 5 is a real update.
+3. ``demonstrate``    the (simulated) operator guides the arm through the task (operator.demonstrate);
+                      the trial is the arm's own joint stream, saved under ``demos/`` in the data dir.
+4. ``freedrive_off``  arm.freedrive(enable=False).
+5. ``store_demo``     learning.add_demonstration: the trial (channels q1..q6 at the arm's rate) is stored.
+6. ``update_model``   learning.update (IGMM) with the new trial; ``update_s`` is the paper's Metric II
                       (2.20 s in the paper). A task without a model yet is fitted instead (learning.fit).
-6. ``check_model``    does the updated model reproduce the demonstrated task? The model's GMR output
+7. ``check_model``    does the updated model reproduce the demonstrated task? The model's GMR output
                       (learning.predict over normalised time) against the trial preprocessed the same way
                       (services.learning.preprocess.prepare_trial), mean correlation over the joints
                       >= ``min_correlation``. Metric III = additional demonstrations needed: if it does
-                      not reproduce, steps 1-5 are repeated inside this step, up to ``max_extra_demos``.
+                      not reproduce, steps 1, 3-6 are repeated inside this step, up to ``max_extra_demos``.
 """
 
 from __future__ import annotations
@@ -27,7 +28,6 @@ from services.scheduler.context import JobContext
 from services.scheduler.jobs.base import Job, JobParams, Step
 from services.scheduler.jobs.common import call, reply_dict
 from shared.errors import DeviceError, NotConverged
-from shared.messages import ArmState, keys
 
 JOINTS = ["q1", "q2", "q3", "q4", "q5", "q6"]
 
@@ -38,6 +38,7 @@ class TeachParams(JobParams):
     duration_s: float = Field(default=8.0, gt=0, le=600, description="length of the demonstration")
     min_correlation: float = Field(default=0.95, gt=0, le=1, description="reproduction test threshold")
     max_extra_demos: int = Field(default=3, ge=0, le=20)
+    initial_demos: int = Field(default=5, ge=1, le=60, description="demonstrations of a new task's first model")
     seed: int | None = None
 
 
@@ -47,9 +48,10 @@ class TeachJob(Job):
     description = "record a kinesthetic demonstration, update the model (IGMM), check it reproduces the task"
 
     def steps(self) -> list[Step]:
-        return [Step("freedrive_on", self.freedrive_on), Step("demonstrate", self.demonstrate),
-                Step("freedrive_off", self.freedrive_off), Step("store_demo", self.store_demo),
-                Step("update_model", self.update_model), Step("check_model", self.check_model)]
+        return [Step("freedrive_on", self.freedrive_on), Step("initial_model", self.initial_model),
+                Step("demonstrate", self.demonstrate), Step("freedrive_off", self.freedrive_off),
+                Step("store_demo", self.store_demo), Step("update_model", self.update_model),
+                Step("check_model", self.check_model)]
 
     @property
     def p(self) -> TeachParams:
@@ -63,28 +65,42 @@ class TeachJob(Job):
         call(ctx, "arm", "freedrive", enable=False)
         return {"freedrive": False}
 
-    def demonstrate(self, ctx: JobContext, attempt: int = 0) -> dict[str, Any]:
-        with ctx.clients.record(keys.arm_state(ctx.clients.cell), ArmState) as states:
-            rep = reply_dict(call(ctx, "operator", "demonstrate", timeout=self.p.duration_s * 4 + 30,
-                                  task=self.p.task, subject=self.p.subject, duration_s=self.p.duration_s,
-                                  seed=None if self.p.seed is None else self.p.seed + attempt))
-        if len(states) < 10:
-            raise DeviceError(f"recorded {len(states)} arm states during the demonstration; expected the arm's "
-                              "joint stream (is the arm driver publishing?)")
-        t = np.array([m.stamp_ns for m in states], dtype=float) * 1e-9
-        q = np.array([m.q[:6] for m in states], dtype=float)
-        rate = float((len(t) - 1) / (t[-1] - t[0])) if t[-1] > t[0] else 125.0
+    def demonstrate(self, ctx: JobContext, attempt: int = 0, subject: str | None = None) -> dict[str, Any]:
+        """One kinesthetic demonstration; the trial is what the arm's own joint stream recorded."""
+        rep = call(ctx, "operator", "demonstrate", timeout=self.p.duration_s * 4 + 60, task=self.p.task,
+                   subject=subject or self.p.subject, duration_s=self.p.duration_s,
+                   seed=None if self.p.seed is None else self.p.seed + attempt)
+        t, q = np.asarray(rep.t, dtype=float), np.asarray(rep.q, dtype=float)
+        if t.shape[0] < 10 or q.shape != (t.shape[0], 6):
+            raise DeviceError(f"the demonstration recorded {t.shape[0]} samples of shape {q.shape}; expected "
+                              "at least 10 samples of 6 joints")
         out_dir = ctx.data_dir / "demos"
         out_dir.mkdir(parents=True, exist_ok=True)
-        path = out_dir / f"job{ctx.job_id}_{attempt}.npz"
-        np.savez_compressed(path, t=t - t[0], q=q)
-        return {"file": str(path), "samples": len(t), "rate_hz": round(rate, 2), "duration_s": float(t[-1] - t[0]),
-                "operator": {k: v for k, v in rep.items() if isinstance(v, (int, float, str, bool))}}
+        path = out_dir / f"job{ctx.job_id}_{subject or self.p.subject}_{attempt}.npz"
+        np.savez_compressed(path, t=t, q=q, tcp_intended=np.asarray(rep.tcp_intended, dtype=float))
+        return {"file": str(path), "samples": int(rep.samples), "rate_hz": float(rep.rate_hz),
+                "duration_s": float(rep.duration_s), "subject": rep.subject,
+                "max_deviation_mm": float(rep.max_deviation_mm)}
 
-    def store_demo(self, ctx: JobContext, demo: dict[str, Any] | None = None) -> dict[str, Any]:
+    def initial_model(self, ctx: JobContext) -> dict[str, Any]:
+        """A task without a model gets its initial training set first (the paper started from 40)."""
+        models = call(ctx, "learning", "list_models", task=self.p.task).models
+        if any(m.model_id == self.p.task for m in models):
+            return {"existing": True}
+        done = int(ctx.checkpoint_data.get("recorded", 0))
+        for k in range(done, self.p.initial_demos):
+            demo = self.demonstrate(ctx, attempt=100 + k, subject=f"subject{k + 1}")
+            self.store_demo(ctx, demo, subject=f"subject{k + 1}")
+            ctx.save_checkpoint({"recorded": k + 1})
+            ctx.progress((k + 1) / (self.p.initial_demos + 1), f"initial demonstration {k + 1}/{self.p.initial_demos}")
+        rep = call(ctx, "learning", "fit", timeout=600, task=self.p.task, model_id=self.p.task)
+        return {"existing": False, "initial_demos": self.p.initial_demos, "fit_s": rep.fit_s,
+                "n_components": rep.model.n_components}
+
+    def store_demo(self, ctx: JobContext, demo: dict[str, Any] | None = None, subject: str | None = None) -> dict[str, Any]:
         demo = demo or ctx.results["demonstrate"]
         data = np.load(demo["file"])
-        rep = call(ctx, "learning", "add_demonstration", task=self.p.task, subject=self.p.subject,
+        rep = call(ctx, "learning", "add_demonstration", task=self.p.task, subject=subject or self.p.subject,
                    channels=JOINTS, units=["rad"] * 6, rate_hz=demo["rate_hz"], data=data["q"],
                    meta={"job_id": ctx.job_id, "source": "kinesthetic"})
         return reply_dict(rep)

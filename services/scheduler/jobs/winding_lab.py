@@ -2,16 +2,20 @@
 
 Steps:
 1. ``demonstrate``   vision.track_demonstration(start) on the peg-grid plane, then the (simulated) operator
-                     winds the wire over the peg grid, twice around each chosen pole, seen by the cameras
-                     (operator.demonstrate_winding); the ground-truth pole sequence is the job's parameter.
+                     winds over the peg grid, twice around each chosen pole, seen by the cameras
+                     (operator.demonstrate_winding); the operator's pole sequence is the job's parameter.
 2. ``track``         vision.track_demonstration(stop): the tool's (t, x, y) on the grid plane, marker-free;
-                     the time it takes after the demonstration stops is the paper's Metric I (56.24 s).
-                     The rows are saved under the data directory (``lab/job<id>.npz``).
+                     the time from the stop to the trajectory is the paper's Metric I (56.24 s). Saved
+                     under ``lab/`` in the data directory.
 3. ``select_poles``  planning.select_poles: the consensus algorithm of Fig. 14.
-4. ``plan``          planning.plan_winding: entry/exit points from the learned model (Eq. 18) and a path
-                     around the selected poles (two turns each).
-5. ``wind``          the path executed with the tension kept in range; tension trace recorded.
-6. ``verify``        correct only if the selected pole sequence matches the operator's exactly.
+4. ``mount_nozzle``  the winding nozzle from the tool rack.
+5. ``plan``          planning.plan_winding from the arm's configuration around the selected poles (entry
+                     on the side facing the previous pole, two turns each).
+6. ``wind``          the wire clamped at the path's start, the trajectory played on the arm's servo stream
+                     with closed-loop tension control (services/scheduler/tension_control.py), the
+                     tension recorded, the wire cut.
+7. ``verify``        correct only if the selected pole sequence matches the operator's exactly (and the
+                     wire did not break; the share of tension samples in range is reported).
 """
 
 from __future__ import annotations
@@ -25,7 +29,8 @@ from pydantic import Field, field_validator, model_validator
 
 from services.scheduler.context import JobContext
 from services.scheduler.jobs.base import Job, JobParams, Step
-from services.scheduler.jobs.common import call, reply_dict
+from services.scheduler import motions
+from services.scheduler.jobs.common import call
 from shared.errors import ValidationFailed
 
 # The paper's lab protocol: 5 paths chosen by an external subject on a 25-peg grid (poles 1..25, row by
@@ -42,8 +47,8 @@ PAPER_PATHS: dict[int, list[int]] = {
 class WindingLabParams(JobParams):
     path: int | None = Field(default=None, ge=1, le=len(PAPER_PATHS), description="one of the 5 lab paths")
     poles: list[int] | None = Field(default=None, min_length=1, max_length=25, description="explicit pole sequence")
-    tension_min_n: float = Field(default=1.0, ge=0)
-    tension_max_n: float = Field(default=8.0, gt=0)
+    tension_min_n: float = Field(default=1.5, ge=0, description="cell wire default range (deploy/cell.toml)")
+    tension_max_n: float = Field(default=12.0, gt=0)
     duration_s: float = Field(default=60.0, gt=0, le=120, description="demonstration length (paper: <= 1 min)")
     seed: int | None = None
 
@@ -87,16 +92,16 @@ class WindingLabJob(Job):
 
     def steps(self) -> list[Step]:
         return [Step("demonstrate", self.demonstrate), Step("track", self.track),
-                Step("select_poles", self.select_poles), Step("plan", self.plan), Step("wind", self.wind),
-                Step("verify", self.verify)]
+                Step("select_poles", self.select_poles), Step("mount_nozzle", self.mount_nozzle),
+                Step("plan", self.plan), Step("wind", self.wind), Step("verify", self.verify)]
 
     def demonstrate(self, ctx: JobContext) -> dict[str, Any]:
         from shared.cell import load_cell
 
         call(ctx, "vision", "track_demonstration", timeout=30, action="start", plane_z=load_cell().peg_grid.plane_z)
-        rep = call(ctx, "operator", "demonstrate_winding", timeout=self.p.duration_s * 4 + 30,
+        rep = call(ctx, "operator", "demonstrate_winding", timeout=self.p.duration_s * 4 + 60,
                    poles=self.p.sequence(), duration_s=self.p.duration_s, seed=self.p.seed)
-        return {k: v for k, v in reply_dict(rep).items() if isinstance(v, (int, float, str, bool, list))}
+        return {"poles_shown": list(rep.poles), "duration_s": float(rep.duration_s), "samples": int(rep.samples)}
 
     def track(self, ctx: JobContext) -> dict[str, Any]:
         t0 = time.monotonic()
@@ -112,27 +117,48 @@ class WindingLabJob(Job):
 
     def select_poles(self, ctx: JobContext) -> dict[str, Any]:
         rows = np.load(ctx.results["track"]["file"])["rows"]
-        rep = reply_dict(call(ctx, "planning", "select_poles", timeout=60, t=rows[:, 0], x=rows[:, 1], y=rows[:, 2]))
-        return {k: v for k, v in rep.items() if k in ("poles", "counts", "threshold")} | {"poles": list(rep["poles"])}
+        rep = call(ctx, "planning", "select_poles", timeout=60, xy=rows[:, 1:3])
+        return {"poles": [int(p) for p in rep.poles], "threshold": rep.threshold}
+
+    def mount_nozzle(self, ctx: JobContext) -> dict[str, Any]:
+        return motions.mount(ctx, "winding_nozzle")
 
     def plan(self, ctx: JobContext) -> dict[str, Any]:
         poles = ctx.results["select_poles"]["poles"]
-        return reply_dict(call(ctx, "planning", "plan_winding", timeout=120, poles=poles))
+        if not poles:
+            raise ValidationFailed("pole selection found no poles in the demonstration; nothing to wind")
+        rep = call(ctx, "planning", "plan_winding", timeout=120, q_start=motions.arm_q(ctx), poles=poles)
+        tr = rep.trajectory
+        out_dir = ctx.data_dir / "lab"
+        out_dir.mkdir(parents=True, exist_ok=True)
+        path = out_dir / f"job{ctx.job_id}_plan.npz"
+        np.savez_compressed(path, t=np.asarray(tr.t), q=np.asarray(tr.q), xy=np.asarray(rep.xy))
+        return {"file": str(path), "duration_s": tr.duration_s, "planning_time_s": tr.planning_time_s}
 
     def wind(self, ctx: JobContext) -> dict[str, Any]:
-        plan = ctx.results["plan"]
-        return reply_dict(call(ctx, "planning", "execute", timeout=600, plan_id=plan.get("plan_id"),
-                               tension_range=[self.p.tension_min_n, self.p.tension_max_n]))
+        from shared.cell import load_cell
+
+        plan = np.load(ctx.results["plan"]["file"])
+        if "clamped" not in ctx.checkpoint_data:
+            call(ctx, "toolchanger", "clamp_wire", timeout=30,
+                 point=[float(plan["xy"][0][0]), float(plan["xy"][0][1]), float(load_cell().peg_grid.plane_z)])
+            ctx.save_checkpoint({"clamped": True})
+        out = motions.wind(ctx, plan["t"], plan["q"], self.p.tension_min_n, self.p.tension_max_n, "lab winding")
+        call(ctx, "toolchanger", "cut_wire", timeout=30)
+        trace = ctx.data_dir / "lab" / f"job{ctx.job_id}_tension.npz"
+        np.savez_compressed(trace, t=out.pop("trace_t"), tension=out.pop("trace_f"))
+        return {**out, "trace": str(trace)}
 
     def verify(self, ctx: JobContext) -> dict[str, Any]:
         shown = self.p.sequence()
         got = list(ctx.results["select_poles"]["poles"])
         wind = ctx.results["wind"]
-        share = wind.get("tension_in_range")
-        correct = got == shown and (share is None or share >= 0.95)
-        return {"correct": correct, "poles_shown": shown, "poles_selected": got, "tension_in_range": share}
+        correct = got == shown and bool(wind.get("completed"))
+        return {"correct": correct, "poles_shown": shown, "poles_selected": got,
+                "tension_in_range": wind.get("tension_in_range"), "tension_max_n": wind.get("tension_max_n")}
 
     def summarize(self, results: dict[str, dict[str, Any]]) -> dict[str, Any]:
         v = results.get("verify", {})
         return {"correct": v.get("correct"), "poles": v.get("poles_selected"),
-                "metric1_s": results.get("track", {}).get("metric1_s")}
+                "metric1_s": results.get("track", {}).get("metric1_s"),
+                "tension_in_range": v.get("tension_in_range")}

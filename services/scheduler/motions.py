@@ -1,0 +1,148 @@
+"""Arm motions a job step composes from the services: plan with planning, execute, tools and suction.
+
+Every helper calls ``ctx.checkpoint()`` first (a pause, cancel or safety stop takes effect between
+motions) and turns an execution that stopped early into a pause when a safety stop is active, or a
+DeviceError naming the motion otherwise.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from services.scheduler.context import JobContext
+from shared.errors import DeviceError
+from shared.messages import ArmState, keys
+
+TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z pointing down, x along world x
+
+
+def arm_state(ctx: JobContext, timeout: float = 3.0) -> ArmState:
+    """The latest ArmState from the arm driver's stream."""
+    return ctx.clients.latest(keys.arm_state(ctx.clients.cell), ArmState, timeout=timeout)
+
+
+def arm_q(ctx: JobContext) -> list[float]:
+    return [float(v) for v in arm_state(ctx).q[:6]]
+
+
+def pose(R: np.ndarray, p: Any) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.asarray(p, dtype=float)
+    return T
+
+
+def down_at(xyz: Any, yaw_rad: float = 0.0) -> np.ndarray:
+    """A TCP pose at ``xyz`` with the tool axis pointing down, rotated by ``yaw`` about world z."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return pose(Rz @ TOOL_DOWN, xyz)
+
+
+def yaw_of(T: np.ndarray) -> float:
+    return float(np.arctan2(T[1, 0], T[0, 0]))
+
+
+def execute(ctx: JobContext, plan_id: str, what: str, speed: float = 1.0) -> dict[str, Any]:
+    rep = ctx.call("planning", "execute", timeout=600, plan_id=plan_id, speed_scale=speed)
+    if not rep.completed:
+        ctx.check_safety()
+        raise DeviceError(f"{what}: execution stopped after {rep.samples_sent} samples ({rep.duration_s:.1f} s)")
+    return {"duration_s": rep.duration_s}
+
+
+def move_to(ctx: JobContext, T: np.ndarray, what: str, *, tool: str | None = None, approach_m: float = 0.0,
+            speed: float = 1.0, timeout_s: float = 3.0) -> dict[str, Any]:
+    """Plan (RRT-Connect, then a straight approach of ``approach_m`` along the tool axis) and execute."""
+    ctx.checkpoint()
+    fields: dict[str, Any] = {"q_start": arm_q(ctx), "pose_goal": np.asarray(T, dtype=float),
+                              "approach_m": approach_m, "timeout_s": timeout_s}
+    if tool is not None:
+        fields["tool"] = tool
+    tr = ctx.call("planning", "plan", timeout=60, **fields).trajectory
+    out = execute(ctx, tr.plan_id, what, speed)
+    return {"planned_s": tr.planning_time_s, "motion_s": tr.duration_s, **out}
+
+
+def move_joints(ctx: JobContext, q: Any, what: str, speed: float = 1.0) -> dict[str, Any]:
+    ctx.checkpoint()
+    tr = ctx.call("planning", "plan", timeout=60, q_start=arm_q(ctx), q_goal=[float(v) for v in q]).trajectory
+    return {"motion_s": tr.duration_s, **execute(ctx, tr.plan_id, what, speed)}
+
+
+def mount(ctx: JobContext, tool: str) -> dict[str, Any]:
+    """Fetch ``tool`` from the rack with the tool changer (no-op if it is mounted already)."""
+    ctx.checkpoint()
+    st = ctx.call("toolchanger", "mount", timeout=120, tool=tool)
+    if st.tool != tool or not st.locked:
+        raise DeviceError(f"mounting {tool}: the tool changer reports tool={st.tool!r} locked={st.locked}")
+    return {"tool": st.tool}
+
+
+def vacuum(ctx: JobContext, on: bool, wait_s: float = 0.5) -> Any:
+    ctx.checkpoint()
+    return ctx.call("toolchanger", "vacuum", timeout=30, on=on, wait_s=wait_s)
+
+
+def ground_truth(ctx: JobContext) -> Any:
+    """The simulated world's ground truth (poses of named objects, sim time) — sim deployments only."""
+    return ctx.call("sim", "get_ground_truth", timeout=10)
+
+
+def sim_time(ctx: JobContext) -> float | None:
+    try:
+        return float(ground_truth(ctx).sim_time_s)
+    except Exception:  # noqa: BLE001 - a real cell has no sim clock
+        return None
+
+
+def mat(v: Any) -> np.ndarray:
+    """A 4x4 pose from 16 row-major floats or a nested list/array."""
+    return np.asarray(v, dtype=float).reshape(4, 4)
+
+
+def wind(ctx: JobContext, t: Any, q: Any, lo: float, hi: float, what: str, resume_key: str = "tau") -> dict[str, Any]:
+    """Play a winding trajectory on the arm's servo stream with closed-loop tension control.
+
+    The tension stream is recorded during the playback (returned as arrays ``trace_t``/``trace_f``); the
+    path position ``tau`` is saved in the step's checkpoint every 0.5 s of trajectory time, so a winding
+    paused by a safety stop continues where it stopped.
+    """
+    from services.scheduler.tension_control import TensionPI, play
+    from shared.messages import ServoTarget, TensionReading
+
+    cell = ctx.clients.cell
+    servo_key = keys.arm_servo(cell)
+    tension_key = keys.tension(cell)
+    ctx.clients.latest(tension_key, TensionReading, timeout=3.0)
+    tau0 = float(ctx.checkpoint_data.get(resume_key, 0.0))
+    last_saved = [tau0]
+
+    def send(qi: np.ndarray, dq: np.ndarray) -> None:
+        ctx.clients.publish(servo_key, ServoTarget(q=[float(v) for v in qi], dq=[float(v) for v in dq]))
+
+    def read() -> float | None:
+        msg = ctx.clients.latest(tension_key, TensionReading, timeout=1.0)
+        if str(getattr(msg.state, "value", msg.state)) == "broken":
+            raise DeviceError(f"{what}: the wire broke (tension {msg.tension_n:.1f} N)")
+        return float(msg.tension_n)
+
+    def checkpoint(tau: float) -> None:
+        if tau - last_saved[0] >= 0.5:
+            ctx.save_checkpoint({resume_key: tau})
+            last_saved[0] = tau
+        ctx.checkpoint()
+
+    with ctx.clients.record(tension_key, TensionReading) as trace:
+        res = play(np.asarray(t, dtype=float), np.asarray(q, dtype=float), TensionPI(lo, hi), send, read,
+                   checkpoint, tau0=tau0)
+    tt = np.array([m.stamp_ns for m in trace], dtype=float) * 1e-9
+    ff = np.array([m.tension_n for m in trace], dtype=float)
+    if tt.size:
+        tt -= tt[0]
+    inside = float(np.mean((ff >= lo) & (ff <= hi))) if ff.size else float("nan")
+    return {"completed": res.completed, "duration_s": res.duration_s, "mean_speed_scale": float(np.mean(res.scales)),
+            "tension_in_range": inside, "tension_max_n": float(ff.max()) if ff.size else float("nan"),
+            "trace_t": tt, "trace_f": ff}
