@@ -1,0 +1,165 @@
+"""The driver node as a real OS process over a real zenoh router on loopback."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.api import (GetStateRequest, MoveJointsReply, MoveJointsRequest, ProtectiveStopRequest,
+                         ResetProtectiveStopRequest, ScrewdriverRunReply, ScrewdriverRunRequest, VacuumRequest)
+from shared.bus import Bus
+from shared.errors import LimitViolation, SafetyStop, ValidationFailed
+from shared.messages import (Ack, ArmState, CameraFrame, SafetyState, ServoTarget, TensionReading, ToolChangerState,
+                             Wrench, keys)
+from shared.settings import ZenohConfig
+from shared.testing_bus import REPO, write_deployment
+
+DEVICES = {"arm": "sim://ur10", "ft": "sim://ft", "tension": "sim://tension", "toolchanger": "sim://toolchanger",
+           "camera_depth": "sim://camera/depth"}
+
+
+@pytest.fixture(scope="module")
+def node(tmp_path_factory):  # noqa: ANN001, ANN201
+    from shared.testing_bus import free_port, router_process
+
+    port = free_port()
+    tmp = tmp_path_factory.mktemp("node")
+    with router_process(port) as ep:
+        dep = write_deployment(tmp / "dep.toml", port, [{"name": "drivers", "kind": "drivers",
+                                                        "devices": list(DEVICES), "camera_fps": 5.0}],
+                               devices=DEVICES)
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
+        p = subprocess.Popen([sys.executable, "-m", "shared.runner", "--deploy", str(dep), "--process", "drivers"],
+                             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                             start_new_session=True)
+        cfg = ZenohConfig(mode="client", connect=[ep], multicast_scouting=False)
+        bus = Bus.open(cfg, cell="test", process="tester")
+        try:
+            assert bus.wait_for(["drivers"], timeout=60.0) == [], p.stderr.read().decode() if p.poll() else "no node"
+            _wait_state(bus)
+            yield bus
+        finally:
+            bus.close()
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+
+
+def _wait_state(bus: Bus) -> None:
+    end = time.monotonic() + 30
+    while time.monotonic() < end:
+        try:
+            bus.call(keys.rpc("test", "arm", "state"), GetStateRequest(), ArmState, timeout=2.0)
+            return
+        except Exception:  # noqa: BLE001 - still starting
+            time.sleep(0.3)
+    raise AssertionError("the arm never answered")
+
+
+def _count(bus: Bus, key: str, cls: type, seconds: float) -> list:
+    got: list = []
+    sub = bus.subscribe(key, cls, got.append)
+    time.sleep(seconds)
+    sub.close()
+    return got
+
+
+def test_streams_at_their_rates(node: Bus) -> None:
+    arm = _count(node, keys.arm_state("test"), ArmState, 2.0)
+    ft = _count(node, keys.wrench("test"), Wrench, 1.0)
+    ten = _count(node, keys.tension("test"), TensionReading, 1.0)
+    tc = _count(node, keys.toolchanger("test"), ToolChangerState, 1.0)
+    cam = _count(node, keys.camera("test", "depth", "depth"), CameraFrame, 2.0)
+    assert len(arm) > 0.6 * 500 * 2, len(arm)  # 500 Hz e-Series rate (60 % margin for a loaded 2-core box)
+    assert len(ft) > 60 and len(ten) > 60 and len(tc) > 10, (len(ft), len(ten), len(tc))
+    assert len(cam) >= 4 and cam[-1].data.shape == (480, 640) and cam[-1].data.dtype == np.float32
+    assert [m.seq for m in arm] == sorted(m.seq for m in arm)
+    assert len(arm[-1].q) == 6 and arm[-1].safety_mode == "normal"
+
+
+def test_out_of_limit_commands_refused(node: Bus) -> None:
+    st = node.call(keys.rpc("test", "arm", "state"), GetStateRequest(), ArmState, timeout=5)
+    bad = list(st.q)
+    bad[2] = 4.0  # elbow limit is +-pi
+    with pytest.raises(LimitViolation, match="elbow_joint"):
+        node.call(keys.rpc("test", "arm", "move_joints"), MoveJointsRequest(times=[2.0], waypoints=[bad]),
+                  MoveJointsReply, timeout=5)
+    fast = list(st.q)
+    fast[0] += 1.5
+    with pytest.raises(LimitViolation, match="rad/s"):
+        node.call(keys.rpc("test", "arm", "move_joints"), MoveJointsRequest(times=[0.2], waypoints=[fast]),
+                  MoveJointsReply, timeout=5)
+    with pytest.raises(ValidationFailed, match="vacuum gripper"):
+        node.call(keys.rpc("test", "toolchanger", "vacuum"), VacuumRequest(on=True), ToolChangerState, timeout=5)
+    with pytest.raises(ValidationFailed, match="screwdriver"):
+        node.call(keys.rpc("test", "toolchanger", "screwdriver_run"), ScrewdriverRunRequest(), ScrewdriverRunReply,
+                  timeout=5)
+
+
+def test_move_joints_executes(node: Bus) -> None:
+    st = node.call(keys.rpc("test", "arm", "state"), GetStateRequest(), ArmState, timeout=5)
+    goal = np.array(st.q) + [0.1, -0.05, 0.05, 0.0, 0.1, 0.2]
+    rep = node.call(keys.rpc("test", "arm", "move_joints"),
+                    MoveJointsRequest(times=[1.0], waypoints=[goal.tolist()], wait=True), MoveJointsReply, timeout=20)
+    assert np.abs(np.array(rep.q_final) - goal).max() < 2e-3
+    node.call(keys.rpc("test", "arm", "move_joints"), MoveJointsRequest(times=[1.0], waypoints=[st.q], wait=True),
+              MoveJointsReply, timeout=20)
+
+
+def test_watchdog_stops_arm_when_servo_stream_stops(node: Bus) -> None:
+    st = node.call(keys.rpc("test", "arm", "state"), GetStateRequest(), ArmState, timeout=5)
+    q0 = np.array(st.q)
+    key = keys.arm_servo("test")
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 0.6:  # stream at ~125 Hz, joint 0 moving at 0.3 rad/s
+        t = time.monotonic() - t0
+        node.publish(key, ServoTarget(q=(q0 + [0.3 * t, 0, 0, 0, 0, 0]).tolist(), dq=[0.3, 0, 0, 0, 0, 0]))
+        time.sleep(0.008)
+    moving = node.call(keys.rpc("test", "arm", "state"), GetStateRequest(), ArmState, timeout=5)
+    assert moving.robot_mode == "moving" and abs(moving.dq[0]) > 0.1, moving
+    time.sleep(0.8)  # the stream stopped; watchdog (0.1 s) + braking
+    st2 = node.call(keys.rpc("test", "arm", "state"), GetStateRequest(), ArmState, timeout=5)
+    assert st2.robot_mode == "idle" and np.abs(st2.dq).max() < 0.01, st2
+    assert st2.q[0] - q0[0] < 0.3 * 0.6 + 0.1  # it did not keep going
+    node.call(keys.rpc("test", "arm", "move_joints"), MoveJointsRequest(times=[1.5], waypoints=[q0.tolist()], wait=True),
+              MoveJointsReply, timeout=20)
+
+
+def test_safety_state_stops_the_arm(node: Bus) -> None:
+    st = node.call(keys.rpc("test", "arm", "state"), GetStateRequest(), ArmState, timeout=5)
+    q0 = list(st.q)
+    goal = (np.array(q0) + [0.4, 0, 0, 0, 0, 0]).tolist()
+    node.call(keys.rpc("test", "arm", "move_joints"), MoveJointsRequest(times=[3.0], waypoints=[goal]),
+              MoveJointsReply, timeout=5)
+    time.sleep(0.5)
+    node.publish(keys.safety("test"), SafetyState(stop=True, zone_clear=False, reason="person in zone"))
+    time.sleep(0.5)
+    s = node.call(keys.rpc("test", "arm", "state"), GetStateRequest(), ArmState, timeout=5)
+    assert s.safety_mode == "protective_stop" and np.abs(s.dq).max() < 0.01
+    assert abs(s.q[0] - goal[0]) > 0.1  # stopped short of the goal
+    with pytest.raises(SafetyStop):
+        node.call(keys.rpc("test", "arm", "move_joints"), MoveJointsRequest(times=[2.0], waypoints=[q0]),
+                  MoveJointsReply, timeout=5)
+    with pytest.raises(SafetyStop, match="not clear"):
+        node.call(keys.rpc("test", "arm", "reset_protective_stop"), ResetProtectiveStopRequest(), Ack, timeout=5)
+    node.publish(keys.safety("test"), SafetyState(stop=False, zone_clear=True))
+    time.sleep(0.3)
+    node.call(keys.rpc("test", "arm", "reset_protective_stop"), ResetProtectiveStopRequest(), Ack, timeout=5)
+    node.call(keys.rpc("test", "arm", "move_joints"), MoveJointsRequest(times=[2.0], waypoints=[q0], wait=True),
+              MoveJointsReply, timeout=20)
+
+
+def test_bad_request_payload_is_refused_not_fatal(node: Bus) -> None:
+    with pytest.raises(Exception):  # noqa: B017 - wrong schema on the RPC key: an error reply, node keeps running
+        node.call(keys.rpc("test", "arm", "move_joints"), ProtectiveStopRequest(), MoveJointsReply, timeout=5)
+    node.call(keys.rpc("test", "arm", "state"), GetStateRequest(), ArmState, timeout=5)
