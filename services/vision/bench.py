@@ -21,13 +21,13 @@ import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
+import cv2
+import numpy as np
 
-from shared.benchmark import Figure  # noqa: E402
-from services.vision import se3  # noqa: E402
-from services.vision.scenarios import demo_frames, make_tracker, servo_trial, train_in_scene  # noqa: E402
-from services.vision.scene import VisionScene  # noqa: E402
+from services.vision import se3
+from services.vision.scenarios import demo_frames, make_tracker, servo_trial, train_in_scene
+from services.vision.scene import VisionScene
+from shared.benchmark import Figure
 
 PAPER_SERVO_ITERATIONS = 6.0
 PAPER_METRIC_I_S = 56.24
@@ -50,7 +50,7 @@ def bench_servo(scene: VisionScene, n: int, seed: int = 7) -> Figure:
         errs_deg.append(tr.true_err_deg)
     scene.reset()
     return Figure(float(np.median(iters)) if iters else float("nan"), "iterations",
-                  anchor="paper Sec. 3.3 (mean iterations to 1 mm / 0.2 deg)", anchor_value=PAPER_SERVO_ITERATIONS,
+                  anchor="paper, mean (Sec. 3.3)", anchor_value=PAPER_SERVO_ITERATIONS,
                   goal="median <= 4",
                   notes={"trials": n, "failures": failures, "mean": float(np.mean(iters)) if iters else None,
                          "max": int(max(iters)) if iters else None,
@@ -80,7 +80,7 @@ def bench_tracking(scene: VisionScene, duration_s: float) -> Figure:
             errs.append(float(np.linalg.norm(xy - truth[:2])))
     scale = 60.0 / duration_s
     scene.reset()
-    return Figure(compute * scale, "s", anchor="paper Metric I (time to the trajectory after the demo)",
+    return Figure(compute * scale, "s", anchor="paper Metric I",
                   anchor_value=PAPER_METRIC_I_S, goal="< 5 s for 60 s at 30 fps",
                   notes={"pairs": n, "tracked": tracked, "measured_s": compute, "demo_s": duration_s,
                          "scaled_to_60s": scale != 1.0, "err_mm_median": float(np.median(errs) * 1e3) if errs else None,
@@ -90,14 +90,15 @@ def bench_tracking(scene: VisionScene, duration_s: float) -> Figure:
 
 def bench_safety(scene: VisionScene, walks: int) -> Figure:
     """End-to-end over a real router: depth frame published -> service decides -> stop received."""
+    import logging
+    import tempfile
+
+    from services.vision.main import VisionService, wire
+    from services.vision.safety import Zone
     from shared.bus import Bus
     from shared.messages import CameraFrame, SafetyState, keys
     from shared.settings import ZenohConfig
     from shared.testing_bus import router_process
-    from services.vision.main import VisionService, wire
-    from services.vision.safety import Zone
-    import logging
-    import tempfile
 
     cam = scene.camera("depth")
     lat: list[float] = []

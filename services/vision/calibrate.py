@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from shared.errors import NotConverged, NotFound, ValidationFailed
 from services.vision import se3
+from shared.errors import NotConverged, NotFound, ValidationFailed
 
 
 @dataclass(frozen=True)
@@ -122,7 +122,7 @@ def calibrate_stereo(left_images: Sequence[np.ndarray], right_images: Sequence[n
     return StereoCalibration(left, right, R, T.reshape(3), float(rms), len(obj))
 
 
-def render_calibration_views(scene: "object", n_views: int = 12, seed: int = 0,
+def render_calibration_views(scene: object, n_views: int = 12, seed: int = 0,
                              distance_m: tuple[float, float] = (0.45, 0.7)) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Stereo views of the scene's chessboard at random poses in front of the rig (VisionScene API)."""
     rng = np.random.default_rng(seed)

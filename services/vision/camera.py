@@ -13,8 +13,8 @@ from functools import cached_property
 import cv2
 import numpy as np
 
-from shared.errors import ValidationFailed
 from services.vision import se3
+from shared.errors import ValidationFailed
 
 
 def _as_K(K: np.ndarray | list[float]) -> np.ndarray:
@@ -57,14 +57,14 @@ class PinholeCamera:
             raise ValidationFailed(f"expected a positive image size, got {self.width}x{self.height}")
 
     @classmethod
-    def from_frame(cls, frame: "object") -> "PinholeCamera":
+    def from_frame(cls, frame: object) -> PinholeCamera:
         """From a ``shared.messages.CameraFrame`` (K and world_T_camera travel with every frame)."""
         data = frame.data  # type: ignore[attr-defined]
         h, w = data.shape[:2]
         return cls(frame.camera, np.asarray(frame.K).reshape(3, 3), w, h,  # type: ignore[attr-defined]
                    np.asarray(frame.world_T_camera).reshape(4, 4))  # type: ignore[attr-defined]
 
-    def moved(self, world_T_camera: np.ndarray) -> "PinholeCamera":
+    def moved(self, world_T_camera: np.ndarray) -> PinholeCamera:
         """The same camera at another pose."""
         return PinholeCamera(self.name, self.K, self.width, self.height, world_T_camera, self.dist)
 
@@ -160,7 +160,7 @@ class StereoRig:
     def baseline_m(self) -> float:
         return float(np.linalg.norm(self.right_T_left[:3, 3]))
 
-    def moved(self, world_T_left: np.ndarray) -> "StereoRig":
+    def moved(self, world_T_left: np.ndarray) -> StereoRig:
         """The same rig (same relative geometry) with its left camera at ``world_T_left``."""
         left_T_right = se3.inv(self.right_T_left)
         return StereoRig(self.left.moved(world_T_left), self.right.moved(world_T_left @ left_T_right))

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.console import Console
@@ -30,11 +29,11 @@ def _pattern(text: str) -> tuple[int, int]:
 
 @app.command()
 def calibrate(
-    images: Optional[Path] = typer.Option(None, help="directory with left_*.png and right_*.png chessboard views"),
+    images: Path | None = typer.Option(None, help="directory with left_*.png and right_*.png chessboard views"),
     pattern: str = typer.Option("9x6", help="inner corners COLSxROWS"),
     square: float = typer.Option(0.025, help="chessboard square size [m]"),
     views: int = typer.Option(12, min=5, help="views to render in the simulated scene"),
-    out: Optional[Path] = typer.Option(None, help="write the calibration as JSON here"),
+    out: Path | None = typer.Option(None, help="write the calibration as JSON here"),
     as_json: bool = typer.Option(False, "--json", help="print JSON instead of a table"),
 ) -> None:
     """Estimate intrinsics and stereo extrinsics from chessboard views; report reprojection errors."""

@@ -15,10 +15,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from shared.errors import NotFound, TooFewMatches, ValidationFailed
 from services.vision import se3
 from services.vision.features import OrbFast, check_frame, match_ratio, rect_mask, refine_subpixel, to_gray
 from services.vision.stereo_model import ObjectModel
+from shared.errors import NotFound, TooFewMatches, ValidationFailed
 
 MIN_TEMPLATE_SCORE = 0.4
 MIN_INLIERS = 20

@@ -22,9 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from shared.errors import NotFound, Unreachable, ValidationFailed
-from shared.messages import Ack, ArmState, CameraFrame, SafetyState, keys
-from services.vision import api, se3
+from services.vision import api
 from services.vision.camera import PinholeCamera, StereoRig
 from services.vision.locate import locate_object
 from services.vision.safety import SafetyMonitor, Zone, arm_filter
@@ -32,6 +30,8 @@ from services.vision.servo import servo
 from services.vision.stereo_model import ObjectModel, train_object
 from services.vision.templates import find_templates
 from services.vision.tracking import ToolTracker
+from shared.errors import NotFound, Unreachable, ValidationFailed
+from shared.messages import Ack, ArmState, CameraFrame, SafetyState, keys
 
 
 def _flat(T: np.ndarray) -> list[float]:
@@ -303,7 +303,7 @@ def wire(bus: Any, service: VisionService) -> None:
         bus.subscribe(keys.camera(bus.cell, cam, "rgb"), CameraFrame, lambda m: service.on_frame("rgb", m))
         bus.subscribe(keys.camera(bus.cell, cam, "depth"), CameraFrame, lambda m: service.on_frame("depth", m))
     bus.subscribe(keys.arm_state(bus.cell), ArmState, service.on_arm)
-    rpc = lambda method: keys.rpc(bus.cell, "vision", method)  # noqa: E731
+    rpc = lambda method: keys.rpc(bus.cell, "vision", method)
     bus.serve(rpc("train_object"), api.TrainObjectRequest, service.train)
     bus.serve(rpc("locate_object"), api.LocateObjectRequest, service.locate)
     bus.serve(rpc("servo_to_object"), api.ServoToObjectRequest, service.servo_to)

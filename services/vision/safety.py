@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.errors import ValidationFailed
 from services.vision.camera import PinholeCamera
+from shared.errors import ValidationFailed
 
 
 @dataclass(frozen=True)
@@ -30,7 +30,7 @@ class Zone:
     z_max: float = 2.5
 
     @classmethod
-    def from_cell(cls, danger_zone: "object", z_min: float = 0.1, z_max: float = 2.5) -> "Zone":
+    def from_cell(cls, danger_zone: object, z_min: float = 0.1, z_max: float = 2.5) -> Zone:
         """From ``shared.cell.Cell.danger_zone`` (center_xy, radius)."""
         return cls(np.asarray(danger_zone.center_xy, float), float(danger_zone.radius), z_min, z_max)  # type: ignore[attr-defined]
 
@@ -131,7 +131,7 @@ class SafetyMonitor:
         return not self.stopped
 
 
-def arm_filter(kinematics: "object", q: np.ndarray, radius_m: float = 0.2, spacing_m: float = 0.05,
+def arm_filter(kinematics: object, q: np.ndarray, radius_m: float = 0.2, spacing_m: float = 0.05,
                tool_length_m: float = 0.25) -> Callable[[np.ndarray], np.ndarray]:
     """Self-filter for the arm at joint positions ``q``: spheres along the segments joining the model's
     frame origins (and the flange plus ``tool_length_m`` along its z), in the world frame.

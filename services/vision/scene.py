@@ -19,13 +19,13 @@ from dataclasses import dataclass
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import cv2  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
+import cv2
+import mujoco
+import numpy as np
 
-from services.vision import se3  # noqa: E402
-from services.vision.camera import PinholeCamera, StereoRig  # noqa: E402
-from shared.errors import NotFound, ValidationFailed  # noqa: E402
+from services.vision import se3
+from services.vision.camera import PinholeCamera, StereoRig
+from shared.errors import NotFound, ValidationFailed
 
 WIDTH, HEIGHT = 640, 480
 PX_PER_M = 4000.0  # texture resolution of the plates (0.25 mm per texel)

@@ -59,8 +59,10 @@ def random_displacement(rng: np.random.Generator, max_trans_m: float, max_rot_de
     return from_rvec(a, d)
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
-    """world_T_camera of an OpenCV camera (x right, y down, z forward) at ``eye`` looking at ``target``."""
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray | None = None) -> np.ndarray:
+    """world_T_camera of an OpenCV camera (x right, y down, z forward) at ``eye`` looking at ``target``
+    (``up`` defaults to world z)."""
+    up = np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up, float)
     z = np.asarray(target, float) - np.asarray(eye, float)
     z /= np.linalg.norm(z)
     x = np.cross(z, up)

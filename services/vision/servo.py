@@ -14,10 +14,10 @@ from typing import Protocol
 
 import numpy as np
 
-from shared.errors import NotConverged, ValidationFailed
 from services.vision import se3
 from services.vision.locate import Location, locate_object
 from services.vision.stereo_model import ObjectModel
+from shared.errors import NotConverged, ValidationFailed
 
 
 class CameraPlant(Protocol):
@@ -97,7 +97,7 @@ class EyeInHandScenePlant:
     ``noise_frac`` of the commanded step plus a floor (``noise_floor_m``, ``noise_floor_deg``).
     """
 
-    def __init__(self, scene: "object", noise_frac: float = 0.03, noise_floor_m: float = 1e-4,
+    def __init__(self, scene: object, noise_frac: float = 0.03, noise_floor_m: float = 1e-4,
                  noise_floor_deg: float = 0.02, seed: int = 0, camera: str = "left") -> None:
         self.scene, self.camera = scene, camera
         self.noise_frac, self.floor_m, self.floor_deg = noise_frac, noise_floor_m, noise_floor_deg

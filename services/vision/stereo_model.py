@@ -19,14 +19,13 @@ import io
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
-from shared.errors import DecodeError, NotConverged, NotFound, TooFewMatches, ValidationFailed
 from services.vision import se3
 from services.vision.camera import StereoRig
 from services.vision.features import OrbFast, check_frame, match_ratio, rect_mask, refine_subpixel, to_gray
+from shared.errors import DecodeError, NotConverged, NotFound, TooFewMatches, ValidationFailed
 
 MIN_MODEL_POINTS = 30
 EPIPOLAR_TOL_PX = 1.5
@@ -68,7 +67,7 @@ class ObjectModel:
         Path(path).write_bytes(buf.getvalue())
 
     @classmethod
-    def load(cls, path: Path) -> "ObjectModel":
+    def load(cls, path: Path) -> ObjectModel:
         try:
             z = np.load(Path(path), allow_pickle=False)
             return cls(str(z["name"]), z["points_o"], z["desc"], z["pts_left"], z["cd_T_o"],
@@ -191,7 +190,7 @@ def train_object(name: str, left: np.ndarray, right: np.ndarray, rig: StereoRig,
                        rig.left.world_T_camera.copy())
 
 
-def roi_of_points(camera: "object", points_world: np.ndarray, margin_px: int = 4) -> tuple[int, int, int, int]:
+def roi_of_points(camera: object, points_world: np.ndarray, margin_px: int = 4) -> tuple[int, int, int, int]:
     """Bounding box (x, y, w, h) of projected world points, shrunk by ``margin_px`` (for ROIs inside an object)."""
     uv = camera.project(points_world)  # type: ignore[attr-defined]
     if np.isnan(uv).any():

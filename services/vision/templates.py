@@ -13,9 +13,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from shared.errors import NotFound, ValidationFailed
 from services.vision.camera import PinholeCamera
 from services.vision.features import check_frame, to_gray
+from shared.errors import NotFound, ValidationFailed
 
 
 @dataclass(frozen=True)

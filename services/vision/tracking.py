@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from shared.errors import NotFound, ValidationFailed
 from services.vision.camera import PinholeCamera, StereoRig
+from shared.errors import NotFound, ValidationFailed
 
 
 @dataclass(frozen=True)
@@ -44,7 +44,7 @@ class ToolTracker:
     """Tracks the demonstration tool seen by a fixed stereo pair against empty-cell background frames."""
 
     def __init__(self, rig: StereoRig, background_left: np.ndarray, background_right: np.ndarray,
-                 plane_point: np.ndarray, plane_normal: np.ndarray = np.array([0.0, 0.0, 1.0]),
+                 plane_point: np.ndarray, plane_normal: np.ndarray | None = None,
                  config: TrackerConfig | None = None) -> None:
         self.rig, self.cfg = rig, config or TrackerConfig()
         for name, bg, cam in (("left", background_left, rig.left), ("right", background_right, rig.right)):
@@ -54,7 +54,8 @@ class ToolTracker:
         self.step = max(1, int(round(1.0 / self.cfg.scale)))
         self.bg_small = tuple(np.ascontiguousarray(b[::self.step, ::self.step]) for b in self.bg)
         self.plane_point = np.asarray(plane_point, float)
-        self.plane_normal = np.asarray(plane_normal, float) / np.linalg.norm(plane_normal)
+        n = np.array([0.0, 0.0, 1.0]) if plane_normal is None else np.asarray(plane_normal, float)
+        self.plane_normal = n / np.linalg.norm(n)
         self.world_T_left = rig.left.world_T_camera
 
     def _tip(self, img: np.ndarray, view: int, cam: PinholeCamera) -> np.ndarray | None:

@@ -4,7 +4,7 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from services.vision.scene import VisionScene  # noqa: E402
+from services.vision.scene import VisionScene
 
 
 @pytest.fixture(scope="session")

@@ -20,7 +20,14 @@ from shared.bus import Bus
 from shared.errors import NotFound, Unreachable, ValidationFailed
 from shared.messages import Ack, CameraFrame, SafetyState, keys
 from shared.settings import load_deployment
-from shared.testing_bus import free_port, router_process, start_process, stop_process, wait_until, write_deployment
+from shared.testing_bus import (
+    free_port,
+    router_process,
+    start_process,
+    stop_process,
+    wait_until,
+    write_deployment,
+)
 
 CELL = "visiontest"
 
@@ -164,7 +171,7 @@ def test_safety_and_tracking_over_the_bus(service: Bus, fresh):
     with pytest.raises(ValidationFailed, match="tracking session"):
         call(bus, "track_demonstration", api.TrackDemonstrationRequest(action="stop"), api.TrackDemonstrationReply)
     call(bus, "track_demonstration", api.TrackDemonstrationRequest(action="start"), api.TrackDemonstrationReply)
-    t, xyz = winding_demo_path([7, 13], 3.0, 10.0)
+    _, xyz = winding_demo_path([7, 13], 3.0, 10.0)
     for p in xyz:
         scene.set_object_pose("tool", se3.make_T(np.eye(3), p))
         cams.publish_stereo()
