@@ -169,10 +169,27 @@ class CollisionChecker:
         (max joint displacement between checks)."""
         qa, qb = np.asarray(qa, float), np.asarray(qb, float)
         n = max(1, int(np.ceil(np.max(np.abs(qb - qa)) / step)))
-        for s in np.linspace(0.0, 1.0, n + 1):
-            if self.in_collision(qa + s * (qb - qa)):
+        for k in _bisection_order(n):  # coarse to fine: a blocked segment is usually found early
+            if self.in_collision(qa + (k / n) * (qb - qa)):
                 return False
         return True
+
+
+def _bisection_order(n: int) -> list[int]:
+    """0..n, ends first, then midpoints of ever finer halvings (each index once)."""
+    order, seen = [0, n], {0, n}
+    intervals = [(0, n)]
+    while intervals:
+        nxt = []
+        for a, b in intervals:
+            if b - a > 1:
+                m = (a + b) // 2
+                if m not in seen:
+                    seen.add(m)
+                    order.append(m)
+                nxt += [(a, m), (m, b)]
+        intervals = nxt
+    return order
 
 
 def derive_self_pairs(kin: Kinematics, names: Sequence[str], gm: pin.GeometryModel,

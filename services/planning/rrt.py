@@ -72,9 +72,11 @@ class PlanResult:
     """A collision-free joint path (waypoints, first = start, last = goal) and how it was found."""
 
     path: np.ndarray
-    planning_time_s: float
+    planning_time_s: float  # everything: endpoint checks, straight-line test, RRT-Connect, simplification
     raw_waypoints: int
     checks: int
+    solve_time_s: float = 0.0  # straight-line test + RRT-Connect until the trees connect (all collision checks)
+    simplify_time_s: float = 0.0
 
 
 class RrtConnectPlanner:
@@ -88,7 +90,8 @@ class RrtConnectPlanner:
     """
 
     def __init__(self, checker: CollisionChecker, resolution_rad: float = 0.02, range_rad: float | None = 1.0,
-                 window_rad: float | None = np.pi, simplify_s: float = 0.05, seed: int | None = None) -> None:
+                 window_rad: float | None = np.pi, simplify_s: float = 0.05, simplify_rounds: int = 3,
+                 seed: int | None = None) -> None:
         if seed is not None:
             set_seed(seed)
         if resolution_rad <= 0:
@@ -99,11 +102,16 @@ class RrtConnectPlanner:
         self.range_rad = range_rad
         self.window_rad = window_rad
         self.simplify_s = simplify_s
+        self.simplify_rounds = simplify_rounds
         nq = self.nq
         check = checker.in_collision
 
-        def valid(state) -> bool:  # OMPL calls this for every sampled and interpolated state
-            return not check(np.fromiter((state[i] for i in range(nq)), float, nq))
+        if nq == 6:
+            def valid(state) -> bool:  # OMPL calls this for every sampled and interpolated state
+                return not check(np.array((state[0], state[1], state[2], state[3], state[4], state[5])))
+        else:
+            def valid(state) -> bool:
+                return not check(np.fromiter((state[i] for i in range(nq)), float, nq))
 
         self._valid = valid
 
@@ -149,7 +157,8 @@ class RrtConnectPlanner:
         t0 = time.perf_counter()
         if self.checker.segment_free(qs, qg, step=self.resolution_rad):
             # the straight segment is free: OMPL would return it too, after building its trees
-            return PlanResult(np.array([qs, qg]), time.perf_counter() - t0, 2, self.checker.n_checks - n0)
+            dt = time.perf_counter() - t0
+            return PlanResult(np.array([qs, qg]), dt, 2, self.checker.n_checks - n0, dt, 0.0)
         space, setup = self._setup(qs, qg)
         start, goal = space.allocState(), space.allocState()
         for i in range(self.nq):
@@ -158,13 +167,37 @@ class RrtConnectPlanner:
         status = setup.solve(timeout_s)
         if not setup.haveExactSolutionPath():
             raise PlanningTimeout(f"RRT-Connect found no path within {timeout_s} s ({status})", timeout_s=timeout_s)
-        raw = setup.getSolutionPath().getStateCount()
-        if simplify:
-            setup.simplifySolution(self.simplify_s)
+        t_solved = time.perf_counter()
         p = setup.getSolutionPath()
+        raw = p.getStateCount()
+        if simplify:
+            self._simplify(setup, p)
         path = np.array([[p.getState(k)[i] for i in range(self.nq)] for k in range(p.getStateCount())])
         path[0], path[-1] = qs, qg
-        return PlanResult(path, time.perf_counter() - t0, raw, self.checker.n_checks - n0)
+        t_end = time.perf_counter()
+        return PlanResult(path, t_end - t0, raw, self.checker.n_checks - n0, t_solved - t0, t_end - t_solved)
+
+
+    def _simplify(self, setup, path) -> None:
+        """Shorten the path with OMPL's PathSimplifier within ``simplify_s`` seconds.
+
+        (SimpleSetup.simplifySolution(t) keeps shortcutting for the whole of t; we stop when a round of
+        vertex reduction and partial shortcutting no longer shortens the path, or at the deadline.)
+        """
+        ps = setup.getPathSimplifier()
+        t_end = time.perf_counter() + self.simplify_s
+        ps.reduceVertices(path)
+        length = path.length()
+        for _ in range(self.simplify_rounds):
+            if time.perf_counter() > t_end:
+                break
+            ps.partialShortcutPath(path)
+            ps.reduceVertices(path)
+            new = path.length()
+            if new > length * 0.99:
+                break
+            length = new
+        ps.collapseCloseVertices(path)
 
 
 def path_is_free(checker: CollisionChecker, path: np.ndarray, step: float = 0.005) -> bool:

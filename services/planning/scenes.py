@@ -23,12 +23,28 @@ def _pose(x: float, y: float, z: float) -> np.ndarray:
     return T
 
 
+def merge_pegs(obstacles: list, peg_grid) -> list:
+    """The obstacles with the grid's pegs (``peg_<k>``) replaced by one box enclosing all of them.
+
+    Conservative (the box contains every peg) and 25 objects fewer for the broad phase: used for
+    transfer motions, which never pass between the pegs; the winding motion itself is checked against
+    the individual pegs."""
+    pg = peg_grid
+    hx = (pg.cols - 1) * pg.pitch / 2 + pg.peg_radius
+    hy = (pg.rows - 1) * pg.pitch / 2 + pg.peg_radius
+    centre = (pg.origin_xy[0] + (pg.cols - 1) * pg.pitch / 2, pg.origin_xy[1] + (pg.rows - 1) * pg.pitch / 2,
+              pg.plane_z - pg.peg_height / 2)
+    rest = [o for o in obstacles if not o.name.startswith("peg_")]
+    return rest + [Primitive("peg_field", "box", (hx, hy, pg.peg_height / 2), _pose(*centre))]
+
+
 def pillar_scene(cell) -> list:
-    """The cell's obstacles plus two 12 x 12 cm pillars, 0.7 m tall, on the table at x = 0.6 m."""
+    """The cell's obstacles (pegs merged, :func:`merge_pegs`) plus two 12 x 12 cm pillars, 0.7 m tall,
+    on the table at x = 0.62 m."""
     top = float(cell.robot_base[2, 3])
     pillars = [Primitive(f"pillar_{i}", "box", (0.06, 0.06, 0.35), _pose(0.62, y, top + 0.35))
                for i, y in enumerate((0.12, -0.12))]
-    return list(cell.obstacles) + pillars
+    return merge_pegs(list(cell.obstacles), cell.peg_grid) + pillars
 
 
 def random_tool_down_pose(rng: np.random.Generator, y_range: tuple[float, float]) -> np.ndarray:

@@ -24,6 +24,7 @@ from services.planning.ik_ur import UrAnalyticIK
 from services.planning.kinematics import Kinematics
 from services.planning.poles import Grid, pole_stats, select_poles, select_poles_circling
 from services.planning.rrt import PlanResult, RrtConnectPlanner
+from services.planning.scenes import merge_pegs
 from services.planning.timing import TimedTrajectory, time_parameterize_segments
 from services.planning.winding import pole_winding_path
 from shared.errors import DeviceError, InCollision, NotFound, Unreachable, ValidationFailed
@@ -73,13 +74,18 @@ class PlanningService:
     def _tcp(self, tool: str | None) -> np.ndarray:
         return np.eye(4) if tool is None else self.cell.tools[tool].flange_T_tcp
 
-    def checker(self, tool: str | None, margin: float | None = None) -> CollisionChecker:
+    def checker(self, tool: str | None, margin: float | None = None, transfer: bool = False) -> CollisionChecker:
+        """Collision model with ``tool`` held, obstacles inflated by ``margin`` (default: the service's).
+
+        ``transfer=True``: the pegs merged into one enclosing box (conservative, faster), for joint-space
+        transfer motions that never pass between the pegs."""
         m = self.margin if margin is None else margin
-        key = (tool, m)
+        key = (tool, m, transfer)
         with self._lock:
             if key not in self._checkers:
                 geo = [] if tool is None else self.cell.tools[tool].geometry
-                self._checkers[key] = CollisionChecker(self.kin, self.cell.obstacles, geo, margin=m)
+                obs = merge_pegs(list(self.cell.obstacles), self.cell.peg_grid) if transfer else self.cell.obstacles
+                self._checkers[key] = CollisionChecker(self.kin, obs, geo, margin=m)
             return self._checkers[key]
 
     def _pose(self, pose: np.ndarray, what: str) -> np.ndarray:
@@ -139,7 +145,7 @@ class PlanningService:
         cc = self.checker(tool)
         q0 = self.kin.check_q(req.q_start)
         t0 = time.perf_counter()
-        planner = RrtConnectPlanner(cc)
+        planner = RrtConnectPlanner(self.checker(tool, transfer=True))
         tail: np.ndarray | None = None
         if req.q_goal is not None:
             qg = self.kin.check_q(req.q_goal)
@@ -177,7 +183,7 @@ class PlanningService:
         wp = pole_winding_path(self.grid, req.poles, start_xy, end_xy, radius=req.radius_m, turns=req.turns)
         cc, cw = self.checker(tool), self.checker(tool, self.winding_margin)
         q_above, _ = self.solve_ik(tool_down_pose(*wp.xy[0], z_safe), q0, tool, cc)
-        to_start = RrtConnectPlanner(cc).plan(q0, q_above, timeout_s=req.timeout_s).path
+        to_start = RrtConnectPlanner(self.checker(tool, transfer=True)).plan(q0, q_above, timeout_s=req.timeout_s).path
         down = cartesian_line(self.ik_solver, cw, q_above, tool_down_pose(*wp.xy[0], z_wind), tcp)
         qs = [down[-1]]
         for x, y in wp.xy[1:]:
