@@ -6,13 +6,15 @@ default ``jobs.db``), ``poll_s`` (worker poll period, default 0.2).
 
 from __future__ import annotations
 
+import time
+
 from services.scheduler import api
 from services.scheduler.clients import Clients
 from services.scheduler.jobs import JOB_KINDS, job_class
 from services.scheduler.queue import JobQueue
 from services.scheduler.runner import Scheduler
 from services.scheduler.context import ServiceMissing
-from shared.errors import FlexcellError, RpcTimeout
+from shared.errors import FlexcellError, RpcTimeout, SafetyStop
 from shared.messages import SafetyState, keys
 from shared.processes import ProcessContext
 
@@ -54,14 +56,32 @@ def run(ctx: ProcessContext) -> None:
     clients = Clients(bus, ctx.cell)
 
     def reset_safety() -> tuple[bool | None, str]:
-        """The operator's resume also resets the vision service's latched safety stop (None: no monitor)."""
+        """The operator's resume resets the vision monitor's latched stop, then the arm's protective stop.
+
+        None: no safety monitor answers (the stream alone decides); False: refused (zone not clear).
+        """
         try:
             ack = clients.call("vision", "resume_safety", timeout=3.0, operator="flexcell job resume")
         except (RpcTimeout, ServiceMissing) as exc:
-            return None, str(exc)
+            ok: bool | None = None
+            detail = str(exc)
         except FlexcellError as exc:
             return False, f"vision.resume_safety: {exc}"
-        return bool(ack.ok), ack.detail
+        else:
+            if not ack.ok:
+                return False, ack.detail
+            ok, detail = True, ack.detail
+        deadline = time.monotonic() + 5.0
+        while True:  # the arm driver accepts the reset once it has seen the cleared SafetyState
+            try:
+                clients.call("arm", "reset_protective_stop", timeout=3.0)
+                return ok, detail
+            except SafetyStop as exc:
+                if time.monotonic() > deadline:
+                    return False, f"arm.reset_protective_stop: {exc}"
+                time.sleep(0.2)
+            except (RpcTimeout, ServiceMissing):
+                return ok, detail
 
     sched = Scheduler(JobQueue(db), clients=clients, reset_safety=reset_safety,
                       publish=lambda ev: bus.publish(keys.job_events(ctx.cell), ev),

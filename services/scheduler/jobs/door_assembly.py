@@ -1,52 +1,62 @@
 """``door_assembly`` (Sec. 3.1): put the plastic module into the car door and screw it down.
 
 Steps:
-1. ``locate``            vision.servo_to_object for the module and the door (stereo model, Eq. 15-17) until
-                         the residual is within 1 mm / 0.2 deg, then vision.locate_object for their cell
-                         poses. With ``teach_new`` the pair is first trained on the spot
-                         (vision.train_object with the given image regions).
-2. ``mount_gripper``     tool changer: fetch the vacuum gripper from the rack.
-3. ``pick_module``       approach the module's pose (planning), suction on, lift.
-4. ``insert_module``     the learned final motion (GMR over time, Eq. 13-14) transposed to the door's pose,
-                         executed by planning; then suction off and back to the reference pose without
-                         pulling the module out.
-5. ``mount_screwdriver`` tool changer: gripper back to the rack, screwdriver on.
-6. ``find_screws``       vision.find_templates: the three screws at the feeder and the three holes.
-7. ``drive_screws``      for each screw: pick it, move to its hole, drive it to torque; torque and turns kept.
-8. ``inspect``           quality.inspect_assembly: module seated on all pins, three screws to torque.
+1. ``new_part``          (simulated cell) a new door and module arrive, displaced by a few cm and degrees
+                         (sim.randomize_episode); the ground truth is kept only to report vision's error.
+2. ``locate``            vision.locate_object for the module and the door (stereo model, Eq. 15). An object
+                         vision has no model of yet, or every object with ``teach_new``, is trained on the
+                         spot (vision.train_object on the image region of the object in the left camera)
+                         and its reference recorded: vision's model frame is built from the triangulated
+                         points, so the part's frame in the model frame is stored beside it
+                         (``vision_refs/<name>.json``, from the pose the part had when it was taught).
+                         With ``servo`` the camera is first servoed (vision.servo_to_object, 1 mm / 0.2 deg).
+3. ``mount_gripper``     the vacuum gripper from the rack (tool changer).
+4. ``pick_module``       straight down onto the module's top face, suction on, lift.
+5. ``insert_module``     to the door's module mount (approach, straight insertion along the pins), suction
+                         off, straight back up without pulling the module out.
+6. ``mount_screwdriver`` gripper back to the rack, screwdriver on.
+7. ``find_screws``       the screws stand in the feeder (a fixture of the cell); the holes are where the
+                         located door puts them (door model + vision's door pose).
+8. ``drive_screws``      per screw: the magnetic bit onto the screw head, to the hole mouth, drive to torque.
+9. ``inspect``           quality.inspect_assembly: the module seated on all pins (sim.module_pin_offsets:
+                         each pin's in-plane offset combined with the module's height above its mount),
+                         three screws driven to torque (the screwdriver's reports).
 """
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
+import numpy as np
 from pydantic import Field, model_validator
 
+from services.scheduler import motions
 from services.scheduler.context import JobContext
 from services.scheduler.jobs.base import Job, JobParams, Step
-from services.scheduler.jobs.common import call, reply_dict
-from shared.errors import NotConverged
+from services.scheduler.jobs.common import call
+from shared.errors import DeviceError, NotFound
+
+FLIP = np.diag([1.0, -1.0, -1.0, 1.0])  # a part's top-face frame (z up) -> the TCP touching it (z down)
 
 
 class DoorAssemblyParams(JobParams):
-    door: str = Field(default="door", pattern=r"^[A-Za-z0-9_\-]+$", description="trained door object name")
-    module: str = Field(default="module", pattern=r"^[A-Za-z0-9_\-]+$", description="trained module object name")
-    teach_new: bool = Field(default=False, description="train the door/module pair on the spot first")
-    motion_model: str = Field(default="pick_insert", description="learned insertion model (teach job's task)")
-    screws: int = Field(default=3, ge=0, le=12)
+    door: str = Field(default="door", pattern=r"^[A-Za-z0-9_\-]+$", description="vision object name of the door")
+    module: str = Field(default="module", pattern=r"^[A-Za-z0-9_\-]+$", description="vision object name of the module")
+    teach_new: bool = Field(default=False, description="train the door/module pair on the spot")
+    new_episode: bool = Field(default=True, description="sim: a new, displaced door/module pair arrives first")
+    servo: bool = Field(default=False, description="servo the camera to the objects before locating them")
+    screws: int = Field(default=3, ge=0, le=3)
     torque_nm: float = Field(default=2.0, gt=0, le=20)
     tolerance_mm: float = Field(default=1.0, gt=0, le=10, description="servoing residual, translation")
     tolerance_deg: float = Field(default=0.2, gt=0, le=10, description="servoing residual, rotation")
     item_id: str | None = None
     rois: dict[str, list[int]] = Field(default_factory=dict,
-                                       description="teach_new: object -> image region [x, y, w, h] to train on")
+                                       description="object -> image region [x, y, w, h] to train on (default: "
+                                                   "the object's top face projected into the left camera)")
 
     @model_validator(mode="after")
     def _rois(self) -> "DoorAssemblyParams":
-        if self.teach_new:
-            missing = [o for o in (self.module, self.door) if o not in self.rois]
-            if missing:
-                raise ValueError(f"teach_new needs an image region rois[{missing[0]!r}] = [x, y, w, h] for {missing}")
         for name, roi in self.rois.items():
             if len(roi) != 4 or roi[2] <= 0 or roi[3] <= 0 or min(roi[:2]) < 0:
                 raise ValueError(f"rois[{name!r}]: expected [x, y, w, h] with w, h > 0, got {roi}")
@@ -63,83 +73,172 @@ class DoorAssemblyJob(Job):
         return self.params  # type: ignore[return-value]
 
     def steps(self) -> list[Step]:
-        return [Step("locate", self.locate), Step("mount_gripper", self.mount_gripper),
-                Step("pick_module", self.pick_module), Step("insert_module", self.insert_module),
-                Step("mount_screwdriver", self.mount_screwdriver), Step("find_screws", self.find_screws),
-                Step("drive_screws", self.drive_screws), Step("inspect", self.inspect)]
+        return [Step("new_part", self.new_part), Step("locate", self.locate),
+                Step("mount_gripper", self.mount_gripper), Step("pick_module", self.pick_module),
+                Step("insert_module", self.insert_module), Step("mount_screwdriver", self.mount_screwdriver),
+                Step("find_screws", self.find_screws), Step("drive_screws", self.drive_screws),
+                Step("inspect", self.inspect)]
+
+    # ------------------------------------------------------------------------------------------ helpers
+
+    @staticmethod
+    def _cell():  # noqa: ANN205
+        from shared.cell import load_cell
+
+        return load_cell()
+
+    def _part_key(self, name: str) -> str:
+        return "module" if name == self.p.module else "door"
+
+    def _roi(self, name: str, world_T_part: np.ndarray) -> list[int]:
+        if name in self.p.rois:
+            return list(self.p.rois[name])
+        cell = self._cell()
+        d = cell.door
+        half = d.module_size if self._part_key(name) == "module" else d.door_size
+        corners = np.array([[sx * half[0], sy * half[1], 0.0] for sx in (-1, 1) for sy in (-1, 1)])
+        pts = corners @ world_T_part[:3, :3].T + world_T_part[:3, 3]
+        from services.vision.stereo_model import roi_of_points
+
+        return [int(v) for v in roi_of_points(cell.cameras["left"], pts, margin_px=6)]
+
+    def _ref_file(self, ctx: JobContext, name: str):  # noqa: ANN202
+        return ctx.data_dir / "vision_refs" / f"{name}.json"
+
+    def _train(self, ctx: JobContext, name: str) -> dict[str, Any]:
+        """Teach ``name`` on the spot: the part's pose now is its reference (a known pose, as in Sec. 3.2.2)."""
+        gt = motions.ground_truth(ctx)
+        key = self._part_key(name)
+        if key not in gt.poses:
+            raise NotFound(f"teaching {name} needs its reference pose; the cell reports poses of {sorted(gt.poses)}")
+        ref = motions.mat(gt.poses[key])
+        tr = call(ctx, "vision", "train_object", timeout=120, name=name, roi=self._roi(name, ref))
+        loc = call(ctx, "vision", "locate_object", timeout=60, name=name)
+        model_T_part = np.linalg.inv(motions.mat(loc.world_T_object)) @ ref
+        f = self._ref_file(ctx, name)
+        f.parent.mkdir(parents=True, exist_ok=True)
+        f.write_text(json.dumps({"model_T_part": model_T_part.tolist(), "n_points": tr.n_points}))
+        return {"trained": True, "n_points": tr.n_points, "vvs_rms_px": tr.vvs_rms_px}
+
+    # -------------------------------------------------------------------------------------------- steps
+
+    def new_part(self, ctx: JobContext) -> dict[str, Any]:
+        if not self.p.new_episode:
+            return {"new_episode": False}
+        gt = call(ctx, "sim", "randomize_episode", timeout=30)
+        return {"new_episode": True, "sim_time_s": gt.sim_time_s}
 
     def locate(self, ctx: JobContext) -> dict[str, Any]:
         out: dict[str, Any] = dict(ctx.checkpoint_data.get("located", {}))
-        for obj in (self.p.module, self.p.door):
-            if obj in out:
+        for name in (self.p.module, self.p.door):
+            if name in out:
                 continue
-            if self.p.teach_new:
-                call(ctx, "vision", "train_object", timeout=120, name=obj, roi=self.p.rois[obj])
-            servo = call(ctx, "vision", "servo_to_object", timeout=300, name=obj,
-                         tol_mm=self.p.tolerance_mm, tol_deg=self.p.tolerance_deg)
-            if not servo.converged:
-                raise NotConverged(f"servoing to {obj} stopped after {servo.iterations} iterations at "
-                                   f"{servo.residual_mm:.2f} mm / {servo.residual_deg:.2f} deg, expected "
-                                   f"{self.p.tolerance_mm} mm / {self.p.tolerance_deg} deg")
-            loc = call(ctx, "vision", "locate_object", timeout=60, name=obj)
-            out[obj] = {"object_pose": list(loc.world_T_object), "iterations": servo.iterations,
-                        "residual_mm": servo.residual_mm, "residual_deg": servo.residual_deg,
-                        "n_inliers": loc.n_inliers}
+            info: dict[str, Any] = {}
+            if self.p.teach_new or not self._ref_file(ctx, name).exists():
+                info.update(self._train(ctx, name))
+            if self.p.servo:
+                servo = call(ctx, "vision", "servo_to_object", timeout=300, name=name, tol_mm=self.p.tolerance_mm,
+                             tol_deg=self.p.tolerance_deg)
+                info.update(servo_converged=servo.converged, servo_iterations=servo.iterations,
+                            servo_residual_mm=servo.residual_mm, servo_residual_deg=servo.residual_deg)
+            loc = call(ctx, "vision", "locate_object", timeout=60, name=name)
+            model_T_part = np.asarray(json.loads(self._ref_file(ctx, name).read_text())["model_T_part"])
+            T = motions.mat(loc.world_T_object) @ model_T_part
+            info.update(pose=T.tolist(), n_inliers=loc.n_inliers, rms_px=loc.rms_px)
+            try:  # how far vision is from the truth (simulated cell only; not used for the motion)
+                truth = motions.mat(motions.ground_truth(ctx).poses[self._part_key(name)])
+                info["error_mm"] = float(np.linalg.norm(T[:3, 3] - truth[:3, 3]) * 1000)
+                cosang = (np.trace(T[:3, :3].T @ truth[:3, :3]) - 1) / 2
+                info["error_deg"] = float(np.degrees(np.arccos(np.clip(cosang, -1, 1))))
+            except Exception:  # noqa: BLE001 - a real cell has no ground truth
+                pass
+            out[name] = info
             ctx.save_checkpoint({"located": out})
         return out
 
     def mount_gripper(self, ctx: JobContext) -> dict[str, Any]:
-        return reply_dict(call(ctx, "planning", "change_tool", timeout=120, tool="vacuum_gripper"))
+        return motions.mount(ctx, "vacuum_gripper")
 
     def pick_module(self, ctx: JobContext) -> dict[str, Any]:
-        pose = ctx.results["locate"][self.p.module].get("object_pose")
-        return reply_dict(call(ctx, "planning", "pick", timeout=120, object=self.p.module, pose=pose))
+        M = np.asarray(ctx.results["locate"][self.p.module]["pose"])
+        touch = M @ FLIP
+        touch[2, 3] -= 0.002  # press the cups on
+        a = motions.move_to(ctx, touch, "approach the module", approach_m=0.10)
+        st = motions.vacuum(ctx, True, wait_s=0.5)
+        if not st.part_held:
+            raise DeviceError(f"suction on the module: no part held (vacuum level {st.vacuum_level:.2f})")
+        above = touch.copy()
+        above[2, 3] += 0.12
+        b = motions.move_to(ctx, above, "lift the module", speed=0.5)
+        return {"vacuum_level": st.vacuum_level, "motion_s": a["duration_s"] + b["duration_s"]}
 
     def insert_module(self, ctx: JobContext) -> dict[str, Any]:
-        pose = ctx.results["locate"][self.p.door].get("object_pose")
-        return reply_dict(call(ctx, "planning", "insert", timeout=120, model_id=self.p.motion_model,
-                               target=self.p.door, pose=pose))
+        cell = self._cell()
+        D = np.asarray(ctx.results["locate"][self.p.door]["pose"])
+        mount = D @ cell.door.door_T_module_mount @ FLIP
+        mount[:3, 3] -= 0.002 * mount[:3, 2]
+        a = motions.move_to(ctx, mount, "insert the module", approach_m=0.08, speed=0.5)
+        motions.vacuum(ctx, False, wait_s=0.3)
+        up = mount.copy()
+        up[2, 3] += 0.10
+        b = motions.move_to(ctx, up, "retract from the module", speed=0.5)
+        pins = call(ctx, "sim", "module_pin_offsets", timeout=10)
+        return {"mounted": pins.mounted, "pin_offsets_mm": list(pins.offsets_mm), "height_mm": pins.height_mm,
+                "motion_s": a["duration_s"] + b["duration_s"]}
 
     def mount_screwdriver(self, ctx: JobContext) -> dict[str, Any]:
-        return reply_dict(call(ctx, "planning", "change_tool", timeout=120, tool="screwdriver"))
+        return motions.mount(ctx, "screwdriver")
 
     def find_screws(self, ctx: JobContext) -> dict[str, Any]:
-        screws = reply_dict(call(ctx, "vision", "find_templates", timeout=60, template="screw"))
-        holes = reply_dict(call(ctx, "vision", "find_templates", timeout=60, template="screw_hole"))
-        return {"screws": screws, "holes": holes}
+        cell = self._cell()
+        d = cell.door
+        D = np.asarray(ctx.results["locate"][self.p.door]["pose"])
+        surface = d.door_T_module_mount[2, 3] if ctx.results["insert_module"].get("mounted") else 0.0
+        holes = [(D[:3, :3] @ (np.asarray(h) + [0.0, 0.0, surface]) + D[:3, 3]).tolist() for h in d.screw_holes]
+        screws = [np.asarray(T)[:3, 3].tolist() for T in d.screw_poses]
+        return {"screws": screws, "holes": holes, "yaw": motions.yaw_of(D)}
 
     def drive_screws(self, ctx: JobContext) -> dict[str, Any]:
-        done: list[dict[str, Any]] = list(ctx.checkpoint_data.get("screws", []))
+        cell = self._cell()
+        d = cell.door
         found = ctx.results["find_screws"]
+        done: list[dict[str, Any]] = list(ctx.checkpoint_data.get("screws", []))
         for i in range(len(done), self.p.screws):
-            ctx.checkpoint()
-            rep = reply_dict(call(ctx, "planning", "drive_screw", timeout=120, index=i,
-                                  screw=_nth(found["screws"], i), hole=_nth(found["holes"], i),
-                                  torque_nm=self.p.torque_nm))
-            done.append(rep)
+            head = motions.down_at(found["screws"][i])
+            motions.move_to(ctx, head, f"screw {i + 1}: onto its head", approach_m=0.05, speed=0.5)
+            lift = head.copy()
+            lift[2, 3] += 0.06
+            motions.move_to(ctx, lift, f"screw {i + 1}: lift", speed=0.5)
+            hole = np.asarray(found["holes"][i], dtype=float)
+            tip = motions.down_at(hole + [0.0, 0.0, d.screw_head_height + d.screw_shaft_length], found["yaw"])
+            motions.move_to(ctx, tip, f"screw {i + 1}: to hole {i + 1}", approach_m=0.05, speed=0.5)
+            run = call(ctx, "toolchanger", "screwdriver_run", timeout=60, torque_nm=self.p.torque_nm, wait=True)
+            up = tip.copy()
+            up[2, 3] += 0.06
+            motions.move_to(ctx, up, f"screw {i + 1}: retract", speed=0.5)
+            done.append({"torque_nm": run.torque_nm, "turns": run.turns, "stopped_on_torque": run.stopped_on_torque,
+                         "engaged_hole": run.engaged_hole})
             ctx.save_checkpoint({"screws": done})
-            ctx.progress((i + 1) / self.p.screws, f"screw {i + 1}/{self.p.screws} driven")
+            ctx.progress((i + 1) / self.p.screws, f"screw {i + 1}/{self.p.screws}: {run.torque_nm:.2f} N m")
         return {"screws": done}
 
     def inspect(self, ctx: JobContext) -> dict[str, Any]:
-        pins = reply_dict(call(ctx, "sim", "module_pin_offsets", timeout=10))
-        screws = [{"torque_nm": s.get("torque_nm", 0.0), "turns": s.get("turns", 0.0),
-                   "stopped_on_torque": bool(s.get("stopped_on_torque", False))}
+        pins = call(ctx, "sim", "module_pin_offsets", timeout=10)
+        screws = [{"torque_nm": s["torque_nm"], "turns": s["turns"],
+                   "stopped_on_torque": bool(s["stopped_on_torque"] and s.get("engaged_hole") is not None)}
                   for s in ctx.results["drive_screws"]["screws"]]
+        # a pin's distance from its seat: the in-plane offset and the module's height above its mount
+        offsets = [float(np.hypot(o, pins.height_mm)) for o in pins.offsets_mm]
         rep = call(ctx, "quality", "inspect_assembly", item_id=self.p.item_id or f"door-job{ctx.job_id}",
-                   spec={"n_screws": self.p.screws, "torque_nm": self.p.torque_nm, "n_pins": len(pins["offsets_mm"])},
-                   pin_offsets_mm=pins["offsets_mm"], screws=screws)
-        return reply_dict(rep)
+                   spec={"n_pins": len(pins.offsets_mm), "n_screws": self.p.screws, "torque_nm": self.p.torque_nm,
+                         "torque_tolerance_nm": 0.3, "min_turns": 1.0},
+                   pin_offsets_mm=offsets, screws=screws, extra={"job_id": ctx.job_id, "module_height_mm": pins.height_mm})
+        return {"passed": rep.passed, "reasons": rep.reasons, "metrics": rep.metrics}
 
     def summarize(self, results: dict[str, dict[str, Any]]) -> dict[str, Any]:
         ins = results.get("inspect", {})
-        return {"passed": ins.get("passed"), "reasons": ins.get("reasons", [])}
+        loc = results.get("locate", {})
+        errs = [v.get("error_mm") for v in loc.values() if isinstance(v, dict) and v.get("error_mm") is not None]
+        return {"passed": ins.get("passed"), "reasons": ins.get("reasons", []),
+                "vision_error_mm_max": max(errs) if errs else None}
 
-
-def _nth(found: dict[str, Any], i: int) -> Any:
-    items = found.get("matches") or found.get("items") or []
-    if i >= len(items):
-        from shared.errors import TooFewMatches
-
-        raise TooFewMatches(f"vision found {len(items)} matches, the job needs at least {i + 1}")
-    return items[i]
