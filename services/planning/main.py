@@ -1,7 +1,8 @@
 """The planning process: RPCs ik, plan, plan_winding, select_poles, execute on
 ``keys.rpc(cell, "planning", method)``; execution streams ServoTarget to ``keys.arm_servo(cell)`` and
 publishes :class:`services.planning.api.ExecuteProgress` on ``api.progress_key(cell)``; the arm's state
-(``keys.arm_state(cell)``) tells it where the arm is and which tool it holds.
+(``keys.arm_state(cell)``) tells it where the arm is and which tool it holds; a SafetyState with
+``stop`` on ``keys.safety(cell)`` halts a running execution and refuses new ones until it clears.
 
 Options (the process's table in the deployment file): ``cell`` - path of the cell description
 (default deploy/cell.toml), ``margin_m`` - obstacle inflation for joint plans (default 0.01).
@@ -12,7 +13,7 @@ from __future__ import annotations
 from services.planning.api import RPC_METHODS, progress_key
 from services.planning.service import PlanningService
 from shared.cell import load_cell
-from shared.messages import ArmState, keys
+from shared.messages import ArmState, SafetyState, keys
 from shared.processes import ProcessContext
 
 
@@ -27,7 +28,8 @@ def run(ctx: ProcessContext) -> None:
         send_servo=lambda m: bus.publish(keys.arm_servo(ctx.cell), m, reliable=False),
         publish_progress=lambda m: bus.publish(progress_key(ctx.cell), m),
     )
-    sub = bus.subscribe(keys.arm_state(ctx.cell), ArmState, svc.on_arm_state)
+    subs = [bus.subscribe(keys.arm_state(ctx.cell), ArmState, svc.on_arm_state),
+            bus.subscribe(keys.safety(ctx.cell), SafetyState, svc.on_safety)]
     for method, (req_type, _reply) in RPC_METHODS.items():
         bus.serve(keys.rpc(ctx.cell, "planning", method), req_type, getattr(svc, method))
     ctx.log.info("planning: serving %s", sorted(RPC_METHODS))
@@ -35,4 +37,5 @@ def run(ctx: ProcessContext) -> None:
         ctx.stop.wait()
     finally:
         svc.stop_event.set()
-        sub.close()
+        for sub in subs:
+            sub.close()

@@ -27,8 +27,8 @@ from services.planning.rrt import PlanResult, RrtConnectPlanner
 from services.planning.scenes import merge_pegs
 from services.planning.timing import TimedTrajectory, time_parameterize_segments
 from services.planning.winding import pole_winding_path
-from shared.errors import DeviceError, InCollision, NotFound, Unreachable, ValidationFailed
-from shared.messages import ArmState, ServoTarget
+from shared.errors import DeviceError, InCollision, NotFound, SafetyStop, Unreachable, ValidationFailed
+from shared.messages import ArmState, SafetyState, ServoTarget
 
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])
 
@@ -56,6 +56,7 @@ class PlanningService:
         self.send_servo = send_servo
         self.publish_progress = publish_progress
         self.arm_state: ArmState | None = None
+        self.safety_stop = False
         self.stop_event = threading.Event()
         self._lock = threading.Lock()
         self.grid = Grid.from_peg_grid(cell.peg_grid)
@@ -63,6 +64,12 @@ class PlanningService:
     # ------------------------------------------------------------------ helpers
     def on_arm_state(self, msg: ArmState) -> None:
         self.arm_state = msg
+
+    def on_safety(self, msg: SafetyState) -> None:
+        """A danger-zone stop halts a running execution and refuses new ones until it clears."""
+        self.safety_stop = bool(msg.stop)
+        if msg.stop:
+            self.stop_event.set()
 
     def _tool(self, name: str | None) -> str | None:
         if name is None and self.arm_state is not None:
@@ -217,6 +224,8 @@ class PlanningService:
             raise NotFound(f"no plan {req.plan_id!r} (plans are kept for the last {self.keep_plans} requests)")
         if self.send_servo is None:
             raise DeviceError("no arm to stream to (the service runs without a bus)")
+        if self.safety_stop:
+            raise SafetyStop("the danger zone is not clear; execution refused")
         if self.arm_state is None:
             raise DeviceError("no arm state received yet; is the arm driver running?")
         err = float(np.max(np.abs(np.asarray(self.arm_state.q) - traj.q[0])))
@@ -230,7 +239,7 @@ class PlanningService:
         last_report = -1.0
         self.stop_event.clear()
         for i in range(n):
-            if self.stop_event.is_set():
+            if self.stop_event.is_set() or self.safety_stop:
                 self._progress(req.plan_id, i / n, traj.t[i], "stopped")
                 return api.ExecuteReply(plan_id=req.plan_id, completed=False, duration_s=time.perf_counter() - t_start,
                                         samples_sent=sent)

@@ -106,3 +106,17 @@ def test_execute_streams_and_reports(cell):
     assert progress[-1].state == "done" and progress[-1].fraction == 1.0
     with pytest.raises(NotFound):
         s.execute(api.ExecuteRequest(plan_id="nope"))
+    from shared.errors import SafetyStop
+    from shared.messages import SafetyState
+
+    s.on_safety(SafetyState(stop=True, zone_clear=False))
+    with pytest.raises(SafetyStop):
+        s.execute(api.ExecuteRequest(plan_id=pid))
+    s.on_safety(SafetyState(stop=False, zone_clear=True))
+    s.on_arm_state(ArmState(joint_names=[], q=r.trajectory.q[0].tolist(), dq=[0] * 6, tau=[0] * 6, tcp_pose=[0] * 7))
+    import threading
+
+    stopper = threading.Timer(0.05, lambda: s.on_safety(SafetyState(stop=True, zone_clear=False)))
+    stopper.start()
+    rep = s.execute(api.ExecuteRequest(plan_id=pid, speed_scale=0.2))
+    assert not rep.completed and progress[-1].state == "stopped"
