@@ -13,7 +13,16 @@ from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import Field, field_validator
 
-from shared.messages import Ack, ArmState, CameraFrame, Message, NDArray, TensionReading, ToolChangerState, Wrench
+from shared.messages import (
+    Ack,
+    ArmState,
+    CameraFrame,
+    Message,
+    NDArray,
+    TensionReading,
+    ToolChangerState,
+    Wrench,
+)
 
 Joint6 = Annotated[list[float], Field(min_length=6, max_length=6)]
 Mat16 = Annotated[list[float], Field(min_length=16, max_length=16, description="4x4 row-major pose in world")]

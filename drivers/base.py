@@ -16,7 +16,7 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, Self, TypeVar
 
 from drivers.address import Address, parse_address
 from shared.errors import ConfigError, DeviceError, FlexcellError
@@ -91,7 +91,7 @@ class Driver(ABC):
     @abstractmethod
     def _close(self) -> None: ...
 
-    def connect(self) -> "Driver":
+    def connect(self) -> Driver:
         with self._conn_lock:
             if self._connected:
                 return self
@@ -99,7 +99,7 @@ class Driver(ABC):
                 self._connect()
             except FlexcellError:
                 raise
-            except Exception as exc:  # noqa: BLE001 - vendor errors become DeviceError with the address
+            except Exception as exc:
                 raise DeviceError(f"{self.address}: could not connect {self.kind}: {exc}") from exc
             self._connected = True
         return self
@@ -115,7 +115,7 @@ class Driver(ABC):
     def is_connected(self) -> bool:
         return self._connected
 
-    def __enter__(self: T) -> T:
+    def __enter__(self) -> Self:
         self.connect()  # type: ignore[attr-defined]
         return self
 

@@ -29,14 +29,40 @@ from typing import Any
 import numpy as np
 
 from drivers.address import parse_address
-from drivers.api import (ClampWireRequest, CutWireRequest, DemonstrateRequest, DemonstrateWindingRequest, FreedriveRequest,
-                         GetGroundTruthRequest, GetStateRequest, GrabRequest, GroundTruthReply, LockRequest,
-                         ModulePinOffsetsReply, ModulePinOffsetsRequest, MountRequest, MoveJointsReply,
-                         MoveJointsRequest, PersonMoveRequest, ProtectiveStopRequest, RandomizeEpisodeReply,
-                         RandomizeEpisodeRequest, ResetProtectiveStopRequest, ScrewdriverRunReply,
-                         ScrewdriverRunRequest, SetArmQRequest, SetObjectPoseRequest, SetRangeRequest,
-                         SetSpeedScalingRequest, StopRequest, UnlockRequest, UnmountRequest, VacuumRequest,
-                         ZeroReply, ZeroRequest)
+from drivers.api import (
+    ClampWireRequest,
+    CutWireRequest,
+    DemonstrateRequest,
+    DemonstrateWindingRequest,
+    FreedriveRequest,
+    GetGroundTruthRequest,
+    GetStateRequest,
+    GrabRequest,
+    GroundTruthReply,
+    LockRequest,
+    ModulePinOffsetsReply,
+    ModulePinOffsetsRequest,
+    MountRequest,
+    MoveJointsReply,
+    MoveJointsRequest,
+    PersonMoveRequest,
+    ProtectiveStopRequest,
+    RandomizeEpisodeReply,
+    RandomizeEpisodeRequest,
+    ResetProtectiveStopRequest,
+    ScrewdriverRunReply,
+    ScrewdriverRunRequest,
+    SetArmQRequest,
+    SetObjectPoseRequest,
+    SetRangeRequest,
+    SetSpeedScalingRequest,
+    StopRequest,
+    UnlockRequest,
+    UnmountRequest,
+    VacuumRequest,
+    ZeroReply,
+    ZeroRequest,
+)
 from drivers.arm.base import Arm, ArmStateData
 from drivers.base import Driver
 from drivers.camera.base import Camera, Frame
@@ -46,8 +72,19 @@ from drivers.sim.geometry import pose7
 from drivers.tension.base import TensionSensor
 from drivers.toolchanger.base import ToolChanger, ToolChangerStatus
 from shared.errors import ConfigError, DeviceError, FlexcellError, SafetyStop, ValidationFailed
-from shared.messages import (Ack, ArmState, CameraFrame, Message, SafetyState, ServoTarget, TensionReading,
-                             ToolChangerState, WireState, Wrench, keys)
+from shared.messages import (
+    Ack,
+    ArmState,
+    CameraFrame,
+    Message,
+    SafetyState,
+    ServoTarget,
+    TensionReading,
+    ToolChangerState,
+    WireState,
+    Wrench,
+    keys,
+)
 
 log = logging.getLogger("flexcell.drivers")
 
@@ -242,10 +279,13 @@ class DriverNode:
             self.bus.publish(key, Wrench(force=w.force.tolist(), torque=w.torque.tolist(), frame=ft.features.frame),
                              reliable=False)
 
+        def state(_: GetStateRequest) -> Wrench:
+            w = ft.read()
+            return Wrench(force=w.force.tolist(), torque=w.torque.tolist(), frame=ft.features.frame)
+
         self._every(f"{name}-wrench", ft.features.rate_hz, pub)
         self._rpc(name, "zero", ZeroRequest, lambda r: ZeroReply(bias=ft.zero(r.samples).tolist()))
-        self._rpc(name, "state", GetStateRequest,
-                  lambda r: (lambda w: Wrench(force=w.force.tolist(), torque=w.torque.tolist()))(ft.read()))
+        self._rpc(name, "state", GetStateRequest, state)
 
     def _serve_tension(self, name: str, ts: TensionSensor) -> None:
         key = keys.tension(self.cell_name, name)

@@ -57,7 +57,7 @@ def _raises(cls: type[BaseException], fn: Callable[[], object], what: str) -> No
         fn()
     except cls:
         return
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:
         raise AssertionError(f"{what}: expected {cls.__name__}, got {type(exc).__name__}: {exc}") from exc
     raise AssertionError(f"{what}: expected {cls.__name__}, nothing was raised")
 
@@ -137,7 +137,7 @@ def _reader(d: Driver) -> Callable[[], object]:
 # ------------------------------------------------------------------------------------------------- arm
 
 
-def _arm(c: _Checker, arm, advance: Callable[[float], None]) -> None:  # noqa: ANN001 - drivers.arm.base.Arm
+def _arm(c: _Checker, arm, advance: Callable[[float], None]) -> None:
     f = arm.features
     n = len(f.joint_names)
 
@@ -238,7 +238,7 @@ def _arm(c: _Checker, arm, advance: Callable[[float], None]) -> None:  # noqa: A
 # -------------------------------------------------------------------------------------------------- ft
 
 
-def _ft(c: _Checker, ft, advance: Callable[[float], None]) -> None:  # noqa: ANN001
+def _ft(c: _Checker, ft, advance: Callable[[float], None]) -> None:
     def shapes() -> None:
         advance(0.05)
         r = ft.read()
@@ -260,7 +260,7 @@ def _ft(c: _Checker, ft, advance: Callable[[float], None]) -> None:  # noqa: ANN
 # --------------------------------------------------------------------------------------------- tension
 
 
-def _tension(c: _Checker, ts, advance: Callable[[float], None]) -> None:  # noqa: ANN001
+def _tension(c: _Checker, ts, advance: Callable[[float], None]) -> None:
     def reading() -> None:
         advance(0.02)
         r = ts.read()
@@ -284,7 +284,7 @@ def _tension(c: _Checker, ts, advance: Callable[[float], None]) -> None:  # noqa
 # ---------------------------------------------------------------------------------------------- camera
 
 
-def _camera(c: _Checker, cam, advance: Callable[[float], None]) -> None:  # noqa: ANN001
+def _camera(c: _Checker, cam, advance: Callable[[float], None]) -> None:
     f = cam.features
 
     def rgb() -> None:
@@ -314,7 +314,7 @@ def _camera(c: _Checker, cam, advance: Callable[[float], None]) -> None:  # noqa
 # ----------------------------------------------------------------------------------------- toolchanger
 
 
-def _toolchanger(c: _Checker, tc, advance: Callable[[float], None]) -> None:  # noqa: ANN001
+def _toolchanger(c: _Checker, tc, advance: Callable[[float], None]) -> None:
     def state_fields() -> None:
         s = tc.state()
         assert isinstance(s.locked, bool) and isinstance(s.tool_present, bool)
@@ -341,4 +341,4 @@ def _toolchanger(c: _Checker, tc, advance: Callable[[float], None]) -> None:  # 
     c.run("toolchanger.lock_unlock", lock_unlock)
 
 
-__all__ = ["Report", "check_backend", "FlexcellError"]
+__all__ = ["FlexcellError", "Report", "check_backend"]

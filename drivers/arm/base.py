@@ -76,7 +76,7 @@ class Arm(Driver):
         "watchdog_s": Option(positive_float, 0.1, "seconds without a servo target before the arm stops"),
     }
 
-    def __init__(self, *args, **kwargs) -> None:  # noqa: ANN002, ANN003
+    def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self._speed_scaling = 1.0
         self._protective = False
@@ -274,5 +274,5 @@ class Arm(Driver):
     @abstractmethod
     def _send_freedrive(self, on: bool) -> None: ...
 
-    def _send_speed_scaling(self, s: float) -> None:  # noqa: B027 - optional for backends
+    def _send_speed_scaling(self, s: float) -> None:
         """Tell the controller the new slider value (the base already stretches trajectories)."""

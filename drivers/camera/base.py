@@ -42,7 +42,7 @@ class Camera(Driver):
     kind = "camera"
     options_spec = {"fps": Option(positive_float, 15.0, "a positive frame rate")}
 
-    def __init__(self, *args, **kwargs) -> None:  # noqa: ANN002, ANN003
+    def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self._index = 0
 

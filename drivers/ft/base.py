@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.base import Driver, Option
 from drivers.arm.base import positive_float
+from drivers.base import Driver, Option
 from shared.errors import DeviceError
 
 
@@ -39,7 +39,7 @@ class FTSensor(Driver):
     kind = "ft"
     options_spec = {"rate_hz": Option(positive_float, 100.0, "a positive rate in Hz")}
 
-    def __init__(self, *args, **kwargs) -> None:  # noqa: ANN002, ANN003
+    def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self._bias = np.zeros(6)
 

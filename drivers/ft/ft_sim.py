@@ -13,7 +13,6 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from drivers.arm.base import positive_float
 from drivers.base import Option
 from drivers.ft.base import FTSensor
 from drivers.sim.hub import shared_world

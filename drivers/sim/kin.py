@@ -17,7 +17,7 @@ from shared.errors import NotConverged
 
 
 @lru_cache(maxsize=2)
-def _robot(name: str):  # noqa: ANN202 - a pinocchio RobotWrapper
+def _robot(name: str):
     import example_robot_data as erd
 
     return erd.load(name)

@@ -31,7 +31,7 @@ FREEDRIVE_DAMPING = np.array([8.0, 8.0, 4.0, 0.8, 0.8, 0.8])  # N m s / rad
 class ArmServo:
     """Joint-level servo of the simulated arm."""
 
-    def __init__(self, world: "World") -> None:
+    def __init__(self, world: World) -> None:
         m = world.model
         self.world = world
         self.joint_ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j) for j in JOINT_NAMES]

@@ -21,7 +21,7 @@ class WorldRunner:
         self._t_wall0 = 0.0
         self._t_sim0 = 0.0
 
-    def start(self) -> "WorldRunner":
+    def start(self) -> WorldRunner:
         self._stop.clear()
         self._t_wall0, self._t_sim0 = time.perf_counter(), self.world.time
         self._thread = threading.Thread(target=self._loop, name="world-runner", daemon=True)

@@ -24,8 +24,8 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from shared.cell import Cell, Primitive
 from drivers.sim.textures import texture_path
+from shared.cell import Cell, Primitive
 
 JOINT_NAMES = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
                "wrist_3_joint")
@@ -83,7 +83,9 @@ def build_mjcf(cell: Cell) -> str:
     w = max(c.width for c in cell.cameras.values())
     h = max(c.height for c in cell.cameras.values())
     ET.SubElement(vis, "global", offwidth=str(w), offheight=str(h))
-    ET.SubElement(vis, "quality", shadowsize="0")
+    # CPU (llvmpipe) rendering: no shadows, coarse tessellation of round geoms, one quad per box face, no
+    # skybox and a plain floor; measured 54 -> ~15 ms per 640x480 RGB frame (see drivers/sim/bench.py)
+    ET.SubElement(vis, "quality", shadowsize="0", numslices="16", numstacks="8", numquads="1")
     ET.SubElement(vis, "map", znear="0.01", zfar="50")
     ET.SubElement(root, "size", memory="64M")
 
@@ -100,11 +102,7 @@ def build_mjcf(cell: Cell) -> str:
         mesh.set("name", "ur10_" + mesh.get("name"))  # type: ignore[operator]
         mesh.attrib.pop("content_type", None)
         asset.append(mesh)
-    ET.SubElement(asset, "texture", name="sky", type="skybox", builtin="gradient", rgb1="0.55 0.6 0.7",
-                  rgb2="0.15 0.15 0.2", width="256", height="256")
-    ET.SubElement(asset, "texture", name="floor", type="2d", builtin="checker", rgb1="0.35 0.35 0.38",
-                  rgb2="0.28 0.28 0.3", width="512", height="512")
-    ET.SubElement(asset, "material", name="floor", texture="floor", texrepeat="8 8")
+    ET.SubElement(asset, "material", name="floor", rgba="0.32 0.32 0.35 1")
     for tex in ("door", "module"):
         ET.SubElement(asset, "texture", name=tex, type="2d", file=str(texture_path(tex)))
         ET.SubElement(asset, "material", name=tex, texture=tex, texuniform="false", texrepeat="1 1",
@@ -220,7 +218,7 @@ def _add_door_station(wb: ET.Element, cell: Cell) -> None:
     d = cell.door
     door = ET.SubElement(wb, "body", name="door", mocap="true", pos=_f(d.door_nominal_pose[:3, 3]),
                          quat=_quat(d.door_nominal_pose))
-    hx, hy, hz = d.door_size
+    hz = d.door_size[2]
     ET.SubElement(door, "geom", name="door_panel", type="box", size=_f(d.door_size), pos=f"0 0 {-hz:.6g}",
                   material="door", mass=str(d.door_mass))
     for i, (x, y, _z) in enumerate(d.screw_holes, start=1):

@@ -22,8 +22,8 @@ from typing import TYPE_CHECKING
 import mujoco
 import numpy as np
 
-from drivers.sim.scene import CUP_MARGIN
 from drivers.sim.geometry import pose_of_body, rel_pose_to_eq, rot_angle
+from drivers.sim.scene import CUP_MARGIN
 
 if TYPE_CHECKING:
     from drivers.sim.world import World
@@ -49,12 +49,12 @@ class ScrewJob:
 class ToolRig:
     """Everything on and around the flange that switches constraints: changer, vacuum, screwdriver."""
 
-    def __init__(self, world: "World") -> None:
+    def __init__(self, world: World) -> None:
         self.world = world
         m = world.model
         self.cell = world.cell
-        eq = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, n)  # noqa: E731
-        body = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)  # noqa: E731
+        eq = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, n)
+        body = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)
         self.tool_names = list(self.cell.tools)
         self.tool_body = {t: body(f"tool_{t}") for t in self.tool_names}
         self.eq_rack = {t: eq(f"rack_{t}") for t in self.tool_names}

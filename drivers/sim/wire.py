@@ -138,7 +138,7 @@ class Wire:
                 return
             w.angle = new
         # pick up a new post crossed by the free segment
-        a, r_a = self._anchor()
+        a, _ = self._anchor()
         b = nozzle[:2]
         for post in self.posts:
             if self.wraps and post is self.wraps[-1].post:

@@ -20,22 +20,22 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import math  # noqa: E402
-import threading  # noqa: E402
-import time  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
-from typing import Callable  # noqa: E402
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
+import mujoco
+import numpy as np
 
-from drivers.sim.geometry import pose_from, pose_of_body, rel_pose_to_eq  # noqa: E402
-from drivers.sim.plant import ArmServo  # noqa: E402
-from drivers.sim.scene import JOINT_NAMES, build_model  # noqa: E402
-from drivers.sim.tools import ToolRig  # noqa: E402
-from drivers.sim.wire import Post, Wire  # noqa: E402
-from shared.cell import Cell, CameraSpec, load_cell, make_pose  # noqa: E402
-from shared.errors import NotFound, ValidationFailed  # noqa: E402
+from drivers.sim.geometry import pose_from, pose_of_body, rel_pose_to_eq
+from drivers.sim.plant import ArmServo
+from drivers.sim.scene import JOINT_NAMES, build_model
+from drivers.sim.tools import ToolRig
+from drivers.sim.wire import Post, Wire
+from shared.cell import CameraSpec, Cell, load_cell, make_pose
+from shared.errors import NotFound, ValidationFailed
 
 OBJECT_NAMES_DOC = ("door, module, screw_1..3, coil_frame_<motor>, stator, person, winding_stage, tool_<tool>, "
                     "demo_tool, marker")
@@ -50,7 +50,7 @@ class _Walk:
 class Person:
     """A simple person model (mocap body) that walks in straight lines at a set speed."""
 
-    def __init__(self, world: "World") -> None:
+    def __init__(self, world: World) -> None:
         self.world = world
         self.body = mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_BODY, "person")
         self.mocap = int(world.model.body_mocapid[self.body])
@@ -340,7 +340,7 @@ class World:
                     pass
             self._renderers.clear()
 
-    def __enter__(self) -> "World":
+    def __enter__(self) -> World:
         return self
 
     def __exit__(self, *exc: object) -> None:

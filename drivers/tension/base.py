@@ -53,7 +53,7 @@ class TensionSensor(Driver):
     kind = "tension"
     options_spec = {"rate_hz": Option(positive_float, 100.0, "a positive rate in Hz")}
 
-    def __init__(self, *args, **kwargs) -> None:  # noqa: ANN002, ANN003
+    def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self._range = self.features.default_range_n
 
@@ -80,7 +80,7 @@ class TensionSensor(Driver):
     def range_n(self) -> tuple[float, float]:
         return self._range
 
-    def _send_range(self, range_n: tuple[float, float]) -> None:  # noqa: B027 - optional
+    def _send_range(self, range_n: tuple[float, float]) -> None:
         """Tell the device (if it alarms by itself)."""
 
     @abstractmethod

@@ -1,0 +1,631 @@
+"""A real UR10 over its own protocols (``rtde://<host>[?rtde_port=30004&script_port=30002&dashboard_port=29999&rate_hz=500]``).
+
+- **State** comes over RTDE (TCP 30004, protocol v2, :mod:`drivers.arm.rtde_protocol`) at the address's
+  ``rate_hz`` (500 e-Series, 125 CB3), decoded in a reader thread. A malformed packet is counted
+  (``decode_errors``), logged and kept in ``recent_errors``; the reader goes on with the next packet.
+- **Commands** follow ur_rtde's design: one URScript control program (:func:`control_script`) is uploaded
+  over the script interface (TCP 30002) at connect. It loops once per controller cycle, reads a command
+  from ``input_int_register_0`` and a joint target from ``input_double_register_0..5`` (acceleration and
+  velocity in 6 and 7), and runs ``servoj``, ``stopj``, ``movej``, ``freedrive_mode`` /
+  ``end_freedrive_mode`` or ``protective_stop``; it echoes the command in ``output_int_register_0`` and a
+  per-session token in ``output_int_register_1``. The host writes those registers with RTDE input DATA_PACKAGEs.
+  Trajectories are streamed as servoj targets sampled from the base class's spline at ``rate_hz``.
+- **Speed scaling** goes to the speed slider (RTDE inputs ``speed_slider_mask``/``speed_slider_fraction``);
+  the base class already stretches trajectories, the slider caps the robot's own moves (movej).
+- **Protective-stop reset** goes through the Dashboard server (TCP 29999): ``close safety popup`` and
+  ``unlock protective stop`` (retried while the controller refuses during its first 5 s), then the control
+  program is uploaded again, since a protective stop ends the running program. A protective stop the
+  robot raises by itself (a collision, a safety limit) latches the base class's stop as well.
+
+The pose is reported as the base class documents: the flange (tool0) in the URDF ``base_link`` frame,
+which is the controller's base frame turned by pi about z (so it agrees with Pinocchio and MuJoCo on
+example-robot-data's UR10).
+"""
+
+from __future__ import annotations
+
+import logging
+import secrets
+import socket
+import threading
+import time
+from collections import deque
+from typing import Any
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+from scipy.spatial.transform import Rotation
+
+from drivers.arm import rtde_protocol as rp
+from drivers.arm.base import Arm, ArmStateData
+from drivers.base import Option
+from shared.errors import ConfigError, DecodeError, DeviceError, LimitViolation, SafetyStop, ValidationFailed
+
+log = logging.getLogger(__name__)
+
+# command codes of the control script (input_int_register_0)
+CMD_IDLE, CMD_SERVO, CMD_STOP, CMD_MOVEJ, CMD_FREEDRIVE, CMD_PROTECTIVE = 0, 1, 2, 3, 4, 5
+CMD_NAMES = {CMD_IDLE: "idle", CMD_SERVO: "servo", CMD_STOP: "stop", CMD_MOVEJ: "movej", CMD_FREEDRIVE: "freedrive",
+             CMD_PROTECTIVE: "protective_stop"}
+INT_REG = 0  # input_int_register_0: command; output_int_register_0: its echo; output_int_register_1: token
+DBL_REG = 0  # input_double_register_0..5: joint target, 6: acceleration (rad/s^2), 7: velocity (rad/s)
+STOP_ACCEL = 4.0  # rad/s^2 on the leading axis (stopj)
+SETTLE_S = 0.1  # servo on the final point of a trajectory this long before going idle
+BASE_LINK_T_BASE = np.diag([-1.0, -1.0, 1.0, 1.0])  # URDF base_link <- controller base: Rz(pi)
+
+OUTPUTS = ["timestamp", "actual_q", "actual_qd", "target_moment", "actual_current", "actual_TCP_pose", "robot_mode",
+           "safety_mode", "speed_scaling", "runtime_state", f"output_int_register_{INT_REG}",
+           f"output_int_register_{INT_REG + 1}"]
+CMD_INPUTS = [f"input_int_register_{INT_REG}"] + [f"input_double_register_{DBL_REG + i}" for i in range(8)]
+SLIDER_INPUTS = ["speed_slider_mask", "speed_slider_fraction"]
+
+
+def control_script(rate_hz: float, lookahead_s: float, gain: float, token: int) -> str:
+    """The URScript control program: one loop iteration per controller cycle, dispatching on the command."""
+    q = "[" + ", ".join(f"read_input_float_register({DBL_REG + i})" for i in range(6)) + "]"
+    acc, vel = f"read_input_float_register({DBL_REG + 6})", f"read_input_float_register({DBL_REG + 7})"
+    echo = f"write_output_integer_register({INT_REG}, "
+    return "\n".join([
+        "def flexcell_control():",
+        "  # flexcell rtde:// control program (drivers/arm/arm_rtde.py): command in",
+        f"  # input_int_register_{INT_REG}, joint target in input_double_register_{DBL_REG}..{DBL_REG + 5}",
+        f"  write_output_integer_register({INT_REG + 1}, {token})",
+        '  textmsg("flexcell_control started")',
+        "  while True:",
+        f"    cmd = read_input_integer_register({INT_REG})",
+        f"    if cmd == {CMD_SERVO}:",
+        f"      q = {q}",
+        f"      {echo}{CMD_SERVO})",
+        f"      servoj(q, 0, 0, {1.0 / rate_hz:.6f}, {lookahead_s:.4f}, {gain:.1f})",
+        f"    elif cmd == {CMD_STOP}:",
+        f"      {echo}{CMD_STOP})",
+        "      end_freedrive_mode()",
+        f"      stopj({acc})",
+        "      sync()",
+        f"    elif cmd == {CMD_MOVEJ}:",
+        f"      q = {q}",
+        f"      {echo}{CMD_MOVEJ})",
+        f"      movej(q, a={acc}, v={vel})",
+        "      sync()",
+        f"    elif cmd == {CMD_FREEDRIVE}:",
+        f"      {echo}{CMD_FREEDRIVE})",
+        "      freedrive_mode()",
+        "      sync()",
+        f"    elif cmd == {CMD_PROTECTIVE}:",
+        f"      {echo}{CMD_PROTECTIVE})",
+        "      protective_stop()",
+        "    else:",
+        f"      {echo}{CMD_IDLE})",
+        "      end_freedrive_mode()",
+        "      sync()",
+        "    end",
+        "  end",
+        "end",
+        "",
+    ])
+
+
+def _port(text: str) -> int:
+    p = int(text)
+    if not 1 <= p <= 65535:
+        raise ValueError("a TCP port 1-65535")
+    return p
+
+
+def _ranged(lo: float, hi: float) -> Any:
+    def parse(text: str) -> float:
+        v = float(text)
+        if not lo <= v <= hi:
+            raise ValueError(f"a number in [{lo}, {hi}]")
+        return v
+    return parse
+
+
+class _Dashboard:
+    """A line-based Dashboard server connection: one command, one reply line."""
+
+    BANNER = "Connected: Universal Robots Dashboard Server"
+
+    def __init__(self, host: str, port: int, timeout: float, where: str) -> None:
+        self.where = f"{where} dashboard server {host}:{port}"
+        self.lock = threading.Lock()
+        self.sock = _open(host, port, timeout, f"{where} dashboard server")
+        self.file = self.sock.makefile("rb")
+        banner = self._line()
+        if not banner.startswith(self.BANNER):
+            self.close()
+            raise DeviceError(f"{self.where}: expected the banner {self.BANNER!r}, got {banner!r}")
+
+    def _line(self) -> str:
+        try:
+            raw = self.file.readline()
+        except TimeoutError as exc:
+            raise DeviceError(f"{self.where}: no reply within {self.sock.gettimeout():.1f} s") from exc
+        except OSError as exc:
+            raise DeviceError(f"{self.where}: link dropped: {exc}") from exc
+        if not raw:
+            raise DeviceError(f"{self.where}: connection closed by the robot")
+        return raw.decode("utf-8", errors="replace").strip()
+
+    def command(self, text: str) -> str:
+        with self.lock:
+            try:
+                self.sock.sendall(text.encode() + b"\n")
+            except OSError as exc:
+                raise DeviceError(f"{self.where}: could not send {text!r}: {exc}") from exc
+            return self._line()
+
+    def close(self) -> None:
+        try:
+            self.file.close()
+            self.sock.close()
+        except OSError:
+            pass
+
+
+def _open(host: str, port: int, timeout: float, what: str) -> socket.socket:
+    """A TCP connection, with errors that name the interface, host and port."""
+    try:
+        s = socket.create_connection((host, port), timeout=timeout)
+    except ConnectionRefusedError as exc:
+        raise DeviceError(f"{what} {host}:{port}: connection refused (is the robot on, in remote control, and "
+                          "is this its address?)", host=host, port=port) from exc
+    except TimeoutError as exc:
+        raise DeviceError(f"{what} {host}:{port}: no answer within {timeout:.1f} s", host=host, port=port) from exc
+    except OSError as exc:
+        raise DeviceError(f"{what} {host}:{port}: {exc}", host=host, port=port) from exc
+    s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    return s
+
+
+class RtdeArm(Arm):
+    """A UR10 (CB3 at 125 Hz or e-Series at 500 Hz) over RTDE + URScript + Dashboard; see the module doc."""
+
+    address_form = "rtde://<host>[?rtde_port=30004&script_port=30002&dashboard_port=29999&rate_hz=500]"
+    options_spec = {
+        **Arm.options_spec,
+        "rtde_port": Option(_port, 30004, "the RTDE port, a TCP port 1-65535"),
+        "script_port": Option(_port, 30002, "the script (secondary client) port, a TCP port 1-65535"),
+        "dashboard_port": Option(_port, 29999, "the Dashboard server port, a TCP port 1-65535"),
+        "lookahead_s": Option(_ranged(0.03, 0.2), 0.1, "servoj lookahead time in [0.03, 0.2] s"),
+        "gain": Option(_ranged(100.0, 2000.0), 300.0, "servoj gain in [100, 2000]"),
+    }
+
+    def __init__(self, address: Any, **kwargs: Any) -> None:
+        super().__init__(address, **kwargs)
+        host = self.address.target
+        if not host or "/" in host or " " in host:
+            raise ConfigError(f"{self.address}: expected a robot host name or IP address, got {host!r} "
+                              f"(expected form {self.address_form})")
+        self.host = host
+        self._rtde: socket.socket | None = None
+        self._dash: _Dashboard | None = None
+        self._reader: threading.Thread | None = None
+        self._closing = threading.Event()
+        self._send_lock = threading.Lock()
+        self._out: rp.Recipe | None = None
+        self._cmd_recipe: rp.Recipe | None = None
+        self._slider_recipe: rp.Recipe | None = None
+        self._latest: dict[str, Any] | None = None
+        self._latest_t = 0.0
+        self._link_error: DeviceError | None = None
+        self._last_safety: int | None = None
+        self._token = 0
+        self._cmd = CMD_IDLE
+        self._stream_stop: threading.Event | None = None
+        self._stream: threading.Thread | None = None
+        self._movej_goal: np.ndarray | None = None
+        self._ps_requested = False
+        self.controller_version: tuple[int, int, int, int] | None = None
+        self.packages = 0
+        self.decode_errors = 0
+        self.recent_errors: deque[str] = deque(maxlen=50)
+        self.messages: deque[rp.TextMessage] = deque(maxlen=100)
+
+    # ------------------------------------------------------------------------------------ lifecycle
+    def _where(self, port_name: str) -> str:
+        return f"{self.address}: {port_name} {self.host}:{self.options[port_name + '_port']}"
+
+    def _connect(self) -> None:
+        self._closing.clear()
+        self._link_error, self._latest, self._last_safety = None, None, None
+        self._protective = self._freedrive = self._servo_active = False
+        o = self.options
+        try:
+            self._rtde = _open(self.host, o["rtde_port"], self.timeout_s, f"{self.address}: RTDE")
+            self._setup_rtde()
+            self._reader = threading.Thread(target=self._read_loop, name=f"rtde-reader-{self.host}", daemon=True)
+            self._reader.start()
+            self._wait(lambda: self._latest is not None or self._link_error is not None, None,
+                       f"the first RTDE data package from {self.host}:{o['rtde_port']}")
+            self._check_link()
+            self._dash = _Dashboard(self.host, o["dashboard_port"], self.timeout_s, str(self.address))
+            self._write_slider(self._speed_scaling)
+            self._write_cmd(CMD_IDLE, self._q_now())
+            self._upload_control()
+        except BaseException:
+            self._teardown()
+            raise
+
+    def _setup_rtde(self) -> None:
+        T = rp.PacketType
+        if not rp.decode_accepted(self._request(T.REQUEST_PROTOCOL_VERSION, rp.encode_protocol_version(2)),
+                                  "REQUEST_PROTOCOL_VERSION"):
+            raise DeviceError(f"{self._where('rtde')}: the controller refused RTDE protocol version 2 "
+                              "(expected a CB3 >= 3.5 or an e-Series controller)")
+        self.controller_version = rp.decode_urcontrol_version(self._request(T.GET_URCONTROL_VERSION))
+        rid, types = rp.decode_setup_reply(
+            self._request(T.CONTROL_PACKAGE_SETUP_OUTPUTS, rp.encode_setup_outputs(self.features.rate_hz, OUTPUTS)),
+            "CONTROL_PACKAGE_SETUP_OUTPUTS")
+        self._out = self._recipe(rid, OUTPUTS, types, "output")
+        self._cmd_recipe = self._setup_inputs(CMD_INPUTS)
+        self._slider_recipe = self._setup_inputs(SLIDER_INPUTS)
+        if not rp.decode_accepted(self._request(T.CONTROL_PACKAGE_START), "CONTROL_PACKAGE_START"):
+            raise DeviceError(f"{self._where('rtde')}: the controller refused to start the RTDE stream")
+
+    def _setup_inputs(self, names: list[str]) -> rp.Recipe:
+        rid, types = rp.decode_setup_reply(
+            self._request(rp.PacketType.CONTROL_PACKAGE_SETUP_INPUTS, rp.encode_setup_inputs(names)),
+            "CONTROL_PACKAGE_SETUP_INPUTS")
+        return self._recipe(rid, names, types, "input")
+
+    def _recipe(self, rid: int, names: list[str], types: list[str], what: str) -> rp.Recipe:
+        if len(types) != len(names):
+            raise DecodeError(f"{self._where('rtde')}: {what} setup reply: expected {len(names)} types, got {types}")
+        missing = [n for n, t in zip(names, types) if t == "NOT_FOUND"]
+        in_use = [n for n, t in zip(names, types) if t == "IN_USE"]
+        if in_use:
+            raise DeviceError(f"{self._where('rtde')}: RTDE inputs {in_use} are in use by another client (another "
+                              "RTDE program, or a fieldbus adapter such as EtherNet/IP or PROFINET)")
+        if missing or rid == 0:
+            raise DeviceError(f"{self._where('rtde')}: the controller does not provide the {what}s {missing or names} "
+                              f"(recipe id {rid}); expected a controller with these RTDE variables")
+        return rp.Recipe(rid, tuple(names), tuple(types))
+
+    def _request(self, ptype: int, payload: bytes = b"") -> bytes:
+        """Send a setup request and return the payload of its reply (text messages in between are kept)."""
+        assert self._rtde is not None
+        try:
+            self._rtde.sendall(rp.pack(ptype, payload))
+            while True:
+                rtype, reply = rp.read_packet(self._rtde)
+                if rtype == ptype:
+                    return reply
+                if rtype == rp.PacketType.TEXT_MESSAGE:
+                    self._text(reply)
+                    continue
+                raise DecodeError(f"{self._where('rtde')}: expected the reply to {rp.type_name(ptype)}, got "
+                                  f"{rp.type_name(rtype)}")
+        except TimeoutError as exc:
+            raise DeviceError(f"{self._where('rtde')}: no reply to {rp.type_name(ptype)} within "
+                              f"{self.timeout_s:.1f} s") from exc
+        except OSError as exc:
+            raise DeviceError(f"{self._where('rtde')}: link dropped during setup: {exc}") from exc
+
+    def _upload_control(self) -> None:
+        """Send the control program and wait until it runs (it writes this session's token)."""
+        self._token = secrets.randbelow(2**31 - 1) + 1
+        o = self.options
+        self._send_script(control_script(self.features.rate_hz, o["lookahead_s"], o["gain"], self._token))
+        self._wait(lambda: self._value(f"output_int_register_{INT_REG + 1}") == self._token
+                   and self._value("runtime_state") == rp.RuntimeState.PLAYING, None,
+                   f"the control program to start on {self.host} (script port {o['script_port']})")
+
+    def _send_script(self, text: str) -> None:
+        s = _open(self.host, self.options["script_port"], self.timeout_s, f"{self.address}: script interface")
+        try:
+            s.sendall(text.encode())
+        except OSError as exc:
+            raise DeviceError(f"{self._where('script')}: could not send the program: {exc}") from exc
+        finally:
+            s.close()
+
+    def _close(self) -> None:
+        self._stop_stream()
+        if self._link_error is None and self._latest is not None:
+            try:
+                self._write_cmd(CMD_STOP, self._q_now())
+                if self._value("safety_mode") == rp.SafetyMode.NORMAL:
+                    self._send_script(f"stopj({STOP_ACCEL})\n")  # replaces (ends) the control program
+            except Exception as exc:  # noqa: BLE001 - closing must not fail on a dead link
+                log.warning("%s: stopping the robot on close failed: %s", self.address, exc)
+        self._teardown()
+
+    def _teardown(self) -> None:
+        self._closing.set()
+        self._stop_stream()
+        if self._rtde is not None:
+            try:
+                self._rtde.sendall(rp.pack(rp.PacketType.CONTROL_PACKAGE_PAUSE))
+            except OSError:
+                pass
+            try:
+                self._rtde.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            self._rtde.close()
+            self._rtde = None
+        if self._reader is not None and self._reader is not threading.current_thread():
+            self._reader.join(timeout=2.0)
+        self._reader = None
+        if self._dash is not None:
+            self._dash.close()
+            self._dash = None
+
+    # -------------------------------------------------------------------------------------- reader
+    def _read_loop(self) -> None:
+        sock, recipe = self._rtde, self._out
+        assert sock is not None and recipe is not None
+        sock.settimeout(max(self.timeout_s, 20.0 / self.features.rate_hz))
+        while not self._closing.is_set():
+            try:
+                ptype, payload = rp.read_packet(sock)
+                if ptype == rp.PacketType.DATA_PACKAGE:
+                    self._on_data(recipe.decode(payload))
+                elif ptype == rp.PacketType.TEXT_MESSAGE:
+                    self._text(payload)
+                elif ptype == rp.PacketType.CONTROL_PACKAGE_PAUSE:
+                    pass  # the reply to our pause on close
+                else:
+                    raise DecodeError(f"RTDE stream: expected DATA_PACKAGE or TEXT_MESSAGE after start, got "
+                                      f"{rp.type_name(ptype)}")
+            except DecodeError as exc:
+                self._decode_error(exc)
+            except (OSError, ValueError) as exc:
+                if not self._closing.is_set():
+                    what = "no data" if isinstance(exc, TimeoutError) else "link dropped"
+                    self._link_error = DeviceError(f"{self._where('rtde')}: {what}: {exc or type(exc).__name__}; "
+                                                   "reconnect the arm", host=self.host,
+                                                   port=self.options["rtde_port"])
+                    log.error("%s", self._link_error)
+                return
+
+    def _decode_error(self, exc: DecodeError) -> None:
+        self.decode_errors += 1
+        self.recent_errors.append(str(exc))
+        if self.decode_errors <= 10 or self.decode_errors % 100 == 0:
+            log.warning("%s: bad RTDE packet #%d: %s", self.address, self.decode_errors, exc)
+
+    def _text(self, payload: bytes) -> None:
+        try:
+            m = rp.decode_text_message(payload)
+        except DecodeError as exc:
+            self._decode_error(exc)
+            return
+        self.messages.append(m)
+        level = logging.WARNING if m.level <= rp.MessageLevel.WARNING else logging.INFO
+        log.log(level, "%s: robot says [%s] %s", self.address, m.source, m.message)
+
+    def _on_data(self, values: dict[str, Any]) -> None:
+        self._latest, self._latest_t = values, time.monotonic()
+        self.packages += 1
+        sm = int(values["safety_mode"])
+        ok = (rp.SafetyMode.NORMAL, rp.SafetyMode.REDUCED)
+        if sm not in ok and (self._last_safety is None or self._last_safety in ok):
+            # the robot stopped (by itself or as asked): latch the base class's stop so motion is refused
+            self._protective = True
+            self._servo_active = False
+            self._freedrive = False
+            self._stop_stream()
+            log.warning("%s: robot entered safety mode %s", self.address, _safety_name(sm))
+        self._last_safety = sm
+        self.watchdog_tick()
+
+    def _value(self, name: str) -> Any:
+        v = self._latest
+        return None if v is None else v.get(name)
+
+    def rtde_values(self) -> dict[str, Any]:
+        """The latest decoded RTDE data package (raw controller values), for diagnostics."""
+        self._require()
+        self._check_link()
+        return dict(self._latest or {})
+
+    def _check_link(self) -> None:
+        if self._link_error is not None:
+            raise self._link_error
+
+    def _q_now(self) -> np.ndarray:
+        q = self._value("actual_q")
+        if q is None:
+            raise DeviceError(f"{self._where('rtde')}: no joint positions received yet")
+        return np.array(q)
+
+    # ------------------------------------------------------------------------------------------ state
+    def _read_state(self) -> ArmStateData:
+        self._check_link()
+        v = self._latest
+        if v is None:
+            raise DeviceError(f"{self._where('rtde')}: no state received yet")
+        age = time.monotonic() - self._latest_t
+        if age > max(self.timeout_s, 20.0 / self.features.rate_hz):
+            raise DeviceError(f"{self._where('rtde')}: the last state is {age:.2f} s old; the stream stopped")
+        q, dq = np.array(v["actual_q"]), np.array(v["actual_qd"])
+        p = v["actual_TCP_pose"]
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_rotvec(p[3:]).as_matrix()
+        T[:3, 3] = p[:3]
+        sm = int(v["safety_mode"])
+        return ArmStateData(q=q, dq=dq, tau=np.array(v["target_moment"]), tcp_pose=BASE_LINK_T_BASE @ T,
+                            robot_mode=self._robot_mode(v, q, dq), safety_mode=_safety_name(sm),
+                            speed_scaling=float(v["speed_scaling"]), time_s=float(v["timestamp"]))
+
+    def _robot_mode(self, v: dict[str, Any], q: np.ndarray, dq: np.ndarray) -> str:
+        if self._cmd == CMD_FREEDRIVE and v[f"output_int_register_{INT_REG}"] == CMD_FREEDRIVE:
+            return "freedrive"
+        if self._stream is not None or self._servo_active:
+            return "moving"
+        if self._movej_goal is not None:
+            if np.abs(q - self._movej_goal).max() > 1e-4 or np.abs(dq).max() > 1e-3:
+                return "moving"
+            self._movej_goal = None
+        return "moving" if np.abs(dq).max() > 1e-3 else "idle"
+
+    # --------------------------------------------------------------------------------------- inputs
+    def _write(self, recipe: rp.Recipe | None, values: dict[str, Any]) -> None:
+        self._check_link()
+        if self._rtde is None or recipe is None:
+            raise DeviceError(f"{self._where('rtde')}: not connected")
+        try:
+            self._rtde.sendall(rp.pack(rp.PacketType.DATA_PACKAGE, recipe.encode(values)))
+        except OSError as exc:
+            self._link_error = DeviceError(f"{self._where('rtde')}: link dropped while sending: {exc}")
+            raise self._link_error from exc
+
+    def _write_cmd(self, cmd: int, q: np.ndarray, a: float = STOP_ACCEL, v: float = 1.0,
+                   cancel: threading.Event | None = None) -> bool:
+        """Write the command registers in one package; False when ``cancel`` was set first (a stale stream)."""
+        vals: dict[str, Any] = {f"input_int_register_{INT_REG}": cmd}
+        regs = [*np.asarray(q, dtype=float).tolist(), float(a), float(v)]
+        for i, x in enumerate(regs):
+            vals[f"input_double_register_{DBL_REG + i}"] = x
+        with self._send_lock:
+            if cancel is not None and cancel.is_set():
+                return False
+            self._write(self._cmd_recipe, vals)
+            self._cmd = cmd
+        return True
+
+    def _write_slider(self, s: float) -> None:
+        with self._send_lock:
+            self._write(self._slider_recipe, {"speed_slider_mask": 1, "speed_slider_fraction": float(s)})
+
+    # --------------------------------------------------------------------------------------- commands
+    def _stop_stream(self) -> None:
+        ev, th = self._stream_stop, self._stream
+        if ev is not None:
+            ev.set()  # set before any other command takes the send lock: the stream cannot overwrite it
+        if th is not None and th is not threading.current_thread():
+            th.join(timeout=1.0)
+        self._stream_stop = self._stream = None
+
+    def _send_trajectory(self, spline: CubicSpline, duration: float) -> None:
+        self._stop_stream()
+        self._movej_goal = None
+        ev = threading.Event()
+        th = threading.Thread(target=self._stream_loop, args=(spline, duration, ev), daemon=True,
+                              name=f"rtde-trajectory-{self.host}")
+        self._stream_stop, self._stream = ev, th
+        th.start()
+
+    def _stream_loop(self, spline: CubicSpline, duration: float, ev: threading.Event) -> None:
+        """Stream servoj targets sampled from ``spline`` at the controller rate (absolute schedule)."""
+        period = 1.0 / self.features.rate_hz
+        t0 = time.monotonic()
+        k = 0
+        try:
+            while not ev.is_set():
+                t = time.monotonic() - t0
+                if t > duration + SETTLE_S:
+                    self._write_cmd(CMD_IDLE, spline(duration), cancel=ev)
+                    break
+                if not self._write_cmd(CMD_SERVO, spline(min(t, duration)), cancel=ev):
+                    return
+                k += 1
+                delay = t0 + k * period - time.monotonic()
+                if delay > 0:
+                    ev.wait(delay)
+                elif delay < -0.05:  # far behind: resynchronise rather than burst
+                    k = int((time.monotonic() - t0) / period)
+        except DeviceError as exc:
+            log.error("%s: trajectory stream stopped: %s", self.address, exc)
+        finally:
+            if self._stream_stop is ev:
+                self._stream_stop = self._stream = None
+
+    def _send_servo(self, q: np.ndarray, dq: np.ndarray | None) -> None:
+        # servoj takes no velocity; the controller's lookahead smooths the stream instead
+        self._stop_stream()
+        self._movej_goal = None
+        self._write_cmd(CMD_SERVO, q)
+
+    def _send_stop(self) -> None:
+        self._stop_stream()
+        self._movej_goal = None
+        if self._latest is not None and self._link_error is None:
+            self._write_cmd(CMD_STOP, self._q_now(), a=STOP_ACCEL)
+
+    def _send_protective_stop(self) -> None:
+        self._stop_stream()
+        self._movej_goal = None
+        self._ps_requested = True
+        self._write_cmd(CMD_PROTECTIVE, self._q_now())
+
+    def _send_reset_protective_stop(self) -> None:
+        try:
+            self._reset_protective_stop()
+        except BaseException:
+            self._protective = True  # still stopped: keep refusing motion
+            raise
+
+    def _reset_protective_stop(self) -> None:
+        self._check_link()
+        if self._ps_requested:  # give the stop we asked for time to arrive before undoing it
+            self._ps_requested = False
+            try:
+                self._wait(lambda: self._value("safety_mode") != rp.SafetyMode.NORMAL, 0.5, "the protective stop")
+            except DeviceError:
+                pass
+        sm = int(self._value("safety_mode"))
+        if sm == rp.SafetyMode.PROTECTIVE_STOP:
+            assert self._dash is not None
+            self._dash.command("close safety popup")
+            deadline = time.monotonic() + max(self.timeout_s, 6.0)  # the controller refuses for its first 5 s
+            while True:
+                reply = self._dash.command("unlock protective stop")
+                if reply.startswith("Protective stop releasing"):
+                    break
+                if not reply.startswith("Cannot unlock") or time.monotonic() > deadline:
+                    raise DeviceError(f"{self._where('dashboard')}: 'unlock protective stop' answered {reply!r}")
+                time.sleep(0.2)
+        elif sm not in (rp.SafetyMode.NORMAL, rp.SafetyMode.REDUCED):
+            raise SafetyStop(f"{self.address}: the robot is in {_safety_name(sm)}, which the dashboard cannot reset; "
+                             "clear its cause (emergency stop button, safeguard input) at the cell first")
+        self._wait(lambda: self._value("safety_mode") in (rp.SafetyMode.NORMAL, rp.SafetyMode.REDUCED), None,
+                   "the robot to report safety mode NORMAL after the unlock")
+        self._write_cmd(CMD_IDLE, self._q_now())  # so the new program does not replay the old command
+        if not (self._value("runtime_state") == rp.RuntimeState.PLAYING
+                and self._value(f"output_int_register_{INT_REG + 1}") == self._token):
+            self._upload_control()
+
+    def _send_freedrive(self, on: bool) -> None:
+        self._stop_stream()
+        self._movej_goal = None
+        cmd = CMD_FREEDRIVE if on else CMD_IDLE
+        self._write_cmd(cmd, self._q_now())
+        if self._value("safety_mode") == rp.SafetyMode.NORMAL:
+            self._wait(lambda: self._value(f"output_int_register_{INT_REG}") == cmd, None,
+                       f"the control program to acknowledge {CMD_NAMES[cmd]}")
+
+    def _send_speed_scaling(self, s: float) -> None:
+        self._write_slider(s)
+
+    # ------------------------------------------------------------------------------------ UR extras
+    def movej(self, q: np.ndarray | list[float], a: float = 1.4, v: float = 1.05) -> None:
+        """A UR ``movej`` to ``q`` planned by the controller (leading axis at ``v`` rad/s, ``a`` rad/s^2).
+
+        Checked like every motion (limits, protective stop, freedrive); ``v`` may not exceed the slowest
+        joint's limit scaled by the speed slider. Returns at once; see :meth:`wait_until_idle`.
+        """
+        self._check_motion_allowed()
+        qa = np.asarray(q, dtype=float)
+        self._check_q(qa, "movej target")
+        vmax = float(self.features.max_velocity.min()) * self._speed_scaling
+        if not (0.0 < v <= vmax + 1e-12):
+            raise LimitViolation(f"movej: expected 0 < v <= {vmax:.3f} rad/s (joint limit x speed scaling), got {v}")
+        if not (0.0 < a <= 40.0):
+            raise ValidationFailed(f"movej: expected 0 < a <= 40 rad/s^2, got {a}")
+        with self._lock:
+            self._servo_active = False
+            self._stop_stream()
+            self._movej_goal = qa.copy()
+            self._write_cmd(CMD_MOVEJ, qa, a=a, v=v)
+
+
+def _safety_name(code: int) -> str:
+    if code == rp.SafetyMode.NORMAL:
+        return "normal"
+    try:
+        return rp.SafetyMode(code).name.lower()
+    except ValueError:
+        return f"unknown_safety_mode_{code}"

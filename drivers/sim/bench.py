@@ -1,0 +1,146 @@
+"""``flexcell bench sim``: real-time factor of the simulated cell and offscreen render times.
+
+Figures (BLAS threads pinned to 1 by the CLI):
+
+* ``realtime_factor_physics`` -- simulated seconds per wall second of the World stepping flat out with the
+  arm servo active (a joint trajectory running), no rendering, no bus.
+* ``realtime_factor_all_devices`` -- the same World inside the driver node with every device streaming
+  over a real zenoh router on loopback: ArmState at 500 Hz, Wrench and TensionReading at 100 Hz,
+  ToolChangerState at 20 Hz and three cameras (left/right RGB, depth camera RGB + depth) at 15 fps,
+  640x480. The world runner steps flat out, so the figure is how much faster than real time the cell can
+  run while every stream is served (>= 1.0 means it keeps real time). ``notes.max_camera_fps_rtf1`` is
+  the highest camera rate tried that still kept 1.0.
+* ``render_rgb_ms`` / ``render_depth_ms`` -- median time of one 640x480 frame (left camera RGB, depth
+  camera depth); the anchor is MuJoCo's renderer with its default shadows on, on the same scene.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import time
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from shared.benchmark import Figure  # noqa: E402
+
+
+def _physics_rtf(seconds: float) -> float:
+    from drivers.arm.arm_sim import SimArm
+    from drivers.sim.world import World
+
+    w = World(seed=0)
+    arm = SimArm("sim://ur10", world=w).connect()
+    q0 = w.arm_q()
+    arm.move_joints([seconds / 2, seconds], [q0 + [0.3, -0.1, 0.2, 0.2, 0.3, 0.4], q0])
+    t0 = time.perf_counter()
+    w.advance(seconds)
+    wall = time.perf_counter() - t0
+    arm.close()
+    w.close()
+    return seconds / wall
+
+
+def _render_ms(n: int, shadows: bool) -> tuple[float, float]:
+    from drivers.sim.world import World
+
+    w = World(seed=0)
+    if shadows:  # MuJoCo's defaults: lights cast shadows with a 4096 shadow map
+        w.model.vis.quality.shadowsize = 4096
+        w.model.light_castshadow[:] = 1
+    rgb, dep = [], []
+    for i in range(n + 2):
+        t0 = time.perf_counter()
+        w.render("left")
+        t1 = time.perf_counter()
+        w.render("depth", depth=True)
+        t2 = time.perf_counter()
+        if i >= 2:  # the first frames pay for context and texture upload
+            rgb.append(t1 - t0)
+            dep.append(t2 - t1)
+        w.step(5)
+    w.close()
+    return 1000 * statistics.median(rgb), 1000 * statistics.median(dep)
+
+
+def _all_devices_rtf(seconds: float, fps: float) -> tuple[float, dict[str, float]]:
+    """RTF of the driver node serving every sim device, plus the stream rates a subscriber saw."""
+    from drivers.node import DriverNode
+    from shared.bus import Bus
+    from shared.messages import ArmState, CameraFrame, TensionReading, Wrench, keys
+    from shared.settings import ZenohConfig, load_deployment
+    from shared.testing_bus import free_port, router_process
+
+    devices = {"arm": "sim://ur10", "ft": "sim://ft", "tension": "sim://tension", "toolchanger": "sim://toolchanger",
+               "camera_left": "sim://camera/left", "camera_right": "sim://camera/right",
+               "camera_depth": "sim://camera/depth"}
+    port = free_port()
+    with router_process(port) as ep:
+        cfg = ZenohConfig(mode="client", connect=[ep], multicast_scouting=False)
+        dep = load_deployment(None, cell={"name": "bench"}, zenoh=cfg.model_dump(), devices=devices)
+        with Bus.open(cfg, cell="bench", process="drivers") as bus, \
+                Bus.open(cfg, cell="bench", process="listener") as lis:
+            node = DriverNode(bus, dep, {"devices": list(devices), "realtime_factor": 0, "camera_fps": fps})
+            counts: dict[str, int] = {"arm": 0, "ft": 0, "tension": 0, "camera_left": 0, "camera_depth_depth": 0}
+
+            def counter(k: str) -> Any:
+                def cb(_msg: Any) -> None:
+                    counts[k] += 1
+                return cb
+
+            lis.subscribe(keys.arm_state("bench"), ArmState, counter("arm"))
+            lis.subscribe(keys.wrench("bench"), Wrench, counter("ft"))
+            lis.subscribe(keys.tension("bench"), TensionReading, counter("tension"))
+            lis.subscribe(keys.camera("bench", "left", "rgb"), CameraFrame, counter("camera_left"))
+            lis.subscribe(keys.camera("bench", "depth", "depth"), CameraFrame, counter("camera_depth_depth"))
+            node.start()
+            try:
+                time.sleep(1.0)  # warm-up: renderer contexts, first frames
+                for k in counts:
+                    counts[k] = 0
+                assert node.world is not None
+                t0, s0 = time.perf_counter(), node.world.time
+                time.sleep(seconds)
+                wall, sim = time.perf_counter() - t0, node.world.time - s0
+                rates = {f"{k}_hz": round(v / wall, 1) for k, v in counts.items()}
+            finally:
+                node.close()
+    return sim / wall, rates
+
+
+def run(quick: bool = False) -> dict[str, Figure]:
+    secs = 2.0 if quick else 6.0
+    phys = _physics_rtf(secs)
+    rgb, dep = _render_ms(10 if quick else 40, shadows=False)
+    rgb_s, dep_s = _render_ms(5 if quick else 15, shadows=True)
+    rtf15, rates = _all_devices_rtf(3.0 if quick else 8.0, 15.0)
+    best = 15.0 if rtf15 >= 1.0 else None
+    tried = {15.0: round(rtf15, 2)}
+    if not quick:
+        for fps in ((20.0, 30.0) if rtf15 >= 1.0 else (10.0, 5.0)):
+            r, _ = _all_devices_rtf(5.0, fps)
+            tried[fps] = round(r, 2)
+            if r >= 1.0 and (best is None or fps > best):
+                best = fps
+            if rtf15 >= 1.0 and r < 1.0:
+                break
+    return {
+        "realtime_factor_all_devices": Figure(round(rtf15, 3), "x real time", goal=">= 1.0 (arm 500 Hz, FT/tension "
+                                              "100 Hz, 3 cameras 15 fps 640x480)",
+                                              notes={"stream_rates_seen": rates, "rtf_by_camera_fps": tried,
+                                                     "max_camera_fps_rtf1": best}),
+        "realtime_factor_physics": Figure(round(phys, 2), "x real time", goal=">= 1.0",
+                                          notes={"timestep_s": 0.002, "arm": "trajectory running"}),
+        "render_rgb_ms": Figure(round(rgb, 2), "ms", anchor="MuJoCo Renderer, default shadows on",
+                                anchor_value=round(rgb_s, 2), goal="< 15 ms"),
+        "render_depth_ms": Figure(round(dep, 2), "ms", anchor="MuJoCo Renderer, default shadows on",
+                                  anchor_value=round(dep_s, 2), goal="< 15 ms"),
+    }
+
+
+if __name__ == "__main__":
+    import json
+
+    print(json.dumps({k: v.as_dict() for k, v in run(quick=True).items()}, indent=2, default=float))
+
