@@ -133,7 +133,7 @@ def coil_spec(name: str) -> CoilSpec:
     b = (pitch - tooth) / 2
     wire = max([d for d in IEC_WIRE_MM if d / 1000.0 * 4 <= b] or [IEC_WIRE_MM[0]]) / 1000.0
     S = math.pi * wire ** 2 / 4
-    fit = int(math.floor(h / wire)) * int(math.floor(b / wire))
-    turns = min(int(math.floor(TARGET_CFF * b * h / S)), fit)
+    fit = math.floor(h / wire) * math.floor(b / wire)
+    turns = min(math.floor(TARGET_CFF * b * h / S), fit)
     yield_n = COPPER_YIELD_PA * S
     return CoilSpec(m.name, q, h, b, m.act_length_mm / 1000.0, tooth, turns, wire, 0.3 * yield_n, 0.6 * yield_n)

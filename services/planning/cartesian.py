@@ -6,6 +6,8 @@ samples), or refused (InCollision) if any sample or the joint motion between sam
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -57,7 +59,7 @@ def cartesian_line(ik: UrAnalyticIK, checker: CollisionChecker | None, q_start: 
         qs.append(q)
     path = np.array(qs)
     if checker is not None:
-        for k, (a, b) in enumerate(zip(path[:-1], path[1:])):
+        for k, (a, b) in enumerate(itertools.pairwise(path)):
             if not checker.segment_free(a, b, collision_step):
                 s = (k + 1) / (len(path) - 1)
                 raise InCollision(f"straight line collides at {s:.0%} of the way: {checker.contacts(b)}", fraction=s)

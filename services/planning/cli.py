@@ -69,7 +69,7 @@ def parse_floats(text: str, n: int, what: str) -> tuple[float, ...]:
 @app.command()
 @_clean_errors
 def detect(
-    traj: Path = typer.Argument(..., help="CSV file with a header and columns t,x,y (metres)"),
+    traj: Path = typer.Argument(..., help="CSV file with a header and columns t,x,y (metres)"),  # noqa: B008
     grid: str = typer.Option("5x5", "--grid", help="ROWSxCOLS of the peg grid"),
     pitch: float = typer.Option(..., "--pitch", help="distance between neighbouring pegs [m]"),
     origin: str = typer.Option("0,0", "--origin", help="X,Y of pole 1 in the trajectory's frame [m]"),
@@ -94,7 +94,7 @@ def detect(
 @app.command()
 @_clean_errors
 def demo(
-    out: Path = typer.Argument(..., help="CSV file to write (t,x,y)"),
+    out: Path = typer.Argument(..., help="CSV file to write (t,x,y)"),  # noqa: B008
     path: int = typer.Option(1, "--path", help="which of the five lab paths (1-5)"),
     seed: int = typer.Option(0, "--seed"),
 ) -> None:
@@ -113,7 +113,7 @@ def demo(
 
 @plan_app.command()
 @_clean_errors
-def fk(q: list[float] = typer.Argument(..., help="six joint positions [rad]")) -> None:
+def fk(q: list[float] = typer.Argument(..., help="six joint positions [rad]")) -> None:  # noqa: B008
     """Flange pose (4x4, world frame of the cell) for a joint configuration, as JSON."""
     from services.planning.kinematics import Kinematics
     from shared.cell import load_cell

@@ -17,6 +17,7 @@ the learned segment; timed rest-to-rest per piece within the arm's limits.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -109,7 +110,7 @@ class DoorMotionPlanner:
         learned = transpose_segment(self.ik, learned_joints(model, n_samples), flange_T_tcp, world_T_nominal,
                                     world_T_observed, q_app)
         if self.segment_checker is not None:
-            for a, b in zip(learned[:-1], learned[1:]):
+            for a, b in itertools.pairwise(learned):
                 if not self.segment_checker.segment_free(a, b, 0.01):
                     raise InCollision(f"the transposed learned segment collides: {self.segment_checker.contacts(b)}")
         to_app = self.planner.plan(q_current, q_app, self.timeout_s).path

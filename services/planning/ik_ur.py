@@ -235,7 +235,7 @@ class UrAnalyticIK:
         sign5 = np.array([1, 1, -1, -1, 1, 1, -1, -1.0])
         t5 = sign5 * np.arccos(np.clip(arg5, -1, 1))
         s5, c5 = np.sin(t5), np.cos(t5)
-        r = lambda i, j: R[:, i, j][:, None]  # noqa: E731
+        r = lambda i, j: R[:, i, j][:, None]
         sing = np.abs(s5) < _SING_S5
         s5s = np.where(sing, 1.0, s5)
         t6 = np.where(sing, ref[:, 5:6], np.arctan2((-r(0, 1) * s1 + r(1, 1) * c1) / s5s, (r(0, 0) * s1 - r(1, 0) * c1) / s5s))

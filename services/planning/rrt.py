@@ -13,6 +13,7 @@ installs :func:`silence_nanobind_leak_report` so that users never see them.
 from __future__ import annotations
 
 import atexit
+import itertools
 import os
 import sys
 import time
@@ -51,9 +52,9 @@ def silence_nanobind_leak_report() -> None:
 
 silence_nanobind_leak_report()
 
-from ompl import base as ob  # noqa: E402  (after the silencer is installed)
-from ompl import geometric as og  # noqa: E402
-from ompl import util as ou  # noqa: E402
+from ompl import base as ob
+from ompl import geometric as og
+from ompl import util as ou
 
 ou.setLogLevel(ou.LogLevel.LOG_WARN)
 _SEEDED = False
@@ -202,4 +203,4 @@ class RrtConnectPlanner:
 
 def path_is_free(checker: CollisionChecker, path: np.ndarray, step: float = 0.005) -> bool:
     """Re-check a waypoint path segment by segment at ``step`` rad (max joint displacement)."""
-    return all(checker.segment_free(a, b, step) for a, b in zip(path[:-1], path[1:]))
+    return all(checker.segment_free(a, b, step) for a, b in itertools.pairwise(path))

@@ -9,6 +9,7 @@ by id.
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 import uuid
@@ -200,7 +201,7 @@ class PlanningService:
                                   f"({x:.3f}, {y:.3f})", residual=float(np.max(np.abs(q - qs[-1]))))
             qs.append(q)
         wind = np.array(qs)
-        for a, b in zip(wind[:-1], wind[1:]):
+        for a, b in itertools.pairwise(wind):
             if not cw.segment_free(a, b, 0.01):
                 raise InCollision(f"winding path collides: {cw.contacts(b)}", contacts=cw.contacts(b))
         up = cartesian_line(self.ik_solver, cw, wind[-1], tool_down_pose(*wp.xy[-1], z_safe), tcp)

@@ -12,6 +12,7 @@ and, if a sample still exceeds them (sharp corners), the acceleration limits are
 
 from __future__ import annotations
 
+import itertools
 import logging
 from dataclasses import dataclass
 
@@ -42,7 +43,7 @@ def densify(path: np.ndarray, step: float) -> np.ndarray:
     Even spacing keeps the spline's curvature resolvable by toppra's grid (mixed spacing made toppra
     overshoot acceleration limits 2x at the junction of an RRT path and a dense Cartesian tail)."""
     out = [path[0]]
-    for a, b in zip(path[:-1], path[1:]):
+    for a, b in itertools.pairwise(path):
         n = max(1, int(np.ceil(np.max(np.abs(b - a)) / step)))
         for s in np.linspace(0.0, 1.0, n + 1)[1:]:
             out.append(a + s * (b - a))
@@ -91,7 +92,7 @@ def time_parameterize(path: np.ndarray, vel_limits: np.ndarray, acc_limits: np.n
     """Time-optimal trajectory along ``path`` (n, nq) starting and ending at rest, sampled every ``dt``."""
     import toppra as ta
     import toppra.algorithm as algo
-    import toppra.constraint as constraint
+    from toppra import constraint
 
     path = np.asarray(path, dtype=float)
     if path.ndim != 2 or len(path) < 1 or not np.all(np.isfinite(path)):

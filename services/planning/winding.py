@@ -77,7 +77,7 @@ class GmrEntryExit:
 
 
 def _line(a: np.ndarray, b: np.ndarray, step: float) -> np.ndarray:
-    n = max(1, int(math.ceil(float(np.linalg.norm(b - a)) / step)))
+    n = max(1, math.ceil(float(np.linalg.norm(b - a)) / step))
     s = np.linspace(0.0, 1.0, n + 1)[1:, None]
     return a + s * (b - a)
 
@@ -85,7 +85,7 @@ def _line(a: np.ndarray, b: np.ndarray, step: float) -> np.ndarray:
 def _arc(center: np.ndarray, r0: float, a0: float, r1: float, a1: float, sweep: float, step: float) -> np.ndarray:
     """Arc around ``center`` sweeping ``sweep`` rad from angle a0 (radius r0 blending linearly to r1)."""
     r_mean = 0.5 * (r0 + r1)
-    n = max(8, int(math.ceil(abs(sweep) * r_mean / step)))
+    n = max(8, math.ceil(abs(sweep) * r_mean / step))
     s = np.linspace(0.0, 1.0, n + 1)[1:]
     ang = a0 + s * sweep
     rad = r0 + s * (r1 - r0)
@@ -191,9 +191,9 @@ class CoilPlan:
 def coil_plan(geo: CoilGeometry, samples_per_turn: int = 64, clearance: float = 0.0) -> CoilPlan:
     """Turn and layer positions, CFF and the helical tool path for a coil (raises if the turns do not fit)."""
     d = geo.wire_diameter
-    tpl = int(math.floor(geo.height / d + 1e-9))
-    max_layers = int(math.floor(geo.width / d + 1e-9))
-    layers = int(math.ceil(geo.turns / tpl))
+    tpl = math.floor(geo.height / d + 1e-9)
+    max_layers = math.floor(geo.width / d + 1e-9)
+    layers = math.ceil(geo.turns / tpl)
     if layers > max_layers:
         raise ValidationFailed(f"{geo.turns} turns of {d * 1e3:.2f} mm wire need {layers} layers of {tpl} but the "
                                f"{geo.width * 1e3:.2f} mm section holds {max_layers} (at most {tpl * max_layers} turns)")

@@ -17,7 +17,14 @@ from shared.cell import load_cell
 from shared.errors import InCollision, Unreachable, ValidationFailed
 from shared.messages import ArmState, ServoTarget, keys
 from shared.settings import load_deployment
-from shared.testing_bus import free_port, router_process, start_process, stop_process, wait_until, write_deployment
+from shared.testing_bus import (
+    free_port,
+    router_process,
+    start_process,
+    stop_process,
+    wait_until,
+    write_deployment,
+)
 
 CELL = "plantest"
 

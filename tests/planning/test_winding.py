@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 
 from services.planning.poles import Grid
-from services.planning.winding import CoilGeometry, GeometricEntryExit, GmrEntryExit, coil_plan, pole_winding_path
+from services.planning.winding import (
+    CoilGeometry,
+    GeometricEntryExit,
+    GmrEntryExit,
+    coil_plan,
+    pole_winding_path,
+)
 from shared.errors import NotFound, ValidationFailed
 from shared.motors import TABLE_1, CoilSpec, coil_spec, motor
 
