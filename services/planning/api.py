@@ -1,6 +1,7 @@
 """RPC request/reply models of the planning service.
 
-Keys: ``keys.rpc(cell, "planning", method)`` for the methods in :data:`RPC_METHODS`; execution progress
+Keys: ``keys.rpc(cell, "planning", method)`` for the methods in :data:`RPC_METHODS` (ik, plan, plan_winding,
+select_poles, coil_layout, execute); execution progress
 is published as :class:`ExecuteProgress` on :func:`progress_key`. Poses are 4x4 homogeneous matrices in
 the cell's world frame (``NDArray``), joint vectors are lists of 6 radians. Errors come back as the
 caller-side ``shared.errors`` classes: ``Unreachable`` (IK has no solution; ``details.residual``),
@@ -105,6 +106,35 @@ class SelectPolesReply(Message):
     counts: list[int] = Field(description="samples per pole 1..n after still-point removal")
 
 
+class CoilLayoutRequest(Message):
+    """Turn/layer layout and tool path of a coil: from a Table 1 motor (``motor``) or explicit parameters
+    (metres); explicit fields override the motor's derived values."""
+
+    schema_name: ClassVar[str] = "flexcell.planning.CoilLayoutRequest"
+    motor: str | None = Field(default=None, description="M1..M5 (shared.motors)")
+    height: float | None = Field(default=None, gt=0)
+    width: float | None = Field(default=None, gt=0)
+    depth: float | None = Field(default=None, gt=0)
+    tooth_width: float | None = Field(default=None, gt=0)
+    turns: int | None = Field(default=None, ge=1)
+    wire_diameter: float | None = Field(default=None, gt=0)
+    samples_per_turn: int = Field(default=64, ge=8, le=1024)
+
+
+class CoilLayoutReply(Message):
+    schema_name: ClassVar[str] = "flexcell.planning.CoilLayoutReply"
+    turns: int
+    turns_per_layer: int
+    layers: int
+    cff: float = Field(description="copper fill factor n S / (b h) of this coil")
+    cff_max: float = Field(description="fill factor of the fullest layout the section allows")
+    wire_length_m: float
+    turn_height: NDArray = Field(description="(n,) position of each turn along the winding height [m]")
+    turn_offset: NDArray = Field(description="(n,) distance of each turn from the core [m]")
+    path: NDArray = Field(description="(m, 3) tool path in the coil frame [m]")
+    tension_range_n: list[float] | None = Field(default=None, description="allowed wire tension, from the motor")
+
+
 class ExecuteRequest(Message):
     """Stream a planned trajectory (by ``plan_id``) to the arm driver."""
 
@@ -136,6 +166,7 @@ RPC_METHODS: dict[str, tuple[type[Message], type[Message]]] = {
     "plan": (PlanRequest, PlanReply),
     "plan_winding": (PlanWindingRequest, PlanWindingReply),
     "select_poles": (SelectPolesRequest, SelectPolesReply),
+    "coil_layout": (CoilLayoutRequest, CoilLayoutReply),
     "execute": (ExecuteRequest, ExecuteReply),
 }
 

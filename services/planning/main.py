@@ -1,4 +1,4 @@
-"""The planning process: RPCs ik, plan, plan_winding, select_poles, execute on
+"""The planning process: RPCs ik, plan, plan_winding, select_poles, coil_layout, execute on
 ``keys.rpc(cell, "planning", method)``; execution streams ServoTarget to ``keys.arm_servo(cell)`` and
 publishes :class:`services.planning.api.ExecuteProgress` on ``api.progress_key(cell)``; the arm's state
 (``keys.arm_state(cell)``) tells it where the arm is and which tool it holds; a SafetyState with

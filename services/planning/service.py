@@ -218,6 +218,26 @@ class PlanningService:
         st = pole_stats(xy, grid)
         return api.SelectPolesReply(poles=poles, threshold=st.threshold, counts=st.count_visits[1:].tolist())
 
+    def coil_layout(self, req: api.CoilLayoutRequest) -> api.CoilLayoutReply:
+        from services.planning.winding import CoilGeometry, coil_plan
+        from shared.motors import coil_spec
+
+        spec = coil_spec(req.motor) if req.motor is not None else None
+        vals = {}
+        for f in ("height", "width", "depth", "tooth_width", "turns", "wire_diameter"):
+            v = getattr(req, f)
+            if v is None and spec is not None:
+                v = getattr(spec, f)
+            if v is None:
+                raise ValidationFailed(f"coil_layout needs {f!r} (or a motor M1..M5 to derive it from)")
+            vals[f] = v
+        plan = coil_plan(CoilGeometry(**vals), samples_per_turn=req.samples_per_turn)
+        return api.CoilLayoutReply(
+            turns=vals["turns"], turns_per_layer=plan.turns_per_layer, layers=plan.layers, cff=plan.cff,
+            cff_max=plan.cff_max, wire_length_m=plan.wire_length, turn_height=plan.turn_height,
+            turn_offset=plan.turn_offset, path=plan.path,
+            tension_range_n=[spec.tension_min_n, spec.tension_max_n] if spec is not None else None)
+
     def execute(self, req: api.ExecuteRequest) -> api.ExecuteReply:
         with self._lock:
             traj = self._plans.get(req.plan_id)

@@ -120,3 +120,21 @@ def test_execute_streams_and_reports(cell):
     stopper.start()
     rep = s.execute(api.ExecuteRequest(plan_id=pid, speed_scale=0.2))
     assert not rep.completed and progress[-1].state == "stopped"
+
+
+def test_coil_layout_rpc(svc):
+    from shared.errors import NotFound
+    from shared.motors import coil_spec
+
+    r = svc.coil_layout(api.CoilLayoutRequest(motor="M3"))
+    spec = coil_spec("M3")
+    assert r.turns == spec.turns and abs(r.cff - spec.cff) < 1e-12 and r.tension_range_n[0] < r.tension_range_n[1]
+    assert r.path.shape == (spec.turns * 64, 3) and r.layers * r.turns_per_layer >= r.turns
+    r2 = svc.coil_layout(api.CoilLayoutRequest(motor="M3", turns=10))
+    assert r2.turns == 10 and r2.layers == 1
+    with pytest.raises(NotFound, match="did you mean"):
+        svc.coil_layout(api.CoilLayoutRequest(motor="M9"))
+    with pytest.raises(ValidationFailed, match="needs 'height'"):
+        svc.coil_layout(api.CoilLayoutRequest(turns=3))
+    with pytest.raises(ValidationFailed, match="at most"):
+        svc.coil_layout(api.CoilLayoutRequest(motor="M1", turns=10000))
