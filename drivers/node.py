@@ -117,9 +117,10 @@ def frame_msg(f: Frame) -> CameraFrame:
 class Periodic(threading.Thread):
     """Calls ``fn`` every ``period`` s (wall clock) until stopped; errors are counted and logged once."""
 
-    def __init__(self, name: str, period: float, fn: Callable[[], None]) -> None:
+    def __init__(self, name: str, period: float, fn: Callable[[], None],
+                 on_exit: Callable[[], None] | None = None) -> None:
         super().__init__(name=name, daemon=True)
-        self.period, self.fn = period, fn
+        self.period, self.fn, self.on_exit = period, fn, on_exit
         self.stop_event = threading.Event()
         self.count = 0
         self.errors = 0
@@ -140,6 +141,11 @@ class Periodic(threading.Thread):
                 self.stop_event.wait(delay)
             elif delay < -10 * self.period:
                 nxt = time.perf_counter()  # fell far behind: skip instead of bursting
+        if self.on_exit is not None:
+            try:
+                self.on_exit()
+            except Exception as exc:  # noqa: BLE001
+                log.warning("%s: cleanup failed: %s", self.name, exc)
 
 
 # ------------------------------------------------------------------------------------------------- node
@@ -214,8 +220,9 @@ class DriverNode:
     def _rpc(self, device: str, method: str, req: type[Message], handler: Callable[[Any], Message]) -> None:
         self.bus.serve(keys.rpc(self.cell_name, device, method), req, handler)
 
-    def _every(self, name: str, rate_hz: float, fn: Callable[[], None]) -> None:
-        self.threads.append(Periodic(name, 1.0 / rate_hz, fn))
+    def _every(self, name: str, rate_hz: float, fn: Callable[[], None],
+               on_exit: Callable[[], None] | None = None) -> None:
+        self.threads.append(Periodic(name, 1.0 / rate_hz, fn, on_exit))
 
     # arm ---------------------------------------------------------------------------------------------
     def _serve_arm(self, name: str, arm: Arm) -> None:
@@ -314,7 +321,8 @@ class DriverNode:
             if depth_on:
                 self.bus.publish(depth_key, frame_msg(cam.read(depth=True)), reliable=False)
 
-        self._every(f"{name}-frames", fps, pub)
+        world = getattr(cam, "world", None)
+        self._every(f"{name}-frames", fps, pub, on_exit=world.release_renderers if world is not None else None)
         self._rpc(name, "grab", GrabRequest, lambda r: frame_msg(cam.read(depth=r.depth)))
 
     # tool changer -----------------------------------------------------------------------------------

@@ -327,27 +327,36 @@ class RtdeArm(Arm):
                 self._write_cmd(CMD_STOP, self._q_now())
                 if self._value("safety_mode") == rp.SafetyMode.NORMAL:
                     self._send_script(f"stopj({STOP_ACCEL})\n")  # replaces (ends) the control program
+                    # wait until it has: a late stopj must not replace the next session's program
+                    self._wait(lambda: self._value("runtime_state") == rp.RuntimeState.STOPPED
+                               or self._link_error is not None, None, "the control program to end")
             except Exception as exc:  # noqa: BLE001 - closing must not fail on a dead link
                 log.warning("%s: stopping the robot on close failed: %s", self.address, exc)
         self._teardown()
 
     def _teardown(self) -> None:
+        """Pause and end the RTDE session, waiting until the robot has closed its side (so that it has
+        released our input registers before the next client asks for them)."""
         self._closing.set()
         self._stop_stream()
-        if self._rtde is not None:
+        sock, reader = self._rtde, self._reader
+        if sock is not None:
             try:
-                self._rtde.sendall(rp.pack(rp.PacketType.CONTROL_PACKAGE_PAUSE))
+                sock.sendall(rp.pack(rp.PacketType.CONTROL_PACKAGE_PAUSE))
+                sock.shutdown(socket.SHUT_WR)
             except OSError:
                 pass
-            try:
-                self._rtde.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-            self._rtde.close()
-            self._rtde = None
-        if self._reader is not None and self._reader is not threading.current_thread():
-            self._reader.join(timeout=2.0)
-        self._reader = None
+            if reader is not None and reader.is_alive() and reader is not threading.current_thread():
+                reader.join(timeout=max(self.timeout_s, 1.0))  # it reads on until the robot's EOF
+            else:
+                try:
+                    sock.settimeout(0.5)
+                    while sock.recv(65536):
+                        pass
+                except OSError:
+                    pass
+            sock.close()
+        self._rtde = self._reader = None
         if self._dash is not None:
             self._dash.close()
             self._dash = None
@@ -409,7 +418,10 @@ class RtdeArm(Arm):
             self._stop_stream()
             log.warning("%s: robot entered safety mode %s", self.address, _safety_name(sm))
         self._last_safety = sm
-        self.watchdog_tick()
+        try:
+            self.watchdog_tick()
+        except DeviceError as exc:  # the link is gone; _read_state reports it
+            log.error("%s: watchdog could not stop the arm: %s", self.address, exc)
 
     def _value(self, name: str) -> Any:
         v = self._latest

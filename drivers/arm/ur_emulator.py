@@ -414,6 +414,7 @@ class UrEmulator:
         self.messages: list[str] = []  # textmsg() output
         self.dashboard_log: list[tuple[str, str]] = []
         self.decode_errors: list[str] = []
+        self.inputs_received = 0  # input DATA_PACKAGEs applied to the registers
         self._inject: deque[bytes] = deque()
         self._input_owner: dict[str, _RtdeClient] = {}
         self._clients: list[_RtdeClient] = []
@@ -638,6 +639,7 @@ class UrEmulator:
 
     def _apply_inputs(self, values: dict[str, Any]) -> None:
         with self.lock:
+            self.inputs_received += 1
             mask = values.get("speed_slider_mask")
             for n, v in values.items():
                 if n.startswith("input_int_register_"):
@@ -671,6 +673,9 @@ class UrEmulator:
         except OSError:
             pass
         finally:
+            with self.lock:
+                if sock in self._other_socks:
+                    self._other_socks.remove(sock)
             sock.close()
 
     def _load_program(self, text: str) -> None:

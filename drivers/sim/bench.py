@@ -64,8 +64,9 @@ def _render_ms(n: int, shadows: bool) -> tuple[float, float]:
     return 1000 * statistics.median(rgb), 1000 * statistics.median(dep)
 
 
-def _all_devices_rtf(seconds: float, fps: float) -> tuple[float, dict[str, float]]:
-    """RTF of the driver node serving every sim device, plus the stream rates a subscriber saw."""
+def _all_devices_rtf(seconds: float, fps: float, target: float = 1.0) -> tuple[float, dict[str, float]]:
+    """RTF the driver node reaches serving every sim device (runner paced at ``target``; 0 = flat out),
+    plus the stream rates a subscriber saw."""
     from drivers.node import DriverNode
     from shared.bus import Bus
     from shared.messages import ArmState, CameraFrame, TensionReading, Wrench, keys
@@ -81,7 +82,7 @@ def _all_devices_rtf(seconds: float, fps: float) -> tuple[float, dict[str, float
         dep = load_deployment(None, cell={"name": "bench"}, zenoh=cfg.model_dump(), devices=devices)
         with Bus.open(cfg, cell="bench", process="drivers") as bus, \
                 Bus.open(cfg, cell="bench", process="listener") as lis:
-            node = DriverNode(bus, dep, {"devices": list(devices), "realtime_factor": 0, "camera_fps": fps})
+            node = DriverNode(bus, dep, {"devices": list(devices), "realtime_factor": target, "camera_fps": fps})
             counts: dict[str, int] = {"arm": 0, "ft": 0, "tension": 0, "camera_left": 0, "camera_depth_depth": 0}
 
             def counter(k: str) -> Any:
@@ -109,29 +110,40 @@ def _all_devices_rtf(seconds: float, fps: float) -> tuple[float, dict[str, float
     return sim / wall, rates
 
 
+def _keeps_up(rtf: float, rates: dict[str, float], fps: float) -> bool:
+    """Real time kept: the sim at >= 0.98 x wall clock and every stream at >= 90 % of its rate."""
+    want = {"arm_hz": 500.0, "ft_hz": 100.0, "tension_hz": 100.0, "camera_left_hz": fps, "camera_depth_depth_hz": fps}
+    return rtf >= 0.98 and all(rates.get(k, 0.0) >= 0.9 * v for k, v in want.items())
+
+
 def run(quick: bool = False) -> dict[str, Figure]:
     secs = 2.0 if quick else 6.0
     phys = _physics_rtf(secs)
     rgb, dep = _render_ms(10 if quick else 40, shadows=False)
     rgb_s, dep_s = _render_ms(5 if quick else 15, shadows=True)
-    rtf15, rates = _all_devices_rtf(3.0 if quick else 8.0, 15.0)
-    best = 15.0 if rtf15 >= 1.0 else None
-    tried = {15.0: round(rtf15, 2)}
+    window = 3.0 if quick else 8.0
+    rtf15, rates15 = _all_devices_rtf(window, 15.0, target=1.0)
+    tried = {15.0: {"rtf": round(rtf15, 3), "rates": rates15}}
+    best = 15.0 if _keeps_up(rtf15, rates15, 15.0) else None
     if not quick:
-        for fps in ((20.0, 30.0) if rtf15 >= 1.0 else (10.0, 5.0)):
-            r, _ = _all_devices_rtf(5.0, fps)
-            tried[fps] = round(r, 2)
-            if r >= 1.0 and (best is None or fps > best):
-                best = fps
-            if rtf15 >= 1.0 and r < 1.0:
+        for fps in ((20.0, 30.0) if best else (10.0, 5.0)):
+            r, rates = _all_devices_rtf(5.0, fps, target=1.0)
+            tried[fps] = {"rtf": round(r, 3), "rates": rates}
+            if _keeps_up(r, rates, fps):
+                best = max(best or 0.0, fps)
+            elif best:
                 break
+        flat, flat_rates = _all_devices_rtf(5.0, 15.0, target=0.0)
+        headroom = {"rtf_flat_out": round(flat, 2), "rates_flat_out": flat_rates}
+    else:
+        headroom = {}
     return {
-        "realtime_factor_all_devices": Figure(round(rtf15, 3), "x real time", goal=">= 1.0 (arm 500 Hz, FT/tension "
-                                              "100 Hz, 3 cameras 15 fps 640x480)",
-                                              notes={"stream_rates_seen": rates, "rtf_by_camera_fps": tried,
-                                                     "max_camera_fps_rtf1": best}),
+        "realtime_factor_all_devices": Figure(
+            round(rtf15, 3), "x real time",
+            goal=">= 1.0 with arm 500 Hz, FT/tension 100 Hz, 3 cameras 15 fps 640x480",
+            notes={"by_camera_fps": tried, "max_camera_fps_keeping_rt": best, **headroom}),
         "realtime_factor_physics": Figure(round(phys, 2), "x real time", goal=">= 1.0",
-                                          notes={"timestep_s": 0.002, "arm": "trajectory running"}),
+                                          notes={"timestep_s": 0.002, "arm": "trajectory running, no rendering"}),
         "render_rgb_ms": Figure(round(rgb, 2), "ms", anchor="MuJoCo Renderer, default shadows on",
                                 anchor_value=round(rgb_s, 2), goal="< 15 ms"),
         "render_depth_ms": Figure(round(dep, 2), "ms", anchor="MuJoCo Renderer, default shadows on",

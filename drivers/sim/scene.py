@@ -35,6 +35,7 @@ KV = (1200.0, 1200.0, 500.0, 80.0, 80.0, 80.0)
 ARMATURE = (1.0, 1.0, 0.5, 0.1, 0.1, 0.1)
 DAMPING = (2.0, 2.0, 1.0, 0.3, 0.3, 0.3)
 CUP_MARGIN = 0.002  # m, see _add_tools
+HIDDEN_GROUP = "3"  # geoms that collide but are not drawn (MuJoCo draws groups 0-2 by default)
 TIMESTEP = 0.002  # 500 Hz: one physics step per e-Series controller cycle
 
 
@@ -256,7 +257,7 @@ def _add_door_station(wb: ET.Element, cell: Cell) -> None:
         ET.SubElement(s, "geom", name=f"screw_{i}_shaft", type="cylinder",
                       size=f"{m.screw_shaft_radius:.6g} {m.screw_shaft_length / 2:.6g}",
                       pos=f"0 0 {-hh - m.screw_shaft_length / 2:.6g}", material="metal", mass=str(m.screw_mass * 0.6),
-                      contype="0", conaffinity="0")
+                      contype="0", conaffinity="0", group=HIDDEN_GROUP)
 
 
 def _add_winding_station(wb: ET.Element, cell: Cell) -> None:
@@ -266,12 +267,8 @@ def _add_winding_station(wb: ET.Element, cell: Cell) -> None:
         body = ET.SubElement(wb, "body", name=f"coil_frame_{name}", pos=_f(T[:3, 3] + [0, 0, size[2]]),
                              quat=_quat(T))
         ET.SubElement(body, "freejoint", name=f"coil_frame_{name}_free")
-        ET.SubElement(body, "geom", name=f"coil_frame_{name}_core", type="box",
-                      size=_f([size[0] * 0.6, size[1], size[2]]), material="fixture", mass="0.05")
-        for sgn in (-1, 1):
-            ET.SubElement(body, "geom", name=f"coil_frame_{name}_flange{'ab'[sgn > 0]}", type="box",
-                          size=_f([size[0], size[1], 0.002]), pos=f"0 0 {sgn * (size[2] - 0.002):.6g}",
-                          material="copper", mass="0.01")
+        ET.SubElement(body, "geom", name=f"coil_frame_{name}", type="box", size=_f(size), material="copper",
+                      mass="0.07")
         ET.SubElement(body, "site", name=f"coil_frame_{name}_grasp", pos=f"0 0 {size[2]:.6g}", size="0.003",
                       group="4")
     stator = ET.SubElement(wb, "body", name="stator", mocap="true", pos=_f(w.stator_pose[:3, 3]),

@@ -329,15 +329,24 @@ class World:
         out = r.render()
         return out.astype(np.float32, copy=False) if depth else out
 
-    def close(self) -> None:
-        """Free the renderers (their GL contexts); the world can still step but not render."""
-        self._closed = True
+    def release_renderers(self) -> None:
+        """Close the renderers this thread created (an EGL context can only be released by its thread).
+
+        Threads that render (camera publishers) call this before they end."""
+        me = threading.get_ident()
         with self._render_lock:
-            for r in self._renderers.values():
-                try:
-                    r.close()
-                except Exception:  # noqa: BLE001 - a renderer of another thread may refuse; keep closing
-                    pass
+            for key in [k for k in self._renderers if k[0] == me]:
+                self._renderers.pop(key).close()
+
+    def close(self) -> None:
+        """Free this thread's renderers; the world can still step but no longer render.
+
+        Renderers of other threads must have been released by them (:meth:`release_renderers`); those
+        left over are dropped without touching their GL contexts (which would fail from this thread)."""
+        self._closed = True
+        self.release_renderers()
+        with self._render_lock:
+            self._leaked = list(self._renderers.values())  # keep them referenced: no GC from a foreign thread
             self._renderers.clear()
 
     def __enter__(self) -> World:
