@@ -78,6 +78,7 @@ class PlanResult:
     checks: int
     solve_time_s: float = 0.0  # straight-line test + RRT-Connect until the trees connect (all collision checks)
     simplify_time_s: float = 0.0
+    solve_checks: int = 0  # collision checks until the trees connected
 
 
 class RrtConnectPlanner:
@@ -159,7 +160,8 @@ class RrtConnectPlanner:
         if self.checker.segment_free(qs, qg, step=self.resolution_rad):
             # the straight segment is free: OMPL would return it too, after building its trees
             dt = time.perf_counter() - t0
-            return PlanResult(np.array([qs, qg]), dt, 2, self.checker.n_checks - n0, dt, 0.0)
+            n = self.checker.n_checks - n0
+            return PlanResult(np.array([qs, qg]), dt, 2, n, dt, 0.0, n)
         space, setup = self._setup(qs, qg)
         start, goal = space.allocState(), space.allocState()
         for i in range(self.nq):
@@ -169,6 +171,7 @@ class RrtConnectPlanner:
         if not setup.haveExactSolutionPath():
             raise PlanningTimeout(f"RRT-Connect found no path within {timeout_s} s ({status})", timeout_s=timeout_s)
         t_solved = time.perf_counter()
+        n_solved = self.checker.n_checks - n0
         p = setup.getSolutionPath()
         raw = p.getStateCount()
         if simplify:
@@ -176,7 +179,7 @@ class RrtConnectPlanner:
         path = np.array([[p.getState(k)[i] for i in range(self.nq)] for k in range(p.getStateCount())])
         path[0], path[-1] = qs, qg
         t_end = time.perf_counter()
-        return PlanResult(path, t_end - t0, raw, self.checker.n_checks - n0, t_solved - t0, t_end - t_solved)
+        return PlanResult(path, t_end - t0, raw, self.checker.n_checks - n0, t_solved - t0, t_end - t_solved, n_solved)
 
 
     def _simplify(self, setup, path) -> None:
