@@ -7,7 +7,7 @@ import numpy as np
 from drivers.sim.motion import go_linear, go_to
 
 
-def _mount(rig, tool: str) -> None:  # noqa: ANN001
+def _mount(rig, tool: str) -> None:
     R = rig.world.cell.tools[tool].rack_pose
     above = R.copy()
     above[2, 3] += 0.15
@@ -18,7 +18,7 @@ def _mount(rig, tool: str) -> None:  # noqa: ANN001
     go_linear(rig.world, rig.arm, above, 1.5, kin=rig.kin)
 
 
-def test_arm_tracks_servo_stream_within_1mm(rig) -> None:  # noqa: ANN001
+def test_arm_tracks_servo_stream_within_1mm(rig) -> None:
     w, arm, kin = rig.world, rig.arm, rig.kin
     q0 = w.cell.home_q.copy()
     A = np.array([0.3, -0.15, 0.2, 0.3, 0.3, 0.5])
@@ -36,7 +36,7 @@ def test_arm_tracks_servo_stream_within_1mm(rig) -> None:  # noqa: ANN001
     assert max(errs[50:]) < 1e-3, f"max TCP error {1000 * max(errs[50:]):.3f} mm"
 
 
-def test_tool_follows_flange_and_is_released_in_rack(rig) -> None:  # noqa: ANN001
+def test_tool_follows_flange_and_is_released_in_rack(rig) -> None:
     w = rig.world
     _mount(rig, "screwdriver")
     for dz in (0.1, 0.2):
@@ -58,7 +58,7 @@ def test_tool_follows_flange_and_is_released_in_rack(rig) -> None:  # noqa: ANN0
     assert np.linalg.norm(w.object_pose("tool_screwdriver")[:3, 3] - R[:3, 3]) < 1e-3
 
 
-def test_unlock_away_from_rack_drops_the_tool(rig) -> None:  # noqa: ANN001
+def test_unlock_away_from_rack_drops_the_tool(rig) -> None:
     _mount(rig, "winding_nozzle")
     z0 = rig.world.object_pose("tool_winding_nozzle")[2, 3]
     rig.tc.unlock()
@@ -66,7 +66,7 @@ def test_unlock_away_from_rack_drops_the_tool(rig) -> None:  # noqa: ANN001
     assert rig.world.object_pose("tool_winding_nozzle")[2, 3] < z0 - 0.05
 
 
-def _pick_module(rig):  # noqa: ANN001, ANN202
+def _pick_module(rig):
     w = rig.world
     tcp = w.cell.tools["vacuum_gripper"].flange_T_tcp
     M = w.object_pose("module") @ np.diag([1.0, -1.0, -1.0, 1.0])  # TCP z down onto the module top
@@ -81,7 +81,7 @@ def _pick_module(rig):  # noqa: ANN001, ANN202
     return above
 
 
-def test_suction_lifts_module_and_drops_it(rig) -> None:  # noqa: ANN001
+def test_suction_lifts_module_and_drops_it(rig) -> None:
     w = rig.world
     _mount(rig, "vacuum_gripper")
     z_rest = w.object_pose("module")[2, 3]
@@ -95,7 +95,7 @@ def test_suction_lifts_module_and_drops_it(rig) -> None:  # noqa: ANN001
     assert abs(w.object_pose("module")[2, 3] - z_rest) < 0.005  # fell back onto its tray
 
 
-def test_ft_reads_held_payload_within_5_percent(rig) -> None:  # noqa: ANN001
+def test_ft_reads_held_payload_within_5_percent(rig) -> None:
     w = rig.world
     _mount(rig, "vacuum_gripper")
     rig.world.advance(0.3)
@@ -111,7 +111,7 @@ def test_ft_reads_held_payload_within_5_percent(rig) -> None:  # noqa: ANN001
     assert np.dot(f / np.linalg.norm(f), g_sensor) > 0.99
 
 
-def test_ft_sees_the_tool_weight(rig) -> None:  # noqa: ANN001
+def test_ft_sees_the_tool_weight(rig) -> None:
     rig.world.advance(0.2)
     rig.ft.zero()
     _mount(rig, "screwdriver")
@@ -120,7 +120,7 @@ def test_ft_sees_the_tool_weight(rig) -> None:  # noqa: ANN001
     assert abs(np.linalg.norm(rig.ft.read().force) - m * 9.81) / (m * 9.81) < 0.05
 
 
-def test_tension_rises_when_nozzle_pulls_and_wire_breaks(rig) -> None:  # noqa: ANN001
+def test_tension_rises_when_nozzle_pulls_and_wire_breaks(rig) -> None:
     w = rig.world
     _mount(rig, "winding_nozzle")
     w.wire_clamp()
@@ -143,7 +143,7 @@ def test_tension_rises_when_nozzle_pulls_and_wire_breaks(rig) -> None:  # noqa: 
     assert r.state == "broken" and w.wire.max_tension > w.cell.wire.breaking_load_n
 
 
-def test_fast_pull_breaks_the_wire(rig) -> None:  # noqa: ANN001
+def test_fast_pull_breaks_the_wire(rig) -> None:
     w = rig.world
     _mount(rig, "winding_nozzle")
     w.wire_clamp()
