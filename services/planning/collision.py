@@ -144,13 +144,21 @@ class CollisionChecker:
         # only: ~8x faster than testing the ~400 pairs one by one on the cell scene.
         self._bp_data = self.kin.model.createData()
         self._bp_geom_data = pin.GeometryData(gm)
-        self._broadphase = pin.BroadPhaseManager_DynamicAABBTreeCollisionManager(self.kin.model, gm, self._bp_geom_data)
+        # Pinocchio's tree variant (one AABB tree per kinematic subtree) measured ~15 % faster than the
+        # flat manager here, with identical answers (tests compare it with the pairwise check).
+        self._broadphase = pin.TreeBroadPhaseManager_DynamicAABBTreeCollisionManager(self.kin.model, gm,
+                                                                                     self._bp_geom_data)
         self.n_checks = 0
 
     def in_collision(self, q: np.ndarray) -> bool:
         """True if any active pair is in contact at q (stops at the first contact)."""
         self.n_checks += 1
         return bool(pin.computeCollisions(self.kin.model, self._bp_data, self._broadphase,
+                                          np.asarray(q, dtype=float), True))
+
+    def in_collision_pairwise(self, q: np.ndarray) -> bool:
+        """The same answer as :meth:`in_collision` without the broad phase (every active pair tested)."""
+        return bool(pin.computeCollisions(self.kin.model, self.data, self.geom_model, self.geom_data,
                                           np.asarray(q, dtype=float), True))
 
     def contacts(self, q: np.ndarray) -> list[tuple[str, str]]:

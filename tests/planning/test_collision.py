@@ -89,3 +89,11 @@ def test_margin_inflates(kin):
 def test_bad_primitives(kin, prim):
     with pytest.raises(ValidationFailed):
         CollisionChecker(kin, [prim], [])
+
+
+def test_broad_phase_agrees_with_pairwise(checker, kin, rng):
+    Q = kin.random_q(rng, 400)
+    a = np.array([checker.in_collision(q) for q in Q])
+    b = np.array([checker.in_collision_pairwise(q) for q in Q])
+    assert 0.05 < a.mean() < 0.95
+    assert np.array_equal(a, b)
