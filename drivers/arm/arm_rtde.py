@@ -55,7 +55,7 @@ BASE_LINK_T_BASE = np.diag([-1.0, -1.0, 1.0, 1.0])  # URDF base_link <- controll
 
 OUTPUTS = ["timestamp", "actual_q", "actual_qd", "target_moment", "actual_current", "actual_TCP_pose", "robot_mode",
            "safety_mode", "speed_scaling", "runtime_state", f"output_int_register_{INT_REG}",
-           f"output_int_register_{INT_REG + 1}"]
+           f"output_int_register_{INT_REG + 1}", f"input_int_register_{INT_REG}"]
 CMD_INPUTS = [f"input_int_register_{INT_REG}"] + [f"input_double_register_{DBL_REG + i}" for i in range(8)]
 SLIDER_INPUTS = ["speed_slider_mask", "speed_slider_fraction"]
 
@@ -241,7 +241,6 @@ class RtdeArm(Arm):
             self._check_link()
             self._dash = _Dashboard(self.host, o["dashboard_port"], self.timeout_s, str(self.address))
             self._write_slider(self._speed_scaling)
-            self._write_cmd(CMD_IDLE, self._q_now())
             self._upload_control()
         except BaseException:
             self._teardown()
@@ -303,7 +302,15 @@ class RtdeArm(Arm):
             raise DeviceError(f"{self._where('rtde')}: link dropped during setup: {exc}") from exc
 
     def _upload_control(self) -> None:
-        """Send the control program and wait until it runs (it writes this session's token)."""
+        """Send the control program and wait until it runs (it writes this session's token).
+
+        The command register is set to idle first and read back over RTDE before the upload, since the
+        registers and the script travel on different connections: a program started while the register
+        still held an old command (say the protective stop that ended the last program) would replay it.
+        """
+        self._write_cmd(CMD_IDLE, self._q_now())
+        self._wait(lambda: self._value(f"input_int_register_{INT_REG}") == CMD_IDLE, None,
+                   "the robot to hold the idle command")
         self._token = secrets.randbelow(2**31 - 1) + 1
         o = self.options
         self._send_script(control_script(self.features.rate_hz, o["lookahead_s"], o["gain"], self._token))
@@ -595,7 +602,7 @@ class RtdeArm(Arm):
                              "clear its cause (emergency stop button, safeguard input) at the cell first")
         self._wait(lambda: self._value("safety_mode") in (rp.SafetyMode.NORMAL, rp.SafetyMode.REDUCED), None,
                    "the robot to report safety mode NORMAL after the unlock")
-        self._write_cmd(CMD_IDLE, self._q_now())  # so the new program does not replay the old command
+        self._write_cmd(CMD_IDLE, self._q_now())  # a program still running must not replay the stop
         if not (self._value("runtime_state") == rp.RuntimeState.PLAYING
                 and self._value(f"output_int_register_{INT_REG + 1}") == self._token):
             self._upload_control()

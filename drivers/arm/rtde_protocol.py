@@ -123,6 +123,9 @@ OUTPUT_VARIABLES: dict[str, str] = {
     "runtime_state": "UINT32",
     **{f"output_int_register_{i}": "INT32" for i in range(48)},
     **{f"output_double_register_{i}": "DOUBLE" for i in range(48)},
+    # the input registers can be read back as outputs (how a client checks what the robot holds)
+    **{f"input_int_register_{i}": "INT32" for i in range(48)},
+    **{f"input_double_register_{i}": "DOUBLE" for i in range(48)},
 }
 
 #: the robot inputs this package knows, name -> type

@@ -812,6 +812,8 @@ class UrEmulator:
         for i in range(48):
             out[f"output_int_register_{i}"] = int(self.int_out[i])
             out[f"output_double_register_{i}"] = float(self.double_out[i])
+            out[f"input_int_register_{i}"] = int(self.int_in[i])
+            out[f"input_double_register_{i}"] = float(self.double_in[i])
         return out
 
     # ------------------------------------------------------------------------- program execution

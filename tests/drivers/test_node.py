@@ -6,19 +6,34 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from drivers.api import (GetStateRequest, MoveJointsReply, MoveJointsRequest, ProtectiveStopRequest,
-                         ResetProtectiveStopRequest, ScrewdriverRunReply, ScrewdriverRunRequest, VacuumRequest)
+from drivers.api import (
+    GetStateRequest,
+    MoveJointsReply,
+    MoveJointsRequest,
+    ProtectiveStopRequest,
+    ResetProtectiveStopRequest,
+    ScrewdriverRunReply,
+    ScrewdriverRunRequest,
+    VacuumRequest,
+)
 from shared.bus import Bus
 from shared.errors import LimitViolation, SafetyStop, ValidationFailed
-from shared.messages import (Ack, ArmState, CameraFrame, SafetyState, ServoTarget, TensionReading, ToolChangerState,
-                             Wrench, keys)
+from shared.messages import (
+    Ack,
+    ArmState,
+    CameraFrame,
+    SafetyState,
+    ServoTarget,
+    TensionReading,
+    ToolChangerState,
+    Wrench,
+    keys,
+)
 from shared.settings import ZenohConfig
 from shared.testing_bus import REPO, write_deployment
 
@@ -27,7 +42,7 @@ DEVICES = {"arm": "sim://ur10", "ft": "sim://ft", "tension": "sim://tension", "t
 
 
 @pytest.fixture(scope="module")
-def node(tmp_path_factory):  # noqa: ANN001, ANN201
+def node(tmp_path_factory):
     from shared.testing_bus import free_port, router_process
 
     port = free_port()

@@ -31,7 +31,6 @@ def test_kinds_from_addresses() -> None:
     assert kind_of(parse_address("sim://ur10")) == "arm"
     assert kind_of(parse_address("sim://camera/depth")) == "camera"
     assert kind_of(parse_address("can://virtual/cell0?node=0x21")) == "toolchanger"
-    assert kind_of(parse_address("robotiq-ft://dev/ttyUSB0")) == "ft"
 
 
 def test_open_device_is_lazy_and_unconnected() -> None:
@@ -48,8 +47,8 @@ def test_unknown_scheme_suggests_the_closest() -> None:
 
 
 def test_unknown_scheme_without_kind() -> None:
-    with pytest.raises(ConfigError, match="did you mean 'robotiq-ft'"):
-        resolve("robotiq-fd://dev/ttyUSB0")
+    with pytest.raises(ConfigError, match="did you mean 'can'"):
+        resolve("cann://virtual/cell0?node=0x21")
 
 
 def test_unknown_sim_device_suggests() -> None:
