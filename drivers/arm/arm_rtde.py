@@ -181,7 +181,8 @@ def _open(host: str, port: int, timeout: float, what: str) -> socket.socket:
 class RtdeArm(Arm):
     """A UR10 (CB3 at 125 Hz or e-Series at 500 Hz) over RTDE + URScript + Dashboard; see the module doc."""
 
-    address_form = "rtde://<host>[?rtde_port=30004&script_port=30002&dashboard_port=29999&rate_hz=500]"
+    address_form = ("rtde://<host>[?rtde_port=30004&script_port=30002&dashboard_port=29999&rate_hz=500"
+                    "&watchdog_s=0.1&lookahead_s=0.1&gain=300&unlock_wait_s=6]")
     options_spec = {
         **Arm.options_spec,
         "rtde_port": Option(_port, 30004, "the RTDE port, a TCP port 1-65535"),
@@ -189,6 +190,8 @@ class RtdeArm(Arm):
         "dashboard_port": Option(_port, 29999, "the Dashboard server port, a TCP port 1-65535"),
         "lookahead_s": Option(_ranged(0.03, 0.2), 0.1, "servoj lookahead time in [0.03, 0.2] s"),
         "gain": Option(_ranged(100.0, 2000.0), 300.0, "servoj gain in [100, 2000]"),
+        "unlock_wait_s": Option(_ranged(0.0, 60.0), 6.0, "seconds to retry the dashboard unlock in [0, 60] (a UR "
+                                "controller refuses it for 5 s after the stop)"),
     }
 
     def __init__(self, address: Any, **kwargs: Any) -> None:
@@ -589,7 +592,7 @@ class RtdeArm(Arm):
         if sm == rp.SafetyMode.PROTECTIVE_STOP:
             assert self._dash is not None
             self._dash.command("close safety popup")
-            deadline = time.monotonic() + max(self.timeout_s, 6.0)  # the controller refuses for its first 5 s
+            deadline = time.monotonic() + self.options["unlock_wait_s"]  # refused for the first 5 s
             while True:
                 reply = self._dash.command("unlock protective stop")
                 if reply.startswith("Protective stop releasing"):

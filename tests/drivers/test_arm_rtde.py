@@ -208,11 +208,11 @@ def test_robot_protective_stop_is_reported_and_reset_via_dashboard() -> None:
 
 
 def test_unlock_refused_for_good_is_a_device_error() -> None:
-    with UrEmulator(unlock_delay_s=60.0) as emu, RtdeArm(emu.address, timeout_s=0.5) as arm:
+    with UrEmulator(unlock_delay_s=60.0) as emu, RtdeArm(emu.address + "&unlock_wait_s=0.5") as arm:
         emu.trigger_protective_stop()
         _until(lambda: arm.in_protective_stop, 1.0, "the latch")
         with pytest.raises(DeviceError, match="unlock protective stop"):
-            arm.reset_protective_stop()  # gives up after max(timeout, 6 s) -> keep this test's timeout small
+            arm.reset_protective_stop()  # retries for unlock_wait_s, then gives up
         assert arm.in_protective_stop, "a failed reset must keep refusing motion"
 
 
@@ -295,7 +295,7 @@ def test_inputs_in_use_by_another_client(arm: RtdeArm, emu: UrEmulator) -> None:
 
 
 def test_address_options_checked() -> None:
-    with pytest.raises(ConfigError, match="rtde_port=0: expected the RTDE port"):
+    with pytest.raises(ConfigError, match="option rtde_port='0': expected the RTDE port"):
         RtdeArm("rtde://10.0.0.5?rtde_port=0")
     with pytest.raises(ConfigError, match="expected a robot host"):
         RtdeArm("rtde://")

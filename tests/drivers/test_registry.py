@@ -75,3 +75,19 @@ def test_unknown_kind() -> None:
 def test_sim_camera_name_checked() -> None:
     with pytest.raises(ConfigError, match="left"):
         open_device("sim://camera/middle")
+
+
+def test_entry_point_backends_are_found(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A backend from another package (entry-point group flexcell.drivers) is resolved like a built-in."""
+    from importlib.metadata import EntryPoint
+
+    import drivers.registry as reg
+
+    eps = [EntryPoint(name="arm.fakerobot", value="drivers.arm.arm_sim:SimArm", group=reg.ENTRY_POINT_GROUP)]
+    monkeypatch.setattr(reg, "entry_points", lambda group: eps if group == reg.ENTRY_POINT_GROUP else [])
+    backend, addr = reg.resolve("fakerobot://10.0.0.9")
+    assert backend.kind == "arm" and backend.target == "drivers.arm.arm_sim:SimArm" and addr.target == "10.0.0.9"
+    bad = [EntryPoint(name="gripper", value="x:Y", group=reg.ENTRY_POINT_GROUP)]
+    monkeypatch.setattr(reg, "entry_points", lambda group: bad)
+    with pytest.raises(ConfigError, match="<kind>.<scheme>"):
+        reg.resolve("sim://ur10")
