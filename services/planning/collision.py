@@ -14,10 +14,11 @@ way MoveIt's setup assistant does it, by :func:`derive_self_pairs`:
 Pairs that never collided in the samples are KEPT (MoveIt drops them to save time; with meshes this
 cheap we prefer safety). The same rule handles the held tool (it is a body on the flange joint).
 
-Link geometry: by default each link mesh is replaced by its convex hull (``convex_links``). The hull
-contains the mesh, so a configuration the hulls find free is free for the meshes too (conservative:
-the sim's meshes never touch where planning says free), and GJK on hulls is ~100x faster than BVH
-mesh-mesh tests (self-collision between link meshes cost ~2.7 ms per configuration).
+Link geometry: by default each link mesh is replaced by convex pieces (``convex_links``): the hulls of
+slabs of its triangles about ``hull_slice_m`` long (:func:`_hull_pieces`; one hull for short links).
+The pieces contain the mesh surface, so a configuration they find free is free for the meshes too
+(conservative: the sim's meshes never touch where planning says free), and GJK on hulls is ~100x
+faster than BVH mesh-mesh tests (self-collision between link meshes cost ~2.7 ms per configuration).
 
 Robot-vs-obstacle pairs are all link/obstacle pairs except those of geometries fixed to the base
 (``base_link`` does not move, so an obstacle it touches is its mounting, e.g. the pedestal).
@@ -77,21 +78,45 @@ def make_shape(prim: PrimitiveLike, margin: float = 0.0) -> coal.CollisionGeomet
     raise ValidationFailed(f"primitive {prim.name!r}: shape must be 'box', 'cylinder' or 'sphere', got {prim.shape!r}")
 
 
-_HULLS: dict[tuple[str, str], coal.CollisionGeometry] = {}
+_HULLS: dict[tuple[str, str, float | None], list[coal.CollisionGeometry]] = {}
 
 
-def _convex_hull(robot: str, name: str, geo: coal.CollisionGeometry) -> coal.CollisionGeometry:
-    """Convex hull (qhull, through coal) of a robot link mesh, cached per (robot, geometry name)."""
+def _qhull(points: np.ndarray) -> coal.CollisionGeometry:
+    # coal's BVHModel.buildConvexRepresentation(True) gave hulls whose GJK distances exceeded the mesh
+    # distances (not conservative) in our tests; the static qhull builder is correct.
+    pts = coal.StdVec_Vec3s()
+    for p in points:
+        pts.append(p)
+    return coal.Convex.convexHull(pts, False, "Qt")
+
+
+def _hull_pieces(robot: str, name: str, geo: coal.CollisionGeometry, slice_m: float | None) -> list:
+    """Convex pieces covering a link mesh, cached per (robot, geometry name, slice length).
+
+    The mesh's triangles are split by their centroids into slabs of about ``slice_m`` along the mesh's
+    longest axis (at most 4), and each slab is replaced by the convex hull of its triangles' vertices.
+    Every triangle lies inside its slab's hull, so the union of the pieces contains the mesh surface
+    (conservative), while hugging long links far better than one hull: with one hull per link the
+    forearm's hull swallowed the wrist in ~10 % of task configurations the meshes do not collide in.
+    """
     if not isinstance(geo, coal.BVHModelBase):
-        return geo
-    key = (robot, name)
+        return [geo]
+    key = (robot, name, slice_m)
     if key not in _HULLS:
-        # coal's BVHModel.buildConvexRepresentation(True) gave hulls whose GJK distances exceeded the
-        # mesh distances (not conservative) in our tests; the static qhull builder is correct.
-        pts = coal.StdVec_Vec3s()
-        for p in np.asarray(geo.vertices(), dtype=float):
-            pts.append(p)
-        _HULLS[key] = coal.Convex.convexHull(pts, False, "Qt")
+        V = np.asarray(geo.vertices(), dtype=float)
+        tris = np.array([[int(geo.tri_indices(i)[j]) for j in range(3)] for i in range(geo.num_tris)])
+        ext = V.max(axis=0) - V.min(axis=0)
+        axis = int(np.argmax(ext))
+        k = 1 if slice_m is None else int(min(4, max(1, np.ceil(ext[axis] / slice_m))))
+        cz = V[tris].mean(axis=1)[:, axis]
+        edges = np.linspace(V[:, axis].min(), V[:, axis].max(), k + 1)
+        which = np.clip(np.searchsorted(edges, cz, side="right") - 1, 0, k - 1)
+        pieces = []
+        for i in range(k):
+            ids = np.unique(tris[which == i])
+            if len(ids) >= 4:
+                pieces.append(_qhull(V[ids]))
+        _HULLS[key] = pieces
     return _HULLS[key]
 
 
@@ -107,14 +132,20 @@ class CollisionChecker:
 
     def __init__(self, kin: Kinematics | None = None, obstacles: Iterable[PrimitiveLike] = (),
                  attached: Iterable[PrimitiveLike] = (), margin: float = 0.0,
-                 self_pairs: Sequence[tuple[str, str]] | None = None, convex_links: bool = True) -> None:
+                 self_pairs: Sequence[tuple[str, str]] | None = None, convex_links: bool = True,
+                 hull_slice_m: float | None = 0.25) -> None:
         self.kin = kin if kin is not None else Kinematics()
         self.margin = float(margin)
         robot = load_robot(self.kin.robot_name)
-        gm = robot.collision_model.copy()
         if convex_links:
-            for g in gm.geometryObjects:
-                g.geometry = _convex_hull(self.kin.robot_name, g.name, g.geometry)
+            gm = pin.GeometryModel()
+            for g in robot.collision_model.geometryObjects:
+                pieces = _hull_pieces(self.kin.robot_name, g.name, g.geometry, hull_slice_m)
+                for i, piece in enumerate(pieces):
+                    name = g.name if len(pieces) == 1 else f"{g.name}#{i}"
+                    gm.addGeometryObject(pin.GeometryObject(name, g.parentJoint, g.parentFrame, g.placement, piece))
+        else:
+            gm = robot.collision_model.copy()
         self.robot_geoms = [g.name for g in gm.geometryObjects]
         self.fixed_geoms = {g.name for g in gm.geometryObjects if g.parentJoint == 0}
         flange = self.kin.model.frames[self.kin.flange_id]

@@ -17,16 +17,21 @@ def _pose(x, y, z):
 
 
 def test_self_pairs_derivation(checker):
-    pairs = set(checker.self_pairs)
-    names = {n for p in pairs for n in p}
+    def link(n):
+        return n.split("#")[0]
+
+    bodies = {(link(a), link(b)) for a, b in checker.self_pairs}
+    names = {n for p in checker.self_pairs for n in p}
     # adjacent bodies are excluded, far-apart bodies are checked
-    assert ("shoulder_link_0", "upper_arm_link_0") not in pairs
-    assert ("upper_arm_link_0", "forearm_link_0") not in pairs
-    assert ("base_link_0", "forearm_link_0") in pairs
-    assert ("upper_arm_link_0", "wrist_3_link_0") in pairs
-    # the held tool takes part in self-collision with the upper arm
+    assert ("shoulder_link_0", "upper_arm_link_0") not in bodies
+    assert ("upper_arm_link_0", "forearm_link_0") not in bodies
+    assert ("base_link_0", "forearm_link_0") in bodies
+    assert ("upper_arm_link_0", "wrist_3_link_0") in bodies
+    # long links are covered by several convex pieces
+    assert {"forearm_link_0#0", "forearm_link_0#2", "upper_arm_link_0#1"} <= set(checker.robot_geoms)
+    # the held tool takes part in self-collision with the arm
     assert any("attached:" in n for n in names)
-    assert ("forearm_link_0", "attached:tip") in pairs or ("forearm_link_0", "attached:body") in pairs
+    assert ("forearm_link_0", "attached:tip") in bodies or ("forearm_link_0", "attached:body") in bodies
 
 
 def test_home_is_free_and_folded_arm_collides(checker, cell):
