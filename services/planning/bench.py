@@ -97,7 +97,7 @@ def _rrt_figures(n: int) -> dict[str, Figure]:
     exact = CollisionChecker(kin, obs, tool.geometry, convex_links=False)
     queries = blocked_queries(cc, UrAnalyticIK(kin), cell.home_q, tool.flange_T_tcp, n, seed=3)
     planner = RrtConnectPlanner(cc, seed=1)
-    times, totals, simp, checks, solve_checks, solved, valid = [], [], [], [], [], 0, 0
+    times, totals, simp, checks, solve_checks, cpu, solved, valid = [], [], [], [], [], [], 0, 0
     for qs, qg in queries:
         try:
             res = planner.plan(qs, qg, timeout_s=2.0)
@@ -111,6 +111,7 @@ def _rrt_figures(n: int) -> dict[str, Figure]:
         simp.append(res.simplify_time_s)
         checks.append(res.checks)
         solve_checks.append(res.solve_checks)
+        cpu.append(res.solve_cpu_s)
         valid += path_is_free(exact, res.path, step=0.005)
     rng = np.random.default_rng(0)
     probe = [q for q, _ in queries] + list(kin.random_q(rng, 500))
@@ -126,6 +127,7 @@ def _rrt_figures(n: int) -> dict[str, Figure]:
                                        "p90_ms": float(np.percentile(times, 90) * 1e3),
                                        "with_simplification_median_ms": statistics.median(totals) * 1e3,
                                        "simplification_median_ms": statistics.median(simp) * 1e3 if simp else None,
+                                       "solve_cpu_median_ms": statistics.median(cpu) * 1e3 if cpu else None,
                                        "median_solve_checks": float(np.median(solve_checks)) if solve_checks else None,
                                        "median_checks_incl_simplification": float(np.median(checks)) if checks else None,
                                        "collision_check_us": check_us,

@@ -79,6 +79,7 @@ class PlanResult:
     solve_time_s: float = 0.0  # straight-line test + RRT-Connect until the trees connect (all collision checks)
     simplify_time_s: float = 0.0
     solve_checks: int = 0  # collision checks until the trees connected
+    solve_cpu_s: float = 0.0  # process CPU time of the solve (robust to other processes' load)
 
 
 class RrtConnectPlanner:
@@ -157,11 +158,12 @@ class RrtConnectPlanner:
         qg = self._check_endpoint(q_goal, "goal")
         n0 = self.checker.n_checks
         t0 = time.perf_counter()
+        c0 = time.process_time()
         if self.checker.segment_free(qs, qg, step=self.resolution_rad):
             # the straight segment is free: OMPL would return it too, after building its trees
             dt = time.perf_counter() - t0
             n = self.checker.n_checks - n0
-            return PlanResult(np.array([qs, qg]), dt, 2, n, dt, 0.0, n)
+            return PlanResult(np.array([qs, qg]), dt, 2, n, dt, 0.0, n, time.process_time() - c0)
         space, setup = self._setup(qs, qg)
         start, goal = space.allocState(), space.allocState()
         for i in range(self.nq):
@@ -171,6 +173,7 @@ class RrtConnectPlanner:
         if not setup.haveExactSolutionPath():
             raise PlanningTimeout(f"RRT-Connect found no path within {timeout_s} s ({status})", timeout_s=timeout_s)
         t_solved = time.perf_counter()
+        cpu_solved = time.process_time() - c0
         n_solved = self.checker.n_checks - n0
         p = setup.getSolutionPath()
         raw = p.getStateCount()
@@ -179,7 +182,8 @@ class RrtConnectPlanner:
         path = np.array([[p.getState(k)[i] for i in range(self.nq)] for k in range(p.getStateCount())])
         path[0], path[-1] = qs, qg
         t_end = time.perf_counter()
-        return PlanResult(path, t_end - t0, raw, self.checker.n_checks - n0, t_solved - t0, t_end - t_solved, n_solved)
+        return PlanResult(path, t_end - t0, raw, self.checker.n_checks - n0, t_solved - t0, t_end - t_solved, n_solved,
+                          cpu_solved)
 
 
     def _simplify(self, setup, path) -> None:

@@ -34,6 +34,18 @@ from shared.messages import ArmState, SafetyState, ServoTarget
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])
 
 
+def _serialized(fn):
+    """Run the method under the service's geometry lock (see PlanningService.__init__)."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(self, *args, **kwargs):
+        with self._geometry_lock:
+            return fn(self, *args, **kwargs)
+
+    return wrapper
+
+
 def tool_down_pose(x: float, y: float, z: float) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = TOOL_DOWN
@@ -60,6 +72,10 @@ class PlanningService:
         self.safety_stop = False
         self.stop_event = threading.Event()
         self._lock = threading.Lock()
+        # Collision checkers hold Pinocchio/coal scratch data and are not thread-safe; the bus runs
+        # handlers on a thread pool, so the methods that check collisions take this lock (they are
+        # CPU-bound under the GIL anyway). execute does not, so a plan can be made while one runs.
+        self._geometry_lock = threading.RLock()
         self.grid = Grid.from_peg_grid(cell.peg_grid)
 
     # ------------------------------------------------------------------ helpers
@@ -139,6 +155,7 @@ class PlanningService:
                           contacts=checker.contacts(sols[0]))
 
     # ------------------------------------------------------------------ RPCs
+    @_serialized
     def ik(self, req: api.IkRequest) -> api.IkReply:
         tool = self._tool(req.tool)
         seed = self.kin.check_q(req.q_seed) if req.q_seed is not None else self.cell.home_q
@@ -146,6 +163,7 @@ class PlanningService:
                              self.checker(tool) if req.check_collision else None)
         return api.IkReply(q=q.tolist(), n_solutions=n)
 
+    @_serialized
     def plan(self, req: api.PlanRequest) -> api.PlanReply:
         if (req.q_goal is None) == (req.pose_goal is None):
             raise ValidationFailed("expected exactly one of q_goal or pose_goal")
@@ -171,6 +189,7 @@ class PlanningService:
         paths = [res.path] if tail is None else [res.path, tail]
         return api.PlanReply(trajectory=self._traj_msg(paths, time.perf_counter() - t0, [0.05, 0.01][:len(paths)]))
 
+    @_serialized
     def plan_winding(self, req: api.PlanWindingRequest) -> api.PlanWindingReply:
         tool = self._tool(req.tool)
         if tool is None:
