@@ -51,6 +51,8 @@ class JobControl:
     pause_reason: str | None = None
     cancel_reason: str | None = None
     safety_stop: str | None = None
+    collaborative: bool = False
+    person_seen: str | None = None
     wake: threading.Event = field(default_factory=threading.Event)
 
     def request_pause(self, reason: str) -> None:
@@ -68,7 +70,8 @@ class JobContext:
     def __init__(self, *, job_id: int, kind: str, params: "JobParams", results: dict[str, dict[str, Any]],
                  step_index: int, step_name: str, n_steps: int, queue: "JobQueue", control: JobControl,
                  clients: "Clients", publish_progress: Callable[[float, str], None], checkpoint: dict[str, Any],
-                 data_dir: Path, log: logging.Logger | None = None, time_scale: float = 1.0) -> None:
+                 data_dir: Path, log: logging.Logger | None = None, time_scale: float = 1.0,
+                 reset_safety: Callable[[], tuple[bool | None, str]] | None = None) -> None:
         self.job_id = job_id
         self.kind = kind
         self.params = params
@@ -84,6 +87,7 @@ class JobContext:
         self._control = control
         self._publish_progress = publish_progress
         self._checkpoint = dict(checkpoint)
+        self._reset_safety = reset_safety
 
     # ------------------------------------------------------------------------------------------ control
 
@@ -91,6 +95,27 @@ class JobContext:
         """Raise PauseRequested if a safety stop is active (the runner then pauses the job)."""
         if self._control.safety_stop is not None:
             raise PauseRequested(f"safety stop: {self._control.safety_stop}")
+
+    def reset_safety(self, timeout: float = 30.0) -> str:
+        """Wait until nobody is in the danger zone and reset the latched stop (vision monitor + arm).
+
+        Used by collaborative steps between demonstrations and at their end.
+
+        Returns what the safety monitor said; raises PauseRequested (operator needed) after ``timeout``.
+        """
+        if self._reset_safety is None:
+            return "no safety reset available"
+        end = time.monotonic() + timeout
+        detail = ""
+        while time.monotonic() < end:
+            self.wait_if_paused()
+            ok, detail = self._reset_safety()
+            if ok is not False:
+                self._control.person_seen = None
+                return detail
+            self._control.wake.wait(0.5)
+        raise PauseRequested(f"the danger zone is still not clear after the collaborative step ({detail}); "
+                             "resume the job once it is")
 
     def wait_if_paused(self) -> None:
         """Raise JobCancelled / PauseRequested if an operator asked for that; return otherwise."""

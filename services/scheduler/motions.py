@@ -103,6 +103,45 @@ def mat(v: Any) -> np.ndarray:
     return np.asarray(v, dtype=float).reshape(4, 4)
 
 
+def winding_start(t: Any, q: Any, start_xyz: Any, tool: str = "winding_nozzle", tol_m: float = 0.003) -> int:
+    """Index of the first trajectory sample whose tool tip is at ``start_xyz`` (where the winding begins).
+
+    Planning's winding trajectories first travel to the start (RRT, then straight down); the wire must be
+    clamped there, at the nozzle, so that no slack is left between the clamp and the nozzle.
+    """
+    from services.planning.kinematics import Kinematics
+    from shared.cell import load_cell
+
+    cell = load_cell()
+    kin = Kinematics(world_T_base=cell.robot_base)
+    tcp = cell.tools[tool].flange_T_tcp
+    target = np.asarray(start_xyz, dtype=float)
+    qs = np.asarray(q, dtype=float)
+    for i, qi in enumerate(qs):
+        if np.linalg.norm(kin.fk_world(qi, tcp)[:3, 3] - target) < tol_m:
+            return i
+    raise DeviceError(f"the winding trajectory never reaches its start point {target.round(4).tolist()} "
+                      f"(within {tol_m * 1000:.0f} mm)")
+
+
+def play_open_loop(ctx: JobContext, t: Any, q: Any, what: str) -> dict[str, Any]:
+    """Play a trajectory on the servo stream at its own timing (no tension feedback)."""
+    from services.scheduler.tension_control import TensionPI, play
+    from shared.messages import ServoTarget
+
+    key = keys.arm_servo(ctx.clients.cell)
+    fixed = TensionPI(0.0, 1.0, kp=0.0, ki=0.0, min_scale=1.0, max_scale=1.0)
+
+    def send(qi: np.ndarray, dq: np.ndarray) -> None:
+        ctx.clients.publish(key, ServoTarget(q=[float(v) for v in qi], dq=[float(v) for v in dq]))
+
+    res = play(np.asarray(t, dtype=float), np.asarray(q, dtype=float), fixed, send, lambda: None,
+               lambda _tau: ctx.checkpoint())
+    if not res.completed:
+        raise DeviceError(f"{what}: playback stopped at {res.tau_end:.2f} s")
+    return {"duration_s": res.duration_s}
+
+
 def wind(ctx: JobContext, t: Any, q: Any, lo: float, hi: float, what: str, resume_key: str = "tau") -> dict[str, Any]:
     """Play a winding trajectory on the arm's servo stream with closed-loop tension control.
 

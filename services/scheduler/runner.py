@@ -137,6 +137,16 @@ class Scheduler:
         self._wake.set()
         return job
 
+    def _reset_hook(self) -> tuple[bool | None, str]:
+        """Reset the latched safety stop (vision monitor + arm) for a job after a collaborative step."""
+        if self._reset_safety is None:
+            s = self._safety
+            return (None if s is None or not s.stop else False), "no reset hook; the safety stream decides"
+        ok, detail = self._reset_safety()
+        if ok:
+            self._safety = SafetyState(stop=False, zone_clear=True, reason=f"reset by operator: {detail}")
+        return ok, detail
+
     def on_safety(self, state: SafetyState) -> None:
         """Safety stream callback: a stop pauses the running job at once."""
         prev = self._safety
@@ -151,6 +161,9 @@ class Scheduler:
             if running is None or running[1].safety_stop is not None:
                 return
             job_id, control = running
+            if control.collaborative:  # a person is expected in the zone (kinesthetic teaching)
+                control.person_seen = state.reason or "person in the danger zone"
+                return
             control.safety_stop = state.reason or "person in the danger zone"
             control.wake.set()
         self.queue.set_state(job_id, q.PAUSED, f"safety stop: {control.safety_stop}")
@@ -181,10 +194,7 @@ class Scheduler:
                     self._running = None
 
     def _run(self, job: q.JobRecord) -> None:
-        control = JobControl()
-        safety = self._safety
-        if safety is not None and safety.stop:
-            control.safety_stop = safety.reason or "person in the danger zone"
+        control = JobControl()  # an active safety stop is applied before each non-collaborative step
         with self._lock:
             self._running = (job.id, control)
         self._emit(self.queue.get(job.id))
@@ -205,6 +215,10 @@ class Scheduler:
         results = job.results
         for idx in range(job.step_index, len(steps)):
             step = steps[idx]
+            control.collaborative = step.collaborative
+            if not step.collaborative and self._safety is not None and self._safety.stop \
+                    and control.safety_stop is None:
+                control.safety_stop = self._safety.reason or "person in the danger zone"
             if self._stop_before_step(job.id, idx, control):
                 return
             self.queue.step_started(job.id, idx)
@@ -215,6 +229,7 @@ class Scheduler:
                 n_steps=len(steps), queue=self.queue, control=control, clients=self.clients,
                 publish_progress=lambda f, m, i=idx, n=step.name: self._emit_progress(job, i, n, len(steps), f, m),
                 checkpoint=self.queue.load_checkpoint(job.id, idx), data_dir=self.data_dir, log=self.log,
+                reset_safety=self._reset_hook,
             )
             t0 = time.monotonic()
             try:

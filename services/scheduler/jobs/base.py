@@ -29,8 +29,13 @@ class JobParams(BaseModel):
 
 @dataclass(frozen=True)
 class Step:
+    """A named step. ``collaborative``: a person is expected in the danger zone during it (kinesthetic
+    teaching with the arm in freedrive), so a safety stop does not pause the job while it runs; the
+    arm driver still holds the arm in a protective stop for any commanded motion."""
+
     name: str
     fn: StepFn
+    collaborative: bool = False
 
 
 def format_validation(kind: str, exc: ValidationError) -> str:

@@ -1,20 +1,24 @@
 """``teach``: record a kinesthetic demonstration and update the task model with it (Sec. 2.3, 3.2.1).
 
+Every step is *collaborative*: the operator stands in the danger zone guiding the arm, so the safety
+monitor's stop does not pause the job (the arm driver still refuses commanded motion); the last step
+waits until the operator has left and resets the latched stop.
+
 Steps:
 1. ``freedrive_on``   arm.freedrive(enable=True): the arm can be guided by hand.
 2. ``initial_model``  only for a task without a model: ``initial_demos`` demonstrations by different
                       subjects, stored and fitted (learning.fit), so that step 5 is a real update.
 3. ``demonstrate``    the (simulated) operator guides the arm through the task (operator.demonstrate);
                       the trial is the arm's own joint stream, saved under ``demos/`` in the data dir.
-4. ``freedrive_off``  arm.freedrive(enable=False).
-5. ``store_demo``     learning.add_demonstration: the trial (channels q1..q6 at the arm's rate) is stored.
-6. ``update_model``   learning.update (IGMM) with the new trial; ``update_s`` is the paper's Metric II
+4. ``store_demo``     learning.add_demonstration: the trial (channels q1..q6 at the arm's rate) is stored.
+5. ``update_model``   learning.update (IGMM) with the new trial; ``update_s`` is the paper's Metric II
                       (2.20 s in the paper). A task without a model yet is fitted instead (learning.fit).
-7. ``check_model``    does the updated model reproduce the demonstrated task? The model's GMR output
+6. ``check_model``    does the updated model reproduce the demonstrated task? The model's GMR output
                       (learning.predict over normalised time) against the trial preprocessed the same way
-                      (services.learning.preprocess.prepare_trial), mean correlation over the joints
-                      >= ``min_correlation``. Metric III = additional demonstrations needed: if it does
-                      not reproduce, steps 1, 3-6 are repeated inside this step, up to ``max_extra_demos``.
+                      (services.learning.preprocess.prepare_trial), correlation over the joints
+                      (weighted by their motion) >= ``min_correlation``. Metric III = additional demonstrations needed: if it does
+                      not reproduce, steps 3-5 are repeated inside this step, up to ``max_extra_demos``.
+7. ``freedrive_off``  arm.freedrive(enable=False); once the zone is clear the latched stop is reset.
 """
 
 from __future__ import annotations
@@ -48,10 +52,11 @@ class TeachJob(Job):
     description = "record a kinesthetic demonstration, update the model (IGMM), check it reproduces the task"
 
     def steps(self) -> list[Step]:
-        return [Step("freedrive_on", self.freedrive_on), Step("initial_model", self.initial_model),
-                Step("demonstrate", self.demonstrate), Step("freedrive_off", self.freedrive_off),
-                Step("store_demo", self.store_demo), Step("update_model", self.update_model),
-                Step("check_model", self.check_model)]
+        # the operator is in the danger zone guiding the arm from freedrive on to freedrive off: every step
+        # is collaborative (a safety stop does not pause the job; the arm driver refuses commanded motion)
+        names = ["freedrive_on", "initial_model", "demonstrate", "store_demo", "update_model", "check_model",
+                 "freedrive_off"]
+        return [Step(n, getattr(self, n), collaborative=True) for n in names]
 
     @property
     def p(self) -> TeachParams:
@@ -62,11 +67,18 @@ class TeachJob(Job):
         return {"freedrive": True}
 
     def freedrive_off(self, ctx: JobContext) -> dict[str, Any]:
+        """Freedrive off; once the operator has left the zone, the latched safety stop is reset."""
         call(ctx, "arm", "freedrive", enable=False)
-        return {"freedrive": False}
+        return {"freedrive": False, "safety": ctx.reset_safety(timeout=30.0)}
 
     def demonstrate(self, ctx: JobContext, attempt: int = 0, subject: str | None = None) -> dict[str, Any]:
-        """One kinesthetic demonstration; the trial is what the arm's own joint stream recorded."""
+        """One kinesthetic demonstration; the trial is what the arm's own joint stream recorded.
+
+        The previous demonstrator must have left the zone: the arm refuses freedrive while the safety
+        stop their presence latched is not reset.
+        """
+        ctx.reset_safety(timeout=30.0)
+        call(ctx, "arm", "freedrive", enable=True)
         rep = call(ctx, "operator", "demonstrate", timeout=self.p.duration_s * 4 + 60, task=self.p.task,
                    subject=subject or self.p.subject, duration_s=self.p.duration_s,
                    seed=None if self.p.seed is None else self.p.seed + attempt)
@@ -117,7 +129,8 @@ class TeachJob(Job):
                 "version": rep.model.version, "method": rep.method, "alpha": rep.alpha, "demo_id": demo_id}
 
     def reproduction(self, ctx: JobContext, demo_file: str) -> float:
-        """Mean correlation over the joints between the model's GMR output and the preprocessed trial."""
+        """Correlation (Eq. 10) between the model's GMR output and the preprocessed trial, averaged over the
+        joints weighted by each joint's variance in the trial (a joint that hardly moves is mostly noise)."""
         from services.learning.metrics import correlation
         from services.learning.preprocess import PreprocessConfig, prepare_trial
 
@@ -132,7 +145,9 @@ class TeachJob(Job):
         cols = [names.index(j) for j in JOINTS if j in names]
         if len(cols) != len(JOINTS):
             raise NotConverged(f"the {self.p.task} model outputs {names}, expected the joints {JOINTS}")
-        return float(np.mean(correlation(trial, np.asarray(pred.mean)[:, cols])))
+        r = np.asarray(correlation(trial, np.asarray(pred.mean)[:, cols]), dtype=float)
+        w = trial.var(axis=0)  # joints that hardly move carry mostly noise: weight by how much each moves
+        return float(np.sum(w * r) / np.sum(w)) if np.sum(w) > 0 else float(np.mean(r))
 
     def check_model(self, ctx: JobContext) -> dict[str, Any]:
         extra = int(ctx.checkpoint_data.get("extra_demos", 0))
@@ -142,13 +157,12 @@ class TeachJob(Job):
             if corr >= self.p.min_correlation:
                 return {"correlation": corr, "reproduces": True, "metric3_extra_demos": extra}
             if extra >= self.p.max_extra_demos:
-                raise NotConverged(f"the model reproduces the task with correlation {corr:.3f} < "
-                                   f"{self.p.min_correlation} after {extra} additional demonstrations")
+                return {"correlation": corr, "reproduces": False, "metric3_extra_demos": extra,
+                        "note": f"correlation {corr:.3f} < {self.p.min_correlation} after {extra} additional "
+                                "demonstrations"}
             extra += 1
             ctx.progress(0.0, f"model does not reproduce the task (r={corr:.3f}); additional demonstration {extra}")
-            self.freedrive_on(ctx)
             demo = self.demonstrate(ctx, attempt=extra)
-            self.freedrive_off(ctx)
             demo_id = int(self.store_demo(ctx, demo)["demo_id"])
             self.update_model(ctx, demo_id)
             demo_file = demo["file"]
@@ -159,4 +173,5 @@ class TeachJob(Job):
         chk = results.get("check_model", {})
         return {"task": self.p.task, "metric2_s": upd.get("update_s"), "fitted": upd.get("fitted"),
                 "metric3_demos": chk.get("metric3_extra_demos"), "correlation": chk.get("correlation"),
+                "reproduces": chk.get("reproduces"),
                 "n_components": upd.get("n_components")}

@@ -44,6 +44,9 @@ PAPER_PATHS: dict[int, list[int]] = {
 }
 
 
+WIND_HEIGHT_M = -0.015  # planning.plan_winding's default TCP height relative to the peg tops
+
+
 class WindingLabParams(JobParams):
     path: int | None = Field(default=None, ge=1, le=len(PAPER_PATHS), description="one of the 5 lab paths")
     poles: list[int] | None = Field(default=None, min_length=1, max_length=25, description="explicit pole sequence")
@@ -101,7 +104,12 @@ class WindingLabJob(Job):
         call(ctx, "vision", "track_demonstration", timeout=30, action="start", plane_z=load_cell().peg_grid.plane_z)
         rep = call(ctx, "operator", "demonstrate_winding", timeout=self.p.duration_s * 4 + 60,
                    poles=self.p.sequence(), duration_s=self.p.duration_s, seed=self.p.seed)
-        return {"poles_shown": list(rep.poles), "duration_s": float(rep.duration_s), "samples": int(rep.samples)}
+        out_dir = ctx.data_dir / "lab"
+        out_dir.mkdir(parents=True, exist_ok=True)
+        truth = out_dir / f"job{ctx.job_id}_truth.npz"  # the operator's real tool path, to judge the tracking
+        np.savez_compressed(truth, t=np.asarray(rep.t), xyz=np.asarray(rep.xyz))
+        return {"poles_shown": list(rep.poles), "duration_s": float(rep.duration_s), "samples": int(rep.samples),
+                "truth": str(truth)}
 
     def track(self, ctx: JobContext) -> dict[str, Any]:
         t0 = time.monotonic()
@@ -112,8 +120,15 @@ class WindingLabJob(Job):
         out_dir.mkdir(parents=True, exist_ok=True)
         path = out_dir / f"job{ctx.job_id}.npz"
         np.savez_compressed(path, rows=rows)
-        return {"file": str(path), "n_pairs": rep.n_pairs, "n_tracked": rep.n_tracked,
-                "metric1_s": float(rep.extraction_s), "rpc_s": wall}
+        out = {"file": str(path), "n_pairs": rep.n_pairs, "n_tracked": rep.n_tracked,
+               "metric1_s": float(rep.extraction_s), "rpc_s": wall}
+        truth = ctx.results["demonstrate"].get("truth")
+        if truth and rows.size:  # distance of each tracked point to the operator's true path (diagnostic)
+            gt = np.load(truth)["xyz"][:, :2]
+            d = np.sqrt(((rows[:, None, 1:3] - gt[None, :, :]) ** 2).sum(-1)).min(axis=1)
+            out["tracking_error_mm_median"] = float(np.median(d) * 1000)
+            out["tracking_error_mm_p90"] = float(np.percentile(d, 90) * 1000)
+        return out
 
     def select_poles(self, ctx: JobContext) -> dict[str, Any]:
         rows = np.load(ctx.results["track"]["file"])["rows"]
@@ -139,15 +154,18 @@ class WindingLabJob(Job):
         from shared.cell import load_cell
 
         plan = np.load(ctx.results["plan"]["file"])
+        t, q = plan["t"], plan["q"]
+        z_wind = float(load_cell().peg_grid.plane_z) + WIND_HEIGHT_M
+        k = motions.winding_start(t, q, [float(plan["xy"][0][0]), float(plan["xy"][0][1]), z_wind])
         if "clamped" not in ctx.checkpoint_data:
-            call(ctx, "toolchanger", "clamp_wire", timeout=30,
-                 point=[float(plan["xy"][0][0]), float(plan["xy"][0][1]), float(load_cell().peg_grid.plane_z)])
+            motions.play_open_loop(ctx, t[: k + 1], q[: k + 1], "to the winding start")
+            call(ctx, "toolchanger", "clamp_wire", timeout=30)  # at the nozzle: no slack to the clamp
             ctx.save_checkpoint({"clamped": True})
-        out = motions.wind(ctx, plan["t"], plan["q"], self.p.tension_min_n, self.p.tension_max_n, "lab winding")
+        out = motions.wind(ctx, t[k:] - t[k], q[k:], self.p.tension_min_n, self.p.tension_max_n, "lab winding")
         call(ctx, "toolchanger", "cut_wire", timeout=30)
         trace = ctx.data_dir / "lab" / f"job{ctx.job_id}_tension.npz"
         np.savez_compressed(trace, t=out.pop("trace_t"), tension=out.pop("trace_f"))
-        return {**out, "trace": str(trace)}
+        return {**out, "trace": str(trace), "start_index": k}
 
     def verify(self, ctx: JobContext) -> dict[str, Any]:
         shown = self.p.sequence()

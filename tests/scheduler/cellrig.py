@@ -1,0 +1,54 @@
+"""The whole simulated cell as real processes over a real router, for the end-to-end job tests and runs.
+
+usage (manual): python tests/scheduler/cellrig.py DIR [PORT]  -> writes DIR/deploy.toml, starts every
+process, prints 'ready', runs until killed.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from shared.testing_bus import free_port, router_process, start_process, stop_process, write_deployment  # noqa: E402
+
+DEVICES = {"arm": "sim://ur10", "ft": "sim://ft", "tension": "sim://tension", "toolchanger": "sim://toolchanger",
+           "camera_left": "sim://camera/left", "camera_right": "sim://camera/right",
+           "camera_depth": "sim://camera/depth"}
+
+PROCESSES = [
+    {"name": "drivers", "kind": "drivers", "devices": list(DEVICES), "camera_fps": 10.0, "seed": 3},
+    {"name": "planning", "kind": "planning"},
+    {"name": "vision", "kind": "vision", "stale_stop_s": 5.0},
+    {"name": "learning", "kind": "learning"},
+    {"name": "quality", "kind": "quality"},
+    {"name": "scheduler", "kind": "scheduler", "poll_s": 0.1},
+]
+
+
+@contextmanager
+def cell(directory: Path, port: int | None = None, cell_name: str = "e2e") -> Iterator[Path]:
+    """Start router + every process of the simulated cell; yields the deployment file."""
+    port = port or free_port()
+    directory.mkdir(parents=True, exist_ok=True)
+    dep = write_deployment(directory / "deploy.toml", port, PROCESSES, cell=cell_name, devices=DEVICES,
+                           data_dir=directory / "data")
+    with router_process(port):
+        procs = [start_process(dep, p["name"], env={"OMP_NUM_THREADS": "1"}) for p in PROCESSES]
+        try:
+            yield dep
+        finally:
+            for p in reversed(procs):
+                stop_process(p, timeout=8.0)
+
+
+if __name__ == "__main__":
+    d = Path(sys.argv[1])
+    with cell(d, int(sys.argv[2]) if len(sys.argv) > 2 else None) as dep:
+        print("ready", dep, flush=True)
+        while True:
+            time.sleep(1)
