@@ -13,7 +13,14 @@ from services.planning.service import tool_down_pose
 from shared.bus import Bus
 from shared.messages import ArmState, keys
 from shared.settings import load_deployment
-from shared.testing_bus import free_port, router_process, start_process, stop_process, wait_until, write_deployment
+from shared.testing_bus import (
+    free_port,
+    router_process,
+    start_process,
+    stop_process,
+    wait_until,
+    write_deployment,
+)
 
 CELL = "plansim"
 
