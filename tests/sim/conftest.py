@@ -21,6 +21,19 @@ class Rig:
         self.tc = SimToolChanger("sim://toolchanger", world=self.world).connect()
         self.kin = ArmKinematics(self.world.cell)
 
+    def mount(self, tool: str) -> None:
+        """Fetch ``tool`` from its rack slot: above it, straight down, lock, straight up."""
+        from drivers.sim.motion import go_linear, go_to
+
+        R = self.world.cell.tools[tool].rack_pose
+        above = R.copy()
+        above[2, 3] += 0.15
+        go_to(self.world, self.arm, above, 2.0, kin=self.kin)
+        go_linear(self.world, self.arm, R, 1.5, kin=self.kin)
+        st = self.tc.lock()
+        assert st.tool == tool, st
+        go_linear(self.world, self.arm, above, 1.5, kin=self.kin)
+
     def close(self) -> None:
         for d in (self.arm, self.ft, self.tension, self.tc):
             d.close()

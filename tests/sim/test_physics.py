@@ -7,15 +7,8 @@ import numpy as np
 from drivers.sim.motion import go_linear, go_to
 
 
-def _mount(rig, tool: str) -> None:
-    R = rig.world.cell.tools[tool].rack_pose
-    above = R.copy()
-    above[2, 3] += 0.15
-    go_to(rig.world, rig.arm, above, 2.0, kin=rig.kin)
-    go_linear(rig.world, rig.arm, R, 1.5, kin=rig.kin)
-    st = rig.tc.lock()
-    assert st.tool == tool, st
-    go_linear(rig.world, rig.arm, above, 1.5, kin=rig.kin)
+def _mount(rig, tool: str) -> None:  # noqa: ANN001
+    rig.mount(tool)
 
 
 def test_arm_tracks_servo_stream_within_1mm(rig) -> None:
