@@ -279,6 +279,21 @@ class DemonstrateWindingReply(Message):
     exit_points: NDArray = Field(description="(P, 2) xy where it left each pole")
 
 
+class SwapStatorRequest(Message):
+    """The operator changes the stator on the stand (changeover to another motor of Table 1)."""
+
+    schema_name: ClassVar[str] = "flexcell.drivers.SwapStatorRequest"
+    motor: str = Field(description="M1..M5")
+
+
+class SwapStatorReply(Message):
+    schema_name: ClassVar[str] = "flexcell.drivers.SwapStatorReply"
+    motor: str
+    previous: str
+    n_slots: int
+    slot_poses: list[Mat16]
+
+
 RPC_METHODS: dict[str, tuple[type[Message], type[Message]]] = {
     # arm
     "move_joints": (MoveJointsRequest, MoveJointsReply),
@@ -311,6 +326,7 @@ RPC_METHODS: dict[str, tuple[type[Message], type[Message]]] = {
     # operator
     "demonstrate": (DemonstrateRequest, DemonstrateReply),
     "demonstrate_winding": (DemonstrateWindingRequest, DemonstrateWindingReply),
+    "swap_stator": (SwapStatorRequest, SwapStatorReply),
 }
 
 #: "state" replies with the device's stream message

@@ -57,6 +57,8 @@ from drivers.api import (
     SetRangeRequest,
     SetSpeedScalingRequest,
     StopRequest,
+    SwapStatorReply,
+    SwapStatorRequest,
     UnlockRequest,
     UnmountRequest,
     VacuumRequest,
@@ -458,6 +460,14 @@ class DriverNode:
             self.operator = Operator(w, self._first("arm"))
             self._rpc("operator", "demonstrate", DemonstrateRequest, self.operator.demonstrate_rpc)
             self._rpc("operator", "demonstrate_winding", DemonstrateWindingRequest, self.operator.demonstrate_winding_rpc)
+
+        def swap(r: SwapStatorRequest) -> SwapStatorReply:
+            prev = w.swap_stator(r.motor)
+            slots = w.stator_slots()
+            return SwapStatorReply(motor=r.motor, previous=prev, n_slots=len(slots),
+                                   slot_poses=[T.reshape(16).tolist() for T in slots])
+
+        self._rpc("operator", "swap_stator", SwapStatorRequest, swap)
 
     # -------------------------------------------------------------------------------------- closing
     def close(self) -> None:

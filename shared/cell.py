@@ -96,7 +96,7 @@ class CameraSpec:
         return 0.5 * self.height / math.tan(math.radians(self.fovy_deg) / 2.0)
 
     @property
-    def K(self) -> np.ndarray:  # noqa: N802 - the usual name of the intrinsics matrix
+    def K(self) -> np.ndarray:
         """Pinhole intrinsics (square pixels, principal point at the image centre, as MuJoCo renders)."""
         f = self.fy
         return np.array([[f, 0.0, self.width / 2.0], [0.0, f, self.height / 2.0], [0.0, 0.0, 1.0]])
@@ -331,7 +331,7 @@ class _Reader:
         return Primitive(name=name, shape=shape, size=size, pose=self.pose(d, "pose", where))
 
 
-def _stator_slots(motor: Motor, stator_pose: np.ndarray) -> list[np.ndarray]:
+def stator_slot_poses(motor: Motor, stator_pose: np.ndarray) -> list[np.ndarray]:
     """One pose per stator slot: on the bore's top face, x pointing radially outward, z up."""
     r = (motor.inner_diam_mm / 2000.0) + 0.6 * (motor.ext_diam_mm - motor.inner_diam_mm) / 4000.0
     out = []
@@ -479,7 +479,7 @@ def parse_cell(data: dict[str, Any], source: str = "<cell>") -> Cell:
         stage_height_range=(float(rng[0]), float(rng[1])),
         stator_motor=stator_motor,
         stator_pose=stator_pose,
-        stator_slots=_stator_slots(motors[stator_motor], stator_pose),
+        stator_slots=stator_slot_poses(motors[stator_motor], stator_pose),
         motors=motors,
         spool_eyelet=rd.vec(w, "spool_eyelet", "winding", 3),
     )

@@ -34,7 +34,7 @@ from drivers.sim.plant import ArmServo
 from drivers.sim.scene import JOINT_NAMES, build_model
 from drivers.sim.tools import ToolRig
 from drivers.sim.wire import Post, Wire
-from shared.cell import CameraSpec, Cell, load_cell, make_pose
+from shared.cell import CameraSpec, Cell, load_cell, make_pose, stator_slot_poses
 from shared.errors import NotFound, ValidationFailed
 
 OBJECT_NAMES_DOC = ("door, module, screw_1..3, coil_frame_<motor>, stator, person, winding_stage, tool_<tool>, "
@@ -118,6 +118,7 @@ class World:
         self._wall_anchor: tuple[float, float] | None = None
         self._closed = False
         self.steps = 0
+        self.stator_motor = self.cell.winding.stator_motor
         self.arm.teleport(self.cell.home_q)
         mujoco.mj_forward(self.model, self.data)
 
@@ -284,6 +285,36 @@ class World:
             self.set_object_pose("door", door)
             self.set_object_pose("module", module)
         return {"door": door, "module": module}
+
+    # ------------------------------------------------------------------------------------------- stator
+    def swap_stator(self, motor: str) -> str:
+        """Put the stator of ``motor`` (M1..M5, Table 1) on the stand; returns the previous motor.
+
+        The stator body keeps its name and pose (top face centre); its core and bore geoms are resized at
+        run time (MuJoCo primitive sizes are model parameters) and :meth:`stator_slots` follows."""
+        motors = self.cell.winding.motors
+        if motor not in motors:
+            raise ValidationFailed(f"expected a motor of {sorted(motors)}, got {motor!r}")
+        m = motors[motor]
+        r_out, r_in, half = m.ext_diam_mm / 2000, m.inner_diam_mm / 2000, m.act_length_mm / 2000
+        model = self.model
+        core = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "stator_core")
+        bore = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "stator_bore")
+        with self.lock:
+            prev = self.stator_motor
+            model.geom_size[core, :2] = [r_out, half]
+            model.geom_pos[core, 2] = -half
+            model.geom_rbound[core] = math.hypot(r_out, half)
+            model.geom_size[bore, :2] = [r_in, half + 0.0005]
+            model.geom_pos[bore, 2] = -half
+            model.geom_rbound[bore] = math.hypot(r_in, half)
+            self.stator_motor = motor
+            mujoco.mj_forward(model, self.data)
+        return prev
+
+    def stator_slots(self) -> list[np.ndarray]:
+        """World poses of the slots of the stator on the stand (x radially outward, z up)."""
+        return stator_slot_poses(self.cell.winding.motors[self.stator_motor], self.object_pose("stator"))
 
     def ground_truth(self) -> dict[str, np.ndarray]:
         """World poses of every named object (for tests, vision checks and the scheduler)."""

@@ -163,3 +163,23 @@ def test_seed_makes_episodes_deterministic() -> None:
     assert np.linalg.norm(a.object_pose("module")[:3, 3] - pa["module"][:3, 3]) < 0.003
     for w in (a, b, c):
         w.close()
+
+
+def test_swap_stator_changes_geometry_and_slots() -> None:
+    from drivers.sim.world import World
+
+    w = World()
+    assert len(w.stator_slots()) == w.cell.winding.motors["M3"].poles
+    assert w.swap_stator("M1") == "M3"
+    slots = w.stator_slots()
+    assert len(slots) == 14  # M1 has 14 poles (Table 1)
+    r = np.linalg.norm(slots[0][:3, 3] - w.object_pose("stator")[:3, 3])
+    assert 0.040 < r < 0.064  # between the M1 bore (40 mm) and outer radius (64 mm)
+    w.advance(0.05)
+    import pytest
+
+    from shared.errors import ValidationFailed
+
+    with pytest.raises(ValidationFailed, match="M1"):
+        w.swap_stator("M9")
+    w.close()
