@@ -126,6 +126,7 @@ class Periodic(threading.Thread):
         self.stop_event = threading.Event()
         self.count = 0
         self.errors = 0
+        self.skipped = 0
 
     def run(self) -> None:
         nxt = time.perf_counter()
@@ -138,11 +139,11 @@ class Periodic(threading.Thread):
                 if self.errors in (1, 10, 100, 1000):
                     log.warning("%s: %s (%d errors)", self.name, exc, self.errors)
             nxt += self.period
-            delay = nxt - time.perf_counter()
-            if delay > 0:
-                self.stop_event.wait(delay)
-            elif delay < -10 * self.period:
-                nxt = time.perf_counter()  # fell far behind: skip instead of bursting
+            now = time.perf_counter()
+            if nxt < now:  # late: skip the missed ticks instead of bursting stale samples
+                self.skipped += int((now - nxt) / self.period) + 1
+                nxt += (int((now - nxt) / self.period) + 1) * self.period
+            self.stop_event.wait(nxt - now)
         if self.on_exit is not None:
             try:
                 self.on_exit()

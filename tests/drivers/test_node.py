@@ -95,8 +95,13 @@ def test_streams_at_their_rates(node: Bus) -> None:
     ten = _count(node, keys.tension("test"), TensionReading, 1.0)
     tc = _count(node, keys.toolchanger("test"), ToolChangerState, 1.0)
     cam = _count(node, keys.camera("test", "depth", "depth"), CameraFrame, 2.0)
-    assert len(arm) > 0.6 * 500 * 2, len(arm)  # 500 Hz e-Series rate (60 % margin for a loaded 2-core box)
-    assert len(ft) > 60 and len(ten) > 60 and len(tc) > 10, (len(ft), len(ten), len(tc))
+    # the publishers' own clock: the median period of the stamps is the configured rate, even on a box
+    # whose other tenants starve the node now and then (the counts below only guard against a dead stream)
+    for msgs, hz in ((arm, 500.0), (ft, 100.0), (ten, 100.0), (tc, 20.0)):
+        period = float(np.median(np.diff([m.stamp_ns for m in msgs]))) * 1e-9
+        assert abs(period - 1.0 / hz) < 0.3 / hz, (hz, period)
+    assert len(arm) > 0.35 * 500 * 2 and len(ft) > 35 and len(ten) > 35 and len(tc) > 7, \
+        (len(arm), len(ft), len(ten), len(tc))
     assert len(cam) >= 4 and cam[-1].data.shape == (480, 640) and cam[-1].data.dtype == np.float32
     assert [m.seq for m in arm] == sorted(m.seq for m in arm)
     assert len(arm[-1].q) == 6 and arm[-1].safety_mode == "normal"
@@ -178,3 +183,30 @@ def test_bad_request_payload_is_refused_not_fatal(node: Bus) -> None:
     with pytest.raises(Exception):  # noqa: B017 - wrong schema on the RPC key: an error reply, node keeps running
         node.call(keys.rpc("test", "arm", "move_joints"), ProtectiveStopRequest(), MoveJointsReply, timeout=5)
     node.call(keys.rpc("test", "arm", "state"), GetStateRequest(), ArmState, timeout=5)
+
+
+def test_sim_controls(node: Bus) -> None:
+    from drivers.api import (GetGroundTruthRequest, GroundTruthReply, ModulePinOffsetsReply, ModulePinOffsetsRequest,
+                             RandomizeEpisodeReply, RandomizeEpisodeRequest)
+
+    a = node.call(keys.rpc("test", "sim", "get_ground_truth"), GetGroundTruthRequest(), GroundTruthReply, timeout=5)
+    b = node.call(keys.rpc("test", "sim", "randomize_episode"), RandomizeEpisodeRequest(), RandomizeEpisodeReply,
+                  timeout=5)
+    assert {"door", "module", "screw_1", "stator", "person", "coil_frame_M1"} <= set(a.poses)
+    assert not np.allclose(a.poses["module"], b.poses["module"])
+    pins = node.call(keys.rpc("test", "sim", "module_pin_offsets"), ModulePinOffsetsRequest(), ModulePinOffsetsReply,
+                     timeout=5)
+    assert len(pins.offsets_mm) == 2 and not pins.mounted
+
+
+def test_mount_and_unmount_over_the_bus(node: Bus) -> None:
+    from drivers.api import MountRequest, UnmountRequest
+
+    st = node.call(keys.rpc("test", "toolchanger", "mount"), MountRequest(tool="winding_nozzle", duration_s=1.5),
+                   ToolChangerState, timeout=60)
+    assert st.locked and st.tool == "winding_nozzle"
+    arm = node.call(keys.rpc("test", "arm", "state"), GetStateRequest(), ArmState, timeout=5)
+    assert arm.tool == "winding_nozzle"
+    st = node.call(keys.rpc("test", "toolchanger", "unmount"), UnmountRequest(duration_s=1.5), ToolChangerState,
+                   timeout=60)
+    assert not st.locked and st.tool is None
