@@ -38,6 +38,8 @@ class Backend:
 BACKENDS: list[Backend] = [
     Backend("arm", "sim", "drivers.arm.arm_sim:SimArm", "sim://ur10[?rate_hz=500|125&watchdog_s=0.1]", True),
     Backend("ft", "sim", "drivers.ft.ft_sim:SimFT", "sim://ft[?rate_hz=100&noise_n=0]", True),
+    Backend("ft", "robotiq-ft", "drivers.ft.ft_robotiq:RobotiqFT",
+            "robotiq-ft://dev/ttyUSB0[?slave=9&baud=19200&rate_hz=100]"),
     Backend("tension", "sim", "drivers.tension.tension_sim:SimTension", "sim://tension[?rate_hz=100]", True),
     Backend("camera", "sim", "drivers.camera.camera_sim:SimCamera", "sim://camera/<left|right|depth>[?fps=15]", True),
     Backend("toolchanger", "sim", "drivers.toolchanger.toolchanger_sim:SimToolChanger", "sim://toolchanger", True),

@@ -1,0 +1,71 @@
+"""Robotiq FT 300 force-torque sensor over Modbus RTU (``robotiq-ft://dev/ttyUSB0?slave=9&baud=19200``).
+
+Polls input registers 180..185 with pymodbus (imported only here) at the reading rate; the register
+map and scaling are in :mod:`drivers.ft.robotiq_protocol`. A Modbus error or timeout is a DeviceError
+naming the port.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from drivers.arm.base import positive_float
+from drivers.base import Option, parse_int
+from drivers.ft.base import FTFeatures, FTSensor
+from drivers.ft.robotiq_protocol import FORCE_REG, N_REGS, registers_to_wrench
+from shared.errors import ConfigError, DeviceError
+
+
+class RobotiqFT(FTSensor):
+    address_form = "robotiq-ft://dev/ttyUSB0[?slave=9&baud=19200&rate_hz=100]"
+    options_spec = {
+        **FTSensor.options_spec,
+        "slave": Option(parse_int, 9, "a Modbus slave id 1..247 (the FT 300 ships as 9)"),
+        "baud": Option(parse_int, 19200, "a baud rate (the FT 300 uses 19200)"),
+        "rate_hz": Option(positive_float, 100.0, "a positive polling rate in Hz"),
+    }
+
+    def __init__(self, address: Any, **kwargs: Any) -> None:
+        super().__init__(address, **kwargs)
+        if not self.address.target:
+            raise ConfigError(f"{self.address}: expected a serial device path, {self.address_form}")
+        self.port = "/" + self.address.target.lstrip("/")
+        self._client: Any = None
+        self._io = threading.Lock()
+
+    def _features(self) -> FTFeatures:
+        return FTFeatures(rate_hz=self.options["rate_hz"], force_range_n=300.0, torque_range_nm=30.0)
+
+    def _connect(self) -> None:
+        from pymodbus.client import ModbusSerialClient
+
+        self._client = ModbusSerialClient(self.port, baudrate=self.options["baud"], bytesize=8, parity="N",
+                                          stopbits=1, timeout=min(self.timeout_s, 1.0), retries=1)
+        if not self._client.connect():
+            raise DeviceError(f"ft {self.address}: cannot open serial port {self.port}")
+        self._read_raw()  # the sensor must answer now, not at the first reading
+
+    def _close(self) -> None:
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+
+    def _between_samples(self) -> None:
+        time.sleep(1.0 / self.features.rate_hz)
+
+    def _read_raw(self) -> tuple[np.ndarray, float]:
+        from pymodbus.exceptions import ModbusException
+
+        with self._io:
+            try:
+                rr = self._client.read_input_registers(FORCE_REG, count=N_REGS, device_id=self.options["slave"])
+            except ModbusException as exc:
+                raise DeviceError(f"ft {self.address}: no Modbus answer from slave {self.options['slave']} "
+                                  f"on {self.port}: {exc}") from exc
+        if rr.isError() or len(getattr(rr, "registers", [])) != N_REGS:
+            raise DeviceError(f"ft {self.address}: Modbus error reply {rr}")
+        return registers_to_wrench(list(rr.registers)), time.monotonic()
