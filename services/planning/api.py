@@ -146,9 +146,11 @@ class ExecuteRequest(Message):
 class ExecuteReply(Message):
     schema_name: ClassVar[str] = "flexcell.planning.ExecuteReply"
     plan_id: str
-    completed: bool
+    completed: bool = Field(description="all samples sent and the arm reported the final configuration")
     duration_s: float
     samples_sent: int
+    final_error_rad: float | None = Field(default=None, description="max joint distance of the arm's last "
+                                          "reported configuration from the plan's end")
 
 
 class ExecuteProgress(Message):

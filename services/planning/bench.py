@@ -2,7 +2,8 @@
 
 - IK (TRAC-IK's protocol): random configurations uniformly within the joint limits, their flange pose
   by Pinocchio FK, solved from the nominal seed (mid-limits, zeros for the UR10); success = a solution
-  within limits whose FK matches the full pose to 1e-5 (m and rad), within 5 ms. The anchor is
+  within limits whose FK matches the full pose to 1e-5 (m and rad), within 5 ms of CPU time (the
+  medians are wall clock). The anchor is
   TRAC-IK itself (pytracik, "Speed" mode, epsilon 1e-5, 5 ms timeout) on the same poses and seeds.
 - RRT-Connect: 50 queries in the cell scene plus two pillars (services.planning.scenes), start left,
   goal right, straight joint-space line blocked; winding nozzle on the flange, obstacles inflated

@@ -70,6 +70,8 @@ class PlanningService:
         self.publish_progress = publish_progress
         self.arm_state: ArmState | None = None
         self.safety_stop = False
+        self.goal_tol_rad = 0.02  # execute: the arm must end this close to the plan's last configuration
+        self.settle_s = 2.0  # ... within this long after the last target
         self.stop_event = threading.Event()
         self._lock = threading.Lock()
         # Collision checkers hold Pinocchio/coal scratch data and are not thread-safe; the bus runs
@@ -293,8 +295,24 @@ class PlanningService:
             if frac - last_report >= 0.1 or i == n - 1:
                 last_report = frac
                 self._progress(req.plan_id, frac, float(traj.t[i]), "done" if i == n - 1 else "running")
-        return api.ExecuteReply(plan_id=req.plan_id, completed=True, duration_s=time.perf_counter() - t_start,
-                                samples_sent=sent)
+        # the arm must report the final configuration (a driver refusing targets, e.g. in a protective
+        # stop, would otherwise look like a completed execution)
+        goal = traj.q[-1]
+        deadline = time.perf_counter() + self.settle_s
+
+        def error() -> float | None:
+            st = self.arm_state
+            return None if st is None else float(np.max(np.abs(np.asarray(st.q[: len(goal)]) - goal)))
+
+        err = error()
+        while (err is None or err > self.goal_tol_rad) and time.perf_counter() < deadline:
+            time.sleep(0.01)
+            err = error()
+        done = err is not None and err <= self.goal_tol_rad
+        if not done:
+            self._progress(req.plan_id, 1.0, traj.duration, "stopped")
+        return api.ExecuteReply(plan_id=req.plan_id, completed=done, duration_s=time.perf_counter() - t_start,
+                                samples_sent=sent, final_error_rad=err)
 
     def _progress(self, pid: str, frac: float, t: float, state: str) -> None:
         if self.publish_progress is not None:

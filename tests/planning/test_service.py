@@ -89,7 +89,15 @@ def test_select_poles_rpc(svc):
 
 def test_execute_streams_and_reports(cell):
     sent, progress = [], []
-    s = PlanningService(cell, send_servo=sent.append, publish_progress=progress.append)
+    follow = {"on": True}
+
+    def arm(target):  # a stand-in arm: reports the last target as its state (unless "refusing")
+        sent.append(target)
+        if follow["on"]:
+            s.on_arm_state(ArmState(joint_names=[], q=target.q, dq=[0] * 6, tau=[0] * 6, tcp_pose=[0] * 7))
+
+    s = PlanningService(cell, send_servo=arm, publish_progress=progress.append)
+    s.settle_s = 0.3
     q0 = cell.home_q
     r = s.plan(api.PlanRequest(q_start=q0.tolist(), q_goal=(q0 + [0.05, 0, 0, 0, 0, 0.05]).tolist()))
     pid = r.trajectory.plan_id
@@ -104,6 +112,14 @@ def test_execute_streams_and_reports(cell):
     assert np.allclose(sent[-1].q, r.trajectory.q[-1])
     assert rep.duration_s >= r.trajectory.duration_s * 0.9
     assert progress[-1].state == "done" and progress[-1].fraction == 1.0
+    assert rep.final_error_rad < 1e-9
+    # a driver that ignores the targets (e.g. in a protective stop): not reported as completed
+    follow["on"] = False
+    s.on_arm_state(ArmState(joint_names=[], q=q0.tolist(), dq=[0] * 6, tau=[0] * 6, tcp_pose=[0] * 7))
+    rep = s.execute(api.ExecuteRequest(plan_id=pid))
+    assert not rep.completed and rep.final_error_rad > 0.04
+    follow["on"] = True
+    s.on_arm_state(ArmState(joint_names=[], q=q0.tolist(), dq=[0] * 6, tau=[0] * 6, tcp_pose=[0] * 7))
     with pytest.raises(NotFound):
         s.execute(api.ExecuteRequest(plan_id="nope"))
     from shared.errors import SafetyStop
