@@ -103,7 +103,7 @@ def _sequence(sup: Supervisor, quick: bool, result: list[int], done: threading.E
                 console.print("the scheduler's demonstration is not installed: the cell is up and talking; stopping")
                 result.append(0)
                 return
-            result.append(int(demo.run(bus=bus, deployment=dep, console=console, quick=quick) or 0))
+            result.append(int(demo.run(deploy=str(sup.path), quick=quick, console=console) or 0))
     except Exception as exc:  # noqa: BLE001 - report and stop the cell
         console.print_exception()
         console.print(f"[red]demo failed: {exc}[/red]")
