@@ -5,7 +5,9 @@ per camera, serves the RPCs of ``services.vision.api`` under ``keys.rpc(cell, "v
 publishes ``SafetyState`` on ``keys.safety(cell)`` for every depth frame (and at ``safety_hz`` when
 frames are missing). Options (deployment process table): ``stereo = ["left", "right"]``, ``depth =
 "depth"``, ``safety_hz = 10``, ``zone_radius_m`` (default: the cell's danger zone), ``stale_stop_s = 1.0``,
-``arm_filter = true`` (points near the arm, from ``ArmState`` and the UR10 model, are not a person).
+``arm_filter = true`` (points near the arm, from ``ArmState`` and the UR10 model, are not a person),
+``tool_tip_radius_m = 0.014`` and ``tool_diff_threshold = 20`` (the demonstration tool's size and contrast),
+``pair_tol_ms = 30`` (left/right pairing when frame indices differ).
 
 Servoing needs a camera that moves with the arm; ``servo_to_object`` moves it by calling the RPC named by
 option ``servo_move_rpc = "<service>/<method>"`` (e.g. "planning/move_camera") with
@@ -29,7 +31,7 @@ from services.vision.safety import SafetyMonitor, Zone, arm_filter
 from services.vision.servo import servo
 from services.vision.stereo_model import ObjectModel, train_object
 from services.vision.templates import find_templates
-from services.vision.tracking import ToolTracker
+from services.vision.tracking import ToolTracker, TrackerConfig
 from shared.errors import NotFound, Unreachable, ValidationFailed
 from shared.messages import Ack, ArmState, CameraFrame, SafetyState, keys
 
@@ -238,7 +240,10 @@ class VisionService:
     def track(self, req: api.TrackDemonstrationRequest) -> api.TrackDemonstrationReply:
         if req.action == "start":
             rig, fl, fr = self.rig()
-            tracker = ToolTracker(rig, np.asarray(fl.data), np.asarray(fr.data), np.array([0.0, 0.0, req.plane_z]))
+            cfg = TrackerConfig(tip_radius_m=float(self.opts.get("tool_tip_radius_m", 0.014)),
+                                diff_threshold=int(self.opts.get("tool_diff_threshold", 20)))
+            tracker = ToolTracker(rig, np.asarray(fl.data), np.asarray(fr.data), np.array([0.0, 0.0, req.plane_z]),
+                                  config=cfg)
             with self.lock:
                 self.track_rows, self.track_pairs, self.track_t0, self.pending = [], 0, None, {}
                 self.tracker = tracker

@@ -58,31 +58,41 @@ class ToolTracker:
         self.plane_normal = n / np.linalg.norm(n)
         self.world_T_left = rig.left.world_T_camera
 
-    def _tip(self, img: np.ndarray, view: int, cam: PinholeCamera) -> np.ndarray | None:
+    def _foreground(self, img: np.ndarray, view: int, cam: PinholeCamera) -> tuple[np.ndarray, np.ndarray] | None:
+        """Full-resolution foreground pixel coordinates (us, vs), found via the subsampled mask's box."""
         cfg = self.cfg
         fg = _fg_small(img, self.bg_small[view], self.step, cfg.diff_threshold)
         ys, xs = np.nonzero(fg)
         if len(xs) < 2:
             return None
-        inv = self.step
-        pad = 3
+        inv, pad = self.step, 3
         x0, x1 = int(max((xs.min() - pad) * inv, 0)), int(min((xs.max() + 1 + pad) * inv, cam.width))
         y0, y1 = int(max((ys.min() - pad) * inv, 0)), int(min((ys.max() + 1 + pad) * inv, cam.height))
         roi = _diff_sum(np.ascontiguousarray(img[y0:y1, x0:x1]), np.ascontiguousarray(self.bg[view][y0:y1, x0:x1]))
         vs, us = np.nonzero(roi > cfg.diff_threshold)
         if len(us) < cfg.min_pixels:
             return None
-        us = us + x0
-        vs = vs + y0
-        # image direction of world "down" (towards the plane) near the blob
+        return (us + x0).astype(float), (vs + y0).astype(float)
+
+    def _tip_band(self, us: np.ndarray, vs: np.ndarray, cam: PinholeCamera) -> np.ndarray:
+        """Mask of the foreground pixels nearest the plane: within one tip size of the extreme pixel along
+        the image direction of world "down" near the blob."""
         c = np.array([[us.mean(), vs.mean()]])
         p = cam.intersect_plane(c, self.plane_point, self.plane_normal)[0]
         a, b = cam.project(np.stack([p + 0.1 * self.plane_normal, p]))
         down = (b - a) / max(np.linalg.norm(b - a), 1e-9)
         depth = float((cam.camera_T_world[:3, :3] @ p + cam.camera_T_world[:3, 3])[2])
-        band = 2.0 * cfg.tip_radius_m * cam.K[0, 0] / max(depth, 1e-3)
+        band = 2.0 * self.cfg.tip_radius_m * cam.K[0, 0] / max(depth, 1e-3)
         proj = us * down[0] + vs * down[1]
-        sel = proj >= proj.max() - band
+        return proj >= proj.max() - band
+
+    def _tip(self, img: np.ndarray, view: int, cam: PinholeCamera) -> np.ndarray | None:
+        """Image position of the tool tip in one view (centroid of the band nearest the plane)."""
+        fg = self._foreground(img, view, cam)
+        if fg is None:
+            return None
+        us, vs = fg
+        sel = self._tip_band(us, vs, cam)
         return np.array([us[sel].mean(), vs[sel].mean()])
 
     def locate(self, left: np.ndarray, right: np.ndarray) -> np.ndarray | None:

@@ -118,3 +118,30 @@ def test_moving_arm_is_not_taken_for_a_person(world):
     filtered.exclude = arm_filter(kin, q)
     d = filtered.update(depth)
     assert not d.stop and d.n_points < 10, d
+
+
+def test_winding_demo_tool_tracked_within_5mm(world):
+    """The operator's hand-held winding tool (mocap ``demo_tool``) seen by the fixed stereo pair."""
+    from services.vision.tracking import ToolTracker, TrackerConfig
+
+    g = world.cell.peg_grid
+    rig = StereoRig(camera(world, "left"), camera(world, "right"))
+    world.set_object_pose("demo_tool", se3.make_T(np.eye(3), [-1.5, -1.5, 0.05]))
+    tracker = ToolTracker(rig, world.render("left").copy(), world.render("right").copy(), np.array([0, 0, g.plane_z]),
+                          config=TrackerConfig(tip_radius_m=0.014, diff_threshold=20))
+    # two loops around each chosen pole below the peg tops, moving between poles above them
+    path = []
+    for k in (7, 13, 9):
+        c = g.pole_xy(k)
+        path.append(np.r_[c + [0.03, 0.0], g.plane_z + 0.04])
+        a = np.linspace(0, 4 * np.pi, 40)
+        path.extend(np.column_stack([c[0] + 0.022 * np.cos(a), c[1] + 0.022 * np.sin(a), np.full(40, g.plane_z - 0.012)]))
+    errs = []
+    for p in np.array(path)[::2]:
+        world.set_object_pose("demo_tool", se3.make_T(np.eye(3), p))
+        q = tracker.locate(world.render("left"), world.render("right"))
+        assert q is not None
+        errs.append(np.linalg.norm(tracker.project_to_plane(q) - p[:2]))
+    world.set_object_pose("demo_tool", se3.make_T(np.eye(3), [-1.5, -1.5, 0.05]))
+    errs = np.array(errs)
+    assert np.median(errs) < 0.003 and np.percentile(errs, 90) < 0.005 and errs.max() < 0.015, errs
