@@ -1,0 +1,91 @@
+"""``flexcell drivers ...``: list backends, run the conformance checker on a device, render a sim camera."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+app = typer.Typer(help="Device drivers: backends, conformance checks, sim camera frames.", no_args_is_help=True)
+console = Console()
+
+
+@app.command("backends")
+def backends() -> None:
+    """List the registered backends (built-in and from the flexcell.drivers entry-point group)."""
+    from drivers.registry import all_backends
+
+    t = Table("kind", "scheme", "address form", "class")
+    for b in all_backends():
+        t.add_row(b.kind, b.scheme, b.form, b.target)
+    console.print(t)
+
+
+@app.command("check")
+def check(address: str = typer.Argument(..., help="device address, e.g. sim://ur10 or can://socketcan/can0?node=0x21"),
+          seed: int = typer.Option(0, help="sim: world seed")) -> None:
+    """Run the conformance checks of the address's device kind against it (a sim device gets its own world).
+
+    Real devices move: clear the arm's workspace before checking an arm."""
+    from drivers.address import parse_address
+    from drivers.registry import load_class, resolve
+    from drivers.testing import check_backend
+
+    backend, addr = resolve(address)
+    cls = load_class(backend)
+    world = None
+    if addr.scheme == "sim":
+        from drivers.sim.world import World
+
+        world = World(seed=seed)
+
+        def make(a: str):  # noqa: ANN202
+            return cls(parse_address(a), world=world)
+
+        advance = world.advance
+    else:
+        def make(a: str):  # noqa: ANN202
+            return cls(parse_address(a))
+
+        advance = time.sleep
+    try:
+        report = check_backend(address, make=make, advance=advance)
+    finally:
+        if world is not None:
+            world.close()
+    t = Table("check", "result")
+    for name in report.passed:
+        t.add_row(name, "[green]pass[/green]")
+    for f in report.failures:
+        name, _, why = f.partition(": ")
+        t.add_row(name, f"[red]FAIL[/red] {why.splitlines()[0] if why else ''}")
+    console.print(t)
+    if not report.ok:
+        raise typer.Exit(1)
+
+
+@app.command("render")
+def render(camera: str = typer.Argument("left", help="left, right or depth"),
+           out: Path = typer.Argument(Path("frame.png"), help="PNG to write"),
+           depth: bool = typer.Option(False, help="write the depth image (mm, 16-bit PNG)"),
+           randomize: bool = typer.Option(False, help="randomize the episode first"),
+           seed: int = typer.Option(0)) -> None:
+    """Render one frame of the simulated cell."""
+    import cv2
+    import numpy as np
+
+    from drivers.sim.world import World
+
+    with World(seed=seed) as w:
+        if randomize:
+            w.randomize_episode()
+        w.advance(0.05)
+        img = w.render(camera, depth=depth)
+    if depth:
+        cv2.imwrite(str(out), np.clip(img * 1000.0, 0, 65535).astype(np.uint16))
+    else:
+        cv2.imwrite(str(out), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    console.print(f"wrote {out} ({img.shape[1]}x{img.shape[0]}, {'depth mm' if depth else 'RGB'})")
