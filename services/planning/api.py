@@ -13,11 +13,22 @@ from __future__ import annotations
 
 from typing import ClassVar, Literal
 
-from pydantic import Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from shared.messages import Message, NDArray, keys
 
 Joints = list[float]
+
+
+class HeldPrimitive(BaseModel):
+    """A part held by the tool, as collision geometry in the flange frame (same shapes as shared.cell)."""
+
+    model_config = ConfigDict(arbitrary_types_allowed=True, extra="forbid")
+    name: str = Field(min_length=1)
+    shape: Literal["box", "cylinder", "sphere"]
+    size: list[float] = Field(min_length=1, max_length=3,
+                              description="box: 3 half extents; cylinder: radius, half length; sphere: radius")
+    pose: NDArray = Field(description="4x4 flange_T_primitive")
 
 
 class IkRequest(Message):
@@ -58,6 +69,7 @@ class PlanRequest(Message):
     pose_goal: NDArray | None = Field(default=None, description="4x4 world_T_tcp goal")
     tool: str | None = None
     timeout_s: float = Field(default=2.0, gt=0, le=60)
+    held: list[HeldPrimitive] = Field(default_factory=list, description="a held part, checked like the tool")
     approach_m: float = Field(default=0.0, ge=0, le=0.3,
                               description="if > 0 and a pose goal: RRT to this far above it, then a straight line down")
 

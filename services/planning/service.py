@@ -20,7 +20,7 @@ import numpy as np
 
 from services.planning import api
 from services.planning.cartesian import cartesian_line
-from services.planning.collision import CollisionChecker
+from services.planning.collision import CollisionChecker, Primitive
 from services.planning.ik_ur import UrAnalyticIK
 from services.planning.kinematics import Kinematics
 from services.planning.poles import Grid, pole_stats, select_poles, select_poles_circling
@@ -100,17 +100,24 @@ class PlanningService:
     def _tcp(self, tool: str | None) -> np.ndarray:
         return np.eye(4) if tool is None else self.cell.tools[tool].flange_T_tcp
 
-    def checker(self, tool: str | None, margin: float | None = None, transfer: bool = False) -> CollisionChecker:
-        """Collision model with ``tool`` held, obstacles inflated by ``margin`` (default: the service's).
+    def checker(self, tool: str | None, margin: float | None = None, transfer: bool = False,
+                held: list[api.HeldPrimitive] | None = None) -> CollisionChecker:
+        """Collision model with ``tool`` (and a ``held`` part) on the flange, obstacles inflated by
+        ``margin`` (default: the service's).
 
         ``transfer=True``: the pegs merged into one enclosing box (conservative, faster), for joint-space
         transfer motions that never pass between the pegs."""
         m = self.margin if margin is None else margin
-        key = (tool, m, transfer)
+        parts = [Primitive(f"held_{h.name}", h.shape, tuple(h.size), self._pose(h.pose, f"held {h.name}"))
+                 for h in (held or [])]
+        part_key = tuple((p.name, p.shape, p.size, tuple(np.round(p.pose, 9).ravel())) for p in parts)
+        key = (tool, m, transfer, part_key)
         with self._lock:
             if key not in self._checkers:
-                geo = [] if tool is None else self.cell.tools[tool].geometry
+                geo = ([] if tool is None else list(self.cell.tools[tool].geometry)) + parts
                 obs = merge_pegs(list(self.cell.obstacles), self.cell.peg_grid) if transfer else self.cell.obstacles
+                if len(self._checkers) > 32:
+                    self._checkers.clear()
                 self._checkers[key] = CollisionChecker(self.kin, obs, geo, margin=m)
             return self._checkers[key]
 
@@ -170,10 +177,10 @@ class PlanningService:
         if (req.q_goal is None) == (req.pose_goal is None):
             raise ValidationFailed("expected exactly one of q_goal or pose_goal")
         tool = self._tool(req.tool)
-        cc = self.checker(tool)
+        cc = self.checker(tool, held=req.held)
         q0 = self.kin.check_q(req.q_start)
         t0 = time.perf_counter()
-        planner = RrtConnectPlanner(self.checker(tool, transfer=True))
+        planner = RrtConnectPlanner(self.checker(tool, transfer=True, held=req.held))
         tail: np.ndarray | None = None
         if req.q_goal is not None:
             qg = self.kin.check_q(req.q_goal)
@@ -183,8 +190,8 @@ class PlanningService:
                 pre = goal.copy()
                 pre[:3, 3] -= req.approach_m * goal[:3, 2]  # back off along the tool axis
                 qg, _ = self.solve_ik(pre, q0, tool, cc)
-                tail = cartesian_line(self.ik_solver, self.checker(tool, self.winding_margin), qg, goal,
-                                      self._tcp(tool))
+                tail = cartesian_line(self.ik_solver, self.checker(tool, self.winding_margin, held=req.held), qg,
+                                      goal, self._tcp(tool))
             else:
                 qg, _ = self.solve_ik(goal, q0, tool, cc)
         res: PlanResult = planner.plan(q0, qg, timeout_s=req.timeout_s)

@@ -154,3 +154,16 @@ def test_coil_layout_rpc(svc):
         svc.coil_layout(api.CoilLayoutRequest(turns=3))
     with pytest.raises(ValidationFailed, match="at most"):
         svc.coil_layout(api.CoilLayoutRequest(motor="M1", turns=10000))
+
+
+def test_held_part_is_checked(svc, cell):
+    """A long bar held under the gripper makes a low goal collide that is free without it."""
+    q0 = cell.home_q
+    goal = tool_down_pose(0.45, 0.3, 0.95)
+    free = svc.plan(api.PlanRequest(q_start=q0.tolist(), pose_goal=goal, tool="vacuum_gripper"))
+    assert free.trajectory.duration_s > 0
+    bar_pose = np.eye(4)
+    bar_pose[2, 3] = 0.08 + 0.15  # below the TCP, 30 cm long: reaches into the table
+    bar = api.HeldPrimitive(name="bar", shape="cylinder", size=[0.02, 0.15], pose=bar_pose)
+    with pytest.raises(InCollision):
+        svc.plan(api.PlanRequest(q_start=q0.tolist(), pose_goal=goal, tool="vacuum_gripper", held=[bar]))
