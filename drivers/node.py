@@ -7,6 +7,7 @@ Deployment options of the process (``[[process]] kind = "drivers"``)::
     realtime_factor = 1.0     # sim: 1.0 = wall clock; 0 = as fast as possible
     camera_fps = 15           # publish rate of camera frames (each camera's own fps option wins)
     depth_cameras = ["camera_depth"]   # which cameras also publish depth frames
+    render_on_demand = true   # render a camera stream only while someone subscribes to it
 
 For each device (address from ``[devices]``): its stream is published on the key from
 :mod:`shared.messages` at the device rate (ArmState, Wrench, TensionReading, CameraFrame rgb/depth,
@@ -319,14 +320,25 @@ class DriverNode:
         if fps <= 0:
             raise ConfigError(f"drivers: camera_fps must be positive, got {fps}")
 
+        on_demand = bool(self.options.get("render_on_demand", True))
+
         def pub() -> None:
-            self.bus.publish(rgb_key, frame_msg(cam.read(depth=False)), reliable=False)
-            if depth_on:
+            # rendering is the node's largest cost (a CPU core for three cameras): skip frames nobody takes
+            if not on_demand or self._wanted(rgb_key):
+                self.bus.publish(rgb_key, frame_msg(cam.read(depth=False)), reliable=False)
+            if depth_on and (not on_demand or self._wanted(depth_key)):
                 self.bus.publish(depth_key, frame_msg(cam.read(depth=True)), reliable=False)
 
         world = getattr(cam, "world", None)
         self._every(f"{name}-frames", fps, pub, on_exit=world.release_renderers if world is not None else None)
         self._rpc(name, "grab", GrabRequest, lambda r: frame_msg(cam.read(depth=r.depth)))
+
+    def _wanted(self, key: str) -> bool:
+        """Whether a subscriber matches ``key`` (zenoh matching status; True when it cannot be told)."""
+        try:
+            return bool(self.bus._publisher(key, False).matching_status.matching)  # noqa: SLF001
+        except Exception:  # noqa: BLE001 - an older bus/zenoh without matching status: always publish
+            return True
 
     # tool changer -----------------------------------------------------------------------------------
     def _serve_toolchanger(self, name: str, tc: ToolChanger) -> None:
