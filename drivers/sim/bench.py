@@ -5,11 +5,12 @@ Figures (BLAS threads pinned to 1 by the CLI):
 * ``realtime_factor_physics`` -- simulated seconds per wall second of the World stepping flat out with the
   arm servo active (a joint trajectory running), no rendering, no bus.
 * ``realtime_factor_all_devices`` -- the same World inside the driver node with every device streaming
-  over a real zenoh router on loopback: ArmState at 500 Hz, Wrench and TensionReading at 100 Hz,
-  ToolChangerState at 20 Hz and three cameras (left/right RGB, depth camera RGB + depth) at 15 fps,
-  640x480. The world runner steps flat out, so the figure is how much faster than real time the cell can
-  run while every stream is served (>= 1.0 means it keeps real time). ``notes.max_camera_fps_rtf1`` is
-  the highest camera rate tried that still kept 1.0.
+  to a subscriber over a real zenoh router on loopback: ArmState at 500 Hz, Wrench and TensionReading at
+  100 Hz, ToolChangerState at 20 Hz and three cameras (left/right RGB, depth camera RGB + depth) at
+  15 fps, 640x480. The runner is paced at real time, so the figure is the simulated seconds per wall
+  second it achieved (1.0 = kept up); ``notes.by_camera_fps`` has the stream rates the subscriber saw,
+  ``notes.max_camera_fps_keeping_rt`` the highest camera rate tried at which the sim kept >= 0.98 and every
+  stream >= 90 % of its rate, ``notes.rtf_flat_out`` how fast the node runs unpaced with every stream on.
 * ``render_rgb_ms`` / ``render_depth_ms`` -- median time of one 640x480 frame (left camera RGB, depth
   camera depth); the anchor is MuJoCo's renderer with its default shadows on, on the same scene.
 """
@@ -83,7 +84,8 @@ def _all_devices_rtf(seconds: float, fps: float, target: float = 1.0) -> tuple[f
         with Bus.open(cfg, cell="bench", process="drivers") as bus, \
                 Bus.open(cfg, cell="bench", process="listener") as lis:
             node = DriverNode(bus, dep, {"devices": list(devices), "realtime_factor": target, "camera_fps": fps})
-            counts: dict[str, int] = {"arm": 0, "ft": 0, "tension": 0, "camera_left": 0, "camera_depth_depth": 0}
+            counts: dict[str, int] = {"arm": 0, "ft": 0, "tension": 0, "camera_left": 0, "camera_right": 0,
+                                      "camera_depth_rgb": 0, "camera_depth_depth": 0}
 
             def counter(k: str) -> Any:
                 def cb(_msg: Any) -> None:
@@ -94,6 +96,8 @@ def _all_devices_rtf(seconds: float, fps: float, target: float = 1.0) -> tuple[f
             lis.subscribe(keys.wrench("bench"), Wrench, counter("ft"))
             lis.subscribe(keys.tension("bench"), TensionReading, counter("tension"))
             lis.subscribe(keys.camera("bench", "left", "rgb"), CameraFrame, counter("camera_left"))
+            lis.subscribe(keys.camera("bench", "right", "rgb"), CameraFrame, counter("camera_right"))
+            lis.subscribe(keys.camera("bench", "depth", "rgb"), CameraFrame, counter("camera_depth_rgb"))
             lis.subscribe(keys.camera("bench", "depth", "depth"), CameraFrame, counter("camera_depth_depth"))
             node.start()
             try:
@@ -112,7 +116,8 @@ def _all_devices_rtf(seconds: float, fps: float, target: float = 1.0) -> tuple[f
 
 def _keeps_up(rtf: float, rates: dict[str, float], fps: float) -> bool:
     """Real time kept: the sim at >= 0.98 x wall clock and every stream at >= 90 % of its rate."""
-    want = {"arm_hz": 500.0, "ft_hz": 100.0, "tension_hz": 100.0, "camera_left_hz": fps, "camera_depth_depth_hz": fps}
+    want = {"arm_hz": 500.0, "ft_hz": 100.0, "tension_hz": 100.0, "camera_left_hz": fps, "camera_right_hz": fps,
+            "camera_depth_rgb_hz": fps, "camera_depth_depth_hz": fps}
     return rtf >= 0.98 and all(rates.get(k, 0.0) >= 0.9 * v for k, v in want.items())
 
 
