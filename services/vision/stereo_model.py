@@ -103,9 +103,17 @@ def fit_plane_ransac(P: np.ndarray, tol_m: float = 0.002, iters: int = 200, seed
     return c, n, best
 
 
-def object_frame(P_cd: np.ndarray) -> np.ndarray:
+def plane_tolerance(z_m: float) -> float:
+    """Plane-fit tolerance for points at depth ``z_m``: stereo depth noise grows with z squared
+    (2 mm at 0.6 m, about 9 mm at 1.3 m for the rigs here)."""
+    return max(0.002, 0.002 * (z_m / 0.6) ** 2 * 2.0)
+
+
+def object_frame(P_cd: np.ndarray, inliers: np.ndarray | None = None) -> np.ndarray:
     """cd_T_o from the dominant plane of the points: origin at its centroid, z towards the camera."""
-    c, n, _ = fit_plane_ransac(P_cd)
+    c, n, inl = fit_plane_ransac(P_cd, tol_m=plane_tolerance(float(np.median(P_cd[:, 2]))))
+    if inliers is not None:
+        inliers[:] = inl
     if n @ c > 0:  # camera at the origin: the normal must point back towards it
         n = -n
     x = np.array([1.0, 0.0, 0.0]) - n[0] * n
@@ -143,8 +151,13 @@ def vvs_stereo(P_o: np.ndarray, uv_left: np.ndarray, uv_right: np.ndarray, rig: 
 
 
 def train_object(name: str, left: np.ndarray, right: np.ndarray, rig: StereoRig,
-                 roi: tuple[int, int, int, int], detector: OrbFast | None = None) -> ObjectModel:
-    """Train an object model from one stereo pair (the robot at the desired pose ``rig.left.world_T_camera``)."""
+                 roi: tuple[int, int, int, int], detector: OrbFast | None = None,
+                 plane_only: bool = False) -> ObjectModel:
+    """Train an object model from one stereo pair (the robot at the desired pose ``rig.left.world_T_camera``).
+
+    ``plane_only`` keeps only the points of the dominant plane: use it when the ROI also shows things that
+    do not move with the object (a tray or table around a small part).
+    """
     gl, gr = to_gray(left), to_gray(right)
     if gl.shape != (rig.left.height, rig.left.width) or gr.shape != (rig.right.height, rig.right.width):
         raise ValidationFailed(f"expected images of {rig.left.width}x{rig.left.height}, got {gl.shape[::-1]} and {gr.shape[::-1]}")
@@ -183,7 +196,14 @@ def train_object(name: str, left: np.ndarray, right: np.ndarray, rig: StereoRig,
     # snap each point onto its left viewing ray (keeping the stereo depth): the model then reprojects exactly
     # onto the training keypoints, so the single-camera query at the desired pose reads a zero residual
     P = rig.left.rays_camera(pl) * P[:, 2:3]
-    T0 = object_frame(P)
+    on_plane = np.zeros(len(P), bool)
+    T0 = object_frame(P, on_plane)
+    if plane_only:
+        if on_plane.sum() < MIN_MODEL_POINTS:
+            raise TooFewMatches(f"expected at least {MIN_MODEL_POINTS} points on the object's face, got {int(on_plane.sum())}",
+                                points=int(on_plane.sum()))
+        P, pl, pr, desc = P[on_plane], pl[on_plane], pr[on_plane], desc[on_plane]
+        T0 = object_frame(P)
     P_o = (P - T0[:3, 3]) @ T0[:3, :3]
     cd_T_o, rms = vvs_stereo(P_o, pl, pr, rig, T0)
     return ObjectModel(name, P_o, desc, pl, cd_T_o, (x, y, w, h), gl.copy(), rig.left.K.copy(), rms,
