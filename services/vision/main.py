@@ -77,13 +77,24 @@ class VisionService:
         if len(msg.q) == 6:
             self.arm_q = np.asarray(msg.q, float)
 
+    def preload(self) -> None:
+        """Load the arm model now, so the first safety decision does not wait for Pinocchio."""
+        if self.use_arm_filter and self._kin is None:
+            try:
+                from services.planning.kinematics import Kinematics
+                from shared.cell import load_cell
+                self._kin = Kinematics(world_T_base=load_cell().robot_base)
+            except Exception as exc:  # noqa: BLE001 - without the model the filter is off, and we say so
+                self.use_arm_filter = False
+                self.log.warning("arm self-filter off (no robot model: %s); the moving arm may trigger stops", exc)
+
     def _exclude(self) -> Any:
         if not self.use_arm_filter or self.arm_q is None:
             return None
         if self._kin is None:
-            from services.planning.kinematics import Kinematics
-            from shared.cell import load_cell
-            self._kin = Kinematics(world_T_base=load_cell().robot_base)
+            self.preload()
+            if self._kin is None:
+                return None
         return arm_filter(self._kin, self.arm_q)
 
     # ----------------------------------------------------------------------------------------- frames
@@ -322,6 +333,7 @@ def wire(bus: Any, service: VisionService) -> None:
 def run(ctx: Any) -> None:
     """Process entry point (``kind = "vision"``); returns soon after ``ctx.stop`` is set."""
     service = VisionService(ctx.bus, ctx.data_dir, dict(ctx.options), _zone(dict(ctx.options)), ctx.log)
+    service.preload()
     wire(ctx.bus, service)
     period = 1.0 / float(ctx.options.get("safety_hz", 10.0))
     ctx.log.info("vision service up: %d trained objects", len(service.models))
