@@ -127,11 +127,22 @@ def build_mjcf(cell: Cell) -> str:
     ET.SubElement(wb, "geom", name="floor", type="plane", size="5 5 0.1", material="floor")
 
     body_names = {"stator"}
+    pegs: list[Primitive] = []
     for p in cell.obstacles:
         if p.name in body_names:
             continue
-        mat = "table" if p.name == "table" else "peg" if p.name.startswith("peg_") else "fixture"
+        if p.name.startswith("peg_") and p.name[4:].isdigit():
+            # every peg collides, but all are drawn as one mesh: llvmpipe pays ~0.15 ms per drawn geom
+            _geom(wb, p, name=f"obs_{p.name}", material="peg", group=HIDDEN_GROUP)
+            pegs.append(p)
+            continue
+        mat = "table" if p.name == "table" else "peg" if p.name == "peg_plate" else "fixture"
         _geom(wb, p, name=f"obs_{p.name}", material=mat)
+    if pegs:
+        verts, faces = _cylinders_mesh([q.pose[:3, 3] for q in pegs], float(pegs[0].size[0]), float(pegs[0].size[1]))
+        ET.SubElement(asset, "mesh", name="peg_grid_visual", vertex=verts, face=faces)
+        ET.SubElement(wb, "geom", {"class": "visual"}, name="peg_grid_visual", type="mesh", mesh="peg_grid_visual",
+                      material="peg")
 
     _add_robot(wb, robot, cell)
     _add_door_station(wb, cell)
@@ -313,6 +324,24 @@ def _add_tools(wb: ET.Element, cell: Cell) -> None:
                 ET.SubElement(cups, "geom", name=f"suction_cup_{i}", type="cylinder", size=f"{r:.6g} {hgt / 2:.6g}",
                               pos=f"{x:.6g} {y:.6g} {tcp_z - hgt / 2:.6g}", material="cup",
                               mass=f"{tool.mass * 0.15 / 6:.6g}", margin=str(CUP_MARGIN), friction="1.5 0.02 0.002")
+
+
+def _cylinders_mesh(centers: list[np.ndarray], radius: float, half: float, n: int = 12) -> tuple[str, str]:
+    """Vertex and face lists (MJCF text) of vertical cylinders at ``centers`` merged into one mesh."""
+    verts: list[list[float]] = []
+    faces: list[tuple[int, int, int]] = []
+    for c in centers:
+        base = len(verts)
+        for k in range(n):
+            a = 2 * math.pi * k / n
+            x, y = c[0] + radius * math.cos(a), c[1] + radius * math.sin(a)
+            verts += [[x, y, c[2] - half], [x, y, c[2] + half]]
+        top, bot = len(verts), len(verts) + 1
+        verts += [[c[0], c[1], c[2] + half], [c[0], c[1], c[2] - half]]
+        for k in range(n):
+            i0, i1 = base + 2 * k, base + 2 * ((k + 1) % n)
+            faces += [(i0, i1, i0 + 1), (i1, i1 + 1, i0 + 1), (i0 + 1, i1 + 1, top), (i1, i0, bot)]
+    return " ".join(_f(v) for v in verts), " ".join(f"{a} {b} {c}" for a, b, c in faces)
 
 
 def _volume(p: Primitive) -> float:
