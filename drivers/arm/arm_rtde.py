@@ -30,7 +30,7 @@ import socket
 import threading
 import time
 from collections import deque
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from scipy.interpolate import CubicSpline
@@ -183,7 +183,7 @@ class RtdeArm(Arm):
 
     address_form = ("rtde://<host>[?rtde_port=30004&script_port=30002&dashboard_port=29999&rate_hz=500"
                     "&watchdog_s=0.1&lookahead_s=0.1&gain=300&unlock_wait_s=6]")
-    options_spec = {
+    options_spec: ClassVar[dict[str, Option]] = {
         **Arm.options_spec,
         "rtde_port": Option(_port, 30004, "the RTDE port, a TCP port 1-65535"),
         "script_port": Option(_port, 30002, "the script (secondary client) port, a TCP port 1-65535"),
@@ -447,6 +447,15 @@ class RtdeArm(Arm):
         if self._link_error is not None:
             raise self._link_error
 
+    def _require_program(self, what: str) -> None:
+        """Motion needs our control program running (a pendant stop or a fault ends it)."""
+        state, token = self._value("runtime_state"), self._value(f"output_int_register_{INT_REG + 1}")
+        if state != rp.RuntimeState.PLAYING or token != self._token:
+            name = rp.RuntimeState(state).name if state in set(rp.RuntimeState) else state
+            raise DeviceError(f"{self.address}: {what} refused: the flexcell control program is not running on the "
+                              f"robot (runtime_state {name}); it was stopped at the robot -- call "
+                              "reset_protective_stop() or reconnect to upload it again")
+
     def _q_now(self) -> np.ndarray:
         q = self._value("actual_q")
         if q is None:
@@ -522,6 +531,7 @@ class RtdeArm(Arm):
         self._stream_stop = self._stream = None
 
     def _send_trajectory(self, spline: CubicSpline, duration: float) -> None:
+        self._require_program("trajectory")
         self._stop_stream()
         self._movej_goal = None
         ev = threading.Event()
@@ -557,6 +567,7 @@ class RtdeArm(Arm):
 
     def _send_servo(self, q: np.ndarray, dq: np.ndarray | None) -> None:
         # servoj takes no velocity; the controller's lookahead smooths the stream instead
+        self._require_program("servo target")
         self._stop_stream()
         self._movej_goal = None
         self._write_cmd(CMD_SERVO, q)
@@ -611,6 +622,12 @@ class RtdeArm(Arm):
             self._upload_control()
 
     def _send_freedrive(self, on: bool) -> None:
+        if on:
+            try:
+                self._require_program("freedrive")
+            except DeviceError:
+                self._freedrive = False  # the base class set it before asking us
+                raise
         self._stop_stream()
         self._movej_goal = None
         cmd = CMD_FREEDRIVE if on else CMD_IDLE
@@ -638,6 +655,7 @@ class RtdeArm(Arm):
         if not (0.0 < a <= 40.0):
             raise ValidationFailed(f"movej: expected 0 < a <= 40 rad/s^2, got {a}")
         with self._lock:
+            self._require_program("movej")
             self._servo_active = False
             self._stop_stream()
             self._movej_goal = qa.copy()

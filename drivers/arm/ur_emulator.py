@@ -35,11 +35,12 @@ import argparse
 import ast
 import logging
 import socket
+import struct
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -228,8 +229,8 @@ class Stmt:
     line: int
     target: str = ""
     expr: ast.expr | None = None
-    branches: list[tuple[ast.expr | None, list["Stmt"]]] = field(default_factory=list)
-    body: list["Stmt"] = field(default_factory=list)
+    branches: list[tuple[ast.expr | None, list[Stmt]]] = field(default_factory=list)
+    body: list[Stmt] = field(default_factory=list)
 
 
 MOTION_FUNCS = {"servoj", "movej", "stopj", "freedrive_mode", "end_freedrive_mode", "protective_stop", "sync",
@@ -447,7 +448,7 @@ class UrEmulator:
         return (f"rtde://{self.host}?rtde_port={p['rtde']}&script_port={p['script']}"
                 f"&dashboard_port={p['dashboard']}&rate_hz={self.rate_hz:g}")
 
-    def start(self) -> "UrEmulator":
+    def start(self) -> Self:
         if self._threads:
             return self
         for name, srv in self._servers.items():
@@ -470,7 +471,7 @@ class UrEmulator:
             t.join(timeout=2.0)
         self._threads.clear()
 
-    def __enter__(self) -> "UrEmulator":
+    def __enter__(self) -> Self:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:
@@ -539,6 +540,8 @@ class UrEmulator:
                 continue
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             sock.settimeout(None)
+            # a client that stops reading is dropped after 1 s instead of stalling the control loop
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, struct.pack("ll", 1, 0))
             self._spawn(handler, sock, peer, name=f"ur-emu-{handler.__name__}-{peer[1]}")
 
     def _serve_rtde(self, sock: socket.socket, peer: tuple[str, int]) -> None:
@@ -554,7 +557,7 @@ class UrEmulator:
                     continue
                 try:
                     self._rtde_request(c, ptype, payload)
-                except DecodeError as exc:
+                except (DecodeError, ValueError, struct.error) as exc:
                     self._client_error(c, str(exc))
         except OSError:
             pass
@@ -772,14 +775,15 @@ class UrEmulator:
             if self.program is not None:
                 try:
                     self._run_program(self.program)
-                except ScriptError as exc:
+                except (ScriptError, ValueError, TypeError, IndexError, OverflowError) as exc:
                     self.script_errors.append(f"{self.program.name}: {exc}")
                     self._broadcast_text(f"runtime error in {self.program.name}: {exc}", rp.MessageLevel.ERROR)
                     self.program = None
                     self.model.stop(4.0)
             self.model.step(self.dt)
-            values = self._outputs(t)
             clients = [c for c in self._clients if c.started and c.output is not None]
+            due = [c for c in clients if t >= c.next_due - 1e-9]
+            values = self._outputs(t, {n for c in due for n in c.output.names}) if due else {}  # type: ignore[union-attr]
         out = []
         while self._inject:
             out.append(self._inject.popleft())
@@ -794,26 +798,35 @@ class UrEmulator:
                     c.next_due += c.period
                     if t - c.next_due > 0.1:
                         c.next_due = t
-            except OSError:
-                c.alive = False
+            except OSError:  # it stopped reading or went away: drop it (its handler cleans up)
+                c.alive = c.started = False
+                try:
+                    c.sock.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
 
-    def _outputs(self, t: float) -> dict[str, Any]:
+    def _outputs(self, t: float, names: set[str]) -> dict[str, Any]:
+        """The values of the output variables ``names`` at this cycle."""
         m = self.model
-        tau = self._dyn.moments(m.q, m.qd, m.qdd)
-        T = ur10_fk(m.q)
         out: dict[str, Any] = {
             "timestamp": t - self.started_at, "target_q": tuple(m.q), "target_qd": tuple(m.qd),
-            "target_moment": tuple(tau), "actual_q": tuple(m.q), "actual_qd": tuple(m.qd),
-            "actual_current": tuple(tau / TORQUE_CONSTANT), "actual_TCP_pose": tuple(pose_vector(T)),
-            "actual_TCP_speed": (0.0,) * 6, "target_speed_fraction": m.speed_fraction,
-            "speed_scaling": m.speed_fraction, "robot_mode": int(self.robot_mode),
-            "safety_mode": int(self.safety_mode), "runtime_state": int(self.runtime_state),
+            "actual_q": tuple(m.q), "actual_qd": tuple(m.qd), "actual_TCP_speed": (0.0,) * 6,
+            "target_speed_fraction": m.speed_fraction, "speed_scaling": m.speed_fraction,
+            "robot_mode": int(self.robot_mode), "safety_mode": int(self.safety_mode),
+            "runtime_state": int(self.runtime_state),
         }
-        for i in range(48):
-            out[f"output_int_register_{i}"] = int(self.int_out[i])
-            out[f"output_double_register_{i}"] = float(self.double_out[i])
-            out[f"input_int_register_{i}"] = int(self.int_in[i])
-            out[f"input_double_register_{i}"] = float(self.double_in[i])
+        if names & {"target_moment", "actual_current"}:
+            tau = self._dyn.moments(m.q, m.qd, m.qdd)
+            out["target_moment"], out["actual_current"] = tuple(tau), tuple(tau / TORQUE_CONSTANT)
+        if "actual_TCP_pose" in names:
+            out["actual_TCP_pose"] = tuple(pose_vector(ur10_fk(m.q)))
+        banks = {"output_int_register_": self.int_out, "output_double_register_": self.double_out,
+                 "input_int_register_": self.int_in, "input_double_register_": self.double_in}
+        for n in names:
+            if n.endswith(tuple("0123456789")) and "_register_" in n:
+                prefix, _, idx = n.rpartition("_")
+                bank = banks[prefix + "_"]
+                out[n] = int(bank[int(idx)]) if "int" in prefix else float(bank[int(idx)])
         return out
 
     # ------------------------------------------------------------------------- program execution

@@ -14,7 +14,7 @@ from drivers import registry
 from drivers.address import parse_address
 from drivers.arm import rtde_protocol as rp
 from drivers.arm.arm_rtde import CMD_INPUTS, RtdeArm
-from drivers.arm.ur_emulator import UrEmulator, parse_program, program_complete, ScriptError
+from drivers.arm.ur_emulator import ScriptError, UrEmulator, parse_program, program_complete
 from drivers.testing import check_backend
 from shared.errors import ConfigError, DecodeError, DeviceError, LimitViolation, SafetyStop
 
@@ -43,7 +43,7 @@ def arm(emu: UrEmulator) -> Iterator[RtdeArm]:
     a.close()
 
 
-def _until(pred, timeout: float = 2.0, what: str = "condition") -> None:  # noqa: ANN001
+def _until(pred, timeout: float = 2.0, what: str = "condition") -> None:
     end = time.monotonic() + timeout
     while not pred():
         if time.monotonic() > end:
@@ -69,7 +69,7 @@ def test_registry_opens_rtde_addresses(emu: UrEmulator) -> None:
 
 
 def test_conformance(emu: UrEmulator) -> None:
-    backend, addr = registry.resolve(emu.address)
+    backend, _addr = registry.resolve(emu.address)
     cls = registry.load_class(backend)
     report = check_backend(emu.address, make=lambda a: cls(a), advance=time.sleep)
     assert report.ok, "\n".join(report.failures)
@@ -359,7 +359,7 @@ def test_script_parser_subset() -> None:
 
 
 def test_unsupported_program_is_refused_by_the_emulator(arm: RtdeArm, emu: UrEmulator) -> None:
-    arm._send_script('def evil():\n  popup("x")\nend\n')  # noqa: SLF001 - the raw script channel
+    arm._send_script('def evil():\n  popup("x")\nend\n')
     _until(lambda: emu.script_errors, 1.0, "a compile error")
     assert "popup" in emu.script_errors[0]
     _until(lambda: any("compile error" in m.message for m in arm.messages), 1.0, "the error as an RTDE message")
@@ -373,3 +373,23 @@ def test_close_ends_the_control_program(emu: UrEmulator) -> None:
     _until(lambda: emu.program is None or emu.program.name != "flexcell_control", 1.0, "stopj to replace it")
     assert emu.scripts[-1] == "<command>"
     assert parse_address(emu.address).options["rate_hz"] == "500"
+
+
+def test_program_stopped_at_the_robot_is_reported_and_recovered(arm: RtdeArm, emu: UrEmulator) -> None:
+    with socket.create_connection(("127.0.0.1", emu.ports["dashboard"]), timeout=1.0) as s:
+        f = s.makefile("rwb", buffering=0)
+        assert f.readline().startswith(b"Connected: Universal Robots Dashboard Server")
+        f.write(b"stop\n")  # the pendant's stop button, in effect
+        assert f.readline().strip() == b"Stopped"
+    _until(lambda: arm.rtde_values()["runtime_state"] == rp.RuntimeState.STOPPED, 1.0, "the stopped program")
+    q = arm.read_state().q
+    with pytest.raises(DeviceError, match="control program is not running"):
+        arm.servo(q)
+    with pytest.raises(DeviceError, match="control program is not running"):
+        arm.freedrive(True)
+    assert arm.read_state().robot_mode != "freedrive"
+    arm.reset_protective_stop()  # uploads the program again
+    assert emu.scripts.count("flexcell_control") == 2
+    arm.movej(q + 0.05, a=4.0, v=1.0)
+    arm.wait_until_idle(3.0)
+    assert np.abs(arm.read_state().q - (q + 0.05)).max() < 1e-4
