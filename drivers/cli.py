@@ -42,12 +42,12 @@ def check(address: str = typer.Argument(..., help="device address, e.g. sim://ur
 
         world = World(seed=seed)
 
-        def make(a: str):  # noqa: ANN202
+        def make(a: str):
             return cls(parse_address(a), world=world)
 
         advance = world.advance
     else:
-        def make(a: str):  # noqa: ANN202
+        def make(a: str):
             return cls(parse_address(a))
 
         advance = time.sleep

@@ -336,7 +336,7 @@ class DriverNode:
     def _wanted(self, key: str) -> bool:
         """Whether a subscriber matches ``key`` (zenoh matching status; True when it cannot be told)."""
         try:
-            return bool(self.bus._publisher(key, False).matching_status.matching)  # noqa: SLF001
+            return bool(self.bus._publisher(key, False).matching_status.matching)
         except Exception:  # noqa: BLE001 - an older bus/zenoh without matching status: always publish
             return True
 

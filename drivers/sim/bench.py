@@ -24,7 +24,7 @@ from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from shared.benchmark import Figure  # noqa: E402
+from shared.benchmark import Figure
 
 
 def _physics_rtf(seconds: float) -> float:

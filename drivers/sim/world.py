@@ -129,16 +129,19 @@ class World:
 
     def add_pre_step(self, fn: Callable[[], None]) -> None:
         """Call ``fn()`` every step before the physics (after mj_step1); backends set targets here."""
-        self._pre.append(fn)
+        with self.lock:  # never while another thread is inside step()
+            self._pre.append(fn)
 
     def add_post_step(self, fn: Callable[[float], None]) -> None:
         """Call ``fn(dt)`` after every physics step (world lock held)."""
-        self._post.append(fn)
+        with self.lock:
+            self._post.append(fn)
 
     def remove_hook(self, fn: Callable) -> None:
-        for lst in (self._pre, self._post):
-            if fn in lst:
-                lst.remove(fn)
+        with self.lock:
+            for lst in (self._pre, self._post):
+                if fn in lst:
+                    lst.remove(fn)
 
     def step(self, n: int = 1) -> None:
         """Advance ``n`` physics steps (``n * dt`` seconds)."""

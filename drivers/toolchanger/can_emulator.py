@@ -8,11 +8,16 @@ ToolChanger driver (e.g. the sim one), so that the CAN backend can be tested aga
 from __future__ import annotations
 
 import threading
-from typing import Any
 
 from drivers.toolchanger.base import ToolChanger
-from drivers.toolchanger.protocol import (COMMAND_BASE, EMCY_BASE, STATUS_BASE, Cmd, decode_command,
-                                          encode_status)
+from drivers.toolchanger.protocol import (
+    COMMAND_BASE,
+    EMCY_BASE,
+    STATUS_BASE,
+    Cmd,
+    decode_command,
+    encode_status,
+)
 from shared.errors import FlexcellError, LimitViolation, ValidationFailed
 
 
@@ -103,8 +108,8 @@ class CanToolChangerEmulator:
         self._tx.join(timeout=1.0)
         self.bus.shutdown()
 
-    def __enter__(self) -> "CanToolChangerEmulator":
+    def __enter__(self) -> CanToolChangerEmulator:
         return self
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()

@@ -14,8 +14,15 @@ from typing import Any
 
 from drivers.base import Option, parse_int
 from drivers.toolchanger.base import ToolChanger, ToolChangerStatus
-from drivers.toolchanger.protocol import (COMMAND_BASE, EMCY_BASE, EMCY_CODES, STATUS_BASE, Cmd, decode_status,
-                                          encode_command)
+from drivers.toolchanger.protocol import (
+    COMMAND_BASE,
+    EMCY_BASE,
+    EMCY_CODES,
+    STATUS_BASE,
+    Cmd,
+    decode_status,
+    encode_command,
+)
 from shared.errors import ConfigError, DeviceError, ValidationFailed
 
 

@@ -39,14 +39,14 @@ def emulated():
     world.close()
 
 
-def test_robotiq_backend_conforms(emulated) -> None:  # noqa: ANN001
+def test_robotiq_backend_conforms(emulated) -> None:
     world, emu = emulated
     report = check_backend(f"robotiq-ft:/{emu.port}?slave=9", make=lambda a: RobotiqFT(a), advance=world.advance)
     assert report.ok, "\n".join(report.failures)
     assert emu.requests > 10 and emu.bad_frames == 0
 
 
-def test_reads_the_sim_wrench_through_modbus(emulated) -> None:  # noqa: ANN001
+def test_reads_the_sim_wrench_through_modbus(emulated) -> None:
     world, emu = emulated
     world.data.xfrc_applied[:] = 0
     with open_device(f"robotiq-ft:/{emu.port}") as ft:
@@ -61,7 +61,7 @@ def test_reads_the_sim_wrench_through_modbus(emulated) -> None:  # noqa: ANN001
         assert abs(np.linalg.norm(f) - 19.62) < 0.1, f
 
 
-def test_wrong_slave_is_a_device_error(emulated) -> None:  # noqa: ANN001
+def test_wrong_slave_is_a_device_error(emulated) -> None:
     _world, emu = emulated
     with pytest.raises(DeviceError):
         RobotiqFT(f"robotiq-ft:/{emu.port}?slave=3", timeout_s=0.3).connect()

@@ -186,8 +186,14 @@ def test_bad_request_payload_is_refused_not_fatal(node: Bus) -> None:
 
 
 def test_sim_controls(node: Bus) -> None:
-    from drivers.api import (GetGroundTruthRequest, GroundTruthReply, ModulePinOffsetsReply, ModulePinOffsetsRequest,
-                             RandomizeEpisodeReply, RandomizeEpisodeRequest)
+    from drivers.api import (
+        GetGroundTruthRequest,
+        GroundTruthReply,
+        ModulePinOffsetsReply,
+        ModulePinOffsetsRequest,
+        RandomizeEpisodeReply,
+        RandomizeEpisodeRequest,
+    )
 
     a = node.call(keys.rpc("test", "sim", "get_ground_truth"), GetGroundTruthRequest(), GroundTruthReply, timeout=5)
     b = node.call(keys.rpc("test", "sim", "randomize_episode"), RandomizeEpisodeRequest(), RandomizeEpisodeReply,

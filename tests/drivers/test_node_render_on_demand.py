@@ -19,7 +19,7 @@ def test_cameras_render_only_for_subscribers(zcfg: ZenohConfig) -> None:
         node.start()
         try:
             time.sleep(1.0)
-            assert cam._index == 0  # noqa: SLF001 - nobody listens: no frame rendered
+            assert cam._index == 0
             got: list[CameraFrame] = []
             viewer.subscribe(keys.camera("t", "left", "rgb"), CameraFrame, got.append)
             end = time.monotonic() + 10.0

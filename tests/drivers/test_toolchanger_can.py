@@ -10,7 +10,7 @@ from drivers.registry import open_device
 from drivers.sim.world import World
 from drivers.testing import check_backend
 from drivers.toolchanger.can_emulator import CanToolChangerEmulator
-from drivers.toolchanger.protocol import decode_command, decode_status, encode_command, encode_status, Cmd
+from drivers.toolchanger.protocol import Cmd, decode_command, decode_status, encode_command, encode_status
 from drivers.toolchanger.toolchanger_can import CanToolChanger
 from drivers.toolchanger.toolchanger_sim import SimToolChanger
 from shared.errors import ConfigError, DeviceError
@@ -37,13 +37,13 @@ def test_protocol_round_trip() -> None:
         decode_status(b"\x00\x01")
 
 
-def test_can_backend_conforms(emulated) -> None:  # noqa: ANN001
+def test_can_backend_conforms(emulated) -> None:
     world, chan, _emu = emulated
     report = check_backend(f"can://virtual/{chan}?node=0x21", make=lambda a: CanToolChanger(a), advance=world.advance)
     assert report.ok, "\n".join(report.failures)
 
 
-def test_registry_opens_can_backend(emulated) -> None:  # noqa: ANN001
+def test_registry_opens_can_backend(emulated) -> None:
     _world, chan, emu = emulated
     with open_device(f"can://virtual/{chan}?node=0x21") as tc:
         assert isinstance(tc, CanToolChanger)
@@ -51,7 +51,7 @@ def test_registry_opens_can_backend(emulated) -> None:  # noqa: ANN001
         assert st.locked and emu.commands >= 2  # status request + lock went over the bus
 
 
-def test_wrong_node_times_out(emulated) -> None:  # noqa: ANN001
+def test_wrong_node_times_out(emulated) -> None:
     _world, chan, _emu = emulated
     tc = CanToolChanger(f"can://virtual/{chan}?node=0x22", timeout_s=0.3)
     with pytest.raises(DeviceError, match="no answer"):

@@ -10,11 +10,11 @@ from shared.errors import ValidationFailed
 
 
 @pytest.fixture
-def op(rig):  # noqa: ANN001, ANN201
+def op(rig):
     return Operator(rig.world, rig.arm)
 
 
-def test_kinesthetic_demo_is_recorded_from_the_arm(rig, op) -> None:  # noqa: ANN001
+def test_kinesthetic_demo_is_recorded_from_the_arm(rig, op) -> None:
     out = op.demonstrate(subject="alice", duration_s=6.0, seed=1, step=True)
     assert out["q"].shape == (out["samples"], 6) and out["samples"] >= 0.95 * 6.0 * 125
     assert np.all(np.diff(out["t"]) > 0)
@@ -27,13 +27,13 @@ def test_kinesthetic_demo_is_recorded_from_the_arm(rig, op) -> None:  # noqa: AN
     assert rig.arm.read_state().robot_mode != "freedrive"
 
 
-def test_subjects_differ_more_than_trials(rig, op) -> None:  # noqa: ANN001
+def test_subjects_differ_more_than_trials(rig, op) -> None:
     a1 = op.pick_insert_path(6.0, "alice", 1)[0]
     a2 = op.pick_insert_path(6.0, "alice", 2)[0]
     b1 = op.pick_insert_path(6.0, "bob", 1)[0]
     ts = np.linspace(0, 6.0, 200)
 
-    def path(p) -> np.ndarray:  # noqa: ANN001
+    def path(p) -> np.ndarray:
         return np.array([p.at(t)[0] for t in ts])
 
     trial = np.abs(path(a1) - path(a2)).max()
@@ -41,7 +41,7 @@ def test_subjects_differ_more_than_trials(rig, op) -> None:  # noqa: ANN001
     assert 0 < trial < subject
 
 
-def test_winding_demo_circles_each_pole_twice(rig, op) -> None:  # noqa: ANN001
+def test_winding_demo_circles_each_pole_twice(rig, op) -> None:
     poles = [1, 7, 13, 19]
     out = op.demonstrate_winding(poles, duration_s=12.0, seed=0, step=True)
     g = rig.world.cell.peg_grid
@@ -60,7 +60,7 @@ def test_winding_demo_circles_each_pole_twice(rig, op) -> None:  # noqa: ANN001
     assert out["entry_points"].shape == (4, 2) and out["exit_points"].shape == (4, 2)
 
 
-def test_winding_demo_seen_by_the_cameras(rig, op) -> None:  # noqa: ANN001
+def test_winding_demo_seen_by_the_cameras(rig, op) -> None:
     w = rig.world
     before = w.render("left").astype(int)
     hook_frames = []
@@ -72,7 +72,7 @@ def test_winding_demo_seen_by_the_cameras(rig, op) -> None:  # noqa: ANN001
     assert changed > 100
 
 
-def test_bad_poles_refused(op) -> None:  # noqa: ANN001
+def test_bad_poles_refused(op) -> None:
     with pytest.raises(ValidationFailed, match="1..25"):
         op.demonstrate_winding([0, 3], step=True)
     with pytest.raises(ValidationFailed, match="once"):

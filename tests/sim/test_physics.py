@@ -7,7 +7,7 @@ import numpy as np
 from drivers.sim.motion import go_linear, go_to
 
 
-def _mount(rig, tool: str) -> None:  # noqa: ANN001
+def _mount(rig, tool: str) -> None:
     rig.mount(tool)
 
 

@@ -7,7 +7,7 @@ import numpy as np
 from drivers.sim.motion import go_linear, go_to
 
 
-def _flange_for_tip(rig, tip_xyz: np.ndarray) -> np.ndarray:  # noqa: ANN001
+def _flange_for_tip(rig, tip_xyz: np.ndarray) -> np.ndarray:
     """Flange pose with the bit pointing straight down and its tip at ``tip_xyz``."""
     tcp = rig.world.cell.tools["screwdriver"].flange_T_tcp
     T = np.eye(4)
@@ -16,7 +16,7 @@ def _flange_for_tip(rig, tip_xyz: np.ndarray) -> np.ndarray:  # noqa: ANN001
     return T @ np.linalg.inv(tcp)
 
 
-def test_pick_and_drive_a_screw(rig) -> None:  # noqa: ANN001
+def test_pick_and_drive_a_screw(rig) -> None:
     w = rig.world
     door = w.cell.door
     rig.mount("screwdriver")
@@ -43,7 +43,7 @@ def test_pick_and_drive_a_screw(rig) -> None:  # noqa: ANN001
     assert np.linalg.norm(seat[:2] - hole[:2]) < 1e-3 and abs(seat[2] - (hole[2] + door.screw_head_height)) < 1e-3
 
 
-def test_free_run_without_a_hole(rig) -> None:  # noqa: ANN001
+def test_free_run_without_a_hole(rig) -> None:
     rig.mount("screwdriver")
     rig.tc.screwdriver_run(turns=5)
     rig.world.advance(1.5)
