@@ -37,6 +37,8 @@ class Backend:
 
 BACKENDS: list[Backend] = [
     Backend("arm", "sim", "drivers.arm.arm_sim:SimArm", "sim://ur10[?rate_hz=500|125&watchdog_s=0.1]", True),
+    Backend("arm", "rtde", "drivers.arm.arm_rtde:RtdeArm",
+            "rtde://<host>[?rtde_port=30004&script_port=30002&dashboard_port=29999&rate_hz=500]"),
     Backend("ft", "sim", "drivers.ft.ft_sim:SimFT", "sim://ft[?rate_hz=100&noise_n=0]", True),
     Backend("ft", "robotiq-ft", "drivers.ft.ft_robotiq:RobotiqFT",
             "robotiq-ft://dev/ttyUSB0[?slave=9&baud=19200&rate_hz=100]"),
