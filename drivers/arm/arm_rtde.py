@@ -244,7 +244,11 @@ class RtdeArm(Arm):
             self._check_link()
             self._dash = _Dashboard(self.host, o["dashboard_port"], self.timeout_s, str(self.address))
             self._write_slider(self._speed_scaling)
-            self._upload_control()
+            if self._value("safety_mode") in (rp.SafetyMode.NORMAL, rp.SafetyMode.REDUCED):
+                self._upload_control()
+            else:  # the robot refuses programs now; the reader latched the stop, the reset will upload
+                log.warning("%s: connected to a robot in %s; call reset_protective_stop() before moving",
+                            self.address, _safety_name(int(self._value("safety_mode"))))
         except BaseException:
             self._teardown()
             raise

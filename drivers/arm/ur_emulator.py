@@ -763,7 +763,8 @@ class UrEmulator:
         next_t = time.monotonic()
         while not self._stop.is_set():
             now = time.monotonic()
-            if now - next_t > 0.1:  # far behind (a stalled machine): skip instead of bursting
+            # catch up after a stall of the host machine (so rates hold on average), unless it was long
+            if now - next_t > 0.5:
                 next_t = now
             while next_t <= now:
                 self._cycle(next_t)
@@ -796,7 +797,7 @@ class UrEmulator:
                     c.send(rp.pack(rp.PacketType.DATA_PACKAGE, c.output.encode(values)))
                     c.sent += 1
                     c.next_due += c.period
-                    if t - c.next_due > 0.1:
+                    if t - c.next_due > 0.5:
                         c.next_due = t
             except OSError:  # it stopped reading or went away: drop it (its handler cleans up)
                 c.alive = c.started = False

@@ -393,3 +393,15 @@ def test_program_stopped_at_the_robot_is_reported_and_recovered(arm: RtdeArm, em
     arm.movej(q + 0.05, a=4.0, v=1.0)
     arm.wait_until_idle(3.0)
     assert np.abs(arm.read_state().q - (q + 0.05)).max() < 1e-4
+
+
+def test_connect_to_a_robot_already_in_protective_stop(emu: UrEmulator) -> None:
+    emu.trigger_protective_stop("left over")
+    with RtdeArm(emu.address) as arm:
+        assert arm.in_protective_stop and arm.read_state().safety_mode == "protective_stop"
+        with pytest.raises(SafetyStop):
+            arm.servo(arm.read_state().q)
+        assert "flexcell_control" not in emu.scripts, "a program would be refused now"
+        arm.reset_protective_stop()
+        assert arm.read_state().safety_mode == "normal" and emu.scripts == ["flexcell_control"]
+        arm.servo(arm.read_state().q)
