@@ -58,6 +58,11 @@ class VisionService:
                 log.warning("skipping unreadable model %s: %s", p, exc)
         self.lock = threading.Lock()
         self.latest: dict[tuple[str, str], CameraFrame] = {}
+        self.received: dict[tuple[str, str], float] = {}  # monotonic receive time of the latest frame
+        self.subs: dict[tuple[str, str], list[Any]] = {}  # (camera, stream) -> [Subscription, last use]
+        self.frame_timeout_s = float(options.get("frame_timeout_s", 3.0))
+        self.idle_unsubscribe_s = float(options.get("idle_unsubscribe_s", 10.0))
+        self.settle_s = float(options.get("servo_settle_s", 0.15))
         self.zone = zone
         self.monitor: SafetyMonitor | None = None
         self.last_depth_t = 0.0
@@ -98,21 +103,60 @@ class VisionService:
         return arm_filter(self._kin, self.arm_q)
 
     # ----------------------------------------------------------------------------------------- frames
+    def subscribe(self, camera: str, stream: str) -> None:
+        """Subscribe to a camera stream if not yet (RGB streams are taken on demand: the sim renders only
+        frames somebody subscribes to, and rendering is the cell's largest CPU cost)."""
+        key = (camera, stream)
+        with self.lock:
+            if key in self.subs:
+                self.subs[key][1] = time.monotonic()
+                return
+            self.subs[key] = [None, time.monotonic()]
+        sub = self.bus.subscribe(keys.camera(self.bus.cell, camera, stream), CameraFrame,
+                                 lambda m: self.on_frame(stream, m))
+        with self.lock:
+            self.subs[key][0] = sub
+
+    def drop_idle_streams(self) -> None:
+        """Unsubscribe RGB streams nobody used for ``idle_unsubscribe_s`` (not while tracking)."""
+        now = time.monotonic()
+        with self.lock:
+            if self.tracker is not None:
+                return
+            idle = [k for k, (sub, used) in self.subs.items()
+                    if k[1] == "rgb" and sub is not None and now - used > self.idle_unsubscribe_s]
+            subs = [self.subs.pop(k)[0] for k in idle]
+            for k in idle:
+                self.latest.pop(k, None)
+        for sub in subs:
+            sub.close()
+
     def on_frame(self, stream: str, msg: CameraFrame) -> None:
         with self.lock:
             self.latest[(msg.camera, stream)] = msg
+            self.received[(msg.camera, stream)] = time.monotonic()
         if stream == "depth" and msg.camera == self.depth_name:
             self.on_depth(msg)
         elif stream == "rgb" and self.tracker is not None and msg.camera in self.stereo:
             self.on_tracking_frame(msg)
 
-    def frame(self, camera: str, stream: str = "rgb") -> CameraFrame:
-        with self.lock:
-            f = self.latest.get((camera, stream))
-        if f is None:
-            raise NotFound(f"expected a {stream} frame from camera {camera!r} on the bus, none received yet",
-                           camera=camera)
-        return f
+    def frame(self, camera: str, stream: str = "rgb", after: float | None = None,
+              timeout: float | None = None) -> CameraFrame:
+        """The latest frame of a camera stream received at or after monotonic time ``after`` (default:
+        now, i.e. a frame of the scene as it is when asked), subscribing on first use."""
+        self.subscribe(camera, stream)
+        after = time.monotonic() if after is None else after
+        deadline = time.monotonic() + (self.frame_timeout_s if timeout is None else timeout)
+        while True:
+            with self.lock:
+                f = self.latest.get((camera, stream))
+                rx = self.received.get((camera, stream), -1.0)
+            if f is not None and rx >= after:
+                return f
+            if time.monotonic() > deadline:
+                raise NotFound(f"expected a {stream} frame from camera {camera!r} on the bus, none received within "
+                               f"{self.frame_timeout_s:.1f} s (is the camera driver running?)", camera=camera)
+            time.sleep(0.005)
 
     # ----------------------------------------------------------------------------------------- safety
     def on_depth(self, msg: CameraFrame) -> None:
@@ -128,7 +172,7 @@ class VisionService:
                                         min_distance_m=d.min_distance_m, source_frame_stamp_ns=msg.stamp_ns))
 
     def capture_background(self, msg: CameraFrame | None = None) -> None:
-        msg = msg or self.frame(self.depth_name, "depth")
+        msg = msg or self.frame(self.depth_name, "depth", after=0.0)
         cam = PinholeCamera.from_frame(msg)
         if self.zone is None:
             raise ValidationFailed("expected a danger zone (cell description or option zone_radius_m)")
@@ -160,7 +204,9 @@ class VisionService:
 
     # ----------------------------------------------------------------------------------------- objects
     def rig(self) -> tuple[StereoRig, CameraFrame, CameraFrame]:
-        fl, fr = self.frame(self.stereo[0]), self.frame(self.stereo[1])
+        now = time.monotonic()
+        self.subscribe(self.stereo[1], "rgb")
+        fl, fr = self.frame(self.stereo[0], after=now), self.frame(self.stereo[1], after=now)
         return StereoRig(PinholeCamera.from_frame(fl), PinholeCamera.from_frame(fr)), fl, fr
 
     def train(self, req: api.TrainObjectRequest) -> api.TrainObjectReply:
@@ -201,26 +247,20 @@ class VisionService:
         svc = self
 
         class BusPlant:
-            """Moves through the configured RPC; each look uses the first frame taken after the last move."""
+            """Moves through the configured RPC; each look uses a frame received ``servo_settle_s`` after
+            the move finished (a frame rendered during the move must not be taken for the new view)."""
 
             def __init__(self) -> None:
-                self.after: int | None = None
+                self.after: float | None = None
 
             def grab(self) -> np.ndarray:
-                t_end = time.monotonic() + 2.0
-                while True:
-                    f = svc.frame(req.camera)
-                    if self.after is None or f.seq > self.after:
-                        return f.data
-                    if time.monotonic() > t_end:
-                        raise NotFound(f"expected a new frame from {req.camera!r} after the move, none within 2 s")
-                    time.sleep(0.01)
+                return svc.frame(req.camera, after=self.after).data
 
             def move(self, c_T_target: np.ndarray) -> None:
-                self.after = svc.frame(req.camera).seq
                 svc.bus.call(keys.rpc(svc.bus.cell, service, method),
                              api.MoveCameraRequest(camera=req.camera, c_T_target=_flat(c_T_target)), Ack,
                              timeout=float(svc.opts.get("servo_move_timeout_s", 30.0)))
+                self.after = time.monotonic() + svc.settle_s
 
         K = np.asarray(self.frame(req.camera).K).reshape(3, 3)
         res = servo(BusPlant(), m, K, req.tol_mm * 1e-3, req.tol_deg, req.max_iter)
@@ -229,10 +269,7 @@ class VisionService:
                                       residuals_mm=[s.trans_m * 1e3 for s in res.steps])
 
     def templates(self, req: api.FindTemplatesRequest) -> api.FindTemplatesReply:
-        f = self.frame(req.camera) if req.image is None else None
-        cam_frame = f or self.latest.get((req.camera, "rgb"))
-        if cam_frame is None:
-            raise NotFound(f"expected camera {req.camera!r} intrinsics from its frames, none received yet")
+        cam_frame = self.frame(req.camera, after=None if req.image is None else 0.0)  # intrinsics (and image)
         cam = PinholeCamera.from_frame(cam_frame)
         img = np.asarray(req.image) if req.image is not None else cam_frame.data
         plane = None
@@ -313,11 +350,8 @@ def _zone(options: dict[str, Any]) -> Zone | None:
 
 
 def wire(bus: Any, service: VisionService) -> None:
-    """Subscriptions and RPC handlers of the service on an open bus."""
-    cams = set(service.stereo) | {service.depth_name}
-    for cam in sorted(cams):
-        bus.subscribe(keys.camera(bus.cell, cam, "rgb"), CameraFrame, lambda m: service.on_frame("rgb", m))
-        bus.subscribe(keys.camera(bus.cell, cam, "depth"), CameraFrame, lambda m: service.on_frame("depth", m))
+    """Subscriptions and RPC handlers of the service on an open bus (RGB streams are subscribed on demand)."""
+    service.subscribe(service.depth_name, "depth")
     bus.subscribe(keys.arm_state(bus.cell), ArmState, service.on_arm)
     rpc = lambda method: keys.rpc(bus.cell, "vision", method)
     bus.serve(rpc("train_object"), api.TrainObjectRequest, service.train)
@@ -339,3 +373,4 @@ def run(ctx: Any) -> None:
     ctx.log.info("vision service up: %d trained objects", len(service.models))
     while not ctx.stop.wait(period):
         service.safety_tick()
+        service.drop_idle_streams()

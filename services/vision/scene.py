@@ -266,7 +266,9 @@ class VisionScene:
         return out.astype(np.float32) if depth else out.copy()
 
     def render_stereo(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.render("left"), self.render("right")
+        """Left and right of the same instant (synchronised cameras: no body moves in between)."""
+        with self._lock:
+            return self.render("left"), self.render("right")
 
     # ------------------------------------------------------------------------------------- ground truth
     def features(self, obj: str = "door") -> list[Feature]:

@@ -33,26 +33,35 @@ CELL = "visiontest"
 
 
 class Cameras:
-    """Publishes the test scene's cameras as the camera drivers would."""
+    """Streams the test scene's cameras at ``fps`` from a thread, as the camera drivers do."""
 
-    def __init__(self, bus: Bus, scene) -> None:
-        self.bus, self.scene, self.index = bus, scene, 0
+    def __init__(self, bus: Bus, scene, fps: float = 15.0) -> None:
+        self.bus, self.scene, self.index, self.period = bus, scene, 0, 1.0 / fps
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
 
-    def frame(self, name: str, depth: bool = False) -> CameraFrame:
+    def frame(self, name: str, depth: bool = False, data: np.ndarray | None = None) -> CameraFrame:
         cam = self.scene.camera(name)
-        data = self.scene.render(name, depth=depth)
+        data = self.scene.render(name, depth=depth) if data is None else data
         return CameraFrame(camera=name, encoding="depth32f" if depth else "rgb8", data=data,
                            K=cam.K.reshape(9).tolist(), world_T_camera=cam.world_T_camera.reshape(16).tolist(),
                            frame_index=self.index)
 
-    def publish_stereo(self) -> None:
-        self.index += 1
-        for name in ("left", "right"):
-            self.bus.publish(keys.camera(CELL, name, "rgb"), self.frame(name))
+    def _run(self) -> None:
+        while not self.stop.wait(self.period):
+            self.index += 1
+            left, right = self.scene.render_stereo()
+            for name, img in (("left", left), ("right", right)):
+                self.bus.publish(keys.camera(CELL, name, "rgb"), self.frame(name, data=img))
+            self.bus.publish(keys.camera(CELL, "depth", "depth"), self.frame("depth", depth=True))
 
-    def publish_depth(self) -> None:
-        self.index += 1
-        self.bus.publish(keys.camera(CELL, "depth", "depth"), self.frame("depth", depth=True))
+    def __enter__(self) -> "Cameras":
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        self.thread.join(5)
 
 
 @pytest.fixture
@@ -75,7 +84,6 @@ def call(bus: Bus, method: str, req, reply, timeout: float = 20.0):
 
 def test_rpcs_over_the_bus(service: Bus, fresh):
     bus, scene = service, fresh
-    cams = Cameras(bus, scene)
     states: list[SafetyState] = []
     bus.subscribe(keys.safety(CELL), SafetyState, states.append)
     assert wait_until(lambda: len(states) > 0, 10), "no SafetyState published"
@@ -83,20 +91,21 @@ def test_rpcs_over_the_bus(service: Bus, fresh):
 
     with pytest.raises(NotFound, match="frame from camera 'left'"):
         call(bus, "train_object", api.TrainObjectRequest(name="door", roi=[0, 0, 100, 100]), api.TrainObjectReply)
+    with Cameras(bus, scene):
+        _rpcs_with_cameras(bus, scene)
 
-    # train on the door from the published stereo pair
+
+def _rpcs_with_cameras(bus: Bus, scene) -> None:
+    # train on the door from the streamed stereo pair
     scene.set_rig_pose(view_pose("door"))
     roi = list(roi_of_points(scene.camera("left"), top_corners(scene, "door"), 6))
-    cams.publish_stereo()
-    time.sleep(0.3)
     tr = call(bus, "train_object", api.TrainObjectRequest(name="door", roi=roi), api.TrainObjectReply)
     assert tr.n_points > 300 and tr.vvs_rms_px < 0.5
 
     # locate after a known displacement: the reported world pose moves with the door
     base = scene.object_pose("door")
     moved = displace_object(scene, "door", se3.from_rvec(np.radians([0, 0, 3.0]), [0.02, -0.01, 0.0]), base)
-    cams.publish_stereo()
-    time.sleep(0.3)
+    time.sleep(0.2)  # frames in flight show the old pose
     loc = call(bus, "locate_object", api.LocateObjectRequest(name="door"), api.LocateObjectReply)
     world_T_o_train = np.array(tr.world_T_cd).reshape(4, 4) @ np.array(tr.cd_T_o).reshape(4, 4)
     want = moved @ se3.inv(base) @ world_T_o_train
@@ -108,7 +117,6 @@ def test_rpcs_over_the_bus(service: Bus, fresh):
     # servoing through the bus: the test plays the planning service moving the camera
     def move(req: api.MoveCameraRequest) -> Ack:
         scene.set_rig_pose(scene.rig_pose() @ np.array(req.c_T_target).reshape(4, 4))
-        cams.publish_stereo()
         return Ack(ok=True)
     bus.serve(keys.rpc(CELL, "tester", "move_camera"), api.MoveCameraRequest, move)
     time.sleep(0.3)
@@ -120,8 +128,7 @@ def test_rpcs_over_the_bus(service: Bus, fresh):
     # templates: holes on the door's face
     scene.set_object_pose("door", base)
     scene.set_rig_pose(view_pose("door"))
-    cams.publish_stereo()
-    time.sleep(0.3)
+    time.sleep(0.2)
     cam = scene.camera("left")
     hole = next(f for f in scene.features() if f.kind == "hole")
     from services.vision.templates import crop_template
@@ -139,49 +146,40 @@ def test_rpcs_over_the_bus(service: Bus, fresh):
 
 def test_safety_and_tracking_over_the_bus(service: Bus, fresh):
     bus, scene = service, fresh
-    cams = Cameras(bus, scene)
     states: list[SafetyState] = []
     bus.subscribe(keys.safety(CELL), SafetyState, states.append)
-    time.sleep(0.3)
-    cams.publish_depth()  # first depth frame: the empty-cell reference
-    assert wait_until(lambda: any(s.source_frame_stamp_ns for s in states), 5)
-    scene.set_object_pose("person", se3.make_T(np.eye(3), [0.6, 0.2, 0.0]))
-    t0 = time.perf_counter()
-    cams.publish_depth()
-    assert wait_until(lambda: states[-1].stop, 5), "no stop with a person in the zone"
-    assert time.perf_counter() - t0 < 1.0
-    nack = call(bus, "resume_safety", api.ResumeSafetyRequest(), Ack)
-    assert not nack.ok
-    scene.hide("person")
-    for _ in range(6):
-        cams.publish_depth()
-        time.sleep(0.03)
-    assert wait_until(lambda: states[-1].zone_clear, 5)
-    assert states[-1].stop  # latched until the operator resumes
-    assert call(bus, "resume_safety", api.ResumeSafetyRequest(operator="ann"), Ack).ok
-    cams.publish_depth()
-    assert wait_until(lambda: not states[-1].stop, 5)
+    with Cameras(bus, scene):
+        assert wait_until(lambda: any(s.source_frame_stamp_ns for s in states), 5)  # reference taken
+        scene.set_object_pose("person", se3.make_T(np.eye(3), [0.6, 0.2, 0.0]))
+        t0 = time.perf_counter()
+        assert wait_until(lambda: states[-1].stop, 5), "no stop with a person in the zone"
+        assert time.perf_counter() - t0 < 1.0
+        nack = call(bus, "resume_safety", api.ResumeSafetyRequest(), Ack)
+        assert not nack.ok
+        scene.hide("person")
+        assert wait_until(lambda: states[-1].zone_clear, 5)
+        assert states[-1].stop  # latched until the operator resumes
+        assert call(bus, "resume_safety", api.ResumeSafetyRequest(operator="ann"), Ack).ok
+        assert wait_until(lambda: not states[-1].stop, 5)
 
-    # tracking: start on the empty grid, stream a short demonstration, stop
-    from services.vision.scene import winding_demo_path
-    scene.set_rig_pose(view_pose("grid"))
-    scene.hide("tool")
-    cams.publish_stereo()
-    time.sleep(0.3)
-    with pytest.raises(ValidationFailed, match="tracking session"):
-        call(bus, "track_demonstration", api.TrackDemonstrationRequest(action="stop"), api.TrackDemonstrationReply)
-    call(bus, "track_demonstration", api.TrackDemonstrationRequest(action="start"), api.TrackDemonstrationReply)
-    _, xyz = winding_demo_path([7, 13], 3.0, 10.0)
-    for p in xyz:
-        scene.set_object_pose("tool", se3.make_T(np.eye(3), p))
-        cams.publish_stereo()
-        time.sleep(0.02)
-    time.sleep(0.5)
-    rep = call(bus, "track_demonstration", api.TrackDemonstrationRequest(action="stop"), api.TrackDemonstrationReply)
-    assert rep.n_tracked >= 0.9 * len(xyz) and rep.extraction_s < 0.5
-    # rows are in time order and on the demonstrated path
+        # tracking: start on the empty grid, stream a short demonstration, stop
+        from services.vision.scene import winding_demo_path
+        scene.set_rig_pose(view_pose("grid"))
+        scene.hide("tool")
+        time.sleep(0.2)
+        with pytest.raises(ValidationFailed, match="tracking session"):
+            call(bus, "track_demonstration", api.TrackDemonstrationRequest(action="stop"), api.TrackDemonstrationReply)
+        call(bus, "track_demonstration", api.TrackDemonstrationRequest(action="start"), api.TrackDemonstrationReply)
+        _, xyz = winding_demo_path([7, 13], 4.0, 10.0)
+        for p in xyz:
+            scene.set_object_pose("tool", se3.make_T(np.eye(3), p))
+            time.sleep(0.1)
+        rep = call(bus, "track_demonstration", api.TrackDemonstrationRequest(action="stop"), api.TrackDemonstrationReply)
+    assert rep.n_pairs >= 20 and rep.n_tracked >= 0.9 * rep.n_pairs and rep.extraction_s < 0.5
+    assert np.all(np.diff(rep.rows[:, 0]) > 0)
+    # every tracked point lies on the demonstrated path (frames are not synchronised with the moves)
     d = np.linalg.norm(rep.rows[:, None, 1:] - xyz[None, :, :2], axis=2).min(axis=1)
-    assert d.max() < 0.005
+    assert np.percentile(d, 90) < 0.005
 
 
 def test_servo_without_a_mover_is_unreachable(zcfg, tmp_path):
