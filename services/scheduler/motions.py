@@ -7,12 +7,13 @@ DeviceError naming the motion otherwise.
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
 
 from services.scheduler.context import JobContext
-from shared.errors import DeviceError
+from shared.errors import DeviceError, SafetyStop
 from shared.messages import ArmState, keys
 
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z pointing down, x along world x
@@ -45,11 +46,34 @@ def yaw_of(T: np.ndarray) -> float:
     return float(np.arctan2(T[1, 0], T[0, 0]))
 
 
-def execute(ctx: JobContext, plan_id: str, what: str, speed: float = 1.0) -> dict[str, Any]:
+def require_normal(ctx: JobContext, what: str) -> ArmState:
+    """The arm's state, or SafetyStop (the runner pauses the job) if it is in a protective/safety stop."""
+    st = arm_state(ctx)
+    if st.safety_mode != "normal":
+        raise SafetyStop(f"{what}: the arm is in {st.safety_mode.replace('_', ' ')}")
+    return st
+
+
+def execute(ctx: JobContext, plan_id: str, what: str, speed: float = 1.0,
+            q_end: Any = None, tol_rad: float = 0.02) -> dict[str, Any]:
+    """Execute a plan; check that the arm got to its end (a stopped arm ignores the servo stream)."""
+    require_normal(ctx, what)
     rep = ctx.call("planning", "execute", timeout=600, plan_id=plan_id, speed_scale=speed)
     if not rep.completed:
         ctx.check_safety()
         raise DeviceError(f"{what}: execution stopped after {rep.samples_sent} samples ({rep.duration_s:.1f} s)")
+    if q_end is not None:
+        deadline = time.monotonic() + 2.0
+        while True:
+            st = arm_state(ctx)
+            err = max(abs(a - b) for a, b in zip(st.q[:6], q_end))
+            if err <= tol_rad:
+                break
+            if st.safety_mode != "normal":
+                raise SafetyStop(f"{what}: the arm stopped ({st.safety_mode.replace('_', ' ')})")
+            if time.monotonic() > deadline:
+                raise DeviceError(f"{what}: the arm is {err:.3f} rad from the end of the motion after it was sent")
+            time.sleep(0.05)
     return {"duration_s": rep.duration_s}
 
 
@@ -62,19 +86,31 @@ def move_to(ctx: JobContext, T: np.ndarray, what: str, *, tool: str | None = Non
     if tool is not None:
         fields["tool"] = tool
     tr = ctx.call("planning", "plan", timeout=60, **fields).trajectory
-    out = execute(ctx, tr.plan_id, what, speed)
+    out = execute(ctx, tr.plan_id, what, speed, q_end=np.asarray(tr.q)[-1])
     return {"planned_s": tr.planning_time_s, "motion_s": tr.duration_s, **out}
 
 
 def move_joints(ctx: JobContext, q: Any, what: str, speed: float = 1.0) -> dict[str, Any]:
     ctx.checkpoint()
     tr = ctx.call("planning", "plan", timeout=60, q_start=arm_q(ctx), q_goal=[float(v) for v in q]).trajectory
-    return {"motion_s": tr.duration_s, **execute(ctx, tr.plan_id, what, speed)}
+    return {"motion_s": tr.duration_s, **execute(ctx, tr.plan_id, what, speed, q_end=np.asarray(tr.q)[-1])}
+
+
+def home(ctx: JobContext, tol_rad: float = 0.02) -> dict[str, Any]:
+    """Move to the cell's home configuration (planned, collision-checked) unless already there."""
+    from shared.cell import load_cell
+
+    q_home = [float(v) for v in load_cell().home_q]
+    if max(abs(a - b) for a, b in zip(arm_q(ctx), q_home)) <= tol_rad:
+        return {"motion_s": 0.0}
+    return move_joints(ctx, q_home, "to the home configuration")
 
 
 def mount(ctx: JobContext, tool: str) -> dict[str, Any]:
-    """Fetch ``tool`` from the rack with the tool changer (no-op if it is mounted already)."""
+    """Fetch ``tool`` from the rack with the tool changer (from the home configuration: the changer's
+    rack moves are solved by IK seeded at the current joints, which is reliable from home)."""
     ctx.checkpoint()
+    home(ctx)
     st = ctx.call("toolchanger", "mount", timeout=120, tool=tool)
     if st.tool != tool or not st.locked:
         raise DeviceError(f"mounting {tool}: the tool changer reports tool={st.tool!r} locked={st.locked}")

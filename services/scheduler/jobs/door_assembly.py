@@ -37,6 +37,7 @@ from services.scheduler.jobs.base import Job, JobParams, Step
 from services.scheduler.jobs.common import call
 from shared.errors import DeviceError, NotFound
 
+MIN_ROI_PX = 40  # vision trains on regions of at least 32 x 32 px
 FLIP = np.diag([1.0, -1.0, -1.0, 1.0])  # a part's top-face frame (z up) -> the TCP touching it (z down)
 
 
@@ -100,7 +101,14 @@ class DoorAssemblyJob(Job):
         pts = corners @ world_T_part[:3, :3].T + world_T_part[:3, 3]
         from services.vision.stereo_model import roi_of_points
 
-        return [int(v) for v in roi_of_points(cell.cameras["left"], pts, margin_px=6)]
+        x, y, w, h = (int(v) for v in roi_of_points(cell.cameras["left"], pts, margin_px=6))
+        cam = cell.cameras["left"]
+        if w < MIN_ROI_PX or h < MIN_ROI_PX:  # a small part: a window around it (some of its tray shows)
+            cx, cy = x + w / 2, y + h / 2
+            w, h = max(w, MIN_ROI_PX), max(h, MIN_ROI_PX)
+            x = int(np.clip(round(cx - w / 2), 0, cam.width - w))
+            y = int(np.clip(round(cy - h / 2), 0, cam.height - h))
+        return [x, y, w, h]
 
     def _ref_file(self, ctx: JobContext, name: str):  # noqa: ANN202
         return ctx.data_dir / "vision_refs" / f"{name}.json"
@@ -129,6 +137,7 @@ class DoorAssemblyJob(Job):
         return {"new_episode": True, "sim_time_s": gt.sim_time_s}
 
     def locate(self, ctx: JobContext) -> dict[str, Any]:
+        motions.home(ctx)  # out of the cameras' view of the station
         out: dict[str, Any] = dict(ctx.checkpoint_data.get("located", {}))
         for name in (self.p.module, self.p.door):
             if name in out:
