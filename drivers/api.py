@@ -216,6 +216,29 @@ class SetObjectPoseRequest(Message):
     pose: Mat16
 
 
+class GetWireRequest(Message):
+    schema_name: ClassVar[str] = "flexcell.drivers.GetWireRequest"
+
+
+class WireWrap(Message):
+    schema_name: ClassVar[str] = "flexcell.drivers.WireWrap"
+    post: str = Field(description="pole_<k> or coil_frame_<motor>")
+    turns: float = Field(description="signed turns wound round it (positive counter-clockwise seen from above)")
+
+
+class GetWireReply(Message):
+    """Ground truth of the wire model (the tension sensor reports only tension and state)."""
+
+    schema_name: ClassVar[str] = "flexcell.drivers.GetWireReply"
+    tension_n: float
+    state: str
+    clamped: bool
+    wire_out_m: float
+    path_length_m: float
+    max_tension_n: float
+    wraps: list[WireWrap]
+
+
 class ModulePinOffsetsRequest(Message):
     schema_name: ClassVar[str] = "flexcell.drivers.ModulePinOffsetsRequest"
 
@@ -323,6 +346,7 @@ RPC_METHODS: dict[str, tuple[type[Message], type[Message]]] = {
     "set_arm_q": (SetArmQRequest, Ack),
     "set_object_pose": (SetObjectPoseRequest, Ack),
     "module_pin_offsets": (ModulePinOffsetsRequest, ModulePinOffsetsReply),
+    "get_wire": (GetWireRequest, GetWireReply),
     # operator
     "demonstrate": (DemonstrateRequest, DemonstrateReply),
     "demonstrate_winding": (DemonstrateWindingRequest, DemonstrateWindingReply),

@@ -38,6 +38,8 @@ from drivers.api import (
     FreedriveRequest,
     GetGroundTruthRequest,
     GetStateRequest,
+    GetWireReply,
+    GetWireRequest,
     GrabRequest,
     GroundTruthReply,
     LockRequest,
@@ -63,6 +65,7 @@ from drivers.api import (
     UnlockRequest,
     UnmountRequest,
     VacuumRequest,
+    WireWrap,
     ZeroReply,
     ZeroRequest,
 )
@@ -460,6 +463,14 @@ class DriverNode:
                 height = 1000.0 * float(rel[2, 3] - d.door_T_module_mount[2, 3])
                 return ModulePinOffsetsReply(offsets_mm=offs, height_mm=height, mounted=w.tools.module_mounted)
 
+        def wire(_: GetWireRequest) -> GetWireReply:
+            with w.lock:
+                st = w.wire.status()
+                return GetWireReply(tension_n=st.tension_n, state=st.state, clamped=st.clamped,
+                                    wire_out_m=st.wire_out_m, path_length_m=st.path_length_m,
+                                    max_tension_n=w.wire.max_tension,
+                                    wraps=[WireWrap(post=p, turns=t) for p, t in st.wraps])
+
         sim = "sim"
         self._rpc(sim, "randomize_episode", RandomizeEpisodeRequest, randomize)
         self._rpc(sim, "get_ground_truth", GetGroundTruthRequest, lambda r: truth())
@@ -467,6 +478,7 @@ class DriverNode:
         self._rpc(sim, "set_arm_q", SetArmQRequest, set_q)
         self._rpc(sim, "set_object_pose", SetObjectPoseRequest, set_pose)
         self._rpc(sim, "module_pin_offsets", ModulePinOffsetsRequest, pins)
+        self._rpc(sim, "get_wire", GetWireRequest, wire)
         if "arm" in self.kinds.values():
             from drivers.sim.operator import Operator
 

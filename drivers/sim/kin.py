@@ -57,3 +57,13 @@ class ArmKinematics:
             q = np.clip(pin.integrate(self.model, q, dq), self.lower, self.upper)
         raise NotConverged(f"IK did not converge to the flange pose within {iters} iterations "
                            f"(residual {np.linalg.norm(err):.2e})")
+
+    def ik_near(self, world_T_flange: np.ndarray, q0: np.ndarray, home: np.ndarray) -> np.ndarray:
+        """IK seeded at ``q0``, else at ``home`` turned towards the target (far moves need a better seed)."""
+        try:
+            return self.ik(world_T_flange, q0)
+        except NotConverged:
+            p = self.base_T_world @ np.asarray(world_T_flange)[:, 3]
+            seed = np.asarray(home, dtype=float).copy()
+            seed[0] = np.arctan2(p[1], p[0])
+            return self.ik(world_T_flange, seed, iters=400)

@@ -27,7 +27,7 @@ def go_to(world: World, arm: Arm, world_T_flange: np.ndarray, duration: float = 
     """Move the flange to ``world_T_flange`` in ``duration`` s; returns the goal joint positions."""
     kin = kin or ArmKinematics(world.cell)
     q0 = arm.read_state().q
-    q = kin.ik(world_T_flange, q0)
+    q = kin.ik_near(world_T_flange, q0, world.cell.home_q)
     arm.move_joints([duration], [q])
     if step:
         world.advance(duration + settle)

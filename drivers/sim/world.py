@@ -184,15 +184,29 @@ class World:
 
     # ---------------------------------------------------------------------------------------------- wire
     def _wire_posts(self) -> list[Post]:
+        """What the wire can wrap round: the 25 poles, and the coil frames (wherever they are, e.g. on the
+        winding stage; a frame's post radius is the mean of its half width and half depth)."""
         g = self.cell.peg_grid
         posts = [Post(f"pole_{k}", g.pole_xy(k), g.peg_radius, g.plane_z, g.plane_z - g.peg_height)
                  for k in range(1, g.n_poles + 1)]
+        self._coil_posts: list[tuple[int, Post, float]] = []
+        for name, motor in self.cell.winding.motors.items():
+            size = motor.coil_size
+            body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, f"coil_frame_{name}")
+            post = Post(f"coil_frame_{name}", np.zeros(2), float(0.5 * (size[0] + size[1])), 0.0, 0.0)
+            self._coil_posts.append((body, post, float(size[2])))
+            posts.append(post)
         return posts
 
     def nozzle_tip(self) -> np.ndarray:
         return self.data.site_xpos[self._nozzle_site].copy()
 
     def _wire_step(self) -> None:
+        if self.wire.clamp_point is not None:
+            for body, post, half in self._coil_posts:  # coil frames move (hub -> stage -> stator)
+                p = self.data.xpos[body]
+                post.xy = p[:2].copy()
+                post.top_z, post.bottom_z = float(p[2] + half), float(p[2] - half)
         self.wire.update(self.data.site_xpos[self._nozzle_site], self.dt)
 
     def wire_clamp(self, point: np.ndarray | None = None) -> None:
