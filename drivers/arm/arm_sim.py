@@ -68,6 +68,8 @@ class SimArm(Arm):
         with w.lock:
             T = w.cell.base_T_world @ w.tools.flange_pose()
             mode = {"trajectory": "moving", "braking": "moving", "servo": "moving"}.get(self._mode, self._mode)
+            if self._pending_freedrive is not None:  # commanded, applied at the next physics step
+                mode = "freedrive" if self._pending_freedrive else "idle"
             return ArmStateData(q=w.arm.q(), dq=w.arm.dq(), tau=w.arm.tau(), tcp_pose=T, robot_mode=mode,
                                 safety_mode="normal", speed_scaling=1.0, tool=w.tools.mounted, time_s=w.time)
 
