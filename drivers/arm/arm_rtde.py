@@ -320,10 +320,15 @@ class RtdeArm(Arm):
                    "the robot to hold the idle command")
         self._token = secrets.randbelow(2**31 - 1) + 1
         o = self.options
+        n_msgs = len(self.messages)
         self._send_script(control_script(self.features.rate_hz, o["lookahead_s"], o["gain"], self._token))
-        self._wait(lambda: self._value(f"output_int_register_{INT_REG + 1}") == self._token
-                   and self._value("runtime_state") == rp.RuntimeState.PLAYING, None,
-                   f"the control program to start on {self.host} (script port {o['script_port']})")
+        try:
+            self._wait(lambda: self._value(f"output_int_register_{INT_REG + 1}") == self._token
+                       and self._value("runtime_state") == rp.RuntimeState.PLAYING, None,
+                       f"the control program to start on {self.host} (script port {o['script_port']})")
+        except DeviceError as exc:
+            said = [f"[{m.source}] {m.message}" for m in list(self.messages)[n_msgs:]]
+            raise DeviceError(f"{exc}; the robot said: {said}" if said else str(exc)) from exc
 
     def _send_script(self, text: str) -> None:
         s = _open(self.host, self.options["script_port"], self.timeout_s, f"{self.address}: script interface")

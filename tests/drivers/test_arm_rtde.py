@@ -183,7 +183,7 @@ def test_freedrive_follows_the_hand(arm: RtdeArm, emu: UrEmulator) -> None:
 
 
 def test_robot_protective_stop_is_reported_and_reset_via_dashboard() -> None:
-    with UrEmulator(unlock_delay_s=1.0) as emu, RtdeArm(emu.address) as arm:
+    with UrEmulator(unlock_delay_s=0.6) as emu, RtdeArm(emu.address) as arm:
         q0 = arm.read_state().q
         arm.move_joints([2.0], [q0 + 0.2])
         time.sleep(0.3)
@@ -196,14 +196,14 @@ def test_robot_protective_stop_is_reported_and_reset_via_dashboard() -> None:
             arm.move_joints([1.0], [q0])
         assert any("Protective stop" in m.message for m in arm.messages)
         t = time.monotonic()
-        arm.reset_protective_stop()  # the controller refuses the unlock for 1 s: the backend retries
+        arm.reset_protective_stop()  # the controller refuses the unlock for 0.6 s: the backend retries
         assert time.monotonic() - t > 0.2
         replies = [r for c, r in emu.dashboard_log if c == "unlock protective stop"]
         assert replies[0].startswith("Cannot unlock") and replies[-1] == "Protective stop releasing"
         assert ("close safety popup", "closing safety popup") in emu.dashboard_log
         assert arm.read_state().safety_mode == "normal" and emu.scripts.count("flexcell_control") == 2
-        dur = arm.move_joints([1.0], [q0])
-        time.sleep(dur + 0.3)
+        arm.movej(q0, a=6.0, v=2.0)
+        arm.wait_until_idle(3.0)
         assert np.abs(arm.read_state().q - q0).max() < 2e-3
 
 
@@ -405,3 +405,12 @@ def test_connect_to_a_robot_already_in_protective_stop(emu: UrEmulator) -> None:
         arm.reset_protective_stop()
         assert arm.read_state().safety_mode == "normal" and emu.scripts == ["flexcell_control"]
         arm.servo(arm.read_state().q)
+
+
+def test_a_program_the_robot_rejects_fails_connect_with_its_message(emu: UrEmulator,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    from drivers.arm import arm_rtde
+
+    monkeypatch.setattr(arm_rtde, "control_script", lambda *a: "def broken():\n  popup(1)\nend\n")
+    with pytest.raises(DeviceError, match=r"control program to start.*compile error.*popup"):
+        RtdeArm(emu.address, timeout_s=0.5).connect()
