@@ -25,9 +25,12 @@ def sched(tmp_path: Path) -> Scheduler:
 
 @pytest.mark.parametrize("kind, params, match", [
     ("winding_industrial", {"motor": "M9"}, r"unknown motor type 'M9'; expected one of \['M1', 'M2'"),
-    ("winding_industrial", {"coil": {**COIL, "turns": -5}}, r"coil.turns: Input should be greater than 0"),
-    ("winding_industrial", {"coil": {**COIL, "tension_min_n": 6, "tension_max_n": 2}}, r"tension range inverted"),
+    ("winding_industrial", {"coil": {**COIL, "turns": -5}, "frame": "M3"}, r"coil.turns: Input should be greater than 0"),
+    ("winding_industrial", {"coil": {**COIL, "tension_min_n": 6, "tension_max_n": 2}, "frame": "M3"},
+     r"tension range inverted"),
     ("winding_industrial", {}, r"expected a motor type"),
+    ("winding_industrial", {"coil": COIL}, r"need the hub frame"),
+    ("winding_industrial", {"motor": "M3", "nozzle_speed_mps": 0}, r"nozzle_speed_mps: Input should be greater"),
     ("winding_industrial", {"motor": "M3", "speed": 3}, r"speed: Extra inputs are not permitted"),
     ("stator", {"motor": "m3"}, r"unknown motor type 'm3'.*did you mean 'M3'"),
     ("stator", {"motor": "M3", "coils": 0}, r"coils: Input should be greater than or equal to 1"),
@@ -55,7 +58,7 @@ def test_unknown_kind_suggests(sched: Scheduler) -> None:
 
 
 def test_good_params_give_ordered_steps(sched: Scheduler) -> None:
-    ids = sched.submit("winding_industrial", {"coil": COIL, "slot": 3})
+    ids = sched.submit("winding_industrial", {"coil": COIL, "frame": "M3", "slot": 3})
     job = sched.queue.get(ids[0])
     assert [s.name for s in job.steps] == ["pick_frame", "place_on_stage", "clamp_wire", "wind", "cut", "inspect",
                                            "place_in_stator"]

@@ -1,43 +1,60 @@
 """``winding_industrial`` (Sec. 4.1.3): wind one coil of a motor type (Table 1) or of explicit parameters.
 
 Steps:
-1. ``pick_frame``      the coil frame of the right size from the hub (vacuum gripper).
-2. ``place_on_stage``  onto the adjustable winding stage (height set for the frame).
-3. ``clamp_wire``      the nozzle's wire end clamped to the stage.
-4. ``wind``            planning.plan_winding for the coil's turns and layers, executed with closed-loop
-                       tension control (the tension reading adjusts the motion to stay in range); the
-                       arm's TCP stream and the tension stream are recorded during it and saved under the
-                       data directory (``coils/job<id>.npz``) for the inspection.
+1. ``pick_frame``      the vacuum gripper picks the coil frame of the right size from the hub (a fixture:
+                       slot poses from the cell description). In the simulated cell the hub holds one frame
+                       per size, so a frame already used is put back on its slot first (the operator
+                       restocking the hub: sim.set_object_pose).
+2. ``place_on_stage``  onto the winding stage, suction off, retract.
+3. ``clamp_wire``      the winding nozzle mounted, moved to the first turn's start beside the frame, the
+                       wire's free end clamped there (no slack between clamp and nozzle).
+4. ``wind``            planning.coil_layout gives the turn/layer layout and the tool path in the coil frame
+                       (x across the tooth, y along the depth, z along the winding height); placed on the
+                       stage, solved by the analytic UR IK (services.planning.ik_ur) sample by sample, timed
+                       at the nominal nozzle speed and played on the arm's servo stream with closed-loop
+                       tension control (services/scheduler/tension_control.py). The arm's joint stream is
+                       recorded and turned into the nozzle path (forward kinematics) for the inspection.
 5. ``cut``             the wire cut at the stage.
-6. ``inspect``         quality.inspect_coil on the recorded path and tension: turns, tension in range and
-                       peaks, round distribution, CFF (verdict stored and published by quality).
-7. ``place_in_stator`` the wound coil into the stator slot (the next empty one, or ``slot``).
+6. ``inspect``         quality.inspect_coil on the wound path and tension trace: turns, tension in range and
+                       peaks, round distribution, CFF (the verdict is stored and published by quality).
+7. ``place_in_stator`` the vacuum gripper takes the wound coil to its stator slot.
+
+The tension range is the coil's (shared.motors) unless the cell's spool holds a thinner wire that breaks
+below it: then the cell wire's default range is used, and the result says so.
 
 ``stator`` is the batch kind: one ``winding_industrial`` job per coil (slot) of a stator.
 """
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
+from services.scheduler import motions
 from services.scheduler.context import JobContext
 from services.scheduler.jobs.base import Job, JobParams, Step
-from services.scheduler.jobs.common import CoilParams, call, check_motor, coils_per_stator, reply_dict
-from shared.errors import DeviceError as _NoTrace
-from shared.messages import ArmState, TensionReading, keys
+from services.scheduler.jobs.common import CoilParams, call, check_motor, coils_per_stator
+from shared.errors import DeviceError, ValidationFailed
+from shared.messages import ArmState, keys
+
+FLIP = np.diag([1.0, -1.0, -1.0, 1.0])
+NOZZLE = "winding_nozzle"
 
 
 class WindingIndustrialParams(JobParams):
     motor: str | None = Field(default=None, description="motor type of Table 1 (M1..M5)")
     coil: CoilParams | None = Field(default=None, description="explicit coil parameters instead of a motor type")
-    slot: int | None = Field(default=None, ge=0, le=99, description="stator slot (0-based); default: next empty")
+    frame: str | None = Field(default=None, description="hub frame size to wind on (M1..M5); default: the motor's")
+    slot: int | None = Field(default=None, ge=0, le=99, description="stator slot (0-based); default: 0")
     stator_id: str = Field(default="stator-1", pattern=r"^[A-Za-z0-9_\-]+$")
     batch: str | None = None
+    nozzle_speed_mps: float = Field(default=0.06, gt=0, le=0.5, description="nominal nozzle speed while winding")
+    place: bool = Field(default=True, description="place the wound coil in the stator")
 
-    @field_validator("motor")
+    @field_validator("motor", "frame")
     @classmethod
     def _motor(cls, v: str | None) -> str | None:
         return None if v is None else check_motor(v)
@@ -46,6 +63,8 @@ class WindingIndustrialParams(JobParams):
     def _one(self) -> "WindingIndustrialParams":
         if self.motor is None and self.coil is None:
             raise ValueError("expected a motor type (motor = 'M1'..'M5') or explicit coil parameters (coil = {...})")
+        if self.motor is None and self.frame is None:
+            raise ValueError("explicit coil parameters need the hub frame to wind on (frame = 'M1'..'M5')")
         return self
 
     def coil_params(self) -> CoilParams:
@@ -54,6 +73,10 @@ class WindingIndustrialParams(JobParams):
         from services.scheduler.jobs.common import coil_for_motor
 
         return coil_for_motor(self.motor or "")
+
+    @property
+    def frame_name(self) -> str:
+        return self.frame or self.motor or ""
 
 
 class WindingIndustrialJob(Job):
@@ -70,63 +93,180 @@ class WindingIndustrialJob(Job):
                 Step("clamp_wire", self.clamp_wire), Step("wind", self.wind), Step("cut", self.cut),
                 Step("inspect", self.inspect), Step("place_in_stator", self.place_in_stator)]
 
-    def _coil_fields(self) -> dict[str, Any]:
-        return {"motor": self.p.motor, "coil": self.p.coil_params().model_dump()}
+    # ------------------------------------------------------------------------------------------ geometry
+
+    @staticmethod
+    def _cell():  # noqa: ANN205
+        from shared.cell import load_cell
+
+        return load_cell()
+
+    def _frame_half(self) -> np.ndarray:
+        return self._cell().winding.motors[self.p.frame_name].coil_size
+
+    def _hub_top(self) -> np.ndarray:
+        """World pose of the top face of the frame on its hub slot (z up)."""
+        T = self._cell().winding.coil_slots[self.p.frame_name].copy()
+        T[:3, 3] += T[:3, :3] @ [0.0, 0.0, 2.0 * self._frame_half()[2]]
+        return T
+
+    def _stage_top(self) -> np.ndarray:
+        T = self._cell().winding.stage_pose.copy()
+        T[:3, 3] += T[:3, :3] @ [0.0, 0.0, 2.0 * self._frame_half()[2]]
+        return T
+
+    def _coil_frame(self) -> np.ndarray:
+        """world_T_coil: the coil frame on the stage (z up from the stage top: the winding height)."""
+        return self._cell().winding.stage_pose.copy()
+
+    def _tension_range(self) -> tuple[float, float, str]:
+        coil = self.p.coil_params()
+        wire = self._cell().wire
+        if coil.tension_max_n < wire.breaking_load_n:
+            return coil.tension_min_n, coil.tension_max_n, "the coil's range"
+        lo, hi = wire.default_range_n
+        return float(lo), float(hi), (f"the coil asks {coil.tension_min_n:.1f}-{coil.tension_max_n:.1f} N, above what "
+                                      f"the cell's {wire.diameter_mm} mm wire holds (breaks at {wire.breaking_load_n} "
+                                      f"N): wound at the cell wire's range")
+
+    def _pick_place(self, ctx: JobContext, top_from: np.ndarray, top_to: np.ndarray, what: str) -> dict[str, Any]:
+        touch = top_from @ FLIP
+        touch[2, 3] -= 0.002
+        motions.move_to(ctx, touch, f"{what}: approach", approach_m=0.10)
+        st = motions.vacuum(ctx, True, wait_s=0.5)
+        if not st.part_held:
+            raise DeviceError(f"{what}: suction holds nothing (vacuum level {st.vacuum_level:.2f})")
+        up = touch.copy()
+        up[2, 3] += 0.12
+        motions.move_to(ctx, up, f"{what}: lift", speed=0.5)
+        put = top_to @ FLIP
+        put[2, 3] += 0.001
+        motions.move_to(ctx, put, f"{what}: put down", approach_m=0.08, speed=0.5)
+        motions.vacuum(ctx, False, wait_s=0.3)
+        away = put.copy()
+        away[2, 3] += 0.10
+        motions.move_to(ctx, away, f"{what}: retract", speed=0.5)
+        return {"vacuum_level": float(st.vacuum_level)}
+
+    # -------------------------------------------------------------------------------------------- steps
 
     def pick_frame(self, ctx: JobContext) -> dict[str, Any]:
-        return reply_dict(call(ctx, "planning", "pick_coil_frame", timeout=120, **self._coil_fields()))
+        t0 = motions.sim_time(ctx)
+        ctx.save_checkpoint({"t0_sim": ctx.checkpoint_data.get("t0_sim", t0), "t0_wall": time.time()})
+        restocked = False
+        name = f"coil_frame_{self.p.frame_name}"
+        try:
+            gt = motions.ground_truth(ctx)
+            hub = self._hub_top()
+            if name in gt.poses and np.linalg.norm(motions.mat(gt.poses[name])[:2, 3] - hub[:2, 3]) > 0.01:
+                body = self._cell().winding.coil_slots[self.p.frame_name].copy()
+                body[2, 3] += self._frame_half()[2]
+                call(ctx, "sim", "set_object_pose", timeout=10, name=name, pose=body.reshape(-1).tolist())
+                restocked = True
+        except DeviceError:
+            raise
+        except Exception:  # noqa: BLE001 - a real cell has no ground truth: its hub is restocked by people
+            pass
+        motions.mount(ctx, "vacuum_gripper")
+        return {"frame": self.p.frame_name, "restocked": restocked, "sim_t0": t0}
 
     def place_on_stage(self, ctx: JobContext) -> dict[str, Any]:
-        return reply_dict(call(ctx, "planning", "place_on_stage", timeout=120, **self._coil_fields()))
+        return self._pick_place(ctx, self._hub_top(), self._stage_top(), "coil frame to the stage")
+
+    def _layout(self, ctx: JobContext) -> Any:
+        c = self.p.coil_params()
+        return call(ctx, "planning", "coil_layout", timeout=60, height=c.height_mm / 1e3, width=c.width_mm / 1e3,
+                    depth=c.depth_mm / 1e3, tooth_width=(c.tooth_width_mm or 0.5 * c.depth_mm) / 1e3,
+                    turns=c.turns, wire_diameter=c.wire_diameter_mm / 1e3, samples_per_turn=48)
+
+    def _world_path(self, layout: Any) -> np.ndarray:
+        W = self._coil_frame()
+        p = np.asarray(layout.path, dtype=float)
+        return p @ W[:3, :3].T + W[:3, 3]
 
     def clamp_wire(self, ctx: JobContext) -> dict[str, Any]:
-        return reply_dict(call(ctx, "toolchanger", "clamp_wire", timeout=30))
+        motions.mount(ctx, NOZZLE)
+        start = self._world_path(self._layout(ctx))[0]
+        motions.move_to(ctx, motions.down_at(start), "nozzle to the first turn", approach_m=0.06, speed=0.5)
+        call(ctx, "toolchanger", "clamp_wire", timeout=30)
+        return {"clamp_at": [float(v) for v in start]}
 
     def wind(self, ctx: JobContext) -> dict[str, Any]:
-        coil = self.p.coil_params()
-        plan = reply_dict(call(ctx, "planning", "plan_winding", timeout=120, **self._coil_fields()))
-        with ctx.clients.record(keys.arm_state(ctx.clients.cell), ArmState) as arm, \
-                ctx.clients.record(keys.tension(ctx.clients.cell), TensionReading) as tension:
-            ex = reply_dict(call(ctx, "planning", "execute_winding", timeout=1800, plan_id=plan.get("plan_id"),
-                                 tension_min_n=coil.tension_min_n, tension_max_n=coil.tension_max_n))
-        if len(arm) < 3 or len(tension) < 2:
-            raise _NoTrace(f"recorded {len(arm)} arm states and {len(tension)} tension readings during the "
-                           "winding; the inspection needs the arm and tension streams")
-        tcp = np.array([m.tcp_pose[:3] for m in arm])
-        t_arm = np.array([m.stamp_ns for m in arm], dtype=float) * 1e-9
-        t_ten = np.array([m.stamp_ns for m in tension], dtype=float) * 1e-9
-        f = np.array([m.tension_n for m in tension])
-        frame_T_base = np.asarray(plan.get("coil_T_base") or np.eye(4).tolist(), dtype=float).reshape(4, 4)
-        path = (frame_T_base[:3, :3] @ tcp.T).T + frame_T_base[:3, 3]
+        from services.planning.ik_ur import UrAnalyticIK
+        from services.planning.kinematics import Kinematics
+
+        cell = self._cell()
+        layout = self._layout(ctx)
+        pts = self._world_path(layout)
+        kin = Kinematics(world_T_base=cell.robot_base)
+        ik = UrAnalyticIK(kin)
+        tcp = cell.tools[NOZZLE].flange_T_tcp
+        q = [np.asarray(motions.arm_q(ctx))]
+        for x in pts:
+            qi = ik.solve_world(motions.down_at(x), q[-1], tcp)
+            if np.max(np.abs(qi - q[-1])) > 0.2:
+                raise DeviceError(f"the coil path needs a joint jump of {np.max(np.abs(qi - q[-1])):.2f} rad near "
+                                  f"{np.round(x, 4).tolist()}")
+            q.append(qi)
+        qs = np.array(q)
+        seg = np.r_[0.0, np.linalg.norm(np.diff(np.vstack([kin.fk_world(qs[0], tcp)[:3, 3], pts]), axis=0), axis=1)]
+        t = np.cumsum(seg) / self.p.nozzle_speed_mps
+        lo, hi, why = self._tension_range()
+        with ctx.clients.record(keys.arm_state(ctx.clients.cell), ArmState) as states:
+            out = motions.wind(ctx, t, qs, lo, hi, "coil winding")
+        if len(states) < 10:
+            raise DeviceError(f"recorded {len(states)} arm states during the winding; expected the arm's stream")
+        W_inv = np.linalg.inv(self._coil_frame())
+        nozzle = np.array([kin.fk_world(np.asarray(m.q[:6]), tcp)[:3, 3] for m in states])
+        path = nozzle @ W_inv[:3, :3].T + W_inv[:3, 3]
         out_dir = ctx.data_dir / "coils"
         out_dir.mkdir(parents=True, exist_ok=True)
-        trace_file = out_dir / f"job{ctx.job_id}.npz"
-        np.savez_compressed(trace_file, path=path, t_arm=t_arm - t_ten[0], t=t_ten - t_ten[0], tension=f)
-        return {"trace": str(trace_file), "samples": len(f), "plan": {k: v for k, v in plan.items() if k != "path"},
-                **{k: v for k, v in ex.items() if isinstance(v, (int, float, str, bool))}}
+        trace = out_dir / f"job{ctx.job_id}.npz"
+        np.savez_compressed(trace, path=path, t=out.pop("trace_t"), tension=out.pop("trace_f"))
+        return {**out, "trace": str(trace), "tension_range_n": [lo, hi], "tension_note": why,
+                "planned_cff": float(layout.cff), "layers": int(layout.layers), "path_samples": int(len(pts))}
 
     def cut(self, ctx: JobContext) -> dict[str, Any]:
-        return reply_dict(call(ctx, "toolchanger", "cut_wire", timeout=30))
+        call(ctx, "toolchanger", "cut_wire", timeout=30)
+        up = motions.down_at(np.asarray(ctx.results["clamp_wire"]["clamp_at"]) + [0.0, 0.0, 0.08])
+        motions.move_to(ctx, up, "nozzle away from the coil", speed=0.5)
+        return {"cut": True}
 
     def inspect(self, ctx: JobContext) -> dict[str, Any]:
         coil = self.p.coil_params()
         tr = np.load(ctx.results["wind"]["trace"])
-        spec = coil.quality_spec()
-        cycle_s = sum(float(r.get("sim_s", r.get("step_s", 0.0))) for r in ctx.results.values())
-        rep = call(ctx, "quality", "inspect_coil", item_id=f"{self.p.stator_id}-slot{self.p.slot}-job{ctx.job_id}",
+        lo, hi = ctx.results["wind"]["tension_range_n"]
+        spec = {**coil.quality_spec(), "tension_min_n": lo, "tension_max_n": hi}
+        t0 = ctx.results["pick_frame"].get("sim_t0")
+        now = motions.sim_time(ctx)
+        cycle_s = (now - t0) if (t0 is not None and now is not None) else \
+            sum(float(r.get("step_s", 0.0)) for r in ctx.results.values())
+        rep = call(ctx, "quality", "inspect_coil", item_id=f"{self.p.stator_id}-slot{self.p.slot or 0}-job{ctx.job_id}",
                    batch=self.p.batch or self.p.stator_id, spec=spec, path=tr["path"], t=tr["t"], tension=tr["tension"],
                    extra={"cycle_s": cycle_s, "motor": self.p.motor, "job_id": ctx.job_id})
-        return reply_dict(rep)
+        return {"passed": rep.passed, "reasons": rep.reasons, "metrics": rep.metrics, "cycle_s": cycle_s}
 
     def place_in_stator(self, ctx: JobContext) -> dict[str, Any]:
-        return reply_dict(call(ctx, "planning", "place_in_stator", timeout=120, slot=self.p.slot,
-                               stator_id=self.p.stator_id))
+        if not self.p.place:
+            return {"placed": False}
+        cell = self._cell()
+        slots = cell.winding.stator_slots
+        k = self.p.slot or 0
+        if k >= len(slots):
+            raise ValidationFailed(f"stator slot {k} does not exist: the cell's stator has {len(slots)} slots")
+        motions.mount(ctx, "vacuum_gripper")
+        slot = slots[k].copy()
+        slot[:3, 3] += [0.0, 0.0, 2.0 * self._frame_half()[2]]
+        out = self._pick_place(ctx, self._stage_top(), slot, f"coil to stator slot {k}")
+        motions.home(ctx)
+        return {"placed": True, "slot": k, **out}
 
     def summarize(self, results: dict[str, dict[str, Any]]) -> dict[str, Any]:
         ins = results.get("inspect", {})
         m = ins.get("metrics", {})
         return {"passed": ins.get("passed"), "reasons": ins.get("reasons", []), "turns": m.get("turns"),
-                "cff": m.get("cff"), "tension_in_range": m.get("tension_in_range"), "slot": self.p.slot}
+                "cff": m.get("cff"), "tension_in_range": m.get("tension_in_range"), "slot": self.p.slot,
+                "cycle_s": ins.get("cycle_s")}
 
 
 class StatorParams(JobParams):
