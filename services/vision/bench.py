@@ -11,6 +11,9 @@ All on the MuJoCo test scene (``services.vision.scene``), single-threaded BLAS (
 - ``safety_stop_p99_ms``: from publishing the first depth frame with the person inside the zone to the
   "arm" subscriber receiving ``SafetyState(stop=True)``, through a real router on loopback and the
   service's own handlers; p99 over repeated walk-ins.
+- ``safety_frame_to_arm_stop_p99_ms``: the same through the real processes of the simulated cell (drivers
+  with the arm and the depth camera, vision): from the deciding depth frame's stamp to the arm's
+  protective stop seen on the bus.
 """
 
 from __future__ import annotations
@@ -108,6 +111,8 @@ def bench_safety(scene: VisionScene, walks: int) -> Figure:
                 Bus.open(cfg, cell="bench", process="arm") as abus:
             svc = VisionService(vbus, __import__("pathlib").Path(tmp), {"stereo": ["left", "right"], "depth": "depth"},
                                 Zone(np.zeros(2), 0.9), logging.getLogger("bench"))
+            worker_stop = threading.Event()
+            svc.start_worker(worker_stop)
             wire(vbus, svc)
             got = threading.Event()
             stop_seen: dict[str, float] = {}
@@ -157,11 +162,83 @@ def bench_safety(scene: VisionScene, walks: int) -> Figure:
                         break
                 if t_first is not None and got.is_set():
                     lat.append(max(stop_seen["t"] - t_first, 0.0) * 1e3)
+            worker_stop.set()
             scene.reset()
     p99 = float(np.percentile(lat, 99)) if lat else float("nan")
     return Figure(p99, "ms", goal="p99 < 100 ms",
                   notes={"walks": walks, "measured": len(lat), "median_ms": float(np.median(lat)) if lat else None,
                          "path": "CameraFrame publish -> router -> vision -> router -> arm subscriber"})
+
+
+def bench_cell_arm_stop(walks: int) -> Figure:
+    """The simulated cell as processes (drivers: arm + depth camera; vision): from the stamp of the depth
+    frame that decided the stop to the arm's ``protective_stop`` state arriving at an observer."""
+    import tempfile
+    from pathlib import Path
+
+    from drivers.api import PersonMoveRequest, ResetProtectiveStopRequest
+    from services.vision.api import ResumeSafetyRequest
+    from shared.bus import Bus
+    from shared.cell import load_cell
+    from shared.messages import Ack, ArmState, SafetyState, keys
+    from shared.settings import load_deployment
+    from shared.testing_bus import free_port, router_process, start_process, stop_process, wait_until, write_deployment
+
+    cell, name = load_cell(), "benchcell"
+    c = np.asarray(cell.danger_zone.center_xy, float)
+    r_out = cell.danger_zone.radius + cell.person.radius + 0.6
+    lat: list[float] = []
+    lat_vision: list[float] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        port = free_port()
+        path = write_deployment(Path(tmp) / "deploy.toml", port, [
+            {"name": "sim", "kind": "drivers", "devices": ["arm", "camera_depth"], "seed": 0, "camera_fps": 30},
+            {"name": "vision", "kind": "vision"},
+        ], cell=name, devices={"arm": "sim://ur10", "camera_depth": "sim://camera/depth"}, data_dir=Path(tmp) / "data")
+        with router_process(port):
+            dep = load_deployment(path)
+            procs = [start_process(path, "sim"), start_process(path, "vision")]
+            try:
+                with Bus.open(dep.zenoh, cell=name, process="bench", alive=False) as bus:
+                    states: list[tuple[int, SafetyState]] = []
+                    arm: list[tuple[int, ArmState]] = []
+                    bus.subscribe(keys.safety(name), SafetyState, lambda m: states.append((time.time_ns(), m)))
+                    bus.subscribe(keys.arm_state(name), ArmState, lambda m: arm.append((time.time_ns(), m)))
+                    if not wait_until(lambda: any(s.source_frame_stamp_ns for _, s in states) and arm, 120):
+                        return Figure(float("nan"), "ms", goal="p99 < 100 ms", notes={"error": "cell did not come up"})
+                    rng = np.random.default_rng(5)
+                    rpc = lambda svc, m: keys.rpc(name, svc, m)  # noqa: E731
+                    for _ in range(walks):
+                        a = rng.uniform(0, 2 * np.pi)
+                        out = c + r_out * np.array([np.cos(a), np.sin(a)])
+                        bus.call(rpc("sim", "person_move"), PersonMoveRequest(x=out[0], y=out[1], speed_mps=0), Ack)
+                        ok = wait_until(lambda: states[-1][1].zone_clear, 10) and wait_until(
+                            lambda: bus.call(rpc("vision", "resume_safety"), ResumeSafetyRequest(), Ack).ok, 10, 0.2)
+                        time.sleep(0.2)
+                        try:
+                            bus.call(rpc("arm", "reset_protective_stop"), ResetProtectiveStopRequest(), Ack)
+                        except Exception:  # noqa: BLE001 - not stopped yet
+                            pass
+                        if not ok or not wait_until(lambda: arm[-1][1].safety_mode == "normal", 5):
+                            continue
+                        n_s, n_a = len(states), len(arm)
+                        inside = c + 0.3 * np.array([np.cos(a), np.sin(a)])
+                        bus.call(rpc("sim", "person_move"), PersonMoveRequest(x=inside[0], y=inside[1], speed_mps=1.5), Ack)
+                        if not wait_until(lambda: any(a_.safety_mode == "protective_stop" for _, a_ in arm[n_a:]), 15):
+                            continue
+                        t_state, first = next((t, s) for t, s in states[n_s:] if s.stop and s.source_frame_stamp_ns)
+                        t_arm = next(t for t, a_ in arm[n_a:] if a_.safety_mode == "protective_stop")
+                        lat.append((t_arm - int(first.source_frame_stamp_ns)) / 1e6)
+                        lat_vision.append((t_state - int(first.source_frame_stamp_ns)) / 1e6)
+            finally:
+                for p in procs:
+                    stop_process(p)
+    return Figure(float(np.percentile(lat, 99)) if lat else float("nan"), "ms", goal="p99 < 100 ms",
+                  notes={"walks": walks, "measured": len(lat), "median_ms": float(np.median(lat)) if lat else None,
+                         "max_ms": float(np.max(lat)) if lat else None,
+                         "frame_to_safety_state_ms_max": float(np.max(lat_vision)) if lat_vision else None,
+                         "path": "depth frame stamp (sim drivers) -> vision process -> drivers process -> "
+                                 "ArmState protective_stop at an observer"})
 
 
 def run(quick: bool = False) -> dict[str, Figure]:
@@ -172,6 +249,7 @@ def run(quick: bool = False) -> dict[str, Figure]:
             "servo_iterations_median": bench_servo(scene, 8 if quick else 24),
             "trajectory_extraction_s": bench_tracking(scene, 10.0 if quick else 60.0),
             "safety_stop_p99_ms": bench_safety(scene, 5 if quick else 25),
+            "safety_frame_to_arm_stop_p99_ms": bench_cell_arm_stop(2 if quick else 8),
         }
     finally:
         scene.close()

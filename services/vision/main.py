@@ -75,6 +75,10 @@ class VisionService:
         self.arm_q: np.ndarray | None = None
         self._kin: Any = None
         self.use_arm_filter = bool(options.get("arm_filter", True))
+        self._depth_cv = threading.Condition()
+        self._depth_next: CameraFrame | None = None
+        self._filter_q: np.ndarray | None = None
+        self._filter: Any = None
 
     # ----------------------------------------------------------------------------------------- arm
     def on_arm(self, msg: ArmState) -> None:
@@ -100,7 +104,10 @@ class VisionService:
             self.preload()
             if self._kin is None:
                 return None
-        return arm_filter(self._kin, self.arm_q)
+        q = self.arm_q
+        if self._filter is None or self._filter_q is None or np.abs(q - self._filter_q).max() > 1e-3:
+            self._filter, self._filter_q = arm_filter(self._kin, q), q  # rebuilt only when the arm moved
+        return self._filter
 
     # ----------------------------------------------------------------------------------------- frames
     def subscribe(self, camera: str, stream: str) -> None:
@@ -160,9 +167,35 @@ class VisionService:
 
     # ----------------------------------------------------------------------------------------- safety
     def on_depth(self, msg: CameraFrame) -> None:
+        """Hand the newest depth frame to the safety worker (frames that arrive while it is busy replace
+        each other: the decision is always on the latest frame, the latency never accumulates)."""
         if msg.encoding != "depth32f" or msg.data.ndim != 2:
             return
         self.last_depth_t = time.monotonic()
+        with self._depth_cv:
+            self._depth_next = msg
+            self._depth_cv.notify()
+
+    def safety_worker(self, stop: threading.Event) -> None:
+        """Thread: decide on the newest depth frame, publish SafetyState."""
+        while not stop.is_set():
+            with self._depth_cv:
+                while self._depth_next is None and not stop.is_set():
+                    self._depth_cv.wait(0.2)
+                msg, self._depth_next = self._depth_next, None
+            if msg is None:
+                continue
+            try:
+                self.decide(msg)
+            except Exception as exc:  # noqa: BLE001 - a bad frame must not end the safety loop
+                self.log.warning("safety decision failed on frame %d: %s", msg.frame_index, exc)
+
+    def start_worker(self, stop: threading.Event) -> threading.Thread:
+        th = threading.Thread(target=self.safety_worker, args=(stop,), name="vision-safety", daemon=True)
+        th.start()
+        return th
+
+    def decide(self, msg: CameraFrame) -> None:
         if self.monitor is None:
             self.capture_background(msg)
         assert self.monitor is not None
@@ -368,9 +401,11 @@ def run(ctx: Any) -> None:
     """Process entry point (``kind = "vision"``); returns soon after ``ctx.stop`` is set."""
     service = VisionService(ctx.bus, ctx.data_dir, dict(ctx.options), _zone(dict(ctx.options)), ctx.log)
     service.preload()
+    worker = service.start_worker(ctx.stop)
     wire(ctx.bus, service)
     period = 1.0 / float(ctx.options.get("safety_hz", 10.0))
     ctx.log.info("vision service up: %d trained objects", len(service.models))
     while not ctx.stop.wait(period):
         service.safety_tick()
         service.drop_idle_streams()
+    worker.join(2.0)

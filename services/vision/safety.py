@@ -102,9 +102,9 @@ class SafetyMonitor:
         """One depth frame -> the current (latched) decision."""
         t0 = time.perf_counter()
         P = self.points(depth)
-        if self.exclude is not None and len(P):
-            P = P[~self.exclude(P)]
         inside = P[self.zone.inside(P)] if len(P) else P
+        if self.exclude is not None and len(inside):
+            inside = inside[~self.exclude(inside)]
         n = len(inside)
         intrusion = n >= self.min_points
         dist = None
