@@ -327,9 +327,15 @@ class DriverNode:
 
         def pub() -> None:
             # rendering is the node's largest cost (a CPU core for three cameras): skip frames nobody takes
-            if not on_demand or self._wanted(rgb_key):
+            want_rgb = not on_demand or self._wanted(rgb_key)
+            want_depth = depth_on and (not on_demand or self._wanted(depth_key))
+            if want_rgb and want_depth:  # one render pass for both streams
+                rgb, depth = cam.read_rgbd()
+                self.bus.publish(rgb_key, frame_msg(rgb), reliable=False)
+                self.bus.publish(depth_key, frame_msg(depth), reliable=False)
+            elif want_rgb:
                 self.bus.publish(rgb_key, frame_msg(cam.read(depth=False)), reliable=False)
-            if depth_on and (not on_demand or self._wanted(depth_key)):
+            elif want_depth:
                 self.bus.publish(depth_key, frame_msg(cam.read(depth=True)), reliable=False)
 
         world = getattr(cam, "world", None)

@@ -61,6 +61,24 @@ class Camera(Driver):
         self._index += 1
         return Frame(f.name, "depth32f" if depth else "rgb8", img, K, T, t, self._index)
 
+    def read_rgbd(self) -> tuple[Frame, Frame]:
+        """An RGB and a depth frame taken together (one exposure where the backend can; else two)."""
+        self._require()
+        f = self.features
+        if not (f.has_rgb and f.has_depth):
+            raise ValidationFailed(f"camera {f.name} does not give both RGB and depth")
+        rgb, depth, K, T, t = self._grab_both()
+        for img, want, dt in ((rgb, (f.height, f.width, 3), np.uint8), (depth, (f.height, f.width), np.float32)):
+            if img.shape != want or img.dtype != dt:
+                raise DeviceError(f"camera {f.name}: expected a {want} {np.dtype(dt).name} frame, got {img.shape} {img.dtype}")
+        self._index += 1
+        return (Frame(f.name, "rgb8", rgb, K, T, t, self._index), Frame(f.name, "depth32f", depth, K, T, t, self._index))
+
+    def _grab_both(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+        rgb, K, T, t = self._grab(False)
+        depth, _, _, _ = self._grab(True)
+        return rgb, depth, K, T, t
+
     @abstractmethod
     def _grab(self, depth: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """(image, K 3x3, world_T_camera 4x4, time stamp s)."""

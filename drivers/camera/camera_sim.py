@@ -47,3 +47,10 @@ class SimCamera(Camera):
         t = w.time
         img = w.render(self.features.name, depth=depth)
         return img, self._spec.K, self._spec.world_T_camera, t
+
+    def _grab_both(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+        w = self.world
+        assert w is not None
+        t = w.time
+        rgb, depth = w.render_rgbd(self.features.name)  # one render pass for both
+        return rgb, depth, self._spec.K, self._spec.world_T_camera, t

@@ -13,6 +13,9 @@ Figures (BLAS threads pinned to 1 by the CLI):
   stream >= 90 % of its rate, ``notes.rtf_flat_out`` how fast the node runs unpaced with every stream on.
 * ``render_rgb_ms`` / ``render_depth_ms`` -- median time of one 640x480 frame (left camera RGB, depth
   camera depth); the anchor is MuJoCo's renderer with its default shadows on, on the same scene.
+  ``notes.rgb_and_depth_one_pass_ms``: both images of the depth camera from one pass
+  (``World.render_rgbd``, what the node streams). Wall-clock figures: the load average is noted, since
+  other processes on a 2-core machine inflate them.
 """
 
 from __future__ import annotations
@@ -41,6 +44,21 @@ def _physics_rtf(seconds: float) -> float:
     arm.close()
     w.close()
     return seconds / wall
+
+
+def _rgbd_ms(n: int) -> float:
+    from drivers.sim.world import World
+
+    w = World(seed=0)
+    ts = []
+    for i in range(n + 2):
+        t0 = time.perf_counter()
+        w.render_rgbd("depth")
+        if i >= 2:
+            ts.append(time.perf_counter() - t0)
+        w.step(5)
+    w.close()
+    return 1000 * statistics.median(ts)
 
 
 def _render_ms(n: int, shadows: bool) -> tuple[float, float]:
@@ -126,6 +144,7 @@ def run(quick: bool = False) -> dict[str, Figure]:
     phys = _physics_rtf(secs)
     rgb, dep = _render_ms(10 if quick else 40, shadows=False)
     rgb_s, dep_s = _render_ms(5 if quick else 15, shadows=True)
+    rgbd = _rgbd_ms(10 if quick else 40)
     window = 3.0 if quick else 8.0
     rtf15, rates15 = _all_devices_rtf(window, 15.0, target=1.0)
     tried = {15.0: {"rtf": round(rtf15, 3), "rates": rates15}}
@@ -150,9 +169,12 @@ def run(quick: bool = False) -> dict[str, Figure]:
         "realtime_factor_physics": Figure(round(phys, 2), "x real time", goal=">= 1.0",
                                           notes={"timestep_s": 0.002, "arm": "trajectory running, no rendering"}),
         "render_rgb_ms": Figure(round(rgb, 2), "ms", anchor="MuJoCo Renderer, default shadows on",
-                                anchor_value=round(rgb_s, 2), goal="< 15 ms"),
+                                anchor_value=round(rgb_s, 2), goal="< 15 ms",
+                                notes={"load_average_1min": round(os.getloadavg()[0], 2)}),
         "render_depth_ms": Figure(round(dep, 2), "ms", anchor="MuJoCo Renderer, default shadows on",
-                                  anchor_value=round(dep_s, 2), goal="< 15 ms"),
+                                  anchor_value=round(dep_s, 2), goal="< 15 ms",
+                                  notes={"rgb_and_depth_one_pass_ms": round(rgbd, 2),
+                                         "load_average_1min": round(os.getloadavg()[0], 2)}),
     }
 
 

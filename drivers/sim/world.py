@@ -94,6 +94,29 @@ class Person:
             p += d / dist * stepl
 
 
+class _RGBDRenderer(mujoco.Renderer):
+    """mujoco.Renderer that reads colour and depth of the same pass (MuJoCo's own renderer renders twice).
+
+    Uses the parent's GL context, scene and rect, and its depth conversion (reversed-Z perspective)."""
+
+    def render_rgbd(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._gl_context:
+            self._gl_context.make_current()
+        rgb = np.empty((self._height, self._width, 3), dtype=np.uint8)
+        z = np.empty((self._height, self._width), dtype=np.float32)
+        mujoco.mjr_render(self._rect, self._scene, self._mjr_context)
+        mujoco.mjr_readPixels(rgb, z, self._rect, self._mjr_context)
+        extent = self._model.stat.extent
+        znear = np.float32(self._model.vis.map.znear * extent)
+        zfar = np.float32(self._model.vis.map.zfar * extent)
+        c_coef = -(zfar + znear) / (zfar - znear)
+        d_coef = -(np.float32(2) * zfar * znear) / (zfar - znear)
+        c_coef = np.float32(-0.5) * c_coef - np.float32(0.5)
+        d_coef = np.float32(-0.5) * d_coef
+        depth = (d_coef / (z.astype(np.float64) + c_coef)).astype(np.float32)
+        return np.flipud(rgb).copy(), np.flipud(depth).copy()
+
+
 class World:
     """The simulated cell: one MuJoCo model + data, the arm servo, tools, wire and person."""
 
@@ -113,7 +136,7 @@ class World:
         self._nozzle_site = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, "tcp_winding_nozzle")
         self._pre: list[Callable[[], None]] = []
         self._post: list[Callable[[float], None]] = []
-        self._renderers: dict[tuple[int, int, int, bool], mujoco.Renderer] = {}
+        self._renderers: dict[tuple[int, int, int, object], mujoco.Renderer] = {}
         self._render_lock = threading.Lock()
         self._wall_anchor: tuple[float, float] | None = None
         self._closed = False
@@ -376,6 +399,25 @@ class World:
             r.update_scene(self.data, camera=cid)
         out = r.render()
         return out.astype(np.float32, copy=False) if depth else out
+
+    def render_rgbd(self, camera: str) -> tuple[np.ndarray, np.ndarray]:
+        """RGB and metric depth of camera ``camera`` from ONE render pass (the colour pass's depth buffer).
+
+        Cheaper than ``render(c)`` + ``render(c, depth=True)`` for a camera that streams both. Depth is the
+        distance along the optical axis in metres, like :meth:`render` with ``depth=True``."""
+        if self._closed:
+            raise ValidationFailed("the world is closed")
+        cid = self._camera_id(camera)
+        w, h = (int(x) for x in self.model.cam_resolution[cid])
+        key = (threading.get_ident(), w, h, "rgbd")
+        r = self._renderers.get(key)
+        if r is None:
+            with self._render_lock:
+                r = _RGBDRenderer(self.model, height=h, width=w)
+                self._renderers[key] = r  # type: ignore[assignment]
+        with self.lock:
+            r.update_scene(self.data, camera=cid)
+        return r.render_rgbd()
 
     def release_renderers(self) -> None:
         """Close the renderers this thread created (an EGL context can only be released by its thread).

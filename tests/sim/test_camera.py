@@ -90,3 +90,14 @@ def test_person_walks_into_view(world: World) -> None:
     assert changed.sum() > 500
     world.person.move_to(world.cell.person.start_xy, speed=0)
     cam.close()
+
+
+def test_rgbd_pass_agrees_with_separate_renders(world: World) -> None:
+    cam = SimCamera("sim://camera/depth", world=world).connect()
+    rgb, depth = cam.read_rgbd()
+    assert rgb.index == depth.index and rgb.time_s == depth.time_s
+    assert np.array_equal(rgb.data, cam.read().data)
+    sep = cam.read(depth=True).data
+    err = np.abs(depth.data - sep)
+    assert np.median(err) < 0.002 and np.percentile(err, 99) < 0.01  # only object edges differ (MSAA)
+    cam.close()
