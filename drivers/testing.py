@@ -302,12 +302,21 @@ def _camera(c: _Checker, cam, advance: Callable[[float], None]) -> None:
         assert fr.data.shape == (f.height, f.width) and fr.data.dtype == np.float32
         assert np.all(np.isfinite(fr.data)) and fr.data.min() > 0, "depth must be finite and positive (metres)"
 
+    def rgbd_pair() -> None:
+        if not (f.has_rgb and f.has_depth):
+            return
+        rgb, depth = cam.read_rgbd()
+        assert rgb.encoding == "rgb8" and depth.encoding == "depth32f"
+        assert rgb.index == depth.index and rgb.time_s == depth.time_s, "an RGB-D pair must share one exposure"
+        assert depth.data.shape == (f.height, f.width) and rgb.data.shape == (f.height, f.width, 3)
+
     def index_increases() -> None:
         a, b = cam.read().index, cam.read().index
         assert b == a + 1, f"frame index {a} -> {b}"
 
     c.run("camera.rgb", rgb)
     c.run("camera.depth", depth)
+    c.run("camera.rgbd", rgbd_pair)
     c.run("camera.index", index_increases)
 
 
