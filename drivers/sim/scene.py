@@ -9,7 +9,7 @@ body comes from :class:`shared.cell.Cell`, so the sim and the planner see the sa
 Fixed names (used by the World, the backends and other engineers' tests):
 bodies ``door`` (mocap), ``module``, ``screw_1..3``, ``coil_frame_<motor>``, ``stator`` (mocap),
 ``person`` (mocap), ``tool_<tool name>``; sites ``flange`` (UR tool0) and ``tcp_<tool>``;
-equalities ``rack_<tool>``/``mount_<tool>`` (tool changer), ``grip_module``, ``hold_screw_i``,
+equalities ``rack_<tool>``/``mount_<tool>`` (tool changer), ``grip_module``, ``grip_coil_frame_<m>``, ``hold_screw_i``,
 ``bit_screw_i``, ``fasten_screw_i``, ``mount_module``; actuators ``act_<joint>``, ``vacuum``.
 """
 
@@ -178,6 +178,9 @@ def build_mjcf(cell: Cell) -> str:
                       relpose="0 0 0 1 0 0 0", **weld)
     ET.SubElement(eq, "weld", name="grip_module", body1="tool_vacuum_gripper", body2="module", active="false",
                   **weld)
+    for name in cell.winding.motors:  # coil frames are picked with the vacuum gripper as well
+        ET.SubElement(eq, "weld", name=f"grip_coil_frame_{name}", body1="tool_vacuum_gripper",
+                      body2=f"coil_frame_{name}", active="false", **weld)
     ET.SubElement(eq, "weld", name="mount_module", body1="door", body2="module", active="false", **weld)
     for i in range(1, 4):
         ET.SubElement(eq, "weld", name=f"hold_screw_{i}", body1=f"screw_{i}", active="true",

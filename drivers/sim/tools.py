@@ -4,11 +4,12 @@
   flange within 5 mm / 5 degrees of a tool's coupling switches that weld off and the flange weld
   (``mount_<tool>``, relpose identity: the coupling cone pulls the tool into place) on, at run time through
   ``data.eq_active``. Unlocking drops the tool; near its rack pose it is taken by the rack weld again.
-* **Vacuum gripper**: six suction cups, one MuJoCo adhesion actuator over the cup body; the command is
-  ramped (a step tears parts off). Once at least four cups touch the module it is also welded to the
-  gripper (``grip_module``) so that its weight reaches the flange and the FT sensor (a site sensor does
-  not see adhesion forces). Releasing near the door's module mount engages the coupling pins
-  (``mount_module``).
+* **Vacuum gripper**: six suction cups (each with a check valve, so open cups do not leak), one MuJoCo
+  adhesion actuator over the cup body; the command is ramped (a step tears parts off). A part (the
+  module or a coil frame) is held once the cups on it can carry twice its weight (``CUP_HOLD_N`` per
+  sealed cup); it is then also welded to the gripper (``grip_<part>``) so that its weight reaches the
+  flange and the FT sensor (a site sensor does not see adhesion forces). Releasing the module near the
+  door's module mount engages the coupling pins (``mount_module``).
 * **Screwdriver**: the magnetic bit picks up a screw it touches; running it over a hole (door or module
   top) drives the screw in: turns accumulate at the tool's speed, torque rises when the head seats and the
   clutch stops at the maximum torque; the screw is then fastened to the door (``fasten_screw_i``).
@@ -32,6 +33,7 @@ LOCK_TOL_M = 0.005
 LOCK_TOL_RAD = np.deg2rad(5.0)
 RACK_TOL_M = 0.01
 VACUUM_RAMP_S = 0.3
+CUP_HOLD_N = 20.0  # holding force of one sealed cup (50 kPa on a 24 mm cup)
 SCREW_PITCH_M = 0.0005
 
 
@@ -60,6 +62,14 @@ class ToolRig:
         self.eq_rack = {t: eq(f"rack_{t}") for t in self.tool_names}
         self.eq_mount = {t: eq(f"mount_{t}") for t in self.tool_names}
         self.eq_grip = eq("grip_module")
+        # grippable parts: body id -> (weld id, geoms, mass)
+        self.grippable: dict[int, tuple[int, set[int], float]] = {}
+        for part in ["module", *[f"coil_frame_{n}" for n in self.cell.winding.motors]]:
+            b = body(part)
+            geoms = {g for g in range(m.ngeom) if m.geom_bodyid[g] == b and m.geom_contype[g]}
+            self.grippable[b] = (eq(f"grip_{part}"), geoms, float(m.body_subtreemass[b]))
+        self._geom_part = {g: b for b, (_e, gs, _m) in self.grippable.items() for g in gs}
+        self.held_body: int | None = None
         self.eq_mount_module = eq("mount_module")
         self.eq_hold = [eq(f"hold_screw_{i}") for i in (1, 2, 3)]
         self.eq_bit = [eq(f"bit_screw_{i}") for i in (1, 2, 3)]
@@ -114,8 +124,8 @@ class ToolRig:
             out.append(self.tool_body[self.mounted])
             if self.mounted == "vacuum_gripper":
                 out.append(self.cup_body)
-                if self.data.eq_active[self.eq_grip]:
-                    out.append(self.module)
+                if self.held_body is not None:
+                    out.append(self.held_body)
             if self.screw_on_bit is not None:
                 out.append(self.screws[self.screw_on_bit - 1])
         return out
@@ -165,12 +175,19 @@ class ToolRig:
     # ------------------------------------------------------------------------------------------- vacuum
     def vacuum(self, on: bool) -> None:
         self.vacuum_cmd = bool(on)
-        if not on and self.data.eq_active[self.eq_grip]:
-            self._set_eq(self.eq_grip, False)
+        if not on and self.held_body is not None:
+            self._set_eq(self.grippable[self.held_body][0], False)
+            self.held_body = None
 
     @property
     def part_held(self) -> bool:
-        return bool(self.data.eq_active[self.eq_grip])
+        return self.held_body is not None
+
+    @property
+    def held_part(self) -> str | None:
+        if self.held_body is None:
+            return None
+        return mujoco.mj_id2name(self.world.model, mujoco.mjtObj.mjOBJ_BODY, self.held_body)
 
     def _vacuum_step(self, dt: float) -> None:
         active = self.vacuum_cmd and self.mounted == "vacuum_gripper"
@@ -180,7 +197,8 @@ class ToolRig:
         cur = min(target, cur + step) if target > cur else max(target, cur - 4 * step)
         self.data.ctrl[self.vacuum_act] = cur
         # which cups touch something (within 2 mm) and which touch the module
-        sealed, on_module = set(), set()
+        sealed: set[int] = set()
+        on_part: dict[int, set[int]] = {}
         d = self.data
         n = d.ncon
         if n:
@@ -189,13 +207,21 @@ class ToolRig:
                 for cup, other in ((g1, g2), (g2, g1)):
                     if cup in self.cup_geoms and dd < CUP_MARGIN + 0.001:
                         sealed.add(cup)
-                        if other == self.module_geom:
-                            on_module.add(cup)
+                        part = self._geom_part.get(other)
+                        if part is not None:
+                            on_part.setdefault(part, set()).add(cup)
         self.cups_sealed = len(sealed)
         self.vacuum_level = cur * len(sealed) / 6.0
-        if active and cur > 0.5 and len(on_module) >= 4 and not self.part_held:
-            self._set_eq(self.eq_mount_module, False)
-            self._weld_here(self.eq_grip, self.tool_body["vacuum_gripper"], self.module)
+        if active and cur > 0.5 and self.held_body is None:
+            g = float(np.linalg.norm(self.world.model.opt.gravity))
+            for part, cups in on_part.items():
+                weld, _geoms, mass = self.grippable[part]
+                if len(cups) * CUP_HOLD_N * cur >= 2.0 * mass * g:
+                    if part == self.module:
+                        self._set_eq(self.eq_mount_module, False)
+                    self._weld_here(weld, self.tool_body["vacuum_gripper"], part)
+                    self.held_body = part
+                    break
         if not self.part_held and not d.eq_active[self.eq_mount_module]:
             self._maybe_mount_module()
 

@@ -183,3 +183,34 @@ def test_swap_stator_changes_geometry_and_slots() -> None:
     with pytest.raises(ValidationFailed, match="M1"):
         w.swap_stator("M9")
     w.close()
+
+
+def test_vacuum_picks_a_coil_frame_with_one_cup(rig) -> None:  # noqa: ANN001
+    w = rig.world
+    rig.mount("vacuum_gripper")
+    rig.world.advance(0.2)
+    rig.ft.zero()
+    top = w.object_pose("coil_frame_M5") @ np.array([0.0, 0.0, w.cell.winding.motors["M5"].coil_size[2], 1.0])
+    cup = w.cell.tools["vacuum_gripper"].extra["cups"][1]  # the middle cup of a row
+    tcp_z = w.cell.tools["vacuum_gripper"].flange_T_tcp[2, 3]
+    flange_T_cup = np.eye(4)
+    flange_T_cup[:3, 3] = [cup[0], cup[1], tcp_z]
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = top[:3] - [0, 0, 0.002]
+    touch = T @ np.linalg.inv(flange_T_cup)
+    above = touch.copy()
+    above[2, 3] += 0.08
+    go_to(w, rig.arm, above, 2.5, kin=rig.kin)
+    go_linear(w, rig.arm, touch, 1.5, kin=rig.kin)
+    rig.tc.vacuum(True)
+    w.advance(0.5)
+    assert w.tools.held_part == "coil_frame_M5"
+    z0 = w.object_pose("coil_frame_M5")[2, 3]
+    go_linear(w, rig.arm, above, 1.5, kin=rig.kin)
+    assert w.object_pose("coil_frame_M5")[2, 3] > z0 + 0.07
+    mass = w.model.body_subtreemass[w.tools.held_body]
+    assert abs(np.linalg.norm(rig.ft.read().force) - mass * 9.81) < 0.05 * mass * 9.81 + 0.02
+    rig.tc.vacuum(False)
+    w.advance(1.0)
+    assert w.tools.held_part is None and w.object_pose("coil_frame_M5")[2, 3] < z0 + 0.01
