@@ -124,7 +124,8 @@ def build_mjcf(cell: Cell) -> str:
                   diffuse="0.7 0.7 0.7", ambient="0.3 0.3 0.3")
     ET.SubElement(wb, "light", name="fill", pos="2 1 3", dir="-0.5 -0.3 -1", castshadow="false",
                   diffuse="0.3 0.3 0.3")
-    ET.SubElement(wb, "geom", name="floor", type="plane", size="5 5 0.1", material="floor")
+    # a thin box rather than a plane: llvmpipe draws MuJoCo's plane grid ~2-3 ms slower per frame
+    ET.SubElement(wb, "geom", name="floor", type="box", size="5 5 0.005", pos="0 0 -0.005", material="floor")
 
     body_names = {"stator"}
     pegs: list[Primitive] = []
