@@ -13,6 +13,7 @@ import threading
 import time
 from abc import abstractmethod
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 from scipy.interpolate import CubicSpline
@@ -71,7 +72,7 @@ def positive_float(v: str) -> float:
 
 class Arm(Driver):
     kind = "arm"
-    options_spec = {
+    options_spec: ClassVar[dict[str, Option]] = {
         "rate_hz": Option(check_rate, 500.0, "the controller rate: 125 (CB3) or 500 (e-Series)"),
         "watchdog_s": Option(positive_float, 0.1, "seconds without a servo target before the arm stops"),
     }

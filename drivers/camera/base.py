@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from abc import abstractmethod
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -40,7 +41,7 @@ class Frame:
 
 class Camera(Driver):
     kind = "camera"
-    options_spec = {"fps": Option(positive_float, 15.0, "a positive frame rate")}
+    options_spec: ClassVar[dict[str, Option]] = {"fps": Option(positive_float, 15.0, "a positive frame rate")}
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 from abc import abstractmethod
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -37,7 +38,7 @@ class WrenchData:
 
 class FTSensor(Driver):
     kind = "ft"
-    options_spec = {"rate_hz": Option(positive_float, 100.0, "a positive rate in Hz")}
+    options_spec: ClassVar[dict[str, Option]] = {"rate_hz": Option(positive_float, 100.0, "a positive rate in Hz")}
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)

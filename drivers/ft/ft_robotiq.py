@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -22,7 +22,7 @@ from shared.errors import ConfigError, DeviceError
 
 class RobotiqFT(FTSensor):
     address_form = "robotiq-ft://dev/ttyUSB0[?slave=9&baud=19200&rate_hz=100]"
-    options_spec = {
+    options_spec: ClassVar[dict[str, Option]] = {
         **FTSensor.options_spec,
         "slave": Option(parse_int, 9, "a Modbus slave id 1..247 (the FT 300 ships as 9)"),
         "baud": Option(parse_int, 19200, "a baud rate (the FT 300 uses 19200)"),

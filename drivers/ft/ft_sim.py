@@ -8,7 +8,7 @@ constraint forces, so the reading carries the tool's and the held part's weight.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import mujoco
 import numpy as np
@@ -21,7 +21,7 @@ from drivers.sim.world import World
 
 class SimFT(FTSensor):
     address_form = "sim://ft[?rate_hz=100&noise_n=0]"
-    options_spec = {**FTSensor.options_spec,
+    options_spec: ClassVar[dict[str, Option]] = {**FTSensor.options_spec,
                     "noise_n": Option(lambda v: abs(float(v)), 0.0, "a noise level in N (>= 0)")}
 
     def __init__(self, address: Any, world: World | None = None, **kwargs: Any) -> None:

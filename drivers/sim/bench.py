@@ -163,9 +163,9 @@ def run(quick: bool = False) -> dict[str, Figure]:
         headroom = {}
     return {
         "realtime_factor_all_devices": Figure(
-            round(rtf15, 3), "x real time",
-            goal=">= 1.0 with arm 500 Hz, FT/tension 100 Hz, 3 cameras 15 fps 640x480",
-            notes={"by_camera_fps": tried, "max_camera_fps_keeping_rt": best, **headroom}),
+            round(rtf15, 3), "x real time", goal=">= 1.0",
+            notes={"load": "arm 500 Hz, FT/tension 100 Hz, 3 cameras 15 fps 640x480 (depth cam RGB + depth)",
+                   "by_camera_fps": tried, "max_camera_fps_keeping_rt": best, **headroom}),
         "realtime_factor_physics": Figure(round(phys, 2), "x real time", goal=">= 1.0",
                                           notes={"timestep_s": 0.002, "arm": "trajectory running, no rendering"}),
         "render_rgb_ms": Figure(round(rgb, 2), "ms", anchor="MuJoCo Renderer, default shadows on",

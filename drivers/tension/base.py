@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from abc import abstractmethod
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -51,7 +52,7 @@ def classify(tension: float, broken: bool, range_n: tuple[float, float]) -> str:
 
 class TensionSensor(Driver):
     kind = "tension"
-    options_spec = {"rate_hz": Option(positive_float, 100.0, "a positive rate in Hz")}
+    options_spec: ClassVar[dict[str, Option]] = {"rate_hz": Option(positive_float, 100.0, "a positive rate in Hz")}
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)

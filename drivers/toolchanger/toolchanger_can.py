@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Any
+from typing import Any, ClassVar
 
 from drivers.base import Option, parse_int
 from drivers.toolchanger.base import ToolChanger, ToolChangerStatus
@@ -35,7 +35,7 @@ def _node(v: str) -> int:
 
 class CanToolChanger(ToolChanger):
     address_form = "can://<interface>/<channel>?node=0x21[&bitrate=500000&status_timeout_s=0.5]"
-    options_spec = {
+    options_spec: ClassVar[dict[str, Option]] = {
         "node": Option(_node, None, "a CAN node id 1..127 (e.g. 0x21)"),
         "bitrate": Option(parse_int, 500000, "a bit rate in bit/s"),
         "status_timeout_s": Option(float, 0.5, "seconds after which a missing status frame is a fault"),
