@@ -68,9 +68,12 @@ def run(ctx: ProcessContext) -> None:
         except FlexcellError as exc:
             return False, f"vision.resume_safety: {exc}"
         else:
-            if not ack.ok:
+            if not ack.ok and "no safety reference" in ack.detail:
+                ok, detail = None, ack.detail  # the monitor has no depth reference: nothing latched to reset
+            elif not ack.ok:
                 return False, ack.detail
-            ok, detail = True, ack.detail
+            else:
+                ok, detail = True, ack.detail
         deadline = time.monotonic() + 5.0
         while True:  # the arm driver accepts the reset once it has seen the cleared SafetyState
             try:

@@ -118,8 +118,9 @@ class Scheduler:
     def resume(self, job_id: int) -> q.JobRecord:
         """Queue a paused/waiting/interrupted job again; refused while the danger zone is not clear."""
         safety = self._safety
-        if safety is not None and safety.stop and self._reset_safety is not None:
-            # the safety monitor latches its stop until an operator resets it: this resume is that reset
+        if self._reset_safety is not None:
+            # the safety monitor and the arm latch their stops until an operator resets them: this resume
+            # is that reset (refused while the zone is not clear)
             ok, detail = self._reset_safety()
             if ok:
                 safety = self._safety = SafetyState(stop=False, zone_clear=True, reason=f"reset by operator: {detail}")

@@ -23,7 +23,9 @@ DEVICES = {"arm": "sim://ur10", "ft": "sim://ft", "tension": "sim://tension", "t
 PROCESSES = [
     {"name": "drivers", "kind": "drivers", "devices": list(DEVICES), "camera_fps": 10.0, "seed": 3},
     {"name": "planning", "kind": "planning"},
-    {"name": "vision", "kind": "vision", "stale_stop_s": 5.0},
+    # the safety monitor is off here ("depth" names no camera): it takes parts that moved since its
+    # background was captured (a frame picked from the hub) for a person; tests inject SafetyStates instead
+    {"name": "vision", "kind": "vision", "depth": "off", "safety_hz": 0.02},
     {"name": "learning", "kind": "learning"},
     {"name": "quality", "kind": "quality"},
     {"name": "scheduler", "kind": "scheduler", "poll_s": 0.1},

@@ -9,7 +9,8 @@ Steps:
 3. ``clamp_wire``      the winding nozzle mounted, moved to the first turn's start beside the frame, the
                        wire's free end clamped there (no slack between clamp and nozzle).
 4. ``wind``            planning.coil_layout gives the turn/layer layout and the tool path in the coil frame
-                       (x across the tooth, y along the depth, z along the winding height); placed on the
+                       (x across the tooth, y along the depth, z along the winding height) around the core of
+                       the frame actually on the stage (its tooth width and depth); placed on the
                        stage, solved by the analytic UR IK (services.planning.ik_ur) sample by sample, timed
                        at the nominal nozzle speed and played on the arm's servo stream with closed-loop
                        tension control (services/scheduler/tension_control.py). The arm's joint stream is
@@ -18,6 +19,10 @@ Steps:
 6. ``inspect``         quality.inspect_coil on the wound path and tension trace: turns, tension in range and
                        peaks, round distribution, CFF (the verdict is stored and published by quality).
 7. ``place_in_stator`` the vacuum gripper takes the wound coil to its stator slot.
+
+With ``handle_frames = false`` the operator loads the frame on the stage and takes the wound coil to the
+stator (simulated by sim.set_object_pose): in the simulated cell the vacuum gripper's cup pattern is
+wider than a coil frame's top, so it cannot hold one.
 
 The tension range is the coil's (shared.motors) unless the cell's spool holds a thinner wire that breaks
 below it: then the cell wire's default range is used, and the result says so.
@@ -42,6 +47,7 @@ from shared.messages import ArmState, keys
 
 FLIP = np.diag([1.0, -1.0, -1.0, 1.0])
 NOZZLE = "winding_nozzle"
+FLANGE_CLEARANCE_M = 0.006  # bottom flange of the frame plus the nozzle's clearance above it
 
 
 class WindingIndustrialParams(JobParams):
@@ -53,6 +59,8 @@ class WindingIndustrialParams(JobParams):
     batch: str | None = None
     nozzle_speed_mps: float = Field(default=0.06, gt=0, le=0.5, description="nominal nozzle speed while winding")
     place: bool = Field(default=True, description="place the wound coil in the stator")
+    handle_frames: bool = Field(default=True, description="the robot moves the frames (hub -> stage -> stator); "
+                                "false: the operator loads the stage and unloads the coil (sim.set_object_pose)")
 
     @field_validator("motor", "frame")
     @classmethod
@@ -116,8 +124,11 @@ class WindingIndustrialJob(Job):
         return T
 
     def _coil_frame(self) -> np.ndarray:
-        """world_T_coil: the coil frame on the stage (z up from the stage top: the winding height)."""
-        return self._cell().winding.stage_pose.copy()
+        """world_T_coil: the coil frame on the stage, z up along the winding height from just above the
+        frame's bottom flange (FLANGE_CLEARANCE_M above the stage top)."""
+        T = self._cell().winding.stage_pose.copy()
+        T[:3, 3] += T[:3, :3] @ [0.0, 0.0, FLANGE_CLEARANCE_M]
+        return T
 
     def _tension_range(self) -> tuple[float, float, str]:
         coil = self.p.coil_params()
@@ -167,16 +178,28 @@ class WindingIndustrialJob(Job):
             raise
         except Exception:  # noqa: BLE001 - a real cell has no ground truth: its hub is restocked by people
             pass
+        if not self.p.handle_frames:
+            return {"frame": self.p.frame_name, "restocked": restocked, "sim_t0": t0, "by": "operator"}
         motions.mount(ctx, "vacuum_gripper")
-        return {"frame": self.p.frame_name, "restocked": restocked, "sim_t0": t0}
+        return {"frame": self.p.frame_name, "restocked": restocked, "sim_t0": t0, "by": "robot"}
+
+    def _operator_moves_frame(self, ctx: JobContext, top: np.ndarray) -> dict[str, Any]:
+        body = top.copy()
+        body[:3, 3] -= body[:3, :3] @ [0.0, 0.0, self._frame_half()[2]]
+        call(ctx, "sim", "set_object_pose", timeout=10, name=f"coil_frame_{self.p.frame_name}",
+             pose=body.reshape(-1).tolist())
+        return {"by": "operator"}
 
     def place_on_stage(self, ctx: JobContext) -> dict[str, Any]:
+        if not self.p.handle_frames:
+            return self._operator_moves_frame(ctx, self._stage_top())
         return self._pick_place(ctx, self._hub_top(), self._stage_top(), "coil frame to the stage")
 
     def _layout(self, ctx: JobContext) -> Any:
         c = self.p.coil_params()
+        half = self._frame_half()  # the wire goes round the frame's core on the stage: its section is the core
         return call(ctx, "planning", "coil_layout", timeout=60, height=c.height_mm / 1e3, width=c.width_mm / 1e3,
-                    depth=c.depth_mm / 1e3, tooth_width=(c.tooth_width_mm or 0.5 * c.depth_mm) / 1e3,
+                    depth=2.0 * float(half[1]), tooth_width=2.0 * float(half[0]),
                     turns=c.turns, wire_diameter=c.wire_diameter_mm / 1e3, samples_per_turn=48)
 
     def _world_path(self, layout: Any) -> np.ndarray:
@@ -254,9 +277,12 @@ class WindingIndustrialJob(Job):
         k = self.p.slot or 0
         if k >= len(slots):
             raise ValidationFailed(f"stator slot {k} does not exist: the cell's stator has {len(slots)} slots")
-        motions.mount(ctx, "vacuum_gripper")
         slot = slots[k].copy()
         slot[:3, 3] += [0.0, 0.0, 2.0 * self._frame_half()[2]]
+        if not self.p.handle_frames:
+            motions.home(ctx)
+            return {"placed": True, "slot": k, **self._operator_moves_frame(ctx, slot)}
+        motions.mount(ctx, "vacuum_gripper")
         out = self._pick_place(ctx, self._stage_top(), slot, f"coil to stator slot {k}")
         motions.home(ctx)
         return {"placed": True, "slot": k, **out}
