@@ -171,6 +171,7 @@ class DriverNode:
         self.world = None
         self.runner = None
         self.threads: list[Periodic] = []
+        self._hooks: list[Callable[[float], None]] = []  # sim streams published from the physics step
         self.safety_stop = False
         self.servo_errors = 0
         self.operator = None
@@ -223,9 +224,35 @@ class DriverNode:
             self._serve_sim()
         for t in self.threads:
             t.start()
+        if self.world is not None:
+            for h in self._hooks:
+                self.world.add_post_step(h)
 
     def _rpc(self, device: str, method: str, req: type[Message], handler: Callable[[Any], Message]) -> None:
         self.bus.serve(keys.rpc(self.cell_name, device, method), req, handler)
+
+    def _stream(self, name: str, rate_hz: float, fn: Callable[[], None], drv: Driver) -> None:
+        """Publish ``fn`` at ``rate_hz``: from the physics step (simulated time) for a sim device, so the
+        rate is exact whenever the world keeps real time; from a timer thread for a real device."""
+        world = getattr(drv, "world", None)
+        if world is None or world is not self.world:
+            self._every(name, rate_hz, fn)
+            return
+        every = max(1, round(1.0 / (rate_hz * world.dt)))
+        state = {"n": 0, "errors": 0}
+
+        def hook(_dt: float) -> None:
+            state["n"] += 1
+            if state["n"] % every:
+                return
+            try:
+                fn()
+            except Exception as exc:  # noqa: BLE001 - a failing read must not stop the physics
+                state["errors"] += 1
+                if state["errors"] in (1, 10, 100, 1000):
+                    log.warning("%s: %s (%d errors)", name, exc, state["errors"])
+
+        self._hooks.append(hook)
 
     def _every(self, name: str, rate_hz: float, fn: Callable[[], None],
                on_exit: Callable[[], None] | None = None) -> None:
@@ -235,8 +262,8 @@ class DriverNode:
     def _serve_arm(self, name: str, arm: Arm) -> None:
         key = keys.arm_state(self.cell_name, name)
         names = arm.features.joint_names
-        self._every(f"{name}-state", arm.features.rate_hz,
-                    lambda: self.bus.publish(key, arm_state_msg(arm.read_state(), names), reliable=False))
+        self._stream(f"{name}-state", arm.features.rate_hz,
+                     lambda: self.bus.publish(key, arm_state_msg(arm.read_state(), names), reliable=False), arm)
         if parse_address(str(arm.address)).scheme != "sim":  # the sim runs its watchdog on simulated time
             self._every(f"{name}-watchdog", 100.0, arm.watchdog_tick)
 
@@ -297,7 +324,7 @@ class DriverNode:
             w = ft.read()
             return Wrench(force=w.force.tolist(), torque=w.torque.tolist(), frame=ft.features.frame)
 
-        self._every(f"{name}-wrench", ft.features.rate_hz, pub)
+        self._stream(f"{name}-wrench", ft.features.rate_hz, pub, ft)
         self._rpc(name, "zero", ZeroRequest, lambda r: ZeroReply(bias=ft.zero(r.samples).tolist()))
         self._rpc(name, "state", GetStateRequest, state)
 
@@ -309,7 +336,8 @@ class DriverNode:
             return TensionReading(tension_n=r.tension_n, state=WireState(r.state), wire_out_m=r.wire_out_m,
                                   range_n=r.range_n)
 
-        self._every(f"{name}-reading", ts.features.rate_hz, lambda: self.bus.publish(key, reading(), reliable=False))
+        self._stream(f"{name}-reading", ts.features.rate_hz,
+                     lambda: self.bus.publish(key, reading(), reliable=False), ts)
         self._rpc(name, "set_range", SetRangeRequest, lambda r: (ts.set_range(r.low_n, r.high_n), Ack())[1])
         self._rpc(name, "state", GetStateRequest, lambda r: reading())
 
@@ -502,6 +530,9 @@ class DriverNode:
 
     # -------------------------------------------------------------------------------------- closing
     def close(self) -> None:
+        if self.world is not None:
+            for h in self._hooks:
+                self.world.remove_hook(h)
         for t in self.threads:
             t.stop_event.set()
         for t in self.threads:
