@@ -35,15 +35,18 @@ class Step:
 def sequence(quick: bool = False, motor_a: str = "M3", motor_b: str = "M1", tag: str | None = None) -> list[Step]:
     """The demonstration's jobs in order; ``quick`` shortens demonstrations and winds 2 coils, not a stator."""
     tag = tag or time.strftime("%Y%m%d-%H%M%S")
-    steps = [Step("teach", "teach", {"task": "pick_insert", "duration_s": 4.0 if quick else 8.0}),
+    steps = [Step("teach", "teach", {"task": "pick_insert", "duration_s": 4.0 if quick else 8.0,
+                                     "initial_demos": 3 if quick else 10}),
              Step("door assembly", "door_assembly", {"item_id": f"door-{tag}"})]
-    steps += [Step(f"lab path {i}", "winding_lab", {"path": i, "duration_s": 20.0 if quick else 60.0})
+    steps += [Step(f"lab path {i}", "winding_lab", {"path": i, "duration_s": 30.0 if quick else 60.0})
               for i in range(1, 6)]
+    # the simulated vacuum gripper cannot hold a coil frame: the operator loads and unloads the stage
+    frames = {"handle_frames": False}
     steps.append(Step(f"stator {motor_a}", "stator",
-                      {"motor": motor_a, "stator_id": f"{tag}-{motor_a}", **({"coils": 2} if quick else {})}))
+                      {"motor": motor_a, "stator_id": f"{tag}-{motor_a}", **frames, **({"coils": 2} if quick else {})}))
     steps.append(Step(f"changeover {motor_a}->{motor_b}", "changeover", {"from_motor": motor_a, "to_motor": motor_b}))
     steps.append(Step(f"first {motor_b} coil", "winding_industrial",
-                      {"motor": motor_b, "slot": 0, "stator_id": f"{tag}-{motor_b}"}))
+                      {"motor": motor_b, "slot": 0, "stator_id": f"{tag}-{motor_b}", **frames}))
     return steps
 
 

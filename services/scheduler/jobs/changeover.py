@@ -2,24 +2,25 @@
 hours to a day for winding machines); the job's result is how long it took.
 
 Steps:
-1. ``unload_stator``    the finished stator off the stand, the new motor's stator on (the simulated
-                        operator or a fixture does it: operator.swap_stator).
-2. ``set_stage``        the winding stage's height set for the new coil frame.
-3. ``check_frames``     the hub has frames of the new coil size (planning.pick_coil_frame dry run).
-4. ``plan_first_coil``  the new coil's winding planned and checked for reach and collision: the "program"
-                        of the new product, which a winding machine would need new tooling for.
+1. ``swap_stator``   the arm home; the finished stator off the stand, the new motor's stator on (the
+                     simulated operator does it: operator.swap_stator).
+2. ``new_program``   the new coil's layout from the motor table (planning.coil_layout): the "program" of the
+                     new product, for which a winding machine would need new tooling.
+3. ``check_reach``   the winding stage and the new stator's slots are reachable with the nozzle (planning.ik).
+
+The changeover time is the cell's (simulated) clock from the first step to the last.
 """
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 from pydantic import Field, field_validator, model_validator
 
 from services.scheduler.context import JobContext
 from services.scheduler.jobs.base import Job, JobParams, Step
-from services.scheduler.jobs.common import call, check_motor, coil_for_motor, reply_dict
+from services.scheduler import motions
+from services.scheduler.jobs.common import call, check_motor, coil_for_motor, coils_per_stator
 
 
 class ChangeoverParams(JobParams):
@@ -48,27 +49,44 @@ class ChangeoverJob(Job):
         return self.params  # type: ignore[return-value]
 
     def steps(self) -> list[Step]:
-        return [Step("unload_stator", self.unload_stator), Step("set_stage", self.set_stage),
-                Step("check_frames", self.check_frames), Step("plan_first_coil", self.plan_first_coil)]
+        return [Step("swap_stator", self.swap_stator), Step("new_program", self.new_program),
+                Step("check_reach", self.check_reach)]
 
-    def _coil(self) -> dict[str, Any]:
-        return {"motor": self.p.to_motor, "coil": coil_for_motor(self.p.to_motor).model_dump()}
+    def swap_stator(self, ctx: JobContext) -> dict[str, Any]:
+        t0 = motions.sim_time(ctx)
+        ctx.save_checkpoint({"t0": ctx.checkpoint_data.get("t0", t0)})
+        motions.home(ctx)
+        call(ctx, "operator", "swap_stator", timeout=300, motor=self.p.to_motor)
+        return {"sim_t0": ctx.checkpoint_data.get("t0", t0), "stator": self.p.to_motor}
 
-    def unload_stator(self, ctx: JobContext) -> dict[str, Any]:
-        ctx.save_checkpoint({"t0_wall": ctx.checkpoint_data.get("t0_wall", time.time())})
-        return reply_dict(call(ctx, "operator", "swap_stator", timeout=300, motor=self.p.to_motor))
+    def new_program(self, ctx: JobContext) -> dict[str, Any]:
+        """The new product's winding 'program': its coil layout from the motor table (no new tooling)."""
+        c = coil_for_motor(self.p.to_motor)
+        lay = call(ctx, "planning", "coil_layout", timeout=60, motor=self.p.to_motor)
+        return {"turns": lay.turns, "layers": lay.layers, "turns_per_layer": lay.turns_per_layer, "cff": lay.cff,
+                "wire_diameter_mm": c.wire_diameter_mm, "coils_per_stator": coils_per_stator(self.p.to_motor)}
 
-    def set_stage(self, ctx: JobContext) -> dict[str, Any]:
-        return reply_dict(call(ctx, "planning", "set_stage", timeout=120, **self._coil()))
+    def check_reach(self, ctx: JobContext) -> dict[str, Any]:
+        """The new coil frame's winding start and the new stator's slots are reachable (planning.ik)."""
+        from shared.cell import load_cell
 
-    def check_frames(self, ctx: JobContext) -> dict[str, Any]:
-        return reply_dict(call(ctx, "planning", "pick_coil_frame", timeout=120, dry_run=True, **self._coil()))
-
-    def plan_first_coil(self, ctx: JobContext) -> dict[str, Any]:
-        return reply_dict(call(ctx, "planning", "plan_winding", timeout=120, **self._coil()))
+        cell = load_cell()
+        targets = {"stage": cell.winding.stage_pose[:3, 3] + [0.0, 0.0, 0.02]}
+        slots = cell.winding.stator_slots
+        if slots:
+            targets["stator slot 1"] = slots[0][:3, 3] + [0.0, 0.0, 0.05]
+        out = {}
+        for name, xyz in targets.items():
+            rep = call(ctx, "planning", "ik", timeout=30, pose=motions.down_at(xyz), tool="winding_nozzle",
+                       check_collision=False)
+            out[name] = rep.n_solutions
+        t1 = motions.sim_time(ctx)
+        t0 = ctx.results["swap_stator"].get("sim_t0")
+        return {"ik_solutions": out, "sim_t1": t1,
+                "changeover_sim_s": (t1 - t0) if (t0 is not None and t1 is not None) else None}
 
     def summarize(self, results: dict[str, dict[str, Any]]) -> dict[str, Any]:
-        sim = sum(float(r.get("sim_s", 0.0)) for r in results.values())
         wall = sum(float(r.get("step_s", 0.0)) for r in results.values())
-        return {"from": self.p.from_motor, "to": self.p.to_motor, "changeover_s": sim or wall,
-                "changeover_wall_s": wall, "sim_s": sim}
+        sim = results.get("check_reach", {}).get("changeover_sim_s")
+        return {"from": self.p.from_motor, "to": self.p.to_motor,
+                "changeover_s": sim if sim is not None else wall, "changeover_wall_s": wall}

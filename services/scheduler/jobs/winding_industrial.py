@@ -300,6 +300,8 @@ class StatorParams(JobParams):
     stator_id: str = Field(default="stator-1", pattern=r"^[A-Za-z0-9_\-]+$")
     coils: int | None = Field(default=None, ge=1, le=99, description="coils to wind; default: the motor's slots")
     first_slot: int = Field(default=0, ge=0, le=99)
+    handle_frames: bool = Field(default=True, description="see winding_industrial")
+    nozzle_speed_mps: float = Field(default=0.06, gt=0, le=0.5)
 
     @field_validator("motor")
     @classmethod
@@ -317,9 +319,9 @@ class StatorBatch(Job):
     @classmethod
     def expand(cls, params: StatorParams) -> list[tuple[str, JobParams]]:  # type: ignore[override]
         n = params.coils or coils_per_stator(params.motor)
-        return [("winding_industrial", WindingIndustrialParams(motor=params.motor, slot=params.first_slot + k,
-                                                               stator_id=params.stator_id, batch=params.stator_id))
-                for k in range(n)]
+        return [("winding_industrial", WindingIndustrialParams(
+            motor=params.motor, slot=params.first_slot + k, stator_id=params.stator_id, batch=params.stator_id,
+            handle_frames=params.handle_frames, nozzle_speed_mps=params.nozzle_speed_mps)) for k in range(n)]
 
     @classmethod
     def batch_id(cls, params: StatorParams) -> str | None:  # type: ignore[override]

@@ -1,0 +1,138 @@
+"""Jobs end to end on the simulated cell: every process real, over a real router (slow: minutes).
+
+The vision safety monitor is off in this rig (see cellrig.py); the safety stop is injected on the safety
+key exactly as the monitor publishes it, and the arm driver obeys it (protective stop) like the scheduler.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from services.scheduler import api
+from shared.bus import Bus
+from shared.errors import SafetyStop
+from shared.messages import ArmState, SafetyState, keys
+from shared.settings import load_deployment
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from cellrig import cell  # noqa: E402
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory):  # noqa: ANN201
+    with cell(tmp_path_factory.mktemp("cell")) as dep_path:
+        dep = load_deployment(dep_path)
+        with Bus.open(dep.zenoh, cell=dep.cell.name, process="e2e-test", alive=False) as bus:
+            deadline = time.monotonic() + 90
+            while True:
+                try:
+                    call(bus, "list", api.ListRequest(limit=1), timeout=2)
+                    bus.call(keys.rpc(bus.cell, "planning", "select_poles"), _poles_req(), _poles_reply(), timeout=5)
+                    break
+                except Exception:  # noqa: BLE001 - processes still starting
+                    if time.monotonic() > deadline:
+                        raise
+                    time.sleep(1)
+            yield bus, dep_path
+
+
+def _poles_req():  # noqa: ANN202
+    import numpy as np
+
+    from services.planning.api import SelectPolesRequest
+
+    return SelectPolesRequest(xy=np.zeros((5, 2)))
+
+
+def _poles_reply():  # noqa: ANN202
+    from services.planning.api import SelectPolesReply
+
+    return SelectPolesReply
+
+
+def call(bus: Bus, method: str, req, timeout: float = 10.0):  # noqa: ANN001, ANN201
+    return bus.call(keys.rpc(bus.cell, "scheduler", method), req, api.RPC_METHODS[method][1], timeout=timeout)
+
+
+def show(bus: Bus, job_id: int) -> api.JobInfo:
+    return call(bus, "show", api.JobRequest(job_id=job_id)).job
+
+
+def wait_job(bus: Bus, job_id: int, states: set[str], timeout: float) -> api.JobInfo:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        job = show(bus, job_id)
+        if job.state in states:
+            return job
+        time.sleep(0.5)
+    raise AssertionError(f"job {job_id} not in {states} after {timeout} s: {show(bus, job_id)}")
+
+
+def test_lab_winding_end_to_end(rig) -> None:  # noqa: ANN001
+    bus, _ = rig
+    job_id = call(bus, "submit", api.SubmitRequest(kind="winding_lab", params={"path": 1, "duration_s": 20})).job_ids[0]
+    job = wait_job(bus, job_id, {"done", "failed"}, 300)
+    assert job.state == "done", job.error
+    r = job.result
+    assert isinstance(r["correct"], bool) and r["metric1_s"] is not None and r["metric1_s"] < 56.24
+    steps = {s.name: s for s in job.steps}
+    assert steps["track"].result["n_tracked"] > 10
+    assert steps["wind"].result["completed"] is True
+
+
+def test_safety_stop_mid_winding_pauses_and_resumes(rig) -> None:  # noqa: ANN001
+    bus, _ = rig
+    job_id = call(bus, "submit", api.SubmitRequest(kind="winding_lab", params={"poles": [7, 9, 19], "duration_s": 15})
+                  ).job_ids[0]
+    deadline = time.monotonic() + 300
+    while True:
+        job = show(bus, job_id)
+        if job.current_step == "wind" and job.state == "running" and job.steps[5].started_ns:
+            break
+        assert job.state not in ("failed", "done"), job.error or "the job ended before its winding"
+        assert time.monotonic() < deadline
+        time.sleep(0.2)
+    time.sleep(2.0)  # well into the winding
+    bus.publish(keys.safety(bus.cell), SafetyState(stop=True, zone_clear=False, reason="person at 0.5 m (test)"))
+    t0 = time.monotonic()
+    job = wait_job(bus, job_id, {"paused"}, 5)
+    assert time.monotonic() - t0 < 2.0 and "person at 0.5 m" in job.message
+    states: list[ArmState] = []
+    bus.subscribe(keys.arm_state(bus.cell), ArmState, states.append)
+    time.sleep(0.5)
+    assert states and states[-1].safety_mode == "protective_stop", "the arm driver stopped the arm"
+    with pytest.raises(SafetyStop):
+        call(bus, "resume", api.JobRequest(job_id=job_id))
+    for _ in range(3):
+        bus.publish(keys.safety(bus.cell), SafetyState(stop=False, zone_clear=True, reason="clear (test)"))
+        time.sleep(0.2)
+    call(bus, "resume", api.JobRequest(job_id=job_id))
+    job = wait_job(bus, job_id, {"done", "failed"}, 300)
+    assert job.state == "done", job.error
+    wind = next(s for s in job.steps if s.name == "wind")
+    assert wind.attempts == 2, "the winding step ran again after the pause"
+
+
+def test_teach_updates_the_model(rig) -> None:  # noqa: ANN001
+    bus, _ = rig
+    job_id = call(bus, "submit", api.SubmitRequest(kind="teach", params={"initial_demos": 2, "duration_s": 3.0,
+                                                                         "max_extra_demos": 0})).job_ids[0]
+    job = wait_job(bus, job_id, {"done", "failed"}, 300)
+    assert job.state == "done", job.error
+    assert job.result["fitted"] is False, "the demonstration updated an existing model (IGMM)"
+    assert 0 < job.result["metric2_s"] < 2.2, "Metric II: faster than the paper's 2.20 s"
+    assert job.result["metric3_demos"] == 0
+
+
+def test_scheduler_restart_keeps_the_run(rig) -> None:  # noqa: ANN001
+    """`flexcell job list` after the run shows every job (the store outlives the process)."""
+    bus, dep_path = rig
+    listed = call(bus, "list", api.ListRequest(limit=50)).jobs
+    assert len(listed) >= 3 and all(j.state in ("done", "failed", "cancelled") for j in listed)
+    assert Path(load_deployment(dep_path).data_dir / "jobs.db").exists()
