@@ -242,7 +242,11 @@ def bench_cell_arm_stop(walks: int) -> Figure:
 
 
 def run(quick: bool = False) -> dict[str, Figure]:
-    """The three vision figures; ``quick`` uses fewer trials and a 10 s demonstration (scaled to 60 s)."""
+    """The vision figures; ``quick`` uses fewer trials and a 10 s demonstration (scaled to 60 s).
+
+    OpenCV's own thread pool is pinned to one thread like BLAS: on these small images its hand-offs cost
+    more than they bring on a shared 2-core machine."""
+    cv2.setNumThreads(1)
     scene = VisionScene(seed=0)
     try:
         return {

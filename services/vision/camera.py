@@ -68,7 +68,7 @@ class PinholeCamera:
         """The same camera at another pose."""
         return PinholeCamera(self.name, self.K, self.width, self.height, world_T_camera, self.dist)
 
-    @property
+    @cached_property
     def camera_T_world(self) -> np.ndarray:
         return se3.inv(self.world_T_camera)
 

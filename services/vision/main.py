@@ -7,7 +7,7 @@ frames are missing). Options (deployment process table): ``stereo = ["left", "ri
 "depth"``, ``safety_hz = 10``, ``zone_radius_m`` (default: the cell's danger zone), ``stale_stop_s = 1.0``,
 ``arm_filter = true`` (points near the arm, from ``ArmState`` and the UR10 model, are not a person),
 ``tool_tip_radius_m = 0.014`` and ``tool_diff_threshold = 20`` (the demonstration tool's size and contrast),
-``pair_tol_ms = 30`` (left/right pairing when frame indices differ).
+``pair_tol_ms = 30`` (left/right pairing when frame indices differ), ``opencv_threads = 1``.
 
 Servoing needs a camera that moves with the arm; ``servo_to_object`` moves it by calling the RPC named by
 option ``servo_move_rpc = "<service>/<method>"`` (e.g. "planning/move_camera") with
@@ -76,6 +76,7 @@ class VisionService:
         self._kin: Any = None
         self.use_arm_filter = bool(options.get("arm_filter", True))
         self._depth_cv = threading.Condition()
+        self._publish_lock = threading.Lock()
         self._depth_next: CameraFrame | None = None
         self._filter_q: np.ndarray | None = None
         self._filter: Any = None
@@ -213,8 +214,9 @@ class VisionService:
         self.log.info("safety reference captured from %s frame %d", msg.camera, msg.frame_index)
 
     def publish_safety(self, state: SafetyState) -> None:
-        self.last_state = state
-        self.bus.publish(keys.safety(self.bus.cell), state)
+        with self._publish_lock:  # the worker and the periodic tick share the key (and its sequence)
+            self.last_state = state
+            self.bus.publish(keys.safety(self.bus.cell), state)
 
     def safety_tick(self) -> None:
         """Periodic state: repeat the last decision, or stop when the depth stream went silent."""
@@ -399,6 +401,9 @@ def wire(bus: Any, service: VisionService) -> None:
 
 def run(ctx: Any) -> None:
     """Process entry point (``kind = "vision"``); returns soon after ``ctx.stop`` is set."""
+    import cv2
+
+    cv2.setNumThreads(int(ctx.options.get("opencv_threads", 1)))  # small images: pool hand-offs cost more
     service = VisionService(ctx.bus, ctx.data_dir, dict(ctx.options), _zone(dict(ctx.options)), ctx.log)
     service.preload()
     worker = service.start_worker(ctx.stop)

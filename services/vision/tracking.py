@@ -36,8 +36,14 @@ def _diff_sum(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return cv2.transform(cv2.absdiff(a, b), _SUM3)
 
 
+def _subsample(img: np.ndarray, step: int) -> np.ndarray:
+    """Every ``step``-th pixel (nearest-neighbour resize: OpenCV's kernel beats a strided numpy copy)."""
+    h, w = img.shape[:2]
+    return cv2.resize(img, ((w + step - 1) // step, (h + step - 1) // step), interpolation=cv2.INTER_NEAREST)
+
+
 def _fg_small(img: np.ndarray, bg_small: np.ndarray, step: int, thr: int) -> np.ndarray:
-    return _diff_sum(np.ascontiguousarray(img[::step, ::step]), bg_small) > thr
+    return _diff_sum(_subsample(img, step), bg_small) > thr
 
 
 class ToolTracker:
@@ -52,7 +58,7 @@ class ToolTracker:
                 raise ValidationFailed(f"expected a {cam.width}x{cam.height} RGB uint8 {name} background, got {bg.shape} {bg.dtype}")
         self.bg = (background_left, background_right)
         self.step = max(1, int(round(1.0 / self.cfg.scale)))
-        self.bg_small = tuple(np.ascontiguousarray(b[::self.step, ::self.step]) for b in self.bg)
+        self.bg_small = tuple(_subsample(b, self.step) for b in self.bg)
         self.plane_point = np.asarray(plane_point, float)
         n = np.array([0.0, 0.0, 1.0]) if plane_normal is None else np.asarray(plane_normal, float)
         self.plane_normal = n / np.linalg.norm(n)
@@ -68,7 +74,7 @@ class ToolTracker:
         inv, pad = self.step, 3
         x0, x1 = int(max((xs.min() - pad) * inv, 0)), int(min((xs.max() + 1 + pad) * inv, cam.width))
         y0, y1 = int(max((ys.min() - pad) * inv, 0)), int(min((ys.max() + 1 + pad) * inv, cam.height))
-        roi = _diff_sum(np.ascontiguousarray(img[y0:y1, x0:x1]), np.ascontiguousarray(self.bg[view][y0:y1, x0:x1]))
+        roi = _diff_sum(img[y0:y1, x0:x1], self.bg[view][y0:y1, x0:x1])  # row-strided views: no copies
         vs, us = np.nonzero(roi > cfg.diff_threshold)
         if len(us) < cfg.min_pixels:
             return None
