@@ -182,7 +182,14 @@ def bench_cell_arm_stop(walks: int) -> Figure:
     from shared.cell import load_cell
     from shared.messages import Ack, ArmState, SafetyState, keys
     from shared.settings import load_deployment
-    from shared.testing_bus import free_port, router_process, start_process, stop_process, wait_until, write_deployment
+    from shared.testing_bus import (
+        free_port,
+        router_process,
+        start_process,
+        stop_process,
+        wait_until,
+        write_deployment,
+    )
 
     cell, name = load_cell(), "benchcell"
     c = np.asarray(cell.danger_zone.center_xy, float)
@@ -207,7 +214,7 @@ def bench_cell_arm_stop(walks: int) -> Figure:
                     if not wait_until(lambda: any(s.source_frame_stamp_ns for _, s in states) and arm, 120):
                         return Figure(float("nan"), "ms", goal="p99 < 100 ms", notes={"error": "cell did not come up"})
                     rng = np.random.default_rng(5)
-                    rpc = lambda svc, m: keys.rpc(name, svc, m)  # noqa: E731
+                    rpc = lambda svc, m: keys.rpc(name, svc, m)
                     for _ in range(walks):
                         a = rng.uniform(0, 2 * np.pi)
                         out = c + r_out * np.array([np.cos(a), np.sin(a)])

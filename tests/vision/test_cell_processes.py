@@ -13,7 +13,14 @@ from services.vision import api
 from shared.bus import Bus
 from shared.messages import Ack, ArmState, SafetyState, keys
 from shared.settings import load_deployment
-from shared.testing_bus import free_port, router_process, start_process, stop_process, wait_until, write_deployment
+from shared.testing_bus import (
+    free_port,
+    router_process,
+    start_process,
+    stop_process,
+    wait_until,
+    write_deployment,
+)
 
 CELL = "visioncell"
 pytest.importorskip("drivers.node")

@@ -55,7 +55,7 @@ class Cameras:
                 self.bus.publish(keys.camera(CELL, name, "rgb"), self.frame(name, data=img))
             self.bus.publish(keys.camera(CELL, "depth", "depth"), self.frame("depth", depth=True))
 
-    def __enter__(self) -> "Cameras":
+    def __enter__(self) -> Cameras:
         self.thread.start()
         return self
 
