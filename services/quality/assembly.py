@@ -10,6 +10,8 @@ Inputs are measurements the cell makes at the end of the job:
 
 from __future__ import annotations
 
+import math
+
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from services.quality.coil import Verdict
@@ -33,7 +35,7 @@ class AssemblySpec(BaseModel):
     min_turns: float = Field(default=3.0, ge=0, description="turns a screw needs to be fully driven")
 
     @model_validator(mode="after")
-    def _tol(self) -> "AssemblySpec":
+    def _tol(self) -> AssemblySpec:
         if self.torque_tolerance_nm >= self.torque_nm:
             raise ValueError(f"torque tolerance {self.torque_tolerance_nm} N m must be below the target "
                              f"torque {self.torque_nm} N m")
@@ -42,7 +44,7 @@ class AssemblySpec(BaseModel):
 
 def inspect_assembly(spec: AssemblySpec, pin_offsets_mm: list[float], screws: list[ScrewResult]) -> Verdict:
     """Judge one assembled door; each failed pin or screw adds a reason naming its index and numbers."""
-    if any(o != o or o < 0 for o in pin_offsets_mm):  # NaN or negative
+    if any(math.isnan(o) or o < 0 for o in pin_offsets_mm):
         raise ValidationFailed(f"pin offsets must be non-negative distances in mm, got {pin_offsets_mm}")
     reasons: list[str] = []
     if len(pin_offsets_mm) != spec.n_pins:

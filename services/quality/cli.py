@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import time
-from typing import Optional
 
 import typer
 from rich.console import Console
@@ -29,7 +28,7 @@ def print_report(rep: dict, table3: list[list[str]], title: str = "coil winding 
 
 
 @app.command()
-def report(batch: Optional[str] = typer.Option(None, "--batch", "-b", help="batch id (default: all verdicts)"),
+def report(batch: str | None = typer.Option(None, "--batch", "-b", help="batch id (default: all verdicts)"),
            coils_per_stator: int = typer.Option(20, "--coils-per-stator", help="the motor's number of poles"),
            overhead_s: float = typer.Option(0.0, "--overhead-s", help="cell time outside the coil cycles"),
            as_json: bool = typer.Option(False, "--json"),

@@ -51,7 +51,7 @@ class CoilSpec(BaseModel):
     turns_tolerance: int = Field(default=0, ge=0)
 
     @model_validator(mode="after")
-    def _ranges(self) -> "CoilSpec":
+    def _ranges(self) -> CoilSpec:
         if self.tension_min_n >= self.tension_max_n:
             raise ValueError(f"tension range inverted or empty: expected tension_min_n < tension_max_n, got "
                              f"[{self.tension_min_n}, {self.tension_max_n}] N")

@@ -17,8 +17,9 @@ Figures and how they are computed from the stored coil verdicts of one batch (a 
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 

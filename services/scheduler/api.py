@@ -46,7 +46,7 @@ class JobInfo(BaseModel):
     steps: list[StepInfo] = Field(default_factory=list)
 
     @classmethod
-    def from_record(cls, job: JobRecord, with_steps: bool = True) -> "JobInfo":
+    def from_record(cls, job: JobRecord, with_steps: bool = True) -> JobInfo:
         d = job.as_dict()
         if not with_steps:
             d["steps"] = []

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import typer
 from rich.console import Console
@@ -25,7 +25,7 @@ def _fail(msg: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
-def _bus(deploy: str):  # noqa: ANN202
+def _bus(deploy: str):
     from shared.bus import Bus
     from shared.settings import load_deployment
 
@@ -37,7 +37,7 @@ def _bus(deploy: str):  # noqa: ANN202
         _fail(str(exc))
 
 
-def _call(bus, method: str, req, timeout: float = 10.0):  # noqa: ANN001, ANN202
+def _call(bus, method: str, req, timeout: float = 10.0):
     from services.scheduler.api import RPC_METHODS
     from shared.messages import keys
 
@@ -85,8 +85,8 @@ def _ns(ns: int | None) -> str:
 @app.command()
 def submit(kind: str = typer.Argument(..., help="job kind (see `flexcell job kinds`)"),
            param: list[str] = typer.Option([], "--param", "-p", help="key=value (repeatable)"),
-           params_json: Optional[str] = typer.Option(None, "--json", help="parameters as a JSON object"),
-           file: Optional[Path] = typer.Option(None, "--file", "-f", help="parameters from a JSON or TOML file"),
+           params_json: str | None = typer.Option(None, "--json", help="parameters as a JSON object"),
+           file: Path | None = typer.Option(None, "--file", "-f", help="parameters from a JSON or TOML file"),
            watch_: bool = typer.Option(False, "--watch", "-w", help="watch the job(s) until they end"),
            deploy: str = DEPLOY) -> None:
     """Queue a job; prints the new job id(s). Bad parameters are refused before anything moves."""
@@ -102,7 +102,7 @@ def submit(kind: str = typer.Argument(..., help="job kind (see `flexcell job kin
 
 @app.command("list")
 def list_(state: list[str] = typer.Option([], "--state", "-s", help="only jobs in this state (repeatable)"),
-          kind: Optional[str] = typer.Option(None, "--kind", "-k"),
+          kind: str | None = typer.Option(None, "--kind", "-k"),
           limit: int = typer.Option(50, "--limit", "-n"),
           as_json: bool = typer.Option(False, "--json"), deploy: str = DEPLOY) -> None:
     """Jobs, newest first."""
@@ -145,7 +145,7 @@ def show(job_id: int, as_json: bool = typer.Option(False, "--json"), deploy: str
         console.print(f"result: {json.dumps(job.result)}")
 
 
-def _simple(method: str, verb: str):  # noqa: ANN202
+def _simple(method: str, verb: str):
     def cmd(job_id: int = typer.Argument(...), deploy: str = DEPLOY) -> None:
         from services.scheduler.api import JobRequest
 
@@ -180,7 +180,7 @@ def kinds(deploy: str = DEPLOY) -> None:
     console.print(t)
 
 
-def _watch(bus, ids: list[int] | None, timeout: float | None = None) -> bool:  # noqa: ANN001
+def _watch(bus, ids: list[int] | None, timeout: float | None = None) -> bool:
     from services.scheduler.api import ListRequest
     from services.scheduler.watch import JobBoard, live_until
     from shared.messages import JobEvent, keys

@@ -14,9 +14,10 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any
 
 from shared.errors import FlexcellError
 
@@ -67,9 +68,9 @@ class JobControl:
 class JobContext:
     """The API a step function uses. One per (job, step run)."""
 
-    def __init__(self, *, job_id: int, kind: str, params: "JobParams", results: dict[str, dict[str, Any]],
-                 step_index: int, step_name: str, n_steps: int, queue: "JobQueue", control: JobControl,
-                 clients: "Clients", publish_progress: Callable[[float, str], None], checkpoint: dict[str, Any],
+    def __init__(self, *, job_id: int, kind: str, params: JobParams, results: dict[str, dict[str, Any]],
+                 step_index: int, step_name: str, n_steps: int, queue: JobQueue, control: JobControl,
+                 clients: Clients, publish_progress: Callable[[float, str], None], checkpoint: dict[str, Any],
                  data_dir: Path, log: logging.Logger | None = None, time_scale: float = 1.0,
                  reset_safety: Callable[[], tuple[bool | None, str]] | None = None) -> None:
         self.job_id = job_id

@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from rich.console import Console
@@ -112,7 +111,7 @@ def print_summary(console: Console, out: Outcome) -> None:
     t = Table(title="lab scenario (paper's Table 2)")
     for c in ("metric", "paper", "this run"):
         t.add_column(c)
-    fmt = lambda v, f=".2f": "-" if v is None else format(v, f)  # noqa: E731
+    fmt = lambda v, f=".2f": "-" if v is None else format(v, f)
     t.add_row("Metric I: trajectory extraction [s]", f"{PAPER_TABLE2['metric1_s']}", fmt(s["metric1_s"]))
     t.add_row("Metric II: model update [s]", f"{PAPER_TABLE2['metric2_s']}", fmt(s["metric2_s"]))
     t.add_row("Metric III: additional demonstrations", "0", fmt(s["metric3_demos"], ".0f"))

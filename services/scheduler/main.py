@@ -10,16 +10,16 @@ import time
 
 from services.scheduler import api
 from services.scheduler.clients import Clients
+from services.scheduler.context import ServiceMissing
 from services.scheduler.jobs import JOB_KINDS, job_class
 from services.scheduler.queue import JobQueue
 from services.scheduler.runner import Scheduler
-from services.scheduler.context import ServiceMissing
 from shared.errors import FlexcellError, RpcTimeout, SafetyStop
 from shared.messages import SafetyState, keys
 from shared.processes import ProcessContext
 
 
-def serve(bus, sched: Scheduler) -> None:  # noqa: ANN001 - shared.bus.Bus
+def serve(bus, sched: Scheduler) -> None:
     """Declare the scheduler's RPCs and its safety subscription on ``bus``."""
     cell = bus.cell
 
@@ -31,7 +31,7 @@ def serve(bus, sched: Scheduler) -> None:  # noqa: ANN001 - shared.bus.Bus
         return api.ListReply(jobs=[api.JobInfo.from_record(j, with_steps=False) for j in jobs],
                              running=sched.running_job)
 
-    def one(fn):  # noqa: ANN001, ANN202
+    def one(fn):
         return lambda req: api.JobReply(job=api.JobInfo.from_record(fn(req.job_id)))
 
     def kinds(_req: object) -> api.KindsReply:

@@ -28,9 +28,10 @@ import json
 import sqlite3
 import threading
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 from shared.errors import NotFound, ValidationFailed
 
@@ -185,7 +186,7 @@ class JobQueue:
     # ------------------------------------------------------------------------------------------ plumbing
 
     class _Tx:
-        def __init__(self, q: "JobQueue") -> None:
+        def __init__(self, q: JobQueue) -> None:
             self.q = q
 
         def __enter__(self) -> sqlite3.Connection:
@@ -199,17 +200,17 @@ class JobQueue:
             finally:
                 self.q._lock.release()
 
-    def _tx(self) -> "JobQueue._Tx":
+    def _tx(self) -> JobQueue._Tx:
         return JobQueue._Tx(self)
 
     def close(self) -> None:
         with self._lock:
             self._db.close()
 
-    def __enter__(self) -> "JobQueue":
+    def __enter__(self) -> JobQueue:
         return self
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
     def _row_to_job(self, row: sqlite3.Row, with_steps: bool = True) -> JobRecord:

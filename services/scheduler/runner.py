@@ -10,8 +10,9 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from services.scheduler import queue as q
 from services.scheduler.clients import Clients
@@ -49,7 +50,7 @@ class Scheduler:
 
     # ----------------------------------------------------------------------------------------- lifecycle
 
-    def start(self) -> "Scheduler":
+    def start(self) -> Scheduler:
         self._thread = threading.Thread(target=self._loop, name="scheduler-worker", daemon=True)
         self._thread.start()
         return self

@@ -15,8 +15,8 @@ pause/safety stop) so it runs against the bus in the scheduler and against a pla
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Iterable
+from collections.abc import Iterable
 
 from rich.console import Group
 from rich.live import Live
@@ -71,7 +71,7 @@ def _fmt(v: object) -> str:
     return s if len(s) < 40 else s[:37] + "..."
 
 
-def live_until(board: JobBoard, ids: list[int] | None, console=None, timeout: float | None = None,  # noqa: ANN001
+def live_until(board: JobBoard, ids: list[int] | None, console=None, timeout: float | None = None,
                refresh_hz: float = 4.0) -> bool:
     """Show the board until every job in ``ids`` is final (or forever/timeout); True if they all ended."""
     end = None if timeout is None else time.monotonic() + timeout

@@ -157,12 +157,11 @@ def test_batch_report_figures(tmp_path) -> None:
 
 def test_quality_service_over_router(router, zcfg, tmp_path) -> None:
     from services.quality import api
+    from services.quality.main import run
     from shared.bus import Bus
     from shared.messages import QualityVerdict, keys
     from shared.processes import ProcessContext
     from shared.settings import load_deployment
-
-    from services.quality.main import run
 
     dep = load_deployment(None, cell={"name": "qt", "data_dir": str(tmp_path)}, zenoh=zcfg.model_dump())
     got: list[QualityVerdict] = []

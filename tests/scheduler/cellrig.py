@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from shared.testing_bus import free_port, router_process, start_process, stop_process, write_deployment  # noqa: E402
+from shared.testing_bus import free_port, router_process, start_process, stop_process, write_deployment
 
 DEVICES = {"arm": "sim://ur10", "ft": "sim://ft", "tension": "sim://tension", "toolchanger": "sim://toolchanger",
            "camera_left": "sim://camera/left", "camera_right": "sim://camera/right",

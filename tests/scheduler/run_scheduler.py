@@ -13,8 +13,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from services.scheduler.queue import JobQueue  # noqa: E402
-from services.scheduler.runner import Scheduler  # noqa: E402
+from services.scheduler.queue import JobQueue
+from services.scheduler.runner import Scheduler
 
 
 def main() -> None:

@@ -19,13 +19,13 @@ from shared.messages import ArmState, SafetyState, keys
 from shared.settings import load_deployment
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from cellrig import cell  # noqa: E402
+from cellrig import cell
 
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def rig(tmp_path_factory):  # noqa: ANN201
+def rig(tmp_path_factory):
     with cell(tmp_path_factory.mktemp("cell")) as dep_path:
         dep = load_deployment(dep_path)
         with Bus.open(dep.zenoh, cell=dep.cell.name, process="e2e-test", alive=False) as bus:
@@ -35,14 +35,14 @@ def rig(tmp_path_factory):  # noqa: ANN201
                     call(bus, "list", api.ListRequest(limit=1), timeout=2)
                     bus.call(keys.rpc(bus.cell, "planning", "select_poles"), _poles_req(), _poles_reply(), timeout=5)
                     break
-                except Exception:  # noqa: BLE001 - processes still starting
+                except Exception:
                     if time.monotonic() > deadline:
                         raise
                     time.sleep(1)
             yield bus, dep_path
 
 
-def _poles_req():  # noqa: ANN202
+def _poles_req():
     import numpy as np
 
     from services.planning.api import SelectPolesRequest
@@ -50,13 +50,13 @@ def _poles_req():  # noqa: ANN202
     return SelectPolesRequest(xy=np.zeros((5, 2)))
 
 
-def _poles_reply():  # noqa: ANN202
+def _poles_reply():
     from services.planning.api import SelectPolesReply
 
     return SelectPolesReply
 
 
-def call(bus: Bus, method: str, req, timeout: float = 10.0):  # noqa: ANN001, ANN201
+def call(bus: Bus, method: str, req, timeout: float = 10.0):
     return bus.call(keys.rpc(bus.cell, "scheduler", method), req, api.RPC_METHODS[method][1], timeout=timeout)
 
 
@@ -74,7 +74,7 @@ def wait_job(bus: Bus, job_id: int, states: set[str], timeout: float) -> api.Job
     raise AssertionError(f"job {job_id} not in {states} after {timeout} s: {show(bus, job_id)}")
 
 
-def test_lab_winding_end_to_end(rig) -> None:  # noqa: ANN001
+def test_lab_winding_end_to_end(rig) -> None:
     bus, _ = rig
     job_id = call(bus, "submit", api.SubmitRequest(kind="winding_lab", params={"path": 1, "duration_s": 20})).job_ids[0]
     job = wait_job(bus, job_id, {"done", "failed"}, 300)
@@ -86,7 +86,7 @@ def test_lab_winding_end_to_end(rig) -> None:  # noqa: ANN001
     assert steps["wind"].result["completed"] is True
 
 
-def test_safety_stop_mid_winding_pauses_and_resumes(rig) -> None:  # noqa: ANN001
+def test_safety_stop_mid_winding_pauses_and_resumes(rig) -> None:
     bus, _ = rig
     job_id = call(bus, "submit", api.SubmitRequest(kind="winding_lab", params={"poles": [7, 9, 19], "duration_s": 15})
                   ).job_ids[0]
@@ -119,7 +119,7 @@ def test_safety_stop_mid_winding_pauses_and_resumes(rig) -> None:  # noqa: ANN00
     assert wind.attempts == 2, "the winding step ran again after the pause"
 
 
-def test_teach_updates_the_model(rig) -> None:  # noqa: ANN001
+def test_teach_updates_the_model(rig) -> None:
     bus, _ = rig
     job_id = call(bus, "submit", api.SubmitRequest(kind="teach", params={"initial_demos": 2, "duration_s": 3.0,
                                                                          "max_extra_demos": 0})).job_ids[0]
@@ -130,7 +130,7 @@ def test_teach_updates_the_model(rig) -> None:  # noqa: ANN001
     assert job.result["metric3_demos"] == 0
 
 
-def test_scheduler_restart_keeps_the_run(rig) -> None:  # noqa: ANN001
+def test_scheduler_restart_keeps_the_run(rig) -> None:
     """`flexcell job list` after the run shows every job (the store outlives the process)."""
     bus, dep_path = rig
     listed = call(bus, "list", api.ListRequest(limit=50)).jobs

@@ -16,7 +16,14 @@ from shared.bus import Bus
 from shared.errors import NotFound, SafetyStop, ValidationFailed
 from shared.messages import JobEvent, SafetyState, keys
 from shared.settings import load_deployment
-from shared.testing_bus import free_port, router_process, start_process, stop_process, wait_until, write_deployment
+from shared.testing_bus import (
+    free_port,
+    router_process,
+    start_process,
+    stop_process,
+    wait_until,
+    write_deployment,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 CELL = "schedtest"
@@ -120,4 +127,4 @@ def _resume_ok(bus: Bus, job_id: int) -> bool:
 def _cli(deployment: Path, *args: str) -> subprocess.CompletedProcess:
     env = {**os.environ, "COLUMNS": "200", "OMP_NUM_THREADS": "1"}
     return subprocess.run([sys.executable, "-m", "shared.cli.main", "job", *args, "--deploy", str(deployment)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=60, env=env)
+                          cwd=ROOT, capture_output=True, text=True, timeout=60, env=env, check=False)

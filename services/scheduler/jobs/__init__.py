@@ -22,7 +22,7 @@ JOB_KINDS: dict[str, str] = {
 }
 
 
-def job_class(kind: str) -> type["Job"]:
+def job_class(kind: str) -> type[Job]:
     """The class of job ``kind``, or ValidationFailed listing the known kinds and the closest one."""
     target = JOB_KINDS.get(kind)
     if target is None:

@@ -17,9 +17,9 @@ from typing import Any
 
 from pydantic import Field, field_validator, model_validator
 
+from services.scheduler import motions
 from services.scheduler.context import JobContext
 from services.scheduler.jobs.base import Job, JobParams, Step
-from services.scheduler import motions
 from services.scheduler.jobs.common import call, check_motor, coil_for_motor, coils_per_stator
 
 
@@ -33,7 +33,7 @@ class ChangeoverParams(JobParams):
         return check_motor(v)
 
     @model_validator(mode="after")
-    def _differ(self) -> "ChangeoverParams":
+    def _differ(self) -> ChangeoverParams:
         if self.from_motor == self.to_motor:
             raise ValueError(f"from_motor and to_motor are both {self.to_motor}: nothing to change over")
         return self

@@ -48,7 +48,7 @@ class CoilParams(BaseModel):
     tension_max_n: float = Field(gt=0, description="upper end of the allowed wire tension [N]")
 
     @model_validator(mode="after")
-    def _tension(self) -> "CoilParams":
+    def _tension(self) -> CoilParams:
         if self.tension_min_n >= self.tension_max_n:
             raise ValueError(f"tension range inverted or empty: expected tension_min_n < tension_max_n, got "
                              f"[{self.tension_min_n}, {self.tension_max_n}] N")
@@ -95,7 +95,7 @@ class MotorOrCoil(BaseModel):
         return None if v is None else check_motor(v)
 
     @model_validator(mode="after")
-    def _one(self) -> "MotorOrCoil":
+    def _one(self) -> MotorOrCoil:
         if self.motor is None and self.coil is None:
             raise ValueError("expected a motor type (motor = 'M1'..'M5') or explicit coil parameters (coil = {...})")
         return self

@@ -57,7 +57,7 @@ class DoorAssemblyParams(JobParams):
                                                    "the object's top face projected into the left camera)")
 
     @model_validator(mode="after")
-    def _rois(self) -> "DoorAssemblyParams":
+    def _rois(self) -> DoorAssemblyParams:
         for name, roi in self.rois.items():
             if len(roi) != 4 or roi[2] <= 0 or roi[3] <= 0 or min(roi[:2]) < 0:
                 raise ValueError(f"rois[{name!r}]: expected [x, y, w, h] with w, h > 0, got {roi}")
@@ -83,7 +83,7 @@ class DoorAssemblyJob(Job):
     # ------------------------------------------------------------------------------------------ helpers
 
     @staticmethod
-    def _cell():  # noqa: ANN205
+    def _cell():
         from shared.cell import load_cell
 
         return load_cell()
@@ -110,7 +110,7 @@ class DoorAssemblyJob(Job):
             y = int(np.clip(round(cy - h / 2), 0, cam.height - h))
         return [x, y, w, h]
 
-    def _ref_file(self, ctx: JobContext, name: str):  # noqa: ANN202
+    def _ref_file(self, ctx: JobContext, name: str):
         return ctx.data_dir / "vision_refs" / f"{name}.json"
 
     def _train(self, ctx: JobContext, name: str) -> dict[str, Any]:
@@ -159,8 +159,8 @@ class DoorAssemblyJob(Job):
                 info["error_mm"] = float(np.linalg.norm(T[:3, 3] - truth[:3, 3]) * 1000)
                 cosang = (np.trace(T[:3, :3].T @ truth[:3, :3]) - 1) / 2
                 info["error_deg"] = float(np.degrees(np.arccos(np.clip(cosang, -1, 1))))
-            except Exception:  # noqa: BLE001 - a real cell has no ground truth
-                pass
+            except Exception as exc:  # noqa: BLE001 - a real cell has no ground truth
+                ctx.log.debug("no ground truth to compare vision with: %s", exc)
             out[name] = info
             ctx.save_checkpoint({"located": out})
         return out

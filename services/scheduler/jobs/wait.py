@@ -31,7 +31,7 @@ class WaitJob(Job):
         p: WaitParams = self.params  # type: ignore[assignment]
         return [Step(f"wait_{i + 1}", self._make_step(i + 1)) for i in range(p.steps)]
 
-    def _make_step(self, number: int):  # noqa: ANN202 - a closure per step
+    def _make_step(self, number: int):
         def step(ctx: JobContext) -> dict[str, Any]:
             p: WaitParams = self.params  # type: ignore[assignment]
             if p.fail_at == number:

@@ -68,7 +68,7 @@ class WindingIndustrialParams(JobParams):
         return None if v is None else check_motor(v)
 
     @model_validator(mode="after")
-    def _one(self) -> "WindingIndustrialParams":
+    def _one(self) -> WindingIndustrialParams:
         if self.motor is None and self.coil is None:
             raise ValueError("expected a motor type (motor = 'M1'..'M5') or explicit coil parameters (coil = {...})")
         if self.motor is None and self.frame is None:
@@ -104,7 +104,7 @@ class WindingIndustrialJob(Job):
     # ------------------------------------------------------------------------------------------ geometry
 
     @staticmethod
-    def _cell():  # noqa: ANN205
+    def _cell():
         from shared.cell import load_cell
 
         return load_cell()
@@ -176,8 +176,8 @@ class WindingIndustrialJob(Job):
                 restocked = True
         except DeviceError:
             raise
-        except Exception:  # noqa: BLE001 - a real cell has no ground truth: its hub is restocked by people
-            pass
+        except Exception as exc:  # noqa: BLE001 - a real cell has no ground truth: people restock its hub
+            ctx.log.debug("no ground truth, hub not checked: %s", exc)
         if not self.p.handle_frames:
             return {"frame": self.p.frame_name, "restocked": restocked, "sim_t0": t0, "by": "operator"}
         motions.mount(ctx, "vacuum_gripper")
@@ -247,7 +247,7 @@ class WindingIndustrialJob(Job):
         trace = out_dir / f"job{ctx.job_id}.npz"
         np.savez_compressed(trace, path=path, t=out.pop("trace_t"), tension=out.pop("trace_f"))
         return {**out, "trace": str(trace), "tension_range_n": [lo, hi], "tension_note": why,
-                "planned_cff": float(layout.cff), "layers": int(layout.layers), "path_samples": int(len(pts))}
+                "planned_cff": float(layout.cff), "layers": int(layout.layers), "path_samples": len(pts)}
 
     def cut(self, ctx: JobContext) -> dict[str, Any]:
         call(ctx, "toolchanger", "cut_wire", timeout=30)

@@ -24,12 +24,11 @@ import time
 from typing import Any
 
 import numpy as np
-
 from pydantic import Field, field_validator, model_validator
 
+from services.scheduler import motions
 from services.scheduler.context import JobContext
 from services.scheduler.jobs.base import Job, JobParams, Step
-from services.scheduler import motions
 from services.scheduler.jobs.common import call
 from shared.errors import ValidationFailed
 
@@ -75,7 +74,7 @@ class WindingLabParams(JobParams):
         raise ValidationFailed("a winding_lab job needs path (1..5) or poles")
 
     @model_validator(mode="after")
-    def _check(self) -> "WindingLabParams":
+    def _check(self) -> WindingLabParams:
         if self.tension_min_n >= self.tension_max_n:
             raise ValueError(f"tension range inverted or empty: expected tension_min_n < tension_max_n, got "
                              f"[{self.tension_min_n}, {self.tension_max_n}] N")
