@@ -216,3 +216,29 @@ def test_mount_and_unmount_over_the_bus(node: Bus) -> None:
     st = node.call(keys.rpc("test", "toolchanger", "unmount"), UnmountRequest(duration_s=1.5), ToolChangerState,
                    timeout=60)
     assert not st.locked and st.tool is None
+
+
+def test_operator_demonstration_over_the_bus(node: Bus) -> None:
+    from drivers.api import (DemonstrateReply, DemonstrateRequest, DemonstrateWindingReply,
+                             DemonstrateWindingRequest, FreedriveRequest)
+
+    node.call(keys.rpc("test", "arm", "freedrive"), FreedriveRequest(enable=True), Ack, timeout=5)
+    states: list[ArmState] = []
+    sub = node.subscribe(keys.arm_state("test"), ArmState, states.append)
+    rep = node.call(keys.rpc("test", "operator", "demonstrate"),
+                    DemonstrateRequest(subject="carol", duration_s=3.0, seed=2), DemonstrateReply, timeout=60)
+    sub.close()
+    node.call(keys.rpc("test", "arm", "freedrive"), FreedriveRequest(enable=False), Ack, timeout=5)
+    assert rep.samples >= 0.9 * 3.0 * 125 and rep.q.shape == (rep.samples, 6)
+    assert sum(s.robot_mode == "freedrive" for s in states) > 0.5 * len(states)
+    moved = np.ptp(np.array([s.q for s in states]), axis=0).max()
+    assert moved > 0.1  # the operator's hand moved the arm, and the stream shows it
+    wrep = node.call(keys.rpc("test", "operator", "demonstrate_winding"),
+                     DemonstrateWindingRequest(poles=[3, 8], duration_s=3.0, seed=1), DemonstrateWindingReply,
+                     timeout=60)
+    assert wrep.xyz.shape == (wrep.samples, 3) and wrep.entry_points.shape == (2, 2)
+    st = node.call(keys.rpc("test", "arm", "state"), GetStateRequest(), ArmState, timeout=5)
+    node.call(keys.rpc("test", "arm", "move_joints"),
+              MoveJointsRequest(times=[3.0], waypoints=[[0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0]], wait=True),
+              MoveJointsReply, timeout=30)
+    assert st.robot_mode != "freedrive"
