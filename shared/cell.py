@@ -392,11 +392,18 @@ def parse_cell(data: dict[str, Any], source: str = "<cell>") -> Cell:
         if tname == "screwdriver":
             extra["max_torque_nm"] = rd.num(t, "max_torque_nm", where, positive=True)
             extra["speed_rps"] = rd.num(t, "speed_rps", where, positive=True)
+        prims_t = [rd.primitive(g, f"{where}.geometry[{i}]") for i, g in enumerate(geo)]
+        tcp = rd.pose(t, "tcp", where)
+        if tname == "vacuum_gripper":
+            # the cups are part of the tool's collision volume: their rims are at the TCP
+            r, h = extra["cup_radius"], extra["cup_height"]
+            prims_t += [Primitive(f"cup_{i}", "cylinder", np.array([r, h / 2]),
+                                  make_pose([x, y, tcp[2, 3] - h / 2])) for i, (x, y) in enumerate(extra["cups"], 1)]
         tools[tname] = Tool(
             name=tname,
             mass=rd.num(t, "mass_kg", where, positive=True),
-            flange_T_tcp=rd.pose(t, "tcp", where),
-            geometry=[rd.primitive(g, f"{where}.geometry[{i}]") for i, g in enumerate(geo)],
+            flange_T_tcp=tcp,
+            geometry=prims_t,
             rack_pose=rd.pose(t, "rack_pose", where),
             extra=extra,
         )

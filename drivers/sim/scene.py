@@ -311,8 +311,9 @@ def _add_tools(wb: ET.Element, cell: Cell) -> None:
         body = ET.SubElement(wb, "body", name=f"tool_{tname}", pos=_f(tool.rack_pose[:3, 3]),
                              quat=_quat(tool.rack_pose))
         ET.SubElement(body, "freejoint", name=f"tool_{tname}_free")
-        vol = sum(_volume(p) for p in tool.geometry)
-        for p in tool.geometry:
+        shell = [p for p in tool.geometry if not p.name.startswith("cup_")]  # cups: own body, see below
+        vol = sum(_volume(p) for p in shell)
+        for p in shell:
             _geom(body, p, name=f"tool_{tname}_{p.name}", material="tool",
                   mass=f"{tool.mass * _volume(p) / vol * (0.85 if tname == 'vacuum_gripper' else 1.0):.6g}")
         ET.SubElement(body, "site", name=f"tcp_{tname}", pos=_f(tool.flange_T_tcp[:3, 3]),
