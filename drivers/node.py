@@ -373,7 +373,7 @@ class DriverNode:
     def _wanted(self, key: str) -> bool:
         """Whether a subscriber matches ``key`` (zenoh matching status; True when it cannot be told)."""
         try:
-            return bool(self.bus._publisher(key, False).matching_status.matching)
+            return bool(self.bus.has_subscribers(key, reliable=False))
         except Exception:  # noqa: BLE001 - an older bus/zenoh without matching status: always publish
             return True
 

@@ -185,6 +185,11 @@ class Bus:
         self._publisher(key, reliable).put(msg.encode())
         self.stats.published[key] += 1
 
+    def has_subscribers(self, key: str, *, reliable: bool = True) -> bool:
+        """Whether any subscriber matches ``key`` now (zenoh's matching status), e.g. to render a camera
+        only while someone watches it."""
+        return bool(self._publisher(key, reliable).matching_status.matching)
+
     def publish_raw(self, key: str, payload: bytes, *, reliable: bool = True) -> None:
         self._publisher(key, reliable).put(payload)
 

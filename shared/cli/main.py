@@ -26,7 +26,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "vision": ("services.vision.cli:app", "Camera calibration and demonstration tracking."),
     "job": ("services.scheduler.cli:app", "Submit, list, show, cancel, resume and watch jobs."),
     "quality": ("services.quality.cli:app", "Quality inspection reports."),
-    "sim": ("drivers.sim.cli:app", "The simulated cell: inspect, render, demonstrate."),
+    "drivers": ("drivers.cli:app", "Device backends, conformance checks, sim camera frames."),
 }
 
 DEFAULT_DEPLOY = "deploy/sim.toml"
