@@ -61,9 +61,11 @@ def execute(ctx: JobContext, plan_id: str, what: str, speed: float = 1.0,
     rep = ctx.call("planning", "execute", timeout=600, plan_id=plan_id, speed_scale=speed)
     if not rep.completed:
         ctx.check_safety()
-        raise DeviceError(f"{what}: execution stopped after {rep.samples_sent} samples ({rep.duration_s:.1f} s)")
+        if q_end is None:
+            raise DeviceError(f"{what}: execution stopped after {rep.samples_sent} samples ({rep.duration_s:.1f} s)")
+        # planning gives up when the arm has not settled within its own short window: give it longer
     if q_end is not None:
-        deadline = time.monotonic() + 2.0
+        deadline = time.monotonic() + (2.0 if rep.completed else 4.0)
         while True:
             st = arm_state(ctx)
             err = max(abs(a - b) for a, b in zip(st.q[:6], q_end))
@@ -72,7 +74,8 @@ def execute(ctx: JobContext, plan_id: str, what: str, speed: float = 1.0,
             if st.safety_mode != "normal":
                 raise SafetyStop(f"{what}: the arm stopped ({st.safety_mode.replace('_', ' ')})")
             if time.monotonic() > deadline:
-                raise DeviceError(f"{what}: the arm is {err:.3f} rad from the end of the motion after it was sent")
+                raise DeviceError(f"{what}: the arm is {err:.3f} rad from the end of the motion after it was sent "
+                                  f"({rep.samples_sent} samples, planning: completed={rep.completed})")
             time.sleep(0.05)
     return {"duration_s": rep.duration_s}
 
