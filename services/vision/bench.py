@@ -64,15 +64,17 @@ def bench_servo(scene: VisionScene, n: int, seed: int = 7) -> Figure:
 def bench_tracking(scene: VisionScene, duration_s: float) -> Figure:
     tracker = make_tracker(scene)
     compute = 0.0
+    cpu = 0.0
     mog_s = 0.0
     mogs = (cv2.createBackgroundSubtractorMOG2(detectShadows=False), cv2.createBackgroundSubtractorMOG2(detectShadows=False))
     n = tracked = 0
     errs = []
     for t, left, right, truth in demo_frames(scene, [7, 13, 19, 9, 17], duration_s, 30.0, seed=3):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         p = tracker.locate(left, right)
         xy = tracker.project_to_plane(p) if p is not None else None
         compute += time.perf_counter() - t0
+        cpu += time.process_time() - c0
         t1 = time.perf_counter()
         mogs[0].apply(left)
         mogs[1].apply(right)
@@ -85,7 +87,8 @@ def bench_tracking(scene: VisionScene, duration_s: float) -> Figure:
     scene.reset()
     return Figure(compute * scale, "s", anchor="paper Metric I",
                   anchor_value=PAPER_METRIC_I_S, goal="< 5 s for 60 s at 30 fps",
-                  notes={"pairs": n, "tracked": tracked, "measured_s": compute, "demo_s": duration_s,
+                  notes={"pairs": n, "tracked": tracked, "measured_s": compute, "cpu_s": cpu * scale,
+                         "load_avg_1min": os.getloadavg()[0], "demo_s": duration_s,
                          "scaled_to_60s": scale != 1.0, "err_mm_median": float(np.median(errs) * 1e3) if errs else None,
                          "err_mm_max": float(np.max(errs) * 1e3) if errs else None,
                          "opencv_mog2_foreground_only_s": mog_s * scale})
