@@ -145,3 +145,21 @@ def test_winding_demo_tool_tracked_within_5mm(world):
     world.set_object_pose("demo_tool", se3.make_T(np.eye(3), [-1.5, -1.5, 0.05]))
     errs = np.array(errs)
     assert np.median(errs) < 0.003 and np.percentile(errs, 90) < 0.005 and errs.max() < 0.015, errs
+
+
+def test_camera_model_reprojects_the_cell_marker(world):
+    """The sim's calibration marker (a sphere) at random points: its image centroid and the projection of
+    its centre agree to a fraction of a pixel with the principal point at ((W-1)/2, (H-1)/2)."""
+    cam = camera(world, "left")
+    background = world.render("left").astype(np.int32)
+    rng = np.random.default_rng(0)
+    offsets = []
+    for _ in range(12):
+        p = np.array([rng.uniform(0.4, 1.0), rng.uniform(-0.5, 0.5), rng.uniform(0.9, 1.2)])
+        world.set_object_pose("marker", se3.make_T(np.eye(3), p))
+        vs, us = np.nonzero(np.abs(world.render("left").astype(np.int32) - background).sum(axis=2) > 30)
+        if len(us) >= 20:
+            offsets.append(np.array([us.mean(), vs.mean()]) - cam.project(p[None])[0])
+    world.set_object_pose("marker", se3.make_T(np.eye(3), [0, 0, -1.0]))
+    assert len(offsets) >= 8
+    assert np.linalg.norm(np.mean(offsets, axis=0)) < 0.2
