@@ -97,9 +97,11 @@ class CameraSpec:
 
     @property
     def K(self) -> np.ndarray:
-        """Pinhole intrinsics (square pixels, principal point at the image centre, as MuJoCo renders)."""
+        """Pinhole intrinsics (square pixels). MuJoCo's image centre is at ((W-1)/2, (H-1)/2) in OpenCV's
+        pixel convention (pixel centres at integers), measured on the cell's marker: (W/2, H/2) was off
+        by (-0.43, -0.54) px, (W-1)/2 by (0.07, -0.04) px."""
         f = self.fy
-        return np.array([[f, 0.0, self.width / 2.0], [0.0, f, self.height / 2.0], [0.0, 0.0, 1.0]])
+        return np.array([[f, 0.0, (self.width - 1) / 2.0], [0.0, f, (self.height - 1) / 2.0], [0.0, 0.0, 1.0]])
 
     def project(self, p_world: Any) -> np.ndarray:
         """Pixel (u, v) of world points (..., 3), OpenCV convention (u right, v down, origin top-left)."""
