@@ -49,6 +49,9 @@ def cell(directory: Path, port: int | None = None, cell_name: str = "e2e") -> It
 
 
 if __name__ == "__main__":
+    import signal
+
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))  # run the finally blocks: stop every child
     d = Path(sys.argv[1])
     with cell(d, int(sys.argv[2]) if len(sys.argv) > 2 else None) as dep:
         print("ready", dep, flush=True)

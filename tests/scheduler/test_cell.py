@@ -88,7 +88,7 @@ def test_lab_winding_end_to_end(rig) -> None:
 
 def test_safety_stop_mid_winding_pauses_and_resumes(rig) -> None:
     bus, _ = rig
-    job_id = call(bus, "submit", api.SubmitRequest(kind="winding_lab", params={"poles": [7, 9, 19], "duration_s": 15})
+    job_id = call(bus, "submit", api.SubmitRequest(kind="winding_lab", params={"path": 1, "duration_s": 20})
                   ).job_ids[0]
     deadline = time.monotonic() + 300
     while True:
