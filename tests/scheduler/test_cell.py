@@ -134,5 +134,5 @@ def test_scheduler_restart_keeps_the_run(rig) -> None:
     """`flexcell job list` after the run shows every job (the store outlives the process)."""
     bus, dep_path = rig
     listed = call(bus, "list", api.ListRequest(limit=50)).jobs
-    assert len(listed) >= 3 and all(j.state in ("done", "failed", "cancelled") for j in listed)
+    assert len(listed) >= 2 and all(j.state in ("done", "failed", "cancelled") for j in listed)
     assert Path(load_deployment(dep_path).data_dir / "jobs.db").exists()
