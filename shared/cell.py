@@ -28,7 +28,8 @@ DEFAULT_CELL_PATH = Path(__file__).resolve().parent.parent / "deploy" / "cell.to
 
 SHAPES: dict[str, int] = {"box": 3, "cylinder": 2, "sphere": 1}
 TOOL_NAMES = ("vacuum_gripper", "screwdriver", "winding_nozzle")
-CAMERA_NAMES = ("left", "right", "depth")
+CAMERA_NAMES = ("left", "right", "depth")  # required; more cameras (e.g. the hand pair) may be described
+CAMERA_MOUNTS = ("world", "flange")
 
 
 # ------------------------------------------------------------------------------------------ pose helpers
@@ -85,11 +86,18 @@ class Tool:
 
 @dataclass(frozen=True, eq=False)
 class CameraSpec:
+    """A pinhole camera of the cell. ``mount = "world"``: fixed, ``world_T_camera`` is its pose.
+    ``mount = "flange"``: carried by the arm (eye-in-hand), ``flange_T_camera`` is fixed and its world pose
+    depends on the arm: take it from :meth:`posed` with the flange pose (the sim's
+    ``World.camera_spec(name)`` does that with the current pose); ``world_T_camera`` is then NaN."""
+
     name: str
     world_T_camera: np.ndarray  # OpenCV convention: x right, y down, z forward
     width: int
     height: int
     fovy_deg: float
+    mount: str = "world"
+    flange_T_camera: np.ndarray | None = None  # only for mount == "flange"
 
     @property
     def fy(self) -> float:
@@ -103,8 +111,18 @@ class CameraSpec:
         f = self.fy
         return np.array([[f, 0.0, (self.width - 1) / 2.0], [0.0, f, (self.height - 1) / 2.0], [0.0, 0.0, 1.0]])
 
+    def posed(self, world_T_flange: np.ndarray) -> CameraSpec:
+        """This camera with ``world_T_camera`` for the arm's flange at ``world_T_flange`` (flange cameras)."""
+        if self.mount != "flange" or self.flange_T_camera is None:
+            raise ConfigError(f"camera {self.name!r} is mounted on the {self.mount}, not on the flange")
+        T = np.asarray(world_T_flange, dtype=float) @ self.flange_T_camera
+        return CameraSpec(self.name, T, self.width, self.height, self.fovy_deg, "flange", self.flange_T_camera)
+
     def project(self, p_world: Any) -> np.ndarray:
         """Pixel (u, v) of world points (..., 3), OpenCV convention (u right, v down, origin top-left)."""
+        if not np.all(np.isfinite(self.world_T_camera)):
+            raise ConfigError(f"camera {self.name!r} is flange-mounted: its world pose depends on the arm; "
+                              f"project with spec.posed(world_T_flange) or the sim's World.camera_spec()")
         p = np.asarray(p_world, dtype=float)
         T = np.linalg.inv(self.world_T_camera)
         pc = p @ T[:3, :3].T + T[:3, 3]
@@ -415,10 +433,14 @@ def parse_cell(data: dict[str, Any], source: str = "<cell>") -> Cell:
 
     cams_t = rd.table(data, "cameras", "")
     cameras: dict[str, CameraSpec] = {}
-    for cname in CAMERA_NAMES:
+    missing = [c for c in CAMERA_NAMES if c not in cams_t]
+    if missing:
+        raise rd.fail(f"cameras.{missing[0]}", "a table", None)
+    for cname in list(CAMERA_NAMES) + [c for c in cams_t if c not in CAMERA_NAMES]:
         c = rd.table(cams_t, cname, "cameras")
         where = f"cameras.{cname}"
-        try:
+        mount = rd.str_(c, "mount", where, CAMERA_MOUNTS) if "mount" in c else "world"
+        try:  # world cameras: pose in the world; flange cameras: pose in the flange frame (tool0)
             T = look_at(rd.vec(c, "position", where, 3), rd.vec(c, "look_at", where, 3),
                         rd.vec(c, "up", where, 3) if "up" in c else (0.0, 0.0, 1.0))
         except ValueError as exc:
@@ -426,7 +448,11 @@ def parse_cell(data: dict[str, Any], source: str = "<cell>") -> Cell:
         fovy = rd.num(c, "fovy_deg", where, positive=True)
         if fovy >= 170:
             raise rd.fail(f"{where}.fovy_deg", "a vertical field of view below 170 degrees", fovy)
-        cameras[cname] = CameraSpec(cname, T, rd.int_(c, "width", where), rd.int_(c, "height", where), fovy)
+        w, h = rd.int_(c, "width", where), rd.int_(c, "height", where)
+        if mount == "flange":
+            cameras[cname] = CameraSpec(cname, np.full((4, 4), np.nan), w, h, fovy, "flange", T)
+        else:
+            cameras[cname] = CameraSpec(cname, T, w, h, fovy)
 
     door_t = rd.table(data, "door", "")
     mod_t = rd.table(data, "module", "")

@@ -1,7 +1,9 @@
-"""Cameras of the shared world (``sim://camera/left``, ``.../right``, ``.../depth``), rendered offscreen.
+"""Cameras of the shared world (``sim://camera/<name>``: left, right, depth, and the eye-in-hand pair
+hand_left, hand_right of ``deploy/cell.toml``), rendered offscreen.
 
-All three render RGB and depth (the stereo pair's depth is ground truth the vision tests can use); K and
-world_T_camera come from the model exactly as rendered (:meth:`drivers.sim.world.World.camera_spec`).
+All render RGB and depth (the stereo pair's depth is ground truth the vision tests can use); K comes from
+the model exactly as rendered and world_T_camera is the camera's pose in the state each frame was rendered
+from (:meth:`drivers.sim.world.World.render_posed`): for a camera on the flange it follows the arm.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from shared.errors import ConfigError
 
 
 class SimCamera(Camera):
-    address_form = "sim://camera/<left|right|depth>[?fps=15]"
+    address_form = "sim://camera/<left|right|depth|hand_left|hand_right>[?fps=15]"
 
     def __init__(self, address: Any, world: World | None = None, **kwargs: Any) -> None:
         self._world_arg = world
@@ -45,12 +47,12 @@ class SimCamera(Camera):
         w = self.world
         assert w is not None
         t = w.time
-        img = w.render(self.features.name, depth=depth)
-        return img, self._spec.K, self._spec.world_T_camera, t
+        img, T = w.render_posed(self.features.name, depth=depth)
+        return img, self._spec.K, T, t
 
     def _grab_both(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
         w = self.world
         assert w is not None
         t = w.time
-        rgb, depth = w.render_rgbd(self.features.name)  # one render pass for both
-        return rgb, depth, self._spec.K, self._spec.world_T_camera, t
+        rgb, depth, T = w.render_rgbd_posed(self.features.name)  # one render pass for both
+        return rgb, depth, self._spec.K, T, t

@@ -370,11 +370,19 @@ def _add_person(wb: ET.Element, cell: Cell) -> None:
 
 
 def _add_cameras(wb: ET.Element, cell: Cell) -> None:
+    """World cameras in the worldbody; flange cameras (eye-in-hand) in the UR10's ``tool0`` body, so MuJoCo
+    moves them with the arm (``data.cam_xpos``/``cam_xmat`` are their poses at the current state)."""
+    tool0 = wb.find(".//body[@name='tool0']")
     for name, cam in cell.cameras.items():
-        T = cam.world_T_camera
+        T = cam.flange_T_camera if cam.mount == "flange" else cam.world_T_camera
+        parent = wb
+        if cam.mount == "flange":
+            if tool0 is None or T is None:
+                raise ValueError(f"camera {name} is flange-mounted but the model has no tool0 body")
+            parent = tool0
         # MuJoCo cameras look along -z with y up: x_mj = x_cv, y_mj = -y_cv.
         xy = np.r_[T[:3, 0], -T[:3, 1]]
-        ET.SubElement(wb, "camera", name=name, pos=_f(T[:3, 3]), xyaxes=_f(xy), fovy=f"{cam.fovy_deg:.6g}",
+        ET.SubElement(parent, "camera", name=name, pos=_f(T[:3, 3]), xyaxes=_f(xy), fovy=f"{cam.fovy_deg:.6g}",
                       resolution=f"{cam.width} {cam.height}")
 
 

@@ -371,53 +371,80 @@ class World:
             raise NotFound(f"no camera {camera!r}; expected one of {sorted(self.cell.cameras)}")
         return cid
 
+    def _camera_pose(self, cid: int) -> np.ndarray:
+        """world_T_camera (OpenCV axes) of camera ``cid`` at the current state (world lock held)."""
+        T = pose_from(self.data.cam_xpos[cid], self.data.cam_xmat[cid])
+        T[:3, :3] = T[:3, :3] @ np.diag([1.0, -1.0, -1.0])  # MuJoCo (y up, -z forward) -> OpenCV
+        return T
+
     def camera_spec(self, name: str) -> CameraSpec:
-        """Intrinsics and OpenCV-convention extrinsics of camera ``name`` exactly as MuJoCo renders it."""
+        """Intrinsics and OpenCV-convention extrinsics of camera ``name`` exactly as MuJoCo renders it now.
+
+        For a flange-mounted (eye-in-hand) camera the pose is the one at the arm's current state; frames
+        carry the pose at their render time (:meth:`render_posed`)."""
         cid = self._camera_id(name)
         m = self.model
         w, h = (int(x) for x in m.cam_resolution[cid])
         with self.lock:
-            T = pose_from(self.data.cam_xpos[cid], self.data.cam_xmat[cid])
-        T[:3, :3] = T[:3, :3] @ np.diag([1.0, -1.0, -1.0])  # MuJoCo (y up, -z forward) -> OpenCV
-        return CameraSpec(name=name, world_T_camera=T, width=w, height=h, fovy_deg=float(m.cam_fovy[cid]))
+            T = self._camera_pose(cid)
+        desc = self.cell.cameras.get(name)
+        mount = desc.mount if desc is not None else "world"
+        ftc = desc.flange_T_camera if desc is not None else None
+        return CameraSpec(name=name, world_T_camera=T, width=w, height=h, fovy_deg=float(m.cam_fovy[cid]),
+                          mount=mount, flange_T_camera=ftc)
 
-    def render(self, camera: str, depth: bool = False) -> np.ndarray:
-        """RGB uint8 (H, W, 3) or depth float32 metres (H, W) from camera ``camera``."""
-        if self._closed:
-            raise ValidationFailed("the world is closed")
-        cid = self._camera_id(camera)
+    def _renderer(self, cid: int, kind: object) -> mujoco.Renderer:
         w, h = (int(x) for x in self.model.cam_resolution[cid])
-        key = (threading.get_ident(), w, h, depth)
+        key = (threading.get_ident(), w, h, kind)
         r = self._renderers.get(key)
         if r is None:
             with self._render_lock:
-                r = mujoco.Renderer(self.model, height=h, width=w)
-                if depth:
-                    r.enable_depth_rendering()
+                if kind == "rgbd":
+                    r = _RGBDRenderer(self.model, height=h, width=w)
+                else:
+                    r = mujoco.Renderer(self.model, height=h, width=w)
+                    if kind:
+                        r.enable_depth_rendering()
                 self._renderers[key] = r
+        return r
+
+    def render_posed(self, camera: str, depth: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """(image, world_T_camera): the image as :meth:`render` gives it and the camera pose of the very
+        state the scene was taken from (same lock section: right for cameras the arm carries)."""
+        if self._closed:
+            raise ValidationFailed("the world is closed")
+        cid = self._camera_id(camera)
+        r = self._renderer(cid, depth)
         with self.lock:
             r.update_scene(self.data, camera=cid)
+            T = self._camera_pose(cid)
         out = r.render()
-        return out.astype(np.float32, copy=False) if depth else out
+        return (out.astype(np.float32, copy=False) if depth else out), T
+
+    def render(self, camera: str, depth: bool = False) -> np.ndarray:
+        """RGB uint8 (H, W, 3) or depth float32 metres (H, W) from camera ``camera``."""
+        return self.render_posed(camera, depth)[0]
+
+    def render_rgbd_posed(self, camera: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rgb, depth, world_T_camera) from ONE render pass, the pose taken with the scene (see
+        :meth:`render_posed`)."""
+        if self._closed:
+            raise ValidationFailed("the world is closed")
+        cid = self._camera_id(camera)
+        r = self._renderer(cid, "rgbd")
+        with self.lock:
+            r.update_scene(self.data, camera=cid)
+            T = self._camera_pose(cid)
+        rgb, depth = r.render_rgbd()  # type: ignore[attr-defined]
+        return rgb, depth, T
 
     def render_rgbd(self, camera: str) -> tuple[np.ndarray, np.ndarray]:
         """RGB and metric depth of camera ``camera`` from ONE render pass (the colour pass's depth buffer).
 
         Cheaper than ``render(c)`` + ``render(c, depth=True)`` for a camera that streams both. Depth is the
         distance along the optical axis in metres, like :meth:`render` with ``depth=True``."""
-        if self._closed:
-            raise ValidationFailed("the world is closed")
-        cid = self._camera_id(camera)
-        w, h = (int(x) for x in self.model.cam_resolution[cid])
-        key = (threading.get_ident(), w, h, "rgbd")
-        r = self._renderers.get(key)
-        if r is None:
-            with self._render_lock:
-                r = _RGBDRenderer(self.model, height=h, width=w)
-                self._renderers[key] = r  # type: ignore[assignment]
-        with self.lock:
-            r.update_scene(self.data, camera=cid)
-        return r.render_rgbd()
+        rgb, depth, _ = self.render_rgbd_posed(camera)
+        return rgb, depth
 
     def release_renderers(self) -> None:
         """Close the renderers this thread created (an EGL context can only be released by its thread).

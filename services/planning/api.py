@@ -1,7 +1,9 @@
 """RPC request/reply models of the planning service.
 
 Keys: ``keys.rpc(cell, "planning", method)`` for the methods in :data:`RPC_METHODS` (ik, plan, plan_winding,
-select_poles, coil_layout, execute); execution progress
+select_poles, coil_layout, execute) and :data:`CAMERA_RPC_METHODS` (move_camera: vision's
+``MoveCameraRequest`` -> ``Ack``, moves an eye-in-hand camera by a displacement in its own frame, replies once
+the arm rests at the goal; see :mod:`services.planning.camera_motion`); execution progress
 is published as :class:`ExecuteProgress` on :func:`progress_key`. Poses are 4x4 homogeneous matrices in
 the cell's world frame (``NDArray``), joint vectors are lists of 6 radians. Errors come back as the
 caller-side ``shared.errors`` classes: ``Unreachable`` (IK has no solution; ``details.residual``),
@@ -183,6 +185,16 @@ RPC_METHODS: dict[str, tuple[type[Message], type[Message]]] = {
     "coil_layout": (CoilLayoutRequest, CoilLayoutReply),
     "execute": (ExecuteRequest, ExecuteReply),
 }
+
+
+def _camera_rpcs() -> dict[str, tuple[type[Message], type[Message]]]:
+    from services.vision.api import MoveCameraRequest  # the contract is vision's: it asks for the motion
+    from shared.messages import Ack
+
+    return {"move_camera": (MoveCameraRequest, Ack)}
+
+
+CAMERA_RPC_METHODS: dict[str, tuple[type[Message], type[Message]]] = _camera_rpcs()
 
 
 def progress_key(cell: str) -> str:

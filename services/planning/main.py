@@ -4,13 +4,18 @@ publishes :class:`services.planning.api.ExecuteProgress` on ``api.progress_key(c
 (``keys.arm_state(cell)``) tells it where the arm is and which tool it holds; a SafetyState with
 ``stop`` on ``keys.safety(cell)`` halts a running execution and refuses new ones until it clears.
 
+``move_camera`` (``services.vision.api.MoveCameraRequest`` -> ``Ack``) moves a flange-mounted camera by a
+displacement in its own frame for vision's PBVS loop (:mod:`services.planning.camera_motion`).
+
 Options (the process's table in the deployment file): ``cell`` - path of the cell description
-(default deploy/cell.toml), ``margin_m`` - obstacle inflation for joint plans (default 0.01).
+(default deploy/cell.toml), ``margin_m`` - obstacle inflation for joint plans (default 0.01),
+``camera_speed_scale`` (default 1.0) and ``camera_settle_tol_rad`` (default 5e-5) for move_camera.
 """
 
 from __future__ import annotations
 
-from services.planning.api import RPC_METHODS, progress_key
+from services.planning.api import CAMERA_RPC_METHODS, RPC_METHODS, progress_key
+from services.planning.camera_motion import CameraMover
 from services.planning.service import PlanningService
 from shared.cell import load_cell
 from shared.messages import ArmState, SafetyState, keys
@@ -32,7 +37,11 @@ def run(ctx: ProcessContext) -> None:
             bus.subscribe(keys.safety(ctx.cell), SafetyState, svc.on_safety)]
     for method, (req_type, _reply) in RPC_METHODS.items():
         bus.serve(keys.rpc(ctx.cell, "planning", method), req_type, getattr(svc, method))
-    ctx.log.info("planning: serving %s", sorted(RPC_METHODS))
+    mover = CameraMover(svc, speed_scale=float(ctx.options.get("camera_speed_scale", 1.0)),
+                        settle_tol_rad=float(ctx.options.get("camera_settle_tol_rad", 5e-5)))
+    for method, (req_type, _reply) in CAMERA_RPC_METHODS.items():
+        bus.serve(keys.rpc(ctx.cell, "planning", method), req_type, getattr(mover, method))
+    ctx.log.info("planning: serving %s", sorted(RPC_METHODS) + sorted(CAMERA_RPC_METHODS))
     try:
         ctx.stop.wait()
     finally:

@@ -13,6 +13,13 @@ Servoing needs a camera that moves with the arm; ``servo_to_object`` moves it by
 option ``servo_move_rpc = "<service>/<method>"`` (e.g. "planning/move_camera") with
 ``api.MoveCameraRequest`` (displacement in the current camera frame) and waits for a fresh frame after each
 move; without that option it answers Unreachable naming what is missing.
+
+The servoing pair: option ``servo_stereo = ["hand_left", "hand_right"]`` (default: ``stereo``) names the
+eye-in-hand pair. An object model whose name ends in option ``servo_suffix`` (default ``".hand"``, e.g.
+``door.hand``) is trained from that pair (train_object), and located (locate_object) and servoed
+(servo_to_object) in its left camera unless the request names a camera; other models keep the fixed
+``stereo`` pair. In the simulated cell (deploy/sim.toml) that is the flange-mounted pair and
+``servo_move_rpc = "planning/move_camera"``.
 """
 
 from __future__ import annotations
@@ -46,6 +53,11 @@ class VisionService:
     def __init__(self, bus: Any, data_dir: Path, options: dict[str, Any], zone: Zone | None, log: Any) -> None:
         self.bus, self.log, self.opts = bus, log, options
         self.stereo = tuple(options.get("stereo", ("left", "right")))
+        self.servo_stereo = tuple(options.get("servo_stereo", self.stereo))
+        for opt, pair in (("stereo", self.stereo), ("servo_stereo", self.servo_stereo)):
+            if len(pair) != 2 or not all(isinstance(c, str) and c for c in pair):
+                raise ValidationFailed(f"option {opt}: expected two camera names [left, right], got {list(pair)}")
+        self.servo_suffix = str(options.get("servo_suffix", ".hand"))
         self.depth_name = str(options.get("depth", "depth"))
         self.stale_stop_s = float(options.get("stale_stop_s", 1.0))
         self.model_dir = Path(data_dir) / "vision" / "models"
@@ -238,14 +250,23 @@ class VisionService:
         return Ack(ok=ok, detail="resumed" if ok else "zone not clear")
 
     # ----------------------------------------------------------------------------------------- objects
-    def rig(self) -> tuple[StereoRig, CameraFrame, CameraFrame]:
+    def pair_for(self, name: str) -> tuple[str, ...]:
+        """The stereo pair a model of this name is trained with: the servo pair for ``*<servo_suffix>``."""
+        return self.servo_stereo if self.servo_suffix and name.endswith(self.servo_suffix) else self.stereo
+
+    def camera_for(self, name: str, req: Any) -> str:
+        """The request's camera if it names one, else the left camera of the model's pair."""
+        return req.camera if "camera" in req.model_fields_set else self.pair_for(name)[0]
+
+    def rig(self, pair: tuple[str, ...] | None = None) -> tuple[StereoRig, CameraFrame, CameraFrame]:
         now = time.monotonic()
-        self.subscribe(self.stereo[1], "rgb")
-        fl, fr = self.frame(self.stereo[0], after=now), self.frame(self.stereo[1], after=now)
+        left, right = pair or self.stereo
+        self.subscribe(right, "rgb")
+        fl, fr = self.frame(left, after=now), self.frame(right, after=now)
         return StereoRig(PinholeCamera.from_frame(fl), PinholeCamera.from_frame(fr)), fl, fr
 
     def train(self, req: api.TrainObjectRequest) -> api.TrainObjectReply:
-        rig, fl, fr = self.rig()
+        rig, fl, fr = self.rig(self.pair_for(req.name))
         left = req.left if req.left is not None else fl.data
         right = req.right if req.right is not None else fr.data
         model = train_object(req.name, np.asarray(left), np.asarray(right), rig, tuple(req.roi))  # type: ignore[arg-type]
@@ -262,7 +283,7 @@ class VisionService:
 
     def locate(self, req: api.LocateObjectRequest) -> api.LocateObjectReply:
         m = self.model(req.name)
-        f = self.frame(req.camera)
+        f = self.frame(self.camera_for(req.name, req))
         img = np.asarray(req.image) if req.image is not None else f.data
         loc = locate_object(img, np.asarray(f.K).reshape(3, 3), m)
         world_T_c = np.asarray(f.world_T_camera).reshape(4, 4)
@@ -280,6 +301,7 @@ class VisionService:
                               "servoing camera by a displacement (MoveCameraRequest -> Ack); none configured")
         service, method = rpc.split("/", 1)
         svc = self
+        camera = self.camera_for(req.name, req)
 
         class BusPlant:
             """Moves through the configured RPC; each look uses a frame received ``servo_settle_s`` after
@@ -289,15 +311,15 @@ class VisionService:
                 self.after: float | None = None
 
             def grab(self) -> np.ndarray:
-                return svc.frame(req.camera, after=self.after).data
+                return svc.frame(camera, after=self.after).data
 
             def move(self, c_T_target: np.ndarray) -> None:
                 svc.bus.call(keys.rpc(svc.bus.cell, service, method),
-                             api.MoveCameraRequest(camera=req.camera, c_T_target=_flat(c_T_target)), Ack,
+                             api.MoveCameraRequest(camera=camera, c_T_target=_flat(c_T_target)), Ack,
                              timeout=float(svc.opts.get("servo_move_timeout_s", 30.0)))
                 self.after = time.monotonic() + svc.settle_s
 
-        K = np.asarray(self.frame(req.camera).K).reshape(3, 3)
+        K = np.asarray(self.frame(camera).K).reshape(3, 3)
         res = servo(BusPlant(), m, K, req.tol_mm * 1e-3, req.tol_deg, req.max_iter)
         return api.ServoToObjectReply(name=req.name, converged=res.converged, iterations=res.iterations,
                                       residual_mm=res.residual_m * 1e3, residual_deg=res.residual_deg,

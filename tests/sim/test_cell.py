@@ -21,7 +21,7 @@ def test_default_cell_loads() -> None:
     cell = load_cell()
     assert cell.robot_base.shape == (4, 4) and cell.peg_grid.rows == cell.peg_grid.cols == 5
     assert set(cell.tools) == {"vacuum_gripper", "screwdriver", "winding_nozzle"}
-    assert set(cell.cameras) == {"left", "right", "depth"}
+    assert set(cell.cameras) == {"left", "right", "depth", "hand_left", "hand_right"}
     names = {p.name for p in cell.obstacles}
     assert {"table", "door_fixture", "tool_rack", "stator", "coil_hub", "peg_1", "peg_25"} <= names
     base = np.linalg.norm(cell.cameras["left"].world_T_camera[:3, 3] - cell.cameras["right"].world_T_camera[:3, 3])

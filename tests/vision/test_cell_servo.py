@@ -1,0 +1,124 @@
+"""PBVS in the simulated cell, end to end over real processes (router, drivers node with the MuJoCo cell,
+planning, vision): the eye-in-hand pair on the flange is trained on the door at a known arm pose (Sec. 3.2.2
+training phase), the door is displaced by a few cm and degrees, servo_to_object moves the arm through
+planning/move_camera until the residual is within 1 mm / 0.2 deg, and the TRUE camera-to-door pose (sim
+ground truth + the arm's kinematics) must then be within 1 mm / 0.2 deg of the trained one."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.api import GetGroundTruthRequest, GroundTruthReply, SetArmQRequest, SetObjectPoseRequest
+from services.planning.ik_ur import UrAnalyticIK
+from services.planning.kinematics import Kinematics
+from services.vision import api, se3
+from services.vision.stereo_model import roi_of_points
+from shared.bus import Bus
+from shared.cell import load_cell, make_pose
+from shared.errors import ValidationFailed
+from shared.messages import Ack, ArmState, keys
+from shared.settings import load_deployment
+from shared.testing_bus import free_port, router_process, start_process, stop_process, wait_until, write_deployment
+
+CELL = "servocell"
+DEVICES = {"arm": "sim://ur10", "camera_hand_left": "sim://camera/hand_left",
+           "camera_hand_right": "sim://camera/hand_right"}
+PROCESSES = [
+    {"name": "sim", "kind": "drivers", "devices": list(DEVICES), "seed": 2, "camera_fps": 10},
+    {"name": "planning", "kind": "planning"},
+    # no depth camera here: the safety monitor is off ("depth" names no camera) and never stops the arm
+    {"name": "vision", "kind": "vision", "depth": "off", "safety_hz": 0.2,
+     "servo_stereo": ["hand_left", "hand_right"], "servo_move_rpc": "planning/move_camera"},
+]
+# (dx, dy, yaw_deg, tilt_deg) of the door from where it was trained
+DISPLACEMENTS = [(0.025, -0.02, 4.0, 1.0), (-0.03, 0.015, -5.0, -1.5)]
+
+
+def _mat(v: list[float]) -> np.ndarray:
+    return np.asarray(v, dtype=float).reshape(4, 4)
+
+
+@pytest.mark.slow
+def test_servo_to_the_door_with_the_hand_pair(tmp_path: Path) -> None:
+    cell = load_cell()
+    kin = Kinematics(world_T_base=cell.robot_base)
+    mount = cell.cameras["hand_left"].flange_T_camera
+    port = free_port()
+    path = write_deployment(tmp_path / "deploy.toml", port, PROCESSES, cell=CELL, devices=DEVICES,
+                            data_dir=tmp_path / "data")
+    with router_process(port):
+        dep = load_deployment(path)
+        procs = [start_process(path, p["name"], env={"OMP_NUM_THREADS": "1"}) for p in PROCESSES]
+        try:
+            with Bus.open(dep.zenoh, cell=CELL, process="tester", alive=False) as bus:
+                states: list[ArmState] = []
+                bus.subscribe(keys.arm_state(CELL), ArmState, lambda m: (states.append(m), states[:-50].clear()))
+                assert wait_until(lambda: len(states) > 5, 90, 0.2), "no arm state from the sim"
+
+                def call(service: str, method: str, req, reply, timeout: float = 30.0):
+                    return bus.call(keys.rpc(CELL, service, method), req, reply, timeout=timeout)
+
+                def truth() -> dict[str, np.ndarray]:
+                    return {k: _mat(v) for k, v in call("sim", "get_ground_truth", GetGroundTruthRequest(),
+                                                          GroundTruthReply).poses.items()}
+
+                def camera_T_door() -> np.ndarray:
+                    time.sleep(0.3)
+                    q = np.asarray(states[-1].q)
+                    return np.linalg.inv(kin.fk_world(q) @ mount) @ truth()["door"]
+
+                # the planning process serves move_camera; a fixed camera cannot be moved
+                def planning_up() -> bool:
+                    try:
+                        call("planning", "move_camera", api.MoveCameraRequest(camera="left", c_T_target=np.eye(4)
+                                                                              .reshape(16).tolist()), Ack, timeout=2.0)
+                    except ValidationFailed:
+                        return True
+                    except Exception:  # noqa: BLE001 - not up yet
+                        return False
+                    return False
+
+                assert wait_until(planning_up, 90, 0.5), "planning did not come up (or moved a fixed camera)"
+
+                # training phase: the robot at a known pose with both hand cameras over the door
+                door0 = truth()["door"]
+                F = make_pose(door0[:3, 3] + [0.0, 0.11, 0.45], [180.0, 0.0, 0.0])
+                q_train = UrAnalyticIK(kin).solve_world(F, cell.home_q, np.eye(4))
+                call("sim", "set_arm_q", SetArmQRequest(q=q_train.tolist()), Ack)
+                assert wait_until(lambda: np.abs(np.asarray(states[-1].q) - q_train).max() < 1e-4, 10)
+                posed = cell.cameras["hand_left"].posed(kin.fk_world(q_train))
+                hx, hy, _ = cell.door.door_size
+                corners = np.array([(door0 @ [sx * hx, sy * hy, 0.0, 1.0])[:3] for sx in (-1, 1) for sy in (-1, 1)])
+                roi = roi_of_points(posed, corners, margin_px=10)
+                tr = call("vision", "train_object", api.TrainObjectRequest(name="door.hand", roi=list(roi)),
+                          api.TrainObjectReply, timeout=120)
+                assert tr.n_points > 100, tr
+                trained = camera_T_door()
+
+                report = []
+                for dx, dy, yaw, tilt in DISPLACEMENTS:
+                    d = make_pose([dx, dy, 0.0], [tilt, -tilt / 2, yaw])
+                    moved = door0.copy()
+                    moved[:3, 3] += d[:3, 3]
+                    moved[:3, :3] = d[:3, :3] @ door0[:3, :3]
+                    call("sim", "set_object_pose", SetObjectPoseRequest(name="door", pose=moved.reshape(16).tolist()), Ack)
+                    before = se3.pose_error(camera_T_door(), trained)
+                    t0 = time.monotonic()
+                    rep = call("vision", "servo_to_object", api.ServoToObjectRequest(name="door.hand"),
+                               api.ServoToObjectReply, timeout=300)
+                    after_m, after_deg = se3.pose_error(camera_T_door(), trained)
+                    report.append((before, rep.iterations, rep.residuals_mm, after_m * 1e3, after_deg,
+                                   time.monotonic() - t0))
+                    assert rep.converged
+                    assert after_m < 1e-3 and after_deg < 0.2, (after_m, after_deg, rep)
+                print("\nPBVS in the cell (displacement before -> iterations, measured residuals mm, true error mm/deg, s):")
+                for row in report:
+                    print(f"  {row[0][0] * 1e3:.1f} mm / {row[0][1]:.2f} deg -> {row[1]} it, "
+                          f"{[round(r, 2) for r in row[2]]}, true {row[3]:.3f} mm / {row[4]:.3f} deg, {row[5]:.1f} s")
+        finally:
+            for p in reversed(procs):
+                stop_process(p, timeout=8.0)
