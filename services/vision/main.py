@@ -17,7 +17,7 @@ move; without that option it answers Unreachable naming what is missing.
 The servoing pair: option ``servo_stereo = ["hand_left", "hand_right"]`` (default: ``stereo``) names the
 eye-in-hand pair. An object model whose name ends in option ``servo_suffix`` (default ``".hand"``, e.g.
 ``door.hand``) is trained from that pair (train_object), and located (locate_object) and servoed
-(servo_to_object) in its left camera unless the request names a camera; other models keep the fixed
+(servo_to_object) in its left camera unless the request names another camera than the default; other models keep the fixed
 ``stereo`` pair. In the simulated cell (deploy/sim.toml) that is the flange-mounted pair and
 ``servo_move_rpc = "planning/move_camera"``.
 """
@@ -255,8 +255,10 @@ class VisionService:
         return self.servo_stereo if self.servo_suffix and name.endswith(self.servo_suffix) else self.stereo
 
     def camera_for(self, name: str, req: Any) -> str:
-        """The request's camera if it names one, else the left camera of the model's pair."""
-        return req.camera if "camera" in req.model_fields_set else self.pair_for(name)[0]
+        """The left camera of the model's pair when the request carries the default camera ("left"; the
+        wire does not tell a default from an explicit value), else the request's camera."""
+        default = type(req).model_fields["camera"].default
+        return self.pair_for(name)[0] if req.camera == default else req.camera
 
     def rig(self, pair: tuple[str, ...] | None = None) -> tuple[StereoRig, CameraFrame, CameraFrame]:
         now = time.monotonic()

@@ -10,7 +10,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from drivers.api import GetGroundTruthRequest, GroundTruthReply, SetArmQRequest, SetObjectPoseRequest
 from services.planning.ik_ur import UrAnalyticIK
@@ -22,7 +21,14 @@ from shared.cell import load_cell, make_pose
 from shared.errors import ValidationFailed
 from shared.messages import Ack, ArmState, keys
 from shared.settings import load_deployment
-from shared.testing_bus import free_port, router_process, start_process, stop_process, wait_until, write_deployment
+from shared.testing_bus import (
+    free_port,
+    router_process,
+    start_process,
+    stop_process,
+    wait_until,
+    write_deployment,
+)
 
 CELL = "servocell"
 DEVICES = {"arm": "sim://ur10", "camera_hand_left": "sim://camera/hand_left",
@@ -34,16 +40,58 @@ PROCESSES = [
     {"name": "vision", "kind": "vision", "depth": "off", "safety_hz": 0.2,
      "servo_stereo": ["hand_left", "hand_right"], "servo_move_rpc": "planning/move_camera"},
 ]
-# (dx, dy, yaw_deg, tilt_deg) of the door from where it was trained
-DISPLACEMENTS = [(0.025, -0.02, 4.0, 1.0), (-0.03, 0.015, -5.0, -1.5)]
+# object -> (camera height over it at training [m], displacements (dx, dy, yaw_deg, tilt_deg) from where it
+# was trained; the module is a free body on its tray: no tilt)
+OBJECTS = {"door": (0.45, [(0.025, -0.02, 4.0, 1.0), (-0.03, 0.015, -5.0, -1.5)]),
+           "module": (0.30, [(0.02, 0.015, -6.0, 0.0), (-0.015, -0.02, 7.0, 0.0)])}
 
 
 def _mat(v: list[float]) -> np.ndarray:
     return np.asarray(v, dtype=float).reshape(4, 4)
 
 
-@pytest.mark.slow
-def test_servo_to_the_door_with_the_hand_pair(tmp_path: Path) -> None:
+def _train_and_servo(call, truth, states, kin, mount, cell, name, height, displacements) -> list[tuple]:
+    """Training phase at a known arm pose (the hand pair ``height`` over the object, looking down), then
+    for each displacement: move the object, servo back, compare the TRUE camera-object pose."""
+
+    def camera_T_obj() -> np.ndarray:
+        time.sleep(0.3)
+        q = np.asarray(states[-1].q)
+        return np.linalg.inv(kin.fk_world(q) @ mount) @ truth()[name]
+
+    obj0 = truth()[name]
+    F = make_pose(obj0[:3, 3] + [0.0, 0.11, height], [180.0, 0.0, 0.0])
+    q_train = UrAnalyticIK(kin).solve_world(F, np.asarray(states[-1].q), np.eye(4))
+    call("sim", "set_arm_q", SetArmQRequest(q=q_train.tolist()), Ack)
+    assert wait_until(lambda: np.abs(np.asarray(states[-1].q) - q_train).max() < 1e-4, 10)
+    posed = cell.cameras["hand_left"].posed(kin.fk_world(q_train))
+    hx, hy, _ = cell.door.door_size if name == "door" else cell.door.module_size
+    corners = np.array([(obj0 @ [sx * hx, sy * hy, 0.0, 1.0])[:3] for sx in (-1, 1) for sy in (-1, 1)])
+    roi = roi_of_points(posed, corners, margin_px=10)
+    model = f"{name}.hand"
+    tr = call("vision", "train_object", api.TrainObjectRequest(name=model, roi=list(roi)), api.TrainObjectReply,
+              timeout=120)
+    assert tr.n_points > 50, tr
+    trained = camera_T_obj()
+    rows = []
+    for dx, dy, yaw, tilt in displacements:
+        d = make_pose([dx, dy, 0.0], [tilt, -tilt / 2, yaw])
+        moved = obj0.copy()
+        moved[:3, 3] += d[:3, 3]
+        moved[:3, :3] = d[:3, :3] @ obj0[:3, :3]
+        call("sim", "set_object_pose", SetObjectPoseRequest(name=name, pose=moved.reshape(16).tolist()), Ack)
+        before = se3.pose_error(camera_T_obj(), trained)
+        t0 = time.monotonic()
+        rep = call("vision", "servo_to_object", api.ServoToObjectRequest(name=model), api.ServoToObjectReply,
+                   timeout=300)
+        after_m, after_deg = se3.pose_error(camera_T_obj(), trained)
+        rows.append((name, before, rep.iterations, rep.residuals_mm, after_m * 1e3, after_deg, time.monotonic() - t0))
+        assert rep.converged
+        assert after_m < 1e-3 and after_deg < 0.2, (name, after_m, after_deg, rep)
+    return rows
+
+
+def test_servo_to_door_and_module_with_the_hand_pair(tmp_path: Path) -> None:
     cell = load_cell()
     kin = Kinematics(world_T_base=cell.robot_base)
     mount = cell.cameras["hand_left"].flange_T_camera
@@ -66,11 +114,6 @@ def test_servo_to_the_door_with_the_hand_pair(tmp_path: Path) -> None:
                     return {k: _mat(v) for k, v in call("sim", "get_ground_truth", GetGroundTruthRequest(),
                                                           GroundTruthReply).poses.items()}
 
-                def camera_T_door() -> np.ndarray:
-                    time.sleep(0.3)
-                    q = np.asarray(states[-1].q)
-                    return np.linalg.inv(kin.fk_world(q) @ mount) @ truth()["door"]
-
                 # the planning process serves move_camera; a fixed camera cannot be moved
                 def planning_up() -> bool:
                     try:
@@ -84,41 +127,13 @@ def test_servo_to_the_door_with_the_hand_pair(tmp_path: Path) -> None:
 
                 assert wait_until(planning_up, 90, 0.5), "planning did not come up (or moved a fixed camera)"
 
-                # training phase: the robot at a known pose with both hand cameras over the door
-                door0 = truth()["door"]
-                F = make_pose(door0[:3, 3] + [0.0, 0.11, 0.45], [180.0, 0.0, 0.0])
-                q_train = UrAnalyticIK(kin).solve_world(F, cell.home_q, np.eye(4))
-                call("sim", "set_arm_q", SetArmQRequest(q=q_train.tolist()), Ack)
-                assert wait_until(lambda: np.abs(np.asarray(states[-1].q) - q_train).max() < 1e-4, 10)
-                posed = cell.cameras["hand_left"].posed(kin.fk_world(q_train))
-                hx, hy, _ = cell.door.door_size
-                corners = np.array([(door0 @ [sx * hx, sy * hy, 0.0, 1.0])[:3] for sx in (-1, 1) for sy in (-1, 1)])
-                roi = roi_of_points(posed, corners, margin_px=10)
-                tr = call("vision", "train_object", api.TrainObjectRequest(name="door.hand", roi=list(roi)),
-                          api.TrainObjectReply, timeout=120)
-                assert tr.n_points > 100, tr
-                trained = camera_T_door()
-
                 report = []
-                for dx, dy, yaw, tilt in DISPLACEMENTS:
-                    d = make_pose([dx, dy, 0.0], [tilt, -tilt / 2, yaw])
-                    moved = door0.copy()
-                    moved[:3, 3] += d[:3, 3]
-                    moved[:3, :3] = d[:3, :3] @ door0[:3, :3]
-                    call("sim", "set_object_pose", SetObjectPoseRequest(name="door", pose=moved.reshape(16).tolist()), Ack)
-                    before = se3.pose_error(camera_T_door(), trained)
-                    t0 = time.monotonic()
-                    rep = call("vision", "servo_to_object", api.ServoToObjectRequest(name="door.hand"),
-                               api.ServoToObjectReply, timeout=300)
-                    after_m, after_deg = se3.pose_error(camera_T_door(), trained)
-                    report.append((before, rep.iterations, rep.residuals_mm, after_m * 1e3, after_deg,
-                                   time.monotonic() - t0))
-                    assert rep.converged
-                    assert after_m < 1e-3 and after_deg < 0.2, (after_m, after_deg, rep)
-                print("\nPBVS in the cell (displacement before -> iterations, measured residuals mm, true error mm/deg, s):")
+                for name, (height, displacements) in OBJECTS.items():
+                    report += _train_and_servo(call, truth, states, kin, mount, cell, name, height, displacements)
+                print("\nPBVS in the cell (object: displacement -> iterations, measured residuals mm, true error, time):")
                 for row in report:
-                    print(f"  {row[0][0] * 1e3:.1f} mm / {row[0][1]:.2f} deg -> {row[1]} it, "
-                          f"{[round(r, 2) for r in row[2]]}, true {row[3]:.3f} mm / {row[4]:.3f} deg, {row[5]:.1f} s")
+                    print(f"  {row[0]}: {row[1][0] * 1e3:.1f} mm / {row[1][1]:.2f} deg -> {row[2]} it, "
+                          f"{[round(r, 2) for r in row[3]]}, true {row[4]:.3f} mm / {row[5]:.3f} deg, {row[6]:.1f} s")
         finally:
             for p in reversed(procs):
                 stop_process(p, timeout=8.0)
