@@ -88,12 +88,14 @@ def test_lab_winding_end_to_end(rig) -> None:
 
 def test_safety_stop_mid_winding_pauses_and_resumes(rig) -> None:
     bus, _ = rig
-    job_id = call(bus, "submit", api.SubmitRequest(kind="winding_lab", params={"path": 1, "duration_s": 20})
-                  ).job_ids[0]
+    coil = {"height_mm": 16, "width_mm": 4, "depth_mm": 30, "turns": 16, "wire_diameter_mm": 1.0,
+            "tension_min_n": 1.5, "tension_max_n": 12}
+    job_id = call(bus, "submit", api.SubmitRequest(kind="winding_industrial", params={
+        "frame": "M3", "coil": coil, "handle_frames": False, "stator_id": "safety"})).job_ids[0]
     deadline = time.monotonic() + 300
     while True:
         job = show(bus, job_id)
-        if job.current_step == "wind" and job.state == "running" and job.steps[5].started_ns:
+        if job.current_step == "wind" and job.state == "running":
             break
         assert job.state not in ("failed", "done"), job.error or "the job ended before its winding"
         assert time.monotonic() < deadline
