@@ -93,3 +93,24 @@ def test_rgbd_frames_carry_the_render_pose(world: World) -> None:
     assert np.allclose(rgb.world_T_camera, world.camera_spec("hand_left").world_T_camera, atol=1e-9)
     assert np.isfinite(depth.data).all() and depth.data.min() > 0
     cam.close()
+
+
+@pytest.mark.parametrize("tool", ["vacuum_gripper", "screwdriver", "winding_nozzle"])
+def test_mounted_tool_does_not_block_the_view(tool: str) -> None:
+    w = World(seed=1)
+    try:
+        kin = Kinematics(world_T_base=w.cell.robot_base)
+        ik = UrAnalyticIK(kin)
+        q = ik.solve_world(_poses(w)[0], w.cell.home_q, np.eye(4))
+        w.set_arm_q(q)
+        ref = {c: w.render(c).astype(int) for c in ("hand_left", "hand_right")}
+        w.set_arm_q(ik.solve_world(w.cell.tools[tool].rack_pose, q, np.eye(4)))
+        assert w.tools.lock() == tool
+        w.set_arm_q(q)
+        w.set_object_pose(f"tool_{tool}", w.flange_pose())  # the tool comes along with the teleported arm
+        w.advance(0.1)
+        for c, img in ref.items():
+            changed = np.abs(w.render(c).astype(int) - img).sum(axis=2) > 40
+            assert changed.sum() < 50, (tool, c, int(changed.sum()))
+    finally:
+        w.close()
