@@ -18,7 +18,7 @@ from services.vision import api, se3
 from services.vision.stereo_model import roi_of_points
 from shared.bus import Bus
 from shared.cell import load_cell, make_pose
-from shared.errors import ValidationFailed
+from shared.errors import NotFound, ValidationFailed
 from shared.messages import Ack, ArmState, keys
 from shared.settings import load_deployment
 from shared.testing_bus import (
@@ -125,7 +125,18 @@ def test_servo_to_door_and_module_with_the_hand_pair(tmp_path: Path) -> None:
                         return False
                     return False
 
+                def vision_up() -> bool:
+                    try:
+                        call("vision", "locate_object", api.LocateObjectRequest(name="nothing"), api.LocateObjectReply,
+                             timeout=2.0)
+                    except NotFound:  # up: no such model
+                        return True
+                    except Exception:  # noqa: BLE001 - not up yet
+                        return False
+                    return False
+
                 assert wait_until(planning_up, 90, 0.5), "planning did not come up (or moved a fixed camera)"
+                assert wait_until(vision_up, 90, 0.5), "vision did not come up"
 
                 report = []
                 for name, (height, displacements) in OBJECTS.items():
