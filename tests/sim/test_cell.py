@@ -43,7 +43,7 @@ def test_camera_projection_centre() -> None:
     cam = load_cell().cameras["left"]
     T = cam.world_T_camera
     p = T[:3, 3] + 1.3 * T[:3, 2]  # on the optical axis
-    assert np.allclose(cam.project(p), [cam.width / 2, cam.height / 2])
+    assert np.allclose(cam.project(p), [(cam.width - 1) / 2, (cam.height - 1) / 2])
 
 
 @pytest.mark.parametrize(("path", "value", "field"), [
