@@ -18,14 +18,19 @@ from shared.testing_bus import free_port, router_process, start_process, stop_pr
 
 DEVICES = {"arm": "sim://ur10", "ft": "sim://ft", "tension": "sim://tension", "toolchanger": "sim://toolchanger",
            "camera_left": "sim://camera/left", "camera_right": "sim://camera/right",
-           "camera_depth": "sim://camera/depth"}
+           "camera_depth": "sim://camera/depth",
+           # the eye-in-hand pair on the flange (PBVS, Sec. 3.2.2; rendered only while subscribed)
+           "camera_hand_left": "sim://camera/hand_left", "camera_hand_right": "sim://camera/hand_right"}
 
 PROCESSES = [
     {"name": "drivers", "kind": "drivers", "devices": list(DEVICES), "camera_fps": 10.0, "seed": 3},
     {"name": "planning", "kind": "planning"},
     # the safety monitor is off here ("depth" names no camera): it takes parts that moved since its
     # background was captured (a frame picked from the hub) for a person; tests inject SafetyStates instead
-    {"name": "vision", "kind": "vision", "depth": "off", "safety_hz": 0.02},
+    # models named "<object>.hand" are trained/located/servoed with the hand pair, moved by planning (deploy/sim.toml)
+    {"name": "vision", "kind": "vision", "depth": "off", "safety_hz": 0.02,
+     "servo_stereo": ["hand_left", "hand_right"], "servo_move_rpc": "planning/move_camera",
+     "frame_timeout_s": 10.0},  # the first hand frame after subscribing takes a few s on a loaded machine
     {"name": "learning", "kind": "learning"},
     {"name": "quality", "kind": "quality"},
     {"name": "scheduler", "kind": "scheduler", "poll_s": 0.1},

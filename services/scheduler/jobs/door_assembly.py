@@ -35,9 +35,13 @@ from services.scheduler import motions
 from services.scheduler.context import JobContext
 from services.scheduler.jobs.base import Job, JobParams, Step
 from services.scheduler.jobs.common import call
-from shared.errors import DeviceError, NotFound
+from shared.cell import make_pose
+from shared.errors import DeviceError, NotConverged, NotFound
 
-MIN_ROI_PX = 40  # vision trains on regions of at least 32 x 32 px
+HAND_SUFFIX = ".hand"  # vision trains/locates/servos models named "<object>.hand" with the eye-in-hand pair
+HAND_CAMERA = "hand_left"  # the pair's reference camera (vision's servo/locate camera)
+HAND_HEIGHT_M = {"door": 0.45, "module": 0.30}  # the hand pair over the part at the teach pose, looking down
+HAND_OFFSET_Y_M = 0.11  # flange offset in world y at the teach pose (the pair sits off the flange axis)
 FLIP = np.diag([1.0, -1.0, -1.0, 1.0])  # a part's top-face frame (z up) -> the TCP touching it (z down)
 
 
@@ -46,7 +50,8 @@ class DoorAssemblyParams(JobParams):
     module: str = Field(default="module", pattern=r"^[A-Za-z0-9_\-]+$", description="vision object name of the module")
     teach_new: bool = Field(default=False, description="train the door/module pair on the spot")
     new_episode: bool = Field(default=True, description="sim: a new, displaced door/module pair arrives first")
-    servo: bool = Field(default=False, description="servo the camera to the objects before locating them")
+    servo: bool = Field(default=True, description="PBVS (servo_to_object) from the teach pose before locating; "
+                                                  "off: locate from the teach pose as it is")
     screws: int = Field(default=3, ge=0, le=3)
     torque_nm: float = Field(default=2.0, gt=0, le=20)
     tolerance_mm: float = Field(default=1.0, gt=0, le=10, description="servoing residual, translation")
@@ -91,42 +96,75 @@ class DoorAssemblyJob(Job):
     def _part_key(self, name: str) -> str:
         return "module" if name == self.p.module else "door"
 
-    def _roi(self, name: str, world_T_part: np.ndarray) -> list[int]:
-        if name in self.p.rois:
-            return list(self.p.rois[name])
-        cell = self._cell()
-        d = cell.door
+    def _hand_height(self, name: str) -> float:
+        """Height of the hand pair over the part at the teach pose: the small module is viewed closer."""
+        return HAND_HEIGHT_M[self._part_key(name)]
+
+    def _model(self, name: str) -> str:
+        return f"{name}{HAND_SUFFIX}"
+
+    def _corners(self, name: str, world_T_part: np.ndarray) -> np.ndarray:
+        d = self._cell().door
         half = d.module_size if self._part_key(name) == "module" else d.door_size
         corners = np.array([[sx * half[0], sy * half[1], 0.0] for sx in (-1, 1) for sy in (-1, 1)])
-        pts = corners @ world_T_part[:3, :3].T + world_T_part[:3, 3]
-        from services.vision.stereo_model import roi_of_points
+        return corners @ world_T_part[:3, :3].T + world_T_part[:3, 3]
 
-        x, y, w, h = (int(v) for v in roi_of_points(cell.cameras["left"], pts, margin_px=6))
-        cam = cell.cameras["left"]
-        if w < MIN_ROI_PX or h < MIN_ROI_PX:  # a small part: a window around it (some of its tray shows)
-            cx, cy = x + w / 2, y + h / 2
-            w, h = max(w, MIN_ROI_PX), max(h, MIN_ROI_PX)
-            x = int(np.clip(round(cx - w / 2), 0, cam.width - w))
-            y = int(np.clip(round(cy - h / 2), 0, cam.height - h))
-        return [x, y, w, h]
+    def _flange_pose(self, ctx: JobContext) -> np.ndarray:
+        """world_T_flange of the arm now (the arm's joints through the cell's kinematics)."""
+        from services.planning.kinematics import Kinematics
+
+        return Kinematics(world_T_base=self._cell().robot_base).fk_world(np.asarray(motions.arm_q(ctx)))
+
+    def _move_flange(self, ctx: JobContext, F: np.ndarray, what: str) -> dict[str, Any]:
+        """Plan + execute to the flange pose ``F`` (planning's goal is the mounted tool's TCP at F)."""
+        tool = motions.arm_state(ctx).tool
+        tcp = np.eye(4) if tool is None else self._cell().tools[tool].flange_T_tcp
+        return motions.move_to(ctx, F @ tcp, what, speed=0.5)
 
     def _ref_file(self, ctx: JobContext, name: str):
-        return ctx.data_dir / "vision_refs" / f"{name}.json"
+        return ctx.data_dir / "vision_refs" / f"{self._model(name)}.json"
 
     def _train(self, ctx: JobContext, name: str) -> dict[str, Any]:
-        """Teach ``name`` on the spot: the part's pose now is its reference (a known pose, as in Sec. 3.2.2)."""
+        """Teach ``name`` on the spot with the eye-in-hand pair (Sec. 3.2.2 training phase): the flange goes to
+        F, the pair ``_hand_height`` above the part looking down; vision trains ``<name>.hand`` on the part's
+        top face in hand_left. The part's pose now is its reference (a known pose); vision's model frame is
+        built from triangulated points, so the part's frame in the model frame is stored with F."""
         gt = motions.ground_truth(ctx)
         key = self._part_key(name)
         if key not in gt.poses:
             raise NotFound(f"teaching {name} needs its reference pose; the cell reports poses of {sorted(gt.poses)}")
         ref = motions.mat(gt.poses[key])
-        tr = call(ctx, "vision", "train_object", timeout=120, name=name, roi=self._roi(name, ref))
-        loc = call(ctx, "vision", "locate_object", timeout=60, name=name)
+        F = make_pose(ref[:3, 3] + [0.0, HAND_OFFSET_Y_M, self._hand_height(name)], [180.0, 0.0, 0.0])
+        mv = self._move_flange(ctx, F, f"to the teach pose over the {key}")
+        F_now = self._flange_pose(ctx)
+        if name in self.p.rois:
+            roi = list(self.p.rois[name])
+        else:
+            from services.vision.stereo_model import roi_of_points
+
+            cam = self._cell().cameras[HAND_CAMERA].posed(F_now)
+            roi = [int(v) for v in roi_of_points(cam, self._corners(name, ref), margin_px=10)]
+        tr = call(ctx, "vision", "train_object", timeout=120, name=self._model(name), roi=roi)
+        loc = call(ctx, "vision", "locate_object", timeout=60, name=self._model(name))
         model_T_part = np.linalg.inv(motions.mat(loc.world_T_object)) @ ref
         f = self._ref_file(ctx, name)
         f.parent.mkdir(parents=True, exist_ok=True)
-        f.write_text(json.dumps({"model_T_part": model_T_part.tolist(), "n_points": tr.n_points}))
-        return {"trained": True, "n_points": tr.n_points, "vvs_rms_px": tr.vvs_rms_px}
+        f.write_text(json.dumps({"model_T_part": model_T_part.tolist(), "world_T_flange": F.tolist(),
+                                 "n_points": tr.n_points, "roi": roi}))
+        return {"trained": True, "n_points": tr.n_points, "vvs_rms_px": tr.vvs_rms_px, "roi": roi,
+                "teach_motion_s": mv["motion_s"]}
+
+    def _servo(self, ctx: JobContext, name: str, info: dict[str, Any]) -> None:
+        """vision.servo_to_object (Eq. 16-17; vision moves the arm through planning/move_camera)."""
+        servo = call(ctx, "vision", "servo_to_object", timeout=300, name=self._model(name),
+                     tol_mm=self.p.tolerance_mm, tol_deg=self.p.tolerance_deg)
+        info.update(servo_converged=servo.converged, servo_iterations=servo.iterations,
+                    servo_residual_mm=servo.residual_mm, servo_residual_deg=servo.residual_deg,
+                    servo_residuals_mm=list(servo.residuals_mm))
+        if not servo.converged:
+            raise NotConverged(f"servoing to {self._model(name)}: residual {servo.residual_mm:.2f} mm / "
+                               f"{servo.residual_deg:.3f} deg after {servo.iterations} iterations, expected "
+                               f"<= {self.p.tolerance_mm} mm / {self.p.tolerance_deg} deg")
 
     # -------------------------------------------------------------------------------------------- steps
 
@@ -137,23 +175,25 @@ class DoorAssemblyJob(Job):
         return {"new_episode": True, "sim_time_s": gt.sim_time_s}
 
     def locate(self, ctx: JobContext) -> dict[str, Any]:
-        motions.home(ctx)  # out of the cameras' view of the station
+        """Per part: (teach if needed,) back to the teach pose F, PBVS to the trained view (Eq. 16-17), locate."""
         out: dict[str, Any] = dict(ctx.checkpoint_data.get("located", {}))
         for name in (self.p.module, self.p.door):
             if name in out:
                 continue
-            info: dict[str, Any] = {}
+            info: dict[str, Any] = {"model": self._model(name)}
             if self.p.teach_new or not self._ref_file(ctx, name).exists():
                 info.update(self._train(ctx, name))
+            ref = json.loads(self._ref_file(ctx, name).read_text())
+            F = np.asarray(ref["world_T_flange"])
+            if np.linalg.norm(self._flange_pose(ctx)[:3, 3] - F[:3, 3]) > 0.002:
+                self._move_flange(ctx, F, f"to the view of the {self._part_key(name)}")
             if self.p.servo:
-                servo = call(ctx, "vision", "servo_to_object", timeout=300, name=name, tol_mm=self.p.tolerance_mm,
-                             tol_deg=self.p.tolerance_deg)
-                info.update(servo_converged=servo.converged, servo_iterations=servo.iterations,
-                            servo_residual_mm=servo.residual_mm, servo_residual_deg=servo.residual_deg)
-            loc = call(ctx, "vision", "locate_object", timeout=60, name=name)
-            model_T_part = np.asarray(json.loads(self._ref_file(ctx, name).read_text())["model_T_part"])
-            T = motions.mat(loc.world_T_object) @ model_T_part
-            info.update(pose=T.tolist(), n_inliers=loc.n_inliers, rms_px=loc.rms_px)
+                self._servo(ctx, name, info)
+            loc = call(ctx, "vision", "locate_object", timeout=60, name=self._model(name))
+            T = motions.mat(loc.world_T_object) @ np.asarray(ref["model_T_part"])
+            info.update(pose=T.tolist(), n_inliers=loc.n_inliers, rms_px=loc.rms_px,
+                        residual_mm=loc.residual_mm, residual_deg=loc.residual_deg,
+                        world_T_flange=self._flange_pose(ctx).tolist())
             try:  # how far vision is from the truth (simulated cell only; not used for the motion)
                 truth = motions.mat(motions.ground_truth(ctx).poses[self._part_key(name)])
                 info["error_mm"] = float(np.linalg.norm(T[:3, 3] - truth[:3, 3]) * 1000)

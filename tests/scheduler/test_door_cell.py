@@ -1,0 +1,126 @@
+"""door_assembly end to end on the simulated cell with the eye-in-hand pair (slow: minutes).
+
+Every process real over a real router (tests/scheduler/cellrig.py, with the hand cameras and vision's servo
+options as in deploy/sim.toml). The first job teaches module and door on the spot (``teach_new``); each job
+gets a new randomized episode (sim.randomize_episode), servoes the hand pair to each part (PBVS, 1 mm /
+0.2 deg), locates it, picks and inserts the module, drives the screws and inspects.
+
+Run by hand for the figures: ``python tests/scheduler/test_door_cell.py [N_EPISODES]``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from cellrig import cell
+
+from services.scheduler import api
+from shared.bus import Bus
+from shared.messages import keys
+from shared.settings import load_deployment
+
+pytestmark = pytest.mark.slow
+
+
+def _call(bus: Bus, method: str, req, timeout: float = 10.0):
+    return bus.call(keys.rpc(bus.cell, "scheduler", method), req, api.RPC_METHODS[method][1], timeout=timeout)
+
+
+def _wait_up(bus: Bus, timeout: float = 120.0) -> None:
+    """Until the scheduler, the sim, planning and vision answer (vision: NotFound for an unknown model)."""
+    import numpy as np
+
+    from drivers.api import GetGroundTruthRequest, GroundTruthReply
+    from services.planning.api import SelectPolesReply, SelectPolesRequest
+    from services.vision.api import LocateObjectReply, LocateObjectRequest
+    from shared.errors import NotFound
+
+    def vision() -> None:
+        try:
+            bus.call(keys.rpc(bus.cell, "vision", "locate_object"), LocateObjectRequest(name="nothing"),
+                     LocateObjectReply, timeout=2)
+        except NotFound:
+            return
+
+    probes = [lambda: _call(bus, "list", api.ListRequest(limit=1), timeout=2),
+              lambda: bus.call(keys.rpc(bus.cell, "sim", "get_ground_truth"), GetGroundTruthRequest(),
+                               GroundTruthReply, timeout=2),
+              lambda: bus.call(keys.rpc(bus.cell, "planning", "select_poles"), SelectPolesRequest(xy=np.zeros((5, 2))),
+                               SelectPolesReply, timeout=5),
+              vision]
+    deadline = time.monotonic() + timeout
+    for probe in probes:
+        while True:
+            try:
+                probe()
+                break
+            except Exception:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(1)
+
+
+def _run_job(bus: Bus, params: dict, timeout: float = 900.0) -> api.JobInfo:
+    job_id = _call(bus, "submit", api.SubmitRequest(kind="door_assembly", params=params)).job_ids[0]
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        job = _call(bus, "show", api.JobRequest(job_id=job_id)).job
+        if job.state in {"done", "failed"}:
+            return job
+        time.sleep(1.0)
+    raise AssertionError(f"door job {job_id} did not finish within {timeout} s")
+
+
+def summary(job: api.JobInfo) -> dict:
+    """What a door job did: per part the servo iterations and residuals, vision's error; the inspection."""
+    steps = {s.name: s for s in job.steps}
+    loc = steps["locate"].result or {} if "locate" in steps else {}
+    parts = {k: {f: v.get(f) for f in ("trained", "servo_iterations", "servo_residual_mm", "servo_residual_deg",
+                                         "servo_residuals_mm", "error_mm", "error_deg")}
+             for k, v in loc.items() if isinstance(v, dict)}
+    out = {"state": job.state, "error": job.error, "parts": parts, "result": job.result}
+    if "find_screws" in steps and steps["find_screws"].result:
+        out["screws_source"] = {k: steps["find_screws"].result.get(k) for k in ("screws_source", "holes_source",
+                                                                               "fallback_reason")}
+    return out
+
+
+def run_episodes(n: int, directory: Path) -> list[dict]:
+    rows = []
+    with cell(directory) as dep_path:
+        dep = load_deployment(dep_path)
+        with Bus.open(dep.zenoh, cell=dep.cell.name, process="door-e2e", alive=False) as bus:
+            _wait_up(bus)
+            for i in range(n):
+                t0 = time.monotonic()
+                job = _run_job(bus, {"teach_new": i == 0, "new_episode": True})
+                row = summary(job)
+                row["wall_s"] = round(time.monotonic() - t0, 1)
+                rows.append(row)
+                print(json.dumps(row, default=str), flush=True)
+    return rows
+
+
+def test_door_assembly_with_pbvs_on_new_episodes(tmp_path: Path) -> None:
+    rows = run_episodes(2, tmp_path)
+    for r in rows:
+        assert r["state"] == "done", r
+        assert r["result"]["passed"], r
+        for part, v in r["parts"].items():
+            assert v["servo_residual_mm"] <= 1.0 and v["servo_residual_deg"] <= 0.2, (part, v)
+            assert v["error_mm"] < 3.0, (part, v)
+
+
+if __name__ == "__main__":
+    n = int(sys.argv[1]) if len(sys.argv) > 1 else 3
+    with tempfile.TemporaryDirectory() as d:
+        run_episodes(n, Path(d))
