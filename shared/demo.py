@@ -73,10 +73,15 @@ def _wait_alive(bus: Bus, names: list[str], timeout: float) -> list[str]:
 def _talking(bus: Bus, seconds: float) -> Counter[str]:
     from shared.messages import keys
 
+    # not flexcell/<cell>/**: a subscriber matching the camera keys would make the sim render every camera
+    c = bus.cell
+    exprs = [keys.arm_state(c), keys.wrench(c), keys.tension(c), keys.toolchanger(c), keys.safety(c),
+             keys.process_status_all(c), keys.topic(c, "*", "progress")]
     seen: Counter[str] = Counter()
-    sub = bus.subscribe_raw(keys.everything(bus.cell), lambda k, _p: seen.update([k]))
+    subs = [bus.subscribe_raw(e, lambda k, _p: seen.update([k])) for e in exprs]
     time.sleep(seconds)
-    sub.close()
+    for sub in subs:
+        sub.close()
     return seen
 
 

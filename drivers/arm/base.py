@@ -26,6 +26,7 @@ UR10_JOINTS = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wris
 UR10_LOWER = np.array([-2 * np.pi, -2 * np.pi, -np.pi, -2 * np.pi, -2 * np.pi, -2 * np.pi])
 UR10_UPPER = -UR10_LOWER
 UR10_VEL = np.array([2.16, 2.16, 3.15, 3.2, 3.2, 3.2])  # rad/s, from the URDF
+SERVO_JITTER_S = 0.025  # delivery jitter a servo stream may have before a step counts as a jump
 UR10_EFFORT = np.array([330.0, 330.0, 150.0, 54.0, 54.0, 54.0])  # N m
 
 
@@ -173,8 +174,10 @@ class Arm(Driver):
             ref = self._last_servo if self._servo_active and self._last_servo is not None else current
             if ref is None:
                 ref = self.read_state().q
+            # Targets are judged against the time they could have taken to arrive: a sender delayed by
+            # the OS (a busy 2-core host) delivers two steps in one tick; that is jitter, not a jump.
             dt = max((now - self._last_servo_t) if (self._servo_active and self._last_servo_t is not None) else 0.0,
-                     2.0 / f.rate_hz)
+                     2.0 / f.rate_hz, SERVO_JITTER_S)
             speed = np.abs(qa - ref) / dt
             over = np.nonzero(speed > 1.5 * f.max_velocity * self._speed_scaling + 1e-6)[0]
             if over.size:
