@@ -200,6 +200,12 @@ def build_mjcf(cell: Cell) -> str:
         for b in ("wrist_3_link", "wrist_2_link", "tool0"):
             ET.SubElement(contact, "exclude", body1=b, body2=f"tool_{tname}")
     ET.SubElement(contact, "exclude", body1="tool_vacuum_gripper_cups", body2="wrist_3_link")
+    # The coil frame box is the envelope of core and flanges; the real nozzle runs in the winding window
+    # between the flanges laying the wire on the core, so it must not push the frame (the wire, modelled
+    # in drivers/sim/wire.py, is what touches the core).
+    if "winding_nozzle" in cell.tools:
+        for name in cell.winding.motors:
+            ET.SubElement(contact, "exclude", body1="tool_winding_nozzle", body2=f"coil_frame_{name}")
 
     ET.indent(root)
     return ET.tostring(root, encoding="unicode")

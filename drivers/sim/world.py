@@ -208,7 +208,9 @@ class World:
     # ---------------------------------------------------------------------------------------------- wire
     def _wire_posts(self) -> list[Post]:
         """What the wire can wrap round: the 25 poles, and the coil frames (wherever they are, e.g. on the
-        winding stage; a frame's post radius is the mean of its half width and half depth)."""
+        winding stage). A frame's core is a rectangle; its post is the circle of the same perimeter,
+        ``r = 2 (a + b) / pi`` for half width ``a`` and half depth ``b``, so a turn takes the wire length
+        of a real turn round the core."""
         g = self.cell.peg_grid
         posts = [Post(f"pole_{k}", g.pole_xy(k), g.peg_radius, g.plane_z, g.plane_z - g.peg_height)
                  for k in range(1, g.n_poles + 1)]
@@ -216,7 +218,7 @@ class World:
         for name, motor in self.cell.winding.motors.items():
             size = motor.coil_size
             body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, f"coil_frame_{name}")
-            post = Post(f"coil_frame_{name}", np.zeros(2), float(0.5 * (size[0] + size[1])), 0.0, 0.0)
+            post = Post(f"coil_frame_{name}", np.zeros(2), float(2.0 * (size[0] + size[1]) / math.pi), 0.0, 0.0)
             self._coil_posts.append((body, post, float(size[2])))
             posts.append(post)
         return posts

@@ -51,3 +51,63 @@ def test_nozzle_winds_wire_round_a_coil_frame_on_the_stage(rig) -> None:  # noqa
     assert 1.35 < abs(wraps["coil_frame_M3"]) < 1.75, wraps
     assert w.wire.max_tension < w.cell.wire.breaking_load_n and not w.wire.broken
     assert states[-20:].count("in_range") >= 10, states[-20:]  # winding keeps the wire in its range
+
+
+def _rectangle_turns(c: np.ndarray, a: float, b: float, z0: float, pitch: float, turns: int, n: int = 48) -> np.ndarray:
+    """Nozzle tip points going ``turns`` times round an a x b (half extents) rectangle centred on ``c``,
+    rising ``pitch`` per turn (the industrial path hugs the core like planning.coil_layout's)."""
+    pts = []
+    for i in range(turns * n + 1):
+        u = (i % n) / n * 4.0  # perimeter parameter: 0..4, one side per unit
+        side, f = int(u), u - int(u)
+        x, y = [(a, -b + 2 * b * f), (a - 2 * a * f, b), (-a, b - 2 * b * f), (-a + 2 * a * f, -b)][side]
+        pts.append([c[0] + x, c[1] + y, z0 + pitch * i / n])
+    return np.array(pts)
+
+
+def test_nozzle_close_round_the_core_tensions_the_wire_and_leaves_the_frame_in_place(rig) -> None:  # noqa: ANN001
+    """The industrial path runs ~1 mm from the core: the nozzle must not shove the frame off the stage
+    (it runs in the winding window), and wrapping round the core pays wire off the braked spool."""
+    w = rig.world
+    stage = w.cell.winding.stage_pose
+    hx, hy, hz = w.cell.winding.motors["M3"].coil_size
+    T = stage.copy()
+    T[2, 3] += hz
+    w.set_object_pose("coil_frame_M3", T)
+    w.advance(0.2)
+    rig.mount("winding_nozzle")
+    tcp = w.cell.tools["winding_nozzle"].flange_T_tcp
+    c = w.object_pose("coil_frame_M3")[:3, 3]
+    pts = _rectangle_turns(c, hx + 0.001, hy + 0.001, stage[2, 3] + 0.006, 0.001, 4)
+
+    def flange(x: np.ndarray) -> np.ndarray:
+        tip = np.eye(4)
+        tip[:3, :3] = np.diag([1.0, -1.0, -1.0])
+        tip[:3, 3] = x
+        return tip @ np.linalg.inv(tcp)
+
+    go_to(w, rig.arm, flange(pts[0] + [0.0, 0.0, 0.06]), 6.0, kin=rig.kin)
+    go_to(w, rig.arm, flange(pts[0]), 1.5, kin=rig.kin)
+    assert np.linalg.norm(w.nozzle_tip() - pts[0]) < 0.002, "the nozzle reaches the core's side"
+    w.wire_clamp()
+    seg = np.r_[0.0, np.linalg.norm(np.diff(pts, axis=0), axis=1)]
+    t = np.cumsum(seg) / 0.06 + 0.05
+    q = rig.arm.read_state().q
+    qs = []
+    for x in pts[1:]:
+        q = rig.kin.ik(flange(x), q)
+        qs.append(q)
+    assert np.max(np.abs(np.diff(qs, axis=0))) < 0.01, "one IK branch along the path"
+    rig.arm.move_joints(list(t[1:]), qs)
+    tensions = []
+    for _ in range(int(t[-1] / 0.05)):
+        w.advance(0.05)
+        tensions.append(w.wire.tension)
+    moved = np.linalg.norm(w.object_pose("coil_frame_M3")[:3, 3] - T[:3, 3])
+    assert moved < 0.001, f"the frame was pushed {moved * 1000:.1f} mm"
+    wraps = dict(w.wire.status().wraps)
+    assert 3.0 < abs(wraps.get("coil_frame_M3", 0.0)) < 4.2, wraps
+    lo = w.cell.wire.default_range_n[0]
+    late = np.array(tensions[len(tensions) // 4:])
+    assert np.mean(late >= lo) > 0.9, f"the wire stayed slack: mean {late.mean():.2f} N"
+    assert w.wire.max_tension < w.cell.wire.breaking_load_n
