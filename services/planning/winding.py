@@ -12,7 +12,10 @@ pole is above on the left, the tool comes from the left") and the exit where who
 
 Pole winding (lab scenario): from a start position the tool goes to each chosen pole's entry point,
 winds ``turns`` times around it (counter-clockwise by default) and leaves from its exit point towards
-the next pole, then to the end position.
+the next pole, then to the end position. The tool works below the peg tops, so a transit whose straight
+line would pass a peg closer than ``clearance`` is routed through the lanes between the pegs instead
+(:func:`transit`): to the centre of the four-peg cell it is in, along the lanes (half a pitch from
+every peg) to the cell of the target, and in.
 
 Coil winding (industrial scenario): a rectangular core of ``tooth_width`` x ``depth`` is wound over a
 winding height ``height`` with a slot-section base ``width`` available for the build-up. Turns are laid
@@ -92,6 +95,43 @@ def _arc(center: np.ndarray, r0: float, a0: float, r1: float, a1: float, sweep: 
     return center + np.c_[rad * np.cos(ang), rad * np.sin(ang)]
 
 
+def _segment_distance(a: np.ndarray, b: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Distance of each point of ``pts`` (n, 2) to the segment a-b."""
+    d = b - a
+    L2 = float(d @ d)
+    s = np.zeros(len(pts)) if L2 < 1e-18 else np.clip((pts - a) @ d / L2, 0.0, 1.0)
+    return np.linalg.norm(a + s[:, None] * d - pts, axis=1)
+
+
+def _cell_centre(grid: Grid, p: np.ndarray) -> np.ndarray:
+    """Integer lane indices (i, j) of the four-peg cell containing ``p`` (cell centre = origin + (i+.5, j+.5) pitch)."""
+    return np.floor((p - np.asarray(grid.origin_xy, float)) / grid.pitch).astype(int)
+
+
+def transit(grid: Grid, a: Sequence[float], b: Sequence[float], clearance: float, step: float) -> np.ndarray:
+    """Samples (excluding ``a``) of a path from a to b that keeps ``clearance`` from every peg's axis.
+
+    Straight when the straight line is clear; else a -> centre of a's four-peg cell -> along x, then along
+    y on the lanes between the peg rows/columns (half a pitch from every peg) -> centre of b's cell -> b.
+    Going in and out of a cell from a point near one of its corner pegs moves away from that peg.
+    """
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    pegs = np.array([grid.pole_xy(k) for k in range(1, grid.n_poles + 1)])
+    if clearance <= 0 or np.min(_segment_distance(a, b, pegs)) >= clearance:
+        return _line(a, b, step)
+    o, h = np.asarray(grid.origin_xy, float), grid.pitch
+    ia, ib = _cell_centre(grid, a), _cell_centre(grid, b)
+    ca, cb = o + (ia + 0.5) * h, o + (ib + 0.5) * h
+    corner = np.array([cb[0], ca[1]])
+    way = [a]
+    for w in (ca, corner, cb, b):
+        if np.linalg.norm(w - way[-1]) > 1e-9:
+            way.append(w)
+    if len(way) == 1:
+        return _line(a, b, step)
+    return np.vstack([_line(p, q, step) for p, q in zip(way[:-1], way[1:])])
+
+
 @dataclass
 class PoleWindingPath:
     """xy path of the tool and, per chosen pole, the sample range where it winds."""
@@ -102,12 +142,15 @@ class PoleWindingPath:
 
 def pole_winding_path(grid: Grid, sequence: Sequence[int], start_xy: Sequence[float], end_xy: Sequence[float],
                       radius: float | None = None, turns: float = 2.0, ccw: bool = True, step: float = 0.002,
-                      provider: EntryExitProvider | None = None, object_size: float | None = None) -> PoleWindingPath:
+                      provider: EntryExitProvider | None = None, object_size: float | None = None,
+                      clearance: float | None = None) -> PoleWindingPath:
     """Tool path winding ``turns`` times around each pole of ``sequence`` in order (two turns by default).
 
     With the default (geometric) provider the exit is on the side facing the next pole (or the end
     position), so the transit leaves tangentially between the poles instead of crossing the pole just
     wound; the sweep is ``turns`` full turns plus the arc from entry to exit in the winding sense.
+    Transits keep ``clearance`` (default a quarter pitch; 0 = straight lines) from every other peg by
+    going through the lanes between them (:func:`transit`).
     """
     if not sequence:
         raise ValidationFailed("expected at least one pole to wind around")
@@ -116,6 +159,9 @@ def pole_winding_path(grid: Grid, sequence: Sequence[int], start_xy: Sequence[fl
     if turns <= 0:
         raise ValidationFailed(f"expected a positive number of turns, got {turns}")
     radius = 0.33 * grid.pitch if radius is None else radius
+    clearance = 0.25 * grid.pitch if clearance is None else clearance
+    if not 0 <= clearance < 0.5 * grid.pitch:
+        raise ValidationFailed(f"transit clearance must be in [0, pitch/2 = {grid.pitch / 2}), got {clearance}")
     if not 0 < radius < 0.5 * grid.pitch:
         raise ValidationFailed(f"winding radius must be in (0, pitch/2 = {grid.pitch / 2}), got {radius}")
     geometric = provider is None
@@ -136,14 +182,14 @@ def pole_winding_path(grid: Grid, sequence: Sequence[int], start_xy: Sequence[fl
         a1, r1 = math.atan2(exit_[1], exit_[0]), float(np.linalg.norm(exit_))
         extra = ((a1 - a0) * sign) % (2 * math.pi)
         sweep = sign * (2 * math.pi * turns + extra)
-        approach = _line(pos, c + entry, step)
+        approach = transit(grid, pos, c + entry, clearance, step)
         arc = _arc(c, r0, a0, r1, a1, sweep, step)
         pts += [approach, arc]
         first = n + len(approach)
         n += len(approach) + len(arc)
         segments.append((int(p), first, n - 1))
         pos = c + exit_
-    pts.append(_line(pos, np.asarray(end_xy, float), step))
+    pts.append(transit(grid, pos, np.asarray(end_xy, float), clearance, step))
     return PoleWindingPath(np.vstack(pts), segments)
 
 

@@ -5,9 +5,11 @@ per camera, serves the RPCs of ``services.vision.api`` under ``keys.rpc(cell, "v
 publishes ``SafetyState`` on ``keys.safety(cell)`` for every depth frame (and at ``safety_hz`` when
 frames are missing). Options (deployment process table): ``stereo = ["left", "right"]``, ``depth =
 "depth"``, ``safety_hz = 10``, ``zone_radius_m`` (default: the cell's danger zone), ``stale_stop_s = 1.0``,
-``arm_filter = true`` (points near the arm, from ``ArmState`` and the UR10 model, are not a person),
+``arm_filter = true`` (points near the arm, from ``ArmState`` and the UR10 model, its mounted tool's geometry
+and a held part within ``held_part_radius_m = 0.1`` of the TCP, are not a person), ``person_min_height_m =
+0.5`` (only foreground blobs at least this tall count as a person: not parts the robot moved),
 ``tool_tip_radius_m = 0.014`` and ``tool_diff_threshold = 20`` (the demonstration tool's size and contrast),
-``pair_tol_ms = 30`` (left/right pairing when frame indices differ), ``opencv_threads = 1``.
+``pair_gap_ms = 250`` (longest gap between two right frames a left tip is interpolated across), ``opencv_threads = 1``.
 
 Servoing needs a camera that moves with the arm; ``servo_to_object`` moves it by calling the RPC named by
 option ``servo_move_rpc = "<service>/<method>"`` (e.g. "planning/move_camera") with
@@ -38,7 +40,7 @@ from services.vision.safety import SafetyMonitor, Zone, arm_filter
 from services.vision.servo import servo
 from services.vision.stereo_model import ObjectModel, train_object
 from services.vision.templates import find_templates
-from services.vision.tracking import ToolTracker, TrackerConfig
+from services.vision.tracking import TipSync, ToolTracker, TrackerConfig
 from shared.errors import NotFound, Unreachable, ValidationFailed
 from shared.messages import Ack, ArmState, CameraFrame, SafetyState, keys
 
@@ -83,10 +85,15 @@ class VisionService:
         self.track_rows: list[tuple[float, float, float]] = []
         self.track_pairs = 0
         self.track_t0: int | None = None
-        self.pending: dict[str, list[CameraFrame]] = {}
+        self.tip_sync: TipSync | None = None
         self.arm_q: np.ndarray | None = None
+        self.arm_tool: str | None = None  # the mounted tool (ArmState.tool), part of the self-filter
+        self._filter_tool: str | None = None
+        self._tools: dict[str, Any] = {}
         self._kin: Any = None
         self.use_arm_filter = bool(options.get("arm_filter", True))
+        self.held_radius_m = float(options.get("held_part_radius_m", 0.1))
+        self.person_min_height_m = float(options.get("person_min_height_m", 0.5))
         self._depth_cv = threading.Condition()
         self._publish_lock = threading.Lock()
         self._depth_next: CameraFrame | None = None
@@ -98,6 +105,7 @@ class VisionService:
         """Keep the arm's joint positions: the safety monitor must not take the arm for a person."""
         if len(msg.q) == 6:
             self.arm_q = np.asarray(msg.q, float)
+            self.arm_tool = msg.tool
 
     def preload(self) -> None:
         """Load the arm model now, so the first safety decision does not wait for Pinocchio."""
@@ -105,7 +113,9 @@ class VisionService:
             try:
                 from services.planning.kinematics import Kinematics
                 from shared.cell import load_cell
-                self._kin = Kinematics(world_T_base=load_cell().robot_base)
+                cell = load_cell()
+                self._kin = Kinematics(world_T_base=cell.robot_base)
+                self._tools = dict(cell.tools)
             except Exception as exc:  # noqa: BLE001 - without the model the filter is off, and we say so
                 self.use_arm_filter = False
                 self.log.warning("arm self-filter off (no robot model: %s); the moving arm may trigger stops", exc)
@@ -117,9 +127,12 @@ class VisionService:
             self.preload()
             if self._kin is None:
                 return None
-        q = self.arm_q
-        if self._filter is None or self._filter_q is None or np.abs(q - self._filter_q).max() > 1e-3:
-            self._filter, self._filter_q = arm_filter(self._kin, q), q  # rebuilt only when the arm moved
+        q, tool = self.arm_q, self.arm_tool
+        if (self._filter is None or self._filter_q is None or np.abs(q - self._filter_q).max() > 1e-3
+                or tool != self._filter_tool):  # rebuilt only when the arm moved or the tool changed
+            self._filter = arm_filter(self._kin, q, tool=self._tools.get(tool) if tool else None,
+                                      held_radius_m=self.held_radius_m if tool else 0.0)
+            self._filter_q, self._filter_tool = q, tool
         return self._filter
 
     # ----------------------------------------------------------------------------------------- frames
@@ -222,7 +235,8 @@ class VisionService:
         cam = PinholeCamera.from_frame(msg)
         if self.zone is None:
             raise ValidationFailed("expected a danger zone (cell description or option zone_radius_m)")
-        self.monitor = SafetyMonitor(cam, np.asarray(msg.data, np.float32), self.zone)
+        self.monitor = SafetyMonitor(cam, np.asarray(msg.data, np.float32), self.zone,
+                                     min_height_m=self.person_min_height_m)
         self.log.info("safety reference captured from %s frame %d", msg.camera, msg.frame_index)
 
     def publish_safety(self, state: SafetyState) -> None:
@@ -352,7 +366,8 @@ class VisionService:
             tracker = ToolTracker(rig, np.asarray(fl.data), np.asarray(fr.data), np.array([0.0, 0.0, req.plane_z]),
                                   config=cfg)
             with self.lock:
-                self.track_rows, self.track_pairs, self.track_t0, self.pending = [], 0, None, {}
+                self.track_rows, self.track_pairs, self.track_t0 = [], 0, None
+                self.tip_sync = TipSync(max_gap_ns=int(float(self.opts.get("pair_gap_ms", 250.0)) * 1e6))
                 self.tracker = tracker
             return api.TrackDemonstrationReply(action="start")
         t0 = time.perf_counter()
@@ -368,34 +383,26 @@ class VisionService:
                                            extraction_s=time.perf_counter() - t0)
 
     def on_tracking_frame(self, msg: CameraFrame) -> None:
-        """Pair left and right frames (same frame_index, else stamps within ``pair_tol_ms``) and track."""
-        tol_ns = int(float(self.opts.get("pair_tol_ms", 30.0)) * 1e6)
-        with self.lock:
-            other_name = self.stereo[1] if msg.camera == self.stereo[0] else self.stereo[0]
-            others = self.pending.setdefault(other_name, [])  # type: ignore[arg-type]
-            match = next((o for o in others if o.frame_index == msg.frame_index), None)
-            if match is None:
-                near = [o for o in others if abs(o.stamp_ns - msg.stamp_ns) <= tol_ns]
-                match = min(near, key=lambda o: abs(o.stamp_ns - msg.stamp_ns)) if near else None
-            if match is None:
-                mine = self.pending.setdefault(msg.camera, [])  # type: ignore[arg-type]
-                mine.append(msg)
-                del mine[:-4]
-                return
-            others.remove(match)
-            tracker = self.tracker
-        if tracker is None:
+        """Tip of the tool in this view, then left tips paired with right tips interpolated to the left
+        frame's stamp (:class:`TipSync`: the two cameras run on their own clocks, their frame counters
+        do not correspond), triangulated and projected on the plane."""
+        tracker, sync = self.tracker, self.tip_sync
+        if tracker is None or sync is None:
             return
-        left, right = (msg, match) if msg.camera == self.stereo[0] else (match, msg)
-        p = tracker.locate(np.asarray(left.data), np.asarray(right.data))
+        view = 0 if msg.camera == self.stereo[0] else 1
+        tip = tracker.tip(np.asarray(msg.data), view)
         with self.lock:
-            self.track_pairs += 1
-            if self.track_t0 is None:
-                self.track_t0 = left.stamp_ns
-            if p is not None:
-                xy = tracker.project_to_plane(p)
-                self.track_rows.append(((left.stamp_ns - self.track_t0) * 1e-9, float(xy[0]), float(xy[1])))
-
+            if self.tracker is not tracker:
+                return
+            resolved = sync.add(view, msg.stamp_ns, tip)
+            for stamp, pl, pr in resolved:
+                p = tracker.triangulate_tips(pl, pr)
+                self.track_pairs += 1
+                if self.track_t0 is None:
+                    self.track_t0 = stamp
+                if p is not None:
+                    xy = tracker.project_to_plane(p)
+                    self.track_rows.append(((stamp - self.track_t0) * 1e-9, float(xy[0]), float(xy[1])))
 
 def _zone(options: dict[str, Any]) -> Zone | None:
     if "zone_radius_m" in options:

@@ -4,7 +4,15 @@ Depth frames from the 3D camera are compared with an empty-cell reference: pixel
 the reference are foreground; they are back-projected to the world (vectorised, on a pixel grid
 subsampled by ``stride``), points belonging to the robot itself can be excluded by a filter, and the
 remaining points inside the zone (a vertical cylinder, ``shared.cell.DangerZone`` plus a height range)
-are counted. Enough points -> stop. The stop is latched: it clears only when the zone has been empty for
+are counted. Enough points -> stop.
+
+What changed since the reference is not always a person: parts the robot moved, a held part or the
+mounted tool differ from the empty-cell depth too. The self-filter (:func:`arm_filter`) removes the arm,
+its mounted tool and a held part; and only foreground *blobs of human height* count: the foreground is
+split into connected components (on the subsampled image, after the self-filter) and a component's
+points inside the zone count only when the component spans at least ``min_height_m`` vertically (a person
+standing at the cell, even one reaching in with a hand, is one tall blob; a part moved on the table, the
+tool or a part left over by the self-filter are a few centimetres to decimetres tall). The stop is latched: it clears only when the zone has been empty for
 ``clear_frames`` frames *and* the operator resumes (or immediately on emptiness with ``auto_resume``).
 """
 
@@ -14,6 +22,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from services.vision.camera import PinholeCamera
@@ -67,11 +76,15 @@ class SafetyMonitor:
     """Turns depth frames into stop decisions; thread-compatible (call ``update`` from one thread)."""
 
     def __init__(self, camera: PinholeCamera, background: np.ndarray, zone: Zone, diff_m: float = 0.08,
-                 min_points: int = 40, stride: int = 2, clear_frames: int = 5, auto_resume: bool = False) -> None:
+                 min_points: int = 40, stride: int = 2, clear_frames: int = 5, auto_resume: bool = False,
+                 min_height_m: float = 0.5, filter_reach_m: float = 0.6) -> None:
         if background.shape != (camera.height, camera.width):
             raise ValidationFailed(f"expected a {camera.height}x{camera.width} background depth image, got {background.shape}")
         if min_points < 1 or stride < 1 or clear_frames < 1:
             raise ValidationFailed("expected min_points, stride and clear_frames >= 1")
+        if not (min_height_m >= 0 and filter_reach_m >= 0):
+            raise ValidationFailed(f"expected min_height_m and filter_reach_m >= 0, got {min_height_m}, {filter_reach_m}")
+        self.min_height_m, self.filter_reach_m = float(min_height_m), float(filter_reach_m)
         self.camera, self.zone = camera, zone
         self.diff_m, self.min_points, self.stride = diff_m, min_points, stride
         self.clear_frames, self.auto_resume = clear_frames, auto_resume
@@ -87,24 +100,52 @@ class SafetyMonitor:
         self._clear_run = 0
         self.reason = ""
 
-    def points(self, depth: np.ndarray) -> np.ndarray:
-        """World points of the foreground (closer than the empty-cell reference by ``diff_m``)."""
+    def _foreground(self, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(flat indices into the subsampled grid, world points) of the foreground pixels."""
         if depth.shape != (self.camera.height, self.camera.width):
             raise ValidationFailed(f"expected a {self.camera.height}x{self.camera.width} depth image, got {depth.shape}")
         d = depth[::self.stride, ::self.stride]
         fg = (d > 0) & (d < self._bg - self.diff_m)
-        z = d[fg]
-        Pc = np.column_stack([self._xn[fg] * z, self._yn[fg] * z, z])
+        idx = np.flatnonzero(fg)
+        z = d.ravel()[idx]
+        Pc = np.column_stack([self._xn.ravel()[idx] * z, self._yn.ravel()[idx] * z, z])
         T = self.camera.world_T_camera
-        return Pc @ T[:3, :3].T + T[:3, 3]
+        return idx, Pc @ T[:3, :3].T + T[:3, 3]
+
+    def points(self, depth: np.ndarray) -> np.ndarray:
+        """World points of the foreground (closer than the empty-cell reference by ``diff_m``)."""
+        return self._foreground(depth)[1]
+
+    def intruders(self, depth: np.ndarray) -> np.ndarray:
+        """World points inside the zone that belong to a person: foreground, not the robot (``exclude``,
+        applied within ``filter_reach_m`` of the zone), in a connected blob at least ``min_height_m`` tall."""
+        idx, P = self._foreground(depth)
+        if not len(P):
+            return P
+        inside = self.zone.inside(P)
+        if not inside.any():
+            return P[:0]
+        keep = np.ones(len(P), bool)
+        if self.exclude is not None:
+            near = np.hypot(P[:, 0] - self.zone.center_xy[0], P[:, 1] - self.zone.center_xy[1]) \
+                <= self.zone.radius + self.filter_reach_m
+            if near.any():
+                keep[near] = ~self.exclude(P[near])
+        inside &= keep
+        if self.min_height_m <= 0 or not inside.any():
+            return P[inside]
+        mask = np.zeros(self._bg.shape, np.uint8)
+        mask.ravel()[idx[keep]] = 1
+        _, labels = cv2.connectedComponents(mask, connectivity=8)
+        lab = labels.ravel()[idx]
+        tall = [c for c in np.unique(lab[inside])
+                if np.ptp(P[(lab == c) & keep, 2]) >= self.min_height_m]
+        return P[inside & np.isin(lab, tall)]
 
     def update(self, depth: np.ndarray, frame_stamp_ns: int | None = None) -> Decision:
         """One depth frame -> the current (latched) decision."""
         t0 = time.perf_counter()
-        P = self.points(depth)
-        inside = P[self.zone.inside(P)] if len(P) else P
-        if self.exclude is not None and len(inside):
-            inside = inside[~self.exclude(inside)]
+        inside = self.intruders(depth)
         n = len(inside)
         intrusion = n >= self.min_points
         dist = None
@@ -131,10 +172,33 @@ class SafetyMonitor:
         return not self.stopped
 
 
+def _primitive_spheres(prim: object, spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Spheres (centres in the primitive owner's frame, radii) covering a ``shared.cell.Primitive``."""
+    T, size, shape = np.asarray(prim.pose, float), np.asarray(prim.size, float), prim.shape  # type: ignore[attr-defined]
+    if shape == "sphere":
+        return T[:3, 3][None], np.array([size[0]])
+    if shape == "cylinder":
+        r, h = float(size[0]), float(size[1])
+        n = max(int(np.ceil(2 * h / spacing_m)), 1)
+        c = T[:3, 3] + np.outer(np.linspace(-h, h, n + 1), T[:3, 2])
+        return c, np.full(len(c), np.hypot(r, h / n))
+    if shape == "box":
+        half = size
+        n = np.maximum(np.ceil(2 * half / spacing_m).astype(int), 1)
+        axes = [np.linspace(-a, a, k + 1) if k > 1 else np.zeros(1) for a, k in zip(half, n)]
+        g = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        cell = np.where(n > 1, 2 * half / n, 2 * half)
+        return g @ T[:3, :3].T + T[:3, 3], np.full(len(g), 0.5 * float(np.linalg.norm(cell)))
+    raise ValidationFailed(f"expected a box, cylinder or sphere primitive, got {shape!r}")
+
+
 def arm_filter(kinematics: object, q: np.ndarray, radius_m: float = 0.2, spacing_m: float = 0.05,
-               tool_length_m: float = 0.25) -> Callable[[np.ndarray], np.ndarray]:
+               tool_length_m: float = 0.25, tool: object | None = None, margin_m: float = 0.05,
+               held_radius_m: float = 0.0) -> Callable[[np.ndarray], np.ndarray]:
     """Self-filter for the arm at joint positions ``q``: spheres along the segments joining the model's
-    frame origins (and the flange plus ``tool_length_m`` along its z), in the world frame.
+    frame origins (and the flange plus ``tool_length_m`` along its z), in the world frame; with ``tool``
+    (a ``shared.cell.Tool``: the mounted tool) spheres covering its geometry grown by ``margin_m``, and
+    with ``held_radius_m`` > 0 a sphere of that radius around its TCP (a held part).
 
     ``kinematics`` is ``services.planning.kinematics.Kinematics`` (Pinocchio model + world_T_base).
     """
@@ -152,4 +216,14 @@ def arm_filter(kinematics: object, q: np.ndarray, radius_m: float = 0.2, spacing
     for a, b in zip(pts[:-1], pts[1:]):
         n = max(int(np.ceil(np.linalg.norm(b - a) / spacing_m)), 1)
         centers.extend(a + (b - a) * s for s in np.linspace(0, 1, n + 1))
-    return sphere_filter(np.array(centers), radius_m)
+    radii = [radius_m] * len(centers)
+    if tool is not None:
+        for prim in tool.geometry:  # type: ignore[attr-defined]
+            c, r = _primitive_spheres(prim, spacing_m)
+            centers.extend(c @ F[:3, :3].T + F[:3, 3])
+            radii.extend(r + margin_m)
+        if held_radius_m > 0:
+            tcp = F @ np.asarray(tool.flange_T_tcp, float)  # type: ignore[attr-defined]
+            centers.append(tcp[:3, 3])
+            radii.append(held_radius_m)
+    return sphere_filter(np.array(centers), np.array(radii))

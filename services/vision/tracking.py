@@ -5,12 +5,18 @@ frame subsampled by ``1/scale`` to find the foreground box cheaply; inside that 
 the foreground pixels nearest the peg-grid plane (extreme along the image direction of world "down")
 form the tool tip. Left and right tips are triangulated and the point is projected onto the peg-grid
 plane, giving (t, x, y) in cell coordinates, ready for pole selection.
+
+Streams from two free-running cameras are not synchronised (each camera renders or exposes on its own
+clock, and frame counters of different cameras do not correspond): :class:`TipSync` pairs every left tip
+with the right tip *interpolated* to the left frame's time stamp from the two right frames around it, so
+a moving tool is triangulated from image points of the same instant.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -101,10 +107,21 @@ class ToolTracker:
         sel = self._tip_band(us, vs, cam)
         return np.array([us[sel].mean(), vs[sel].mean()])
 
+    def tip(self, img: np.ndarray, view: int) -> np.ndarray | None:
+        """Image position (u, v) of the tool tip in view 0 (left) or 1 (right), None when no tool is seen."""
+        if view not in (0, 1):
+            raise ValidationFailed(f"expected view 0 (left) or 1 (right), got {view}")
+        return self._tip(img, view, self.rig.left if view == 0 else self.rig.right)
+
     def locate(self, left: np.ndarray, right: np.ndarray) -> np.ndarray | None:
         """Tool point (x, y, z) in the world for one stereo pair, or None when not seen in both views."""
         pl = self._tip(left, 0, self.rig.left)
         pr = self._tip(right, 1, self.rig.right) if pl is not None else None
+        return self.triangulate_tips(pl, pr)
+
+    def triangulate_tips(self, pl: np.ndarray | None, pr: np.ndarray | None) -> np.ndarray | None:
+        """World point of a left and a right tip position (None if either is missing or they are not
+        consistent with the epipolar geometry)."""
         if pl is None or pr is None:
             return None
         if self.rig.epipolar_distance(pl[None], pr[None])[0] > self.cfg.max_epipolar_px:
@@ -129,3 +146,65 @@ class ToolTracker:
             raise NotFound("expected the tool in the demonstration frames, no stereo pair showed a foreground tool",
                            reason="tool")
         return np.asarray(rows, float)
+
+
+@dataclass
+class TipSync:
+    """Pairs left tips with right tips interpolated to the left time stamps (free-running cameras).
+
+    ``add(view, stamp_ns, tip)`` takes each view's tip (None when the tool was not seen) in arrival order
+    and returns the left samples it could resolve as ``(stamp_ns, left_tip, right_tip)``; ``right_tip`` is
+    linear in time between the two right samples around the left stamp (the nearer one when it is within
+    ``exact_ns``), or None when the tool was missing there or the right samples around it are more than
+    ``max_gap_ns`` apart. A left sample is resolved as soon as a right sample at or after its stamp has
+    arrived; one older than every buffered right sample is resolved as unmatched.
+    """
+
+    max_gap_ns: int = 250_000_000
+    exact_ns: int = 2_000_000
+    keep: int = 16
+    _left: deque = field(default_factory=deque)
+    _right: deque = field(default_factory=deque)
+
+    def add(self, view: int, stamp_ns: int, tip: np.ndarray | None) -> list[tuple[int, np.ndarray | None, np.ndarray | None]]:
+        if view not in (0, 1):
+            raise ValidationFailed(f"expected view 0 (left) or 1 (right), got {view}")
+        buf = self._left if view == 0 else self._right
+        buf.append((int(stamp_ns), None if tip is None else np.asarray(tip, float)))
+        if len(buf) > 1 and buf[-1][0] < buf[-2][0]:  # out-of-order delivery: keep the buffer sorted
+            items = sorted(buf, key=lambda x: x[0])
+            buf.clear()
+            buf.extend(items)
+        while len(self._right) > self.keep:
+            self._right.popleft()
+        out = []
+        while self._left:
+            tl, pl = self._left[0]
+            r = self._right_at(tl)
+            if r is False:
+                break
+            self._left.popleft()
+            out.append((tl, pl, r))
+        while len(self._left) > self.keep:  # the right stream stalled: give up on the oldest
+            tl, pl = self._left.popleft()
+            out.append((tl, pl, None))
+        return out
+
+    def _right_at(self, t: int) -> np.ndarray | None | bool:
+        """Right tip at time t; False while no right sample at or after t has arrived yet."""
+        R = self._right
+        if not R:
+            return False
+        near = min(R, key=lambda x: abs(x[0] - t))
+        if abs(near[0] - t) <= self.exact_ns:
+            return near[1]
+        if R[-1][0] < t:
+            return False
+        after = next(i for i, x in enumerate(R) if x[0] >= t)
+        if after == 0:
+            return None  # older than every buffered right sample
+        (t0, p0), (t1, p1) = R[after - 1], R[after]
+        if p0 is None or p1 is None or t1 - t0 > self.max_gap_ns:
+            return None
+        a = (t - t0) / (t1 - t0)
+        return (1 - a) * p0 + a * p1

@@ -125,3 +125,23 @@ def test_coilspec_validation():
         CoilSpec(**{**fields, "tension_min_n": 10.0, "tension_max_n": 5.0})
     with pytest.raises(ValidationFailed, match="height"):
         CoilSpec(**{**fields, "height": 0.0})
+
+
+@pytest.mark.parametrize("seq", [[3, 8, 12, 14, 18, 23], [11, 2, 15, 24, 6], [22, 16, 4, 10, 20, 12], [1, 7, 13, 19, 25]])
+def test_transits_pass_between_the_other_pegs(seq):
+    """The lab paths: a straight line between consecutive poles would cross pegs 12, 13, 18; the path
+    keeps a quarter pitch from every peg's axis (winding turns keep the winding radius from their pole)."""
+    g = Grid(5, 5, 0.06, (0.5, -0.52))
+    half = np.array([0.03, 0.03])
+    p = pole_winding_path(g, seq, g.pole_xy(seq[0]) - half, g.pole_xy(seq[-1]) + half)
+    pegs = np.array([g.pole_xy(k) for k in range(1, 26)])
+    d = np.linalg.norm(p.xy[:, None, :] - pegs[None], axis=2).min(axis=1)
+    assert d.min() >= 0.25 * g.pitch - 1e-9
+    assert np.max(np.linalg.norm(np.diff(p.xy, axis=0), axis=1)) <= 0.002 + 1e-9
+    assert [s[0] for s in p.segments] == seq
+    straight = pole_winding_path(g, seq, g.pole_xy(seq[0]) - half, g.pole_xy(seq[-1]) + half, clearance=0.0)
+    ds = np.linalg.norm(straight.xy[:, None, :] - pegs[None], axis=2).min(axis=1)
+    if seq != [1, 7, 13, 19, 25]:
+        assert ds.min() < 0.01  # without routing the transit runs into a peg
+    with pytest.raises(ValidationFailed):
+        pole_winding_path(g, seq, (0, 0), (1, 1), clearance=0.04)

@@ -55,3 +55,50 @@ def test_bad_depth_frames_are_rejected(fresh):
     mon = SafetyMonitor(cam, fresh.render("depth", depth=True), ZONE)
     with pytest.raises(ValidationFailed, match="depth image"):
         mon.update(np.zeros((3, 3), np.float32))
+
+
+def test_parts_moved_since_the_reference_are_not_a_person(fresh):
+    """Parts the robot moved in the zone differ from the empty-cell depth (a raw background test stops
+    the cell, "nearest 0.3 m" with nobody there); only a person-high blob stops it, at once."""
+    cam = fresh.camera("depth")
+    background = fresh.render("depth", depth=True)
+    fresh.set_object_pose("door", se3.make_T(np.eye(3), [0.25, 0.35, 0.12]))
+    fresh.set_object_pose("module", se3.make_T(np.eye(3), [-0.3, -0.2, 0.12]))
+    try:
+        depth = fresh.render("depth", depth=True)
+        raw = SafetyMonitor(cam, background, ZONE, min_height_m=0.0)
+        assert raw.update(depth).stop
+        mon = SafetyMonitor(cam, background, ZONE)
+        d = mon.update(depth)
+        assert not d.stop and d.n_points == 0, d
+        assert len(mon.points(depth)) > 100  # the parts are foreground, just not person-like
+        fresh.set_object_pose("person", se3.make_T(np.eye(3), [0.8, 0.3, 0.0]))  # at the zone's edge
+        assert mon.update(fresh.render("depth", depth=True)).stop
+    finally:
+        fresh.hide("person")
+        fresh.reset()
+
+
+def test_mounted_tool_and_held_part_are_part_of_the_self_filter():
+    """arm_filter covers the mounted tool's geometry (from shared.cell) and a held part at its TCP."""
+    from services.planning.kinematics import Kinematics
+    from services.vision.safety import arm_filter
+    from shared.cell import load_cell
+
+    cell = load_cell()
+    kin = Kinematics(world_T_base=cell.robot_base)
+    q = cell.home_q
+    F = kin.fk_world(q)
+    tool = max(cell.tools.values(), key=lambda t: float(t.flange_T_tcp[2, 3]))
+    tcp = F @ tool.flange_T_tcp
+    part = tcp[:3, 3] + tcp[:3, 2] * 0.06  # a part hanging 6 cm below the TCP
+    tip = tcp[:3, 3] - tcp[:3, 2] * 0.005  # just inside the tool's end
+    bare = arm_filter(kin, q, radius_m=0.05, tool_length_m=0.0)
+    with_tool = arm_filter(kin, q, radius_m=0.05, tool_length_m=0.0, tool=tool, margin_m=0.02, held_radius_m=0.1)
+    pts = np.array([tip, part])
+    assert not bare(pts).any()
+    assert with_tool(pts).all()
+    with pytest.raises(ValidationFailed):
+        from services.vision.safety import _primitive_spheres
+        from shared.cell import Primitive
+        _primitive_spheres(Primitive("x", "cone", np.ones(2), np.eye(4)), 0.05)

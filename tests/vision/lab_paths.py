@@ -1,0 +1,73 @@
+"""Run the paper's 5 lab winding paths through the scheduler against the simulated cell rig (all processes
+real) and print, per path, the selected vs shown poles, the tracking error and whether the job is correct.
+
+usage: OMP_NUM_THREADS=1 .venv/bin/python tests/vision/lab_paths.py [DIR] [--duration 30] [--paths 1,2,3,4,5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scheduler"))
+
+from cellrig import cell  # noqa: E402
+
+from services.scheduler import api  # noqa: E402
+from shared.bus import Bus  # noqa: E402
+from shared.messages import keys  # noqa: E402
+from shared.settings import load_deployment  # noqa: E402
+
+
+def call(bus: Bus, method: str, req, timeout: float = 10.0):
+    return bus.call(keys.rpc(bus.cell, "scheduler", method), req, api.RPC_METHODS[method][1], timeout=timeout)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("dir", nargs="?", default="/tmp/lab_paths")
+    ap.add_argument("--duration", type=float, default=30.0)
+    ap.add_argument("--paths", default="1,2,3,4,5")
+    a = ap.parse_args()
+    paths = [int(p) for p in a.paths.split(",")]
+    out = []
+    with cell(Path(a.dir)) as dep_path:
+        dep = load_deployment(dep_path)
+        with Bus.open(dep.zenoh, cell=dep.cell.name, process="lab-paths", alive=False) as bus:
+            deadline = time.monotonic() + 120
+            while True:
+                try:
+                    call(bus, "list", api.ListRequest(limit=1), timeout=2)
+                    break
+                except Exception:
+                    if time.monotonic() > deadline:
+                        raise
+                    time.sleep(1)
+            time.sleep(5)
+            for p in paths:
+                jid = call(bus, "submit", api.SubmitRequest(kind="winding_lab",
+                                                            params={"path": p, "duration_s": a.duration})).job_ids[0]
+                t_end = time.monotonic() + 600
+                while time.monotonic() < t_end:
+                    job = call(bus, "show", api.JobRequest(job_id=jid)).job
+                    if job.state in ("done", "failed", "paused", "cancelled"):
+                        break
+                    time.sleep(1)
+                steps = {s.name: s.result for s in job.steps}
+                row = {"path": p, "state": job.state, "error": job.error, "message": job.message,
+                       "track": steps.get("track"), "poles": steps.get("select_poles"), "verify": steps.get("verify")}
+                print(json.dumps(row, default=str), flush=True)
+                out.append(row)
+                if job.state == "paused":
+                    call(bus, "cancel", api.JobRequest(job_id=jid))
+    n = sum(bool(r["verify"] and r["verify"].get("correct")) for r in out)
+    print(f"CORRECT {n} of {len(out)}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
