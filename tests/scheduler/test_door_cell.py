@@ -89,8 +89,10 @@ def summary(job: api.JobInfo) -> dict:
              for k, v in loc.items() if isinstance(v, dict)}
     out = {"state": job.state, "error": job.error, "parts": parts, "result": job.result}
     if "find_screws" in steps and steps["find_screws"].result:
-        out["screws_source"] = {k: steps["find_screws"].result.get(k) for k in ("screws_source", "holes_source",
-                                                                               "fallback_reason")}
+        fs = steps["find_screws"].result
+        out["find_screws"] = {k: v for k, v in fs.items() if k.endswith(("_source", "_reason", "_vision"))}
+    if "insert_module" in steps and steps["insert_module"].result:
+        out["insert"] = {k: v for k, v in steps["insert_module"].result.items() if k != "motion_s"}
     return out
 
 

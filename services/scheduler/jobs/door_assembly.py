@@ -26,6 +26,7 @@ Steps:
 from __future__ import annotations
 
 import json
+import time
 from typing import Any
 
 import numpy as np
@@ -36,11 +37,15 @@ from services.scheduler.context import JobContext
 from services.scheduler.jobs.base import Job, JobParams, Step
 from services.scheduler.jobs.common import call
 from shared.cell import make_pose
-from shared.errors import DeviceError, NotConverged, NotFound
+from shared.errors import DeviceError, NotConverged, NotFound, ValidationFailed
 
 HAND_SUFFIX = ".hand"  # vision trains/locates/servos models named "<object>.hand" with the eye-in-hand pair
 HAND_CAMERA = "hand_left"  # the pair's reference camera (vision's servo/locate camera)
 HAND_HEIGHT_M = {"door": 0.45, "module": 0.30}  # the hand pair over the part at the teach pose, looking down
+VIEW_HEIGHT_M = 0.30  # the hand pair over the screw feeder / the door's holes when matching templates
+TEMPLATE_THRESHOLD = 0.6  # NCC of a drawn disc template on a screw head or a hole
+MATCH_TOL_M = 0.006  # a template hit belongs to a screw/hole within this distance of where the model puts it
+SEAT_TOL_MM, SEAT_TOL_DEG = 6.0, 3.0  # an insertion held up by contact this close to the mount counts as seated
 HAND_OFFSET_Y_M = 0.11  # flange offset in world y at the teach pose (the pair sits off the flange axis)
 FLIP = np.diag([1.0, -1.0, -1.0, 1.0])  # a part's top-face frame (z up) -> the TCP touching it (z down)
 
@@ -221,31 +226,116 @@ class DoorAssemblyJob(Job):
         b = motions.move_to(ctx, above, "lift the module", speed=0.5)
         return {"vacuum_level": st.vacuum_level, "motion_s": a["duration_s"] + b["duration_s"]}
 
+    def _tcp_error(self, ctx: JobContext, goal: np.ndarray) -> tuple[float, float]:
+        """How far the mounted tool's TCP is from ``goal`` now (mm, deg), from the arm's joints."""
+        tool = motions.arm_state(ctx).tool
+        tcp = np.eye(4) if tool is None else self._cell().tools[tool].flange_T_tcp
+        T = self._flange_pose(ctx) @ tcp
+        cosang = (np.trace(T[:3, :3].T @ goal[:3, :3]) - 1) / 2
+        return float(np.linalg.norm(T[:3, 3] - goal[:3, 3]) * 1e3), float(np.degrees(np.arccos(np.clip(cosang, -1, 1))))
+
     def insert_module(self, ctx: JobContext) -> dict[str, Any]:
+        """Approach, straight insertion along the pins (a guarded move: an arm held up by contact within
+        ``SEAT_TOL_MM`` of the mount counts as seated on contact; farther it is an error), release, retract."""
         cell = self._cell()
         D = np.asarray(ctx.results["locate"][self.p.door]["pose"])
         mount = D @ cell.door.door_T_module_mount @ FLIP
-        mount[:3, 3] -= 0.002 * mount[:3, 2]
-        a = motions.move_to(ctx, mount, "insert the module", approach_m=0.08, speed=0.5)
+        mount[:3, 3] -= 0.002 * mount[:3, 2]  # release 2 mm above the seat
+        contact: dict[str, Any] = {}
+        try:
+            a = motions.move_to(ctx, mount, "insert the module", approach_m=0.08, speed=0.5)
+        except DeviceError as exc:
+            err_mm, err_deg = self._tcp_error(ctx, mount)
+            if err_mm > SEAT_TOL_MM or err_deg > SEAT_TOL_DEG:
+                raise DeviceError(f"{exc}; the module is {err_mm:.1f} mm / {err_deg:.2f} deg from its mount, "
+                                  f"expected within {SEAT_TOL_MM} mm / {SEAT_TOL_DEG} deg") from exc
+            contact = {"stopped_on_contact": True, "contact_error_mm": err_mm, "contact_error_deg": err_deg}
+            a = {"duration_s": 0.0}
         motions.vacuum(ctx, False, wait_s=0.3)
         up = mount.copy()
         up[2, 3] += 0.10
         b = motions.move_to(ctx, up, "retract from the module", speed=0.5)
         pins = call(ctx, "sim", "module_pin_offsets", timeout=10)
         return {"mounted": pins.mounted, "pin_offsets_mm": list(pins.offsets_mm), "height_mm": pins.height_mm,
-                "motion_s": a["duration_s"] + b["duration_s"]}
+                "motion_s": a["duration_s"] + b["duration_s"], **contact}
 
     def mount_screwdriver(self, ctx: JobContext) -> dict[str, Any]:
         return motions.mount(ctx, "screwdriver")
 
+    def _find(self, ctx: JobContext, what: str, view_xyz: np.ndarray, predicted: np.ndarray, plane_point: np.ndarray,
+              plane_normal: np.ndarray, radius_m: float, polarities: tuple[tuple[int, int], ...]) -> dict[str, Any]:
+        """2D template matching with the hand pair (vision.find_templates on hand_left): the flange over
+        ``view_xyz`` looking down, a drawn disc of ``radius_m`` (at the camera's distance; each polarity
+        (disc, face) in turn), hits placed on the plane; each predicted point takes the nearest hit within
+        ``MATCH_TOL_M``. Raises NotFound (with the reason) unless every predicted point has its hit."""
+        from services.vision.templates import hole_template
+
+        cam = self._cell().cameras[HAND_CAMERA]
+        F = make_pose(np.asarray(view_xyz) + [0.0, HAND_OFFSET_Y_M, VIEW_HEIGHT_M], [180.0, 0.0, 0.0])
+        self._move_flange(ctx, F, f"to the view of the {what}")
+        time.sleep(0.3)  # a frame of the arm at rest
+        dist = float(np.dot(cam.posed(self._flange_pose(ctx)).world_T_camera[:3, 3] - plane_point, plane_normal))
+        r_px = cam.fy * radius_m / max(dist, 1e-3)
+        best: tuple[int, list[Any], float] | None = None
+        reasons = []
+        for disc, face in polarities:
+            tmpl = hole_template(r_px, hole=disc, face=face)
+            try:
+                rep = call(ctx, "vision", "find_templates", timeout=60, camera=HAND_CAMERA, template=tmpl,
+                           threshold=TEMPLATE_THRESHOLD, plane_point=[float(v) for v in plane_point],
+                           plane_normal=[float(v) for v in plane_normal])
+            except NotFound as exc:
+                reasons.append(f"template {disc}/{face}: {exc}")
+                continue
+            xyz = np.array([h.xyz for h in rep.hits if h.xyz is not None]).reshape(-1, 3)
+            chosen, worst, nearest = [], 0.0, []
+            for p in predicted:
+                if len(xyz) == 0:
+                    break
+                dd = np.linalg.norm(xyz - p, axis=1)
+                k = int(np.argmin(dd))
+                nearest.append(round(float(dd[k]) * 1e3, 1))
+                if dd[k] > MATCH_TOL_M:
+                    continue
+                chosen.append(xyz[k].tolist())
+                worst = max(worst, float(dd[k]))
+            if best is None or len(chosen) > best[0]:
+                best = (len(chosen), chosen, worst)
+            reasons.append(f"template {disc}/{face}: {len(rep.hits)} hits, {len(chosen)} of {len(predicted)} within "
+                           f"{MATCH_TOL_M * 1e3:.0f} mm of where the {what} should be (nearest hits at {nearest} mm; "
+                           f"best scores {sorted((round(h.score, 2) for h in rep.hits), reverse=True)[:5]})")
+            if len(chosen) == len(predicted):
+                return {"points": chosen, "max_offset_mm": worst * 1e3, "radius_px": r_px, "view_height_m": dist}
+        raise NotFound(f"{what}: expected {len(predicted)} template matches; " + "; ".join(reasons))
+
     def find_screws(self, ctx: JobContext) -> dict[str, Any]:
+        """Screws in the feeder and holes in the module by 2D template matching with the hand pair; each
+        falls back to the cell model (feeder fixture, door model + vision's door pose) with the reason."""
         cell = self._cell()
         d = cell.door
         D = np.asarray(ctx.results["locate"][self.p.door]["pose"])
         surface = d.door_T_module_mount[2, 3] if ctx.results["insert_module"].get("mounted") else 0.0
-        holes = [(D[:3, :3] @ (np.asarray(h) + [0.0, 0.0, surface]) + D[:3, 3]).tolist() for h in d.screw_holes]
-        screws = [np.asarray(T)[:3, 3].tolist() for T in d.screw_poses]
-        return {"screws": screws, "holes": holes, "yaw": motions.yaw_of(D)}
+        holes = np.array([D[:3, :3] @ (np.asarray(h) + [0.0, 0.0, surface]) + D[:3, 3] for h in d.screw_holes])
+        screws = np.array([np.asarray(T)[:3, 3] for T in d.screw_poses])
+        out: dict[str, Any] = {"yaw": motions.yaw_of(D)}
+        z = np.array([0.0, 0.0, 1.0])
+        for key, pred, plane_pt, normal, radius, pol in (
+                ("screws", screws, screws[0], z, d.screw_head_radius, ((200, 40), (40, 200))),
+                ("holes", holes, D[:3, :3] @ [0.0, 0.0, surface] + D[:3, 3], D[:3, 2], d.screw_hole_radius,
+                 ((15, 215),))):
+            try:
+                found = self._find(ctx, key, pred.mean(axis=0), pred, plane_pt, normal, radius, pol)
+                pts = np.asarray(found["points"])
+                if key == "screws":
+                    pts[:, 2] = pred[:, 2]  # the head-top plane
+                out[key] = pts.tolist()
+                out[f"{key}_source"] = "vision"
+                out[f"{key}_vision"] = {k: v for k, v in found.items() if k != "points"}
+            except (NotFound, ValidationFailed, DeviceError) as exc:
+                out[key] = pred.tolist()
+                out[f"{key}_source"] = "model"
+                out[f"{key}_fallback_reason"] = str(exc)
+        return out
 
     def drive_screws(self, ctx: JobContext) -> dict[str, Any]:
         cell = self._cell()
