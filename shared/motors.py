@@ -21,6 +21,13 @@ the paper; :func:`coil_spec` derives them from the table as follows (all documen
   layered layout fits.
 - **tension range**: 30-60 % of the yield load of annealed copper (sigma_y = 70 MPa) on the wire's
   cross section, the usual magnet-wire winding guidance (lower: loose turns; higher: necking).
+  The range always belongs to the wire the coil is wound with: 16.5-33 N for the 1.0 mm wire the slot
+  prefers, 4.1-8.2 N for 0.5 mm.
+- **the wire on the spool**: a cell has one spool (deploy/cell.toml ``[wire]``, 0.5 mm in the simulated
+  cell, breaking at 30 N). ``coil_spec(name, wire_diameter=...)`` derives the coil for *that* wire: the
+  same section (b, h), the turns for the same 0.45 fill with that wire, and the tension range of that
+  wire, so the range never exceeds what the spool's wire holds. Without ``wire_diameter`` the slot's
+  preferred IEC wire is used (the coil a production line would order its wire for).
 """
 
 from __future__ import annotations
@@ -122,8 +129,12 @@ def slots_for_poles(poles: int) -> int:
     return max(3, 3 * round(0.9 * poles / 3))
 
 
-def coil_spec(name: str) -> CoilSpec:
-    """The coil of motor ``name``'s stator, derived from Table 1 as the module docstring explains."""
+def coil_spec(name: str, wire_diameter: float | None = None) -> CoilSpec:
+    """The coil of motor ``name``'s stator, derived from Table 1 as the module docstring explains.
+
+    ``wire_diameter`` [m]: wind it with this wire (the one on the cell's spool) instead of the slot's
+    preferred IEC size; turns and tension range follow that wire. It must fit at least one layer of two
+    turns in the coil section, else ValidationFailed."""
     m = motor(name)
     q = slots_for_poles(m.poles)
     d_in = m.inner_diam_mm / 1000.0
@@ -131,7 +142,13 @@ def coil_spec(name: str) -> CoilSpec:
     pitch = math.pi * d_in / q
     tooth = 0.5 * pitch
     b = (pitch - tooth) / 2
-    wire = max([d for d in IEC_WIRE_MM if d / 1000.0 * 4 <= b] or [IEC_WIRE_MM[0]]) / 1000.0
+    if wire_diameter is None:
+        wire = max([d for d in IEC_WIRE_MM if d / 1000.0 * 4 <= b] or [IEC_WIRE_MM[0]]) / 1000.0
+    else:
+        wire = float(wire_diameter)
+        if not (math.isfinite(wire) and 0 < wire <= 0.5 * min(b, h)):
+            raise ValidationFailed(f"expected a wire diameter in (0, {0.5 * min(b, h) * 1000:.2f}] mm for the "
+                                   f"{m.name} coil section {b * 1000:.2f} x {h * 1000:.2f} mm, got {wire_diameter!r} m")
     S = math.pi * wire ** 2 / 4
     fit = math.floor(h / wire) * math.floor(b / wire)
     turns = min(math.floor(TARGET_CFF * b * h / S), fit)

@@ -24,8 +24,10 @@ With ``handle_frames = false`` the operator loads the frame on the stage and tak
 stator (simulated by sim.set_object_pose): in the simulated cell the vacuum gripper's cup pattern is
 wider than a coil frame's top, so it cannot hold one.
 
-The tension range is the coil's (shared.motors) unless the cell's spool holds a thinner wire that breaks
-below it: then the cell wire's default range is used, and the result says so.
+A motor's coil (``motor = "M3"``) is wound with the wire on the cell's spool (deploy/cell.toml
+``[wire]``): shared.motors.coil_spec derives turns and tension range for that wire (0.5 mm: 4.1-8.2 N,
+below its 30 N breaking load). For explicit coil parameters whose range the spool's wire cannot hold
+(max above its breaking load) the cell wire's default range is used, and the result says so.
 
 ``stator`` is the batch kind: one ``winding_industrial`` job per coil (slot) of a stator.
 """
@@ -76,11 +78,18 @@ class WindingIndustrialParams(JobParams):
         return self
 
     def coil_params(self) -> CoilParams:
+        """The explicit coil, or the motor's coil wound with the wire on the cell's spool (shared.motors
+        .coil_spec with the cell's wire diameter: turns and tension range belong to that wire)."""
         if self.coil is not None:
             return self.coil
-        from services.scheduler.jobs.common import coil_for_motor
+        from shared.cell import load_cell
+        from shared.motors import coil_spec
 
-        return coil_for_motor(self.motor or "")
+        spec = coil_spec(self.motor or "", wire_diameter=load_cell().wire.diameter_mm / 1000.0)
+        return CoilParams(height_mm=spec.height * 1e3, width_mm=spec.width * 1e3, depth_mm=spec.depth * 1e3,
+                          tooth_width_mm=spec.tooth_width * 1e3, turns=spec.turns,
+                          wire_diameter_mm=spec.wire_diameter * 1e3, tension_min_n=spec.tension_min_n,
+                          tension_max_n=spec.tension_max_n)
 
     @property
     def frame_name(self) -> str:
