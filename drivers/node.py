@@ -269,7 +269,7 @@ class DriverNode:
 
         def on_servo(msg: ServoTarget) -> None:
             try:
-                arm.servo(msg.q, msg.dq)
+                arm.servo(msg.q, msg.dq, stamp_s=msg.stamp_ns * 1e-9)
             except FlexcellError as exc:
                 self.servo_errors += 1
                 if self.servo_errors in (1, 10, 100, 1000):

@@ -85,6 +85,7 @@ class Arm(Driver):
         self._freedrive = False
         self._last_servo: np.ndarray | None = None
         self._last_servo_t: float | None = None
+        self._last_servo_stamp: float | None = None
         self._servo_active = False
         self._lock = threading.RLock()
 
@@ -159,8 +160,13 @@ class Arm(Driver):
             self._send_trajectory(spline, float(tt[-1]))
         return float(tt[-1])
 
-    def servo(self, q: np.ndarray | list[float], dq: np.ndarray | list[float] | None = None) -> None:
-        """Stream one joint target (like UR servoj); targets must keep coming or the watchdog stops the arm."""
+    def servo(self, q: np.ndarray | list[float], dq: np.ndarray | list[float] | None = None,
+              stamp_s: float | None = None) -> None:
+        """Stream one joint target (like UR servoj); targets must keep coming or the watchdog stops the arm.
+
+        ``stamp_s`` is the sender's time of the target (ServoTarget.stamp_ns): steps are judged by the
+        sender's spacing of the targets, bounded by their arrival spacing plus SERVO_JITTER_S, so that
+        targets the network or the OS delivered in a bunch are not taken for jumps."""
         self._check_motion_allowed()
         qa = np.asarray(q, dtype=float)
         self._check_q(qa, "servo target")
@@ -174,10 +180,13 @@ class Arm(Driver):
             ref = self._last_servo if self._servo_active and self._last_servo is not None else current
             if ref is None:
                 ref = self.read_state().q
-            # Targets are judged against the time they could have taken to arrive: a sender delayed by
-            # the OS (a busy 2-core host) delivers two steps in one tick; that is jitter, not a jump.
-            dt = max((now - self._last_servo_t) if (self._servo_active and self._last_servo_t is not None) else 0.0,
-                     2.0 / f.rate_hz, SERVO_JITTER_S)
+            streaming = self._servo_active and self._last_servo_t is not None
+            arrival_dt = (now - self._last_servo_t) if streaming else 0.0  # type: ignore[operator]
+            if streaming and stamp_s is not None and self._last_servo_stamp is not None:
+                dt = min(stamp_s - self._last_servo_stamp, arrival_dt + SERVO_JITTER_S)
+            else:
+                dt = arrival_dt + SERVO_JITTER_S if streaming else 0.0
+            dt = max(dt, 2.0 / f.rate_hz)
             speed = np.abs(qa - ref) / dt
             over = np.nonzero(speed > 1.5 * f.max_velocity * self._speed_scaling + 1e-6)[0]
             if over.size:
@@ -186,6 +195,7 @@ class Arm(Driver):
                                      f"{dt:.4f} s ({speed[j]:.2f} rad/s > limit "
                                      f"{f.max_velocity[j] * self._speed_scaling:.2f} rad/s)", joint=f.joint_names[j])
             self._last_servo, self._last_servo_t, self._servo_active = qa, now, True
+            self._last_servo_stamp = stamp_s
             self._send_servo(qa, dqa)
 
     def stop(self) -> None:
