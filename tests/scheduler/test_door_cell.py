@@ -90,22 +90,32 @@ def summary(job: api.JobInfo) -> dict:
     out = {"state": job.state, "error": job.error, "parts": parts, "result": job.result}
     if "find_screws" in steps and steps["find_screws"].result:
         fs = steps["find_screws"].result
-        out["find_screws"] = {k: v for k, v in fs.items() if k.endswith(("_source", "_reason", "_vision"))}
+        out["find_screws"] = {k: v for k, v in fs.items() if k.endswith(("_source", "_reason", "_offset_mm"))}
     if "insert_module" in steps and steps["insert_module"].result:
         out["insert"] = {k: v for k, v in steps["insert_module"].result.items() if k != "motion_s"}
     return out
 
 
 def run_episodes(n: int, directory: Path) -> list[dict]:
+    """``n`` door jobs, each in a freshly started cell over the same data directory (the models and
+    references taught by the first job persist): the simulated cell does not put driven screws back in the
+    feeder (sim.randomize_episode moves door and module only), so every episode starts a new sim. Episode
+    ``i`` first draws ``i`` episodes of the sim's seeded generator, so every job's new_part is a new layout."""
+    from drivers.api import RandomizeEpisodeReply, RandomizeEpisodeRequest
+
     rows = []
-    with cell(directory) as dep_path:
-        dep = load_deployment(dep_path)
-        with Bus.open(dep.zenoh, cell=dep.cell.name, process="door-e2e", alive=False) as bus:
-            _wait_up(bus)
-            for i in range(n):
+    for i in range(n):
+        with cell(directory) as dep_path:
+            dep = load_deployment(dep_path)
+            with Bus.open(dep.zenoh, cell=dep.cell.name, process="door-e2e", alive=False) as bus:
+                _wait_up(bus)
+                for _ in range(i):
+                    bus.call(keys.rpc(bus.cell, "sim", "randomize_episode"), RandomizeEpisodeRequest(),
+                             RandomizeEpisodeReply, timeout=30)
                 t0 = time.monotonic()
                 job = _run_job(bus, {"teach_new": i == 0, "new_episode": True})
                 row = summary(job)
+                row["episode"] = i
                 row["wall_s"] = round(time.monotonic() - t0, 1)
                 rows.append(row)
                 print(json.dumps(row, default=str), flush=True)

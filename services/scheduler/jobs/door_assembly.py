@@ -3,20 +3,24 @@
 Steps:
 1. ``new_part``          (simulated cell) a new door and module arrive, displaced by a few cm and degrees
                          (sim.randomize_episode); the ground truth is kept only to report vision's error.
-2. ``locate``            vision.locate_object for the module and the door (stereo model, Eq. 15). An object
-                         vision has no model of yet, or every object with ``teach_new``, is trained on the
-                         spot (vision.train_object on the image region of the object in the left camera)
-                         and its reference recorded: vision's model frame is built from the triangulated
-                         points, so the part's frame in the model frame is stored beside it
-                         (``vision_refs/<name>.json``, from the pose the part had when it was taught).
-                         With ``servo`` the camera is first servoed (vision.servo_to_object, 1 mm / 0.2 deg).
+2. ``locate``            per part (module, then door), with the eye-in-hand stereo pair (vision models
+                         ``<name>.hand``): teach once (or with ``teach_new``): the flange to F, the pair
+                         0.30 m (module) / 0.45 m (door) above the part looking down, vision.train_object on
+                         the part's top face in hand_left, and the part's frame in vision's model frame stored
+                         with F (``vision_refs/<name>.hand.json``; vision's frame is built from triangulated
+                         points, the part's pose when taught is the reference). Every part: back to F,
+                         vision.servo_to_object (PBVS, Eq. 16-17, 1 mm / 0.2 deg; iterations and residuals in
+                         the result), vision.locate_object -> the part's world pose.
 3. ``mount_gripper``     the vacuum gripper from the rack (tool changer).
 4. ``pick_module``       straight down onto the module's top face, suction on, lift.
-5. ``insert_module``     to the door's module mount (approach, straight insertion along the pins), suction
-                         off, straight back up without pulling the module out.
+5. ``insert_module``     to the door's module mount (approach, straight insertion along the pins; an arm held
+                         up by contact close to the mount counts as seated), suction off, straight back up.
 6. ``mount_screwdriver`` gripper back to the rack, screwdriver on.
-7. ``find_screws``       the screws stand in the feeder (a fixture of the cell); the holes are where the
-                         located door puts them (door model + vision's door pose).
+7. ``find_screws``       2D template matching (vision.find_templates, hand_left 0.30 m above): a drawn disc
+                         of the screw head over the feeder, of the hole over the inserted module; each hit is
+                         placed on its plane and taken for the screw/hole the cell model puts within 6 mm.
+                         One not found falls back to the model (feeder fixture; door model + vision's door
+                         pose), with the reason recorded.
 8. ``drive_screws``      per screw: the magnetic bit onto the screw head, to the hole mouth, drive to torque.
 9. ``inspect``           quality.inspect_assembly: the module seated on all pins (sim.module_pin_offsets:
                          each pin's in-plane offset combined with the module's height above its mount),
@@ -43,7 +47,8 @@ HAND_SUFFIX = ".hand"  # vision trains/locates/servos models named "<object>.han
 HAND_CAMERA = "hand_left"  # the pair's reference camera (vision's servo/locate camera)
 HAND_HEIGHT_M = {"door": 0.45, "module": 0.30}  # the hand pair over the part at the teach pose, looking down
 VIEW_HEIGHT_M = 0.30  # the hand pair over the screw feeder / the door's holes when matching templates
-TEMPLATE_THRESHOLD = 0.6  # NCC of a drawn disc template on a screw head or a hole
+TEMPLATE_THRESHOLD = 0.5  # NCC of a drawn disc template on a screw head or a hole (textured parts: 0.6-0.7 on holes)
+TEMPLATE_SIZE_FACTOR = 1.4  # template side / disc diameter: little of the (textured) face around it
 MATCH_TOL_M = 0.006  # a template hit belongs to a screw/hole within this distance of where the model puts it
 SEAT_TOL_MM, SEAT_TOL_DEG = 6.0, 3.0  # an insertion held up by contact this close to the mount counts as seated
 HAND_OFFSET_Y_M = 0.11  # flange offset in world y at the teach pose (the pair sits off the flange axis)
@@ -265,9 +270,10 @@ class DoorAssemblyJob(Job):
     def _find(self, ctx: JobContext, what: str, view_xyz: np.ndarray, predicted: np.ndarray, plane_point: np.ndarray,
               plane_normal: np.ndarray, radius_m: float, polarities: tuple[tuple[int, int], ...]) -> dict[str, Any]:
         """2D template matching with the hand pair (vision.find_templates on hand_left): the flange over
-        ``view_xyz`` looking down, a drawn disc of ``radius_m`` (at the camera's distance; each polarity
-        (disc, face) in turn), hits placed on the plane; each predicted point takes the nearest hit within
-        ``MATCH_TOL_M``. Raises NotFound (with the reason) unless every predicted point has its hit."""
+        ``view_xyz`` looking down, a drawn disc of ``radius_m`` at the camera's distance (each polarity
+        (disc, face) in turn until every point is found), hits placed on the plane; each predicted point
+        takes the nearest hit within ``MATCH_TOL_M``. Returns per point the hit (or None) and its offset from
+        the prediction, and what each template found."""
         from services.vision.templates import hole_template
 
         cam = self._cell().cameras[HAND_CAMERA]
@@ -276,41 +282,38 @@ class DoorAssemblyJob(Job):
         time.sleep(0.3)  # a frame of the arm at rest
         dist = float(np.dot(cam.posed(self._flange_pose(ctx)).world_T_camera[:3, 3] - plane_point, plane_normal))
         r_px = cam.fy * radius_m / max(dist, 1e-3)
-        best: tuple[int, list[Any], float] | None = None
-        reasons = []
+        points: list[list[float] | None] = [None] * len(predicted)
+        offsets: list[float | None] = [None] * len(predicted)
+        notes = []
         for disc, face in polarities:
-            tmpl = hole_template(r_px, hole=disc, face=face)
+            tmpl = hole_template(r_px, hole=disc, face=face, size_factor=TEMPLATE_SIZE_FACTOR)
             try:
                 rep = call(ctx, "vision", "find_templates", timeout=60, camera=HAND_CAMERA, template=tmpl,
                            threshold=TEMPLATE_THRESHOLD, plane_point=[float(v) for v in plane_point],
                            plane_normal=[float(v) for v in plane_normal])
             except NotFound as exc:
-                reasons.append(f"template {disc}/{face}: {exc}")
+                notes.append(f"template {disc}/{face}: {exc}")
                 continue
             xyz = np.array([h.xyz for h in rep.hits if h.xyz is not None]).reshape(-1, 3)
-            chosen, worst, nearest = [], 0.0, []
-            for p in predicted:
+            nearest = []
+            for i, p in enumerate(predicted):
                 if len(xyz) == 0:
                     break
                 dd = np.linalg.norm(xyz - p, axis=1)
                 k = int(np.argmin(dd))
                 nearest.append(round(float(dd[k]) * 1e3, 1))
-                if dd[k] > MATCH_TOL_M:
-                    continue
-                chosen.append(xyz[k].tolist())
-                worst = max(worst, float(dd[k]))
-            if best is None or len(chosen) > best[0]:
-                best = (len(chosen), chosen, worst)
-            reasons.append(f"template {disc}/{face}: {len(rep.hits)} hits, {len(chosen)} of {len(predicted)} within "
-                           f"{MATCH_TOL_M * 1e3:.0f} mm of where the {what} should be (nearest hits at {nearest} mm; "
-                           f"best scores {sorted((round(h.score, 2) for h in rep.hits), reverse=True)[:5]})")
-            if len(chosen) == len(predicted):
-                return {"points": chosen, "max_offset_mm": worst * 1e3, "radius_px": r_px, "view_height_m": dist}
-        raise NotFound(f"{what}: expected {len(predicted)} template matches; " + "; ".join(reasons))
+                if dd[k] <= MATCH_TOL_M and points[i] is None:
+                    points[i], offsets[i] = xyz[k].tolist(), float(dd[k]) * 1e3
+            notes.append(f"template {disc}/{face} (r {r_px:.1f} px): {len(rep.hits)} hits >= {TEMPLATE_THRESHOLD}, "
+                         f"nearest to each predicted {what[:-1]} at {nearest} mm")
+            if all(pt is not None for pt in points):
+                break
+        return {"points": points, "offsets_mm": offsets, "notes": notes, "view_height_m": dist}
 
     def find_screws(self, ctx: JobContext) -> dict[str, Any]:
-        """Screws in the feeder and holes in the module by 2D template matching with the hand pair; each
-        falls back to the cell model (feeder fixture, door model + vision's door pose) with the reason."""
+        """Screws in the feeder and holes in the module by 2D template matching with the hand pair; a screw
+        or hole vision does not find within ``MATCH_TOL_M`` of the cell model's position (feeder fixture,
+        door model + vision's door pose) takes the model's, and the reason is recorded."""
         cell = self._cell()
         d = cell.door
         D = np.asarray(ctx.results["locate"][self.p.door]["pose"])
@@ -325,16 +328,25 @@ class DoorAssemblyJob(Job):
                  ((15, 215),))):
             try:
                 found = self._find(ctx, key, pred.mean(axis=0), pred, plane_pt, normal, radius, pol)
-                pts = np.asarray(found["points"])
-                if key == "screws":
-                    pts[:, 2] = pred[:, 2]  # the head-top plane
-                out[key] = pts.tolist()
-                out[f"{key}_source"] = "vision"
-                out[f"{key}_vision"] = {k: v for k, v in found.items() if k != "points"}
             except (NotFound, ValidationFailed, DeviceError) as exc:
-                out[key] = pred.tolist()
-                out[f"{key}_source"] = "model"
-                out[f"{key}_fallback_reason"] = str(exc)
+                found = {"points": [None] * len(pred), "offsets_mm": [None] * len(pred), "notes": [str(exc)]}
+            pts, sources = [], []
+            for i, pt in enumerate(found["points"]):
+                if pt is None:
+                    pts.append(pred[i].tolist())
+                    sources.append("model")
+                else:
+                    if key == "screws":
+                        pt = [pt[0], pt[1], float(pred[i][2])]  # the head-top plane
+                    pts.append(pt)
+                    sources.append("vision")
+            out[key] = pts
+            out[f"{key}_source"] = sources
+            out[f"{key}_vision_offset_mm"] = found["offsets_mm"]
+            if "model" in sources:
+                out[f"{key}_fallback_reason"] = (f"{key} {[i + 1 for i, s in enumerate(sources) if s == 'model']}: "
+                                                 f"no template match within {MATCH_TOL_M * 1e3:.0f} mm of the model; "
+                                                 + "; ".join(found["notes"]))
         return out
 
     def drive_screws(self, ctx: JobContext) -> dict[str, Any]:
