@@ -91,6 +91,8 @@ def summary(job: api.JobInfo) -> dict:
     if "find_screws" in steps and steps["find_screws"].result:
         fs = steps["find_screws"].result
         out["find_screws"] = {k: v for k, v in fs.items() if k.endswith(("_source", "_reason", "_offset_mm"))}
+    if "drive_screws" in steps and steps["drive_screws"].result:
+        out["screws"] = steps["drive_screws"].result.get("screws")
     if "insert_module" in steps and steps["insert_module"].result:
         out["insert"] = {k: v for k, v in steps["insert_module"].result.items() if k != "motion_s"}
     return out

@@ -51,6 +51,7 @@ TEMPLATE_THRESHOLD = 0.5  # NCC of a drawn disc template on a screw head or a ho
 TEMPLATE_SIZE_FACTOR = 1.4  # template side / disc diameter: little of the (textured) face around it
 MATCH_TOL_M = 0.006  # a template hit belongs to a screw/hole within this distance of where the model puts it
 SEAT_TOL_MM, SEAT_TOL_DEG = 6.0, 3.0  # an insertion held up by contact this close to the mount counts as seated
+SETTLE_TOL_MM = 0.3  # the screw tip at the hole mouth before driving
 HAND_OFFSET_Y_M = 0.11  # flange offset in world y at the teach pose (the pair sits off the flange axis)
 FLIP = np.diag([1.0, -1.0, -1.0, 1.0])  # a part's top-face frame (z up) -> the TCP touching it (z down)
 
@@ -129,7 +130,14 @@ class DoorAssemblyJob(Job):
         """Plan + execute to the flange pose ``F`` (planning's goal is the mounted tool's TCP at F)."""
         tool = motions.arm_state(ctx).tool
         tcp = np.eye(4) if tool is None else self._cell().tools[tool].flange_T_tcp
-        return motions.move_to(ctx, F @ tcp, what, speed=0.5)
+        try:
+            return motions.move_to(ctx, F @ tcp, what, speed=0.5)
+        except DeviceError as exc:  # execution stopped short with the arm in normal mode: re-plan from there once
+            ctx.log.warning("%s: %s; planning again from where the arm comes to rest", what, exc)
+            deadline = time.monotonic() + 15.0  # a sim lagging on a loaded machine still follows the last target
+            while time.monotonic() < deadline and max(abs(v) for v in motions.arm_state(ctx).dq[:6]) > 0.005:
+                time.sleep(0.1)
+            return {**motions.move_to(ctx, F @ tcp, what, speed=0.5), "replanned_after": str(exc)}
 
     def _ref_file(self, ctx: JobContext, name: str):
         return ctx.data_dir / "vision_refs" / f"{self._model(name)}.json"
@@ -238,6 +246,17 @@ class DoorAssemblyJob(Job):
         T = self._flange_pose(ctx) @ tcp
         cosang = (np.trace(T[:3, :3].T @ goal[:3, :3]) - 1) / 2
         return float(np.linalg.norm(T[:3, 3] - goal[:3, 3]) * 1e3), float(np.degrees(np.arccos(np.clip(cosang, -1, 1))))
+
+    def _settle(self, ctx: JobContext, goal: np.ndarray, timeout_s: float = 3.0) -> float:
+        """Wait until the TCP is within ``SETTLE_TOL_MM`` of ``goal`` (the screw tip must be within 2 mm of the
+        hole mouth when the driver starts; the motion helper accepts an arm up to 0.02 rad from its end).
+        Returns the remaining error in mm (the driver then runs anyway: its report tells)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            err_mm, _ = self._tcp_error(ctx, goal)
+            if err_mm <= SETTLE_TOL_MM or time.monotonic() > deadline:
+                return err_mm
+            time.sleep(0.05)
 
     def insert_module(self, ctx: JobContext) -> dict[str, Any]:
         """Approach, straight insertion along the pins (a guarded move: an arm held up by contact within
@@ -363,11 +382,12 @@ class DoorAssemblyJob(Job):
             hole = np.asarray(found["holes"][i], dtype=float)
             tip = motions.down_at(hole + [0.0, 0.0, d.screw_head_height + d.screw_shaft_length], found["yaw"])
             motions.move_to(ctx, tip, f"screw {i + 1}: to hole {i + 1}", approach_m=0.05, speed=0.5)
+            settle_mm = self._settle(ctx, tip)
             run = call(ctx, "toolchanger", "screwdriver_run", timeout=60, torque_nm=self.p.torque_nm, wait=True)
             up = tip.copy()
             up[2, 3] += 0.06
             motions.move_to(ctx, up, f"screw {i + 1}: retract", speed=0.5)
-            done.append({"torque_nm": run.torque_nm, "turns": run.turns, "stopped_on_torque": run.stopped_on_torque,
+            done.append({"settle_error_mm": settle_mm, "torque_nm": run.torque_nm, "turns": run.turns, "stopped_on_torque": run.stopped_on_torque,
                          "engaged_hole": run.engaged_hole})
             ctx.save_checkpoint({"screws": done})
             ctx.progress((i + 1) / self.p.screws, f"screw {i + 1}/{self.p.screws}: {run.torque_nm:.2f} N m")
