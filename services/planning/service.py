@@ -27,7 +27,7 @@ from services.planning.poles import Grid, pole_stats, select_poles, select_poles
 from services.planning.rrt import PlanResult, RrtConnectPlanner
 from services.planning.scenes import merge_pegs
 from services.planning.timing import TimedTrajectory, time_parameterize_segments
-from services.planning.winding import pole_winding_path
+from services.planning.winding import corner_indices, pole_winding_path
 from shared.errors import DeviceError, InCollision, NotFound, SafetyStop, Unreachable, ValidationFailed
 from shared.messages import ArmState, SafetyState, ServoTarget
 
@@ -233,7 +233,11 @@ class PlanningService:
             if not cw.segment_free(a, b, 0.01):
                 raise InCollision(f"winding path collides: {cw.contacts(b)}", contacts=cw.contacts(b))
         up = cartesian_line(self.ik_solver, cw, wind[-1], tool_down_pose(*wp.xy[-1], z_safe), tcp)
-        traj = self._traj_msg([to_start, down, wind, up], time.perf_counter() - t0, [0.05, 0.01, 0.004, 0.01])
+        # rest at the path's sharp corners (onto/off a winding circle, lane crossings between the pegs)
+        cuts = [0, *corner_indices(wp.xy), len(wind) - 1]
+        pieces = [wind[i:j + 1] for i, j in itertools.pairwise(sorted(set(cuts))) if j > i]
+        traj = self._traj_msg([to_start, down, *pieces, up], time.perf_counter() - t0,
+                              [0.05, 0.01, *[0.004] * len(pieces), 0.01])
         return api.PlanWindingReply(trajectory=traj, xy=wp.xy)
 
     def select_poles(self, req: api.SelectPolesRequest) -> api.SelectPolesReply:

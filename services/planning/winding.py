@@ -132,6 +132,21 @@ def transit(grid: Grid, a: Sequence[float], b: Sequence[float], clearance: float
     return np.vstack([_line(p, q, step) for p, q in zip(way[:-1], way[1:])])
 
 
+def corner_indices(xy: np.ndarray, max_turn_deg: float = 30.0) -> list[int]:
+    """Indices of the samples of a polyline where its heading turns by more than ``max_turn_deg``
+    (e.g. from a transit onto a winding circle, or at a lane crossing): the arm comes to rest there, as a
+    smooth timing through a sharp corner would exceed the joints' acceleration limits."""
+    xy = np.asarray(xy, float)
+    d = np.diff(xy, axis=0)
+    n = np.linalg.norm(d, axis=1)
+    ok = n > 1e-12
+    idx = np.flatnonzero(ok)
+    u = d[idx] / n[idx, None]
+    cos = np.einsum("ij,ij->i", u[:-1], u[1:])
+    turn = np.arccos(np.clip(cos, -1.0, 1.0))
+    return [int(idx[i + 1]) for i in np.flatnonzero(turn > math.radians(max_turn_deg))]
+
+
 @dataclass
 class PoleWindingPath:
     """xy path of the tool and, per chosen pole, the sample range where it winds."""

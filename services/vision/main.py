@@ -9,7 +9,7 @@ frames are missing). Options (deployment process table): ``stereo = ["left", "ri
 and a held part within ``held_part_radius_m = 0.1`` of the TCP, are not a person), ``person_min_height_m =
 0.5`` (only foreground blobs at least this tall count as a person: not parts the robot moved),
 ``tool_tip_radius_m = 0.014`` and ``tool_diff_threshold = 20`` (the demonstration tool's size and contrast),
-``pair_gap_ms = 250`` (longest gap between two right frames a left tip is interpolated across), ``opencv_threads = 1``.
+``pair_gap_ms = 400`` (longest gap between two right frames a left tip is interpolated across), ``opencv_threads = 1``.
 
 Servoing needs a camera that moves with the arm; ``servo_to_object`` moves it by calling the RPC named by
 option ``servo_move_rpc = "<service>/<method>"`` (e.g. "planning/move_camera") with
@@ -82,10 +82,10 @@ class VisionService:
         self.last_depth_t = 0.0
         self.last_state: SafetyState | None = None
         self.tracker: ToolTracker | None = None
-        self.track_rows: list[tuple[float, float, float]] = []
+        self.track_rows: list[tuple[int, float, float]] = []  # (stamp_ns, x, y) of each tracked sample
         self.track_pairs = 0
-        self.track_t0: int | None = None
         self.tip_sync: TipSync | None = None
+        self.track_stats: dict[str, int] = {}
         self.arm_q: np.ndarray | None = None
         self.arm_tool: str | None = None  # the mounted tool (ArmState.tool), part of the self-filter
         self._filter_tool: str | None = None
@@ -366,8 +366,10 @@ class VisionService:
             tracker = ToolTracker(rig, np.asarray(fl.data), np.asarray(fr.data), np.array([0.0, 0.0, req.plane_z]),
                                   config=cfg)
             with self.lock:
-                self.track_rows, self.track_pairs, self.track_t0 = [], 0, None
-                self.tip_sync = TipSync(max_gap_ns=int(float(self.opts.get("pair_gap_ms", 250.0)) * 1e6))
+                self.track_rows, self.track_pairs = [], 0
+                self.track_stats = dict.fromkeys(("frames_left", "frames_right", "no_tip_left", "no_tip_right",
+                                                  "unmatched", "inconsistent"), 0)
+                self.tip_sync = TipSync(max_gap_ns=int(float(self.opts.get("pair_gap_ms", 400.0)) * 1e6))
                 self.tracker = tracker
             return api.TrackDemonstrationReply(action="start")
         t0 = time.perf_counter()
@@ -375,17 +377,22 @@ class VisionService:
             if self.tracker is None:
                 raise ValidationFailed("expected a tracking session started with action='start'")
             self.tracker = None
-            rows = np.asarray(self.track_rows, float).reshape(-1, 3)
+            raw = sorted(self.track_rows)  # (stamp_ns, x, y); samples resolve slightly out of order
             n_pairs = self.track_pairs
+        stamps = np.array([r[0] for r in raw], np.int64)
+        keep = np.r_[True, np.diff(stamps) > 0] if len(raw) else np.zeros(0, bool)
+        rows = np.column_stack([(stamps - (stamps[0] if len(raw) else 0)) * 1e-9,
+                                np.array([r[1:] for r in raw], float).reshape(-1, 2)])[keep]
+        self.log.info("tracking: %d of %d samples tracked; %s", len(rows), n_pairs, self.track_stats)
         if len(rows) == 0:
             raise NotFound(f"expected the tool in the demonstration, it was not seen in any of {n_pairs} stereo pairs")
         return api.TrackDemonstrationReply(action="stop", rows=rows, n_pairs=n_pairs, n_tracked=len(rows),
                                            extraction_s=time.perf_counter() - t0)
 
     def on_tracking_frame(self, msg: CameraFrame) -> None:
-        """Tip of the tool in this view, then left tips paired with right tips interpolated to the left
-        frame's stamp (:class:`TipSync`: the two cameras run on their own clocks, their frame counters
-        do not correspond), triangulated and projected on the plane."""
+        """Tip of the tool in this view, paired with the other view's tip interpolated to this frame's
+        stamp (:class:`TipSync`: the two cameras run on their own clocks, their frame counters do not
+        correspond), triangulated and projected on the plane; a sample per frame of either view."""
         tracker, sync = self.tracker, self.tip_sync
         if tracker is None or sync is None:
             return
@@ -394,15 +401,18 @@ class VisionService:
         with self.lock:
             if self.tracker is not tracker:
                 return
+            st = self.track_stats
+            st["frames_left" if view == 0 else "frames_right"] += 1
+            st["no_tip_left" if view == 0 else "no_tip_right"] += tip is None
             resolved = sync.add(view, msg.stamp_ns, tip)
             for stamp, pl, pr in resolved:
                 p = tracker.triangulate_tips(pl, pr)
+                st["unmatched"] += pl is not None and pr is None
+                st["inconsistent"] += pl is not None and pr is not None and p is None
                 self.track_pairs += 1
-                if self.track_t0 is None:
-                    self.track_t0 = stamp
                 if p is not None:
                     xy = tracker.project_to_plane(p)
-                    self.track_rows.append(((stamp - self.track_t0) * 1e-9, float(xy[0]), float(xy[1])))
+                    self.track_rows.append((stamp, float(xy[0]), float(xy[1])))
 
 def _zone(options: dict[str, Any]) -> Zone | None:
     if "zone_radius_m" in options:

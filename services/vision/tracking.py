@@ -7,14 +7,14 @@ form the tool tip. Left and right tips are triangulated and the point is project
 plane, giving (t, x, y) in cell coordinates, ready for pole selection.
 
 Streams from two free-running cameras are not synchronised (each camera renders or exposes on its own
-clock, and frame counters of different cameras do not correspond): :class:`TipSync` pairs every left tip
-with the right tip *interpolated* to the left frame's time stamp from the two right frames around it, so
-a moving tool is triangulated from image points of the same instant.
+clock, and frame counters of different cameras do not correspond): :class:`TipSync` pairs the tip of
+every frame of either view with the other view's tip *interpolated* to that frame's time stamp from the
+two frames around it, so a moving tool is triangulated from image points of the same instant (and the
+trajectory gets a sample per frame of either camera).
 """
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
@@ -150,60 +150,68 @@ class ToolTracker:
 
 @dataclass
 class TipSync:
-    """Pairs left tips with right tips interpolated to the left time stamps (free-running cameras).
+    """Pairs the tips of two free-running views by time: every frame of either view gives a sample at
+    its own stamp, with the other view's tip interpolated to that stamp.
 
     ``add(view, stamp_ns, tip)`` takes each view's tip (None when the tool was not seen) in arrival order
-    and returns the left samples it could resolve as ``(stamp_ns, left_tip, right_tip)``; ``right_tip`` is
-    linear in time between the two right samples around the left stamp (the nearer one when it is within
-    ``exact_ns``), or None when the tool was missing there or the right samples around it are more than
-    ``max_gap_ns`` apart. A left sample is resolved as soon as a right sample at or after its stamp has
-    arrived; one older than every buffered right sample is resolved as unmatched.
+    and returns the samples it could resolve as ``(stamp_ns, left_tip, right_tip)``. The other view's tip
+    is linear in time between its two samples around the stamp, or that view's own sample when one is
+    within ``exact_ns`` (then the two frames make one sample, not two); it is None when the tool was
+    missing in one of them or they are more than ``max_gap_ns`` apart. A sample is resolved as soon as the
+    other view has a sample at or after its stamp; one that falls out of the ``keep`` most recent samples
+    before that (the other stream stalled) is resolved as unmatched. Samples can be returned slightly out
+    of time order (sort by stamp).
     """
 
-    max_gap_ns: int = 250_000_000
+    max_gap_ns: int = 400_000_000
     exact_ns: int = 2_000_000
     keep: int = 16
-    _left: deque = field(default_factory=deque)
-    _right: deque = field(default_factory=deque)
+    _buf: tuple = field(default_factory=lambda: ([], []))  # per view: [stamp, tip, resolved]
 
     def add(self, view: int, stamp_ns: int, tip: np.ndarray | None) -> list[tuple[int, np.ndarray | None, np.ndarray | None]]:
         if view not in (0, 1):
             raise ValidationFailed(f"expected view 0 (left) or 1 (right), got {view}")
-        buf = self._left if view == 0 else self._right
-        buf.append((int(stamp_ns), None if tip is None else np.asarray(tip, float)))
-        if len(buf) > 1 and buf[-1][0] < buf[-2][0]:  # out-of-order delivery: keep the buffer sorted
-            items = sorted(buf, key=lambda x: x[0])
-            buf.clear()
-            buf.extend(items)
-        while len(self._right) > self.keep:
-            self._right.popleft()
-        out = []
-        while self._left:
-            tl, pl = self._left[0]
-            r = self._right_at(tl)
-            if r is False:
-                break
-            self._left.popleft()
-            out.append((tl, pl, r))
-        while len(self._left) > self.keep:  # the right stream stalled: give up on the oldest
-            tl, pl = self._left.popleft()
-            out.append((tl, pl, None))
+        buf = self._buf[view]
+        buf.append([int(stamp_ns), None if tip is None else np.asarray(tip, float), False])
+        buf.sort(key=lambda e: e[0])  # out-of-order delivery
+        out: list[tuple[int, np.ndarray | None, np.ndarray | None]] = []
+        for v in (0, 1):
+            for e in self._buf[v]:
+                if e[2]:
+                    continue
+                other = self._other_at(1 - v, e[0])
+                if other is False:
+                    break  # later samples of this view wait too
+                e[2] = True
+                if isinstance(other, list):  # the other view's own frame at (almost) the same instant
+                    if other[2]:
+                        continue  # already paired with this one or resolved on its own: one sample
+                    other[2] = True
+                    other = other[1]
+                out.append((e[0], e[1], other) if v == 0 else (e[0], other, e[1]))
+        for v in (0, 1):
+            b = self._buf[v]
+            while len(b) > self.keep:
+                e = b.pop(0)
+                if not e[2]:
+                    out.append((e[0], e[1], None) if v == 0 else (e[0], None, e[1]))
         return out
 
-    def _right_at(self, t: int) -> np.ndarray | None | bool:
-        """Right tip at time t; False while no right sample at or after t has arrived yet."""
-        R = self._right
+    def _other_at(self, view: int, t: int) -> np.ndarray | None | bool | list:
+        """The other view at time t: its sample entry within ``exact_ns`` (a list), an interpolated tip,
+        None (unmatched), or False while that view has no sample at or after t yet."""
+        R = self._buf[view]
         if not R:
             return False
-        near = min(R, key=lambda x: abs(x[0] - t))
+        near = min(R, key=lambda e: abs(e[0] - t))
         if abs(near[0] - t) <= self.exact_ns:
-            return near[1]
+            return near
         if R[-1][0] < t:
             return False
-        after = next(i for i, x in enumerate(R) if x[0] >= t)
+        after = next(i for i, e in enumerate(R) if e[0] >= t)
         if after == 0:
-            return None  # older than every buffered right sample
-        (t0, p0), (t1, p1) = R[after - 1], R[after]
+            return None  # older than every buffered sample of the other view
+        (t0, p0, _), (t1, p1, _) = R[after - 1], R[after]
         if p0 is None or p1 is None or t1 - t0 > self.max_gap_ns:
             return None
         a = (t - t0) / (t1 - t0)

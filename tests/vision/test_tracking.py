@@ -29,25 +29,35 @@ def test_background_of_the_wrong_size_is_rejected(fresh):
         ToolTracker(fresh.stereo_rig(), np.zeros((10, 10, 3), np.uint8), np.zeros((10, 10, 3), np.uint8), np.zeros(3))
 
 
-def test_tip_sync_interpolates_the_right_view_to_the_left_stamp():
-    """Free-running cameras: the right tip is taken at the left frame's instant, not from a frame with
-    the same counter; gaps and missing tips give unmatched samples, never a mixed pair."""
+def test_tip_sync_interpolates_the_other_view_to_each_stamp():
+    """Free-running cameras: each view's frame is paired with the other view's tip at the same instant,
+    not with a frame of the same counter; simultaneous frames make one sample; gaps and missing tips give
+    unmatched samples, never a mixed pair."""
     from services.vision.tracking import TipSync
 
     ms = 1_000_000
     s = TipSync(max_gap_ns=200 * ms)
     assert s.add(0, 100 * ms, np.array([10.0, 0.0])) == []  # no right frame at/after 100 ms yet
-    assert s.add(1, 60 * ms, np.array([0.0, 0.0])) == []
+    early = s.add(1, 60 * ms, np.array([0.0, 0.0]))  # before every left frame: resolved unmatched
+    assert len(early) == 1 and early[0][0] == 60 * ms and early[0][1] is None
     out = s.add(1, 160 * ms, np.array([100.0, 20.0]))
-    assert len(out) == 1 and out[0][0] == 100 * ms
-    np.testing.assert_allclose(out[0][2], [40.0, 8.0])  # 40 % of the way from 60 to 160 ms
-    out = s.add(0, 160 * ms + 1000, np.array([1.0, 1.0]))  # within exact_ns: the right frame itself
-    np.testing.assert_allclose(out[0][2], [100.0, 20.0])
-    s.add(1, 500 * ms, np.array([0.0, 0.0]))
-    out = s.add(0, 300 * ms, np.array([1.0, 1.0]))  # right frames 160 and 500 ms: gap too long
-    assert out == [(300 * ms, out[0][1], None)]
-    s.add(1, 560 * ms, None)
-    out = s.add(0, 530 * ms, np.array([1.0, 1.0]))  # tool missing in one of the right frames around it
-    assert out[0][2] is None
+    left_at_100 = [o for o in out if o[0] == 100 * ms]
+    assert len(left_at_100) == 1
+    np.testing.assert_allclose(left_at_100[0][2], [40.0, 8.0])  # 40 % of the way from 60 to 160 ms
+    out += s.add(0, 160 * ms + 1000, np.array([1.0, 1.0]))  # within exact_ns of the right frame: one sample
+    at_160 = [o for o in out if abs(o[0] - 160 * ms) < 2 * ms]
+    assert len(at_160) == 1
+    np.testing.assert_allclose(at_160[0][1], [1.0, 1.0])
+    np.testing.assert_allclose(at_160[0][2], [100.0, 20.0])
+    out = s.add(0, 260 * ms, np.array([2.0, 2.0]))
+    out += s.add(1, 210 * ms, np.array([50.0, 0.0]))  # right frame between two left frames: left interpolated
+    at_210 = [o for o in out if o[0] == 210 * ms]
+    np.testing.assert_allclose(at_210[0][1], [1.5, 1.5], atol=0.02)
+    s.add(1, 700 * ms, np.array([0.0, 0.0]))
+    out = s.add(0, 400 * ms, np.array([1.0, 1.0]))  # right frames 210 and 700 ms: gap too long
+    assert [o[2] for o in out if o[0] == 400 * ms] == [None]
+    s.add(1, 760 * ms, None)
+    out = s.add(0, 730 * ms, np.array([1.0, 1.0]))  # tool missing in one of the right frames around it
+    assert [o[2] for o in out if o[0] == 730 * ms] == [None]
     with pytest.raises(ValidationFailed):
         s.add(2, 0, None)
