@@ -76,6 +76,29 @@ def test_plan_winding_follows_the_poles(svc, cell, kin):
         svc.plan_winding(api.PlanWindingRequest(q_start=cell.home_q.tolist(), poles=[26]))
 
 
+def test_plan_winding_routes_between_the_pegs_on_a_lab_path(svc, cell, kin):
+    """Lab path 3: straight transits 8 -> 12 -> 14 would cross peg 13 (and 12 -> 18 ...): the plan goes
+    through the lanes between the pegs, keeps every limit (it rests at the path's sharp corners) and
+    stays collision-free with the winding margin along the whole timed trajectory."""
+    poles = [3, 8, 12, 14, 18, 23]
+    r = svc.plan_winding(api.PlanWindingRequest(q_start=cell.home_q.tolist(), poles=poles))
+    tr = r.trajectory
+    from services.planning.timing import TimedTrajectory
+
+    check_limits(TimedTrajectory(tr.t, tr.q, tr.qd, np.zeros_like(tr.q)), kin.vel_limits, np.full(6, np.inf))
+    assert path_is_free(svc.checker("winding_nozzle", svc.winding_margin), tr.q, step=0.005)
+    pegs = np.array([svc.grid.pole_xy(k) for k in range(1, 26)])
+    assert np.linalg.norm(r.xy[:, None] - pegs[None], axis=2).min() >= 0.25 * svc.grid.pitch - 1e-9
+
+
+def test_corner_indices():
+    from services.planning.winding import corner_indices
+
+    xy = np.array([[0, 0], [1, 0], [2, 0], [2, 1], [2, 1], [2.1, 2.0]], float)
+    assert corner_indices(xy) == [2]  # the right angle; repeated points and a 6 degree bend are not
+    assert corner_indices(xy, max_turn_deg=3.0) == [2, 4]
+
+
 def test_select_poles_rpc(svc):
     d = generate_demo(LAB_PATHS[0], np.random.default_rng(2))
     r = svc.select_poles(api.SelectPolesRequest(xy=d.xy, rows=5, cols=5, pitch=0.06, origin_xy=[0, 0]))
