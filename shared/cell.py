@@ -504,7 +504,11 @@ def parse_cell(data: dict[str, Any], source: str = "<cell>") -> Cell:
     stator_motor = rd.str_(w, "stator_motor", "winding", tuple(motors))
     hub = rd.pose(w, "hub_frame", "winding")
     n = len(motors)
-    coil_slots = {name: hub @ make_pose([(i - (n - 1) / 2) * 0.065, 0.0, 0.0]) for i, name in enumerate(motors)}
+    # the slots lie along the hub's x, ``hub_pitch_m`` apart (default 0.065 m). The vacuum gripper picks a
+    # frame with one cup; its other cups and plate reach 72/90 mm to either side, over the neighbours
+    # at 0.065 m (a pitch >= 0.11 m clears them)
+    pitch = rd.num(w, "hub_pitch_m", "winding", positive=True, default=0.065)
+    coil_slots = {name: hub @ make_pose([(i - (n - 1) / 2) * pitch, 0.0, 0.0]) for i, name in enumerate(motors)}
     stator_pose = rd.pose(w, "stator_pose", "winding")
     rng = rd.vec(w, "stage_height_range_m", "winding", 2)
     winding = WindingStation(

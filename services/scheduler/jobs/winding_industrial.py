@@ -20,9 +20,11 @@ Steps:
                        peaks, round distribution, CFF (the verdict is stored and published by quality).
 7. ``place_in_stator`` the vacuum gripper takes the wound coil to its stator slot.
 
-With ``handle_frames = false`` the operator loads the frame on the stage and takes the wound coil to the
-stator (simulated by sim.set_object_pose): in the simulated cell the vacuum gripper's cup pattern is
-wider than a coil frame's top, so it cannot hold one.
+The vacuum gripper's cup pattern is wider than a coil frame's top, so the robot holds a frame with one
+cup (the one nearest the tool axis) centred on the frame's top face; the hub's slots are spaced
+(``winding.hub_pitch_m``) so that the rest of the gripper clears the neighbouring frames. With
+``handle_frames = false`` the operator loads the frame on the stage and takes the wound coil to the
+stator instead (simulated by sim.set_object_pose).
 
 A motor's coil (``motor = "M3"``) is wound with the wire on the cell's spool (deploy/cell.toml
 ``[wire]``): shared.motors.coil_spec derives turns and tension range for that wire (0.5 mm: 4.1-8.2 N,
@@ -149,8 +151,19 @@ class WindingIndustrialJob(Job):
                                       f"the cell's {wire.diameter_mm} mm wire holds (breaks at {wire.breaking_load_n} "
                                       f"N): wound at the cell wire's range")
 
+    def _cup_offset(self) -> np.ndarray:
+        """tcp_T_grasp: the gripper is placed so that its cup nearest the tool axis (not the tool axis, where
+        there is no cup) sits on the centre of the frame's top face: a coil frame's top is smaller than
+        the cup pattern, so one cup holds it (each cup has a check valve, the others stay closed)."""
+        cups = np.asarray(self._cell().tools["vacuum_gripper"].extra["cups"], dtype=float)
+        c = cups[int(np.argmin(np.linalg.norm(cups, axis=1)))]
+        T = np.eye(4)
+        T[:2, 3] = -c
+        return T
+
     def _pick_place(self, ctx: JobContext, top_from: np.ndarray, top_to: np.ndarray, what: str) -> dict[str, Any]:
-        touch = top_from @ FLIP
+        off = self._cup_offset()
+        touch = top_from @ FLIP @ off
         touch[2, 3] -= 0.002
         motions.move_to(ctx, touch, f"{what}: approach", approach_m=0.10)
         st = motions.vacuum(ctx, True, wait_s=0.5)
@@ -159,7 +172,7 @@ class WindingIndustrialJob(Job):
         up = touch.copy()
         up[2, 3] += 0.12
         motions.move_to(ctx, up, f"{what}: lift", speed=0.5)
-        put = top_to @ FLIP
+        put = top_to @ FLIP @ off
         put[2, 3] += 0.001
         motions.move_to(ctx, put, f"{what}: put down", approach_m=0.08, speed=0.5)
         motions.vacuum(ctx, False, wait_s=0.3)
@@ -258,8 +271,26 @@ class WindingIndustrialJob(Job):
         return {**out, "trace": str(trace), "tension_range_n": [lo, hi], "tension_note": why,
                 "planned_cff": float(layout.cff), "layers": int(layout.layers), "path_samples": len(pts)}
 
+    def _lift_nozzle(self, ctx: JobContext, dz: float = 0.03, speed: float = 0.05) -> None:
+        """Straight up out of the winding window on the servo stream: the nozzle ends the winding a few mm
+        above the stage, closer than the planner's collision padding, so planned motions start above."""
+        from services.planning.ik_ur import UrAnalyticIK
+        from services.planning.kinematics import Kinematics
+
+        cell = self._cell()
+        kin = Kinematics(world_T_base=cell.robot_base)
+        ik = UrAnalyticIK(kin)
+        tcp = cell.tools[NOZZLE].flange_T_tcp
+        qs = [np.asarray(motions.arm_q(ctx), dtype=float)]
+        p0 = kin.fk_world(qs[0], tcp)[:3, 3]
+        n = 15
+        for s in np.linspace(0.0, 1.0, n + 1)[1:]:
+            qs.append(ik.solve_world(motions.down_at(p0 + [0.0, 0.0, dz * s]), qs[-1], tcp))
+        motions.play_open_loop(ctx, np.linspace(0.0, dz / speed, n + 1), np.array(qs), "nozzle up out of the coil")
+
     def cut(self, ctx: JobContext) -> dict[str, Any]:
         call(ctx, "toolchanger", "cut_wire", timeout=30)
+        self._lift_nozzle(ctx)
         up = motions.down_at(np.asarray(ctx.results["clamp_wire"]["clamp_at"]) + [0.0, 0.0, 0.08])
         motions.move_to(ctx, up, "nozzle away from the coil", speed=0.5)
         return {"cut": True}
