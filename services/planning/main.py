@@ -14,12 +14,56 @@ Options (the process's table in the deployment file): ``cell`` - path of the cel
 
 from __future__ import annotations
 
-from services.planning.api import CAMERA_RPC_METHODS, RPC_METHODS, progress_key
+from services.planning.api import (
+    CAMERA_RPC_METHODS,
+    RPC_METHODS,
+    DoorMotionReply,
+    DoorMotionRequest,
+    progress_key,
+)
 from services.planning.camera_motion import CameraMover
 from services.planning.service import PlanningService
 from shared.cell import load_cell
 from shared.messages import ArmState, SafetyState, keys
 from shared.processes import ProcessContext
+
+
+def door_motion(svc: PlanningService, req: DoorMotionRequest) -> DoorMotionReply:
+    """RPC ``door_motion``: :class:`services.planning.door.DoorMotionPlanner` on the service's kinematics and
+    collision models (the learned segment itself makes contact by design and is not collision-checked)."""
+    import time
+
+    import numpy as np
+
+    from services.planning.api import TrajectoryMsg
+    from services.planning.door import DoorMotionPlanner
+    from shared.errors import ValidationFailed
+
+    q_learned = np.asarray(req.q_learned, dtype=float)
+    if q_learned.ndim != 2 or q_learned.shape[0] < 2 or q_learned.shape[1] != 6 or not np.all(np.isfinite(q_learned)):
+        raise ValidationFailed(f"q_learned: expected (N >= 2, 6) finite joint angles, got shape {q_learned.shape}")
+
+    class Samples:
+        """The learned segment as a time-driven model over normalised time (what DoorMotionPlanner asks)."""
+
+        def predict(self, x: np.ndarray, return_cov: bool = True) -> tuple[np.ndarray, None]:
+            s = np.linspace(0.0, 1.0, len(q_learned))
+            t = np.asarray(x, dtype=float).reshape(-1)
+            return np.stack([np.interp(t, s, q_learned[:, j]) for j in range(6)], axis=1), None
+
+    tool = svc._tool(req.tool)
+    t0 = time.perf_counter()
+    poses = {k: svc._pose(getattr(req, k), k) for k in ("world_T_nominal", "world_T_observed", "obj_T_approach")}
+    with svc._geometry_lock:
+        planner = DoorMotionPlanner(svc.ik_solver, svc.checker(tool, transfer=True, held=req.held), None, req.timeout_s)
+        motion = planner.plan(np.asarray(req.q_start, dtype=float), Samples(), svc._tcp(tool), poses["world_T_nominal"],
+                              poses["world_T_observed"], poses["obj_T_approach"], n_samples=len(q_learned))
+    traj = motion.trajectory
+    pid = svc._store(traj)
+    waypoints = np.vstack([motion.to_approach, motion.to_learned[1:], motion.learned[1:]])
+    return DoorMotionReply(trajectory=TrajectoryMsg(plan_id=pid, t=traj.t, q=traj.q, qd=traj.qd, waypoints=waypoints,
+                                                    duration_s=traj.duration, planning_time_s=time.perf_counter() - t0),
+                           n_learned=len(motion.learned))
 
 
 def run(ctx: ProcessContext) -> None:
@@ -41,6 +85,7 @@ def run(ctx: ProcessContext) -> None:
                         settle_tol_rad=float(ctx.options.get("camera_settle_tol_rad", 5e-5)))
     for method, (req_type, _reply) in CAMERA_RPC_METHODS.items():
         bus.serve(keys.rpc(ctx.cell, "planning", method), req_type, getattr(mover, method))
+    bus.serve(keys.rpc(ctx.cell, "planning", "door_motion"), DoorMotionRequest, lambda req: door_motion(svc, req))
     ctx.log.info("planning: serving %s", sorted(RPC_METHODS) + sorted(CAMERA_RPC_METHODS))
     try:
         ctx.stop.wait()
