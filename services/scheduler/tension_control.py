@@ -3,7 +3,7 @@
 The wire runs from a braked spool to the nozzle, so its tension grows with the speed at which the nozzle
 pulls wire off the spool (brake + viscous drag) and with the geometry of the path. The winding is a timed
 joint trajectory q(tau) from planning; we play it back on the arm's servo stream with a *path speed*
-``scale = d tau / dt`` that a PI controller sets from the tension error, around the middle of the
+``scale = d tau / dt`` that a PI controller sets from the tension error, around a set point at 40 % of the
 prescribed range: too much tension slows the nozzle, too little speeds it up (within [min_scale,
 max_scale]). Above ``hi`` the speed is cut at once (no integral wind-up), since that is where the wire
 can break. Playback is resumable: the loop reports tau so a paused winding continues where it stopped.
@@ -33,18 +33,22 @@ class TensionPI:
     ki: float = 1.0  # per unit of normalised error and second
     min_scale: float = 0.05
     max_scale: float = 1.5
+    target_frac: float = 0.4  # set point as a fraction of the range: below the middle, since peaks above
+    # ``hi`` fail a coil (quality: none allowed) while a short slack only lowers the in-range share
     integral: float = 0.0
     scale: float = 1.0
 
     def __post_init__(self) -> None:
         if not 0 <= self.lo < self.hi:
             raise ValidationFailed(f"tension range must satisfy 0 <= lo < hi, got [{self.lo}, {self.hi}] N")
+        if not 0 < self.target_frac < 1:
+            raise ValidationFailed(f"the set point must lie inside the range: 0 < target_frac < 1, got {self.target_frac}")
         if not 0 < self.min_scale <= 1 <= self.max_scale:
             raise ValidationFailed("speed scale limits must satisfy 0 < min_scale <= 1 <= max_scale")
 
     @property
     def target(self) -> float:
-        return 0.5 * (self.lo + self.hi)
+        return self.lo + self.target_frac * (self.hi - self.lo)
 
     def update(self, tension: float | None, dt: float) -> float:
         """New speed scale from a tension reading (None: no reading yet, keep the last scale)."""
