@@ -70,7 +70,7 @@ class DoorAssemblyParams(JobParams):
     item_id: str | None = None
     rois: dict[str, list[int]] = Field(default_factory=dict,
                                        description="object -> image region [x, y, w, h] to train on (default: "
-                                                   "the object's top face projected into the left camera)")
+                                                   "the object's top face projected into hand_left at the teach pose)")
 
     @model_validator(mode="after")
     def _rois(self) -> DoorAssemblyParams:
