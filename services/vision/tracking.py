@@ -32,6 +32,7 @@ class TrackerConfig:
     min_pixels: int = 20  # full-resolution foreground pixels needed in a view
     tip_radius_m: float = 0.012  # size of the tool's tip (sets the band of "lowest" pixels used)
     max_epipolar_px: float = 6.0  # left/right tip consistency; above: the frame's sample is dropped
+    blob_gap_px: int = 2  # subsampled pixels: foreground parts this close are one blob (tool behind a peg)
 
 
 _SUM3 = np.ones((1, 3), np.float32)
@@ -69,6 +70,7 @@ class ToolTracker:
         n = np.array([0.0, 0.0, 1.0]) if plane_normal is None else np.asarray(plane_normal, float)
         self.plane_normal = n / np.linalg.norm(n)
         self.world_T_left = rig.left.world_T_camera
+        self._prev_tip: list[np.ndarray | None] = [None, None]  # per view, for choosing among blobs
 
     def _foreground(self, img: np.ndarray, view: int, cam: PinholeCamera) -> tuple[np.ndarray, np.ndarray] | None:
         """Full-resolution foreground pixel coordinates (us, vs), found via the subsampled mask's box."""
@@ -77,6 +79,7 @@ class ToolTracker:
         ys, xs = np.nonzero(fg)
         if len(xs) < 2:
             return None
+        ys, xs = self._tool_blob(fg, ys, xs, view)
         inv, pad = self.step, 3
         x0, x1 = int(max((xs.min() - pad) * inv, 0)), int(min((xs.max() + 1 + pad) * inv, cam.width))
         y0, y1 = int(max((ys.min() - pad) * inv, 0)), int(min((ys.max() + 1 + pad) * inv, cam.height))
@@ -85,6 +88,31 @@ class ToolTracker:
         if len(us) < cfg.min_pixels:
             return None
         return (us + x0).astype(float), (vs + y0).astype(float)
+
+    def _tool_blob(self, fg: np.ndarray, ys: np.ndarray, xs: np.ndarray, view: int) -> tuple[np.ndarray, np.ndarray]:
+        """The subsampled foreground pixels of the tool when the foreground has several blobs (something
+        else changed since the background was taken, e.g. the arm settled after the previous job): the
+        blob nearest the tip of the previous frame in this view, else the largest. Blobs are taken on the
+        mask dilated by ``blob_gap_px`` so a tool cut in two by a peg in front of it stays one."""
+        g = self.cfg.blob_gap_px
+        grown = cv2.dilate(fg.astype(np.uint8), np.ones((2 * g + 1, 2 * g + 1), np.uint8)) if g else fg.astype(np.uint8)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(grown, connectivity=8)
+        if n <= 2:
+            return ys, xs
+        lab = labels[ys, xs]
+        prev = self._prev_tip[view]
+        if prev is not None:
+            p = prev / self.step
+            x0, y0 = stats[1:, cv2.CC_STAT_LEFT], stats[1:, cv2.CC_STAT_TOP]
+            x1, y1 = x0 + stats[1:, cv2.CC_STAT_WIDTH], y0 + stats[1:, cv2.CC_STAT_HEIGHT]
+            dx = np.maximum(np.maximum(x0 - p[0], p[0] - x1), 0)
+            dy = np.maximum(np.maximum(y0 - p[1], p[1] - y1), 0)
+            best = 1 + int(np.argmin(np.hypot(dx, dy)))
+        else:
+            counts = np.bincount(lab, minlength=n)
+            best = int(np.argmax(counts[1:])) + 1
+        sel = lab == best
+        return ys[sel], xs[sel]
 
     def _tip_band(self, us: np.ndarray, vs: np.ndarray, cam: PinholeCamera) -> np.ndarray:
         """Mask of the foreground pixels nearest the plane: within one tip size of the extreme pixel along
@@ -102,10 +130,13 @@ class ToolTracker:
         """Image position of the tool tip in one view (centroid of the band nearest the plane)."""
         fg = self._foreground(img, view, cam)
         if fg is None:
+            self._prev_tip[view] = None
             return None
         us, vs = fg
         sel = self._tip_band(us, vs, cam)
-        return np.array([us[sel].mean(), vs[sel].mean()])
+        tip = np.array([us[sel].mean(), vs[sel].mean()])
+        self._prev_tip[view] = tip
+        return tip
 
     def tip(self, img: np.ndarray, view: int) -> np.ndarray | None:
         """Image position (u, v) of the tool tip in view 0 (left) or 1 (right), None when no tool is seen."""

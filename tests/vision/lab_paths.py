@@ -1,7 +1,10 @@
 """Run the paper's 5 lab winding paths through the scheduler against the simulated cell rig (all processes
 real) and print, per path, the selected vs shown poles, the tracking error and whether the job is correct.
 
-usage: OMP_NUM_THREADS=1 .venv/bin/python tests/vision/lab_paths.py [DIR] [--duration 30] [--paths 1,2,3,4,5]
+usage: OMP_NUM_THREADS=1 .venv/bin/python tests/vision/lab_paths.py [DIR] [--duration 30] [--paths 1,2,3,4,5] [--safety]
+
+``--safety`` runs vision's safety monitor on the depth camera (the rig has it off): a false stop pauses
+the job and is reported with the monitor's reason.
 """
 
 from __future__ import annotations
@@ -15,11 +18,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scheduler"))
 
-from cellrig import cell  # noqa: E402
+import cellrig  # noqa: E402
 
 from services.scheduler import api  # noqa: E402
 from shared.bus import Bus  # noqa: E402
-from shared.messages import keys  # noqa: E402
+from shared.messages import ArmState, SafetyState, keys  # noqa: E402
 from shared.settings import load_deployment  # noqa: E402
 
 
@@ -32,10 +35,15 @@ def main() -> int:
     ap.add_argument("dir", nargs="?", default="/tmp/lab_paths")
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--paths", default="1,2,3,4,5")
+    ap.add_argument("--safety", action="store_true")
     a = ap.parse_args()
+    if a.safety:
+        for p in cellrig.PROCESSES:
+            if p["kind"] == "vision":
+                p.update({"depth": "depth", "safety_hz": 10.0})
     paths = [int(p) for p in a.paths.split(",")]
     out = []
-    with cell(Path(a.dir)) as dep_path:
+    with cellrig.cell(Path(a.dir)) as dep_path:
         dep = load_deployment(dep_path)
         with Bus.open(dep.zenoh, cell=dep.cell.name, process="lab-paths", alive=False) as bus:
             deadline = time.monotonic() + 120
@@ -60,6 +68,19 @@ def main() -> int:
                 steps = {s.name: s.result for s in job.steps}
                 row = {"path": p, "state": job.state, "error": job.error, "message": job.message,
                        "track": steps.get("track"), "poles": steps.get("select_poles"), "verify": steps.get("verify")}
+                arm: list[ArmState] = []
+                sub = bus.subscribe(keys.arm_state(bus.cell), ArmState, arm.append)
+                time.sleep(0.5)
+                sub.close()
+                if arm:
+                    row["arm"] = {"tcp_xyz": [round(v, 3) for v in arm[-1].tcp_pose[:3]],
+                                  "safety_mode": arm[-1].safety_mode, "tool": arm[-1].tool}
+                if job.state == "paused":
+                    safety = []
+                    sub = bus.subscribe(keys.safety(bus.cell), SafetyState, safety.append)
+                    time.sleep(0.5)
+                    sub.close()
+                    row["safety"] = safety[-1].reason if safety else None
                 print(json.dumps(row, default=str), flush=True)
                 out.append(row)
                 if job.state == "paused":

@@ -61,3 +61,21 @@ def test_tip_sync_interpolates_the_other_view_to_each_stamp():
     assert [o[2] for o in out if o[0] == 730 * ms] == [None]
     with pytest.raises(ValidationFailed):
         s.add(2, 0, None)
+
+
+def test_something_else_changed_since_the_background_is_not_the_tool(fresh):
+    """A static change elsewhere in both views (e.g. the arm settled after the background was taken),
+    below the tool in the image: the tool's own blob is followed, not the lowest foreground."""
+    tracker = make_tracker(fresh)
+    frames = list(demo_frames(fresh, poles=[7, 13], duration_s=4.0, fps=10.0, seed=2))
+
+    def spoil(img):
+        out = img.copy()
+        h, w = out.shape[:2]
+        out[h - 30:h - 10, w // 2 - 10:w // 2 + 10] = (250, 20, 200)
+        return out
+
+    rows = tracker.track((t, spoil(l), spoil(r)) for t, l, r, _ in frames)
+    truth = {round(t, 6): p[:2] for t, _, _, p in frames}
+    err = np.array([np.linalg.norm(truth[round(t, 6)] - xy) for t, *xy in rows])
+    assert len(rows) >= 0.9 * len(frames) and np.median(err) < 0.003, (len(rows), np.median(err))
