@@ -91,9 +91,9 @@ def test_playback_resumes_from_tau_and_stops_on_checkpoint() -> None:
         play(t[::-1], q, TensionPI(1, 2), wire.send, wire.read)
 
 
-def test_set_point_sits_below_the_middle_and_must_be_inside_the_range() -> None:
-    assert TensionPI(4.0, 8.0).target == pytest.approx(5.6)
-    assert TensionPI(4.0, 8.0, target_frac=0.5).target == pytest.approx(6.0)
+def test_set_point_is_a_fraction_of_the_range_and_must_be_inside_it() -> None:
+    assert TensionPI(4.0, 8.0).target == pytest.approx(6.0)
+    assert TensionPI(4.0, 8.0, target_frac=0.4).target == pytest.approx(5.6)
     for bad in (0.0, 1.0, -0.2):
         with pytest.raises(ValidationFailed, match="set point"):
             TensionPI(4.0, 8.0, target_frac=bad)
