@@ -30,12 +30,34 @@ def call(bus: Bus, method: str, req, timeout: float = 10.0):
     return bus.call(keys.rpc(bus.cell, "scheduler", method), req, api.RPC_METHODS[method][1], timeout=timeout)
 
 
+def go_home(bus: Bus) -> None:
+    """Plan and execute a move to the cell's home configuration with the planning service."""
+    from services.planning import api as papi
+    from shared.cell import load_cell
+
+    arm: list[ArmState] = []
+    sub = bus.subscribe(keys.arm_state(bus.cell), ArmState, arm.append)
+    time.sleep(0.5)
+    sub.close()
+    q_home = [float(v) for v in load_cell().home_q]
+    if not arm or max(abs(x - y) for x, y in zip(arm[-1].q, q_home)) < 0.02:
+        return
+    rpc = papi.RPC_METHODS
+    tr = bus.call(keys.rpc(bus.cell, "planning", "plan"), papi.PlanRequest(q_start=list(arm[-1].q), q_goal=q_home),
+                  rpc["plan"][1], timeout=60).trajectory
+    bus.call(keys.rpc(bus.cell, "planning", "execute"), papi.ExecuteRequest(plan_id=tr.plan_id), rpc["execute"][1],
+             timeout=120)
+    time.sleep(1.0)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("dir", nargs="?", default="/tmp/lab_paths")
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--paths", default="1,2,3,4,5")
     ap.add_argument("--safety", action="store_true")
+    ap.add_argument("--home-between", action="store_true",
+                    help="move the arm home between jobs (out of the cameras' view of the grid)")
     a = ap.parse_args()
     if a.safety:
         for p in cellrig.PROCESSES:
@@ -57,6 +79,8 @@ def main() -> int:
                     time.sleep(1)
             time.sleep(5)
             for p in paths:
+                if a.home_between:
+                    go_home(bus)
                 jid = call(bus, "submit", api.SubmitRequest(kind="winding_lab",
                                                             params={"path": p, "duration_s": a.duration})).job_ids[0]
                 t_end = time.monotonic() + 600
