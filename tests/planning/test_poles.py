@@ -22,14 +22,16 @@ def test_numbering_row_by_row_from_origin():
 
 
 def test_noise_free_path_exact():
-    path = pole_winding_path(LAB_GRID, [7, 9, 19, 17], (-0.1, -0.1), (0.4, 0.4), step=0.003)
+    path = pole_winding_path(LAB_GRID, [7, 9, 19, 17], (-0.1, -0.1), (0.4, 0.4), step=0.003,
+                             clearance=0.0)  # a hand path in the plane: straight transits
     assert select_poles(path.xy, LAB_GRID) == [7, 9, 19, 17]
     assert select_poles_circling(path.xy, LAB_GRID) == [7, 9, 19, 17]
 
 
 def test_repeated_passes_fool_the_counts_but_not_the_circling():
     """5 -> 21 passes over 9 a second time (13 -> 5 was the first): enough samples to pass the threshold."""
-    path = pole_winding_path(LAB_GRID, [1, 13, 5, 21], (-0.1, -0.1), (0.4, 0.4), step=0.003)
+    path = pole_winding_path(LAB_GRID, [1, 13, 5, 21], (-0.1, -0.1), (0.4, 0.4), step=0.003,
+                             clearance=0.0)  # a hand path in the plane: straight transits
     assert 9 in select_poles(path.xy, LAB_GRID)
     assert select_poles_circling(path.xy, LAB_GRID) == [1, 13, 5, 21]
 

@@ -112,7 +112,7 @@ def test_moving_arm_is_not_taken_for_a_person(world):
     depth = world.render("depth", depth=True)
     world.set_arm_q(q0)
     kin = Kinematics(world_T_base=world.cell.robot_base)
-    raw = SafetyMonitor(cam, background, zone)
+    raw = SafetyMonitor(cam, background, zone, min_height_m=0.0)
     assert raw.update(depth).stop  # raw background subtraction takes the moved arm for an intruder
     filtered = SafetyMonitor(cam, background, zone)
     filtered.exclude = arm_filter(kin, q)
