@@ -7,7 +7,7 @@ joint trajectory q(tau) from planning; we play it back on the arm's servo stream
 the middle of the prescribed range): too much tension slows the nozzle, too little speeds it up (within [min_scale,
 max_scale]). Above ``hi`` the speed is cut at once (no integral wind-up), since that is where the wire
 can break. The integral only runs inside the range (while slack it would wind up and overshoot on the
-way back), a derivative on the measured tension brakes a fast rise, and speed-ups are slew-limited. Playback is resumable: the loop reports tau so a paused winding continues where it stopped.
+way back). Playback is resumable: the loop reports tau so a paused winding continues where it stopped.
 
 The loop is written against three callables (send a joint target, read the latest tension, check for a
 pause/safety stop) so it runs against the bus in the scheduler and against a plain model in the tests.
@@ -32,16 +32,12 @@ class TensionPI:
     hi: float
     kp: float = 0.5  # speed-scale change per unit of normalised error
     ki: float = 1.0  # per unit of normalised error and second
-    kd: float = 0.05  # per unit of normalised tension rate (1/s): brakes a rise before it overshoots
     min_scale: float = 0.05
     max_scale: float = 1.5
-    max_rise_per_s: float = 2.0  # speed-ups are slew-limited (slow-downs are not): no surge after slack
     target_frac: float = 0.5  # set point as a fraction of the range (0.4 was tried on the cell rig: 79 %
     # in range against 97 % at the middle, the geometric ripple then dips below ``lo``)
     integral: float = 0.0
     scale: float = 1.0
-    _last: float | None = None
-    _rate: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0 <= self.lo < self.hi:
@@ -62,18 +58,13 @@ class TensionPI:
         # normalise the error by the half-range so the gains do not depend on the wire's size
         half = 0.5 * (self.hi - self.lo)
         err = (self.target - tension) / half
-        if self._last is not None and dt > 0:  # low-passed tension rate (derivative on the measurement)
-            self._rate += 0.3 * ((tension - self._last) / dt - self._rate)
-        self._last = float(tension)
         if tension > self.hi:
             self.integral = min(self.integral, 0.0)
             self.scale = max(self.min_scale, min(self.scale, 1.0) * 0.5)
             return self.scale
         if self.lo <= tension <= self.hi:  # conditional integration: no wind-up while slack
             self.integral = float(np.clip(self.integral + self.ki * err * dt, -1.0, 1.0))
-        want = 1.0 + self.kp * err + self.integral - self.kd * self._rate / half
-        want = min(want, self.scale + self.max_rise_per_s * dt)
-        self.scale = float(np.clip(want, self.min_scale, self.max_scale))
+        self.scale = float(np.clip(1.0 + self.kp * err + self.integral, self.min_scale, self.max_scale))
         return self.scale
 
 
