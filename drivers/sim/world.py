@@ -326,6 +326,17 @@ class World:
             self.data.eq_active[self.tools.eq_mount_module] = 0
             self.set_object_pose("door", door)
             self.set_object_pose("module", module)
+            # a new episode starts with the screws back in the feeder (a driven screw stays welded to
+            # the old door otherwise, and the next module would come down on it)
+            t = self.tools
+            for i in range(len(t.screws)):
+                t._set_eq(t.eq_fasten[i], False)
+                t._set_eq(t.eq_bit[i], False)
+                t.screw_fastened[i] = False
+                self.set_object_pose(f"screw_{i + 1}", c.screw_poses[i])
+                t._set_eq(t.eq_hold[i], True)
+            t.screw_on_bit = None
+            t.screw_job = None
         return {"door": door, "module": module}
 
     # ------------------------------------------------------------------------------------------- stator

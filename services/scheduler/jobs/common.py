@@ -67,8 +67,10 @@ class CoilParams(BaseModel):
 def coil_for_motor(motor: str) -> CoilParams:
     """The coil of a motor type, from shared.motors.coil_spec (Table 1 + the documented derivation)."""
     from shared import motors
+    from shared.cell import load_cell
 
-    spec = motors.coil_spec(motor)
+    # wound with the cell's own wire: turns and tension range follow its diameter (shared.motors.coil_spec)
+    spec = motors.coil_spec(motor, wire_diameter=load_cell().wire.diameter_mm / 1000.0)
     return CoilParams(height_mm=spec.height * 1e3, width_mm=spec.width * 1e3, depth_mm=spec.depth * 1e3,
                       tooth_width_mm=spec.tooth_width * 1e3, turns=spec.turns,
                       wire_diameter_mm=spec.wire_diameter * 1e3, tension_min_n=spec.tension_min_n,
