@@ -82,8 +82,13 @@ def test_motor_coils_come_from_the_motor_table() -> None:
     from services.scheduler.jobs.common import coil_for_motor
     from shared.motors import coil_spec
 
+    from shared.cell import load_cell
+
+    wire = load_cell().wire.diameter_mm / 1000.0
     c = coil_for_motor("M3")
-    assert c.turns == coil_spec("M3").turns and c.height_mm == pytest.approx(coil_spec("M3").height * 1000)
+    spec = coil_spec("M3", wire_diameter=wire)
+    assert c.turns == spec.turns and c.height_mm == pytest.approx(spec.height * 1000)
+    assert c.wire_diameter_mm == pytest.approx(wire * 1000) and c.tension_max_n == pytest.approx(spec.tension_max_n)
     with pytest.raises(ValueError, match="does not fit"):
         from services.scheduler.jobs.common import CoilParams
 
