@@ -100,6 +100,7 @@ class WindingLabJob(Job):
     def demonstrate(self, ctx: JobContext) -> dict[str, Any]:
         from shared.cell import load_cell
 
+        motions.home(ctx)  # an arm left parked over the grid by the previous job hides the tool from the cameras
         call(ctx, "vision", "track_demonstration", timeout=30, action="start", plane_z=load_cell().peg_grid.plane_z)
         rep = call(ctx, "operator", "demonstrate_winding", timeout=self.p.duration_s * 4 + 60,
                    poles=self.p.sequence(), duration_s=self.p.duration_s, seed=self.p.seed)
