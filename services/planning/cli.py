@@ -11,17 +11,14 @@ row from the grid origin). Bad files or arguments print one ``error:`` line and 
 
 from __future__ import annotations
 
-import functools
 import json
 import math
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any, TypeVar
 
 import typer
 from rich.console import Console
 
-from shared.errors import FlexcellError
+from shared.cli.errors import clean_errors
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
                   help="Pole selection (Fig. 14) on tracked tool trajectories.")
@@ -29,19 +26,7 @@ plan_app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_except
                        help="Kinematics and motion planning utilities.")
 err_console = Console(stderr=True)
 
-F = TypeVar("F", bound=Callable[..., Any])
-
-
-def _clean_errors(fn: F) -> F:
-    @functools.wraps(fn)
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        try:
-            return fn(*args, **kwargs)
-        except (FlexcellError, OSError) as exc:
-            err_console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
-            raise typer.Exit(2) from None
-
-    return wrapper  # type: ignore[return-value]
+_clean_errors = clean_errors
 
 
 def _fail(msg: str) -> None:
