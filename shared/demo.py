@@ -76,7 +76,7 @@ def _talking(bus: Bus, seconds: float) -> Counter[str]:
     # not flexcell/<cell>/**: a subscriber matching the camera keys would make the sim render every camera
     c = bus.cell
     exprs = [keys.arm_state(c), keys.wrench(c), keys.tension(c), keys.toolchanger(c), keys.safety(c),
-             keys.process_status_all(c), keys.topic(c, "*", "progress")]
+             keys.process_status_all(c), keys.topic(c, "planning", "progress"), keys.job_events(c)]
     seen: Counter[str] = Counter()
     subs = [bus.subscribe_raw(e, lambda k, _p: seen.update([k])) for e in exprs]
     time.sleep(seconds)

@@ -58,3 +58,12 @@ def test_schema_command_writes_files(tmp_path):
 def test_bench_unknown_area_suggests(tmp_path):
     r = flexcell("bench", "learnin")
     assert r.returncode == 2 and "did you mean 'learning'" in r.stderr
+
+
+def test_demo_talking_check_listens_without_rendering_cameras(zcfg):
+    from shared.demo import _talking
+
+    with Bus.open(zcfg, cell="cli", process="pub") as bus:
+        seen = _talking(bus, 0.3)
+        assert not any("camera_" in k for k in seen)
+        assert not bus.has_subscribers(keys.camera("cli", "left"))
