@@ -273,6 +273,15 @@ class Bus:
         qbl = self.session.declare_queryable(key, on_query)
         self._entities.append(qbl)
 
+    def serve_methods(self, service: str, methods: dict[str, tuple[type[Message], type[Message]]],
+                      handlers: object) -> None:
+        """Serve every ``method -> (Request, Reply)`` of a service's API table on
+        ``keys.rpc(cell, service, method)``; the handler is ``handlers[method]`` for a mapping, else the
+        attribute of that name."""
+        for method, (req_type, _reply) in methods.items():
+            handler = handlers[method] if isinstance(handlers, dict) else getattr(handlers, method)
+            self.serve(keys.rpc(self.cell, service, method), req_type, handler)
+
     def call(self, key: str, request: Message, reply_type: type[R], timeout: float = 5.0) -> R:
         """Send ``request`` to the queryable on ``key`` and return its typed reply (or raise its error)."""
         replies = self.session.get(key, payload=request.encode(), timeout=timeout,

@@ -19,8 +19,7 @@ def run(ctx: ProcessContext) -> None:
         raise RuntimeError("the learning process needs a bus")
     root = ctx.data_dir / str(ctx.options.get("dir", "learning"))
     svc = LearningService(root, publish=lambda ev: bus.publish(keys.model_events(ctx.cell), ev))
-    for method, (req_type, _reply) in RPC_METHODS.items():
-        bus.serve(keys.rpc(ctx.cell, "learning", method), req_type, getattr(svc, method))
+    bus.serve_methods("learning", RPC_METHODS, svc)
     ctx.log.info("learning: serving %s, data in %s", sorted(RPC_METHODS), root)
     try:
         ctx.stop.wait()

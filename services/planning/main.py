@@ -79,12 +79,10 @@ def run(ctx: ProcessContext) -> None:
     )
     subs = [bus.subscribe(keys.arm_state(ctx.cell), ArmState, svc.on_arm_state),
             bus.subscribe(keys.safety(ctx.cell), SafetyState, svc.on_safety)]
-    for method, (req_type, _reply) in RPC_METHODS.items():
-        bus.serve(keys.rpc(ctx.cell, "planning", method), req_type, getattr(svc, method))
+    bus.serve_methods("planning", RPC_METHODS, svc)
     mover = CameraMover(svc, speed_scale=float(ctx.options.get("camera_speed_scale", 1.0)),
                         settle_tol_rad=float(ctx.options.get("camera_settle_tol_rad", 5e-5)))
-    for method, (req_type, _reply) in CAMERA_RPC_METHODS.items():
-        bus.serve(keys.rpc(ctx.cell, "planning", method), req_type, getattr(mover, method))
+    bus.serve_methods("planning", CAMERA_RPC_METHODS, mover)
     bus.serve(keys.rpc(ctx.cell, "planning", "door_motion"), DoorMotionRequest, lambda req: door_motion(svc, req))
     ctx.log.info("planning: serving %s", sorted(RPC_METHODS) + sorted(CAMERA_RPC_METHODS))
     try:

@@ -14,8 +14,7 @@ def run(ctx: ProcessContext) -> None:
         raise RuntimeError("the quality process needs a bus")
     db = ctx.data_dir / str(ctx.options.get("db", "quality.db"))
     svc = QualityService(db, publish=lambda v: bus.publish(keys.quality(ctx.cell), v))
-    for method, (req_type, _reply) in RPC_METHODS.items():
-        bus.serve(keys.rpc(ctx.cell, "quality", method), req_type, getattr(svc, method))
+    bus.serve_methods("quality", RPC_METHODS, svc)
     ctx.log.info("quality: serving %s, verdicts in %s", sorted(RPC_METHODS), db)
     try:
         ctx.stop.wait()

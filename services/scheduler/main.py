@@ -43,8 +43,7 @@ def serve(bus, sched: Scheduler) -> None:
 
     handlers = {"kinds": kinds, "submit": submit, "list": list_, "show": one(sched.queue.get), "cancel": one(sched.cancel),
                 "pause": one(sched.pause), "resume": one(sched.resume), "abort": one(sched.abort)}
-    for method, (req_type, _reply) in api.RPC_METHODS.items():
-        bus.serve(keys.rpc(cell, "scheduler", method), req_type, handlers[method])
+    bus.serve_methods("scheduler", api.RPC_METHODS, handlers)
     bus.subscribe(keys.safety(cell), SafetyState, sched.on_safety)
 
 
