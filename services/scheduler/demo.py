@@ -140,6 +140,8 @@ def run(deploy: str = "deploy/sim.toml", quick: bool = False, console: Console |
     with Bus.open(dep.zenoh, cell=dep.cell.name, process=f"demo-{int(time.time()) % 100000}", alive=False) as bus:
         session = CellSession(bus)
         session.wait_ready()
+        for job in session.clear_unfinished():
+            console.print(f"job {job.id} ({job.kind}), left unfinished by an earlier run: {job.state} ({job.message})")
         out = run_sequence(session, sequence(quick), console=console)
         print_summary(console, out)
         record = dep.data_dir / "demo" / f"run-{time.strftime('%Y%m%d-%H%M%S')}.json"

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from services.scheduler import api
-from services.scheduler.queue import FINAL_STATES
+from services.scheduler.queue import FINAL_STATES, JOB_STATES, QUEUED, RUNNING
 from services.scheduler.watch import JobBoard
 from shared.errors import FlexcellError, RpcTimeout, Unreachable
 from shared.messages import JobEvent, keys
@@ -54,6 +54,18 @@ class CellSession:
     def submit(self, label: str, kind: str, params: dict[str, Any]) -> Submitted:
         rep = self._call("scheduler", "submit", api.SubmitRequest(kind=kind, params=params), api.SubmitReply)
         return Submitted(label, kind, params, list(rep.job_ids))
+
+    def clear_unfinished(self, timeout: float = 120.0) -> list[api.JobInfo]:
+        """Cancel every job an earlier run left unfinished (queued, running, paused, waiting or interrupted).
+
+        A held job keeps the arm (no other job starts while it is paused or interrupted), so a demonstration
+        run after an interrupted one would queue behind it for ever. Returns the jobs as they ended."""
+        states = [s for s in JOB_STATES if s not in FINAL_STATES]
+        left = self._call("scheduler", "list", api.ListRequest(states=states, limit=10000), api.ListReply).jobs
+        for job in left:
+            method = "cancel" if job.state in (QUEUED, RUNNING) else "abort"
+            self._call("scheduler", method, api.JobRequest(job_id=job.id), api.JobReply)
+        return list(self.wait_all([j.id for j in left], timeout=timeout).values()) if left else []
 
     def show(self, job_id: int) -> api.JobInfo:
         return self._call("scheduler", "show", api.JobRequest(job_id=job_id), api.JobReply).job

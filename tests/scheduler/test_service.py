@@ -128,3 +128,32 @@ def _cli(deployment: Path, *args: str) -> subprocess.CompletedProcess:
     env = {**os.environ, "COLUMNS": "200", "OMP_NUM_THREADS": "1"}
     return subprocess.run([sys.executable, "-m", "shared.cli.main", "job", *args, "--deploy", str(deployment)],
                           cwd=ROOT, capture_output=True, text=True, timeout=60, env=env, check=False)
+
+
+def test_a_new_run_clears_the_jobs_an_earlier_run_left_unfinished(deployment: Path) -> None:
+    """An interrupted job holds the arm: the demonstration, started again, must not queue behind it for ever."""
+    from services.scheduler.session import CellSession
+
+    dep = load_deployment(deployment)
+    proc = start_process(deployment, "scheduler")
+    try:
+        with Bus.open(dep.zenoh, cell=CELL, process="test", alive=False) as bus:
+            assert wait_until(lambda: _answers(bus), 30, 0.2), "scheduler process did not come up"
+            first = call(bus, "submit", api.SubmitRequest(kind="wait", params={"steps": 3, "seconds": 1.0})).job_ids[0]
+            queued = call(bus, "submit", api.SubmitRequest(kind="wait", params={"steps": 1, "seconds": 0.0})).job_ids[0]
+            assert wait_until(lambda: call(bus, "show", api.JobRequest(job_id=first)).job.step_index >= 1, 20, 0.05)
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(5)
+            proc = start_process(deployment, "scheduler")
+            wait_state(bus, first, "interrupted")
+            session = CellSession(bus)
+            session.wait_ready()
+            cleared = {j.id: j for j in session.clear_unfinished(timeout=20)}
+            assert set(cleared) == {first, queued}
+            assert all(j.state == "cancelled" for j in cleared.values()), cleared
+            assert "at step 2/3" in cleared[first].message
+            assert session.clear_unfinished() == []
+            new = call(bus, "submit", api.SubmitRequest(kind="wait", params={"steps": 1, "seconds": 0.0})).job_ids[0]
+            wait_state(bus, new, "done")
+    finally:
+        stop_process(proc)
