@@ -27,7 +27,7 @@ from services.planning.collision import CollisionChecker
 from services.planning.ik_ur import UrAnalyticIK
 from services.planning.rrt import RrtConnectPlanner
 from services.planning.timing import TimedTrajectory, time_parameterize_segments
-from shared.errors import InCollision, Unreachable, ValidationFailed
+from shared.errors import InCollision, NotConverged, Unreachable, ValidationFailed
 
 
 class TimeRegressor(Protocol):
@@ -69,6 +69,33 @@ def transpose_segment(ik: UrAnalyticIK, q_learned: np.ndarray, flange_T_tcp: np.
         out.append(s)
         prev = s
     return np.array(out)
+
+
+def insertion_segment(kin: Any, q_mean: np.ndarray, flange_T_tcp: np.ndarray, radius_m: float = 0.02,
+                      min_drop_m: float = 0.03) -> tuple[np.ndarray, np.ndarray]:
+    """The insertion of a taught pick-and-insert motion: the descent that ends the motion's last low point.
+
+    ``q_mean`` is the GMR mean over normalised time (Eq. 13) of the whole demonstrated task (start, down to
+    the module, up, across, down into the door, up). The insertion is the run of samples that ends at the
+    lowest TCP point of the second half and stays within ``radius_m`` of it horizontally: the straight
+    descent from the hover pose. Returns the joint samples of that run and the TCP pose at its end (where
+    the demonstrations seated the module), so that the segment can be moved (with ``transpose_segment``)
+    onto wherever the seat is now. Raises NotConverged if the motion has no such descent."""
+    q_mean = np.asarray(q_mean, dtype=float)
+    if q_mean.ndim != 2 or q_mean.shape[0] < 4 or q_mean.shape[1] != 6:
+        raise ValidationFailed(f"expected the GMR mean joints (N >= 4, 6), got shape {q_mean.shape}")
+    p = np.array([kin.fk_world(q, flange_T_tcp)[:3, 3] for q in q_mean])
+    half = len(p) // 2
+    end = half + int(np.argmin(p[half:, 2]))
+    start = end
+    while start > 0 and np.linalg.norm(p[start - 1, :2] - p[end, :2]) <= radius_m:
+        start -= 1
+    drop = float(p[start, 2] - p[end, 2])
+    if end - start < 2 or drop < min_drop_m:
+        raise NotConverged(f"the taught motion has no insertion descent: {drop * 1e3:.0f} mm straight down over "
+                           f"{end - start + 1} samples before its last low point, expected at least "
+                           f"{min_drop_m * 1e3:.0f} mm")
+    return q_mean[start:end + 1], kin.fk_world(q_mean[end], flange_T_tcp)
 
 
 @dataclass

@@ -76,3 +76,35 @@ def test_door_plan_end_to_end(cell, kin, ik, insertion_model):
     far[:3, 3] += (1.5, 0, 0)
     with pytest.raises(Unreachable):
         planner.plan(cell.home_q, gmr, tcp, nominal, far, obj_T_approach)
+
+
+def _pick_insert_joints(cell, ik, tcp, pick, place, hover=0.10, n=240):
+    """Joint samples of a demonstrated pick and insert: start, down to pick, up, across, down to place, up."""
+    start = pick + np.array([-0.15, 0.10, 0.25])
+    way = [start, pick + [0, 0, hover], pick, pick, pick + [0, 0, hover], 0.5 * (pick + place) + [0, 0, 0.2],
+           place + [0, 0, hover], place, place, place + [0, 0, hover]]
+    s = np.linspace(0, len(way) - 1, n)
+    pts = np.array([np.interp(s, np.arange(len(way)), np.array(way)[:, k]) for k in range(3)]).T
+    q, out = cell.home_q, []
+    for p in pts:
+        q = ik.solve_world(_down(*p), q, tcp)
+        out.append(q)
+    return np.array(out)
+
+
+def test_the_insertion_is_the_last_descent_of_the_taught_motion(cell, kin, ik):
+    from services.planning.door import insertion_segment
+    from shared.errors import NotConverged
+
+    tcp = cell.tools["vacuum_gripper"].flange_T_tcp
+    pick = cell.door.module_nominal_pose[:3, 3] + [0, 0, 0.002]
+    place = (cell.door.door_nominal_pose @ cell.door.door_T_module_mount)[:3, 3] + [0, 0, 0.002]
+    q = _pick_insert_joints(cell, ik, tcp, pick, place)
+    seg, end = insertion_segment(kin, q, tcp)
+    p = np.array([kin.fk_world(x, tcp)[:3, 3] for x in seg])
+    assert np.linalg.norm(end[:3, 3] - place) < 1e-6, "it ends where the module was seated"
+    assert p[0, 2] - place[2] > 0.08, "it starts at the hover pose above the seat"
+    assert np.max(np.linalg.norm(p[:, :2] - place[:2], axis=1)) <= 0.02, "a straight descent, not the transfer"
+    assert np.all(np.diff(p[:, 2]) <= 1e-9), "it only goes down"
+    with pytest.raises(NotConverged, match="no insertion descent"):
+        insertion_segment(kin, np.repeat(q[:1], 20, axis=0), tcp)

@@ -69,8 +69,8 @@ def _wait_up(bus: Bus, timeout: float = 120.0) -> None:
                 time.sleep(1)
 
 
-def _run_job(bus: Bus, params: dict, timeout: float = 900.0) -> api.JobInfo:
-    job_id = _call(bus, "submit", api.SubmitRequest(kind="door_assembly", params=params)).job_ids[0]
+def _run_job(bus: Bus, params: dict, timeout: float = 900.0, kind: str = "door_assembly") -> api.JobInfo:
+    job_id = _call(bus, "submit", api.SubmitRequest(kind=kind, params=params)).job_ids[0]
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         job = _call(bus, "show", api.JobRequest(job_id=job_id)).job
@@ -114,6 +114,10 @@ def run_episodes(n: int, directory: Path) -> list[dict]:
                 for _ in range(i):
                     bus.call(keys.rpc(bus.cell, "sim", "randomize_episode"), RandomizeEpisodeRequest(),
                              RandomizeEpisodeReply, timeout=30)
+                if i == 0:  # the pick-and-insert motion is taught once; every door job inserts with it
+                    taught = _run_job(bus, {"task": "pick_insert", "duration_s": 4.0, "initial_demos": 3},
+                                      kind="teach")
+                    assert taught.state == "done", taught.error
                 t0 = time.monotonic()
                 job = _run_job(bus, {"teach_new": i == 0, "new_episode": True})
                 row = summary(job)
@@ -129,6 +133,8 @@ def test_door_assembly_with_pbvs_on_new_episodes(tmp_path: Path) -> None:
     for r in rows:
         assert r["state"] == "done", r
         assert r["result"]["passed"], r
+        assert r["insert"]["motion"] == "learned", r["insert"]
+        assert r["insert"]["mounted"], r["insert"]
         for part, v in r["parts"].items():
             assert v["servo_residual_mm"] <= 1.0 and v["servo_residual_deg"] <= 0.2, (part, v)
             assert v["error_mm"] < 3.0, (part, v)

@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.scheduler.jobs.winding_industrial import FLIP, WindingIndustrialJob, WindingIndustrialParams
+import pytest
+
+from services.scheduler.grasp import Footprint, Gripper, choose_grasp, tcp_at
+from services.scheduler.jobs.winding_industrial import WindingIndustrialJob, WindingIndustrialParams
+from shared.errors import Unreachable
 from shared.cell import load_cell
 
 
@@ -23,13 +27,51 @@ def test_explicit_coil_params_are_kept() -> None:
     assert (c.turns, c.wire_diameter_mm, c.tension_max_n) == (16, 1.0, 12)
 
 
-def test_the_grasp_puts_a_cup_on_the_centre_of_the_frames_top() -> None:
+def _job(motor: str) -> WindingIndustrialJob:
     job = WindingIndustrialJob.__new__(WindingIndustrialJob)
-    job.params = WindingIndustrialParams(motor="M3")
-    top = job._hub_top()
-    tcp = top @ FLIP @ job._cup_offset()
-    cups = np.asarray(load_cell().tools["vacuum_gripper"].extra["cups"], dtype=float)
-    world_cups = [(tcp @ [x, y, 0.0, 1.0])[:3] for x, y in cups]
-    d = [float(np.linalg.norm(p - top[:3, 3])) for p in world_cups]
-    assert min(d) < 1e-9, "one cup sits on the top face's centre"
-    assert sorted(d)[1] > 0.05, "the other cups are off the frame"
+    job.params = WindingIndustrialParams(motor=motor)
+    return job
+
+
+def _gap_to(cups: list[np.ndarray], nbs: list[Footprint], r: float) -> float:
+    """Brute force: sample each neighbour's footprint densely and measure to the cup circles."""
+    gaps = []
+    for nb in nbs:
+        c = nb.corners()
+        s = np.linspace(0.0, 1.0, 25)
+        pts = np.array([c[0] + a * (c[1] - c[0]) + b * (c[3] - c[0]) for a in s for b in s])
+        gaps += [float(np.min(np.linalg.norm(pts - p[:2], axis=1))) - r for p in cups]
+    return min(gaps)
+
+
+@pytest.mark.parametrize("motor", ["M1", "M2", "M3", "M4", "M5"])
+def test_the_grasp_holds_the_frame_by_one_cup_and_clears_the_neighbours(motor: str) -> None:
+    job = _job(motor)
+    g = Gripper.from_tool(load_cell().tools["vacuum_gripper"])
+    for what, (top_from, nb_from, top_to, nb_to) in {
+            "hub to stage": (job._hub_top(), job._hub_neighbours(), job._stage_top(), []),
+            "stage to stator": (job._stage_top(), [], job._stator_slot_tops()[3],
+                                [Footprint.of(T, job._frame_half()[:2], float(T[2, 3]))
+                                 for j, T in enumerate(job._stator_slot_tops()) if j != 3])}.items():
+        grasp = choose_grasp(g, [(top_from, nb_from), (top_to, nb_to)])
+        for top, nbs in ((top_from, nb_from), (top_to, nb_to)):
+            tcp = tcp_at(top, grasp, g)
+            assert np.allclose(tcp[:3, 2], [0, 0, -1]), "the gripper looks straight down"
+            cups = [(tcp @ [x, y, 0.0, 1.0])[:3] for x, y in g.cups]
+            held = cups[grasp.cup]
+            assert np.linalg.norm(held - top[:3, 3]) < 1e-9, f"{what}: one cup on the top face's centre"
+            free = [c for k, c in enumerate(cups) if k != grasp.cup]
+            reach = [nb for nb in nbs if nb.top_z > top[2, 3] - 0.005]
+            if reach:
+                gap = _gap_to(free, reach, g.cup_radius)
+                assert gap >= 0.005 - 5e-4, f"{what}: a free cup is {gap * 1e3:.1f} mm from a neighbour"
+                assert abs(gap - grasp.clearance_m) < 1.5e-3 or gap > grasp.clearance_m
+
+
+def test_no_grasp_when_the_neighbours_are_too_close() -> None:
+    g = Gripper.from_tool(load_cell().tools["vacuum_gripper"])
+    top = np.eye(4)
+    ring = [Footprint((0.03 * np.cos(a), 0.03 * np.sin(a)), 0.0, (0.02, 0.02), 0.0)
+            for a in np.linspace(0, 2 * np.pi, 12, endpoint=False)]
+    with pytest.raises(Unreachable, match="clears .* mm; expected the parts spaced wider"):
+        choose_grasp(g, [(top, ring)])

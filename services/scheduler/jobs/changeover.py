@@ -68,11 +68,11 @@ class ChangeoverJob(Job):
 
     def check_reach(self, ctx: JobContext) -> dict[str, Any]:
         """The new coil frame's winding start and the new stator's slots are reachable (planning.ik)."""
-        from shared.cell import load_cell
+        from shared.cell import load_cell, stator_slot_poses
 
         cell = load_cell()
         targets = {"stage": cell.winding.stage_pose[:3, 3] + [0.0, 0.0, 0.02]}
-        slots = cell.winding.stator_slots
+        slots = stator_slot_poses(cell.winding.motors[self.p.to_motor], cell.winding.stator_pose)
         if slots:
             targets["stator slot 1"] = slots[0][:3, 3] + [0.0, 0.0, 0.05]
         out = {}

@@ -13,8 +13,12 @@ Steps:
                          the result), vision.locate_object -> the part's world pose.
 3. ``mount_gripper``     the vacuum gripper from the rack (tool changer).
 4. ``pick_module``       straight down onto the module's top face, suction on, lift.
-5. ``insert_module``     to the door's module mount (approach, straight insertion along the pins; an arm held
-                         up by contact close to the mount counts as seated), suction off, straight back up.
+5. ``insert_module``     the taught insertion: the final descent of the ``pick_insert`` model's GMR mean
+                         (what the teach job learned), moved rigidly from where the demonstrations seated the
+                         module to the seat vision found (planning.door_motion: RRT-Connect to 12 cm above,
+                         then the learned segment); without a taught model, a planned straight insertion along
+                         the pins (the result says which, and why). An arm held up by contact close to the
+                         mount counts as seated. Suction off, straight back up.
 6. ``mount_screwdriver`` gripper back to the rack, screwdriver on.
 7. ``find_screws``       2D template matching (vision.find_templates, hand_left 0.30 m above): a drawn disc
                          of the screw head over the feeder, of the hole over the inserted module; each hit is
@@ -31,7 +35,7 @@ from __future__ import annotations
 
 import json
 import time
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -67,6 +71,10 @@ class DoorAssemblyParams(JobParams):
     torque_nm: float = Field(default=2.0, gt=0, le=20)
     tolerance_mm: float = Field(default=1.0, gt=0, le=10, description="servoing residual, translation")
     tolerance_deg: float = Field(default=0.2, gt=0, le=10, description="servoing residual, rotation")
+    insertion: Literal["learned", "straight"] = Field(
+        default="learned", description="learned: the taught insertion (model ``task``) moved onto the seat vision "
+                                       "found (planning.door_motion); straight: a planned straight insertion")
+    task: str = Field(default="pick_insert", pattern=r"^[A-Za-z0-9_\-]+$", description="taught model of the motion")
     item_id: str | None = None
     rois: dict[str, list[int]] = Field(default_factory=dict,
                                        description="object -> image region [x, y, w, h] to train on (default: "
@@ -258,16 +266,60 @@ class DoorAssemblyJob(Job):
                 return err_mm
             time.sleep(0.05)
 
+    def _learned_insertion(self, ctx: JobContext) -> tuple[np.ndarray, np.ndarray] | str:
+        """The taught insertion: the final descent of the ``task`` model's GMR mean (planning.door
+        .insertion_segment) and the TCP pose where it ends; or why there is none (then the job inserts
+        straight and says so)."""
+        from services.planning.door import insertion_segment
+        from services.planning.kinematics import Kinematics
+
+        try:
+            pred = call(ctx, "learning", "predict", model_id=self.p.task, x=np.linspace(0.0, 1.0, 200)[:, None],
+                        return_cov=False)
+        except NotFound as exc:
+            return f"no taught model {self.p.task!r} ({exc}): run a teach job first"
+        names = list(pred.outputs)
+        joints = [f"q{i}" for i in range(1, 7)]
+        if any(j not in names for j in joints):
+            return f"the {self.p.task!r} model outputs {names}, expected the joints {joints}"
+        cell = self._cell()
+        q = np.asarray(pred.mean, dtype=float)[:, [names.index(j) for j in joints]]
+        try:
+            return insertion_segment(Kinematics(world_T_base=cell.robot_base), q,
+                                     cell.tools["vacuum_gripper"].flange_T_tcp)
+        except NotConverged as exc:
+            return str(exc)
+
+    def _insert_learned(self, ctx: JobContext, seat: np.ndarray, q_seg: np.ndarray, taught_end: np.ndarray
+                        ) -> dict[str, Any]:
+        """planning.door_motion: RRT-Connect to 12 cm above the seat, then the taught descent moved rigidly
+        from where the demonstrations ended it to the seat vision found (Sec. 3.2.1)."""
+        above = np.eye(4)
+        above[2, 3] = -0.12  # the seat's TCP frame looks down: -z is up
+        rep = call(ctx, "planning", "door_motion", timeout=60, q_start=motions.arm_q(ctx), q_learned=q_seg,
+                   world_T_nominal=taught_end, world_T_observed=seat, obj_T_approach=above, tool="vacuum_gripper",
+                   timeout_s=3.0)
+        out = motions.execute(ctx, rep.trajectory.plan_id, "insert the module (taught motion)", speed=0.5,
+                              q_end=np.asarray(rep.trajectory.q)[-1])
+        return {**out, "learned_samples": int(rep.n_learned)}
+
     def insert_module(self, ctx: JobContext) -> dict[str, Any]:
-        """Approach, straight insertion along the pins (a guarded move: an arm held up by contact within
-        ``SEAT_TOL_MM`` of the mount counts as seated on contact; farther it is an error), release, retract."""
+        """The taught insertion (or a straight one along the pins), as a guarded move: an arm held up by
+        contact within ``SEAT_TOL_MM`` of the mount counts as seated on contact; farther it is an error.
+        Then suction off, straight back up."""
         cell = self._cell()
         D = np.asarray(ctx.results["locate"][self.p.door]["pose"])
         mount = D @ cell.door.door_T_module_mount @ FLIP
         mount[:3, 3] -= 0.002 * mount[:3, 2]  # release 2 mm above the seat
+        learned = self._learned_insertion(ctx) if self.p.insertion == "learned" else "straight insertion asked for"
+        how = {"motion": "learned" if isinstance(learned, tuple) else "straight",
+               **({} if isinstance(learned, tuple) else {"why_straight": learned})}
         contact: dict[str, Any] = {}
         try:
-            a = motions.move_to(ctx, mount, "insert the module", approach_m=0.08, speed=0.5)
+            if isinstance(learned, tuple):
+                a = self._insert_learned(ctx, mount, *learned)
+            else:
+                a = motions.move_to(ctx, mount, "insert the module", approach_m=0.08, speed=0.5)
         except DeviceError as exc:
             err_mm, err_deg = self._tcp_error(ctx, mount)
             if err_mm > SEAT_TOL_MM or err_deg > SEAT_TOL_DEG:
@@ -281,7 +333,8 @@ class DoorAssemblyJob(Job):
         b = motions.move_to(ctx, up, "retract from the module", speed=0.5)
         pins = call(ctx, "sim", "module_pin_offsets", timeout=10)
         return {"mounted": pins.mounted, "pin_offsets_mm": list(pins.offsets_mm), "height_mm": pins.height_mm,
-                "motion_s": a["duration_s"] + b["duration_s"], **contact}
+                "motion_s": a["duration_s"] + b["duration_s"], **how, **contact,
+                **({"learned_samples": a["learned_samples"]} if "learned_samples" in a else {})}
 
     def mount_screwdriver(self, ctx: JobContext) -> dict[str, Any]:
         return motions.mount(ctx, "screwdriver")

@@ -21,8 +21,8 @@ Steps:
 7. ``place_in_stator`` the vacuum gripper takes the wound coil to its stator slot.
 
 The vacuum gripper's cup pattern is wider than a coil frame's top, so the robot holds a frame with one
-cup (the one nearest the tool axis) centred on the frame's top face; the hub's slots are spaced
-(``winding.hub_pitch_m``) so that the rest of the gripper clears the neighbouring frames. With
+cup centred on the frame's top face, the gripper turned so that its free cups clear the neighbouring
+frames on the hub and the coils in the stator (services/scheduler/grasp.py). With
 ``handle_frames = false`` the operator loads the frame on the stage and takes the wound coil to the
 stator instead (simulated by sim.set_object_pose).
 
@@ -44,12 +44,12 @@ from pydantic import Field, field_validator, model_validator
 
 from services.scheduler import motions
 from services.scheduler.context import JobContext
+from services.scheduler.grasp import Footprint, Gripper, choose_grasp, tcp_at
 from services.scheduler.jobs.base import Job, JobParams, Step
 from services.scheduler.jobs.common import CoilParams, call, check_motor, coils_per_stator
 from shared.errors import DeviceError, ValidationFailed
 from shared.messages import ArmState, keys
 
-FLIP = np.diag([1.0, -1.0, -1.0, 1.0])
 NOZZLE = "winding_nozzle"
 FLANGE_CLEARANCE_M = 0.006  # bottom flange of the frame plus the nozzle's clearance above it
 
@@ -151,19 +151,41 @@ class WindingIndustrialJob(Job):
                                       f"the cell's {wire.diameter_mm} mm wire holds (breaks at {wire.breaking_load_n} "
                                       f"N): wound at the cell wire's range")
 
-    def _cup_offset(self) -> np.ndarray:
-        """tcp_T_grasp: the gripper is placed so that its cup nearest the tool axis (not the tool axis, where
-        there is no cup) sits on the centre of the frame's top face: a coil frame's top is smaller than
-        the cup pattern, so one cup holds it (each cup has a check valve, the others stay closed)."""
-        cups = np.asarray(self._cell().tools["vacuum_gripper"].extra["cups"], dtype=float)
-        c = cups[int(np.argmin(np.linalg.norm(cups, axis=1)))]
-        T = np.eye(4)
-        T[:2, 3] = -c
-        return T
+    def _gripper(self) -> Gripper:
+        return Gripper.from_tool(self._cell().tools["vacuum_gripper"])
 
-    def _pick_place(self, ctx: JobContext, top_from: np.ndarray, top_to: np.ndarray, what: str) -> dict[str, Any]:
-        off = self._cup_offset()
-        touch = top_from @ FLIP @ off
+    def _hub_neighbours(self) -> list[Footprint]:
+        """The other frames on the hub (one per size), as footprints with the height of their tops."""
+        w = self._cell().winding
+        out = []
+        for name, T in w.coil_slots.items():
+            if name != self.p.frame_name:
+                half = w.motors[name].coil_size
+                out.append(Footprint.of(T, half[:2], float(T[2, 3] + 2.0 * half[2])))
+        return out
+
+    def _stator_slot_tops(self) -> list[np.ndarray]:
+        """Top-face poses of the coils in the slots of the stator being filled: the stator of the motor wound
+        (the changeover puts it on the stand), the frame's height above each slot."""
+        from shared.cell import stator_slot_poses
+
+        w = self._cell().winding
+        motor = w.motors[self.p.motor or self.p.frame_name]
+        tops = []
+        for T in stator_slot_poses(motor, w.stator_pose):
+            T = T.copy()
+            T[:3, 3] += T[:3, :3] @ [0.0, 0.0, 2.0 * self._frame_half()[2]]
+            tops.append(T)
+        return tops
+
+    def _pick_place(self, ctx: JobContext, top_from: np.ndarray, top_to: np.ndarray, what: str,
+                    neighbours_from: list[Footprint], neighbours_to: list[Footprint]) -> dict[str, Any]:
+        """Pick the frame whose top is at ``top_from`` and put it down at ``top_to``, held by one cup on the
+        centre of its top with the gripper turned so that the free cups clear the neighbours at both ends
+        (services.scheduler.grasp)."""
+        gripper = self._gripper()
+        grasp = choose_grasp(gripper, [(top_from, neighbours_from), (top_to, neighbours_to)])
+        touch = tcp_at(top_from, grasp, gripper)
         touch[2, 3] -= 0.002
         motions.move_to(ctx, touch, f"{what}: approach", approach_m=0.10)
         st = motions.vacuum(ctx, True, wait_s=0.5)
@@ -172,14 +194,15 @@ class WindingIndustrialJob(Job):
         up = touch.copy()
         up[2, 3] += 0.12
         motions.move_to(ctx, up, f"{what}: lift", speed=0.5)
-        put = top_to @ FLIP @ off
+        put = tcp_at(top_to, grasp, gripper)
         put[2, 3] += 0.001
         motions.move_to(ctx, put, f"{what}: put down", approach_m=0.08, speed=0.5)
         motions.vacuum(ctx, False, wait_s=0.3)
         away = put.copy()
         away[2, 3] += 0.10
         motions.move_to(ctx, away, f"{what}: retract", speed=0.5)
-        return {"vacuum_level": float(st.vacuum_level)}
+        return {"vacuum_level": float(st.vacuum_level), "grasp_cup": grasp.cup + 1,
+                "grasp_yaw_deg": round(float(np.degrees(grasp.yaw)), 1), "grasp_clearance_mm": grasp.clearance_m * 1e3}
 
     # -------------------------------------------------------------------------------------------- steps
 
@@ -215,7 +238,8 @@ class WindingIndustrialJob(Job):
     def place_on_stage(self, ctx: JobContext) -> dict[str, Any]:
         if not self.p.handle_frames:
             return self._operator_moves_frame(ctx, self._stage_top())
-        return self._pick_place(ctx, self._hub_top(), self._stage_top(), "coil frame to the stage")
+        return self._pick_place(ctx, self._hub_top(), self._stage_top(), "coil frame to the stage",
+                                self._hub_neighbours(), [])
 
     def _layout(self, ctx: JobContext) -> Any:
         c = self.p.coil_params()
@@ -312,18 +336,17 @@ class WindingIndustrialJob(Job):
     def place_in_stator(self, ctx: JobContext) -> dict[str, Any]:
         if not self.p.place:
             return {"placed": False}
-        cell = self._cell()
-        slots = cell.winding.stator_slots
+        tops = self._stator_slot_tops()
         k = self.p.slot or 0
-        if k >= len(slots):
-            raise ValidationFailed(f"stator slot {k} does not exist: the cell's stator has {len(slots)} slots")
-        slot = slots[k].copy()
-        slot[:3, 3] += [0.0, 0.0, 2.0 * self._frame_half()[2]]
+        if k >= len(tops):
+            raise ValidationFailed(f"stator slot {k} does not exist: the stator has {len(tops)} slots")
+        slot = tops[k]
         if not self.p.handle_frames:
             motions.home(ctx)
             return {"placed": True, "slot": k, **self._operator_moves_frame(ctx, slot)}
         motions.mount(ctx, "vacuum_gripper")
-        out = self._pick_place(ctx, self._stage_top(), slot, f"coil to stator slot {k}")
+        others = [Footprint.of(T, self._frame_half()[:2], float(T[2, 3])) for j, T in enumerate(tops) if j != k]
+        out = self._pick_place(ctx, self._stage_top(), slot, f"coil to stator slot {k}", [], others)
         motions.home(ctx)
         return {"placed": True, "slot": k, **out}
 

@@ -7,7 +7,12 @@ Steps:
 2. ``track``         vision.track_demonstration(stop): the tool's (t, x, y) on the grid plane, marker-free;
                      the time from the stop to the trajectory is the paper's Metric I (56.24 s). Saved
                      under ``lab/`` in the data directory.
-3. ``select_poles``  planning.select_poles: the consensus algorithm of Fig. 14.
+3. ``select_poles``  planning.select_poles: the consensus of Fig. 14 (still points removed, samples
+                     clustered to the poles' areas, ordered by mean time), a pole selected when the tool
+                     circles it (``pole_method = "circling"``, the default) or by Fig. 14's count threshold
+                     as published (``"paper"``). Both selections are in the result: the published
+                     threshold (40 samples) depends on the frame rate and takes a pole the tool passed
+                     twice for a wound one (measured: path 4 at 27 Hz tracking added pole 19, 44 samples).
 4. ``mount_nozzle``  the winding nozzle from the tool rack.
 5. ``plan``          planning.plan_winding from the arm's configuration around the selected poles (entry
                      on the side facing the previous pole, two turns each).
@@ -21,7 +26,7 @@ Steps:
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field, field_validator, model_validator
@@ -53,6 +58,9 @@ class WindingLabParams(JobParams):
     tension_max_n: float = Field(default=12.0, gt=0)
     duration_s: float = Field(default=60.0, gt=0, le=120, description="demonstration length (paper: <= 1 min)")
     seed: int | None = None
+    pole_method: Literal["circling", "paper"] = Field(
+        default="circling", description="circling: a pole counts when the tool circles it (robust to passes); "
+                                        "paper: Fig. 14's count threshold as published. Both are reported")
 
     @field_validator("poles")
     @classmethod
@@ -132,8 +140,12 @@ class WindingLabJob(Job):
 
     def select_poles(self, ctx: JobContext) -> dict[str, Any]:
         rows = np.load(ctx.results["track"]["file"])["rows"]
-        rep = call(ctx, "planning", "select_poles", timeout=60, xy=rows[:, 1:3])
-        return {"poles": [int(p) for p in rep.poles], "threshold": rep.threshold}
+        reps = {m: call(ctx, "planning", "select_poles", timeout=60, xy=rows[:, 1:3], method=m)
+                for m in ("paper", "circling")}
+        rep = reps[self.p.pole_method]
+        return {"poles": [int(p) for p in rep.poles], "method": self.p.pole_method,
+                "threshold": reps["paper"].threshold, "poles_paper": [int(p) for p in reps["paper"].poles],
+                "poles_circling": [int(p) for p in reps["circling"].poles]}
 
     def mount_nozzle(self, ctx: JobContext) -> dict[str, Any]:
         return motions.mount(ctx, "winding_nozzle")
@@ -172,11 +184,14 @@ class WindingLabJob(Job):
         got = list(ctx.results["select_poles"]["poles"])
         wind = ctx.results["wind"]
         correct = got == shown and bool(wind.get("completed"))
-        return {"correct": correct, "poles_shown": shown, "poles_selected": got,
+        sel = ctx.results["select_poles"]
+        return {"correct": correct, "poles_shown": shown, "poles_selected": got, "method": sel.get("method"),
+                "paper_method_correct": sel.get("poles_paper") == shown if "poles_paper" in sel else None,
                 "tension_in_range": wind.get("tension_in_range"), "tension_max_n": wind.get("tension_max_n")}
 
     def summarize(self, results: dict[str, dict[str, Any]]) -> dict[str, Any]:
         v = results.get("verify", {})
         return {"correct": v.get("correct"), "poles": v.get("poles_selected"),
+                "paper_method_correct": v.get("paper_method_correct"),
                 "metric1_s": results.get("track", {}).get("metric1_s"),
                 "tension_in_range": v.get("tension_in_range")}
