@@ -307,6 +307,8 @@ class SwapStatorRequest(Message):
 
     schema_name: ClassVar[str] = "flexcell.drivers.SwapStatorRequest"
     motor: str = Field(description="M1..M5")
+    handling_s: float = Field(default=0.0, ge=0, le=3600, description="sim: the operator walks in, spends this "
+                              "long at the stand and walks out (the safety monitor sees it); 0: an instant swap")
 
 
 class SwapStatorReply(Message):
@@ -315,6 +317,7 @@ class SwapStatorReply(Message):
     previous: str
     n_slots: int
     slot_poses: list[Mat16]
+    sim_s: float = Field(default=0.0, description="sim time the operator took (walking in and out included)")
 
 
 RPC_METHODS: dict[str, tuple[type[Message], type[Message]]] = {

@@ -521,10 +521,13 @@ class DriverNode:
             self._rpc("operator", "demonstrate_winding", DemonstrateWindingRequest, self.operator.demonstrate_winding_rpc)
 
         def swap(r: SwapStatorRequest) -> SwapStatorReply:
-            prev = w.swap_stator(r.motor)
+            if self.operator is not None:
+                prev, took = self.operator.swap_stator(r.motor, r.handling_s)
+            else:
+                prev, took = w.swap_stator(r.motor), 0.0
             slots = w.stator_slots()
             return SwapStatorReply(motor=r.motor, previous=prev, n_slots=len(slots),
-                                   slot_poses=[T.reshape(16).tolist() for T in slots])
+                                   slot_poses=[T.reshape(16).tolist() for T in slots], sim_s=took)
 
         self._rpc("operator", "swap_stator", SwapStatorRequest, swap)
 

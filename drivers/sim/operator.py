@@ -295,6 +295,55 @@ class Operator:
         finally:
             self._busy = False
 
+    # ------------------------------------------------------------------------------ changeover
+    def stand_spot(self) -> np.ndarray:
+        """Where the operator stands to change the stator: 0.5 m beyond the stand, seen from the robot."""
+        c = self.world.object_pose("stator")[:2, 3]
+        base = self.world.cell.robot_base[:2, 3]
+        d = (c - base) / max(float(np.linalg.norm(c - base)), 1e-9)
+        return c + 0.5 * d
+
+    def _walk(self, xy: np.ndarray, timeout_s: float = 120.0) -> None:
+        w = self.world
+        w.person.move_to(xy)
+        wall_end = time.monotonic() + timeout_s
+        while w.person.walking:
+            if time.monotonic() > wall_end:
+                raise ValidationFailed("the operator did not arrive (is the world runner stopped?)")
+            time.sleep(0.02)
+
+    def swap_stator(self, motor: str, handling_s: float = 0.0) -> tuple[str, float]:
+        """Change the stator on the stand: the operator walks in from where they are (round the cell's side,
+        at 2 m from the robot, to the stand), spends ``handling_s`` of sim time there (unbolting the wound
+        stator and bolting the new one; the swap itself happens half way), and walks back out. The safety
+        monitor sees all of it. ``handling_s = 0``: an instant swap, nobody walks. Returns the previous motor
+        and the sim time it took."""
+        w = self.world
+        if handling_s <= 0:
+            return w.swap_stator(motor), 0.0
+        if motor not in w.cell.winding.motors:
+            raise ValidationFailed(f"expected a motor of {sorted(w.cell.winding.motors)}, got {motor!r}")
+        if self._busy:
+            raise ValidationFailed("the operator is busy (a demonstration is running)")
+        self._busy = True
+        t0 = w.time
+        try:
+            home = w.person.position
+            spot = self.stand_spot()
+            side = np.array([home[0], spot[1] - 1.0])  # round the cell, away from the arm
+            way = [side, np.array([spot[0], side[1]]), spot]
+            for p in way:
+                self._walk(p)
+            self._run(0.5 * handling_s, lambda: None, False)
+            prev = w.swap_stator(motor)
+            self._run(0.5 * handling_s, lambda: None, False)
+            for p in [*way[::-1][1:], home]:
+                self._walk(p)
+            return prev, w.time - t0
+        finally:
+            self._busy = False
+
+
     def demonstrate_winding_rpc(self, r: Any) -> Any:
         from drivers.api import DemonstrateWindingReply
 

@@ -39,11 +39,11 @@ def sequence(quick: bool = False, motor_a: str = "M3", motor_b: str = "M1", tag:
              Step("door assembly", "door_assembly", {"item_id": f"door-{tag}"})]
     steps += [Step(f"lab path {i}", "winding_lab", {"path": i, "duration_s": 30.0 if quick else 60.0})
               for i in range(1, 6)]
-    # the simulated vacuum gripper cannot hold a coil frame: the operator loads and unloads the stage
-    frames = {"handle_frames": False}
+    frames = {"handle_frames": True}  # the robot moves the frames: hub -> stage -> stator (vacuum gripper)
     steps.append(Step(f"stator {motor_a}", "stator",
                       {"motor": motor_a, "stator_id": f"{tag}-{motor_a}", **frames, **({"coils": 2} if quick else {})}))
-    steps.append(Step(f"changeover {motor_a}->{motor_b}", "changeover", {"from_motor": motor_a, "to_motor": motor_b}))
+    steps.append(Step(f"changeover {motor_a}->{motor_b}", "changeover",
+                      {"from_motor": motor_a, "to_motor": motor_b, "operator_handling_s": 20.0 if quick else 120.0}))
     steps.append(Step(f"first {motor_b} coil", "winding_industrial",
                       {"motor": motor_b, "slot": 0, "stator_id": f"{tag}-{motor_b}", **frames}))
     return steps

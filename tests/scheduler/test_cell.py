@@ -121,6 +121,40 @@ def test_safety_stop_mid_winding_pauses_and_resumes(rig) -> None:
     assert wind.attempts == 2, "the winding step ran again after the pause"
 
 
+def test_the_robot_moves_the_frame_hub_to_stage_to_stator(rig) -> None:
+    """A short coil on the M3 frame with the robot handling the frame: vacuum gripper from the hub to the
+    stage, the nozzle winds it, the gripper puts the wound coil into stator slot 2 (ground truth checked)."""
+    import numpy as np
+
+    from drivers.api import GetGroundTruthRequest, GroundTruthReply
+    from shared.cell import load_cell, stator_slot_poses
+
+    bus, _ = rig
+    coil = {"height_mm": 16, "width_mm": 4, "depth_mm": 30, "turns": 12, "wire_diameter_mm": 1.0,
+            "tension_min_n": 1.5, "tension_max_n": 12}
+    job_id = call(bus, "submit", api.SubmitRequest(kind="winding_industrial", params={
+        "frame": "M3", "coil": coil, "slot": 2, "stator_id": "robot-frames"})).job_ids[0]
+    job = wait_job(bus, job_id, {"done", "failed"}, 600)
+    assert job.state == "done", job.error
+    steps = {s.name: s.result for s in job.steps}
+    for step in ("place_on_stage", "place_in_stator"):
+        assert steps[step]["grasp_clearance_mm"] >= 5.0, steps[step]
+    assert steps["inspect"]["metrics"]["turns"] == 12, steps["inspect"]
+    gt = bus.call(keys.rpc(bus.cell, "sim", "get_ground_truth"), GetGroundTruthRequest(), GroundTruthReply, timeout=10)
+    cell = load_cell()
+    w = cell.winding
+    slot = stator_slot_poses(w.motors["M3"], w.stator_pose)[2]
+    body = np.asarray(gt.poses["coil_frame_M3"], dtype=float).reshape(4, 4)
+    half = w.motors["M3"].coil_size
+    assert np.linalg.norm(body[:2, 3] - slot[:2, 3]) < 0.003, (body[:3, 3], slot[:3, 3])
+    assert abs(body[2, 3] - (slot[2, 3] + half[2])) < 0.003, "standing on the stator's top face"
+    others = {n: np.asarray(p, dtype=float).reshape(4, 4)[:3, 3] for n, p in gt.poses.items()
+              if n.startswith("coil_frame_") and n != "coil_frame_M3"}
+    for n, p in others.items():
+        assert np.linalg.norm(p[:2] - w.coil_slots[n.removeprefix("coil_frame_")][:2, 3]) < 0.002, \
+            f"{n} moved off its hub slot: the free cups took it along"
+
+
 def test_teach_updates_the_model(rig) -> None:
     bus, _ = rig
     job_id = call(bus, "submit", api.SubmitRequest(kind="teach", params={"initial_demos": 2, "duration_s": 3.0,
@@ -142,3 +176,22 @@ def test_scheduler_restart_keeps_the_run(rig) -> None:
     listed = call(bus, "list", api.ListRequest(limit=50)).jobs
     assert len(listed) >= 2 and all(j.state in ("done", "failed", "cancelled") for j in listed)
     assert Path(load_deployment(dep_path).data_dir / "jobs.db").exists()
+
+
+def test_changeover_the_operator_walks_in_and_swaps_the_stator(rig) -> None:
+    """Last in this module: it leaves the M3 stator on the stand again for whatever runs next."""
+    bus, _ = rig
+    job_id = call(bus, "submit", api.SubmitRequest(kind="changeover", params={
+        "from_motor": "M3", "to_motor": "M1", "operator_handling_s": 4.0})).job_ids[0]
+    job = wait_job(bus, job_id, {"done", "failed"}, 300)
+    assert job.state == "done", job.error
+    steps = {s.name: s.result for s in job.steps}
+    assert steps["swap_stator"]["previous"] == "M3" and steps["swap_stator"]["slots"] == 14
+    walk = 2 * 8.0 / 1.3  # about 8 m each way round the cell at the cell's walking speed (1.2 m/s)
+    assert steps["swap_stator"]["operator_s"] >= 4.0 + walk, steps["swap_stator"]
+    assert job.result["changeover_s"] >= steps["swap_stator"]["operator_s"], job.result
+    back = call(bus, "submit", api.SubmitRequest(kind="changeover", params={
+        "from_motor": "M1", "to_motor": "M3", "operator_handling_s": 0.0})).job_ids[0]
+    job = wait_job(bus, back, {"done", "failed"}, 300)
+    assert job.state == "done", job.error
+    assert next(s for s in job.steps if s.name == "swap_stator").result["operator_s"] == 0.0

@@ -2,11 +2,15 @@
 hours to a day for winding machines); the job's result is how long it took.
 
 Steps:
-1. ``swap_stator``   the arm home; the finished stator off the stand, the new motor's stator on (the
-                     simulated operator does it: operator.swap_stator).
-2. ``new_program``   the new coil's layout from the motor table (planning.coil_layout): the "program" of the
+1. ``park_arm``      the arm to its home configuration.
+2. ``swap_stator``   (collaborative) the operator walks into the cell to the stator stand, takes the wound
+                     stator off and puts the new motor's on (``operator_handling_s`` of their time there,
+                     an assumption of the simulated operator, default 120 s), and walks out; the vision
+                     safety monitor stops the arm while they are in the zone, and the latched stop is reset
+                     once the zone is clear.
+3. ``new_program``   the new coil's layout from the motor table (planning.coil_layout): the "program" of the
                      new product, for which a winding machine would need new tooling.
-3. ``check_reach``   the winding stage and the new stator's slots are reachable with the nozzle (planning.ik).
+4. ``check_reach``   the winding stage and the new stator's slots are reachable with the nozzle (planning.ik).
 
 The changeover time is the cell's (simulated) clock from the first step to the last.
 """
@@ -26,6 +30,9 @@ from services.scheduler.jobs.common import call, check_motor, coil_for_motor, co
 class ChangeoverParams(JobParams):
     from_motor: str = Field(description="motor type produced until now")
     to_motor: str = Field(description="motor type to produce next")
+    operator_handling_s: float = Field(
+        default=120.0, ge=0, le=3600, description="sim: the operator's time at the stator stand (unbolt the "
+        "wound stator, bolt the new one); they walk in and out as well. 0: an instant swap, nobody walks")
 
     @field_validator("from_motor", "to_motor")
     @classmethod
@@ -49,15 +56,25 @@ class ChangeoverJob(Job):
         return self.params  # type: ignore[return-value]
 
     def steps(self) -> list[Step]:
-        return [Step("swap_stator", self.swap_stator), Step("new_program", self.new_program),
-                Step("check_reach", self.check_reach)]
+        return [Step("park_arm", self.park_arm),
+                Step("swap_stator", self.swap_stator, collaborative=True),
+                Step("new_program", self.new_program), Step("check_reach", self.check_reach)]
 
-    def swap_stator(self, ctx: JobContext) -> dict[str, Any]:
+    def park_arm(self, ctx: JobContext) -> dict[str, Any]:
         t0 = motions.sim_time(ctx)
         ctx.save_checkpoint({"t0": ctx.checkpoint_data.get("t0", t0)})
         motions.home(ctx)
-        call(ctx, "operator", "swap_stator", timeout=300, motor=self.p.to_motor)
-        return {"sim_t0": ctx.checkpoint_data.get("t0", t0), "stator": self.p.to_motor}
+        return {"sim_t0": ctx.checkpoint_data.get("t0", t0)}
+
+    def swap_stator(self, ctx: JobContext) -> dict[str, Any]:
+        """The operator walks into the cell to the stator stand, changes the stator and leaves (a person in
+        the danger zone is expected here: the arm is parked and its driver holds it stopped); once the zone
+        is clear the latched safety stop is reset."""
+        rep = call(ctx, "operator", "swap_stator", timeout=self.p.operator_handling_s * 3 + 120, motor=self.p.to_motor,
+                   handling_s=self.p.operator_handling_s)
+        safety = ctx.reset_safety(timeout=60.0) if self.p.operator_handling_s > 0 else "nobody entered"
+        return {"stator": self.p.to_motor, "previous": rep.previous, "slots": rep.n_slots,
+                "operator_s": rep.sim_s, "safety": safety}
 
     def new_program(self, ctx: JobContext) -> dict[str, Any]:
         """The new product's winding 'program': its coil layout from the motor table (no new tooling)."""
@@ -81,7 +98,7 @@ class ChangeoverJob(Job):
                        check_collision=False)
             out[name] = rep.n_solutions
         t1 = motions.sim_time(ctx)
-        t0 = ctx.results["swap_stator"].get("sim_t0")
+        t0 = ctx.results["park_arm"].get("sim_t0")
         return {"ik_solutions": out, "sim_t1": t1,
                 "changeover_sim_s": (t1 - t0) if (t0 is not None and t1 is not None) else None}
 
@@ -89,4 +106,6 @@ class ChangeoverJob(Job):
         wall = sum(float(r.get("step_s", 0.0)) for r in results.values())
         sim = results.get("check_reach", {}).get("changeover_sim_s")
         return {"from": self.p.from_motor, "to": self.p.to_motor,
-                "changeover_s": sim if sim is not None else wall, "changeover_wall_s": wall}
+                "changeover_s": sim if sim is not None else wall, "changeover_wall_s": wall,
+                "operator_s": results.get("swap_stator", {}).get("operator_s"),
+                "operator_handling_s": self.p.operator_handling_s}
