@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import importlib
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -69,25 +70,31 @@ class Clients:
     def __init__(self, bus: Any | None, cell: str) -> None:
         self.bus = bus
         self.cell = cell
-        self._latest: dict[str, Message] = {}
+        self._latest: dict[str, tuple[Message, float]] = {}
         self._latest_subs: dict[str, Any] = {}
         self._latest_cv = threading.Condition()
 
     def latest(self, key: str, msg_type: type[Message], timeout: float = 3.0) -> Any:
         """The most recent ``msg_type`` on ``key`` (subscribing on first use, waiting up to ``timeout``)."""
+        return self.latest_with_age(key, msg_type, timeout)[0]
+
+    def latest_with_age(self, key: str, msg_type: type[Message], timeout: float = 3.0) -> tuple[Any, float]:
+        """The most recent ``msg_type`` on ``key`` and how long ago it arrived [s] (this process's clock, so
+        no clock offset between hosts enters)."""
         if self.bus is None:
             raise Unreachable(f"cannot read {key}: the scheduler has no bus connection")
         with self._latest_cv:
             if key not in self._latest_subs:
                 def _cb(msg: Message, k: str = key) -> None:
                     with self._latest_cv:
-                        self._latest[k] = msg
+                        self._latest[k] = (msg, time.monotonic())
                         self._latest_cv.notify_all()
 
                 self._latest_subs[key] = self.bus.subscribe(key, msg_type, _cb)
             if not self._latest_cv.wait_for(lambda: key in self._latest, timeout):
                 raise Unreachable(f"no {msg_type.schema_name} on {key} within {timeout:.1f} s (is its driver running?)")
-            return self._latest[key]
+            msg, at = self._latest[key]
+            return msg, time.monotonic() - at
 
     def call(self, service: str, method: str, timeout: float = 30.0, **fields: Any) -> Any:
         req_cls, rep_cls = resolve(service, method)

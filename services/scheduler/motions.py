@@ -181,6 +181,9 @@ def play_open_loop(ctx: JobContext, t: Any, q: Any, what: str) -> dict[str, Any]
     return {"duration_s": res.duration_s}
 
 
+STALE_TENSION_S = 0.05  # five periods of the 100 Hz tension stream: older readings do not steer the winding
+
+
 def wind(ctx: JobContext, t: Any, q: Any, lo: float, hi: float, what: str, resume_key: str = "tau") -> dict[str, Any]:
     """Play a winding trajectory on the arm's servo stream with closed-loop tension control.
 
@@ -202,10 +205,10 @@ def wind(ctx: JobContext, t: Any, q: Any, lo: float, hi: float, what: str, resum
         ctx.clients.publish(servo_key, ServoTarget(q=[float(v) for v in qi], dq=[float(v) for v in dq]))
 
     def read() -> float | None:
-        msg = ctx.clients.latest(tension_key, TensionReading, timeout=1.0)
+        msg, age = ctx.clients.latest_with_age(tension_key, TensionReading, timeout=1.0)
         if str(getattr(msg.state, "value", msg.state)) == "broken":
             raise DeviceError(f"{what}: the wire broke (tension {msg.tension_n:.1f} N)")
-        return float(msg.tension_n)
+        return float(msg.tension_n) if age <= STALE_TENSION_S else None
 
     def checkpoint(tau: float) -> None:
         if tau - last_saved[0] >= 0.5:

@@ -9,7 +9,11 @@ max_scale]). Above ``hi`` the speed is cut at once (no integral wind-up), since 
 can break. The integral only runs inside the range (while slack it would wind up and overshoot on the
 way back). Playback is resumable: the loop reports tau so a paused winding continues where it stopped.
 
-The loop is written against three callables (send a joint target, read the latest tension, check for a
+A reading older than a few sensor periods does not count (the read callable returns None): then the
+speed is held at ``blind_scale`` until fresh readings arrive, since on a loaded machine a stalled stream
+let the nozzle run on a stale tension and overshoot the range.
+
+The loop is written against three callables (send a joint target, read the latest fresh tension, check for a
 pause/safety stop) so it runs against the bus in the scheduler and against a plain model in the tests.
 """
 
@@ -34,6 +38,7 @@ class TensionPI:
     ki: float = 1.0  # per unit of normalised error and second
     min_scale: float = 0.05
     max_scale: float = 1.5
+    blind_scale: float = 0.3  # at most this speed while the tension is not known (no fresh reading)
     target_frac: float = 0.5  # set point as a fraction of the range (0.4 was tried on the cell rig: 79 %
     # in range against 97 % at the middle, the geometric ripple then dips below ``lo``)
     integral: float = 0.0
@@ -46,14 +51,18 @@ class TensionPI:
             raise ValidationFailed(f"the set point must lie inside the range: 0 < target_frac < 1, got {self.target_frac}")
         if not 0 < self.min_scale <= 1 <= self.max_scale:
             raise ValidationFailed("speed scale limits must satisfy 0 < min_scale <= 1 <= max_scale")
+        if not 0 < self.blind_scale <= 1:
+            raise ValidationFailed(f"blind_scale must satisfy 0 < blind_scale <= 1, got {self.blind_scale}")
 
     @property
     def target(self) -> float:
         return self.lo + self.target_frac * (self.hi - self.lo)
 
     def update(self, tension: float | None, dt: float) -> float:
-        """New speed scale from a tension reading (None: no reading yet, keep the last scale)."""
+        """New speed scale from a tension reading. None (no fresh reading: a stalled sensor stream, a
+        delayed process) holds the nozzle back to ``blind_scale``: never wind fast without knowing the tension."""
         if tension is None or not np.isfinite(tension):
+            self.scale = max(self.min_scale, min(self.scale, self.blind_scale))
             return self.scale
         # normalise the error by the half-range so the gains do not depend on the wire's size
         half = 0.5 * (self.hi - self.lo)

@@ -97,3 +97,23 @@ def test_set_point_is_a_fraction_of_the_range_and_must_be_inside_it() -> None:
     for bad in (0.0, 1.0, -0.2):
         with pytest.raises(ValidationFailed, match="set point"):
             TensionPI(4.0, 8.0, target_frac=bad)
+
+
+def test_without_fresh_tension_readings_the_nozzle_is_held_back() -> None:
+    """A stalled tension stream (read returns None: no fresh reading) must not let the nozzle run on."""
+    clock, wire = FakeClock(), WireModel(brake=8.0, viscous=11.0)
+    ctl = TensionPI(16.5, 33.0)
+    t, q = trajectory(seconds=6.0)
+    stalled = (2.0, 3.0)
+
+    def read() -> float | None:
+        return None if stalled[0] <= clock.t < stalled[1] else wire.read()
+
+    res = play(t, q, ctl, wire.send, read, clock=clock, sleep=clock.sleep, rate_hz=125)
+    ticks = np.arange(len(res.scales)) / 125.0
+    during = np.array(res.scales)[(ticks >= stalled[0]) & (ticks < stalled[1])]
+    assert during.size > 100 and np.all(during <= ctl.blind_scale + 1e-12)
+    after = np.array(res.scales)[ticks >= stalled[1] + 1.0]
+    assert np.max(after) > ctl.blind_scale, "fresh readings give the speed back"
+    with pytest.raises(ValidationFailed, match="blind_scale"):
+        TensionPI(1.0, 2.0, blind_scale=0.0)
