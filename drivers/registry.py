@@ -43,6 +43,8 @@ BACKENDS: list[Backend] = [
     Backend("ft", "robotiq-ft", "drivers.ft.ft_robotiq:RobotiqFT",
             "robotiq-ft://dev/ttyUSB0[?slave=9&baud=19200&rate_hz=100]"),
     Backend("tension", "sim", "drivers.tension.tension_sim:SimTension", "sim://tension[?rate_hz=100]", True),
+    Backend("tension", "modbus-tension", "drivers.tension.tension_modbus:ModbusTension",
+            "modbus-tension://dev/ttyUSB1[?slave=1&baud=19200&register=0&resolution_n=0.001&m_per_count=0.0001]"),
     Backend("camera", "sim", "drivers.camera.camera_sim:SimCamera", "sim://camera/<left|right|depth>[?fps=15]", True),
     Backend("toolchanger", "sim", "drivers.toolchanger.toolchanger_sim:SimToolChanger", "sim://toolchanger", True),
     Backend("toolchanger", "can", "drivers.toolchanger.toolchanger_can:CanToolChanger",

@@ -47,7 +47,11 @@ class RobotiqFT(FTSensor):
                                           stopbits=1, timeout=min(self.timeout_s, 1.0), retries=1)
         if not self._client.connect():
             raise DeviceError(f"ft {self.address}: cannot open serial port {self.port}")
-        self._read_raw()  # the sensor must answer now, not at the first reading
+        try:
+            self._read_raw()  # the sensor must answer now, not at the first reading
+        except DeviceError:
+            self._close()  # pymodbus holds an exclusive lock on the port
+            raise
 
     def _close(self) -> None:
         if self._client is not None:
