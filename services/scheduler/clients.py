@@ -96,7 +96,7 @@ class Clients:
             msg, at = self._latest[key]
             return msg, time.monotonic() - at
 
-    def call(self, service: str, method: str, timeout: float = 30.0, **fields: Any) -> Any:
+    def call(self, service: str, method: str, /, timeout: float = 30.0, **fields: Any) -> Any:
         req_cls, rep_cls = resolve(service, method)
         try:
             req = req_cls(**fields)

@@ -166,7 +166,7 @@ class JobContext:
 
     # ------------------------------------------------------------------------------------------ services
 
-    def call(self, service: str, method: str, timeout: float = 30.0, **fields: Any) -> Any:
+    def call(self, service: str, method: str, /, timeout: float = 30.0, **fields: Any) -> Any:
         """Call ``method`` of ``service`` with the request built from ``fields``; returns the reply."""
         self.checkpoint()
         return self.clients.call(service, method, timeout=timeout, **fields)

@@ -118,3 +118,42 @@ def test_job_without_services_fails_clearly_at_its_first_step(sched: Scheduler) 
         assert job.steps[0].state == q.STEP_FAILED and job.steps[1].state == q.STEP_PENDING
     finally:
         sched.stop()
+
+
+def test_winding_lab_selects_poles_by_both_methods_through_the_rpc_fields(tmp_path) -> None:
+    """The select_poles step sends a request field named ``method`` (it once clashed with call()'s own)."""
+    import logging
+
+    import numpy as np
+
+    from services.planning.api import SelectPolesRequest
+    from services.planning.poles import Grid, select_poles_circling
+    from services.planning.service import PlanningService
+    from services.scheduler.jobs.winding_lab import PAPER_PATHS, WindingLabJob, WindingLabParams
+    from shared.cell import load_cell
+
+    svc = PlanningService(load_cell())
+    g = Grid.from_peg_grid(load_cell().peg_grid)
+    xy = []  # two turns round each pole of path 1, straight moves between them
+    for k in PAPER_PATHS[1]:
+        c = g.pole_xy(k)
+        xy += [c + 0.35 * g.pitch * np.array([np.cos(a), np.sin(a)]) for a in np.linspace(0, 4 * np.pi, 80)]
+    rows = np.c_[np.arange(len(xy)) * 0.04, np.array(xy)]
+    np.savez(tmp_path / "track.npz", rows=rows)
+    sent: list[dict] = []
+
+    class Ctx:
+        job_id, step_name, log = 1, "select_poles", logging.getLogger("test")
+        results = {"track": {"file": str(tmp_path / "track.npz")}}
+
+        def call(self, service, method, /, timeout=30.0, **fields):
+            assert (service, method) == ("planning", "select_poles")
+            sent.append(fields)
+            return svc.select_poles(SelectPolesRequest(**fields))
+
+    job = WindingLabJob.__new__(WindingLabJob)
+    job.params = WindingLabParams(path=1)
+    out = job.select_poles(Ctx())
+    assert {f["method"] for f in sent} == {"paper", "circling"}
+    assert out["method"] == "circling" and out["poles"] == PAPER_PATHS[1] == select_poles_circling(rows[:, 1:], g)
+    assert out["poles_paper"] == PAPER_PATHS[1]

@@ -125,7 +125,7 @@ def reply_dict(reply: Any) -> dict[str, Any]:
     return d
 
 
-def call(ctx: JobContext, service: str, method: str, timeout: float = 60.0, **fields: Any) -> Any:
+def call(ctx: JobContext, service: str, method: str, /, timeout: float = 60.0, **fields: Any) -> Any:
     """ctx.call with the step name in the log."""
     ctx.log.debug("job %d %s: %s.%s", ctx.job_id, ctx.step_name, service, method)
     return ctx.call(service, method, timeout=timeout, **fields)
