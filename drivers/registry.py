@@ -46,6 +46,8 @@ BACKENDS: list[Backend] = [
     Backend("tension", "modbus-tension", "drivers.tension.tension_modbus:ModbusTension",
             "modbus-tension://dev/ttyUSB1[?slave=1&baud=19200&register=0&resolution_n=0.001&m_per_count=0.0001]"),
     Backend("camera", "sim", "drivers.camera.camera_sim:SimCamera", "sim://camera/<left|right|depth>[?fps=15]", True),
+    Backend("camera", "opencv", "drivers.camera.camera_opencv:OpenCVCamera",
+            "opencv://<index>|dev/video0|/path/to/file.avi|rtsp/<host:port/path>[?width=&height=&fps=&name=&calib=&loop=1]"),
     Backend("toolchanger", "sim", "drivers.toolchanger.toolchanger_sim:SimToolChanger", "sim://toolchanger", True),
     Backend("toolchanger", "can", "drivers.toolchanger.toolchanger_can:CanToolChanger",
             "can://<interface>/<channel>?node=0x21 (e.g. can://virtual/cell0?node=0x21)"),
