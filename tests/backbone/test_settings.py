@@ -48,3 +48,18 @@ def test_environment_overrides_file(tmp_path, monkeypatch):
     monkeypatch.setenv("FLEXCELL_ZENOH__CONNECT", '["nonsense"]')
     with pytest.raises(ConfigError, match="zenoh.connect"):
         load_deployment(p)
+
+
+@pytest.mark.parametrize("path", ["deploy/sim.toml", "deploy/lab.toml"])
+def test_every_shipped_device_address_names_a_registered_backend(path):
+    """Addresses resolve to a backend of their kind and its options parse (no device is opened)."""
+    from drivers.registry import load_class, resolve
+
+    dep = load_deployment(path)
+    assert dep.devices
+    for name, address in dep.devices.items():
+        kind = name.split("_")[0]
+        backend, addr = resolve(address, kind)
+        cls = load_class(backend)
+        unknown = set(addr.options) - set(cls.options_spec)
+        assert not unknown, f"{path} devices.{name}: options {unknown} unknown to {backend.target}"
