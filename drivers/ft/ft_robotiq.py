@@ -7,7 +7,6 @@ naming the port.
 
 from __future__ import annotations
 
-import threading
 import time
 from typing import Any, ClassVar
 
@@ -17,6 +16,7 @@ from drivers.arm.base import positive_float
 from drivers.base import Option, parse_int
 from drivers.ft.base import FTFeatures, FTSensor
 from drivers.ft.robotiq_protocol import FORCE_REG, N_REGS, registers_to_wrench
+from drivers.modbus_link import ModbusSerialLink
 from shared.errors import ConfigError, DeviceError
 
 
@@ -34,42 +34,29 @@ class RobotiqFT(FTSensor):
         if not self.address.target:
             raise ConfigError(f"{self.address}: expected a serial device path, {self.address_form}")
         self.port = "/" + self.address.target.lstrip("/")
-        self._client: Any = None
-        self._io = threading.Lock()
+        self._link: ModbusSerialLink | None = None
 
     def _features(self) -> FTFeatures:
         return FTFeatures(rate_hz=self.options["rate_hz"], force_range_n=300.0, torque_range_nm=30.0)
 
     def _connect(self) -> None:
-        from pymodbus.client import ModbusSerialClient
-
-        self._client = ModbusSerialClient(self.port, baudrate=self.options["baud"], bytesize=8, parity="N",
-                                          stopbits=1, timeout=min(self.timeout_s, 1.0), retries=1)
-        if not self._client.connect():
-            raise DeviceError(f"ft {self.address}: cannot open serial port {self.port}")
+        self._link = ModbusSerialLink(f"ft {self.address}", self.port, self.options["baud"], self.options["slave"],
+                                      self.timeout_s)
+        self._link.open()
         try:
             self._read_raw()  # the sensor must answer now, not at the first reading
         except DeviceError:
-            self._close()  # pymodbus holds an exclusive lock on the port
+            self._close()
             raise
 
     def _close(self) -> None:
-        if self._client is not None:
-            self._client.close()
-            self._client = None
+        if self._link is not None:
+            self._link.close()
+            self._link = None
 
     def _between_samples(self) -> None:
         time.sleep(1.0 / self.features.rate_hz)
 
     def _read_raw(self) -> tuple[np.ndarray, float]:
-        from pymodbus.exceptions import ModbusException
-
-        with self._io:
-            try:
-                rr = self._client.read_input_registers(FORCE_REG, count=N_REGS, device_id=self.options["slave"])
-            except ModbusException as exc:
-                raise DeviceError(f"ft {self.address}: no Modbus answer from slave {self.options['slave']} "
-                                  f"on {self.port}: {exc}") from exc
-        if rr.isError() or len(getattr(rr, "registers", [])) != N_REGS:
-            raise DeviceError(f"ft {self.address}: Modbus error reply {rr}")
-        return registers_to_wrench(list(rr.registers)), time.monotonic()
+        assert self._link is not None
+        return registers_to_wrench(self._link.read_input_registers(FORCE_REG, N_REGS)), time.monotonic()

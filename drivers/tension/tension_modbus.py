@@ -10,12 +10,12 @@ naming the port and slave.
 
 from __future__ import annotations
 
-import threading
 import time
 from typing import Any, ClassVar
 
 from drivers.arm.base import positive_float
 from drivers.base import Option, parse_int
+from drivers.modbus_link import ModbusSerialLink
 from drivers.tension.base import TensionFeatures, TensionSensor
 from drivers.tension.modbus_protocol import N_REGS, decode
 from shared.errors import ConfigError, DeviceError
@@ -49,8 +49,7 @@ class ModbusTension(TensionSensor):
         if not 1 <= self.options["slave"] <= 247:
             raise ConfigError(f"{self.address}: option slave={self.options['slave']}: expected a Modbus slave id 1..247")
         self.port = "/" + self.address.target.lstrip("/")
-        self._client: Any = None
-        self._io = threading.Lock()
+        self._link: ModbusSerialLink | None = None
         self._broken = False
 
     def _features(self) -> TensionFeatures:
@@ -65,37 +64,24 @@ class ModbusTension(TensionSensor):
                                breaking_load_n=float(bl), default_range_n=(float(lo), float(hi)))
 
     def _connect(self) -> None:
-        from pymodbus.client import ModbusSerialClient
-
         self._broken = False
-        self._client = ModbusSerialClient(self.port, baudrate=self.options["baud"], bytesize=8, parity="N",
-                                          stopbits=1, timeout=min(self.timeout_s, 1.0), retries=1)
-        if not self._client.connect():
-            raise DeviceError(f"tension {self.address}: cannot open serial port {self.port}")
+        self._link = ModbusSerialLink(f"tension {self.address}", self.port, self.options["baud"],
+                                      self.options["slave"], self.timeout_s)
+        self._link.open()
         try:
             self._read_raw()  # the transmitter must answer now, not at the first reading
         except DeviceError:
-            self._close()  # pymodbus holds an exclusive lock on the port
+            self._close()
             raise
 
     def _close(self) -> None:
-        if self._client is not None:
-            self._client.close()
-            self._client = None
+        if self._link is not None:
+            self._link.close()
+            self._link = None
 
     def _read_raw(self) -> tuple[float, bool, float, float]:
-        from pymodbus.exceptions import ModbusException
-
-        slave = self.options["slave"]
-        with self._io:
-            try:
-                rr = self._client.read_input_registers(self.options["register"], count=N_REGS, device_id=slave)
-            except ModbusException as exc:
-                raise DeviceError(f"tension {self.address}: no Modbus answer from slave {slave} on {self.port}: "
-                                  f"{exc}") from exc
-        if rr.isError() or len(getattr(rr, "registers", [])) != N_REGS:
-            raise DeviceError(f"tension {self.address}: expected {N_REGS} input registers from "
-                              f"{self.options['register']}, got the reply {rr}")
-        t, broken, _overload, out = decode(list(rr.registers), self.options["resolution_n"], self.options["m_per_count"])
+        assert self._link is not None
+        regs = self._link.read_input_registers(self.options["register"], N_REGS)
+        t, broken, _overload, out = decode(regs, self.options["resolution_n"], self.options["m_per_count"])
         self._broken = self._broken or broken
         return t, self._broken, out, time.monotonic()

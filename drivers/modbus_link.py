@@ -1,0 +1,50 @@
+"""A Modbus RTU serial link for device backends: pymodbus (imported only here) with our errors.
+
+Backends of serial devices (the Robotiq FT 300, the tension transmitter) share the same link handling:
+open the port, poll a block of input registers, turn every Modbus failure into a DeviceError that names
+the device, port and slave, and release the port (pymodbus locks it exclusively) when the link closes.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+from shared.errors import DeviceError
+
+
+class ModbusSerialLink:
+    def __init__(self, what: str, port: str, baud: int, slave: int, timeout_s: float) -> None:
+        self.what, self.port, self.baud, self.slave, self.timeout_s = what, port, baud, slave, timeout_s
+        self._client: Any = None
+        self._io = threading.Lock()
+
+    def open(self) -> None:
+        from pymodbus.client import ModbusSerialClient
+
+        self._client = ModbusSerialClient(self.port, baudrate=self.baud, bytesize=8, parity="N", stopbits=1,
+                                          timeout=min(self.timeout_s, 1.0), retries=1)
+        if not self._client.connect():
+            self._client = None
+            raise DeviceError(f"{self.what}: cannot open serial port {self.port}")
+
+    def close(self) -> None:
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+
+    def read_input_registers(self, register: int, count: int) -> list[int]:
+        """``count`` input registers from ``register`` (function 04), or a DeviceError saying what came back."""
+        from pymodbus.exceptions import ModbusException
+
+        if self._client is None:
+            raise DeviceError(f"{self.what}: the serial link to {self.port} is not open")
+        with self._io:
+            try:
+                rr = self._client.read_input_registers(register, count=count, device_id=self.slave)
+            except ModbusException as exc:
+                raise DeviceError(f"{self.what}: no Modbus answer from slave {self.slave} on {self.port}: {exc}") from exc
+        if rr.isError() or len(getattr(rr, "registers", [])) != count:
+            raise DeviceError(f"{self.what}: expected {count} input registers from {register} of slave {self.slave}, "
+                              f"got the reply {rr}")
+        return list(rr.registers)
