@@ -48,3 +48,27 @@ class ModbusSerialLink:
             raise DeviceError(f"{self.what}: expected {count} input registers from {register} of slave {self.slave}, "
                               f"got the reply {rr}")
         return list(rr.registers)
+
+
+class ModbusBackend:
+    """Mixin for a Driver on a serial Modbus device (options ``baud`` and ``slave``, attribute ``port``):
+    connecting opens the link and reads once (the device must answer now, not at the first reading);
+    closing releases the port."""
+
+    port: str
+    _link: ModbusSerialLink | None = None
+
+    def _connect(self) -> None:
+        self._link = ModbusSerialLink(f"{self.kind} {self.address}", self.port, self.options["baud"],  # type: ignore[attr-defined]
+                                      self.options["slave"], self.timeout_s)  # type: ignore[attr-defined]
+        self._link.open()
+        try:
+            self._read_raw()  # type: ignore[attr-defined]
+        except DeviceError:
+            self._close()
+            raise
+
+    def _close(self) -> None:
+        if self._link is not None:
+            self._link.close()
+            self._link = None

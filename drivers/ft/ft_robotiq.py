@@ -16,11 +16,11 @@ from drivers.arm.base import positive_float
 from drivers.base import Option, parse_int
 from drivers.ft.base import FTFeatures, FTSensor
 from drivers.ft.robotiq_protocol import FORCE_REG, N_REGS, registers_to_wrench
-from drivers.modbus_link import ModbusSerialLink
-from shared.errors import ConfigError, DeviceError
+from drivers.modbus_link import ModbusBackend, ModbusSerialLink
+from shared.errors import ConfigError
 
 
-class RobotiqFT(FTSensor):
+class RobotiqFT(ModbusBackend, FTSensor):
     address_form = "robotiq-ft://dev/ttyUSB0[?slave=9&baud=19200&rate_hz=100]"
     options_spec: ClassVar[dict[str, Option]] = {
         **FTSensor.options_spec,
@@ -38,21 +38,6 @@ class RobotiqFT(FTSensor):
 
     def _features(self) -> FTFeatures:
         return FTFeatures(rate_hz=self.options["rate_hz"], force_range_n=300.0, torque_range_nm=30.0)
-
-    def _connect(self) -> None:
-        self._link = ModbusSerialLink(f"ft {self.address}", self.port, self.options["baud"], self.options["slave"],
-                                      self.timeout_s)
-        self._link.open()
-        try:
-            self._read_raw()  # the sensor must answer now, not at the first reading
-        except DeviceError:
-            self._close()
-            raise
-
-    def _close(self) -> None:
-        if self._link is not None:
-            self._link.close()
-            self._link = None
 
     def _between_samples(self) -> None:
         time.sleep(1.0 / self.features.rate_hz)

@@ -15,10 +15,10 @@ from typing import Any, ClassVar
 
 from drivers.arm.base import positive_float
 from drivers.base import Option, parse_int
-from drivers.modbus_link import ModbusSerialLink
+from drivers.modbus_link import ModbusBackend, ModbusSerialLink
 from drivers.tension.base import TensionFeatures, TensionSensor
 from drivers.tension.modbus_protocol import N_REGS, decode
-from shared.errors import ConfigError, DeviceError
+from shared.errors import ConfigError
 
 
 def _register(v: str) -> int:
@@ -28,7 +28,7 @@ def _register(v: str) -> int:
     return n
 
 
-class ModbusTension(TensionSensor):
+class ModbusTension(ModbusBackend, TensionSensor):
     address_form = ("modbus-tension://dev/ttyUSB1[?slave=1&baud=19200&register=0&resolution_n=0.001"
                     "&m_per_count=0.0001&max_n=100&breaking_load_n=<cell wire>&rate_hz=100]")
     options_spec: ClassVar[dict[str, Option]] = {
@@ -64,20 +64,8 @@ class ModbusTension(TensionSensor):
                                breaking_load_n=float(bl), default_range_n=(float(lo), float(hi)))
 
     def _connect(self) -> None:
-        self._broken = False
-        self._link = ModbusSerialLink(f"tension {self.address}", self.port, self.options["baud"],
-                                      self.options["slave"], self.timeout_s)
-        self._link.open()
-        try:
-            self._read_raw()  # the transmitter must answer now, not at the first reading
-        except DeviceError:
-            self._close()
-            raise
-
-    def _close(self) -> None:
-        if self._link is not None:
-            self._link.close()
-            self._link = None
+        self._broken = False  # a reconnect is how a re-threaded wire is acknowledged
+        super()._connect()
 
     def _read_raw(self) -> tuple[float, bool, float, float]:
         assert self._link is not None
