@@ -81,13 +81,16 @@ def execute(ctx: JobContext, plan_id: str, what: str, speed: float = 1.0,
 
 
 def move_to(ctx: JobContext, T: np.ndarray, what: str, *, tool: str | None = None, approach_m: float = 0.0,
-            speed: float = 1.0, timeout_s: float = 3.0) -> dict[str, Any]:
-    """Plan (RRT-Connect, then a straight approach of ``approach_m`` along the tool axis) and execute."""
+            speed: float = 1.0, timeout_s: float = 3.0, held: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+    """Plan (RRT-Connect, then a straight approach of ``approach_m`` along the tool axis) and execute.
+    ``held``: parts in the gripper as planning.HeldPrimitive fields (collision geometry in the flange frame)."""
     ctx.checkpoint()
     fields: dict[str, Any] = {"q_start": arm_q(ctx), "pose_goal": np.asarray(T, dtype=float),
                               "approach_m": approach_m, "timeout_s": timeout_s}
     if tool is not None:
         fields["tool"] = tool
+    if held:
+        fields["held"] = held
     tr = ctx.call("planning", "plan", timeout=60, **fields).trajectory
     out = execute(ctx, tr.plan_id, what, speed, q_end=np.asarray(tr.q)[-1])
     return {"planned_s": tr.planning_time_s, "motion_s": tr.duration_s, **out}

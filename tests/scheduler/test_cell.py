@@ -122,8 +122,9 @@ def test_safety_stop_mid_winding_pauses_and_resumes(rig) -> None:
 
 
 def test_the_robot_moves_the_frame_hub_to_stage_to_stator(rig) -> None:
-    """A short coil on the M3 frame with the robot handling the frame: vacuum gripper from the hub to the
-    stage, the nozzle winds it, the gripper puts the wound coil into stator slot 2 (ground truth checked)."""
+    """Two short coils on the M3 frame in a row, as a stator batch does, the robot handling the frame: vacuum
+    gripper from the hub to the stage, the nozzle winds it, the gripper puts the wound coil into stator slot
+    0, then 1 (ground truth checked; the neighbouring frames on the hub stay where they are)."""
     import numpy as np
 
     from drivers.api import GetGroundTruthRequest, GroundTruthReply
@@ -132,27 +133,28 @@ def test_the_robot_moves_the_frame_hub_to_stage_to_stator(rig) -> None:
     bus, _ = rig
     coil = {"height_mm": 16, "width_mm": 4, "depth_mm": 30, "turns": 12, "wire_diameter_mm": 1.0,
             "tension_min_n": 1.5, "tension_max_n": 12}
-    job_id = call(bus, "submit", api.SubmitRequest(kind="winding_industrial", params={
-        "frame": "M3", "coil": coil, "slot": 2, "stator_id": "robot-frames"})).job_ids[0]
-    job = wait_job(bus, job_id, {"done", "failed"}, 600)
-    assert job.state == "done", job.error
-    steps = {s.name: s.result for s in job.steps}
-    for step in ("place_on_stage", "place_in_stator"):
-        assert steps[step]["grasp_clearance_mm"] >= 5.0, steps[step]
-    assert steps["inspect"]["metrics"]["turns"] == 12, steps["inspect"]
-    gt = bus.call(keys.rpc(bus.cell, "sim", "get_ground_truth"), GetGroundTruthRequest(), GroundTruthReply, timeout=10)
-    cell = load_cell()
-    w = cell.winding
-    slot = stator_slot_poses(w.motors["M3"], w.stator_pose)[2]
-    body = np.asarray(gt.poses["coil_frame_M3"], dtype=float).reshape(4, 4)
+    w = load_cell().winding
     half = w.motors["M3"].coil_size
-    assert np.linalg.norm(body[:2, 3] - slot[:2, 3]) < 0.003, (body[:3, 3], slot[:3, 3])
-    assert abs(body[2, 3] - (slot[2, 3] + half[2])) < 0.003, "standing on the stator's top face"
-    others = {n: np.asarray(p, dtype=float).reshape(4, 4)[:3, 3] for n, p in gt.poses.items()
-              if n.startswith("coil_frame_") and n != "coil_frame_M3"}
-    for n, p in others.items():
-        assert np.linalg.norm(p[:2] - w.coil_slots[n.removeprefix("coil_frame_")][:2, 3]) < 0.002, \
-            f"{n} moved off its hub slot: the free cups took it along"
+    for slot in (0, 1):
+        job_id = call(bus, "submit", api.SubmitRequest(kind="winding_industrial", params={
+            "frame": "M3", "motor": "M3", "coil": coil, "slot": slot, "stator_id": "robot-frames"})).job_ids[0]
+        job = wait_job(bus, job_id, {"done", "failed"}, 600)
+        assert job.state == "done", job.error
+        steps = {s.name: s.result for s in job.steps}
+        for step in ("place_on_stage", "place_in_stator"):
+            assert steps[step]["grasp_clearance_mm"] >= 5.0, steps[step]
+        assert steps["inspect"]["metrics"]["turns"] == 12, steps["inspect"]
+        gt = bus.call(keys.rpc(bus.cell, "sim", "get_ground_truth"), GetGroundTruthRequest(), GroundTruthReply,
+                      timeout=10)
+        target = stator_slot_poses(w.motors["M3"], w.stator_pose)[slot]
+        body = np.asarray(gt.poses["coil_frame_M3"], dtype=float).reshape(4, 4)
+        assert np.linalg.norm(body[:2, 3] - target[:2, 3]) < 0.003, (slot, body[:3, 3], target[:3, 3])
+        assert abs(body[2, 3] - (target[2, 3] + half[2])) < 0.003, "standing on the stator's top face"
+        for n, p in gt.poses.items():
+            if n.startswith("coil_frame_") and n != "coil_frame_M3":
+                xy = np.asarray(p, dtype=float).reshape(4, 4)[:2, 3]
+                assert np.linalg.norm(xy - w.coil_slots[n.removeprefix("coil_frame_")][:2, 3]) < 0.002, \
+                    f"{n} moved off its hub slot: the free cups took it along"
 
 
 def test_teach_updates_the_model(rig) -> None:

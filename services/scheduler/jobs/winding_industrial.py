@@ -178,6 +178,18 @@ class WindingIndustrialJob(Job):
             tops.append(T)
         return tops
 
+    def _held_frame(self, world_T_tcp: np.ndarray, world_T_top: np.ndarray) -> dict[str, Any]:
+        """The frame in the gripper as planning collision geometry (flange frame). Its lowest 15 mm are left
+        out: the last straight millimetres of the put-down bring its bottom onto the destination."""
+        half = self._frame_half().copy()
+        body = world_T_top.copy()
+        body[:3, 3] -= body[:3, :3] @ [0.0, 0.0, half[2] - 0.0075]  # centre of the box without its lowest 15 mm
+        half[2] = max(half[2] - 0.0075, 0.002)
+        flange_T_tcp = self._cell().tools["vacuum_gripper"].flange_T_tcp
+        pose = flange_T_tcp @ np.linalg.inv(world_T_tcp) @ body
+        return {"name": f"coil_frame_{self.p.frame_name}", "shape": "box", "size": [float(v) for v in half],
+                "pose": pose}
+
     def _pick_place(self, ctx: JobContext, top_from: np.ndarray, top_to: np.ndarray, what: str,
                     neighbours_from: list[Footprint], neighbours_to: list[Footprint]) -> dict[str, Any]:
         """Pick the frame whose top is at ``top_from`` and put it down at ``top_to``, held by one cup on the
@@ -187,16 +199,20 @@ class WindingIndustrialJob(Job):
         grasp = choose_grasp(gripper, [(top_from, neighbours_from), (top_to, neighbours_to)])
         touch = tcp_at(top_from, grasp, gripper)
         touch[2, 3] -= 0.002
+        # from home: the tool changer leaves the arm over the rack, from where the nearest IK solution of the
+        # frame's pose is the arm reaching back over its shoulder (the carry then hit the stage)
+        motions.home(ctx)
         motions.move_to(ctx, touch, f"{what}: approach", approach_m=0.10)
         st = motions.vacuum(ctx, True, wait_s=0.5)
         if not st.part_held:
             raise DeviceError(f"{what}: suction holds nothing (vacuum level {st.vacuum_level:.2f})")
+        held = [self._held_frame(touch, top_from)]
         up = touch.copy()
         up[2, 3] += 0.12
-        motions.move_to(ctx, up, f"{what}: lift", speed=0.5)
+        motions.move_to(ctx, up, f"{what}: lift", speed=0.5, held=held)
         put = tcp_at(top_to, grasp, gripper)
         put[2, 3] += 0.001
-        motions.move_to(ctx, put, f"{what}: put down", approach_m=0.08, speed=0.5)
+        motions.move_to(ctx, put, f"{what}: put down", approach_m=0.08, speed=0.5, held=held)
         motions.vacuum(ctx, False, wait_s=0.3)
         away = put.copy()
         away[2, 3] += 0.10
