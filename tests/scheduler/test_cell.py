@@ -189,6 +189,9 @@ def test_changeover_the_operator_walks_in_and_swaps_the_stator(rig) -> None:
     assert job.state == "done", job.error
     steps = {s.name: s.result for s in job.steps}
     assert steps["swap_stator"]["previous"] == "M3" and steps["swap_stator"]["slots"] == 14
+    from services.scheduler.jobs.common import coil_for_motor
+
+    assert steps["new_program"]["turns"] == coil_for_motor("M1").turns, "the program winds the cell's wire"
     walk = 2 * 8.0 / 1.3  # about 8 m each way round the cell at the cell's walking speed (1.2 m/s)
     assert steps["swap_stator"]["operator_s"] >= 4.0 + walk, steps["swap_stator"]
     assert job.result["changeover_s"] >= steps["swap_stator"]["operator_s"], job.result
