@@ -114,7 +114,8 @@ def toolchanger_msg(s: ToolChangerStatus) -> ToolChangerState:
 
 def frame_msg(f: Frame) -> CameraFrame:
     return CameraFrame(camera=f.camera, encoding=f.encoding, data=f.data, K=np.asarray(f.K).reshape(9).tolist(),
-                       world_T_camera=np.asarray(f.world_T_camera).reshape(16).tolist(), frame_index=f.index)
+                       world_T_camera=np.asarray(f.world_T_camera).reshape(16).tolist(), frame_index=f.index,
+                       **({"stamp_ns": f.stamp_ns} if f.stamp_ns else {}))
 
 
 # ------------------------------------------------------------------------------------------- publishing

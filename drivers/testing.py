@@ -13,6 +13,7 @@ protective stop, watchdog, zeroing, tension range, frames with intrinsics, tool 
 
 from __future__ import annotations
 
+import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -314,10 +315,18 @@ def _camera(c: _Checker, cam, advance: Callable[[float], None]) -> None:
         a, b = cam.read().index, cam.read().index
         assert b == a + 1, f"frame index {a} -> {b}"
 
+    def capture_stamp() -> None:
+        t0 = time.time_ns()
+        fr = cam.read()
+        t1 = time.time_ns()
+        assert t0 <= fr.stamp_ns <= t1, (f"stamp_ns must be the capture time of the frame read in [{t0}, {t1}], "
+                                         f"got {fr.stamp_ns}")
+
     c.run("camera.rgb", rgb)
     c.run("camera.depth", depth)
     c.run("camera.rgbd", rgbd_pair)
     c.run("camera.index", index_increases)
+    c.run("camera.stamp", capture_stamp)
 
 
 # ----------------------------------------------------------------------------------------- toolchanger

@@ -252,7 +252,8 @@ class TensionReading(Message):
 
 
 class CameraFrame(Message):
-    """One camera image; ``data`` is HxWx3 uint8 RGB or HxW float32 depth in metres."""
+    """One camera image; ``data`` is HxWx3 uint8 RGB or HxW float32 depth in metres. ``stamp_ns`` is the
+    capture time (the wall clock just before the exposure or render), not the publishing time."""
 
     schema_name: ClassVar[str] = "flexcell.CameraFrame"
     camera: str

@@ -1,11 +1,18 @@
 """Cameras: RGB and depth frames with intrinsics (K) and extrinsics (world_T_camera, OpenCV frame).
 
 The base class checks every frame a backend returns (shape, dtype, finite depth in metres) and stamps a
-frame index, so consumers can rely on the layout whatever the backend. Backends implement ``_grab``.
+frame index and a capture stamp, so consumers can rely on the layout whatever the backend. Backends
+implement ``_grab``.
+
+``stamp_ns`` is the wall clock just before the backend was asked for the image, so the image shows the
+scene at or after that instant: a consumer that needs a view taken after some event (the arm stopped, an
+object was moved) compares stamps, which, unlike arrival times, do not depend on render and transport
+latency.
 """
 
 from __future__ import annotations
 
+import time
 from abc import abstractmethod
 from dataclasses import dataclass, field
 from typing import ClassVar
@@ -37,6 +44,7 @@ class Frame:
     world_T_camera: np.ndarray
     time_s: float
     index: int
+    stamp_ns: int = 0  # wall clock (ns) at or before the capture; 0: unknown
 
 
 class Camera(Driver):
@@ -54,13 +62,14 @@ class Camera(Driver):
             raise ValidationFailed(f"camera {f.name} has no depth stream")
         if not depth and not f.has_rgb:
             raise ValidationFailed(f"camera {f.name} has no RGB stream")
+        stamp = time.time_ns()
         img, K, T, t = self._grab(depth)
         want = (f.height, f.width) if depth else (f.height, f.width, 3)
         if img.shape != want or img.dtype != (np.float32 if depth else np.uint8):
             raise DeviceError(f"camera {f.name}: expected a {want} {'float32' if depth else 'uint8'} frame, "
                               f"got {img.shape} {img.dtype}")
         self._index += 1
-        return Frame(f.name, "depth32f" if depth else "rgb8", img, K, T, t, self._index)
+        return Frame(f.name, "depth32f" if depth else "rgb8", img, K, T, t, self._index, stamp)
 
     def read_rgbd(self) -> tuple[Frame, Frame]:
         """An RGB and a depth frame taken together (one exposure where the backend can; else two)."""
@@ -68,12 +77,14 @@ class Camera(Driver):
         f = self.features
         if not (f.has_rgb and f.has_depth):
             raise ValidationFailed(f"camera {f.name} does not give both RGB and depth")
+        stamp = time.time_ns()
         rgb, depth, K, T, t = self._grab_both()
         for img, want, dt in ((rgb, (f.height, f.width, 3), np.uint8), (depth, (f.height, f.width), np.float32)):
             if img.shape != want or img.dtype != dt:
                 raise DeviceError(f"camera {f.name}: expected a {want} {np.dtype(dt).name} frame, got {img.shape} {img.dtype}")
         self._index += 1
-        return (Frame(f.name, "rgb8", rgb, K, T, t, self._index), Frame(f.name, "depth32f", depth, K, T, t, self._index))
+        return (Frame(f.name, "rgb8", rgb, K, T, t, self._index, stamp),
+                Frame(f.name, "depth32f", depth, K, T, t, self._index, stamp))
 
     def _grab_both(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
         rgb, K, T, t = self._grab(False)

@@ -72,7 +72,6 @@ class VisionService:
                 log.warning("skipping unreadable model %s: %s", p, exc)
         self.lock = threading.Lock()
         self.latest: dict[tuple[str, str], CameraFrame] = {}
-        self.received: dict[tuple[str, str], float] = {}  # monotonic receive time of the latest frame
         self.subs: dict[tuple[str, str], list[Any]] = {}  # (camera, stream) -> [Subscription, last use]
         self.frame_timeout_s = float(options.get("frame_timeout_s", 3.0))
         self.idle_unsubscribe_s = float(options.get("idle_unsubscribe_s", 10.0))
@@ -167,7 +166,6 @@ class VisionService:
     def on_frame(self, stream: str, msg: CameraFrame) -> None:
         with self.lock:
             self.latest[(msg.camera, stream)] = msg
-            self.received[(msg.camera, stream)] = time.monotonic()
         if stream == "depth" and msg.camera == self.depth_name:
             self.on_depth(msg)
         elif stream == "rgb" and self.tracker is not None and msg.camera in self.stereo:
@@ -175,18 +173,25 @@ class VisionService:
 
     def frame(self, camera: str, stream: str = "rgb", after: float | None = None,
               timeout: float | None = None) -> CameraFrame:
-        """The latest frame of a camera stream received at or after monotonic time ``after`` (default:
-        now, i.e. a frame of the scene as it is when asked), subscribing on first use."""
+        """The latest frame of a camera stream captured at or after wall-clock time ``after`` (seconds since
+        the epoch; default: now, i.e. a view of the scene as it is when asked), subscribing on first use.
+
+        Frames are judged by their capture stamp, not by when they arrive: a frame rendered just before
+        the arm moved can arrive after the move, and a stereo pair with one such frame triangulates
+        nonsense. This needs the camera host's clock synchronised with this one (NTP/PTP)."""
         self.subscribe(camera, stream)
-        after = time.monotonic() if after is None else after
+        after_ns = time.time_ns() if after is None else int(after * 1e9)
         deadline = time.monotonic() + (self.frame_timeout_s if timeout is None else timeout)
         while True:
             with self.lock:
                 f = self.latest.get((camera, stream))
-                rx = self.received.get((camera, stream), -1.0)
-            if f is not None and rx >= after:
+            if f is not None and f.stamp_ns >= after_ns:
                 return f
             if time.monotonic() > deadline:
+                if f is not None:
+                    raise NotFound(f"expected a {stream} frame from camera {camera!r} captured after the request, the "
+                                   f"newest is stamped {(after_ns - f.stamp_ns) * 1e-9:.2f} s before it (camera stalled, "
+                                   "or its host's clock is behind this one's?)", camera=camera)
                 raise NotFound(f"expected a {stream} frame from camera {camera!r} on the bus, none received within "
                                f"{self.frame_timeout_s:.1f} s (is the camera driver running?)", camera=camera)
             time.sleep(0.005)
@@ -275,7 +280,7 @@ class VisionService:
         return self.pair_for(name)[0] if req.camera == default else req.camera
 
     def rig(self, pair: tuple[str, ...] | None = None) -> tuple[StereoRig, CameraFrame, CameraFrame]:
-        now = time.monotonic()
+        now = time.time()
         left, right = pair or self.stereo
         self.subscribe(right, "rgb")
         fl, fr = self.frame(left, after=now), self.frame(right, after=now)
@@ -320,7 +325,7 @@ class VisionService:
         camera = self.camera_for(req.name, req)
 
         class BusPlant:
-            """Moves through the configured RPC; each look uses a frame received ``servo_settle_s`` after
+            """Moves through the configured RPC; each look uses a frame captured ``servo_settle_s`` after
             the move finished (a frame rendered during the move must not be taken for the new view)."""
 
             def __init__(self) -> None:
@@ -333,7 +338,7 @@ class VisionService:
                 svc.bus.call(keys.rpc(svc.bus.cell, service, method),
                              api.MoveCameraRequest(camera=camera, c_T_target=_flat(c_T_target)), Ack,
                              timeout=float(svc.opts.get("servo_move_timeout_s", 30.0)))
-                self.after = time.monotonic() + svc.settle_s
+                self.after = time.time() + svc.settle_s
 
         K = np.asarray(self.frame(camera).K).reshape(3, 3)
         res = servo(BusPlant(), m, K, req.tol_mm * 1e-3, req.tol_deg, req.max_iter)
