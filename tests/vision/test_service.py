@@ -182,6 +182,35 @@ def test_safety_and_tracking_over_the_bus(service: Bus, fresh):
     assert np.percentile(d, 90) < 0.005
 
 
+class LaggingCameras(Cameras):
+    """Cameras whose frames arrive ``lag_s`` after their capture (a loaded render host, a slow link)."""
+
+    lag_s = 0.0
+
+    def frame(self, name: str, depth: bool = False, data: np.ndarray | None = None) -> CameraFrame:
+        f = super().frame(name, depth, data)
+        f.stamp_ns -= int(self.lag_s * 1e9)
+        return f
+
+
+def test_frames_are_taken_by_capture_stamp_not_arrival(service: Bus, fresh):
+    """A frame captured before a request must not serve it, however late it arrives: the eye-in-hand pair
+    once trained on a frame rendered just before the arm moved (it arrived after) and triangulated nonsense."""
+    bus, scene = service, fresh
+    states: list[SafetyState] = []
+    bus.subscribe(keys.safety(CELL), SafetyState, states.append)
+    assert wait_until(lambda: len(states) > 0, 10), "the vision service did not come up"
+    scene.set_rig_pose(view_pose("door"))
+    roi = list(roi_of_points(scene.camera("left"), top_corners(scene, "door"), 6))
+    with LaggingCameras(bus, scene) as cams:
+        cams.lag_s = 5.0  # every frame arriving now was captured 5 s ago: none shows the scene as it is
+        with pytest.raises(NotFound, match=r"captured after the request, the newest is stamped [12]\.\d+ s before it"):
+            call(bus, "train_object", api.TrainObjectRequest(name="door", roi=roi), api.TrainObjectReply)
+        cams.lag_s = 0.05  # ordinary latency: frames captured after the request come, and serve it
+        tr = call(bus, "train_object", api.TrainObjectRequest(name="door", roi=roi), api.TrainObjectReply)
+        assert tr.n_points > 300
+
+
 def test_servo_without_a_mover_is_unreachable(zcfg, tmp_path):
     with Bus.open(zcfg, cell=CELL, process="vision") as vbus, Bus.open(zcfg, cell=CELL, process="tester") as tbus:
         ctx = SimpleNamespace(bus=vbus, data_dir=tmp_path, log=logging.getLogger("t"), stop=threading.Event(),
