@@ -13,6 +13,7 @@ Service RPC request/reply models live in ``services/<name>/api.py`` and ``driver
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import json
 import time
@@ -96,7 +97,7 @@ def _default(obj: Any) -> Any:
     """msgpack fallback for what ``Message.encode`` hands over unconverted."""
     if isinstance(obj, np.ndarray):
         return _from_ndarray(obj)
-    if isinstance(obj, BaseModel):
+    if isinstance(obj, BaseModel) or (dataclasses.is_dataclass(obj) and not isinstance(obj, type)):
         return obj.__dict__
     if isinstance(obj, np.generic):
         return obj.item()

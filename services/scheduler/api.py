@@ -11,19 +11,8 @@ from typing import Any, ClassVar
 
 from pydantic import BaseModel, Field
 
-from services.scheduler.queue import JobRecord
+from services.scheduler.queue import JobRecord, StepRecord
 from shared.messages import Empty, Message
-
-
-class StepInfo(BaseModel):
-    index: int
-    name: str
-    state: str
-    attempts: int = 0
-    started_ns: int | None = None
-    finished_ns: int | None = None
-    result: dict[str, Any] = Field(default_factory=dict)
-    error: str | None = None
 
 
 class JobInfo(BaseModel):
@@ -43,7 +32,7 @@ class JobInfo(BaseModel):
     message: str = ""
     error: str | None = None
     result: dict[str, Any] = Field(default_factory=dict)
-    steps: list[StepInfo] = Field(default_factory=list)
+    steps: list[StepRecord] = Field(default_factory=list)
 
     @classmethod
     def from_record(cls, job: JobRecord, with_steps: bool = True) -> JobInfo:
