@@ -165,6 +165,9 @@ class ExecuteReply(Message):
     samples_sent: int
     final_error_rad: float | None = Field(default=None, description="max joint distance of the arm's last "
                                           "reported configuration from the plan's end")
+    stalls: int = Field(default=0, description="times the stream fell behind its schedule (the process was not "
+                        "run in time) and the rest of the trajectory was shifted later instead of sent in a burst")
+    max_lag_s: float = Field(default=0.0, description="the longest such delay")
 
 
 class ExecuteProgress(Message):

@@ -10,6 +10,7 @@ by id.
 from __future__ import annotations
 
 import itertools
+import logging
 import threading
 import time
 import uuid
@@ -32,6 +33,9 @@ from shared.errors import DeviceError, InCollision, NotFound, SafetyStop, Unreac
 from shared.messages import ArmState, SafetyState, ServoTarget
 
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])
+STALL_TOLERANCE_S = 0.02  # execute: later than this behind schedule, the rest of the trajectory is shifted
+
+log = logging.getLogger("flexcell.planning")
 
 
 def _serialized(fn):
@@ -287,19 +291,28 @@ class PlanningService:
                                    f"configuration")
         scale = req.speed_scale
         n = len(traj.t)
-        t_start = time.perf_counter()
-        sent = 0
+        t0 = t_start = time.perf_counter()
+        sent = stalls = 0
+        max_lag = 0.0
         last_report = -1.0
         self.stop_event.clear()
         for i in range(n):
             if self.stop_event.is_set() or self.safety_stop:
                 self._progress(req.plan_id, i / n, traj.t[i], "stopped")
-                return api.ExecuteReply(plan_id=req.plan_id, completed=False, duration_s=time.perf_counter() - t_start,
-                                        samples_sent=sent)
+                return api.ExecuteReply(plan_id=req.plan_id, completed=False, duration_s=time.perf_counter() - t0,
+                                        samples_sent=sent, stalls=stalls, max_lag_s=max_lag)
             target = t_start + traj.t[i] / scale
             delay = target - time.perf_counter()
             if delay > 0:
                 time.sleep(delay)
+            elif delay < -STALL_TOLERANCE_S:
+                # Behind schedule (this process was not run in time, e.g. on a loaded machine). Sending the
+                # missed samples in a burst is a jump the arm refuses, and every later target is then
+                # judged against the arm where it stopped: the rest of the motion is lost. Shift the
+                # remaining trajectory later instead, so the targets keep the trajectory's own spacing.
+                t_start -= delay
+                stalls += 1
+                max_lag = max(max_lag, -delay)
             self.send_servo(ServoTarget(q=traj.q[i].tolist(), dq=(traj.qd[i] * scale).tolist()))
             sent += 1
             frac = (i + 1) / n
@@ -322,8 +335,11 @@ class PlanningService:
         done = err is not None and err <= self.goal_tol_rad
         if not done:
             self._progress(req.plan_id, 1.0, traj.duration, "stopped")
-        return api.ExecuteReply(plan_id=req.plan_id, completed=done, duration_s=time.perf_counter() - t_start,
-                                samples_sent=sent, final_error_rad=err)
+        if stalls:
+            log.info("execute %s: fell behind schedule %d times (longest %.0f ms); shifted the rest of the "
+                     "trajectory", req.plan_id, stalls, max_lag * 1e3)
+        return api.ExecuteReply(plan_id=req.plan_id, completed=done, duration_s=time.perf_counter() - t0,
+                                samples_sent=sent, final_error_rad=err, stalls=stalls, max_lag_s=max_lag)
 
     def _progress(self, pid: str, frac: float, t: float, state: str) -> None:
         if self.publish_progress is not None:

@@ -2,7 +2,9 @@
 
 Every helper calls ``ctx.checkpoint()`` first (a pause, cancel or safety stop takes effect between
 motions) and turns an execution that stopped early into a pause when a safety stop is active, or a
-DeviceError naming the motion otherwise.
+DeviceError naming the motion otherwise. A planned motion the arm did not finish outside a safety stop
+(its driver refused targets that came late on a loaded machine, the watchdog stopped it) is planned again
+from where the arm stopped, up to ``REPLANS`` times, before the step fails.
 """
 
 from __future__ import annotations
@@ -17,6 +19,11 @@ from shared.errors import DeviceError, SafetyStop
 from shared.messages import ArmState, keys
 
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z pointing down, x along world x
+REPLANS = 2
+
+
+class MotionIncomplete(DeviceError):
+    """The arm did not reach the end of a motion and no safety stop explains it."""
 
 
 def arm_state(ctx: JobContext, timeout: float = 3.0) -> ArmState:
@@ -74,7 +81,7 @@ def execute(ctx: JobContext, plan_id: str, what: str, speed: float = 1.0,
             if st.safety_mode != "normal":
                 raise SafetyStop(f"{what}: the arm stopped ({st.safety_mode.replace('_', ' ')})")
             if time.monotonic() > deadline:
-                raise DeviceError(f"{what}: the arm is {err:.3f} rad from the end of the motion after it was sent "
+                raise MotionIncomplete(f"{what}: the arm is {err:.3f} rad from the end of the motion after it was sent "
                                   f"({rep.samples_sent} samples, planning: completed={rep.completed})")
             time.sleep(0.05)
     return {"duration_s": rep.duration_s}
@@ -91,15 +98,36 @@ def move_to(ctx: JobContext, T: np.ndarray, what: str, *, tool: str | None = Non
         fields["tool"] = tool
     if held:
         fields["held"] = held
-    tr = ctx.call("planning", "plan", timeout=60, **fields).trajectory
-    out = execute(ctx, tr.plan_id, what, speed, q_end=np.asarray(tr.q)[-1])
-    return {"planned_s": tr.planning_time_s, "motion_s": tr.duration_s, **out}
+    return _plan_and_execute(ctx, fields, what, speed)
+
+
+def _wait_still(ctx: JobContext, timeout_s: float = 2.0, tol_rad_s: float = 0.01) -> None:
+    deadline = time.monotonic() + timeout_s
+    while max(abs(v) for v in arm_state(ctx).dq[:6]) > tol_rad_s and time.monotonic() < deadline:
+        time.sleep(0.02)
+
+
+def _plan_and_execute(ctx: JobContext, fields: dict[str, Any], what: str, speed: float) -> dict[str, Any]:
+    for attempt in range(REPLANS + 1):
+        if attempt:
+            _wait_still(ctx)
+            fields["q_start"] = arm_q(ctx)
+        tr = ctx.call("planning", "plan", timeout=60, **fields).trajectory
+        try:
+            out = execute(ctx, tr.plan_id, what, speed, q_end=np.asarray(tr.q)[-1])
+        except MotionIncomplete as exc:
+            if attempt == REPLANS:
+                raise
+            ctx.log.warning("%s; planning again from where the arm stopped (%d of %d)", exc, attempt + 1, REPLANS)
+            continue
+        return {"planned_s": tr.planning_time_s, "motion_s": tr.duration_s, **out,
+                **({"replans": attempt} if attempt else {})}
+    raise AssertionError("unreachable")
 
 
 def move_joints(ctx: JobContext, q: Any, what: str, speed: float = 1.0) -> dict[str, Any]:
     ctx.checkpoint()
-    tr = ctx.call("planning", "plan", timeout=60, q_start=arm_q(ctx), q_goal=[float(v) for v in q]).trajectory
-    return {"motion_s": tr.duration_s, **execute(ctx, tr.plan_id, what, speed, q_end=np.asarray(tr.q)[-1])}
+    return _plan_and_execute(ctx, {"q_start": arm_q(ctx), "q_goal": [float(v) for v in q]}, what, speed)
 
 
 def home(ctx: JobContext, tol_rad: float = 0.02) -> dict[str, Any]:

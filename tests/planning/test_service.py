@@ -190,3 +190,30 @@ def test_held_part_is_checked(svc, cell):
     bar = api.HeldPrimitive(name="bar", shape="cylinder", size=[0.02, 0.15], pose=bar_pose)
     with pytest.raises(InCollision):
         svc.plan(api.PlanRequest(q_start=q0.tolist(), pose_goal=goal, tool="vacuum_gripper", held=[bar]))
+
+
+def test_execute_after_a_stall_keeps_the_trajectory_spacing(cell):
+    """A sender descheduled for 150 ms must not send the samples it missed in a burst: the arm refuses
+    them as a jump (and then every later target), and the motion is lost (seen in the full demo)."""
+    import time
+
+    sends: list[float] = []
+
+    def arm(target):
+        sends.append(time.perf_counter())
+        if len(sends) == 20:
+            time.sleep(0.15)  # the process is not run for 150 ms
+        s.on_arm_state(ArmState(joint_names=[], q=target.q, dq=[0] * 6, tau=[0] * 6, tcp_pose=[0] * 7))
+
+    s = PlanningService(cell, send_servo=arm)
+    s.settle_s = 0.3
+    q0 = cell.home_q
+    r = s.plan(api.PlanRequest(q_start=q0.tolist(), q_goal=(q0 + [0.4, 0, 0, 0, 0, 0.4]).tolist()))
+    s.on_arm_state(ArmState(joint_names=[], q=q0.tolist(), dq=[0] * 6, tau=[0] * 6, tcp_pose=[0] * 7))
+    rep = s.execute(api.ExecuteRequest(plan_id=r.trajectory.plan_id))
+    assert rep.completed and rep.samples_sent == len(r.trajectory.t)
+    assert rep.stalls >= 1 and rep.max_lag_s >= 0.14
+    gaps = np.diff(sends)
+    burst = max(len(run) for run in "".join("b" if g < 0.002 else " " for g in gaps).split(" "))
+    assert burst < 4, f"{burst} samples sent back to back after the stall"
+    assert rep.duration_s >= r.trajectory.duration_s + 0.14  # the rest of the motion came later, not faster
