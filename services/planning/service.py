@@ -313,7 +313,11 @@ class PlanningService:
                 t_start -= delay
                 stalls += 1
                 max_lag = max(max_lag, -delay)
-            self.send_servo(ServoTarget(q=traj.q[i].tolist(), dq=(traj.qd[i] * scale).tolist()))
+            # stamped with the time the target is for: a target sent a few ms late right before an
+            # on-time one must not look to the arm like a step taken in those few ms
+            late_s = max(0.0, time.perf_counter() - (t_start + traj.t[i] / scale))
+            self.send_servo(ServoTarget(q=traj.q[i].tolist(), dq=(traj.qd[i] * scale).tolist(),
+                                        stamp_ns=time.time_ns() - int(late_s * 1e9)))
             sent += 1
             frac = (i + 1) / n
             if frac - last_report >= 0.1 or i == n - 1:

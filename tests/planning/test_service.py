@@ -198,9 +198,11 @@ def test_execute_after_a_stall_keeps_the_trajectory_spacing(cell):
     import time
 
     sends: list[float] = []
+    stamps: list[int] = []
 
     def arm(target):
         sends.append(time.perf_counter())
+        stamps.append(target.stamp_ns)
         if len(sends) == 20:
             time.sleep(0.15)  # the process is not run for 150 ms
         s.on_arm_state(ArmState(joint_names=[], q=target.q, dq=[0] * 6, tau=[0] * 6, tcp_pose=[0] * 7))
@@ -216,4 +218,6 @@ def test_execute_after_a_stall_keeps_the_trajectory_spacing(cell):
     gaps = np.diff(sends)
     burst = max(len(run) for run in "".join("b" if g < 0.002 else " " for g in gaps).split(" "))
     assert burst < 4, f"{burst} samples sent back to back after the stall"
+    # the stamps say when each target is for: never closer than the trajectory's spacing (8 ms), less jitter
+    assert np.diff(stamps).min() * 1e-9 > 0.5 * np.diff(r.trajectory.t).min()
     assert rep.duration_s >= r.trajectory.duration_s + 0.14  # the rest of the motion came later, not faster
