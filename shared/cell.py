@@ -218,9 +218,25 @@ class WireSpec:
     diameter_mm: float
     brake_tension_n: float
     viscous_n_s_per_m: float
-    compliance_n_per_m: float
+    compliance_n_per_m: float  # the dancer's spring, over its travel
     breaking_load_n: float
     default_range_n: tuple[float, float]
+    dancer_travel_m: float = 0.08  # beyond it the wire itself stretches
+    wire_stiffness_n_per_m: float = 10000.0  # EA/L of the free span (0.5 mm copper over ~2 m)
+
+    def tension_at(self, stretch_m: float) -> float:
+        """Tension for a stretch ``stretch_m`` of the span between the spool and the nozzle."""
+        x = max(stretch_m, 0.0)
+        if x <= self.dancer_travel_m:
+            return self.compliance_n_per_m * x
+        return self.compliance_n_per_m * self.dancer_travel_m + self.wire_stiffness_n_per_m * (x - self.dancer_travel_m)
+
+    def stiffness_at(self, stretch_m: float) -> tuple[float, float]:
+        """(k, T0): tension = T0 + k * stretch in the regime ``stretch_m`` is in (dancer, or wire)."""
+        if stretch_m <= self.dancer_travel_m:
+            return self.compliance_n_per_m, 0.0
+        k = self.wire_stiffness_n_per_m
+        return k, (self.compliance_n_per_m - k) * self.dancer_travel_m
 
 
 @dataclass(frozen=True, eq=False)
@@ -532,6 +548,8 @@ def parse_cell(data: dict[str, Any], source: str = "<cell>") -> Cell:
         compliance_n_per_m=rd.num(wire_t, "compliance_n_per_m", "wire", positive=True),
         breaking_load_n=rd.num(wire_t, "breaking_load_n", "wire", positive=True),
         default_range_n=(float(wr[0]), float(wr[1])),
+        dancer_travel_m=rd.num(wire_t, "dancer_travel_m", "wire", positive=True, default=0.08),
+        wire_stiffness_n_per_m=rd.num(wire_t, "wire_stiffness_n_per_m", "wire", positive=True, default=10000.0),
     )
     if not 0 <= wr[0] < wr[1] < wire.breaking_load_n:
         raise rd.fail("wire.default_range_n", f"0 <= low < high < breaking_load_n ({wire.breaking_load_n})", list(wr))

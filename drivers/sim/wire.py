@@ -9,8 +9,9 @@ plane of the winding (xy), is:
   stage) to the nozzle tip. Path length ``L = sum(fixed segments) + sum(r_i * |wrapped angle_i|)
   + tangent length from the last post to the nozzle``. A post is picked up when the free segment crosses
   it below its top; it is dropped again when the wrapped angle returns through zero (unwinding).
-* The wire is fed from the spool through the nozzle. Between spool and nozzle a dancer/wire compliance
-  ``k`` stores extension ``x = L - l`` where ``l`` is the length paid out. Tension ``T = k * max(x, 0)``.
+* The wire is fed from the spool through the nozzle. Between spool and nozzle a dancer stores extension
+  ``x = L - l`` where ``l`` is the length paid out: tension ``T = k * max(x, 0)`` over the dancer's
+  travel, and beyond it the much stiffer wire itself stretches (``wire_stiffness_n_per_m``).
   The spool brake slips when ``T`` exceeds the brake tension; then it pays out at
   ``dl/dt = (T - T_brake) / c`` (``c``: viscous drag of spool and guides). So pulling the nozzle away at
   speed ``v`` settles at ``T = T_brake + c * v``; moving back makes the wire slack.
@@ -175,15 +176,15 @@ class Wire:
         nozzle = np.asarray(nozzle, dtype=float)
         self._update_wraps(nozzle)
         path = self._path_length(nozzle)
-        k, c = self.spec.compliance_n_per_m, self.spec.viscous_n_s_per_m
-        # integrate the spool pay-out implicitly: l' = (k (L - l) - Tb) / c  when slipping
+        spec, c = self.spec, self.spec.viscous_n_s_per_m
         x = path - self.paid_out
-        T = k * max(x, 0.0)
-        if T > self.spec.brake_tension_n and not self.brake_locked:
-            # implicit Euler on l: l+ = l + dt (k (L - l+) - Tb) / c
-            self.paid_out = (self.paid_out + dt * (k * path - self.spec.brake_tension_n) / c) / (1.0 + dt * k / c)
-            x = path - self.paid_out
-            T = k * max(x, 0.0)
+        T = spec.tension_at(x)
+        if T > spec.brake_tension_n and not self.brake_locked:
+            # implicit Euler on the pay-out l, in the stiffness regime of the current stretch:
+            # l+ = l + dt (T0 + k (L - l+) - Tb) / c
+            k, T0 = spec.stiffness_at(x)
+            self.paid_out = (self.paid_out + dt * (T0 + k * path - spec.brake_tension_n) / c) / (1.0 + dt * k / c)
+            T = spec.tension_at(path - self.paid_out)
         self.tension = T
         self.max_tension = max(self.max_tension, T)
         self._last_path = path

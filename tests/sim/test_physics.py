@@ -124,7 +124,7 @@ def test_tension_rises_when_nozzle_pulls_and_wire_breaks(rig) -> None:
     slow_max = w.wire.max_tension
     brake = w.cell.wire.brake_tension_n
     assert brake < slow_max < w.cell.wire.breaking_load_n
-    w.advance(1.0)
+    w.advance(10.0 * w.cell.wire.viscous_n_s_per_m / w.cell.wire.compliance_n_per_m)  # 10 time constants c/k
     assert rig.tension.read().tension_n <= brake + 0.01  # brake holds the settled wire at <= brake tension
     T[:3, 3] += [0.0, 0.0, -0.05]  # move back: the wire goes slack
     go_linear(w, rig.arm, T, 1.0, kin=rig.kin)

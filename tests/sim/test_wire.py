@@ -37,15 +37,28 @@ def test_steady_pull_settles_at_brake_plus_viscous(wire: Wire) -> None:
     for v in (0.05, 0.15):
         wire.rethread()
         wire.clamp(np.zeros(3), np.zeros(3))
-        _pull(wire, np.zeros(3), np.array([v, 0, 0]), 1.0)
+        _pull(wire, np.zeros(3), np.array([v, 0, 0]), 10.0 * s.viscous_n_s_per_m / s.compliance_n_per_m)  # 10 c/k
         assert wire.tension == pytest.approx(s.brake_tension_n + s.viscous_n_s_per_m * v, rel=0.02)
 
 
 def test_moving_back_goes_slack(wire: Wire) -> None:
     wire.clamp(np.zeros(3), np.zeros(3))
     p = _pull(wire, np.zeros(3), np.array([0.1, 0, 0]), 0.5)
-    _pull(wire, p, np.array([-0.1, 0, 0]), 0.2)
+    stretch = wire.tension / wire.spec.compliance_n_per_m  # what the dancer holds
+    _pull(wire, p, np.array([-0.1, 0, 0]), 0.05 + stretch / 0.1)  # moving back by more than that
     assert wire.tension == 0.0 and wire.state == "slack"
+
+
+def test_past_the_dancers_travel_the_wire_itself_stretches(wire: Wire) -> None:
+    """A jammed spool: the dancer takes up its travel softly, then the stiff wire breaks within mm."""
+    s = wire.spec
+    wire.clamp(np.zeros(3), np.zeros(3))
+    wire.brake_locked = True
+    p = _pull(wire, np.zeros(3), np.array([0.05, 0, 0]), 0.9 * s.dancer_travel_m / 0.05)
+    assert wire.tension == pytest.approx(s.compliance_n_per_m * 0.9 * s.dancer_travel_m, rel=0.01)
+    extra = (s.breaking_load_n - s.compliance_n_per_m * s.dancer_travel_m) / s.wire_stiffness_n_per_m
+    _pull(wire, p, np.array([0.05, 0, 0]), (0.1 * s.dancer_travel_m + extra + 0.001) / 0.05)
+    assert wire.broken and wire.max_tension > s.breaking_load_n
 
 
 def test_states_follow_the_range(wire: Wire) -> None:
