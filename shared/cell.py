@@ -221,7 +221,7 @@ class WireSpec:
     compliance_n_per_m: float  # the dancer's spring, over its travel
     breaking_load_n: float
     default_range_n: tuple[float, float]
-    dancer_travel_m: float = 0.08  # beyond it the wire itself stretches
+    dancer_travel_m: float = 0.16  # beyond it the wire itself stretches
     wire_stiffness_n_per_m: float = 10000.0  # EA/L of the free span (0.5 mm copper over ~2 m)
 
     def tension_at(self, stretch_m: float) -> float:
@@ -548,7 +548,7 @@ def parse_cell(data: dict[str, Any], source: str = "<cell>") -> Cell:
         compliance_n_per_m=rd.num(wire_t, "compliance_n_per_m", "wire", positive=True),
         breaking_load_n=rd.num(wire_t, "breaking_load_n", "wire", positive=True),
         default_range_n=(float(wr[0]), float(wr[1])),
-        dancer_travel_m=rd.num(wire_t, "dancer_travel_m", "wire", positive=True, default=0.08),
+        dancer_travel_m=rd.num(wire_t, "dancer_travel_m", "wire", positive=True, default=0.16),
         wire_stiffness_n_per_m=rd.num(wire_t, "wire_stiffness_n_per_m", "wire", positive=True, default=10000.0),
     )
     if not 0 <= wr[0] < wr[1] < wire.breaking_load_n:

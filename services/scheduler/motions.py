@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from services.scheduler.context import JobContext
-from shared.errors import DeviceError, SafetyStop
+from shared.errors import DeviceError, InCollision, SafetyStop
 from shared.messages import ArmState, keys
 
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z pointing down, x along world x
@@ -112,7 +112,7 @@ def _plan_and_execute(ctx: JobContext, fields: dict[str, Any], what: str, speed:
         if attempt:
             _wait_still(ctx)
             fields["q_start"] = arm_q(ctx)
-        tr = ctx.call("planning", "plan", timeout=60, **fields).trajectory
+        tr = _plan(ctx, fields, what)
         try:
             out = execute(ctx, tr.plan_id, what, speed, q_end=np.asarray(tr.q)[-1])
         except MotionIncomplete as exc:
@@ -123,6 +123,45 @@ def _plan_and_execute(ctx: JobContext, fields: dict[str, Any], what: str, speed:
         return {"planned_s": tr.planning_time_s, "motion_s": tr.duration_s, **out,
                 **({"replans": attempt} if attempt else {})}
     raise AssertionError("unreachable")
+
+
+def _plan(ctx: JobContext, fields: dict[str, Any], what: str) -> Any:
+    """planning.plan; a start with the mounted tool inside an obstacle (a failed winding left the nozzle
+    among the pegs or in the coil's window) is first left straight up, once."""
+    try:
+        return ctx.call("planning", "plan", timeout=60, **fields).trajectory
+    except InCollision as exc:
+        contacts = exc.details.get("contacts") or []
+        if "start configuration" not in str(exc) or not contacts or \
+                not all(any(str(side).startswith("attached:") for side in pair) for pair in contacts):
+            raise
+        ctx.log.warning("%s: %s; lifting the tool straight up out of it first", what, exc)
+        lift_straight_up(ctx, f"{what}: tool out of {sorted({str(b) for _, b in contacts})}")
+        fields["q_start"] = arm_q(ctx)
+        return ctx.call("planning", "plan", timeout=60, **fields).trajectory
+
+
+def lift_straight_up(ctx: JobContext, what: str, dz: float = 0.10, speed: float = 0.03) -> dict[str, Any]:
+    """Move the flange (so every point of the tool) straight up by ``dz`` on the servo stream, orientation
+    kept: the way out of the peg field or a coil's window for a tool that points down into it."""
+    from services.planning.ik_ur import UrAnalyticIK
+    from services.planning.kinematics import Kinematics
+    from shared.cell import load_cell
+
+    cell = load_cell()
+    kin = Kinematics(world_T_base=cell.robot_base)
+    ik = UrAnalyticIK(kin)
+    qs = [np.asarray(arm_q(ctx), dtype=float)]
+    F0 = kin.fk_world(qs[0])
+    n = max(2, int(np.ceil(dz / 0.005)))
+    for s in np.linspace(0.0, 1.0, n + 1)[1:]:
+        F = F0.copy()
+        F[2, 3] += dz * s
+        q = ik.solve_world(F, qs[-1], np.eye(4))
+        if np.max(np.abs(q - qs[-1])) > 0.2:
+            raise DeviceError(f"{what}: lifting straight up needs a joint jump of {np.max(np.abs(q - qs[-1])):.2f} rad")
+        qs.append(q)
+    return play_open_loop(ctx, np.linspace(0.0, dz / speed, n + 1), np.array(qs), what)
 
 
 def move_joints(ctx: JobContext, q: Any, what: str, speed: float = 1.0) -> dict[str, Any]:

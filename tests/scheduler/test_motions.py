@@ -31,8 +31,11 @@ class Arm:
             self.q = np.asarray(target.q, float)
         svc.on_arm_state(self.state())
 
+    tool: str | None = None
+
     def state(self) -> ArmState:
-        return ArmState(joint_names=[], q=self.q.tolist(), dq=[0.0] * 6, tau=[0.0] * 6, tcp_pose=[0.0] * 7)
+        return ArmState(joint_names=[], q=self.q.tolist(), dq=[0.0] * 6, tau=[0.0] * 6, tcp_pose=[0.0] * 7,
+                        tool=self.tool)
 
 
 class Ctx:
@@ -55,6 +58,9 @@ class Ctx:
 
     def latest(self, key, type_, timeout=3.0):
         return self.arm.state()
+
+    def publish(self, key, msg) -> None:  # the scheduler's own servo stream (play_open_loop)
+        self.arm.servo(msg)
 
     def call(self, service, method, /, timeout=30.0, **fields):
         assert service == "planning"
@@ -106,3 +112,40 @@ def test_a_safety_stop_is_not_planned_around(rig) -> None:
     svc.on_safety(SafetyState(stop=True, zone_clear=False))
     with pytest.raises(SafetyStop):
         motions.move_joints(ctx, cell.home_q + [0.3, 0, 0, 0, 0, 0], "test motion")
+
+
+def test_a_tool_left_among_the_pegs_is_lifted_out_before_planning(rig) -> None:
+    """A failed lab winding leaves the nozzle between the pegs: the next job's first motion must not fail
+    on 'start configuration is in collision' (every later job of the demo did)."""
+    from services.planning.ik_ur import UrAnalyticIK
+    from services.planning.kinematics import Kinematics
+    from services.scheduler.motions import TOOL_DOWN
+    from shared.errors import InCollision
+
+    cell, arm, ctx = rig
+    g = cell.peg_grid
+    tip = np.eye(4)
+    tip[:3, :3] = TOOL_DOWN
+    tip[:3, 3] = [*(0.5 * (g.pole_xy(13) + g.pole_xy(14))), g.plane_z - 0.3 * g.peg_height]
+    kin = Kinematics(world_T_base=cell.robot_base)
+    arm.q = UrAnalyticIK(kin).solve_world(tip, cell.home_q, cell.tools["winding_nozzle"].flange_T_tcp)
+    arm.tool = "winding_nozzle"
+    svc.on_arm_state(arm.state())
+    with pytest.raises(InCollision, match="start configuration"):
+        svc.plan(api.PlanRequest(q_start=arm.q.tolist(), q_goal=cell.home_q.tolist()))
+    z0 = kin.fk_world(arm.q)[2, 3]
+    lifted: list[float] = []
+    orig = motions.lift_straight_up
+
+    def spy(ctx, what, **kw):
+        out = orig(ctx, what, **kw)
+        lifted.append(kin.fk_world(arm.q)[2, 3] - z0)
+        return out
+
+    motions.lift_straight_up = spy
+    try:
+        motions.home(ctx)
+    finally:
+        motions.lift_straight_up = orig
+    assert lifted and lifted[0] > 0.09, "the tool went straight up out of the peg field first"
+    assert np.abs(arm.q - cell.home_q).max() < 1e-6

@@ -129,9 +129,9 @@ def test_tension_rises_when_nozzle_pulls_and_wire_breaks(rig) -> None:
     T[:3, 3] += [0.0, 0.0, -0.05]  # move back: the wire goes slack
     go_linear(w, rig.arm, T, 1.0, kin=rig.kin)
     assert rig.tension.read().state == "slack"
-    w.wire.brake_locked = True  # a jammed spool: pulling now stretches the wire (and dancer) until it breaks
-    T[:3, 3] += [0.0, 0.0, 0.15]
-    go_linear(w, rig.arm, T, 1.5, kin=rig.kin)
+    w.wire.brake_locked = True  # a jammed spool: pulling takes up the dancer's travel, then the wire breaks
+    T[:3, 3] += [0.0, 0.0, w.cell.wire.dancer_travel_m + 0.08]
+    go_linear(w, rig.arm, T, 2.0, kin=rig.kin)
     r = rig.tension.read()
     assert r.state == "broken" and w.wire.max_tension > w.cell.wire.breaking_load_n
 
