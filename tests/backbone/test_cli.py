@@ -24,9 +24,10 @@ def test_echo_prints_decoded_json_lines(dep, zcfg):
     p = subprocess.Popen([sys.executable, "-m", "shared.cli.main", "echo", "flexcell/cli/**", "--deploy", str(dep),
                           "--json", "-n", "2", "--timeout", "20"], cwd=REPO, stdout=subprocess.PIPE, text=True)
     with Bus.open(zcfg, cell="cli", process="pub") as bus:
-        import time
+        from shared.testing_bus import wait_until
 
-        time.sleep(1.5)
+        # the echo process subscribes once it has started (seconds on a loaded machine)
+        assert wait_until(lambda: bus.has_subscribers(keys.wrench("cli")), 30), "flexcell echo never subscribed"
         bus.publish_raw(keys.wrench("cli"), b"\x00garbage")
         bus.publish(keys.wrench("cli"), Wrench(force=[0, 0, -9.81], torque=[0, 0, 0]))
         out, _ = p.communicate(timeout=30)

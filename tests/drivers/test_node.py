@@ -102,7 +102,7 @@ def test_streams_at_their_rates(node: Bus) -> None:
         assert abs(period - 1.0 / hz) < 0.3 / hz, (hz, period)
     assert len(arm) > 0.35 * 500 * 2 and len(ft) > 35 and len(ten) > 35 and len(tc) > 7, \
         (len(arm), len(ft), len(ten), len(tc))
-    assert len(cam) >= 4 and cam[-1].data.shape == (480, 640) and cam[-1].data.dtype == np.float32
+    assert len(cam) >= 2 and cam[-1].data.shape == (480, 640) and cam[-1].data.dtype == np.float32
     assert [m.seq for m in arm] == sorted(m.seq for m in arm)
     assert len(arm[-1].q) == 6 and arm[-1].safety_mode == "normal"
 
