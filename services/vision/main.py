@@ -26,8 +26,10 @@ eye-in-hand pair. An object model whose name ends in option ``servo_suffix`` (de
 
 from __future__ import annotations
 
+import bisect
 import threading
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -87,7 +89,6 @@ class VisionService:
         self.track_stats: dict[str, int] = {}
         self.arm_q: np.ndarray | None = None
         self.arm_tool: str | None = None  # the mounted tool (ArmState.tool), part of the self-filter
-        self._filter_tool: str | None = None
         self._tools: dict[str, Any] = {}
         self._kin: Any = None
         self.use_arm_filter = bool(options.get("arm_filter", True))
@@ -96,8 +97,8 @@ class VisionService:
         self._depth_cv = threading.Condition()
         self._publish_lock = threading.Lock()
         self._depth_next: CameraFrame | None = None
-        self._filter_q: np.ndarray | None = None
-        self._filter: Any = None
+        self.arm_history: deque[tuple[int, np.ndarray, str | None]] = deque(maxlen=1000)  # 2 s at 500 Hz
+        self._filters: list[tuple[np.ndarray, str | None, Any]] = []  # the last few self-filters built
 
     # ----------------------------------------------------------------------------------------- arm
     def on_arm(self, msg: ArmState) -> None:
@@ -105,6 +106,7 @@ class VisionService:
         if len(msg.q) == 6:
             self.arm_q = np.asarray(msg.q, float)
             self.arm_tool = msg.tool
+            self.arm_history.append((msg.stamp_ns, self.arm_q, msg.tool))
 
     def preload(self) -> None:
         """Load the arm model now, so the first safety decision does not wait for Pinocchio."""
@@ -119,20 +121,43 @@ class VisionService:
                 self.use_arm_filter = False
                 self.log.warning("arm self-filter off (no robot model: %s); the moving arm may trigger stops", exc)
 
-    def _exclude(self) -> Any:
+    def _arm_at(self, stamp_ns: int) -> tuple[np.ndarray, str | None]:
+        """The arm's joints and tool at ``stamp_ns`` (the state nearest in time, of the last 2 s)."""
+        hist = list(self.arm_history)
+        if not hist:
+            assert self.arm_q is not None
+            return self.arm_q, self.arm_tool
+        i = bisect.bisect_left([h[0] for h in hist], stamp_ns)
+        near = min(hist[max(i - 1, 0):i + 1], key=lambda h: abs(h[0] - stamp_ns))
+        return near[1], near[2]
+
+    def _filter_for(self, q: np.ndarray, tool: str | None) -> Any:
+        for fq, ft, f in self._filters:
+            if ft == tool and np.abs(q - fq).max() <= 1e-3:  # rebuilt only when the arm moved or the tool changed
+                return f
+        f = arm_filter(self._kin, q, tool=self._tools.get(tool) if tool else None,
+                       held_radius_m=self.held_radius_m if tool else 0.0)
+        self._filters = [*self._filters[-3:], (q, tool, f)]
+        return f
+
+    def _exclude(self, stamp_ns: int | None = None) -> Any:
+        """The self-filter for a depth frame captured at ``stamp_ns``: the arm where it was then, and where
+        it is now. On a loaded machine a frame is decided on after the arm has moved on; masked with the
+        latest joints only, the arm's own image stopped the cell as a person in the zone."""
         if not self.use_arm_filter or self.arm_q is None:
             return None
         if self._kin is None:
             self.preload()
             if self._kin is None:
                 return None
-        q, tool = self.arm_q, self.arm_tool
-        if (self._filter is None or self._filter_q is None or np.abs(q - self._filter_q).max() > 1e-3
-                or tool != self._filter_tool):  # rebuilt only when the arm moved or the tool changed
-            self._filter = arm_filter(self._kin, q, tool=self._tools.get(tool) if tool else None,
-                                      held_radius_m=self.held_radius_m if tool else 0.0)
-            self._filter_q, self._filter_tool = q, tool
-        return self._filter
+        now = self._filter_for(self.arm_q, self.arm_tool)
+        if stamp_ns is None:
+            return now
+        q, tool = self._arm_at(stamp_ns)
+        then = self._filter_for(q, tool)
+        if then is now:
+            return now
+        return lambda pts: np.asarray(then(pts)) | np.asarray(now(pts))
 
     # ----------------------------------------------------------------------------------------- frames
     def subscribe(self, camera: str, stream: str) -> None:
@@ -230,7 +255,7 @@ class VisionService:
         if self.monitor is None:
             self.capture_background(msg)
         assert self.monitor is not None
-        self.monitor.exclude = self._exclude()
+        self.monitor.exclude = self._exclude(msg.stamp_ns)
         d = self.monitor.update(np.asarray(msg.data, np.float32), msg.stamp_ns)
         self.publish_safety(SafetyState(stop=d.stop, zone_clear=d.zone_clear, reason=d.reason,
                                         min_distance_m=d.min_distance_m, source_frame_stamp_ns=msg.stamp_ns))

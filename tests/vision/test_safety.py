@@ -102,3 +102,31 @@ def test_mounted_tool_and_held_part_are_part_of_the_self_filter():
         from services.vision.safety import _primitive_spheres
         from shared.cell import Primitive
         _primitive_spheres(Primitive("x", "cone", np.ones(2), np.eye(4)), 0.05)
+
+
+def test_a_depth_frame_is_masked_with_the_arm_where_it_was_at_capture(tmp_path):
+    """Decided on after the arm moved on, a frame shows the arm where it was: the self-filter must cover
+    that pose (with the latest joints only, the arm's own image stopped the demo as a person)."""
+    import logging
+
+    from services.vision.main import VisionService
+    from shared.cell import load_cell
+    from shared.messages import ArmState
+
+    cell = load_cell()
+    svc = VisionService(None, tmp_path, {}, None, logging.getLogger("t"))
+    q_then = cell.home_q.copy()
+    q_now = q_then + [1.2, 0.0, 0.0, 0.0, 0.0, 0.0]  # the shoulder swung the arm far round since
+    t0 = 1_000_000_000
+    for k in range(50):  # 0.1 s at the old pose, then at the new one
+        q = q_then if k < 25 else q_now
+        svc.on_arm(ArmState(stamp_ns=t0 + k * 4_000_000, joint_names=[], q=q.tolist(), dq=[0.0] * 6,
+                            tau=[0.0] * 6, tcp_pose=[0.0] * 7))
+    svc.preload()
+    flange_then = svc._kin.fk_world(q_then)[:3, 3]
+    flange_now = svc._kin.fk_world(q_now)[:3, 3]
+    assert np.linalg.norm(flange_then - flange_now) > 0.5
+    pts = np.array([flange_then, flange_now])
+    assert svc._exclude()(pts).tolist() == [False, True], "the latest joints alone miss the old pose"
+    assert svc._exclude(t0 + 10 * 4_000_000)(pts).all(), "a frame captured at the old pose masks it"
+    assert svc._exclude(t0 + 40 * 4_000_000)(pts).tolist() == [False, True]
