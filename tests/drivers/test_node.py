@@ -95,11 +95,14 @@ def test_streams_at_their_rates(node: Bus) -> None:
     ten = _count(node, keys.tension("test"), TensionReading, 1.0)
     tc = _count(node, keys.toolchanger("test"), ToolChangerState, 1.0)
     cam = _count(node, keys.camera("test", "depth", "depth"), CameraFrame, 2.0)
-    # the publishers' own clock: the median period of the stamps is the configured rate, even on a box
-    # whose other tenants starve the node now and then (the counts below only guard against a dead stream)
+    # the publishers' own clock: the stamps' median period is the configured rate on a box whose other
+    # tenants starve the node now and then (gaps), their mean period is when the world steps in bursts
+    # to keep real time after rendering a frame (short intervals); one of the two must be right (the
+    # counts below only guard against a dead stream)
     for msgs, hz in ((arm, 500.0), (ft, 100.0), (ten, 100.0), (tc, 20.0)):
-        period = float(np.median(np.diff([m.stamp_ns for m in msgs]))) * 1e-9
-        assert abs(period - 1.0 / hz) < 0.3 / hz, (hz, period)
+        stamps = np.array([m.stamp_ns for m in msgs], dtype=float) * 1e-9
+        median, mean = float(np.median(np.diff(stamps))), float((stamps[-1] - stamps[0]) / (len(stamps) - 1))
+        assert min(abs(median - 1.0 / hz), abs(mean - 1.0 / hz)) < 0.3 / hz, (hz, median, mean)
     assert len(arm) > 0.35 * 500 * 2 and len(ft) > 35 and len(ten) > 35 and len(tc) > 7, \
         (len(arm), len(ft), len(ten), len(tc))
     assert len(cam) >= 2 and cam[-1].data.shape == (480, 640) and cam[-1].data.dtype == np.float32
