@@ -314,19 +314,7 @@ class WindingIndustrialJob(Job):
     def _lift_nozzle(self, ctx: JobContext, dz: float = 0.03, speed: float = 0.05) -> None:
         """Straight up out of the winding window on the servo stream: the nozzle ends the winding a few mm
         above the stage, closer than the planner's collision padding, so planned motions start above."""
-        from services.planning.ik_ur import UrAnalyticIK
-        from services.planning.kinematics import Kinematics
-
-        cell = self._cell()
-        kin = Kinematics(world_T_base=cell.robot_base)
-        ik = UrAnalyticIK(kin)
-        tcp = cell.tools[NOZZLE].flange_T_tcp
-        qs = [np.asarray(motions.arm_q(ctx), dtype=float)]
-        p0 = kin.fk_world(qs[0], tcp)[:3, 3]
-        n = 15
-        for s in np.linspace(0.0, 1.0, n + 1)[1:]:
-            qs.append(ik.solve_world(motions.down_at(p0 + [0.0, 0.0, dz * s]), qs[-1], tcp))
-        motions.play_open_loop(ctx, np.linspace(0.0, dz / speed, n + 1), np.array(qs), "nozzle up out of the coil")
+        motions.lift_straight_up(ctx, "nozzle up out of the coil", dz=dz, speed=speed)
 
     def cut(self, ctx: JobContext) -> dict[str, Any]:
         call(ctx, "toolchanger", "cut_wire", timeout=30)
