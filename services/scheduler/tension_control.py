@@ -6,9 +6,7 @@ joint trajectory q(tau) from planning; we play it back on the arm's servo stream
 ``scale = d tau / dt`` that a PI controller sets from the tension error, around a set point (default:
 the middle of the prescribed range): too much tension slows the nozzle, too little speeds it up (within [min_scale,
 max_scale]). Above ``hi`` the speed is cut at once (no integral wind-up), since that is where the wire
-can break. Speeding up is rate-limited (``max_rise_per_s``), slowing down is not: a dip in the tension
-that a stalled servo stream caused (the arm held, the dancer relaxed) must not send the nozzle off at
-full speed when the stream resumes, which overshot the range on a loaded machine. The integral only runs inside the range (while slack it would wind up and overshoot on the
+can break. The integral only runs inside the range (while slack it would wind up and overshoot on the
 way back). Playback is resumable: the loop reports tau so a paused winding continues where it stopped.
 
 A reading older than a few sensor periods does not count (the read callable returns None): then the
@@ -40,7 +38,6 @@ class TensionPI:
     ki: float = 1.0  # per unit of normalised error and second
     min_scale: float = 0.05
     max_scale: float = 1.5
-    max_rise_per_s: float = 1.0  # at most this much more speed scale per second
     blind_scale: float = 0.3  # at most this speed while the tension is not known (no fresh reading)
     target_frac: float = 0.5  # set point as a fraction of the range (0.4 was tried on the cell rig: 79 %
     # in range against 97 % at the middle, the geometric ripple then dips below ``lo``)
@@ -56,8 +53,6 @@ class TensionPI:
             raise ValidationFailed("speed scale limits must satisfy 0 < min_scale <= 1 <= max_scale")
         if not 0 < self.blind_scale <= 1:
             raise ValidationFailed(f"blind_scale must satisfy 0 < blind_scale <= 1, got {self.blind_scale}")
-        if not self.max_rise_per_s > 0:
-            raise ValidationFailed(f"max_rise_per_s must be positive, got {self.max_rise_per_s}")
 
     @property
     def target(self) -> float:
@@ -78,8 +73,7 @@ class TensionPI:
             return self.scale
         if self.lo <= tension <= self.hi:  # conditional integration: no wind-up while slack
             self.integral = float(np.clip(self.integral + self.ki * err * dt, -1.0, 1.0))
-        want = float(np.clip(1.0 + self.kp * err + self.integral, self.min_scale, self.max_scale))
-        self.scale = min(want, self.scale + self.max_rise_per_s * dt)
+        self.scale = float(np.clip(1.0 + self.kp * err + self.integral, self.min_scale, self.max_scale))
         return self.scale
 
 

@@ -117,16 +117,3 @@ def test_without_fresh_tension_readings_the_nozzle_is_held_back() -> None:
     assert np.max(after) > ctl.blind_scale, "fresh readings give the speed back"
     with pytest.raises(ValidationFailed, match="blind_scale"):
         TensionPI(1.0, 2.0, blind_scale=0.0)
-
-
-def test_speeding_up_is_rate_limited_slowing_down_is_not() -> None:
-    """A dip (a stalled stream let the dancer relax) must not send the nozzle off at full speed at once."""
-    ctl = TensionPI(4.0, 8.0)
-    dt = 0.008
-    scales = [ctl.update(4.1, dt) for _ in range(200)]  # just above lo: the PI wants max speed
-    rise = np.diff([1.0, *scales]) / dt
-    assert rise.max() <= ctl.max_rise_per_s + 1e-9
-    assert scales[-1] == pytest.approx(ctl.max_scale), "it gets there, in (max - 1) / rate seconds"
-    assert ctl.update(9.0, dt) <= 0.5 * ctl.max_scale, "over the range the speed is cut at once"
-    with pytest.raises(ValidationFailed, match="max_rise_per_s"):
-        TensionPI(1.0, 2.0, max_rise_per_s=0.0)
