@@ -226,10 +226,8 @@ class WireSpec:
 
     def tension_at(self, stretch_m: float) -> float:
         """Tension for a stretch ``stretch_m`` of the span between the spool and the nozzle."""
-        x = max(stretch_m, 0.0)
-        if x <= self.dancer_travel_m:
-            return self.compliance_n_per_m * x
-        return self.compliance_n_per_m * self.dancer_travel_m + self.wire_stiffness_n_per_m * (x - self.dancer_travel_m)
+        k, T0 = self.stiffness_at(stretch_m)
+        return T0 + k * max(stretch_m, 0.0)
 
     def stiffness_at(self, stretch_m: float) -> tuple[float, float]:
         """(k, T0): tension = T0 + k * stretch in the regime ``stretch_m`` is in (dancer, or wire)."""
@@ -548,8 +546,9 @@ def parse_cell(data: dict[str, Any], source: str = "<cell>") -> Cell:
         compliance_n_per_m=rd.num(wire_t, "compliance_n_per_m", "wire", positive=True),
         breaking_load_n=rd.num(wire_t, "breaking_load_n", "wire", positive=True),
         default_range_n=(float(wr[0]), float(wr[1])),
-        dancer_travel_m=rd.num(wire_t, "dancer_travel_m", "wire", positive=True, default=0.16),
-        wire_stiffness_n_per_m=rd.num(wire_t, "wire_stiffness_n_per_m", "wire", positive=True, default=10000.0),
+        dancer_travel_m=rd.num(wire_t, "dancer_travel_m", "wire", positive=True, default=WireSpec.dancer_travel_m),
+        wire_stiffness_n_per_m=rd.num(wire_t, "wire_stiffness_n_per_m", "wire", positive=True,
+                                      default=WireSpec.wire_stiffness_n_per_m),
     )
     if not 0 <= wr[0] < wr[1] < wire.breaking_load_n:
         raise rd.fail("wire.default_range_n", f"0 <= low < high < breaking_load_n ({wire.breaking_load_n})", list(wr))

@@ -311,11 +311,12 @@ class PlanningService:
                 # judged against the arm where it stopped: the rest of the motion is lost. Shift the
                 # remaining trajectory later instead, so the targets keep the trajectory's own spacing.
                 t_start -= delay
+                target -= delay
                 stalls += 1
                 max_lag = max(max_lag, -delay)
             # stamped with the time the target is for: a target sent a few ms late right before an
             # on-time one must not look to the arm like a step taken in those few ms
-            late_s = max(0.0, time.perf_counter() - (t_start + traj.t[i] / scale))
+            late_s = max(0.0, time.perf_counter() - target)
             self.send_servo(ServoTarget(q=traj.q[i].tolist(), dq=(traj.qd[i] * scale).tolist(),
                                         stamp_ns=time.time_ns() - int(late_s * 1e9)))
             sent += 1
