@@ -20,6 +20,11 @@ from drivers.sim.world import World
 
 STOP_DECEL = np.array([4.0, 4.0, 6.0, 8.0, 8.0, 8.0])  # rad/s^2, a category-2 stop
 PROTECTIVE_DECEL = np.array([12.0, 12.0, 15.0, 20.0, 20.0, 20.0])  # rad/s^2
+# The servo stream's acceleration (for the inertial feed-forward) is at most this, and only for as long as
+# the stream is live: a pair of targets a physics step apart whose speeds differ (a tension controller
+# slowing the nozzle) gave a backward difference of ~100 rad/s^2, and held through an 80 ms gap of the
+# sender it threw the nozzle 20-45 mm off its path.
+SERVO_MAX_ACC = PROTECTIVE_DECEL
 
 
 class SimArm(Arm):
@@ -86,7 +91,8 @@ class SimArm(Arm):
             dq = (q - self._servo_q) / period if streaming else np.zeros(6)
         dq = np.asarray(dq, dtype=float)
         # acceleration of the stream (backward difference), for the inertial feed-forward
-        self._servo_ddq = (dq - self._servo_dq) / period if streaming else np.zeros(6)
+        ddq = (dq - self._servo_dq) / period if streaming else np.zeros(6)
+        self._servo_ddq = np.clip(ddq, -SERVO_MAX_ACC, SERVO_MAX_ACC)
         self._servo_q, self._servo_dq, self._servo_t = q.copy(), dq.copy(), now
         self._mode = "servo"
 
@@ -124,8 +130,9 @@ class SimArm(Arm):
             self.watchdog_tick()
             if self._mode == "servo":
                 # extrapolate the stream by at most one controller period (servoj-like lookahead)
-                ahead = max(min(w.time - self._servo_t, 1.0 / self.features.rate_hz), 0.0)
-                a = self._servo_ddq
+                age = w.time - self._servo_t
+                ahead = max(min(age, 1.0 / self.features.rate_hz), 0.0)
+                a = self._servo_ddq if age < 4.0 / self.features.rate_hz else np.zeros(6)
                 w.arm.set_target(self._servo_q + self._servo_dq * ahead + 0.5 * a * ahead * ahead,
                                  self._servo_dq + a * ahead, a)
             else:

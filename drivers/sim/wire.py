@@ -5,10 +5,14 @@ Why a model and not a MuJoCo tendon: the wire has to wrap around whichever poles
 plane of the winding (xy), is:
 
 * The free end is clamped at a point (the winding stage clamp or the first pole). From the clamp the wire
-  runs over a list of *posts* it wraps around (vertical cylinders: pegs of the grid, a coil frame on the
-  stage) to the nozzle tip. Path length ``L = sum(fixed segments) + sum(r_i * |wrapped angle_i|)
-  + tangent length from the last post to the nozzle``. A post is picked up when the free segment crosses
-  it below its top; it is dropped again when the wrapped angle returns through zero (unwinding).
+  runs over a list of *posts* it wraps around to the nozzle tip: vertical cylinders (pegs of the grid) or
+  rounded rectangles (a coil frame's core, grown by the layers already wound on it). Path length
+  ``L = sum(fixed segments) + sum(wound length on each post) + free span from the last post to the
+  nozzle``. On a cylinder the wound length is ``r * |wrapped angle|``. On a rounded rectangle it is
+  integrated: the length of a wire wrapped round a convex body changes with the nozzle's motion by the
+  component of that motion along the free span (``dL = u . dP``), so each step adds ``u . dP`` minus the
+  change of the free span. A post is picked up when the free segment crosses it below its top; it is
+  dropped again when the wrapped angle returns through zero (unwinding).
 * The wire is fed from the spool through the nozzle. Between spool and nozzle a dancer stores extension
   ``x = L - l`` where ``l`` is the length paid out: tension ``T = k * max(x, 0)`` over the dancer's
   travel, and beyond it the much stiffer wire itself stretches (``wire_stiffness_n_per_m``).
@@ -32,13 +36,83 @@ from shared.cell import WireSpec
 
 @dataclass
 class Post:
-    """A vertical cylinder the wire can wrap around."""
+    """A vertical body the wire can wrap around: a cylinder of ``radius`` or, with ``half_xy`` > 0, a
+    ``2 half_xy`` rectangle (turned by ``yaw``) grown by ``radius`` with rounded corners.
+
+    ``layer_turns`` > 0 makes the post grow by ``layer_step`` every ``layer_turns`` wound turns: a coil's
+    wire lies on the layers below it.
+    """
 
     name: str
     xy: np.ndarray
     radius: float
     top_z: float
     bottom_z: float
+    half_xy: tuple[float, float] = (0.0, 0.0)
+    yaw: float = 0.0
+    layer_turns: int = 0
+    layer_step: float = 0.0
+
+    @property
+    def shaped(self) -> bool:
+        return self.half_xy[0] > 0.0 or self.half_xy[1] > 0.0
+
+    def rounding(self, turns: float, xy: np.ndarray | None = None) -> float:
+        """How far from the bare core the wound wire's centre lies: on top of the layers wound so far, or
+        up to one wire diameter higher where the nozzle lays it (a new layer starts before the wrapped
+        angle has counted the last one full)."""
+        if self.layer_turns <= 0:
+            return self.radius
+        base = self.radius + self.layer_step * math.floor(abs(turns) / self.layer_turns)
+        if xy is None:
+            return base
+        return max(base, min(self.signed_distance(xy, 0.0), base + self.layer_step))
+
+    def local(self, xy: np.ndarray) -> np.ndarray:
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        d = np.asarray(xy, dtype=float)[:2] - self.xy
+        return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+
+    def world_dir(self, v: np.ndarray) -> np.ndarray:
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1]])
+
+    def signed_distance(self, xy: np.ndarray, rho: float | None = None) -> float:
+        """Distance of a world point outside the post's boundary (negative inside)."""
+        p = self.local(xy)
+        q = np.abs(p) - np.asarray(self.half_xy)
+        return float(np.linalg.norm(np.maximum(q, 0.0)) + min(max(q[0], q[1]), 0.0)
+                     - (self.radius if rho is None else rho))
+
+    def free_span(self, xy: np.ndarray, sense: float, rho: float) -> tuple[float, np.ndarray]:
+        """(length, unit direction) of the free span from where the wire leaves the post to the world point
+        ``xy``, for a wire wound with ``sense`` (+1 counter-clockwise). On or inside the boundary the span
+        is empty and the direction is the boundary's tangent in the winding sense."""
+        p = self.local(xy)
+        a, b = self.half_xy
+        q = np.abs(p) - np.array([a, b])
+        if self.signed_distance(xy, rho) <= 1e-9:
+            if q[0] > 0 and q[1] > 0:
+                n = np.sign(p) * q / max(float(np.linalg.norm(q)), 1e-12)
+            elif q[0] > q[1]:
+                n = np.array([math.copysign(1.0, p[0]), 0.0])
+            else:
+                n = np.array([0.0, math.copysign(1.0, p[1])])
+            return 0.0, self.world_dir(sense * np.array([-n[1], n[0]]))
+        # the convex hull of the four corner discs: the trailing tangent is the extreme of theirs
+        ref = math.atan2(-p[1], -p[0])
+        best = None
+        for cx, cy in ((a, b), (-a, b), (-a, -b), (a, -b)):
+            w = np.array([cx, cy]) - p
+            d = float(np.linalg.norm(w))
+            if d <= rho:
+                continue
+            phi = (math.atan2(w[1], w[0]) - ref + math.pi) % (2 * math.pi) - math.pi + sense * math.asin(rho / d)
+            if best is None or sense * phi > sense * best[0]:
+                best = (phi, math.sqrt(d * d - rho * rho))
+        assert best is not None
+        ang = ref + best[0]
+        return best[1], self.world_dir(-np.array([math.cos(ang), math.sin(ang)]))
 
 
 @dataclass
@@ -46,6 +120,26 @@ class _Wrap:
     post: Post
     angle: float = 0.0  # signed wrapped angle [rad]
     last_dir: float = 0.0  # angle of the nozzle around the post at the last update
+    wound: float = 0.0  # wire length on a shaped post (integrated; a cylinder's is r |angle|)
+    last_xy: np.ndarray | None = None
+    last_span: tuple[float, np.ndarray] | None = None
+
+    def wound_length(self) -> float:
+        return self.wound if self.post.shaped else abs(self.angle) * self.post.radius
+
+    def span(self, xy: np.ndarray) -> tuple[float, np.ndarray]:
+        sense = 1.0 if self.angle >= 0 else -1.0
+        return self.post.free_span(xy, sense, self.post.rounding(self.angle / (2 * math.pi), xy))
+
+    def advance(self, xy: np.ndarray) -> None:
+        """Integrate the wound length of a shaped post over the nozzle's move to ``xy``."""
+        new = self.span(xy)
+        if self.last_xy is not None and self.last_span is not None:
+            u = self.last_span[1] + new[1]
+            n = float(np.linalg.norm(u))
+            if n > 1e-12:
+                self.wound = max(0.0, self.wound + float((u / n) @ (xy - self.last_xy)) - (new[0] - self.last_span[0]))
+        self.last_xy, self.last_span = np.asarray(xy, dtype=float)[:2].copy(), new
 
 
 @dataclass
@@ -118,11 +212,14 @@ class Wire:
         if not self.wraps:
             return float(np.linalg.norm(nozzle - self.clamp_point))
         w = self.wraps[-1]
-        d = float(np.linalg.norm(nozzle[:2] - w.post.xy))
-        tangent_xy = math.sqrt(max(d * d - w.post.radius ** 2, 0.0))
+        if w.post.shaped:
+            tangent_xy = w.last_span[0] if w.last_span is not None else w.span(nozzle[:2])[0]
+        else:
+            d = float(np.linalg.norm(nozzle[:2] - w.post.xy))
+            tangent_xy = math.sqrt(max(d * d - w.post.radius ** 2, 0.0))
         dz = nozzle[2] - self.clamp_point[2]
         tangent = math.hypot(tangent_xy, dz)
-        return self._fixed_len + sum(abs(x.angle) * x.post.radius for x in self.wraps) + tangent
+        return self._fixed_len + sum(x.wound_length() for x in self.wraps) + tangent
 
     def _update_wraps(self, nozzle: np.ndarray) -> None:
         # progress the wrapped angle of the last post; unwrap when it goes back through zero
@@ -138,6 +235,8 @@ class Wire:
                 self._fixed_len = self._recompute_fixed()
                 return
             w.angle = new
+            if w.post.shaped:
+                w.advance(nozzle[:2])
         # pick up a new post crossed by the free segment
         a, _ = self._anchor()
         b = nozzle[:2]
@@ -153,7 +252,9 @@ class Wire:
             t = float(np.clip((post.xy - a) @ ab / n2, 0.0, 1.0))
             if t <= 0.0 or t >= 1.0:
                 continue
-            if np.linalg.norm(a + t * ab - post.xy) < post.radius:
+            closest = a + t * ab
+            if (post.signed_distance(closest) < 0.0) if post.shaped else \
+                    (np.linalg.norm(closest - post.xy) < post.radius):
                 seg = float(np.linalg.norm(post.xy - a))
                 self._fixed_len += seg
                 v = b - post.xy

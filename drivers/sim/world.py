@@ -208,17 +208,25 @@ class World:
     # ---------------------------------------------------------------------------------------------- wire
     def _wire_posts(self) -> list[Post]:
         """What the wire can wrap round: the 25 poles, and the coil frames (wherever they are, e.g. on the
-        winding stage). A frame's core is a rectangle; its post is the circle of the same perimeter,
-        ``r = 2 (a + b) / pi`` for half width ``a`` and half depth ``b``, so a turn takes the wire length
-        of a real turn round the core."""
+        winding stage). A frame's post is its core: the rectangle of the frame's half width and depth,
+        rounded by the wire's radius (where the wire's centre lies on the first layer) and grown by one
+        wire diameter per layer of the motor's coil (shared.motors.coil_spec with the cell's wire)."""
+        from shared import motors
+
         g = self.cell.peg_grid
         posts = [Post(f"pole_{k}", g.pole_xy(k), g.peg_radius, g.plane_z, g.plane_z - g.peg_height)
                  for k in range(1, g.n_poles + 1)]
         self._coil_posts: list[tuple[int, Post, float]] = []
+        d = self.cell.wire.diameter_mm / 1000.0
         for name, motor in self.cell.winding.motors.items():
             size = motor.coil_size
+            try:
+                per_layer = math.floor(motors.coil_spec(name, wire_diameter=d).height / d + 1e-9)
+            except ValidationFailed:  # a wire that does not fit this coil: no layer build-up
+                per_layer = 0
             body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, f"coil_frame_{name}")
-            post = Post(f"coil_frame_{name}", np.zeros(2), float(2.0 * (size[0] + size[1]) / math.pi), 0.0, 0.0)
+            post = Post(f"coil_frame_{name}", np.zeros(2), 0.5 * d, 0.0, 0.0,
+                        half_xy=(float(size[0]), float(size[1])), layer_turns=per_layer, layer_step=d)
             self._coil_posts.append((body, post, float(size[2])))
             posts.append(post)
         return posts
@@ -231,6 +239,8 @@ class World:
             for body, post, half in self._coil_posts:  # coil frames move (hub -> stage -> stator)
                 p = self.data.xpos[body]
                 post.xy = p[:2].copy()
+                R = self.data.xmat[body]
+                post.yaw = math.atan2(float(R[3]), float(R[0]))
                 post.top_z, post.bottom_z = float(p[2] + half), float(p[2] - half)
         self.wire.update(self.data.site_xpos[self._nozzle_site], self.dt)
 

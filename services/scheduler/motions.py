@@ -257,7 +257,8 @@ STALE_TENSION_S = 0.05  # five periods of the 100 Hz tension stream: older readi
 def wind(ctx: JobContext, t: Any, q: Any, lo: float, hi: float, what: str, resume_key: str = "tau") -> dict[str, Any]:
     """Play a winding trajectory on the arm's servo stream with closed-loop tension control.
 
-    The tension stream is recorded during the playback (returned as arrays ``trace_t``/``trace_f``); the
+    The tension stream is recorded during the playback (returned as arrays ``trace_t``/``trace_f``, with
+    ``trace_t`` in seconds from ``trace_t0``, the first reading's wall-clock stamp); the
     path position ``tau`` is saved in the step's checkpoint every 0.5 s of trajectory time, so a winding
     paused by a safety stop continues where it stopped.
     """
@@ -291,9 +292,9 @@ def wind(ctx: JobContext, t: Any, q: Any, lo: float, hi: float, what: str, resum
                    checkpoint, tau0=tau0)
     tt = np.array([m.stamp_ns for m in trace], dtype=float) * 1e-9
     ff = np.array([m.tension_n for m in trace], dtype=float)
-    if tt.size:
-        tt -= tt[0]
+    t0 = float(tt[0]) if tt.size else 0.0
+    tt -= t0
     inside = float(np.mean((ff >= lo) & (ff <= hi))) if ff.size else float("nan")
     return {"completed": res.completed, "duration_s": res.duration_s, "mean_speed_scale": float(np.mean(res.scales)),
             "tension_in_range": inside, "tension_max_n": float(ff.max()) if ff.size else float("nan"),
-            "trace_t": tt, "trace_f": ff}
+            "trace_t": tt, "trace_f": ff, "trace_t0": t0}

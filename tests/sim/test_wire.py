@@ -103,3 +103,72 @@ def test_winding_round_a_pole_pays_out_wire_and_counts_turns() -> None:
     expected = spec.brake_tension_n + spec.viscous_n_s_per_m * post.radius * omega
     assert w.tension == pytest.approx(expected, rel=0.15)  # winding keeps the wire taut
     assert w.state in ("in_range", "slack")
+
+
+def _rounded_rect_boundary(post: Post, rho: float, n: int = 20000) -> np.ndarray:
+    """Dense world points on a shaped post's boundary (brute-force reference)."""
+    a, b = post.half_xy
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    corners = np.c_[np.where(np.cos(ang) >= 0, a, -a), np.where(np.sin(ang) >= 0, b, -b)]
+    local = corners + rho * np.c_[np.cos(ang), np.sin(ang)]
+    c, s = math.cos(post.yaw), math.sin(post.yaw)
+    return local @ np.array([[c, s], [-s, c]]) + post.xy
+
+
+@pytest.mark.parametrize("sense", [1.0, -1.0])
+def test_free_span_of_a_rounded_rectangle_matches_the_brute_force_tangent(sense: float) -> None:
+    post = Post("core", np.array([0.3, -0.1]), 0.002, 0.05, 0.0, half_xy=(0.012, 0.005), yaw=0.4)
+    edge = _rounded_rect_boundary(post, post.radius)
+    rng = np.random.default_rng(3)
+    for _ in range(25):
+        ang, dist = rng.uniform(0, 2 * np.pi), rng.uniform(0.016, 0.05)
+        p = post.xy + dist * np.array([math.cos(ang), math.sin(ang)])
+        length, u = post.free_span(p, sense, post.radius)
+        # the trailing tangent: the boundary point seen from p furthest round in the winding sense
+        rel = edge - p
+        toward = post.xy - p
+        phi = np.arctan2(rel[:, 1], rel[:, 0]) - math.atan2(toward[1], toward[0])
+        phi = (phi + np.pi) % (2 * np.pi) - np.pi
+        t = edge[np.argmax(sense * phi)]
+        assert length == pytest.approx(float(np.linalg.norm(p - t)), abs=2e-5)
+        assert np.allclose(u, (p - t) / np.linalg.norm(p - t), atol=2e-3)
+
+
+def test_winding_round_a_coil_core_pays_out_its_perimeter_per_turn_and_grows_by_layers() -> None:
+    """The nozzle circles a 24 x 10 mm core at the wire's offset: each turn pays out the rounded
+    perimeter (not a circle's) of wire path, the tension stays flat, and a second layer adds 2 pi d per turn."""
+    spec = load_cell().wire
+    d = spec.diameter_mm / 1000.0
+    a, b = 0.012, 0.005
+    post = Post("core", np.zeros(2), 0.5 * d, 0.05, -0.05, half_xy=(a, b), layer_turns=3, layer_step=d)
+    w = Wire(spec, [post])
+
+    def loop(offset: float, step: float = 2e-4) -> np.ndarray:
+        """The rounded rectangle at ``offset`` round the core, resampled every ``step`` metres."""
+        ang = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+        corners = np.c_[np.where(np.cos(ang) >= 0, a, -a) + offset * np.cos(ang),
+                        np.where(np.sin(ang) >= 0, b, -b) + offset * np.sin(ang)]
+        closed = np.vstack([corners, corners[:1]])
+        s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))]
+        u = np.arange(0.0, s[-1], step)
+        return np.c_[np.interp(u, s, closed[:, 0]), np.interp(u, s, closed[:, 1]), np.zeros(len(u))]
+
+    first = loop(0.5 * d)
+    w.clamp(first[0] + [0.0, -0.004, 0.0], first[0])
+    v = 0.06
+    out, tensions = [], []
+    for layer, turns in ((0, 4), (1, 3)):
+        pts = loop((layer + 0.5) * d)
+        step = np.linalg.norm(np.diff(np.vstack([pts, pts[:1]]), axis=0), axis=1)
+        for _ in range(turns):
+            for p, s in zip(pts, step, strict=True):
+                w.update(p, s / v)
+                tensions.append(w.tension)
+            out.append(w.status().path_length_m)
+    per_turn = np.diff(out)
+    perimeter = 4 * (a + b)
+    assert per_turn[1] == pytest.approx(perimeter + 2 * np.pi * 0.5 * d, rel=0.01)
+    assert per_turn[-1] == pytest.approx(perimeter + 2 * np.pi * 1.5 * d, rel=0.01)
+    steady = np.array(tensions[len(tensions) // 3:])
+    assert steady.std() < 0.05 and steady.min() > spec.brake_tension_n
+    assert abs(w.status().wraps[0][1]) > 6.0

@@ -307,7 +307,8 @@ class WindingIndustrialJob(Job):
         out_dir = ctx.data_dir / "coils"
         out_dir.mkdir(parents=True, exist_ok=True)
         trace = out_dir / f"job{ctx.job_id}.npz"
-        np.savez_compressed(trace, path=path, t=out.pop("trace_t"), tension=out.pop("trace_f"))
+        path_t = np.array([m.stamp_ns for m in states], dtype=float) * 1e-9 - out.pop("trace_t0")
+        np.savez_compressed(trace, path=path, path_t=path_t, t=out.pop("trace_t"), tension=out.pop("trace_f"))
         return {**out, "trace": str(trace), "tension_range_n": [lo, hi], "tension_note": why,
                 "planned_cff": float(layout.cff), "layers": int(layout.layers), "path_samples": len(pts)}
 

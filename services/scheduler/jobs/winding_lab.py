@@ -177,6 +177,7 @@ class WindingLabJob(Job):
         call(ctx, "toolchanger", "cut_wire", timeout=30)
         trace = ctx.data_dir / "lab" / f"job{ctx.job_id}_tension.npz"
         np.savez_compressed(trace, t=out.pop("trace_t"), tension=out.pop("trace_f"))
+        out.pop("trace_t0", None)
         return {**out, "trace": str(trace), "start_index": k}
 
     def verify(self, ctx: JobContext) -> dict[str, Any]:
