@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from rich.console import Console
 from rich.table import Table
 
 from services.quality.report import PAPER_TABLE2
+from services.scheduler.demo_operator import OperatorOnDuty, Resume
 from services.scheduler.session import CellSession, Submitted, job_results, safe
 from services.scheduler.watch import live_until
 
@@ -54,6 +55,7 @@ class Outcome:
     submitted: list[Submitted]
     jobs: dict[int, Any]
     reports: dict[str, Any] = field(default_factory=dict)
+    operator_resumes: list[Resume] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -66,14 +68,20 @@ class Outcome:
 
 
 def run_sequence(session: CellSession, steps: list[Step], console: Console | None = None,
-                 timeout_s: float = 6 * 3600) -> Outcome:
-    """Submit every step, show the live board until all are final, gather results and quality reports."""
+                 timeout_s: float = 6 * 3600, operator: bool = True) -> Outcome:
+    """Submit every step, show the live board until all are final, gather results and quality reports.
+
+    With ``operator`` an operator on duty resumes jobs that safety stops paused once the zone is clear
+    (services.scheduler.demo_operator); the summary lists each resume."""
     submitted = [session.submit(s.label, s.kind, s.params) for s in steps]
     ids = [i for s in submitted for i in s.job_ids]
-    if console is not None:
-        live_until(session.board, ids, console=console, timeout=timeout_s)
-    jobs = session.wait_all(ids, timeout=timeout_s)
-    out = Outcome(submitted, jobs)
+    note = (lambda m: console.print(f"[yellow]{m}[/yellow]")) if console is not None else None
+    duty = OperatorOnDuty(session, ids if operator else [], note=note)
+    with duty:
+        if console is not None:
+            live_until(session.board, ids, console=console, timeout=timeout_s)
+        jobs = session.wait_all(ids, timeout=timeout_s)
+    out = Outcome(submitted, jobs, operator_resumes=list(duty.resumes))
     from shared.motors import coil_spec
 
     for s in submitted:
@@ -97,6 +105,7 @@ def summary(out: Outcome) -> dict[str, Any]:
         "lab_paths": len(lab),
         "changeover_s": _mean([r.get("changeover_s") for r in change]),
         "stators": out.reports,
+        "operator_resumes": [asdict(r) for r in out.operator_resumes],
     }
     return s
 
@@ -125,6 +134,9 @@ def print_summary(console: Console, out: Outcome) -> None:
             console.print(f"[red]stator {stator}: no report ({rep['error']})[/red]")
         else:
             print_report(rep["report"], rep["table3"], title=f"stator {stator} (paper's Table 3)")
+    for r in out.operator_resumes:
+        console.print(f"[yellow]the operator on duty resumed job {r.job_id} after {r.paused_s:.0f} s "
+                      f"({r.attempts} attempt(s)): {r.reason}[/yellow]")
     failed = [j for j in out.jobs.values() if j.state != "done"]
     for j in failed:
         console.print(f"[red]job {j.id} {j.kind} {j.state}:[/red] {j.error or j.message}")

@@ -67,6 +67,9 @@ class CellSession:
             self._call("scheduler", method, api.JobRequest(job_id=job.id), api.JobReply)
         return list(self.wait_all([j.id for j in left], timeout=timeout).values()) if left else []
 
+    def resume(self, job_id: int) -> api.JobInfo:
+        return self._call("scheduler", "resume", api.JobRequest(job_id=job_id), api.JobReply).job
+
     def show(self, job_id: int) -> api.JobInfo:
         return self._call("scheduler", "show", api.JobRequest(job_id=job_id), api.JobReply).job
 
