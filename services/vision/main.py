@@ -64,6 +64,9 @@ class VisionService:
         self.servo_suffix = str(options.get("servo_suffix", ".hand"))
         self.depth_name = str(options.get("depth", "depth"))
         self.stale_stop_s = float(options.get("stale_stop_s", 1.0))
+        self.tick_period_s = 1.0 / float(options.get("safety_hz", 10.0))
+        self._last_tick: float | None = None
+        self._stale_deferred = False
         self.model_dir = Path(data_dir) / "vision" / "models"
         self.model_dir.mkdir(parents=True, exist_ok=True)
         self.models: dict[str, ObjectModel] = {}
@@ -228,6 +231,7 @@ class VisionService:
         if msg.encoding != "depth32f" or msg.data.ndim != 2:
             return
         self.last_depth_t = time.monotonic()
+        self._stale_deferred = False
         with self._depth_cv:
             self._depth_next = msg
             self._depth_cv.notify()
@@ -274,11 +278,23 @@ class VisionService:
             self.last_state = state
             self.bus.publish(keys.safety(self.bus.cell), state)
 
-    def safety_tick(self) -> None:
-        """Periodic state: repeat the last decision, or stop when the depth stream went silent."""
+    def safety_tick(self, now: float | None = None) -> None:
+        """Periodic state: repeat the last decision, or stop when the depth stream went silent.
+
+        A tick that itself ran late (this process was not scheduled, e.g. the GIL held by other work) does
+        not judge the stream on its own: the frames delivered during the stall have not been handed over
+        yet. It waits one tick, once per silence; the next tick, late or not, stops."""
+        now = time.monotonic() if now is None else now
+        gap = now - self._last_tick if self._last_tick is not None else 0.0
+        late = gap > 2.5 * self.tick_period_s
+        self._last_tick = now
         if self.monitor is None:
             self.publish_safety(SafetyState(stop=False, zone_clear=False, reason="waiting for depth frames"))
-        elif time.monotonic() - self.last_depth_t > self.stale_stop_s:
+        elif now - self.last_depth_t > self.stale_stop_s and late and not self._stale_deferred:
+            self._stale_deferred = True
+            self.log.info("safety tick %.0f ms after the last one; the depth stream is judged at the next tick",
+                          gap * 1e3)
+        elif now - self.last_depth_t > self.stale_stop_s:
             self.monitor.stopped = True
             self.publish_safety(SafetyState(stop=True, zone_clear=False,
                                             reason=f"no depth frame for {self.stale_stop_s:.1f} s"))
@@ -479,7 +495,7 @@ def run(ctx: Any) -> None:
     service.preload()
     worker = service.start_worker(ctx.stop)
     wire(ctx.bus, service)
-    period = 1.0 / float(ctx.options.get("safety_hz", 10.0))
+    period = service.tick_period_s
     ctx.log.info("vision service up: %d trained objects", len(service.models))
     while not ctx.stop.wait(period):
         service.safety_tick()

@@ -130,3 +130,38 @@ def test_a_depth_frame_is_masked_with_the_arm_where_it_was_at_capture(tmp_path):
     assert svc._exclude()(pts).tolist() == [False, True], "the latest joints alone miss the old pose"
     assert svc._exclude(t0 + 10 * 4_000_000)(pts).all(), "a frame captured at the old pose masks it"
     assert svc._exclude(t0 + 40 * 4_000_000)(pts).tolist() == [False, True]
+
+
+def test_a_silent_depth_stream_stops_but_a_late_tick_waits_one_tick_for_the_frames(tmp_path):
+    """No depth frame for stale_stop_s stops the cell. A tick that itself came late (this process was not
+    run: the frames it missed are still queued) defers once; the following tick stops if still silent."""
+    import logging
+    from types import SimpleNamespace
+
+    from services.vision.main import VisionService
+    from shared.messages import SafetyState
+
+    svc = VisionService(None, tmp_path, {"safety_hz": 10.0, "stale_stop_s": 1.0}, None, logging.getLogger("t"))
+    published = []
+    svc.publish_safety = published.append
+    svc.monitor = SimpleNamespace(stopped=False)
+    svc.last_state = SafetyState(stop=False, zone_clear=True, reason="")
+    svc.last_depth_t = 100.0
+    for t in np.arange(100.1, 101.0, 0.1):  # on-time ticks while frames are recent
+        svc.safety_tick(now=float(t))
+    assert published and not any(s.stop for s in published)
+    published.clear()
+
+    svc.safety_tick(now=102.0)  # 1 s without a tick: the process stalled, not (only) the stream
+    assert not published, "a late tick must not judge the stream"
+    svc.on_depth(SimpleNamespace(encoding="depth32f", data=np.zeros((2, 2), np.float32)))  # the queued frame
+    svc.safety_tick(now=svc.last_depth_t + 0.1)
+    assert published and not published[-1].stop
+
+    published.clear()
+    svc.safety_tick(now=svc.last_depth_t + 1.5)  # late again and silent: deferred once...
+    svc.safety_tick(now=svc.last_depth_t + 3.5)  # ...then, late or not, it stops
+    assert [s.stop for s in published] == [True] and "no depth frame" in published[0].reason
+    published.clear()
+    svc.safety_tick(now=svc.last_depth_t + 3.6)  # on time and silent: stops at once
+    assert published[-1].stop
