@@ -57,16 +57,16 @@ class Post:
     def shaped(self) -> bool:
         return self.half_xy[0] > 0.0 or self.half_xy[1] > 0.0
 
-    def rounding(self, turns: float, xy: np.ndarray | None = None) -> float:
+    def rounding(self, turns: float, core_distance: float | None = None) -> float:
         """How far from the bare core the wound wire's centre lies: on top of the layers wound so far, or
-        up to one wire diameter higher where the nozzle lays it (a new layer starts before the wrapped
-        angle has counted the last one full)."""
+        up to one wire diameter higher where the nozzle (``core_distance`` from the bare core) lays it (a
+        new layer starts before the wrapped angle has counted the last one full)."""
         if self.layer_turns <= 0:
             return self.radius
         base = self.radius + self.layer_step * math.floor(abs(turns) / self.layer_turns)
-        if xy is None:
+        if core_distance is None:
             return base
-        return max(base, min(self.signed_distance(xy, 0.0), base + self.layer_step))
+        return max(base, min(core_distance, base + self.layer_step))
 
     def local(self, xy: np.ndarray) -> np.ndarray:
         c, s = math.cos(self.yaw), math.sin(self.yaw)
@@ -77,21 +77,25 @@ class Post:
         c, s = math.cos(self.yaw), math.sin(self.yaw)
         return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1]])
 
-    def signed_distance(self, xy: np.ndarray, rho: float | None = None) -> float:
-        """Distance of a world point outside the post's boundary (negative inside)."""
-        p = self.local(xy)
+    def _core_distance(self, p: np.ndarray) -> float:
+        """Distance of a post-local point from the bare rectangle (negative inside)."""
         q = np.abs(p) - np.asarray(self.half_xy)
-        return float(np.linalg.norm(np.maximum(q, 0.0)) + min(max(q[0], q[1]), 0.0)
-                     - (self.radius if rho is None else rho))
+        return float(np.linalg.norm(np.maximum(q, 0.0)) + min(max(q[0], q[1]), 0.0))
 
-    def free_span(self, xy: np.ndarray, sense: float, rho: float) -> tuple[float, np.ndarray]:
+    def signed_distance(self, xy: np.ndarray) -> float:
+        """Distance of a world point outside the post's boundary (negative inside)."""
+        return self._core_distance(self.local(xy)) - self.radius
+
+    def free_span(self, xy: np.ndarray, sense: float, turns: float = 0.0) -> tuple[float, np.ndarray]:
         """(length, unit direction) of the free span from where the wire leaves the post to the world point
-        ``xy``, for a wire wound with ``sense`` (+1 counter-clockwise). On or inside the boundary the span
-        is empty and the direction is the boundary's tangent in the winding sense."""
+        ``xy``, for a wire wound ``turns`` times with ``sense`` (+1 counter-clockwise). On or inside the
+        boundary the span is empty and the direction is the boundary's tangent in the winding sense."""
         p = self.local(xy)
         a, b = self.half_xy
         q = np.abs(p) - np.array([a, b])
-        if self.signed_distance(xy, rho) <= 1e-9:
+        core = self._core_distance(p)
+        rho = self.rounding(turns, core)
+        if core - rho <= 1e-9:
             if q[0] > 0 and q[1] > 0:
                 n = np.sign(p) * q / max(float(np.linalg.norm(q)), 1e-12)
             elif q[0] > q[1]:
@@ -129,7 +133,7 @@ class _Wrap:
 
     def span(self, xy: np.ndarray) -> tuple[float, np.ndarray]:
         sense = 1.0 if self.angle >= 0 else -1.0
-        return self.post.free_span(xy, sense, self.post.rounding(self.angle / (2 * math.pi), xy))
+        return self.post.free_span(xy, sense, self.angle / (2 * math.pi))
 
     def advance(self, xy: np.ndarray) -> None:
         """Integrate the wound length of a shaped post over the nozzle's move to ``xy``."""

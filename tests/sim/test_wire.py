@@ -123,7 +123,7 @@ def test_free_span_of_a_rounded_rectangle_matches_the_brute_force_tangent(sense:
     for _ in range(25):
         ang, dist = rng.uniform(0, 2 * np.pi), rng.uniform(0.016, 0.05)
         p = post.xy + dist * np.array([math.cos(ang), math.sin(ang)])
-        length, u = post.free_span(p, sense, post.radius)
+        length, u = post.free_span(p, sense)
         # the trailing tangent: the boundary point seen from p furthest round in the winding sense
         rel = edge - p
         toward = post.xy - p
