@@ -21,6 +21,8 @@ from shared.messages import (
     NDArray,
     TensionReading,
     ToolChangerState,
+    TrajectoryFeedback,
+    TrajectoryResult,
     Wrench,
 )
 
@@ -75,6 +77,86 @@ class FreedriveRequest(Message):
 class SetSpeedScalingRequest(Message):
     schema_name: ClassVar[str] = "flexcell.drivers.SetSpeedScalingRequest"
     value: float = Field(gt=0.0, le=1.0)
+
+
+class TensionLoopSpec(Message):
+    """The winding controller's tension loop (Sec. 4.1.3): the prescribed range and the path-speed PI."""
+
+    schema_name: ClassVar[str] = "flexcell.drivers.TensionLoop"
+    lo: float = Field(ge=0.0, description="lowest tension of the range [N]")
+    hi: float = Field(gt=0.0, description="highest tension of the range [N]")
+    kp: float = Field(default=0.5, ge=0.0)
+    ki: float = Field(default=1.0, ge=0.0)
+    min_scale: float = Field(default=0.05, gt=0.0, le=1.0)
+    max_scale: float = Field(default=1.5, ge=1.0, le=3.0)
+    blind_scale: float = Field(default=0.3, gt=0.0, le=1.0, description="speed cap while no fresh reading")
+    target_frac: float = Field(default=0.5, gt=0.0, lt=1.0, description="set point as a fraction of the range")
+    sensor: str = Field(default="tension", description="the tension device (by its [devices] name) beside the arm")
+    stale_s: float = Field(default=0.05, gt=0.0, description="older readings do not steer")
+
+
+class FollowTrajectoryRequest(Message):
+    """A trajectory goal: the controller in the driver samples it at the device's cycle."""
+
+    schema_name: ClassVar[str] = "flexcell.drivers.FollowTrajectoryRequest"
+    t: NDArray = Field(description="(n,) s from the start, starting at 0 and strictly increasing")
+    q: NDArray = Field(description="(n, 6) joint positions [rad]")
+    qd: NDArray | None = Field(default=None, description="(n, 6) joint velocities [rad/s]; optional")
+    path_tolerance_rad: float = Field(default=0.1, gt=0.0, description="abort when a joint is farther from its target")
+    goal_tolerance_rad: float = Field(default=0.02, gt=0.0)
+    goal_time_tolerance_s: float = Field(default=2.0, gt=0.0, description="time after the end to reach the goal")
+    speed_scale: float = Field(default=1.0, gt=0.0, le=1.0, description="slow the whole trajectory down")
+    start_tau: float = Field(default=0.0, ge=0.0, description="start at this trajectory time (resume a winding)")
+    tension: TensionLoopSpec | None = Field(default=None, description="run the winding controller's tension loop")
+    turn_tau: NDArray | None = Field(default=None, description="trajectory times where the winding's turns begin")
+    goal_id: str | None = Field(default=None, max_length=64, description="an id of the caller's; one is made if none")
+    holder: str = Field(default="", max_length=128, description="who sends it (for the logs)")
+
+
+class FollowTrajectoryReply(Message):
+    schema_name: ClassVar[str] = "flexcell.drivers.FollowTrajectoryReply"
+    goal_id: str
+    duration_s: float
+
+
+class GoalRequest(Message):
+    """Names a trajectory goal (empty: the current one) for pause, resume and cancel."""
+
+    schema_name: ClassVar[str] = "flexcell.drivers.GoalRequest"
+    goal_id: str = ""
+
+
+class TrajectoryResultRequest(Message):
+    schema_name: ClassVar[str] = "flexcell.drivers.TrajectoryResultRequest"
+    goal_id: str
+    timeout_s: float = Field(default=5.0, ge=0.0, le=30.0, description="wait this long for the goal to end")
+
+
+class TrajectoryResultReply(Message):
+    schema_name: ClassVar[str] = "flexcell.drivers.TrajectoryResultReply"
+    done: bool
+    result: TrajectoryResult | None = None
+    feedback: TrajectoryFeedback | None = None
+
+
+class AcquireLeaseRequest(Message):
+    """Take the arm for a servo stream (visual servoing, teleoperation): one holder at a time."""
+
+    schema_name: ClassVar[str] = "flexcell.drivers.AcquireLeaseRequest"
+    holder: str = Field(min_length=1, max_length=128)
+    ttl_s: float = Field(default=10.0, gt=0.0, le=3600.0, description="the lease ends unless renewed within this")
+
+
+class LeaseReply(Message):
+    schema_name: ClassVar[str] = "flexcell.drivers.LeaseReply"
+    holder: str
+    token: str
+    ttl_s: float
+
+
+class ReleaseLeaseRequest(Message):
+    schema_name: ClassVar[str] = "flexcell.drivers.ReleaseLeaseRequest"
+    token: str
 
 
 class GetStateRequest(Message):
@@ -328,6 +410,13 @@ RPC_METHODS: dict[str, tuple[type[Message], type[Message]]] = {
     "reset_protective_stop": (ResetProtectiveStopRequest, Ack),
     "freedrive": (FreedriveRequest, Ack),
     "set_speed_scaling": (SetSpeedScalingRequest, Ack),
+    "follow_trajectory": (FollowTrajectoryRequest, FollowTrajectoryReply),
+    "trajectory_result": (TrajectoryResultRequest, TrajectoryResultReply),
+    "pause_trajectory": (GoalRequest, Ack),
+    "resume_trajectory": (GoalRequest, FollowTrajectoryReply),
+    "cancel_trajectory": (GoalRequest, Ack),
+    "acquire_lease": (AcquireLeaseRequest, LeaseReply),
+    "release_lease": (ReleaseLeaseRequest, Ack),
     # tool changer
     "lock": (LockRequest, ToolChangerState),
     "unlock": (UnlockRequest, ToolChangerState),

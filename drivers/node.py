@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+import uuid
 from collections.abc import Callable
 from typing import Any
 
@@ -31,17 +32,22 @@ import numpy as np
 
 from drivers.address import parse_address
 from drivers.api import (
+    AcquireLeaseRequest,
     ClampWireRequest,
     CutWireRequest,
     DemonstrateRequest,
     DemonstrateWindingRequest,
+    FollowTrajectoryReply,
+    FollowTrajectoryRequest,
     FreedriveRequest,
     GetGroundTruthRequest,
     GetStateRequest,
     GetWireReply,
     GetWireRequest,
+    GoalRequest,
     GrabRequest,
     GroundTruthReply,
+    LeaseReply,
     LockRequest,
     ModulePinOffsetsReply,
     ModulePinOffsetsRequest,
@@ -52,6 +58,7 @@ from drivers.api import (
     ProtectiveStopRequest,
     RandomizeEpisodeReply,
     RandomizeEpisodeRequest,
+    ReleaseLeaseRequest,
     ResetProtectiveStopRequest,
     ScrewdriverRunReply,
     ScrewdriverRunRequest,
@@ -62,6 +69,8 @@ from drivers.api import (
     StopRequest,
     SwapStatorReply,
     SwapStatorRequest,
+    TrajectoryResultReply,
+    TrajectoryResultRequest,
     UnlockRequest,
     UnmountRequest,
     VacuumRequest,
@@ -70,6 +79,7 @@ from drivers.api import (
     ZeroRequest,
 )
 from drivers.arm.base import Arm, ArmStateData
+from drivers.arm.trajectory import Goal, Result, TensionLoop, TensionSample
 from drivers.base import Driver
 from drivers.camera.base import Camera, Frame
 from drivers.ft.base import FTSensor
@@ -77,7 +87,7 @@ from drivers.registry import kind_of, open_device
 from drivers.sim.geometry import pose7
 from drivers.tension.base import TensionSensor
 from drivers.toolchanger.base import ToolChanger, ToolChangerStatus
-from shared.errors import ConfigError, DeviceError, FlexcellError, SafetyStop, ValidationFailed
+from shared.errors import ConfigError, DeviceError, FlexcellError, LeaseHeld, SafetyStop, ValidationFailed
 from shared.messages import (
     Ack,
     ArmState,
@@ -87,6 +97,8 @@ from shared.messages import (
     ServoTarget,
     TensionReading,
     ToolChangerState,
+    TrajectoryFeedback,
+    TrajectoryResult,
     WireState,
     Wrench,
     keys,
@@ -102,6 +114,15 @@ def arm_state_msg(s: ArmStateData, names: tuple[str, ...]) -> ArmState:
     return ArmState(joint_names=list(names), q=s.q.tolist(), dq=s.dq.tolist(), tau=s.tau.tolist(),
                     tcp_pose=pose7(s.tcp_pose), robot_mode=s.robot_mode, safety_mode=s.safety_mode,
                     speed_scaling=s.speed_scaling, tool=s.tool)
+
+
+def result_msg(r: Result) -> TrajectoryResult:
+    return TrajectoryResult(goal_id=r.goal_id, outcome=r.outcome, reason=r.reason, tau_end=r.tau_end,
+                            duration=r.duration, elapsed_s=r.elapsed_s,
+                            tracking_error_median_rad=r.tracking_error_median_rad,
+                            tracking_error_max_rad=r.tracking_error_max_rad, final_error_rad=r.final_error_rad,
+                            pauses=r.pauses, mean_speed_scale=r.mean_speed_scale, trace_t=r.trace_t,
+                            trace_f=r.trace_f, trace_tau=r.trace_tau, turns=r.turns)
 
 
 def toolchanger_msg(s: ToolChangerStatus) -> ToolChangerState:
@@ -173,8 +194,17 @@ class DriverNode:
         self.runner = None
         self.threads: list[Periodic] = []
         self._hooks: list[Callable[[float], None]] = []  # sim streams published from the physics step
-        self.safety_stop = False
+        # The safety interlock latches here, beside the arm: a stop stays until an explicit reset (which is
+        # refused while the zone is not clear); a later ``stop: false`` only tells that the zone is clear.
+        self.safety_stop = False  # latched
+        self.zone_clear = True  # the latest SafetyState said stop=false
+        self.safety_reason = ""
+        self.safety_heard_at: float | None = None  # monotonic time of the last SafetyState
+        self.safety_timeout_s = float(self.options.get("safety_timeout_s", 2.0))
         self.servo_errors = 0
+        self._latest_tension: dict[str, tuple[Any, float, Callable[[], float]]] = {}
+        self._lease: tuple[str, str, float] | None = None  # holder, token, expiry (monotonic)
+        self._lease_lock = threading.Lock()
         self.operator = None
         self._open()
 
@@ -221,6 +251,8 @@ class DriverNode:
         for name, drv in self.devices.items():
             getattr(self, f"_serve_{self.kinds[name]}")(name, drv)
         self.bus.subscribe(keys.safety(self.cell_name), SafetyState, self._on_safety)
+        if "arm" in self.kinds.values():
+            self._every("safety-watchdog", 20.0, self._safety_watchdog)
         if self.world is not None:
             self._serve_sim()
         for t in self.threads:
@@ -270,6 +302,7 @@ class DriverNode:
 
         def on_servo(msg: ServoTarget) -> None:
             try:
+                self._check_lease(msg.lease, "servo target")
                 arm.servo(msg.q, msg.dq, stamp_s=msg.stamp_ns * 1e-9)
             except FlexcellError as exc:
                 self.servo_errors += 1
@@ -280,7 +313,8 @@ class DriverNode:
 
         def move(r: MoveJointsRequest) -> MoveJointsReply:
             if self.safety_stop:
-                raise SafetyStop("the danger zone is not clear; motion refused")
+                raise SafetyStop(f"the safety stop is latched ({self.safety_reason}); motion refused until a reset")
+            self._check_lease("", "move_joints")
             dur = arm.move_joints(r.times, r.waypoints)
             if r.wait:
                 arm.wait_until_idle(timeout=dur + 10.0)
@@ -288,11 +322,15 @@ class DriverNode:
             return MoveJointsReply(duration_s=dur)
 
         def reset(_: ResetProtectiveStopRequest) -> Ack:
-            if self.safety_stop:
-                raise SafetyStop("the danger zone is not clear (SafetyState.stop is true); reset refused")
+            if not self.zone_clear:
+                raise SafetyStop(f"the danger zone is not clear ({self.safety_reason or 'SafetyState.stop is true'}); "
+                                 "reset refused")
             arm.reset_protective_stop()
+            self.safety_stop = False
+            log.info("%s: protective stop reset", name)
             return Ack()
 
+        self._serve_goals(name, arm)
         self._rpc(name, "move_joints", MoveJointsRequest, move)
         self._rpc(name, "stop", StopRequest, lambda r: (arm.stop(), Ack())[1])
         self._rpc(name, "protective_stop", ProtectiveStopRequest, lambda r: (arm.protective_stop(r.reason), Ack())[1])
@@ -302,15 +340,153 @@ class DriverNode:
                   lambda r: (arm.set_speed_scaling(r.value), Ack())[1])
         self._rpc(name, "state", GetStateRequest, lambda r: arm_state_msg(arm.read_state(), names))
 
+    def _serve_goals(self, name: str, arm: Arm) -> None:
+        """Trajectory goals: the controller runs in the arm's device cycle; here are its RPCs and streams."""
+        fb_key, res_key = keys.arm_feedback(self.cell_name, name), keys.arm_result(self.cell_name, name)
+
+        def follow(r: FollowTrajectoryRequest) -> FollowTrajectoryReply:
+            if self.safety_stop:
+                raise SafetyStop(f"the safety stop is latched ({self.safety_reason}); goal refused until a reset")
+            self._check_lease("", "trajectory goal")
+            tension = None
+            if r.tension is not None:
+                spec = r.tension
+                if spec.lo >= spec.hi:
+                    raise ValidationFailed(f"tension range: expected lo < hi, got [{spec.lo}, {spec.hi}] N")
+                src = self._tension_source(spec.sensor)
+                arm.tension_source = src
+                tension = TensionLoop(lo=spec.lo, hi=spec.hi, kp=spec.kp, ki=spec.ki, min_scale=spec.min_scale,
+                                      max_scale=spec.max_scale, blind_scale=spec.blind_scale,
+                                      target_frac=spec.target_frac, rate_hz=self._tension_rate(spec.sensor),
+                                      stale_s=spec.stale_s)
+            goal = Goal(t=r.t, q=r.q, qd=r.qd, path_tolerance_rad=r.path_tolerance_rad,
+                        goal_tolerance_rad=r.goal_tolerance_rad, goal_time_tolerance_s=r.goal_time_tolerance_s,
+                        speed_scale=r.speed_scale, start_tau=r.start_tau, tension=tension, turn_tau=r.turn_tau,
+                        holder=r.holder, **({"goal_id": r.goal_id} if r.goal_id else {}))
+            gid = arm.follow_trajectory(goal)
+            log.info("%s: goal %s accepted from %s (%.1f s%s)", name, gid, r.holder or "?", float(goal.t[-1]),
+                     ", tension loop" if tension else "")
+            return FollowTrajectoryReply(goal_id=gid, duration_s=float(goal.t[-1]) / r.speed_scale)
+
+        def result(r: TrajectoryResultRequest) -> TrajectoryResultReply:
+            res = arm.wait_trajectory(r.goal_id, r.timeout_s)
+            if res is not None:
+                return TrajectoryResultReply(done=True, result=result_msg(res))
+            fb = arm.controller.feedback()
+            return TrajectoryResultReply(done=False, feedback=None if fb is None else TrajectoryFeedback(**vars(fb)))
+
+        def resume(r: GoalRequest) -> FollowTrajectoryReply:
+            if self.safety_stop:
+                raise SafetyStop(f"the safety stop is latched ({self.safety_reason}); resume refused until a reset")
+            gid = arm.resume_trajectory(r.goal_id or None)
+            fb = arm.controller.feedback()
+            return FollowTrajectoryReply(goal_id=gid, duration_s=0.0 if fb is None else fb.duration - fb.tau)
+
+        def acquire(r: AcquireLeaseRequest) -> LeaseReply:
+            with self._lease_lock:
+                now = time.monotonic()
+                held = self._lease
+                if held is not None and held[2] > now and held[0] != r.holder:
+                    raise LeaseHeld(f"the arm is leased to {held[0]!r} for another {held[2] - now:.1f} s",
+                                    holder=held[0])
+                token = held[1] if held is not None and held[0] == r.holder and held[2] > now else uuid.uuid4().hex
+                self._lease = (r.holder, token, now + r.ttl_s)
+            if held is None or held[0] != r.holder:
+                arm.controller.preempt(f"preempted: the arm was leased to {r.holder}", arm._now(), arm.read_state().q)
+                log.info("%s: leased to %s for %.1f s", name, r.holder, r.ttl_s)
+            return LeaseReply(holder=r.holder, token=token, ttl_s=r.ttl_s)
+
+        def release(r: ReleaseLeaseRequest) -> Ack:
+            with self._lease_lock:
+                if self._lease is None or self._lease[1] != r.token:
+                    raise LeaseHeld("release_lease: that token does not hold the arm's lease")
+                holder, self._lease = self._lease[0], None
+            log.info("%s: lease of %s released", name, holder)
+            return Ack()
+
+        self._rpc(name, "follow_trajectory", FollowTrajectoryRequest, follow)
+        self._rpc(name, "trajectory_result", TrajectoryResultRequest, result)
+        self._rpc(name, "pause_trajectory", GoalRequest,
+                  lambda r: Ack(ok=arm.pause_trajectory(r.goal_id or None)))
+        self._rpc(name, "resume_trajectory", GoalRequest, resume)
+        self._rpc(name, "cancel_trajectory", GoalRequest, lambda r: Ack(ok=arm.cancel_trajectory(r.goal_id or None)))
+        self._rpc(name, "acquire_lease", AcquireLeaseRequest, acquire)
+        self._rpc(name, "release_lease", ReleaseLeaseRequest, release)
+        last: dict[str, Any] = {"fb": None}
+
+        def publish() -> None:
+            # off the device cycle: feedback at 20 Hz while a goal runs or pauses, each result once
+            for res in arm.controller.take_results():
+                self.bus.publish(res_key, result_msg(res))
+                log.info("%s: goal %s %s%s (tracking error median %.2g, max %.2g rad)", name, res.goal_id,
+                         res.outcome, f": {res.reason}" if res.reason else "", res.tracking_error_median_rad,
+                         res.tracking_error_max_rad)
+            fb = arm.controller.feedback()
+            if fb is None or (fb.state not in ("active", "paused") and last["fb"] == (fb.goal_id, fb.state)):
+                return
+            last["fb"] = (fb.goal_id, fb.state)
+            self.bus.publish(fb_key, TrajectoryFeedback(**vars(fb)), reliable=False)
+
+        self._every(f"{name}-goals", 20.0, publish)
+
+    def _check_lease(self, token: str, what: str) -> None:
+        """Streams need the lease's token; goals and moves are refused while anyone holds it."""
+        with self._lease_lock:
+            held = self._lease
+            if held is not None and held[2] <= time.monotonic():
+                self._lease = held = None
+            if token:
+                if held is None or held[1] != token:
+                    who = f"it is leased to {held[0]!r}" if held is not None else "nobody holds it"
+                    raise LeaseHeld(f"{what} refused: that lease does not hold the arm ({who})")
+            elif held is not None:
+                raise LeaseHeld(f"{what} refused: the arm is leased to {held[0]!r}", holder=held[0])
+            elif what == "servo target":
+                raise LeaseHeld("servo target refused: take the arm's lease first (arm/rpc/acquire_lease)")
+
+    def _tension_source(self, sensor: str) -> Callable[[], TensionSample | None]:
+        if self.kinds.get(sensor) != "tension":
+            raise ValidationFailed(f"tension loop: expected a tension device of this driver process as sensor, got "
+                                   f"{sensor!r} (tension devices here: "
+                                   f"{sorted(n for n, k in self.kinds.items() if k == 'tension')})")
+
+        def read() -> TensionSample | None:
+            got = self._latest_tension.get(sensor)
+            if got is None:
+                return None
+            r, t_read, clock = got
+            return TensionSample(tension_n=float(r.tension_n), state=str(r.state), age_s=clock() - t_read)
+
+        return read
+
+    def _tension_rate(self, sensor: str) -> float:
+        return float(self.devices[sensor].features.rate_hz)  # type: ignore[attr-defined]
+
     def _on_safety(self, msg: SafetyState) -> None:
-        self.safety_stop = bool(msg.stop)
+        self.safety_heard_at = time.monotonic()
+        self.zone_clear = not msg.stop
         if msg.stop:
-            for n, k in self.kinds.items():
-                if k == "arm":
-                    arm = self.devices[n]
-                    if not arm.in_protective_stop:  # type: ignore[attr-defined]
-                        arm.protective_stop(msg.reason or "danger zone")  # type: ignore[attr-defined]
-                        log.warning("%s: protective stop (%s)", n, msg.reason or "danger zone")
+            self._latch(msg.reason or "danger zone")
+
+    def _latch(self, reason: str) -> None:
+        self.safety_reason = reason
+        self.safety_stop = True
+        for n, k in self.kinds.items():
+            if k == "arm":
+                arm = self.devices[n]
+                if not arm.in_protective_stop:  # type: ignore[attr-defined]
+                    arm.protective_stop(reason)  # type: ignore[attr-defined]
+                    log.warning("%s: protective stop (%s)", n, reason)
+
+    def _safety_watchdog(self) -> None:
+        """The safety stream is part of the arm's watchdog: once heard, its silence stops the arm."""
+        t = self.safety_heard_at
+        if t is None or self.safety_timeout_s <= 0:
+            return
+        silent = time.monotonic() - t
+        if silent > self.safety_timeout_s and self.zone_clear:
+            self.zone_clear = False  # until the stream says so again
+            self._latch(f"the safety stream has been silent for {silent:.1f} s")
 
     # ft / tension -----------------------------------------------------------------------------------
     def _serve_ft(self, name: str, ft: FTSensor) -> None:
@@ -332,8 +508,12 @@ class DriverNode:
     def _serve_tension(self, name: str, ts: TensionSensor) -> None:
         key = keys.tension(self.cell_name, name)
 
+        world = getattr(ts, "world", None)
+        clock: Callable[[], float] = (lambda: world.time) if world is not None else time.monotonic
+
         def reading() -> TensionReading:
             r = ts.read()
+            self._latest_tension[name] = (r, clock(), clock)
             return TensionReading(tension_n=r.tension_n, state=WireState(r.state), wire_out_m=r.wire_out_m,
                                   range_n=r.range_n)
 

@@ -83,6 +83,12 @@ class SafetyStop(FlexcellError):
     code = "safety_stop"
 
 
+class LeaseHeld(FlexcellError):
+    """The arm is leased to another holder (servo streams and goals from anyone else are refused)."""
+
+    code = "lease_held"
+
+
 class JobError(FlexcellError):
     code = "job"
 

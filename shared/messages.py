@@ -223,11 +223,50 @@ class ArmState(Message):
 
 
 class ServoTarget(Message):
-    """A streamed joint target (like UR servoj); the arm driver's watchdog stops the arm when these stop."""
+    """A streamed joint target (like UR servoj) from the holder of the arm's lease (``arm/rpc/acquire_lease``);
+    the driver refuses targets without the current lease, and its watchdog stops the arm when they stop."""
 
     schema_name: ClassVar[str] = "flexcell.ServoTarget"
     q: list[float]
     dq: list[float] | None = None
+    lease: str = Field(default="", description="the lease token from arm/rpc/acquire_lease")
+
+
+class TrajectoryFeedback(Message):
+    """Progress of the arm's running trajectory goal, published by the driver at 20 Hz while one runs."""
+
+    schema_name: ClassVar[str] = "flexcell.TrajectoryFeedback"
+    goal_id: str
+    state: Literal["active", "paused", "succeeded", "aborted", "canceled", "preempted"]
+    tau: float = Field(description="trajectory time reached [s]")
+    duration: float = Field(description="the trajectory's duration [s]")
+    progress: float = Field(ge=0.0, le=1.0)
+    tracking_error_rad: float = Field(description="max joint distance of the arm from its last target")
+    max_tracking_error_rad: float
+    speed_scale: float = Field(description="path speed d tau / dt (tension loop x goal x speed slider)")
+    tension_n: float | None = None
+    reason: str = ""
+
+
+class TrajectoryResult(Message):
+    """How a trajectory goal ended; a winding goal carries its tension trace and per-turn statistics."""
+
+    schema_name: ClassVar[str] = "flexcell.TrajectoryResult"
+    goal_id: str
+    outcome: Literal["succeeded", "aborted", "canceled", "preempted"]
+    reason: str = ""
+    tau_end: float
+    duration: float
+    elapsed_s: float = Field(description="from accepting the goal to its end, on the device's clock")
+    tracking_error_median_rad: float
+    tracking_error_max_rad: float
+    final_error_rad: float
+    pauses: int = 0
+    mean_speed_scale: float = 1.0
+    trace_t: NDArray = Field(description="(k,) s from the goal's start: tension samples of the winding loop")
+    trace_f: NDArray = Field(description="(k,) N")
+    trace_tau: NDArray = Field(description="(k,) trajectory time of each sample [s]")
+    turns: list[dict[str, float]] = Field(default_factory=list, description="per-turn tension statistics")
 
 
 class Wrench(Message):
@@ -400,6 +439,14 @@ class keys:  # noqa: N801 - a namespace of key-expression builders
         return keys.topic(cell, arm, "servo")
 
     @staticmethod
+    def arm_feedback(cell: str, arm: str = "arm") -> str:
+        return keys.topic(cell, arm, "trajectory/feedback")
+
+    @staticmethod
+    def arm_result(cell: str, arm: str = "arm") -> str:
+        return keys.topic(cell, arm, "trajectory/result")
+
+    @staticmethod
     def wrench(cell: str, sensor: str = "ft") -> str:
         return keys.topic(cell, sensor, "wrench")
 
@@ -442,6 +489,9 @@ class keys:  # noqa: N801 - a namespace of key-expression builders
 
 _spec("flexcell/<cell>/<arm>/state", "flexcell.ArmState", "pub", "arm joint state, 125 or 500 Hz")
 _spec("flexcell/<cell>/<arm>/servo", "flexcell.ServoTarget", "pub", "streamed joint targets to the arm driver")
+_spec("flexcell/<cell>/<arm>/trajectory/feedback", "flexcell.TrajectoryFeedback", "pub",
+      "progress of the running trajectory goal, 20 Hz")
+_spec("flexcell/<cell>/<arm>/trajectory/result", "flexcell.TrajectoryResult", "pub", "how each trajectory goal ended")
 _spec("flexcell/<cell>/<ft>/wrench", "flexcell.Wrench", "pub", "force-torque at the flange, >= 100 Hz")
 _spec("flexcell/<cell>/<tension>/reading", "flexcell.TensionReading", "pub", "wire tension and wire state")
 _spec("flexcell/<cell>/camera_<name>/rgb", "flexcell.CameraFrame", "pub", "RGB frames (left, right, depth cameras)")

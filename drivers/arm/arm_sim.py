@@ -15,6 +15,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from drivers.arm.base import Arm, ArmStateData
+from drivers.arm.trajectory import BRAKE
 from drivers.sim.hub import shared_world
 from drivers.sim.world import World
 
@@ -72,7 +73,8 @@ class SimArm(Arm):
         assert w is not None
         with w.lock:
             T = w.cell.base_T_world @ w.tools.flange_pose()
-            mode = {"trajectory": "moving", "braking": "moving", "servo": "moving"}.get(self._mode, self._mode)
+            mode = {"trajectory": "moving", "braking": "moving", "servo": "moving", "goal": "moving"}.get(self._mode,
+                                                                                                self._mode)
             if self._pending_freedrive is not None:  # commanded, applied at the next physics step
                 mode = "freedrive" if self._pending_freedrive else "idle"
             return ArmStateData(q=w.arm.q(), dq=w.arm.dq(), tau=w.arm.tau(), tcp_pose=T, robot_mode=mode,
@@ -104,12 +106,15 @@ class SimArm(Arm):
         self._brake_a = decel
         self._mode = "braking"
 
+    def _start_goal(self) -> None:
+        self._mode = "goal"
+
     def _send_stop(self) -> None:
-        if self._mode in ("trajectory", "servo", "braking"):
+        if self._mode in ("trajectory", "servo", "braking", "goal"):
             self._start_brake(STOP_DECEL)
 
     def _send_protective_stop(self) -> None:
-        if self._mode in ("trajectory", "servo", "braking"):
+        if self._mode in ("trajectory", "servo", "braking", "goal"):
             self._start_brake(PROTECTIVE_DECEL)
 
     def _send_reset_protective_stop(self) -> None:
@@ -137,6 +142,17 @@ class SimArm(Arm):
                                  self._servo_dq + a * ahead, a)
             else:
                 self.watchdog_fired += 1
+        if self._mode == "goal":
+            # the trajectory controller runs here, in the physics step, on simulated time: nothing of the
+            # loop depends on how the OS schedules this process or on the bus
+            cmd = self._control_cycle(w.time, w.dt, w.arm.q())
+            if cmd is None:
+                w.arm.set_target(w.arm.q_target)
+                self._mode = "idle"
+            elif isinstance(cmd, str) and cmd == BRAKE:
+                self._start_brake(STOP_DECEL)
+            else:
+                w.arm.set_target(*cmd)
         if self._mode == "trajectory":
             assert self._spline is not None
             tau = w.time - self._t0

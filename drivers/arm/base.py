@@ -12,14 +12,16 @@ from __future__ import annotations
 import threading
 import time
 from abc import abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+from drivers.arm.trajectory import Goal, Result, TensionSample, TrajectoryController
 from drivers.base import Driver, Option
-from shared.errors import LimitViolation, SafetyStop, ValidationFailed
+from shared.errors import FlexcellError, LimitViolation, SafetyStop, ValidationFailed
 
 UR10_JOINTS = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
                "wrist_3_joint")
@@ -88,6 +90,19 @@ class Arm(Driver):
         self._last_servo_stamp: float | None = None
         self._servo_active = False
         self._lock = threading.RLock()
+        self._controller: TrajectoryController | None = None
+        self.tension_source: Callable[[], TensionSample | None] | None = None  # for winding goals (the node's)
+
+    @property
+    def controller(self) -> TrajectoryController:
+        """The trajectory/winding controller stepped by this backend's device cycle."""
+        if self._controller is None:
+            f = self.features
+            self._controller = TrajectoryController(f.joint_names, f.lower, f.upper, f.max_velocity,
+                                                    read_tension=lambda: self.tension_source() if self.tension_source
+                                                    else None)
+            self._controller.slider = self._speed_scaling
+        return self._controller
 
     def _features(self) -> ArmFeatures:
         return ArmFeatures(UR10_JOINTS, UR10_LOWER.copy(), UR10_UPPER.copy(), UR10_VEL.copy(), UR10_EFFORT.copy(),
@@ -157,6 +172,7 @@ class Arm(Driver):
                                  joint=f.joint_names[j])
         with self._lock:
             self._servo_active = False
+            self.controller.preempt("preempted by a joint move", self._now(), q0)
             self._send_trajectory(spline, float(tt[-1]))
         return float(tt[-1])
 
@@ -194,6 +210,8 @@ class Arm(Driver):
                 raise LimitViolation(f"servo target jumps {abs(qa[j] - ref[j]):.4f} rad on {f.joint_names[j]} in "
                                      f"{dt:.4f} s ({speed[j]:.2f} rad/s > limit "
                                      f"{f.max_velocity[j] * self._speed_scaling:.2f} rad/s)", joint=f.joint_names[j])
+            if not self._servo_active:
+                self.controller.preempt("preempted by a servo stream", now, ref)
             self._last_servo, self._last_servo_t, self._servo_active = qa, now, True
             self._last_servo_stamp = stamp_s
             self._send_servo(qa, dqa)
@@ -203,7 +221,16 @@ class Arm(Driver):
         self._require()
         with self._lock:
             self._servo_active = False
+            self._cancel_goal("stopped")
             self._send_stop()
+
+    def _cancel_goal(self, reason: str) -> None:
+        c = self._controller
+        if c is not None and c.feedback() is not None:
+            try:
+                c.cancel(None, self._now(), self._read_state().q, reason)
+            except FlexcellError:
+                pass
 
     def protective_stop(self, reason: str = "") -> None:
         """Stop at once and refuse motion until :meth:`reset_protective_stop`."""
@@ -211,6 +238,7 @@ class Arm(Driver):
         with self._lock:
             self._protective = True
             self._servo_active = False
+            self.controller.pause(f"protective stop: {reason}" if reason else "protective stop")
             if self._freedrive:
                 self._freedrive = False
                 self._send_freedrive(False)
@@ -229,6 +257,8 @@ class Arm(Driver):
             raise SafetyStop(f"arm {self.address} is in protective stop; freedrive refused")
         with self._lock:
             self._servo_active = False
+            if on:
+                self.controller.abort("aborted: freedrive was turned on", self._now(), self._read_state().q)
             self._freedrive = bool(on)
             self._send_freedrive(bool(on))
 
@@ -237,6 +267,7 @@ class Arm(Driver):
         if not (0.0 < float(s) <= 1.0):
             raise ValidationFailed(f"speed scaling: expected 0 < s <= 1, got {s}")
         self._speed_scaling = float(s)
+        self.controller.slider = float(s)
         self._send_speed_scaling(float(s))
 
     @property
@@ -246,6 +277,61 @@ class Arm(Driver):
     @property
     def in_protective_stop(self) -> bool:
         return self._protective
+
+    # ---------------------------------------------------------------------------------- trajectory goals
+    def follow_trajectory(self, goal: Goal) -> str:
+        """Start a trajectory goal (preempting any running one); the backend's cycle steps it. Returns its id.
+
+        Refused (LimitViolation / ValidationFailed naming the joint and the limit) when a sample leaves the
+        joint limits or velocity limits, or the trajectory does not start at the arm."""
+        self._check_motion_allowed()
+        q_now = self.read_state().q
+        with self._lock:
+            self._servo_active = False
+            gid = self.controller.submit(goal, q_now, self._now())
+            self._start_goal()
+        return gid
+
+    def pause_trajectory(self, goal_id: str | None = None, reason: str = "paused by request") -> bool:
+        """Brake to a standstill and keep the goal for :meth:`resume_trajectory`."""
+        self._require()
+        with self._lock:
+            paused = self.controller.pause(reason, goal_id)
+            if paused:
+                self._send_stop()
+            return paused
+
+    def resume_trajectory(self, goal_id: str | None = None) -> str:
+        """Continue a paused goal from the point of its path nearest to the arm (after a short approach)."""
+        self._check_motion_allowed()
+        q_now = self.read_state().q
+        with self._lock:
+            gid = self.controller.resume(goal_id, q_now, self._now())
+            self._start_goal()
+            return gid
+
+    def cancel_trajectory(self, goal_id: str | None = None) -> bool:
+        self._require()
+        q_now = self.read_state().q
+        with self._lock:
+            done = self.controller.cancel(goal_id, self._now(), q_now)
+            if done:
+                self._send_stop()
+            return done
+
+    def wait_trajectory(self, goal_id: str, timeout: float) -> Result | None:
+        return self.controller.wait(goal_id, timeout)
+
+    def _control_cycle(self, now: float, dt: float, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | str | None:
+        """One device cycle of the trajectory controller (backends call this from their own loop)."""
+        c = self._controller
+        if c is None:
+            return None
+        return c.step(now, dt, q)
+
+    def _start_goal(self) -> None:
+        """The backend starts stepping the controller from its device cycle (self._lock held)."""
+        raise NotImplementedError(f"{type(self).__name__} has no trajectory controller")
 
     def watchdog_tick(self) -> bool:
         """Stop the arm if a servo stream went quiet for ``watchdog_s``; True when it fired."""

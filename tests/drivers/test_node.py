@@ -12,7 +12,10 @@ import numpy as np
 import pytest
 
 from drivers.api import (
+    AcquireLeaseRequest,
     GetStateRequest,
+    LeaseReply,
+    ReleaseLeaseRequest,
     MoveJointsReply,
     MoveJointsRequest,
     ProtectiveStopRequest,
@@ -49,7 +52,8 @@ def node(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("node")
     with router_process(port) as ep:
         dep = write_deployment(tmp / "dep.toml", port, [{"name": "drivers", "kind": "drivers",
-                                                        "devices": list(DEVICES), "camera_fps": 5.0}],
+                                                        "devices": list(DEVICES), "camera_fps": 5.0,
+                                                        "safety_timeout_s": 0.0}],
                                devices=DEVICES)
         env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
         p = subprocess.Popen([sys.executable, "-m", "shared.runner", "--deploy", str(dep), "--process", "drivers"],
@@ -143,10 +147,13 @@ def test_watchdog_stops_arm_when_servo_stream_stops(node: Bus) -> None:
     st = node.call(keys.rpc("test", "arm", "state"), GetStateRequest(), ArmState, timeout=5)
     q0 = np.array(st.q)
     key = keys.arm_servo("test")
+    lease = node.call(keys.rpc("test", "arm", "acquire_lease"), AcquireLeaseRequest(holder="watchdog-test", ttl_s=5.0),
+                      LeaseReply, timeout=5)
     t0 = time.monotonic()
     while time.monotonic() - t0 < 0.6:  # stream at ~125 Hz, joint 0 moving at 0.3 rad/s
         t = time.monotonic() - t0
-        node.publish(key, ServoTarget(q=(q0 + [0.3 * t, 0, 0, 0, 0, 0]).tolist(), dq=[0.3, 0, 0, 0, 0, 0]))
+        node.publish(key, ServoTarget(q=(q0 + [0.3 * t, 0, 0, 0, 0, 0]).tolist(), dq=[0.3, 0, 0, 0, 0, 0],
+                                      lease=lease.token))
         time.sleep(0.008)
     moving = node.call(keys.rpc("test", "arm", "state"), GetStateRequest(), ArmState, timeout=5)
     assert moving.robot_mode == "moving" and abs(moving.dq[0]) > 0.1, moving
@@ -154,6 +161,7 @@ def test_watchdog_stops_arm_when_servo_stream_stops(node: Bus) -> None:
     st2 = node.call(keys.rpc("test", "arm", "state"), GetStateRequest(), ArmState, timeout=5)
     assert st2.robot_mode == "idle" and np.abs(st2.dq).max() < 0.01, st2
     assert st2.q[0] - q0[0] < 0.3 * 0.6 + 0.1  # it did not keep going
+    node.call(keys.rpc("test", "arm", "release_lease"), ReleaseLeaseRequest(token=lease.token), Ack, timeout=5)
     node.call(keys.rpc("test", "arm", "move_joints"), MoveJointsRequest(times=[1.5], waypoints=[q0.tolist()], wait=True),
               MoveJointsReply, timeout=20)
 
