@@ -267,6 +267,7 @@ class TrajectoryResult(Message):
     trace_f: NDArray = Field(description="(k,) N")
     trace_tau: NDArray = Field(description="(k,) trajectory time of each sample [s]")
     turns: list[dict[str, float]] = Field(default_factory=list, description="per-turn tension statistics")
+    started_ns: int = Field(default=0, description="wall clock when the goal was accepted")
 
 
 class Wrench(Message):

@@ -21,6 +21,7 @@ approach to it), with the tension loop and the trace carried on.
 from __future__ import annotations
 
 import threading
+import time
 import uuid
 from collections import OrderedDict
 from collections.abc import Callable
@@ -177,6 +178,7 @@ class Result:
     trace_f: np.ndarray  # N
     trace_tau: np.ndarray  # trajectory time of each sample
     turns: list[dict[str, float]] = field(default_factory=list)  # per-turn tension statistics
+    started_ns: int = 0  # wall clock when the goal was accepted
 
     @property
     def tension_in_range(self) -> float:
@@ -214,6 +216,7 @@ class _Run:
         self.state: State = "active"
         self.reason = ""
         self.t_accept = now
+        self.started_ns = time.time_ns()  # wall clock, to line the trace up with other recordings
         self.t_end_reached: float | None = None
         self.approach: tuple[np.ndarray, np.ndarray, float, float] | None = None  # q0, q1, t0, T
         self.last_cmd: np.ndarray | None = None
@@ -494,7 +497,7 @@ class TrajectoryController:
                      tracking_error_max_rad=r.err_max, final_error_rad=float(np.max(np.abs(q_act - q_end))),
                      pauses=r.pauses, mean_speed_scale=float(np.mean(r.scales)) if r.scales else 1.0,
                      trace_t=tr[:, 0].copy(), trace_f=tr[:, 1].copy(), trace_tau=tr[:, 2].copy(), turns=turns,
-                     _lo_hi=lo_hi)
+                     started_ns=r.started_ns, _lo_hi=lo_hi)
         self._results[g.goal_id] = res
         while len(self._results) > KEEP_RESULTS:
             self._results.popitem(last=False)

@@ -150,7 +150,7 @@ class CoilLayoutReply(Message):
 
 
 class ExecuteRequest(Message):
-    """Stream a planned trajectory (by ``plan_id``) to the arm driver."""
+    """Send a planned trajectory (by ``plan_id``) to the arm driver as one trajectory goal."""
 
     schema_name: ClassVar[str] = "flexcell.planning.ExecuteRequest"
     plan_id: str
@@ -160,9 +160,15 @@ class ExecuteRequest(Message):
 class ExecuteReply(Message):
     schema_name: ClassVar[str] = "flexcell.planning.ExecuteReply"
     plan_id: str
-    completed: bool = Field(description="all samples sent and the arm reported the final configuration")
+    completed: bool = Field(description="the arm's trajectory goal succeeded (within its path and goal tolerances)")
     duration_s: float
-    samples_sent: int
+    samples_sent: int = Field(default=0, description="servo targets streamed over the bus (0: the trajectory "
+                              "controller runs in the driver)")
+    goal_id: str = ""
+    outcome: str = Field(default="", description="the goal's outcome: succeeded, aborted, canceled, preempted")
+    reason: str = ""
+    tracking_error_median_rad: float | None = None
+    tracking_error_max_rad: float | None = None
     final_error_rad: float | None = Field(default=None, description="max joint distance of the arm's last "
                                           "reported configuration from the plan's end")
     stalls: int = Field(default=0, description="times the stream fell behind its schedule (the process was not "

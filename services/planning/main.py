@@ -1,5 +1,5 @@
 """The planning process: RPCs ik, plan, plan_winding, select_poles, coil_layout, execute on
-``keys.rpc(cell, "planning", method)``; execution streams ServoTarget to ``keys.arm_servo(cell)`` and
+``keys.rpc(cell, "planning", method)``; execution sends the plan to the arm driver as one trajectory goal (``arm/rpc/follow_trajectory``) and
 publishes :class:`services.planning.api.ExecuteProgress` on ``api.progress_key(cell)``; the arm's state
 (``keys.arm_state(cell)``) tells it where the arm is and which tool it holds; a SafetyState with
 ``stop`` on ``keys.safety(cell)`` halts a running execution and refuses new ones until it clears.
@@ -74,7 +74,8 @@ def run(ctx: ProcessContext) -> None:
     svc = PlanningService(
         cell,
         margin=float(ctx.options.get("margin_m", 0.01)),
-        send_servo=lambda m: bus.publish(keys.arm_servo(ctx.cell), m, reliable=False),
+        arm_rpc=lambda method, req, reply, timeout: bus.call(keys.rpc(ctx.cell, "arm", method), req, reply,
+                                                           timeout=timeout),
         publish_progress=lambda m: bus.publish(progress_key(ctx.cell), m),
     )
     subs = [bus.subscribe(keys.arm_state(ctx.cell), ArmState, svc.on_arm_state),

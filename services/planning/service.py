@@ -16,9 +16,17 @@ import time
 import uuid
 from collections import OrderedDict
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
+from drivers.api import (
+    FollowTrajectoryReply,
+    FollowTrajectoryRequest,
+    GoalRequest,
+    TrajectoryResultReply,
+    TrajectoryResultRequest,
+)
 from services.planning import api
 from services.planning.cartesian import cartesian_line
 from services.planning.collision import CollisionChecker, Primitive
@@ -30,10 +38,9 @@ from services.planning.scenes import merge_pegs
 from services.planning.timing import TimedTrajectory, time_parameterize_segments
 from services.planning.winding import corner_indices, pole_winding_path
 from shared.errors import DeviceError, InCollision, NotFound, SafetyStop, Unreachable, ValidationFailed
-from shared.messages import ArmState, SafetyState, ServoTarget
+from shared.messages import Ack, ArmState, Message, SafetyState
 
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])
-STALL_TOLERANCE_S = 0.02  # execute: later than this behind schedule, the rest of the trajectory is shifted
 
 log = logging.getLogger("flexcell.planning")
 
@@ -61,7 +68,7 @@ class PlanningService:
     """Holds the cell's kinematics, collision models per tool, the planner and recent plans."""
 
     def __init__(self, cell, margin: float = 0.01, winding_margin: float = 0.003, keep_plans: int = 32,
-                 send_servo: Callable[[ServoTarget], None] | None = None,
+                 arm_rpc: Callable[[str, Message, type[Message], float], Any] | None = None,
                  publish_progress: Callable[[api.ExecuteProgress], None] | None = None) -> None:
         self.cell = cell
         self.kin = Kinematics(world_T_base=cell.robot_base)
@@ -70,12 +77,11 @@ class PlanningService:
         self._checkers: dict[tuple[str | None, float], CollisionChecker] = {}
         self._plans: OrderedDict[str, TimedTrajectory] = OrderedDict()
         self.keep_plans = keep_plans
-        self.send_servo = send_servo
+        self.arm_rpc = arm_rpc  # (method, request, reply type, timeout) -> reply, on the arm driver
+        self._goal_seq = itertools.count(1)
         self.publish_progress = publish_progress
         self.arm_state: ArmState | None = None
         self.safety_stop = False
-        self.goal_tol_rad = 0.02  # execute: the arm must end this close to the plan's last configuration
-        self.settle_s = 2.0  # ... within this long after the last target
         self.stop_event = threading.Event()
         self._lock = threading.Lock()
         # Collision checkers hold Pinocchio/coal scratch data and are not thread-safe; the bus runs
@@ -275,76 +281,61 @@ class PlanningService:
             tension_range_n=[spec.tension_min_n, spec.tension_max_n] if spec is not None else None)
 
     def execute(self, req: api.ExecuteRequest) -> api.ExecuteReply:
+        """Forward a plan to the arm driver as one trajectory goal and wait for its result.
+
+        The trajectory controller runs in the driver process, stepped by the device (the MuJoCo physics
+        step, the UR's 500 Hz cycle); nothing here streams. A goal the driver pauses (a safety stop) is
+        canceled, and the reply says the execution did not complete: the caller plans again from where
+        the arm stopped once the stop is reset."""
         with self._lock:
             traj = self._plans.get(req.plan_id)
         if traj is None:
             raise NotFound(f"no plan {req.plan_id!r} (plans are kept for the last {self.keep_plans} requests)")
-        if self.send_servo is None:
-            raise DeviceError("no arm to stream to (the service runs without a bus)")
+        if self.arm_rpc is None:
+            raise DeviceError("no arm to send the trajectory to (the service runs without a bus)")
         if self.safety_stop:
             raise SafetyStop("the danger zone is not clear; execution refused")
-        if self.arm_state is None:
-            raise DeviceError("no arm state received yet; is the arm driver running?")
-        err = float(np.max(np.abs(np.asarray(self.arm_state.q) - traj.q[0])))
-        if err > 0.05:
-            raise ValidationFailed(f"the arm is {err:.3f} rad away from the plan's start; plan from its current "
-                                   f"configuration")
-        scale = req.speed_scale
-        n = len(traj.t)
-        t0 = t_start = time.perf_counter()
-        sent = stalls = 0
-        max_lag = 0.0
-        last_report = -1.0
+        t0 = time.perf_counter()
         self.stop_event.clear()
-        for i in range(n):
-            if self.stop_event.is_set() or self.safety_stop:
-                self._progress(req.plan_id, i / n, traj.t[i], "stopped")
-                return api.ExecuteReply(plan_id=req.plan_id, completed=False, duration_s=time.perf_counter() - t0,
-                                        samples_sent=sent, stalls=stalls, max_lag_s=max_lag)
-            target = t_start + traj.t[i] / scale
-            delay = target - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -STALL_TOLERANCE_S:
-                # Behind schedule (this process was not run in time, e.g. on a loaded machine). Sending the
-                # missed samples in a burst is a jump the arm refuses, and every later target is then
-                # judged against the arm where it stopped: the rest of the motion is lost. Shift the
-                # remaining trajectory later instead, so the targets keep the trajectory's own spacing.
-                t_start -= delay
-                target -= delay
-                stalls += 1
-                max_lag = max(max_lag, -delay)
-            # stamped with the time the target is for: a target sent a few ms late right before an
-            # on-time one must not look to the arm like a step taken in those few ms
-            late_s = max(0.0, time.perf_counter() - target)
-            self.send_servo(ServoTarget(q=traj.q[i].tolist(), dq=(traj.qd[i] * scale).tolist(),
-                                        stamp_ns=time.time_ns() - int(late_s * 1e9)))
-            sent += 1
-            frac = (i + 1) / n
-            if frac - last_report >= 0.1 or i == n - 1:
-                last_report = frac
-                self._progress(req.plan_id, frac, float(traj.t[i]), "done" if i == n - 1 else "running")
-        # the arm must report the final configuration (a driver refusing targets, e.g. in a protective
-        # stop, would otherwise look like a completed execution)
-        goal = traj.q[-1]
-        deadline = time.perf_counter() + self.settle_s
-
-        def error() -> float | None:
-            st = self.arm_state
-            return None if st is None else float(np.max(np.abs(np.asarray(st.q[: len(goal)]) - goal)))
-
-        err = error()
-        while (err is None or err > self.goal_tol_rad) and time.perf_counter() < deadline:
-            time.sleep(0.01)
-            err = error()
-        done = err is not None and err <= self.goal_tol_rad
+        goal = self.arm_rpc("follow_trajectory", FollowTrajectoryRequest(
+            t=traj.t - traj.t[0], q=traj.q, qd=traj.qd, speed_scale=req.speed_scale, holder="planning",
+            goal_id=f"{req.plan_id}-{next(self._goal_seq)}"), FollowTrajectoryReply, 10.0)
+        last_report = -1.0
+        # a driver whose controller is not stepped (a wedged process) must not hold the caller forever
+        deadline = time.perf_counter() + 2.0 * goal.duration_s + 30.0
+        canceled = False
+        while True:
+            rep = self.arm_rpc("trajectory_result", TrajectoryResultRequest(goal_id=goal.goal_id, timeout_s=1.0),
+                               TrajectoryResultReply, 10.0)
+            if rep.done:
+                break
+            if time.perf_counter() > deadline and not canceled:
+                log.warning("execute %s: goal %s has not ended %.0f s after its end; canceling it", req.plan_id,
+                            goal.goal_id, goal.duration_s + 30.0)
+                self.arm_rpc("cancel_trajectory", GoalRequest(goal_id=goal.goal_id), Ack, 10.0)
+                canceled = True
+                deadline = time.perf_counter() + 10.0
+            elif canceled and time.perf_counter() > deadline:
+                raise DeviceError(f"execute {req.plan_id}: the arm driver did not end goal {goal.goal_id}")
+            fb = rep.feedback
+            if fb is not None and fb.goal_id == goal.goal_id:
+                if fb.progress - last_report >= 0.1:
+                    last_report = fb.progress
+                    self._progress(req.plan_id, fb.progress, fb.tau, "running")
+                if fb.state == "paused" or self.stop_event.is_set():
+                    self.arm_rpc("cancel_trajectory", GoalRequest(goal_id=goal.goal_id), Ack, 10.0)
+        res = rep.result
+        assert res is not None
+        done = res.outcome == "succeeded"
+        self._progress(req.plan_id, res.tau_end / res.duration if res.duration else 1.0, res.tau_end,
+                       "done" if done else "stopped")
         if not done:
-            self._progress(req.plan_id, 1.0, traj.duration, "stopped")
-        if stalls:
-            log.info("execute %s: fell behind schedule %d times (longest %.0f ms); shifted the rest of the "
-                     "trajectory", req.plan_id, stalls, max_lag * 1e3)
+            log.info("execute %s: goal %s %s: %s", req.plan_id, res.goal_id, res.outcome, res.reason)
         return api.ExecuteReply(plan_id=req.plan_id, completed=done, duration_s=time.perf_counter() - t0,
-                                samples_sent=sent, final_error_rad=err, stalls=stalls, max_lag_s=max_lag)
+                                samples_sent=0, final_error_rad=res.final_error_rad, goal_id=res.goal_id,
+                                outcome=res.outcome, reason=res.reason,
+                                tracking_error_median_rad=res.tracking_error_median_rad,
+                                tracking_error_max_rad=res.tracking_error_max_rad)
 
     def _progress(self, pid: str, frac: float, t: float, state: str) -> None:
         if self.publish_progress is not None:

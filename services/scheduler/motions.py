@@ -20,6 +20,7 @@ from shared.messages import ArmState, keys
 
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z pointing down, x along world x
 REPLANS = 2
+STALLED_GOAL_S = 30.0  # an active goal whose trajectory time stands still this long: its driver is wedged
 
 
 class MotionIncomplete(DeviceError):
@@ -156,12 +157,12 @@ def lift_straight_up(ctx: JobContext, what: str, dz: float = 0.10, speed: float 
     n = max(2, int(np.ceil(dz / 0.005)))
     for s in np.linspace(0.0, 1.0, n + 1)[1:]:
         F = F0.copy()
-        F[2, 3] += dz * s
+        F[2, 3] += dz * (10 * s**3 - 15 * s**4 + 6 * s**5)  # min-jerk: from rest to rest
         q = ik.solve_world(F, qs[-1], np.eye(4))
         if np.max(np.abs(q - qs[-1])) > 0.2:
             raise DeviceError(f"{what}: lifting straight up needs a joint jump of {np.max(np.abs(q - qs[-1])):.2f} rad")
         qs.append(q)
-    return play_open_loop(ctx, np.linspace(0.0, dz / speed, n + 1), np.array(qs), what)
+    return play_open_loop(ctx, np.linspace(0.0, 1.875 * dz / speed, n + 1), np.array(qs), what)  # peak = speed
 
 
 def move_joints(ctx: JobContext, q: Any, what: str, speed: float = 1.0) -> dict[str, Any]:
@@ -234,67 +235,99 @@ def winding_start(t: Any, q: Any, start_xyz: Any, tool: str = "winding_nozzle", 
 
 
 def play_open_loop(ctx: JobContext, t: Any, q: Any, what: str) -> dict[str, Any]:
-    """Play a trajectory on the servo stream at its own timing (no tension feedback)."""
-    from services.scheduler.tension_control import TensionPI, play
-    from shared.messages import ServoTarget
-
-    key = keys.arm_servo(ctx.clients.cell)
-    fixed = TensionPI(0.0, 1.0, kp=0.0, ki=0.0, min_scale=1.0, max_scale=1.0)
-
-    def send(qi: np.ndarray, dq: np.ndarray) -> None:
-        ctx.clients.publish(key, ServoTarget(q=[float(v) for v in qi], dq=[float(v) for v in dq]))
-
-    res = play(np.asarray(t, dtype=float), np.asarray(q, dtype=float), fixed, send, lambda: None,
-               lambda _tau: ctx.checkpoint())
-    if not res.completed:
-        raise DeviceError(f"{what}: playback stopped at {res.tau_end:.2f} s")
-    return {"duration_s": res.duration_s}
+    """Run a timed joint trajectory on the arm as one goal (the controller runs in the driver)."""
+    gid = ctx.call("arm", "follow_trajectory", timeout=10, t=np.asarray(t, dtype=float) - float(np.asarray(t)[0]),
+                   q=np.asarray(q, dtype=float), holder=f"scheduler job {ctx.job_id}").goal_id
+    res = _follow(ctx, gid, what)
+    if res.outcome != "succeeded":
+        ctx.check_safety()
+        raise DeviceError(f"{what}: the arm's trajectory goal {res.outcome} at {res.tau_end:.2f} of "
+                          f"{res.duration:.2f} s: {res.reason}")
+    return {"duration_s": res.elapsed_s, "tracking_error_max_rad": res.tracking_error_max_rad}
 
 
-STALE_TENSION_S = 0.05  # five periods of the 100 Hz tension stream: older readings do not steer the winding
+def _follow(ctx: JobContext, goal_id: str, what: str, on_feedback: Any = None) -> Any:
+    """Wait for a trajectory goal's result, taking pauses, cancels and safety stops between polls: a
+    pause or stop of the job pauses the goal on the arm (the step's checkpoint keeps it for a resume),
+    a cancel or abort cancels it."""
+    from services.scheduler.context import PauseRequested
+
+    progress = (-1.0, time.monotonic())
+    while True:
+        rep = ctx.call("arm", "trajectory_result", timeout=10, goal_id=goal_id, timeout_s=0.5)
+        if rep.done:
+            return rep.result
+        fb = rep.feedback
+        if fb is not None and fb.goal_id == goal_id:
+            if on_feedback is not None:
+                on_feedback(fb)
+            if fb.tau != progress[0] or fb.state != "active":
+                progress = (fb.tau, time.monotonic())
+            elif time.monotonic() - progress[1] > STALLED_GOAL_S:
+                ctx.call("arm", "cancel_trajectory", timeout=10, goal_id=goal_id)
+                raise DeviceError(f"{what}: goal {goal_id} made no progress for {STALLED_GOAL_S:.0f} s at "
+                                  f"{fb.tau:.2f} s; canceled it")
+        try:
+            ctx.checkpoint()
+        except PauseRequested:
+            ctx.call("arm", "pause_trajectory", timeout=10, goal_id=goal_id)
+            raise
+        except BaseException:
+            try:
+                ctx.call("arm", "cancel_trajectory", timeout=10, goal_id=goal_id)
+            except Exception as exc:  # noqa: BLE001 - the job ends anyway; say why the arm may still move
+                ctx.log.warning("%s: could not cancel goal %s: %s", what, goal_id, exc)
+            raise
 
 
 def wind(ctx: JobContext, t: Any, q: Any, lo: float, hi: float, what: str, resume_key: str = "tau") -> dict[str, Any]:
-    """Play a winding trajectory on the arm's servo stream with closed-loop tension control.
+    """Wind: one trajectory goal with the driver's tension loop (Sec. 4.1.3), which scales the path speed
+    from the tension reading at the sensor's rate beside the arm. The scheduler only waits for the result.
 
-    The tension stream is recorded during the playback (returned as arrays ``trace_t``/``trace_f``, with
-    ``trace_t`` in seconds from ``trace_t0``, the first reading's wall-clock stamp); the
-    path position ``tau`` is saved in the step's checkpoint every 0.5 s of trajectory time, so a winding
-    paused by a safety stop continues where it stopped.
-    """
-    from services.scheduler.tension_control import TensionPI, play
-    from shared.messages import ServoTarget, TensionReading
+    The goal's id and the path position ``tau`` are kept in the step's checkpoint, so a winding paused by a
+    safety stop or by the operator continues where it stopped: the paused goal is resumed on the arm, or,
+    when the driver no longer has it (it restarted), a new goal starts at the saved ``tau``. The tension
+    trace comes with the result (``trace_t`` in seconds from the goal's start, ``trace_f``; ``trace_t0``
+    is the wall-clock time the goal was accepted)."""
+    from shared.errors import NotFound
+    from shared.messages import TensionReading
 
-    cell = ctx.clients.cell
-    servo_key = keys.arm_servo(cell)
-    tension_key = keys.tension(cell)
-    ctx.clients.latest(tension_key, TensionReading, timeout=3.0)
-    tau0 = float(ctx.checkpoint_data.get(resume_key, 0.0))
-    last_saved = [tau0]
+    ctx.clients.latest(keys.tension(ctx.clients.cell), TensionReading, timeout=3.0)
+    cp = dict(ctx.checkpoint_data)
+    tau0 = float(cp.get(resume_key, 0.0))
+    gid = cp.get(f"{resume_key}_goal")
+    if gid:
+        try:
+            rep = ctx.call("arm", "trajectory_result", timeout=10, goal_id=gid, timeout_s=0.0)
+            if not rep.done and rep.feedback is not None and rep.feedback.state == "paused":
+                ctx.call("arm", "resume_trajectory", timeout=10, goal_id=gid)
+                ctx.log.info("%s: resumed goal %s at %.1f s", what, gid, rep.feedback.tau)
+            elif rep.done and rep.result.outcome != "succeeded":
+                tau0, gid = float(rep.result.tau_end), None
+        except NotFound:
+            gid = None
+    if not gid:
+        gid = ctx.call("arm", "follow_trajectory", timeout=10, t=np.asarray(t, dtype=float), q=np.asarray(q, dtype=float),
+                       start_tau=tau0, tension={"lo": float(lo), "hi": float(hi)},
+                       holder=f"scheduler job {ctx.job_id}").goal_id
+        ctx.save_checkpoint({**cp, resume_key: tau0, f"{resume_key}_goal": gid})
+    last = [tau0]
 
-    def send(qi: np.ndarray, dq: np.ndarray) -> None:
-        ctx.clients.publish(servo_key, ServoTarget(q=[float(v) for v in qi], dq=[float(v) for v in dq]))
+    def keep(fb: Any) -> None:
+        if fb.goal_id == gid and fb.tau - last[0] >= 0.5:
+            ctx.save_checkpoint({**cp, resume_key: float(fb.tau), f"{resume_key}_goal": gid})
+            last[0] = float(fb.tau)
 
-    def read() -> float | None:
-        msg, age = ctx.clients.latest_with_age(tension_key, TensionReading, timeout=1.0)
-        if str(getattr(msg.state, "value", msg.state)) == "broken":
-            raise DeviceError(f"{what}: the wire broke (tension {msg.tension_n:.1f} N)")
-        return float(msg.tension_n) if age <= STALE_TENSION_S else None
-
-    def checkpoint(tau: float) -> None:
-        if tau - last_saved[0] >= 0.5:
-            ctx.save_checkpoint({resume_key: tau})
-            last_saved[0] = tau
-        ctx.checkpoint()
-
-    with ctx.clients.record(tension_key, TensionReading) as trace:
-        res = play(np.asarray(t, dtype=float), np.asarray(q, dtype=float), TensionPI(lo, hi), send, read,
-                   checkpoint, tau0=tau0)
-    tt = np.array([m.stamp_ns for m in trace], dtype=float) * 1e-9
-    ff = np.array([m.tension_n for m in trace], dtype=float)
-    t0 = float(tt[0]) if tt.size else 0.0
-    tt -= t0
+    res = _follow(ctx, gid, what, keep)
+    if res.outcome != "succeeded":
+        ctx.save_checkpoint({**cp, resume_key: float(res.tau_end), f"{resume_key}_goal": ""})
+        ctx.check_safety()
+        raise DeviceError(f"{what}: the winding goal {res.outcome} at {res.tau_end:.1f} of {res.duration:.1f} s: "
+                          f"{res.reason}")
+    ff = np.asarray(res.trace_f, dtype=float)
     inside = float(np.mean((ff >= lo) & (ff <= hi))) if ff.size else float("nan")
-    return {"completed": res.completed, "duration_s": res.duration_s, "mean_speed_scale": float(np.mean(res.scales)),
+    return {"completed": True, "duration_s": res.elapsed_s, "mean_speed_scale": res.mean_speed_scale,
             "tension_in_range": inside, "tension_max_n": float(ff.max()) if ff.size else float("nan"),
-            "trace_t": tt, "trace_f": ff, "trace_t0": t0}
+            "tracking_error_median_rad": res.tracking_error_median_rad,
+            "tracking_error_max_rad": res.tracking_error_max_rad, "pauses": res.pauses, "goal_id": gid,
+            "trace_t": np.asarray(res.trace_t, dtype=float), "trace_f": ff, "trace_t0": res.started_ns * 1e-9}

@@ -1,9 +1,7 @@
-"""The planning process over a real Zenoh router on loopback: RPCs, typed errors, execute streaming."""
+"""The planning process over a real Zenoh router on loopback: RPCs, typed errors, execute as an arm goal."""
 
 from __future__ import annotations
 
-import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +13,7 @@ from services.planning.service import tool_down_pose
 from shared.bus import Bus
 from shared.cell import load_cell
 from shared.errors import InCollision, Unreachable, ValidationFailed
-from shared.messages import ArmState, ServoTarget, keys
+from shared.messages import ArmState, keys
 from shared.settings import load_deployment
 from shared.testing_bus import (
     free_port,
@@ -49,22 +47,19 @@ def test_planning_process_over_the_bus(deployment: Path):
     proc = start_process(deployment, "planning")
     try:
         with Bus.open(dep.zenoh, cell=CELL, process="fake-arm", alive=False) as bus:
-            servo: list[ServoTarget] = []
+            from tests.fake_arm import FakeArm
+
             progress: list[api.ExecuteProgress] = []
-            bus.subscribe(keys.arm_servo(CELL), ServoTarget, servo.append)
             bus.subscribe(api.progress_key(CELL), api.ExecuteProgress, progress.append)
-            state = {"q": home.tolist()}
-            stop = threading.Event()
+            n = {"i": 0}
 
-            def publish_state() -> None:  # a stand-in arm driver: reports where the last target put it
-                while not stop.is_set():
-                    q = servo[-1].q if servo else state["q"]
-                    bus.publish(keys.arm_state(CELL), ArmState(joint_names=[], q=q, dq=[0.0] * 6, tau=[0.0] * 6,
-                                                               tcp_pose=[0.0] * 7, tool="winding_nozzle"))
-                    time.sleep(0.02)
+            def publish_state(st: ArmState) -> None:  # the stand-in driver's stream, 50 Hz
+                n["i"] += 1
+                if n["i"] % 10 == 0:
+                    bus.publish(keys.arm_state(CELL), st)
 
-            t = threading.Thread(target=publish_state, daemon=True)
-            t.start()
+            arm = FakeArm(home, tool="winding_nozzle", on_state=publish_state)
+            arm.serve(bus, CELL)
 
             def up() -> bool:
                 try:
@@ -92,11 +87,10 @@ def test_planning_process_over_the_bus(deployment: Path):
             tr = plan.trajectory
             assert tr.q.shape[1] == 6 and np.allclose(tr.q[-1], goal, atol=1e-6)
             rep = _call(bus, "execute", api.ExecuteRequest(plan_id=tr.plan_id), timeout=tr.duration_s + 20)
-            assert rep.completed and rep.samples_sent == len(tr.t)
-            assert wait_until(lambda: len(servo) >= 0.9 * len(tr.t), 5)
-            assert np.allclose(servo[-1].q, goal, atol=1e-6)
+            assert rep.completed and rep.outcome == "succeeded"
+            assert len(arm.goals) == 1 and np.allclose(arm.goals[0].q, tr.q)
+            assert np.allclose(arm.q, goal, atol=0.02)
             assert wait_until(lambda: any(p.state == "done" for p in progress), 5)
-            stop.set()
-            t.join(2)
+            arm.close()
     finally:
         stop_process(proc)

@@ -110,55 +110,50 @@ def test_select_poles_rpc(svc):
         svc.select_poles(api.SelectPolesRequest(xy=np.zeros((3, 3))))
 
 
-def test_execute_streams_and_reports(cell):
-    sent, progress = [], []
-    follow = {"on": True}
-
-    def arm(target):  # a stand-in arm: reports the last target as its state (unless "refusing")
-        sent.append(target)
-        if follow["on"]:
-            s.on_arm_state(ArmState(joint_names=[], q=target.q, dq=[0] * 6, tau=[0] * 6, tcp_pose=[0] * 7))
-
-    s = PlanningService(cell, send_servo=arm, publish_progress=progress.append)
-    s.settle_s = 0.3
-    q0 = cell.home_q
-    r = s.plan(api.PlanRequest(q_start=q0.tolist(), q_goal=(q0 + [0.05, 0, 0, 0, 0, 0.05]).tolist()))
-    pid = r.trajectory.plan_id
-    with pytest.raises(Exception, match="no arm state"):
-        s.execute(api.ExecuteRequest(plan_id=pid))
-    s.on_arm_state(ArmState(joint_names=[], q=(q0 + 0.5).tolist(), dq=[0] * 6, tau=[0] * 6, tcp_pose=[0] * 7))
-    with pytest.raises(ValidationFailed, match="away from the plan's start"):
-        s.execute(api.ExecuteRequest(plan_id=pid))
-    s.on_arm_state(ArmState(joint_names=[], q=q0.tolist(), dq=[0] * 6, tau=[0] * 6, tcp_pose=[0] * 7))
-    rep = s.execute(api.ExecuteRequest(plan_id=pid))
-    assert rep.completed and rep.samples_sent == len(r.trajectory.t) == len(sent)
-    assert np.allclose(sent[-1].q, r.trajectory.q[-1])
-    assert rep.duration_s >= r.trajectory.duration_s * 0.9
-    assert progress[-1].state == "done" and progress[-1].fraction == 1.0
-    assert rep.final_error_rad < 1e-9
-    # a driver that ignores the targets (e.g. in a protective stop): not reported as completed
-    follow["on"] = False
-    s.on_arm_state(ArmState(joint_names=[], q=q0.tolist(), dq=[0] * 6, tau=[0] * 6, tcp_pose=[0] * 7))
-    rep = s.execute(api.ExecuteRequest(plan_id=pid))
-    assert not rep.completed and rep.final_error_rad > 0.04
-    follow["on"] = True
-    s.on_arm_state(ArmState(joint_names=[], q=q0.tolist(), dq=[0] * 6, tau=[0] * 6, tcp_pose=[0] * 7))
-    with pytest.raises(NotFound):
-        s.execute(api.ExecuteRequest(plan_id="nope"))
+def test_execute_sends_one_goal_to_the_arm_and_reports(cell):
     from shared.errors import SafetyStop
     from shared.messages import SafetyState
+    from tests.fake_arm import FakeArm
 
-    s.on_safety(SafetyState(stop=True, zone_clear=False))
-    with pytest.raises(SafetyStop):
-        s.execute(api.ExecuteRequest(plan_id=pid))
-    s.on_safety(SafetyState(stop=False, zone_clear=True))
-    s.on_arm_state(ArmState(joint_names=[], q=r.trajectory.q[0].tolist(), dq=[0] * 6, tau=[0] * 6, tcp_pose=[0] * 7))
-    import threading
+    progress: list[api.ExecuteProgress] = []
+    q0 = cell.home_q
+    arm = FakeArm(q0)
+    try:
+        s = PlanningService(cell, arm_rpc=arm.rpc, publish_progress=progress.append)
+        r = s.plan(api.PlanRequest(q_start=q0.tolist(), q_goal=(q0 + [0.3, 0, 0, 0, 0, 0.3]).tolist()))
+        pid = r.trajectory.plan_id
+        rep = s.execute(api.ExecuteRequest(plan_id=pid))
+        assert rep.completed and rep.outcome == "succeeded" and rep.samples_sent == 0
+        assert len(arm.goals) == 1 and np.allclose(arm.goals[0].q, r.trajectory.q)  # the whole plan, once
+        assert np.allclose(arm.q, r.trajectory.q[-1], atol=0.02)
+        assert rep.duration_s >= r.trajectory.duration_s * 0.9
+        assert progress[-1].state == "done" and progress[-1].fraction == 1.0
+        # the arm is elsewhere: the driver refuses the goal, naming the joint
+        back = s.plan(api.PlanRequest(q_start=q0.tolist(), q_goal=(q0 + [0.05, 0, 0, 0, 0, 0]).tolist()))
+        with pytest.raises(ValidationFailed, match="from the trajectory's start on shoulder_pan_joint"):
+            s.execute(api.ExecuteRequest(plan_id=back.trajectory.plan_id))
+        # an arm that stops following: the goal aborts on its path tolerance, not reported as completed
+        arm.refuse_after = 0.2
+        ret = s.plan(api.PlanRequest(q_start=arm.q.tolist(), q_goal=q0.tolist()))
+        rep = s.execute(api.ExecuteRequest(plan_id=ret.trajectory.plan_id))
+        assert not rep.completed and rep.outcome == "aborted" and "path tolerance" in rep.reason
+        arm.refuse_after = None
+        with pytest.raises(NotFound):
+            s.execute(api.ExecuteRequest(plan_id="nope"))
+        s.on_safety(SafetyState(stop=True, zone_clear=False))
+        with pytest.raises(SafetyStop):
+            s.execute(api.ExecuteRequest(plan_id=pid))
+        s.on_safety(SafetyState(stop=False, zone_clear=True))
+        # a safety stop while executing: the goal is canceled and the execution reported as stopped
+        home = s.plan(api.PlanRequest(q_start=arm.q.tolist(), q_goal=q0.tolist()))
+        import threading
 
-    stopper = threading.Timer(0.05, lambda: s.on_safety(SafetyState(stop=True, zone_clear=False)))
-    stopper.start()
-    rep = s.execute(api.ExecuteRequest(plan_id=pid, speed_scale=0.2))
-    assert not rep.completed and progress[-1].state == "stopped"
+        stopper = threading.Timer(0.2, lambda: s.on_safety(SafetyState(stop=True, zone_clear=False)))
+        stopper.start()
+        rep = s.execute(api.ExecuteRequest(plan_id=home.trajectory.plan_id, speed_scale=0.2))
+        assert not rep.completed and rep.outcome == "canceled" and progress[-1].state == "stopped"
+    finally:
+        arm.close()
 
 
 def test_coil_layout_rpc(svc):
@@ -190,34 +185,3 @@ def test_held_part_is_checked(svc, cell):
     bar = api.HeldPrimitive(name="bar", shape="cylinder", size=[0.02, 0.15], pose=bar_pose)
     with pytest.raises(InCollision):
         svc.plan(api.PlanRequest(q_start=q0.tolist(), pose_goal=goal, tool="vacuum_gripper", held=[bar]))
-
-
-def test_execute_after_a_stall_keeps_the_trajectory_spacing(cell):
-    """A sender descheduled for 150 ms must not send the samples it missed in a burst: the arm refuses
-    them as a jump (and then every later target), and the motion is lost (seen in the full demo)."""
-    import time
-
-    sends: list[float] = []
-    stamps: list[int] = []
-
-    def arm(target):
-        sends.append(time.perf_counter())
-        stamps.append(target.stamp_ns)
-        if len(sends) == 20:
-            time.sleep(0.15)  # the process is not run for 150 ms
-        s.on_arm_state(ArmState(joint_names=[], q=target.q, dq=[0] * 6, tau=[0] * 6, tcp_pose=[0] * 7))
-
-    s = PlanningService(cell, send_servo=arm)
-    s.settle_s = 0.3
-    q0 = cell.home_q
-    r = s.plan(api.PlanRequest(q_start=q0.tolist(), q_goal=(q0 + [0.4, 0, 0, 0, 0, 0.4]).tolist()))
-    s.on_arm_state(ArmState(joint_names=[], q=q0.tolist(), dq=[0] * 6, tau=[0] * 6, tcp_pose=[0] * 7))
-    rep = s.execute(api.ExecuteRequest(plan_id=r.trajectory.plan_id))
-    assert rep.completed and rep.samples_sent == len(r.trajectory.t)
-    assert rep.stalls >= 1 and rep.max_lag_s >= 0.14
-    gaps = np.diff(sends)
-    burst = max(len(run) for run in "".join("b" if g < 0.002 else " " for g in gaps).split(" "))
-    assert burst < 4, f"{burst} samples sent back to back after the stall"
-    # the stamps say when each target is for: never closer than the trajectory's spacing (8 ms), less jitter
-    assert np.diff(stamps).min() * 1e-9 > 0.5 * np.diff(r.trajectory.t).min()
-    assert rep.duration_s >= r.trajectory.duration_s + 0.14  # the rest of the motion came later, not faster

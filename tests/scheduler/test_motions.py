@@ -12,30 +12,8 @@ from services.planning.service import PlanningService
 from services.scheduler import motions
 from shared.cell import load_cell
 from shared.errors import SafetyStop
-from shared.messages import ArmState, SafetyState
-
-
-class Arm:
-    """Follows servo targets, or stops following after ``follow_for`` of them (a driver that refused the
-    rest of a stream: late targets judged as a jump, the watchdog); with ``heal`` only in the first stream."""
-
-    def __init__(self, q0: np.ndarray) -> None:
-        self.q = np.asarray(q0, float)
-        self.follow_for: int | None = None
-        self.heal = False
-        self.received = 0
-
-    def servo(self, target) -> None:
-        self.received += 1
-        if self.follow_for is None or self.received <= self.follow_for:
-            self.q = np.asarray(target.q, float)
-        svc.on_arm_state(self.state())
-
-    tool: str | None = None
-
-    def state(self) -> ArmState:
-        return ArmState(joint_names=[], q=self.q.tolist(), dq=[0.0] * 6, tau=[0.0] * 6, tcp_pose=[0.0] * 7,
-                        tool=self.tool)
+from shared.messages import SafetyState
+from tests.fake_arm import FakeArm
 
 
 class Ctx:
@@ -43,11 +21,14 @@ class Ctx:
 
     log = logging.getLogger("test.motions")
 
-    def __init__(self, arm: Arm) -> None:
+    job_id = 1
+
+    def __init__(self, arm: FakeArm) -> None:
         self.arm = arm
         self.clients = self
         self.cell = "test"
         self.safety_stop = False
+        self.heal = False  # the arm follows again after the first execution
 
     def checkpoint(self) -> None:
         pass
@@ -59,17 +40,17 @@ class Ctx:
     def latest(self, key, type_, timeout=3.0):
         return self.arm.state()
 
-    def publish(self, key, msg) -> None:  # the scheduler's own servo stream (play_open_loop)
-        self.arm.servo(msg)
-
     def call(self, service, method, /, timeout=30.0, **fields):
+        if service == "arm":  # the scheduler's own goals (play_open_loop)
+            fn, req = FakeArm.METHODS[method]
+            return getattr(self.arm, fn)(req(**fields))
         assert service == "planning"
         if method == "plan":
             return svc.plan(api.PlanRequest(**fields))
         if method == "execute":
             rep = svc.execute(api.ExecuteRequest(**fields))
-            if self.arm.heal:
-                self.arm.follow_for = None
+            if self.heal:
+                self.arm.refuse_after = None
             return rep
         raise AssertionError(method)
 
@@ -81,33 +62,34 @@ svc: PlanningService
 def rig():
     global svc
     cell = load_cell()
-    arm = Arm(cell.home_q)
-    svc = PlanningService(cell, send_servo=lambda t: arm.servo(t))
-    svc.settle_s = 0.2
+    svc = PlanningService(cell)
+    arm = FakeArm(cell.home_q, on_state=svc.on_arm_state)
+    svc.arm_rpc = arm.rpc
     svc.on_arm_state(arm.state())
-    return cell, arm, Ctx(arm)
+    yield cell, arm, Ctx(arm)
+    arm.close()
 
 
 def test_a_motion_the_arm_stopped_in_is_planned_again_from_where_it_stopped(rig) -> None:
     cell, arm, ctx = rig
     goal = cell.home_q + [0.5, -0.2, 0.3, 0.0, 0.2, 0.4]
-    arm.follow_for, arm.heal = 40, True  # the first execution: the arm stops after 40 targets
+    arm.refuse_after, ctx.heal = 0.3, True  # the first execution: the arm stops following after 0.3 s
     out = motions.move_joints(ctx, goal, "test motion")
     assert out["replans"] == 1
-    assert np.abs(arm.q - goal).max() < 1e-6
+    assert np.abs(arm.q - goal).max() < 0.02
 
 
 def test_a_motion_that_never_completes_fails_naming_it(rig, monkeypatch) -> None:
     cell, arm, ctx = rig
     monkeypatch.setattr(motions, "REPLANS", 1)
-    arm.follow_for = 0  # the arm never follows
+    arm.refuse_after = 0.0  # the arm never follows
     with pytest.raises(motions.MotionIncomplete, match=r"test motion: the arm is 0\.\d+ rad from the end"):
         motions.move_joints(ctx, cell.home_q + [0.3, 0, 0, 0, 0, 0], "test motion")
 
 
 def test_a_safety_stop_is_not_planned_around(rig) -> None:
     cell, arm, ctx = rig
-    arm.follow_for = 10
+    arm.refuse_after = 0.05
     ctx.safety_stop = True
     svc.on_safety(SafetyState(stop=True, zone_clear=False))
     with pytest.raises(SafetyStop):
