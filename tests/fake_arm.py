@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -94,7 +94,7 @@ class FakeArm:
         gid = self.ctl.resume(r.goal_id or None, self.q, time.monotonic())
         return FollowTrajectoryReply(goal_id=gid, duration_s=0.0)
 
-    METHODS = {"follow_trajectory": ("follow", FollowTrajectoryRequest),
+    METHODS: ClassVar[dict[str, tuple[str, type[Message]]]] = {"follow_trajectory": ("follow", FollowTrajectoryRequest),
                "trajectory_result": ("result", TrajectoryResultRequest),
                "cancel_trajectory": ("cancel", GoalRequest), "pause_trajectory": ("pause", GoalRequest),
                "resume_trajectory": ("resume", GoalRequest)}

@@ -36,7 +36,15 @@ from drivers.api import (
 )
 from shared.bus import Bus
 from shared.errors import LeaseHeld, LimitViolation, SafetyStop, ValidationFailed
-from shared.messages import Ack, ArmState, SafetyState, ServoTarget, TrajectoryFeedback, TrajectoryResult, keys
+from shared.messages import (
+    Ack,
+    ArmState,
+    SafetyState,
+    ServoTarget,
+    TrajectoryFeedback,
+    TrajectoryResult,
+    keys,
+)
 from shared.settings import ZenohConfig
 from shared.testing_bus import REPO, write_deployment
 

@@ -11,7 +11,6 @@ from services.planning.rrt import path_is_free
 from services.planning.service import PlanningService, tool_down_pose
 from services.planning.timing import check_limits
 from shared.errors import InCollision, NotFound, Unreachable, ValidationFailed
-from shared.messages import ArmState
 
 
 @pytest.fixture(scope="module")
