@@ -38,6 +38,7 @@ from scipy.spatial.transform import Rotation
 
 from drivers.arm import rtde_protocol as rp
 from drivers.arm.base import Arm, ArmStateData
+from drivers.arm.trajectory import BRAKE
 from drivers.base import Option
 from shared.errors import ConfigError, DecodeError, DeviceError, LimitViolation, SafetyStop, ValidationFailed
 
@@ -215,6 +216,8 @@ class RtdeArm(Arm):
         self._last_safety: int | None = None
         self._token = 0
         self._cmd = CMD_IDLE
+        self._goal_running = False  # a trajectory goal is stepped from the reader thread
+        self._goal_cancel = threading.Event()  # set by every stop before it writes: no goal target after it
         self._stream_stop: threading.Event | None = None
         self._stream: threading.Thread | None = None
         self._movej_goal: np.ndarray | None = None
@@ -435,12 +438,32 @@ class RtdeArm(Arm):
             self._servo_active = False
             self._freedrive = False
             self._stop_stream()
+            self.controller.pause(f"the robot entered safety mode {_safety_name(sm)}")
             log.warning("%s: robot entered safety mode %s", self.address, _safety_name(sm))
         self._last_safety = sm
         try:
             self.watchdog_tick()
         except DeviceError as exc:  # the link is gone; _read_state reports it
             log.error("%s: watchdog could not stop the arm: %s", self.address, exc)
+        if self._goal_running:
+            self._goal_cycle(values)
+
+    def _goal_cycle(self, values: dict[str, Any]) -> None:
+        """One controller cycle of the trajectory goal, on the robot's own package clock: each RTDE
+        package is one cycle of the UR controller, answered with that cycle's servoj target."""
+        try:
+            cmd = self._control_cycle(time.monotonic(), 1.0 / self.features.rate_hz, np.array(values["actual_q"]))
+            if isinstance(cmd, tuple):
+                self._write_cmd(CMD_SERVO, cmd[0], cancel=self._goal_cancel)  # never over a stop
+                return
+            self._goal_running = False
+            if isinstance(cmd, str) and cmd == BRAKE:
+                self._send_stop()
+            elif self._cmd == CMD_SERVO:
+                self._write_cmd(CMD_IDLE, np.array(values["actual_q"]))
+        except DeviceError as exc:
+            self._goal_running = False
+            log.error("%s: trajectory goal stopped: %s", self.address, exc)
 
     def _value(self, name: str) -> Any:
         v = self._latest
@@ -493,7 +516,7 @@ class RtdeArm(Arm):
     def _robot_mode(self, v: dict[str, Any], q: np.ndarray, dq: np.ndarray) -> str:
         if self._cmd == CMD_FREEDRIVE and v[f"output_int_register_{INT_REG}"] == CMD_FREEDRIVE:
             return "freedrive"
-        if self._stream is not None or self._servo_active:
+        if self._stream is not None or self._servo_active or self._goal_running:
             return "moving"
         if self._movej_goal is not None:
             if np.abs(q - self._movej_goal).max() > 1e-4 or np.abs(dq).max() > 1e-3:
@@ -532,12 +555,21 @@ class RtdeArm(Arm):
 
     # --------------------------------------------------------------------------------------- commands
     def _stop_stream(self) -> None:
+        self._goal_cancel.set()
+        self._goal_running = False
         ev, th = self._stream_stop, self._stream
         if ev is not None:
             ev.set()  # set before any other command takes the send lock: the stream cannot overwrite it
         if th is not None and th is not threading.current_thread():
             th.join(timeout=1.0)
         self._stream_stop = self._stream = None
+
+    def _start_goal(self) -> None:
+        self._require_program("trajectory goal")
+        self._stop_stream()
+        self._movej_goal = None
+        self._goal_cancel.clear()
+        self._goal_running = True
 
     def _send_trajectory(self, spline: CubicSpline, duration: float) -> None:
         self._require_program("trajectory")
