@@ -21,6 +21,7 @@ from shared.settings import Deployment, ProcessConfig
 
 PROCESS_KINDS: dict[str, str] = {
     "router": "shared.router:run",
+    "linkproxy": "shared.linkproxy:run",
     "heartbeat": "shared.heartbeat:run",
     "drivers": "drivers.node:run",
     "learning": "services.learning.main:run",

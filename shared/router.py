@@ -11,3 +11,6 @@ def run(ctx: ProcessContext) -> None:
     with Bus.open(ctx.deployment.zenoh, cell=ctx.cell, process=ctx.process.name, mode="router", listen=listen):
         ctx.log.info("router listening on %s", ", ".join(listen))
         ctx.stop.wait()
+
+
+run.needs_bus = False  # type: ignore[attr-defined]

@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     bus = None
     try:
-        if proc.kind != "router":
+        if getattr(run, "needs_bus", True):  # a router is the bus; a link proxy sits under it
             bus = Bus.open(dep.zenoh, cell=dep.cell.name, process=proc.name, timeout=max(dep.zenoh.timeout_s, 15.0))
         ctx = ProcessContext(deployment=dep, process=proc, bus=bus, stop=stop, log=log)
         log.info("started (kind %s, pid %d)", proc.kind, os.getpid())

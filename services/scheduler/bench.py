@@ -12,13 +12,26 @@ from the jobs' results and the quality service's report:
 - ``lab_paths_correct``: lab paths whose selected pole sequence matches the operator's exactly, paper 5/5;
 - ``coils_correct_rate``, ``cff_mean``, ``stators_per_8h``: the quality report of the stator batch, paper
   50 %, 0.5, 15 (Table 3);
-- ``changeover_s``: the changeover job's time, paper about 15 min.
+- ``changeover_s``: the changeover job's time, paper about 15 min;
+- ``coils_correct_rate`` is over the coils the sequence asked for: a coil whose job failed is a coil that
+  was not wound correctly;
+- ``tension_in_range_min_pct``: the lowest per-coil share of tension samples inside the range (goal >= 99);
+- ``servo_msgs_during_winding``: ``arm/servo`` messages seen on the bus while winding jobs ran (goal 0: the
+  winding's loop runs in the driver process);
+- ``tracking_error_median_rad`` / ``tracking_error_max_rad``: over every trajectory goal of the run (door,
+  winding and transfer motions), the median of the goals' medians and the largest error, from the driver's
+  ``arm/trajectory/result`` messages;
+- ``door_assembly_passed``: 1 when the door assembly job passed its inspection.
+
+A slow link between the drivers and the router: ``flexcell up deploy/sim-delayed.toml`` and
+``FLEXCELL_DEPLOY=deploy/sim-delayed.toml flexcell bench cell``.
 """
 
 from __future__ import annotations
 
 import os
 import time
+from typing import Any
 
 from shared.benchmark import Figure
 
@@ -27,20 +40,27 @@ def run(quick: bool = False) -> dict[str, Figure]:
     from services.scheduler.demo import run_sequence, sequence, summary
     from services.scheduler.session import CellSession
     from shared.bus import Bus
+    from shared.messages import ServoTarget, TrajectoryResult, keys
     from shared.settings import load_deployment
 
     deploy = os.environ.get("FLEXCELL_DEPLOY", "deploy/sim.toml")
     dep = load_deployment(deploy)
+    servo_at: list[int] = []
+    goals: list[TrajectoryResult] = []
+    steps = sequence(quick, tag=f"bench-{time.strftime('%H%M%S')}")
     with Bus.open(dep.zenoh, cell=dep.cell.name, process=f"bench-cell-{int(time.time()) % 100000}",
                   alive=False) as bus:
+        bus.subscribe(keys.arm_servo(dep.cell.name), ServoTarget, lambda _m: servo_at.append(time.time_ns()))
+        bus.subscribe(keys.arm_result(dep.cell.name), TrajectoryResult, goals.append)
         session = CellSession(bus)
         session.wait_ready(timeout=10.0)
-        out = run_sequence(session, sequence(quick, tag=f"bench-{time.strftime('%H%M%S')}"))
+        out = run_sequence(session, steps)
     s = summary(out)
     stator = next((r for r in s["stators"].values() if "report" in r), None)
     rep = stator["report"] if stator else {}
     notes = {"jobs": s["jobs"], "deploy": deploy, "quick": quick}
     nan = float("nan")
+    figs = _control_figures(out, steps, servo_at, goals)
 
     def val(v: object) -> float:
         return float(v) if isinstance(v, (int, float)) else nan
@@ -54,9 +74,19 @@ def run(quick: bool = False) -> dict[str, Figure]:
                                 anchor_value=0.0, goal="0"),
         "lab_paths_correct": Figure(float(s["lab_paths_correct"]), f"of {s['lab_paths']}",
                                     anchor="paper Sec. 4.3.1", anchor_value=5.0, goal="5/5"),
-        "coils_correct_rate": Figure(val(rep.get("coils_correct_rate")), "share", anchor="paper Table 3 (our system)",
+        "coils_correct_rate": Figure(figs["coils_correct_rate"], "share", anchor="paper Table 3 (our system)",
                                      anchor_value=0.50, goal=">= 0.95 (manufacturer 0.90)",
-                                     notes={"coils": rep.get("coils"), "failures": rep.get("failure_reasons")}),
+                                     notes={"coils_asked": figs["coils_asked"], "coils_passed": figs["coils_passed"],
+                                            "report_rate": val(rep.get("coils_correct_rate")),
+                                            "failures": rep.get("failure_reasons")}),
+        "tension_in_range_min_pct": Figure(figs["tension_in_range_min_pct"], "%", goal=">= 99",
+                                           notes={"per_coil_pct": figs["per_coil_pct"]}),
+        "servo_msgs_during_winding": Figure(figs["servo_msgs_during_winding"], "messages", goal="0",
+                                            notes={"servo_msgs_total": len(servo_at)}),
+        "tracking_error_median_rad": Figure(figs["tracking_error_median_rad"], "rad",
+                                            notes={"goals": len(goals), "outcomes": figs["outcomes"]}),
+        "tracking_error_max_rad": Figure(figs["tracking_error_max_rad"], "rad"),
+        "door_assembly_passed": Figure(figs["door_assembly_passed"], "", goal="1"),
         "cff_mean": Figure(val(rep.get("cff_mean")), "", anchor="paper Table 3", anchor_value=0.5,
                            goal=">= 0.45 (standard production 0.2)"),
         "changeover_s": Figure(val(s["changeover_s"]), "s", anchor="paper Sec. 4.3.2 (about 15 min)",
@@ -64,3 +94,37 @@ def run(quick: bool = False) -> dict[str, Figure]:
         "stators_per_8h": Figure(val(rep.get("stators_per_8h")), "stators", anchor="paper Table 3 (our system)",
                                  anchor_value=15.0, goal=">= 15 (manufacturer 7)"),
     }
+
+
+def _control_figures(out: Any, steps: list[Any], servo_at: list[int], goals: list[Any]) -> dict[str, Any]:
+    """The figures of where the loops run: coils over those asked for, tension, servo traffic, tracking."""
+    import numpy as np
+
+    asked = 0
+    for st in steps:
+        if st.kind == "stator":
+            from shared.motors import coil_spec
+
+            asked += int(st.params.get("coils") or coil_spec(st.params["motor"]).slots)
+        elif st.kind == "winding_industrial":
+            asked += 1
+    coils = out.results_of("winding_industrial")
+    passed = sum(1 for r in coils if r.get("state") == "done" and r.get("passed"))
+    pct = [100.0 * float(r["tension_in_range"]) for r in coils if isinstance(r.get("tension_in_range"), (int, float))]
+    windows = [(j.started_ns, j.finished_ns or time.time_ns()) for j in out.jobs.values()
+               if j.kind in ("winding_lab", "winding_industrial") and j.started_ns]
+    during = sum(1 for t in servo_at if any(a <= t <= b for a, b in windows))
+    med = [g.tracking_error_median_rad for g in goals if g.outcome == "succeeded"]
+    door = [r for r in out.results_of("door_assembly")]
+    outcomes: dict[str, int] = {}
+    for g in goals:
+        outcomes[g.outcome] = outcomes.get(g.outcome, 0) + 1
+    return {"coils_asked": asked, "coils_passed": passed,
+            "coils_correct_rate": passed / asked if asked else float("nan"),
+            "tension_in_range_min_pct": min(pct) if pct else float("nan"), "per_coil_pct": [round(p, 2) for p in pct],
+            "servo_msgs_during_winding": float(during),
+            "tracking_error_median_rad": float(np.median(med)) if med else float("nan"),
+            "tracking_error_max_rad": float(max(g.tracking_error_max_rad for g in goals)) if goals else float("nan"),
+            "outcomes": outcomes,
+            "door_assembly_passed": float(bool(door) and all(r.get("state") == "done" and r.get("passed")
+                                                             for r in door))}
