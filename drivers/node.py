@@ -84,7 +84,6 @@ from drivers.base import Driver
 from drivers.camera.base import Camera, Frame
 from drivers.ft.base import FTSensor
 from drivers.registry import kind_of, open_device
-from drivers.sim.geometry import pose7
 from drivers.tension.base import TensionSensor
 from drivers.toolchanger.base import ToolChanger, ToolChangerStatus
 from shared.errors import ConfigError, DeviceError, FlexcellError, LeaseHeld, SafetyStop, ValidationFailed
@@ -103,6 +102,7 @@ from shared.messages import (
     Wrench,
     keys,
 )
+from shared.robot import pose7
 
 log = logging.getLogger("flexcell.drivers")
 

@@ -22,14 +22,15 @@ from scipy.interpolate import CubicSpline
 from drivers.arm.trajectory import Goal, Result, TensionSample, TrajectoryController
 from drivers.base import Driver, Option
 from shared.errors import FlexcellError, LimitViolation, SafetyStop, ValidationFailed
+from shared.robot import limits as robot_limits
 
-UR10_JOINTS = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
-               "wrist_3_joint")
-UR10_LOWER = np.array([-2 * np.pi, -2 * np.pi, -np.pi, -2 * np.pi, -2 * np.pi, -2 * np.pi])
-UR10_UPPER = -UR10_LOWER
-UR10_VEL = np.array([2.16, 2.16, 3.15, 3.2, 3.2, 3.2])  # rad/s, from the URDF
+_UR10 = robot_limits("ur10")  # the one model of the robot (its URDF, in Pinocchio)
+UR10_JOINTS = _UR10.joint_names
+UR10_LOWER = _UR10.lower
+UR10_UPPER = _UR10.upper
+UR10_VEL = _UR10.max_velocity  # rad/s
 SERVO_JITTER_S = 0.025  # delivery jitter a servo stream may have before a step counts as a jump
-UR10_EFFORT = np.array([330.0, 330.0, 150.0, 54.0, 54.0, 54.0])  # N m
+UR10_EFFORT = _UR10.max_effort  # N m
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from shared.robot import pose7  # noqa: F401 - re-exported: one conversion for every pose on the wire
+
 
 def quat_wxyz(R: np.ndarray) -> np.ndarray:
     q = np.zeros(4)
@@ -48,9 +50,3 @@ def rel_pose_to_eq(model: mujoco.MjModel, eq: int, body1_T_body2: np.ndarray) ->
 def rot_angle(R: np.ndarray) -> float:
     """Rotation angle of a 3x3 rotation matrix [rad]."""
     return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
-
-
-def pose7(T: np.ndarray) -> list[float]:
-    """4x4 -> [x, y, z, qx, qy, qz, qw]."""
-    w, x, y, z = quat_wxyz(T[:3, :3])
-    return [float(T[0, 3]), float(T[1, 3]), float(T[2, 3]), float(x), float(y), float(z), float(w)]

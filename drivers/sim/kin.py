@@ -7,20 +7,12 @@ on the same URDF and the same base placement (``cell.robot_base``) as the MuJoCo
 
 from __future__ import annotations
 
-from functools import lru_cache
-
 import numpy as np
 import pinocchio as pin
 
 from shared.cell import Cell
 from shared.errors import NotConverged
-
-
-@lru_cache(maxsize=2)
-def _robot(name: str):
-    import example_robot_data as erd
-
-    return erd.load(name)
+from shared.robot import load_robot as _robot
 
 
 class ArmKinematics:

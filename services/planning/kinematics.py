@@ -14,25 +14,15 @@ the wrists. They are a parameter of :class:`Kinematics` where another arm or pay
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 
 from shared.errors import ValidationFailed
+from shared.robot import ACC_LIMITS, FLANGE_FRAME, HOME_Q, load_robot  # noqa: F401 - re-exported
 
-UR10_ACC_LIMITS = np.array([2.5, 2.5, 3.0, 4.0, 4.0, 4.0])
-FLANGE_FRAME = "tool0"
-HOME_Q = np.array([0.0, -1.5707963267948966, 1.5707963267948966, -1.5707963267948966, -1.5707963267948966, 0.0])
-
-
-@lru_cache(maxsize=4)
-def load_robot(name: str = "ur10"):
-    """Load (once per process) the example-robot-data robot wrapper: model, collision and visual models."""
-    import example_robot_data as erd
-
-    return erd.load(name)
+UR10_ACC_LIMITS = ACC_LIMITS["ur10"]
 
 
 @dataclass

@@ -66,3 +66,14 @@ def test_a_protective_stop_pauses_the_goal_and_it_resumes(arm: tuple[RtdeArm, Ur
     res = a.wait_trajectory(gid, timeout=15.0)
     assert res is not None and res.outcome == "succeeded" and res.pauses == 1, res
     assert np.abs(np.asarray(emu.model.q) - q[-1]).max() < 0.02
+
+
+def test_a_driver_process_for_a_real_arm_does_not_import_mujoco() -> None:
+    import subprocess
+    import sys
+
+    code = ("import sys; import drivers.node, drivers.arm.arm_rtde, drivers.arm.trajectory; "
+            "print('mujoco' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"

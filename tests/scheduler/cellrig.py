@@ -23,7 +23,9 @@ DEVICES = {"arm": "sim://ur10", "ft": "sim://ft", "tension": "sim://tension", "t
            "camera_hand_left": "sim://camera/hand_left", "camera_hand_right": "sim://camera/hand_right"}
 
 PROCESSES = [
-    {"name": "drivers", "kind": "drivers", "devices": list(DEVICES), "camera_fps": 10.0, "seed": 3},
+    # vision's safety monitor is off below, so its stream is no heartbeat: the driver's watchdog on it is off too
+    {"name": "drivers", "kind": "drivers", "devices": list(DEVICES), "camera_fps": 10.0, "seed": 3,
+     "safety_timeout_s": 0.0},
     {"name": "planning", "kind": "planning"},
     # the safety monitor is off here ("depth" names no camera): it takes parts that moved since its
     # background was captured (a frame picked from the hub) for a person; tests inject SafetyStates instead

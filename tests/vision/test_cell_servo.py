@@ -34,7 +34,8 @@ CELL = "servocell"
 DEVICES = {"arm": "sim://ur10", "camera_hand_left": "sim://camera/hand_left",
            "camera_hand_right": "sim://camera/hand_right"}
 PROCESSES = [
-    {"name": "sim", "kind": "drivers", "devices": list(DEVICES), "seed": 2, "camera_fps": 10},
+    {"name": "sim", "kind": "drivers", "devices": list(DEVICES), "seed": 2, "camera_fps": 10,
+     "safety_timeout_s": 0.0},  # vision's safety monitor is off: its stream is no heartbeat
     {"name": "planning", "kind": "planning"},
     # no depth camera here: the safety monitor is off ("depth" names no camera) and never stops the arm
     {"name": "vision", "kind": "vision", "depth": "off", "safety_hz": 0.2,
