@@ -12,9 +12,9 @@ Steps:
                        (x across the tooth, y along the depth, z along the winding height) around the core of
                        the frame actually on the stage (its tooth width and depth); placed on the
                        stage, solved by the analytic UR IK (services.planning.ik_ur) sample by sample, timed
-                       at the nominal nozzle speed and played on the arm's servo stream with closed-loop
-                       tension control (services/scheduler/tension_control.py). The arm's joint stream is
-                       recorded and turned into the nozzle path (forward kinematics) for the inspection.
+                       at the nominal nozzle speed and sent to the arm as one winding goal: its
+                       closed-loop tension control runs in the driver process (drivers/arm/trajectory.py).
+                       The arm's joint stream is recorded and turned into the nozzle path (forward kinematics) for the inspection.
 5. ``cut``             the wire cut at the stage.
 6. ``inspect``         quality.inspect_coil on the wound path and tension trace: turns, tension in range and
                        peaks, round distribution, CFF (the verdict is stored and published by quality).

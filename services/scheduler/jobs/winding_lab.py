@@ -16,9 +16,9 @@ Steps:
 4. ``mount_nozzle``  the winding nozzle from the tool rack.
 5. ``plan``          planning.plan_winding from the arm's configuration around the selected poles (entry
                      on the side facing the previous pole, two turns each).
-6. ``wind``          the wire clamped at the path's start, the trajectory played on the arm's servo stream
-                     with closed-loop tension control (services/scheduler/tension_control.py), the
-                     tension recorded, the wire cut.
+6. ``wind``          the wire clamped at the path's start, the trajectory sent to the arm as one winding
+                     goal whose closed-loop tension control runs in the driver process
+                     (drivers/arm/trajectory.py); the tension trace comes with its result; the wire cut.
 7. ``verify``        correct only if the selected pole sequence matches the operator's exactly (and the
                      wire did not break; the share of tension samples in range is reported).
 """
