@@ -234,10 +234,26 @@ def winding_start(t: Any, q: Any, start_xyz: Any, tool: str = "winding_nozzle", 
                       f"(within {tol_m * 1000:.0f} mm)")
 
 
+def strictly_timed(t: Any, q: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The trajectory from t = 0 without samples that repeat a time (a path point where the tool already
+    is): a goal's times must increase strictly."""
+    t = np.asarray(t, dtype=float)
+    q = np.asarray(q, dtype=float)
+    keep = [0]
+    for i in range(1, t.size):
+        if t[i] - t[keep[-1]] > 1e-6:
+            keep.append(i)
+    if keep[-1] != t.size - 1:
+        keep[-1] = t.size - 1  # the last sample is the end: keep it at the time of the one it replaces
+        t = t.copy()
+        t[-1] = max(t[-1], t[keep[-2]] + 1e-3) if len(keep) > 1 else t[-1]
+    return t[keep] - t[0], q[keep]
+
+
 def play_open_loop(ctx: JobContext, t: Any, q: Any, what: str) -> dict[str, Any]:
     """Run a timed joint trajectory on the arm as one goal (the controller runs in the driver)."""
-    gid = ctx.call("arm", "follow_trajectory", timeout=10, t=np.asarray(t, dtype=float) - float(np.asarray(t)[0]),
-                   q=np.asarray(q, dtype=float), holder=f"scheduler job {ctx.job_id}").goal_id
+    t, q = strictly_timed(t, q)
+    gid = ctx.call("arm", "follow_trajectory", timeout=10, t=t, q=q, holder=f"scheduler job {ctx.job_id}").goal_id
     res = _follow(ctx, gid, what)
     if res.outcome != "succeeded":
         ctx.check_safety()
@@ -292,6 +308,7 @@ def wind(ctx: JobContext, t: Any, q: Any, lo: float, hi: float, what: str, resum
     from shared.errors import NotFound
     from shared.messages import TensionReading
 
+    t, q = strictly_timed(t, q)
     ctx.clients.latest(keys.tension(ctx.clients.cell), TensionReading, timeout=3.0)
     cp = dict(ctx.checkpoint_data)
     tau0 = float(cp.get(resume_key, 0.0))
@@ -307,8 +324,7 @@ def wind(ctx: JobContext, t: Any, q: Any, lo: float, hi: float, what: str, resum
         except NotFound:
             gid = None
     if not gid:
-        gid = ctx.call("arm", "follow_trajectory", timeout=10, t=np.asarray(t, dtype=float), q=np.asarray(q, dtype=float),
-                       start_tau=tau0, tension={"lo": float(lo), "hi": float(hi)},
+        gid = ctx.call("arm", "follow_trajectory", timeout=10, t=t, q=q, start_tau=min(tau0, float(t[-1])), tension={"lo": float(lo), "hi": float(hi)},
                        holder=f"scheduler job {ctx.job_id}").goal_id
         ctx.save_checkpoint({**cp, resume_key: tau0, f"{resume_key}_goal": gid})
     last = [tau0]
