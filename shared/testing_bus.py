@@ -118,3 +118,44 @@ def wait_until(pred: Any, timeout: float = 10.0, period: float = 0.05) -> bool:
             return True
         time.sleep(period)
     return bool(pred())
+
+
+@contextmanager
+def drivers_node(tmp: Path, devices: dict[str, str], options: dict[str, Any] | None = None,
+                 cell: str = "test") -> Iterator[Any]:
+    """A router and a drivers process (its devices from ``devices``) as real OS processes; yields a client
+    Bus once the arm answers ``state`` (or the process is alive, without an arm)."""
+    from shared.bus import Bus
+    from shared.messages import ArmState, keys
+    from shared.settings import ZenohConfig
+
+    port = free_port()
+    with router_process(port) as ep:
+        dep = write_deployment(tmp / "dep.toml", port, [{"name": "drivers", "kind": "drivers",
+                                                        "devices": list(devices), **(options or {})}],
+                               devices=devices, cell=cell)
+        p = start_process(dep, "drivers", env={"OMP_NUM_THREADS": "1"})
+        bus = Bus.open(ZenohConfig(mode="client", connect=[ep], multicast_scouting=False), cell=cell,
+                       process="tester")
+        try:
+            if bus.wait_for(["drivers"], timeout=60.0):
+                raise RuntimeError(f"the drivers process did not come up (see {tmp / 'drivers.log'})")
+            if "arm" in devices:
+                from drivers.api import GetStateRequest
+
+                ok = wait_until(lambda: _answers(bus, keys.rpc(cell, "arm", "state"), GetStateRequest(), ArmState),
+                                30.0, 0.3)
+                if not ok:
+                    raise RuntimeError(f"the arm does not answer (see {tmp / 'drivers.log'})")
+            yield bus
+        finally:
+            bus.close()
+            stop_process(p, timeout=15.0)
+
+
+def _answers(bus: Any, key: str, req: Any, reply: Any) -> bool:
+    try:
+        bus.call(key, req, reply, timeout=2.0)
+        return True
+    except Exception:  # noqa: BLE001 - still starting
+        return False

@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -15,10 +11,10 @@ from drivers.api import (
     AcquireLeaseRequest,
     GetStateRequest,
     LeaseReply,
-    ReleaseLeaseRequest,
     MoveJointsReply,
     MoveJointsRequest,
     ProtectiveStopRequest,
+    ReleaseLeaseRequest,
     ResetProtectiveStopRequest,
     ScrewdriverRunReply,
     ScrewdriverRunRequest,
@@ -37,8 +33,7 @@ from shared.messages import (
     Wrench,
     keys,
 )
-from shared.settings import ZenohConfig
-from shared.testing_bus import REPO, write_deployment
+from shared.testing_bus import drivers_node
 
 DEVICES = {"arm": "sim://ur10", "ft": "sim://ft", "tension": "sim://tension", "toolchanger": "sim://toolchanger",
            "camera_depth": "sim://camera/depth"}
@@ -46,32 +41,8 @@ DEVICES = {"arm": "sim://ur10", "ft": "sim://ft", "tension": "sim://tension", "t
 
 @pytest.fixture(scope="module")
 def node(tmp_path_factory):
-    from shared.testing_bus import free_port, router_process
-
-    port = free_port()
-    tmp = tmp_path_factory.mktemp("node")
-    with router_process(port) as ep:
-        dep = write_deployment(tmp / "dep.toml", port, [{"name": "drivers", "kind": "drivers",
-                                                        "devices": list(DEVICES), "camera_fps": 5.0,
-                                                        "safety_timeout_s": 0.0}],
-                               devices=DEVICES)
-        env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
-        p = subprocess.Popen([sys.executable, "-m", "shared.runner", "--deploy", str(dep), "--process", "drivers"],
-                             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                             start_new_session=True)
-        cfg = ZenohConfig(mode="client", connect=[ep], multicast_scouting=False)
-        bus = Bus.open(cfg, cell="test", process="tester")
-        try:
-            assert bus.wait_for(["drivers"], timeout=60.0) == [], p.stderr.read().decode() if p.poll() else "no node"
-            _wait_state(bus)
-            yield bus
-        finally:
-            bus.close()
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
+    with drivers_node(tmp_path_factory.mktemp("node"), DEVICES, {"camera_fps": 5.0, "safety_timeout_s": 0.0}) as bus:
+        yield bus
 
 
 def _wait_state(bus: Bus) -> None:
@@ -230,8 +201,13 @@ def test_mount_and_unmount_over_the_bus(node: Bus) -> None:
 
 
 def test_operator_demonstration_over_the_bus(node: Bus) -> None:
-    from drivers.api import (DemonstrateReply, DemonstrateRequest, DemonstrateWindingReply,
-                             DemonstrateWindingRequest, FreedriveRequest)
+    from drivers.api import (
+        DemonstrateReply,
+        DemonstrateRequest,
+        DemonstrateWindingReply,
+        DemonstrateWindingRequest,
+        FreedriveRequest,
+    )
 
     node.call(keys.rpc("test", "arm", "freedrive"), FreedriveRequest(enable=True), Ack, timeout=5)
     states: list[ArmState] = []

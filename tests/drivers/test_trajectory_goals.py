@@ -7,10 +7,6 @@ limits refused naming the joint; servo targets need the arm's lease.
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -45,45 +41,16 @@ from shared.messages import (
     TrajectoryResult,
     keys,
 )
-from shared.settings import ZenohConfig
-from shared.testing_bus import REPO, write_deployment
+from shared.testing_bus import drivers_node
 
 DEVICES = {"arm": "sim://ur10", "tension": "sim://tension"}
 CELL = "test"
 
 
 @pytest.fixture(scope="module")
-def node(tmp_path_factory):
-    from shared.testing_bus import free_port, router_process
-
-    port = free_port()
-    tmp = tmp_path_factory.mktemp("goals")
-    with router_process(port) as ep:
-        dep = write_deployment(tmp / "dep.toml", port, [{"name": "drivers", "kind": "drivers",
-                                                        "devices": list(DEVICES), "safety_timeout_s": 1.0}],
-                               devices=DEVICES, cell=CELL)
-        env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
-        p = subprocess.Popen([sys.executable, "-m", "shared.runner", "--deploy", str(dep), "--process", "drivers"],
-                             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                             start_new_session=True)
-        bus = Bus.open(ZenohConfig(mode="client", connect=[ep], multicast_scouting=False), cell=CELL, process="goals")
-        try:
-            assert bus.wait_for(["drivers"], timeout=60.0) == [], p.stderr.read().decode() if p.poll() else "no node"
-            end = time.monotonic() + 30
-            while time.monotonic() < end:
-                try:
-                    _state(bus)
-                    break
-                except Exception:  # noqa: BLE001 - still starting
-                    time.sleep(0.3)
-            yield bus
-        finally:
-            bus.close()
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
+def node(tmp_path_factory) -> Iterator[Bus]:
+    with drivers_node(tmp_path_factory.mktemp("goals"), DEVICES, {"safety_timeout_s": 1.0}, cell=CELL) as bus:
+        yield bus
 
 
 def _rpc(method: str) -> str:
