@@ -45,17 +45,6 @@ def node(tmp_path_factory):
         yield bus
 
 
-def _wait_state(bus: Bus) -> None:
-    end = time.monotonic() + 30
-    while time.monotonic() < end:
-        try:
-            bus.call(keys.rpc("test", "arm", "state"), GetStateRequest(), ArmState, timeout=2.0)
-            return
-        except Exception:  # noqa: BLE001 - still starting
-            time.sleep(0.3)
-    raise AssertionError("the arm never answered")
-
-
 def _count(bus: Bus, key: str, cls: type, seconds: float) -> list:
     got: list = []
     sub = bus.subscribe(key, cls, got.append)
