@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import Optional
 
 import typer
 from rich.console import Console
@@ -89,3 +90,36 @@ def render(camera: str = typer.Argument("left", help="left, right or depth"),
     else:
         cv2.imwrite(str(out), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     console.print(f"wrote {out} ({img.shape[1]}x{img.shape[0]}, {'depth mm' if depth else 'RGB'})")
+
+
+# ------------------------------------------------------------------------------------------- emulators
+
+emulate_app = typer.Typer(help="Device emulators that speak the real devices' protocols (loopback, pty).",
+                          no_args_is_help=True)
+
+
+@emulate_app.command("ur")
+def emulate_ur(host: str = typer.Option("127.0.0.1", help="a loopback address (127.x.y.z)"),
+               port_base: int = typer.Option(30000, help="dashboard BASE-1, primary/secondary/real-time BASE+1..3, "
+                                                         "RTDE BASE+4 (30000: the controller's own ports)"),
+               controller: str = typer.Option("e-series", help="e-series (500 Hz, 5.11) or cb3 (125 Hz, 3.15)"),
+               unlock_delay_s: float = typer.Option(5.0, help="seconds before a protective stop can be unlocked"),
+               power_off: bool = typer.Option(False, help="start powered off, brakes on (as after boot)"),
+               local_control: bool = typer.Option(False, help="local control: dashboard load/play/stop refused"),
+               program_dir: Optional[Path] = typer.Option(None, help="programs for the dashboard's 'load'")) -> None:
+    """A UR10 controller: RTDE, script interfaces (30001-30003), Dashboard server. Prints its rtde:// address."""
+    import argparse
+
+    from drivers.arm.ur_emulator.emulator import CONTROLLERS, run
+
+    if controller not in CONTROLLERS:
+        _fail(f"--controller: expected one of {', '.join(sorted(CONTROLLERS))}, got {controller!r}")
+    code = run(argparse.Namespace(host=host, port_base=port_base, controller=controller, rate_hz=None,
+                                  unlock_delay_s=unlock_delay_s, power_off=power_off, local_control=local_control,
+                                  program_dir=str(program_dir) if program_dir else None))
+    raise typer.Exit(code)
+
+
+def _fail(message: str, code: int = 2) -> None:
+    Console(stderr=True).print(f"[red]error:[/red] {message}", highlight=False)
+    raise typer.Exit(code)

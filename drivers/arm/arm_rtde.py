@@ -1,15 +1,22 @@
-"""A real UR10 over its own protocols (``rtde://<host>[?rtde_port=30004&script_port=30002&dashboard_port=29999&rate_hz=500]``).
+"""A real UR10 over its own protocols (``rtde://<host>[?rtde_port=30004&script_port=30002&dashboard_port=29999&...]``).
 
-- **State** comes over RTDE (TCP 30004, protocol v2, :mod:`drivers.arm.rtde_protocol`) at the address's
-  ``rate_hz`` (500 e-Series, 125 CB3), decoded in a reader thread. A malformed packet is counted
-  (``decode_errors``), logged and kept in ``recent_errors``; the reader goes on with the next packet.
+- **Controller**: the RTDE controller version tells a CB3 (URControl 3.x, RTDE at most 125 Hz) from an
+  e-Series (5.x, 500 Hz); the stream runs at the controller's rate unless the address gives ``rate_hz``
+  (asking a CB3 for 500 Hz is refused with an error that says so).
+- **State** comes over RTDE (TCP 30004, protocol v2, :mod:`drivers.arm.rtde_protocol`), decoded in a reader
+  thread. A malformed packet is counted (``decode_errors``), logged and kept in ``recent_errors``; the reader
+  goes on with the next packet.
 - **Commands** follow ur_rtde's design: one URScript control program (:func:`control_script`) is uploaded
   over the script interface (TCP 30002) at connect. It loops once per controller cycle, reads a command
-  from ``input_int_register_0`` and a joint target from ``input_double_register_0..5`` (acceleration and
-  velocity in 6 and 7), and runs ``servoj``, ``stopj``, ``movej``, ``freedrive_mode`` /
-  ``end_freedrive_mode`` or ``protective_stop``; it echoes the command in ``output_int_register_0`` and a
-  per-session token in ``output_int_register_1``. The host writes those registers with RTDE input DATA_PACKAGEs.
-  Trajectories are streamed as servoj targets sampled from the base class's spline at ``rate_hz``.
+  from ``input_int_register_B`` and a joint target from ``input_double_register_B..B+5`` (acceleration and
+  velocity in B+6 and B+7), and runs ``servoj``, ``stopj``, ``movej`` (in a thread of its own, since movej
+  blocks the thread that runs it), ``freedrive_mode`` / ``end_freedrive_mode`` or ``protective_stop``; it
+  echoes the command in ``output_int_register_B`` and a per-session token in ``output_int_register_B+1``.
+  B is the start of the address's ``registers`` range (default 24-47: the lower 0-23 belong to fieldbus
+  adapters such as EtherNet/IP, PROFINET and MODBUS, as in ur_rtde's upper-range option).
+  Trajectories are streamed as servoj targets sampled from the base class's spline at the controller rate.
+- **Power**: with ``power_on=1`` a robot found powered off or braked is powered on and its brakes released
+  through the Dashboard server at connect; without it connect fails with a message that says so.
 - **Speed scaling** goes to the speed slider (RTDE inputs ``speed_slider_mask``/``speed_slider_fraction``);
   the base class already stretches trajectories, the slider caps the robot's own moves (movej).
 - **Protective-stop reset** goes through the Dashboard server (TCP 29999): ``close safety popup`` and
@@ -19,11 +26,14 @@
 
 The pose is reported as the base class documents: the flange (tool0) in the URDF ``base_link`` frame,
 which is the controller's base frame turned by pi about z (so it agrees with Pinocchio and MuJoCo on
-example-robot-data's UR10).
+example-robot-data's UR10). The controller reports the TCP (``actual_TCP_pose`` = flange x the TCP offset
+set at the pendant); the flange is that times the inverse of ``tcp_offset`` (an e-Series output; a CB3's
+TCP is taken as its flange). :meth:`RtdeArm.read_tcp_pose` gives the TCP itself.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import secrets
 import socket
@@ -47,32 +57,71 @@ log = logging.getLogger(__name__)
 CMD_IDLE, CMD_SERVO, CMD_STOP, CMD_MOVEJ, CMD_FREEDRIVE, CMD_PROTECTIVE = 0, 1, 2, 3, 4, 5
 CMD_NAMES = {CMD_IDLE: "idle", CMD_SERVO: "servo", CMD_STOP: "stop", CMD_MOVEJ: "movej", CMD_FREEDRIVE: "freedrive",
              CMD_PROTECTIVE: "protective_stop"}
-INT_REG = 0  # input_int_register_0: command; output_int_register_0: its echo; output_int_register_1: token
-DBL_REG = 0  # input_double_register_0..5: joint target, 6: acceleration (rad/s^2), 7: velocity (rad/s)
+# The registers of the control program, from the address's ``registers`` range (default 24-47, the upper
+# range: fieldbus adapters -- EtherNet/IP, PROFINET, MODBUS -- own 0-23). With base B:
+#   input_int_register_B: command; output_int_register_B: its echo; output_int_register_B+1: session token
+#   input_double_register_B..B+5: joint target, B+6: acceleration (rad/s^2), B+7: velocity (rad/s)
+INT_REG = 24
+DBL_REG = 24
 STOP_ACCEL = 4.0  # rad/s^2 on the leading axis (stopj)
 SETTLE_S = 0.1  # servo on the final point of a trajectory this long before going idle
 BASE_LINK_T_BASE = np.diag([-1.0, -1.0, 1.0, 1.0])  # URDF base_link <- controller base: Rz(pi)
 
-OUTPUTS = ["timestamp", "actual_q", "actual_qd", "target_moment", "actual_current", "actual_TCP_pose", "robot_mode",
-           "safety_mode", "speed_scaling", "runtime_state", f"output_int_register_{INT_REG}",
-           f"output_int_register_{INT_REG + 1}", f"input_int_register_{INT_REG}"]
-CMD_INPUTS = [f"input_int_register_{INT_REG}"] + [f"input_double_register_{DBL_REG + i}" for i in range(8)]
+E_SERIES_MAJOR = 5  # URControl major version 5 and up: e-Series (RTDE up to 500 Hz); 3: CB3 (125 Hz)
+
+
+def outputs(reg: int = INT_REG, e_series: bool = True) -> list[str]:
+    """The RTDE outputs the backend reads (``tcp_offset`` exists on e-Series controllers only)."""
+    return ["timestamp", "actual_q", "actual_qd", "target_moment", "actual_current", "actual_TCP_pose", "robot_mode",
+            "safety_mode", "speed_scaling", "runtime_state", f"output_int_register_{reg}",
+            f"output_int_register_{reg + 1}", f"input_int_register_{reg}", *(["tcp_offset"] if e_series else [])]
+
+
+def cmd_inputs(reg: int = INT_REG) -> list[str]:
+    return [f"input_int_register_{reg}"] + [f"input_double_register_{reg + i}" for i in range(8)]
+
+
+OUTPUTS = outputs()
+CMD_INPUTS = cmd_inputs()
 SLIDER_INPUTS = ["speed_slider_mask", "speed_slider_fraction"]
 
 
-def control_script(rate_hz: float, lookahead_s: float, gain: float, token: int) -> str:
-    """The URScript control program: one loop iteration per controller cycle, dispatching on the command."""
-    q = "[" + ", ".join(f"read_input_float_register({DBL_REG + i})" for i in range(6)) + "]"
-    acc, vel = f"read_input_float_register({DBL_REG + 6})", f"read_input_float_register({DBL_REG + 7})"
-    echo = f"write_output_integer_register({INT_REG}, "
+def control_script(rate_hz: float, lookahead_s: float, gain: float, token: int, reg: int = INT_REG) -> str:
+    """The URScript control program: one loop iteration per controller cycle, dispatching on the command.
+
+    ``movej`` blocks the thread that runs it until the move is done (as on every UR controller), so it runs
+    in its own thread: the loop goes on reading commands, and a stop (or a servo target, or a new movej
+    target) kills that thread. ``last`` and ``mq`` tell a new movej command from the one already running.
+    """
+    q = "[" + ", ".join(f"read_input_float_register({reg + i})" for i in range(6)) + "]"
+    acc, vel = f"read_input_float_register({reg + 6})", f"read_input_float_register({reg + 7})"
+    echo = f"write_output_integer_register({reg}, "
+    changed = " or ".join(f"q[{i}] != mq[{i}]" for i in range(6))
     return "\n".join([
         "def flexcell_control():",
         "  # flexcell rtde:// control program (drivers/arm/arm_rtde.py): command in",
-        f"  # input_int_register_{INT_REG}, joint target in input_double_register_{DBL_REG}..{DBL_REG + 5}",
-        f"  write_output_integer_register({INT_REG + 1}, {token})",
+        f"  # input_int_register_{reg}, joint target in input_double_register_{reg}..{reg + 5}",
+        "  global moving = False",
+        "  global move_thrd = 0",
+        "  global mq = [0, 0, 0, 0, 0, 0]",
+        "  global ma = 1.0",
+        "  global mv = 1.0",
+        "  global last = -1",
+        "  thread move_thread():",
+        "    movej(mq, a=ma, v=mv)",
+        "    moving = False",
+        "  end",
+        f"  write_output_integer_register({reg + 1}, {token})",
         '  textmsg("flexcell_control started")',
         "  while True:",
-        f"    cmd = read_input_integer_register({INT_REG})",
+        f"    cmd = read_input_integer_register({reg})",
+        f"    if cmd != {CMD_MOVEJ} and moving:",
+        "      kill move_thrd",
+        "      moving = False",
+        f"      if cmd != {CMD_SERVO}:",
+        f"        stopj({STOP_ACCEL})",
+        "      end",
+        "    end",
         f"    if cmd == {CMD_SERVO}:",
         f"      q = {q}",
         f"      {echo}{CMD_SERVO})",
@@ -85,7 +134,16 @@ def control_script(rate_hz: float, lookahead_s: float, gain: float, token: int) 
         f"    elif cmd == {CMD_MOVEJ}:",
         f"      q = {q}",
         f"      {echo}{CMD_MOVEJ})",
-        f"      movej(q, a={acc}, v={vel})",
+        f"      if last != {CMD_MOVEJ} or {changed}:",
+        "        if moving:",
+        "          kill move_thrd",
+        "        end",
+        "        mq = q",
+        f"        ma = {acc}",
+        f"        mv = {vel}",
+        "        moving = True",
+        "        move_thrd = run move_thread()",
+        "      end",
         "      sync()",
         f"    elif cmd == {CMD_FREEDRIVE}:",
         f"      {echo}{CMD_FREEDRIVE})",
@@ -99,10 +157,26 @@ def control_script(rate_hz: float, lookahead_s: float, gain: float, token: int) 
         "      end_freedrive_mode()",
         "      sync()",
         "    end",
+        "    last = cmd",
         "  end",
         "end",
         "",
     ])
+
+
+def _register_range(text: str) -> tuple[int, int]:
+    lo, sep, hi = text.partition("-")
+    a, b = int(lo), int(hi)
+    if not sep or not (0 <= a and b <= 47 and b - a + 1 >= 8):
+        raise ValueError("a register range 'A-B' within 0-47 of at least 8 registers, e.g. 24-47")
+    return a, b
+
+
+def _flag(text: str) -> bool:
+    t = text.strip().lower()
+    if t not in ("0", "1", "true", "false", "yes", "no"):
+        raise ValueError("0 or 1")
+    return t in ("1", "true", "yes")
 
 
 def _port(text: str) -> int:
@@ -181,8 +255,8 @@ def _open(host: str, port: int, timeout: float, what: str) -> socket.socket:
 class RtdeArm(Arm):
     """A UR10 (CB3 at 125 Hz or e-Series at 500 Hz) over RTDE + URScript + Dashboard; see the module doc."""
 
-    address_form = ("rtde://<host>[?rtde_port=30004&script_port=30002&dashboard_port=29999&rate_hz=500"
-                    "&watchdog_s=0.1&lookahead_s=0.1&gain=300&unlock_wait_s=6]")
+    address_form = ("rtde://<host>[?rtde_port=30004&script_port=30002&dashboard_port=29999&rate_hz=500|125"
+                    "&registers=24-47&power_on=0&watchdog_s=0.1&lookahead_s=0.1&gain=300&unlock_wait_s=6]")
     options_spec: ClassVar[dict[str, Option]] = {
         **Arm.options_spec,
         "rtde_port": Option(_port, 30004, "the RTDE port, a TCP port 1-65535"),
@@ -192,6 +266,11 @@ class RtdeArm(Arm):
         "gain": Option(_ranged(100.0, 2000.0), 300.0, "servoj gain in [100, 2000]"),
         "unlock_wait_s": Option(_ranged(0.0, 60.0), 6.0, "seconds to retry the dashboard unlock in [0, 60] (a UR "
                                 "controller refuses it for 5 s after the stop)"),
+        "registers": Option(_register_range, (INT_REG, 47), "the RTDE register range of the control program, "
+                            "'A-B' within 0-47 holding at least 8 registers (default 24-47: fieldbus adapters own 0-23)"),
+        "power_on": Option(_flag, False, "1 to power the robot on and release its brakes at connect (0 or 1)"),
+        "power_on_timeout_s": Option(_ranged(1.0, 300.0), 60.0, "seconds to wait for power on and brake release in "
+                                     "[1, 300]"),
     }
 
     def __init__(self, address: Any, **kwargs: Any) -> None:
@@ -201,6 +280,9 @@ class RtdeArm(Arm):
             raise ConfigError(f"{self.address}: expected a robot host name or IP address, got {host!r} "
                               f"(expected form {self.address_form})")
         self.host = host
+        self._reg = int(self.options["registers"][0])
+        self._rate_explicit = "rate_hz" in self.address.options
+        self.controller: str | None = None  # "e-series" | "cb3", from the controller version at connect
         self._rtde: socket.socket | None = None
         self._dash: _Dashboard | None = None
         self._reader: threading.Thread | None = None
@@ -243,6 +325,7 @@ class RtdeArm(Arm):
                        f"the first RTDE data package from {self.host}:{o['rtde_port']}")
             self._check_link()
             self._dash = _Dashboard(self.host, o["dashboard_port"], self.timeout_s, str(self.address))
+            self._power_on()
             self._write_slider(self._speed_scaling)
             if self._value("safety_mode") in (rp.SafetyMode.NORMAL, rp.SafetyMode.REDUCED):
                 self._upload_control()
@@ -260,14 +343,59 @@ class RtdeArm(Arm):
             raise DeviceError(f"{self._where('rtde')}: the controller refused RTDE protocol version 2 "
                               "(expected a CB3 >= 3.5 or an e-Series controller)")
         self.controller_version = rp.decode_urcontrol_version(self._request(T.GET_URCONTROL_VERSION))
+        self._detect_controller(self.controller_version)
+        names = outputs(self._reg, e_series=self.controller == "e-series")
         rid, types = rp.decode_setup_reply(
-            self._request(T.CONTROL_PACKAGE_SETUP_OUTPUTS, rp.encode_setup_outputs(self.features.rate_hz, OUTPUTS)),
+            self._request(T.CONTROL_PACKAGE_SETUP_OUTPUTS, rp.encode_setup_outputs(self.features.rate_hz, names)),
             "CONTROL_PACKAGE_SETUP_OUTPUTS")
-        self._out = self._recipe(rid, OUTPUTS, types, "output")
-        self._cmd_recipe = self._setup_inputs(CMD_INPUTS)
+        self._out = self._recipe(rid, names, types, "output")
+        self._cmd_recipe = self._setup_inputs(cmd_inputs(self._reg))
         self._slider_recipe = self._setup_inputs(SLIDER_INPUTS)
         if not rp.decode_accepted(self._request(T.CONTROL_PACKAGE_START), "CONTROL_PACKAGE_START"):
             raise DeviceError(f"{self._where('rtde')}: the controller refused to start the RTDE stream")
+
+    def _detect_controller(self, version: tuple[int, int, int, int]) -> None:
+        """CB3 (URControl 3.x, RTDE at most 125 Hz) or e-Series (5.x, 500 Hz): the stream's rate follows it
+        unless the address asked for one; asking a CB3 for 500 Hz is an error that says so."""
+        major = version[0]
+        self.controller = "e-series" if major >= E_SERIES_MAJOR else "cb3"
+        max_hz = 500.0 if self.controller == "e-series" else 125.0
+        ver = ".".join(str(v) for v in version[:3])
+        if self.features.rate_hz > max_hz:
+            if self._rate_explicit:
+                raise DeviceError(f"{self._where('rtde')}: the controller is a CB3 (URControl {ver}), whose RTDE "
+                                  f"runs at most 125 Hz; the address asks rate_hz={self.features.rate_hz:g}: use "
+                                  "rate_hz=125 or leave rate_hz out", host=self.host)
+            self.features = dataclasses.replace(self.features, rate_hz=max_hz)
+        elif not self._rate_explicit and self.features.rate_hz != max_hz:
+            self.features = dataclasses.replace(self.features, rate_hz=max_hz)
+        log.info("%s: %s controller, URControl %s: RTDE at %g Hz", self.address, self.controller, ver,
+                 self.features.rate_hz)
+
+    def _power_on(self) -> None:
+        """Bring a powered-off or braked robot to RUNNING through the dashboard (only when power_on=1)."""
+        mode = int(self._value("robot_mode"))
+        if mode == rp.RobotMode.RUNNING:
+            return
+        name = rp.RobotMode(mode).name if mode in set(rp.RobotMode) else str(mode)
+        if not self.options["power_on"]:
+            raise DeviceError(f"{self.address}: the robot is not running (robot mode {name}): power it on and "
+                              "release the brakes at the pendant, or connect with power_on=1", host=self.host)
+        assert self._dash is not None
+        timeout = self.options["power_on_timeout_s"]
+        if mode in (rp.RobotMode.POWER_OFF, rp.RobotMode.CONFIRM_SAFETY, rp.RobotMode.BOOTING):
+            reply = self._dash.command("power on")
+            if not reply.startswith("Powering on"):
+                raise DeviceError(f"{self._where('dashboard')}: 'power on' answered {reply!r}")
+            self._wait(lambda: self._value("robot_mode") in (rp.RobotMode.IDLE, rp.RobotMode.RUNNING), timeout,
+                       "the robot to power on (robot mode IDLE)")
+        if self._value("robot_mode") != rp.RobotMode.RUNNING:
+            reply = self._dash.command("brake release")
+            if not reply.startswith("Brake releasing"):
+                raise DeviceError(f"{self._where('dashboard')}: 'brake release' answered {reply!r}")
+            self._wait(lambda: self._value("robot_mode") == rp.RobotMode.RUNNING, timeout,
+                       "the brakes to release (robot mode RUNNING)")
+        log.info("%s: powered on and brakes released", self.address)
 
     def _setup_inputs(self, names: list[str]) -> rp.Recipe:
         rid, types = rp.decode_setup_reply(
@@ -316,14 +444,14 @@ class RtdeArm(Arm):
         still held an old command (say the protective stop that ended the last program) would replay it.
         """
         self._write_cmd(CMD_IDLE, self._q_now())
-        self._wait(lambda: self._value(f"input_int_register_{INT_REG}") == CMD_IDLE, None,
+        self._wait(lambda: self._value(f"input_int_register_{self._reg}") == CMD_IDLE, None,
                    "the robot to hold the idle command")
         self._token = secrets.randbelow(2**31 - 1) + 1
         o = self.options
         n_msgs = len(self.messages)
-        self._send_script(control_script(self.features.rate_hz, o["lookahead_s"], o["gain"], self._token))
+        self._send_script(control_script(self.features.rate_hz, o["lookahead_s"], o["gain"], self._token, self._reg))
         try:
-            self._wait(lambda: self._value(f"output_int_register_{INT_REG + 1}") == self._token
+            self._wait(lambda: self._value(f"output_int_register_{self._reg + 1}") == self._token
                        and self._value("runtime_state") == rp.RuntimeState.PLAYING, None,
                        f"the control program to start on {self.host} (script port {o['script_port']})")
         except DeviceError as exc:
@@ -458,7 +586,7 @@ class RtdeArm(Arm):
 
     def _require_program(self, what: str) -> None:
         """Motion needs our control program running (a pendant stop or a fault ends it)."""
-        state, token = self._value("runtime_state"), self._value(f"output_int_register_{INT_REG + 1}")
+        state, token = self._value("runtime_state"), self._value(f"output_int_register_{self._reg + 1}")
         if state != rp.RuntimeState.PLAYING or token != self._token:
             name = rp.RuntimeState(state).name if state in set(rp.RuntimeState) else state
             raise DeviceError(f"{self.address}: {what} refused: the flexcell control program is not running on the "
@@ -481,17 +609,29 @@ class RtdeArm(Arm):
         if age > max(self.timeout_s, 20.0 / self.features.rate_hz):
             raise DeviceError(f"{self._where('rtde')}: the last state is {age:.2f} s old; the stream stopped")
         q, dq = np.array(v["actual_q"]), np.array(v["actual_qd"])
-        p = v["actual_TCP_pose"]
-        T = np.eye(4)
-        T[:3, :3] = Rotation.from_rotvec(p[3:]).as_matrix()
-        T[:3, 3] = p[:3]
         sm = int(v["safety_mode"])
-        return ArmStateData(q=q, dq=dq, tau=np.array(v["target_moment"]), tcp_pose=BASE_LINK_T_BASE @ T,
+        return ArmStateData(q=q, dq=dq, tau=np.array(v["target_moment"]), tcp_pose=self._flange(v),
                             robot_mode=self._robot_mode(v, q, dq), safety_mode=_safety_name(sm),
                             speed_scaling=float(v["speed_scaling"]), time_s=float(v["timestamp"]))
 
+    def _flange(self, v: dict[str, Any]) -> np.ndarray:
+        """The flange (tool0) in base_link: the controller reports the TCP, i.e. flange * tcp_offset."""
+        T = _matrix(v["actual_TCP_pose"])
+        off = v.get("tcp_offset")  # e-Series; a CB3 has no such output: its TCP is taken as the flange
+        if off is not None and any(off):
+            T = T @ np.linalg.inv(_matrix(off))
+        return BASE_LINK_T_BASE @ T
+
+    def read_tcp_pose(self) -> np.ndarray:
+        """The TCP the controller reports (``actual_TCP_pose``: flange * the pendant's or set_tcp's TCP offset)
+        in base_link, 4x4; :meth:`read_state` reports the flange."""
+        v = self.rtde_values()
+        if not v:
+            raise DeviceError(f"{self._where('rtde')}: no state received yet")
+        return BASE_LINK_T_BASE @ _matrix(v["actual_TCP_pose"])
+
     def _robot_mode(self, v: dict[str, Any], q: np.ndarray, dq: np.ndarray) -> str:
-        if self._cmd == CMD_FREEDRIVE and v[f"output_int_register_{INT_REG}"] == CMD_FREEDRIVE:
+        if self._cmd == CMD_FREEDRIVE and v[f"output_int_register_{self._reg}"] == CMD_FREEDRIVE:
             return "freedrive"
         if self._stream is not None or self._servo_active:
             return "moving"
@@ -515,10 +655,10 @@ class RtdeArm(Arm):
     def _write_cmd(self, cmd: int, q: np.ndarray, a: float = STOP_ACCEL, v: float = 1.0,
                    cancel: threading.Event | None = None) -> bool:
         """Write the command registers in one package; False when ``cancel`` was set first (a stale stream)."""
-        vals: dict[str, Any] = {f"input_int_register_{INT_REG}": cmd}
+        vals: dict[str, Any] = {f"input_int_register_{self._reg}": cmd}
         regs = [*np.asarray(q, dtype=float).tolist(), float(a), float(v)]
         for i, x in enumerate(regs):
-            vals[f"input_double_register_{DBL_REG + i}"] = x
+            vals[f"input_double_register_{self._reg + i}"] = x
         with self._send_lock:
             if cancel is not None and cancel.is_set():
                 return False
@@ -627,7 +767,7 @@ class RtdeArm(Arm):
                    "the robot to report safety mode NORMAL after the unlock")
         self._write_cmd(CMD_IDLE, self._q_now())  # a program still running must not replay the stop
         if not (self._value("runtime_state") == rp.RuntimeState.PLAYING
-                and self._value(f"output_int_register_{INT_REG + 1}") == self._token):
+                and self._value(f"output_int_register_{self._reg + 1}") == self._token):
             self._upload_control()
 
     def _send_freedrive(self, on: bool) -> None:
@@ -642,7 +782,7 @@ class RtdeArm(Arm):
         cmd = CMD_FREEDRIVE if on else CMD_IDLE
         self._write_cmd(cmd, self._q_now())
         if self._value("safety_mode") == rp.SafetyMode.NORMAL:
-            self._wait(lambda: self._value(f"output_int_register_{INT_REG}") == cmd, None,
+            self._wait(lambda: self._value(f"output_int_register_{self._reg}") == cmd, None,
                        f"the control program to acknowledge {CMD_NAMES[cmd]}")
 
     def _send_speed_scaling(self, s: float) -> None:
@@ -669,6 +809,13 @@ class RtdeArm(Arm):
             self._stop_stream()
             self._movej_goal = qa.copy()
             self._write_cmd(CMD_MOVEJ, qa, a=a, v=v)
+
+
+def _matrix(p: Any) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(np.asarray(p[3:6], dtype=float)).as_matrix()
+    T[:3, 3] = np.asarray(p[:3], dtype=float)
+    return T
 
 
 def _safety_name(code: int) -> str:

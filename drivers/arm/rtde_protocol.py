@@ -105,33 +105,88 @@ TYPE_FORMATS: dict[str, str] = {
     "VECTOR3D": "3d", "VECTOR6D": "6d", "VECTOR6INT32": "6i", "VECTOR6UINT32": "6I",
 }
 
-#: the robot outputs this package knows (a subset of the RTDE guide's table), name -> type
+#: the robot outputs this package knows (the RTDE guide's table for e-Series 5.x), name -> type
 OUTPUT_VARIABLES: dict[str, str] = {
     "timestamp": "DOUBLE",
-    "target_q": "VECTOR6D",
-    "target_qd": "VECTOR6D",
-    "target_moment": "VECTOR6D",
-    "actual_q": "VECTOR6D",
-    "actual_qd": "VECTOR6D",
-    "actual_current": "VECTOR6D",
-    "actual_TCP_pose": "VECTOR6D",
-    "actual_TCP_speed": "VECTOR6D",
-    "target_speed_fraction": "DOUBLE",
-    "speed_scaling": "DOUBLE",
+    **{n: "VECTOR6D" for n in ("target_q", "target_qd", "target_qdd", "target_current", "target_moment", "actual_q",
+                               "actual_qd", "actual_current", "joint_control_output", "actual_TCP_pose",
+                               "actual_TCP_speed", "actual_TCP_force", "target_TCP_pose", "target_TCP_speed",
+                               "joint_temperatures", "actual_joint_voltage", "tcp_offset", "ft_raw_wrench",
+                               "payload_inertia", "actual_current_window", "actual_current_as_torque")},
+    "actual_digital_input_bits": "UINT64",
+    "actual_digital_output_bits": "UINT64",
+    "actual_execution_time": "DOUBLE",
     "robot_mode": "INT32",
+    "joint_mode": "VECTOR6INT32",
     "safety_mode": "INT32",
+    "safety_status": "INT32",
+    "actual_tool_accelerometer": "VECTOR3D",
+    "speed_scaling": "DOUBLE",
+    "target_speed_fraction": "DOUBLE",
+    "actual_momentum": "DOUBLE",
+    "actual_main_voltage": "DOUBLE",
+    "actual_robot_voltage": "DOUBLE",
+    "actual_robot_current": "DOUBLE",
     "runtime_state": "UINT32",
+    "elbow_position": "VECTOR3D",
+    "elbow_velocity": "VECTOR3D",
+    "robot_status_bits": "UINT32",
+    "safety_status_bits": "UINT32",
+    "analog_io_types": "UINT32",
+    "standard_analog_input0": "DOUBLE",
+    "standard_analog_input1": "DOUBLE",
+    "standard_analog_output0": "DOUBLE",
+    "standard_analog_output1": "DOUBLE",
+    "io_current": "DOUBLE",
+    "tool_mode": "UINT32",
+    "tool_analog_input_types": "UINT32",
+    "tool_analog_input0": "DOUBLE",
+    "tool_analog_input1": "DOUBLE",
+    "tool_output_voltage": "INT32",
+    "tool_output_current": "DOUBLE",
+    "tool_temperature": "DOUBLE",
+    "tcp_force_scalar": "DOUBLE",
+    "payload": "DOUBLE",
+    "payload_cog": "VECTOR3D",
+    "script_control_line": "UINT32",
+    "joint_position_deviation_ratio": "DOUBLE",
+    "collision_detection_ratio": "DOUBLE",
+    "output_bit_registers0_to_31": "UINT32",
+    "output_bit_registers32_to_63": "UINT32",
+    "input_bit_registers0_to_31": "UINT32",
+    "input_bit_registers32_to_63": "UINT32",
+    **{f"output_bit_register_{i}": "BOOL" for i in range(64, 128)},
     **{f"output_int_register_{i}": "INT32" for i in range(48)},
     **{f"output_double_register_{i}": "DOUBLE" for i in range(48)},
     # the input registers can be read back as outputs (how a client checks what the robot holds)
+    **{f"input_bit_register_{i}": "BOOL" for i in range(64, 128)},
     **{f"input_int_register_{i}": "INT32" for i in range(48)},
     **{f"input_double_register_{i}": "DOUBLE" for i in range(48)},
 }
+
+#: outputs only e-Series controllers (major version 5) provide
+E_SERIES_ONLY = {"safety_status", "tcp_offset", "ft_raw_wrench", "payload", "payload_cog", "payload_inertia",
+                 "script_control_line", "joint_position_deviation_ratio", "collision_detection_ratio",
+                 "actual_current_window", "actual_current_as_torque", "elbow_position", "elbow_velocity"}
 
 #: the robot inputs this package knows, name -> type
 INPUT_VARIABLES: dict[str, str] = {
     "speed_slider_mask": "UINT32",
     "speed_slider_fraction": "DOUBLE",
+    "standard_digital_output_mask": "UINT8",
+    "standard_digital_output": "UINT8",
+    "configurable_digital_output_mask": "UINT8",
+    "configurable_digital_output": "UINT8",
+    "tool_digital_output_mask": "UINT8",
+    "tool_digital_output": "UINT8",
+    "standard_analog_output_mask": "UINT8",
+    "standard_analog_output_type": "UINT8",
+    "standard_analog_output_0": "DOUBLE",
+    "standard_analog_output_1": "DOUBLE",
+    "input_bit_registers0_to_31": "UINT32",
+    "input_bit_registers32_to_63": "UINT32",
+    "external_force_torque": "VECTOR6D",
+    **{f"input_bit_register_{i}": "BOOL" for i in range(64, 128)},
     **{f"input_int_register_{i}": "INT32" for i in range(48)},
     **{f"input_double_register_{i}": "DOUBLE" for i in range(48)},
 }
@@ -268,6 +323,8 @@ def _names(payload: bytes, what: str) -> list[str]:
     except UnicodeDecodeError as exc:
         raise DecodeError(f"{what}: expected comma-separated ASCII variable names") from exc
     names = [n.strip() for n in text.split(",")]
+    if len(names) > 1 and not names[-1]:
+        names.pop()  # a trailing comma (ur_rtde sends one): a controller ignores it
     if not text or any(not n for n in names):
         raise DecodeError(f"{what}: expected comma-separated variable names, got {text!r}")
     return names
@@ -367,6 +424,7 @@ class Recipe:
 
 
 __all__ = [
+    "E_SERIES_ONLY",
     "INPUT_VARIABLES",
     "OUTPUT_VARIABLES",
     "PROTOCOL_VERSION",

@@ -27,6 +27,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "job": ("services.scheduler.cli:app", "Submit, list, show, cancel, resume and watch jobs."),
     "quality": ("services.quality.cli:app", "Quality inspection reports."),
     "drivers": ("drivers.cli:app", "Device backends, conformance checks, sim camera frames."),
+    "emulate": ("drivers.cli:emulate_app", "Device emulators speaking the real protocols (UR, FT 300, CANopen)."),
 }
 
 DEFAULT_DEPLOY = "deploy/sim.toml"

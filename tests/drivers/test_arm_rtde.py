@@ -354,8 +354,10 @@ def test_script_parser_subset() -> None:
     assert parse_program("stopj(4.0)")[0] == "<command>"
     with pytest.raises(ScriptError, match="socket_open"):
         parse_program('def p():\n  socket_open("10.0.0.1", 5000)\nend')
-    with pytest.raises(ScriptError, match="only 'while True:'"):
-        parse_program("def p():\n  while x == 1:\n    sync()\n  end\nend")
+    with pytest.raises(ScriptError, match="block without 'end'"):
+        parse_program("def p():\n  while x == 1:\n    sync()\nend")
+    with pytest.raises(ScriptError, match="no such thread"):
+        parse_program("def p():\n  t = run nothere()\nend")
 
 
 def test_unsupported_program_is_refused_by_the_emulator(arm: RtdeArm, emu: UrEmulator) -> None:
@@ -414,3 +416,100 @@ def test_a_program_the_robot_rejects_fails_connect_with_its_message(emu: UrEmula
     monkeypatch.setattr(arm_rtde, "control_script", lambda *a: "def broken():\n  popup(1)\nend\n")
     with pytest.raises(DeviceError, match=r"control program to start.*compile error.*popup"):
         RtdeArm(emu.address, timeout_s=0.5).connect()
+
+
+# ------------------------------------------------------------------ controller, registers, TCP, power
+
+
+def _without_rate(address: str) -> str:
+    return address.replace("&rate_hz=500", "").replace("&rate_hz=125", "")
+
+
+def test_cb3_is_detected_and_streams_at_125_hz() -> None:
+    with UrEmulator(controller="cb3", unlock_delay_s=0.3) as e, RtdeArm(_without_rate(e.address)) as arm:
+        assert arm.controller == "cb3" and arm.controller_version[0] == 3 and arm.features.rate_hz == 125.0
+        n0, t0 = arm.packages, time.monotonic()
+        time.sleep(0.8)
+        rate = (arm.packages - n0) / (time.monotonic() - t0)
+        assert abs(rate - 125.0) < 15.0, rate
+        q = arm.read_state().q
+        arm.movej(q + 0.02, a=4.0, v=1.0)
+        arm.wait_until_idle(3.0)
+        assert np.abs(arm.read_state().q - (q + 0.02)).max() < 1e-4
+
+
+def test_cb3_asked_for_500_hz_says_so() -> None:
+    with UrEmulator(controller="cb3") as e:
+        with pytest.raises(DeviceError, match=r"CB3 \(URControl 3\.15\.7\).*at most 125 Hz.*rate_hz=125"):
+            RtdeArm(_without_rate(e.address) + "&rate_hz=500", timeout_s=1.0).connect()
+
+
+def test_e_series_is_detected(emu: UrEmulator) -> None:
+    with RtdeArm(_without_rate(emu.address) + "&rate_hz=125") as arm:  # slower than the controller: allowed
+        assert arm.controller == "e-series" and arm.features.rate_hz == 125.0
+
+
+def test_registers_default_to_the_upper_range_and_follow_the_option() -> None:
+    with UrEmulator(fieldbus_inputs=tuple(f"input_int_register_{i}" for i in range(24))) as e:
+        with RtdeArm(e.address) as arm:  # 24-47: the fieldbus adapter's 0-23 are not touched
+            assert arm.rtde_values()["output_int_register_25"] == arm._token
+            assert e.int_out[25] == arm._token and e.int_out[1] == 0
+        with pytest.raises(DeviceError, match=r"input_int_register_0.*in use by another client.*fieldbus"):
+            RtdeArm(e.address + "&registers=0-23", timeout_s=1.0).connect()
+    with UrEmulator() as e, RtdeArm(e.address + "&registers=8-20") as arm:
+        q = arm.read_state().q
+        arm.movej(q - 0.03, a=4.0, v=1.0)
+        arm.wait_until_idle(3.0)
+        assert e.int_out[9] == arm._token and abs(e.double_in[8] - (q[0] - 0.03)) < 1e-12
+    for bad in ("41-47", "30-50", "24"):  # 7 registers; beyond 47; not a range
+        with pytest.raises(ConfigError, match="register range"):
+            RtdeArm(f"rtde://10.0.0.5?registers={bad}")
+
+
+def test_flange_and_tcp_are_reported_separately(arm: RtdeArm, emu: UrEmulator) -> None:
+    flange0 = arm.read_state().tcp_pose
+    assert np.allclose(arm.read_tcp_pose(), flange0, atol=1e-9), "no TCP offset: TCP == flange"
+    arm._send_script("set_tcp(p[0.0, 0.0, 0.2, 0.0, 0.0, 0.0])\n")  # what the pendant's TCP setting does
+    _until(lambda: emu.tcp_offset[2] == 0.2, 1.0, "the TCP offset")
+    time.sleep(0.05)
+    assert np.allclose(arm.read_state().tcp_pose, flange0, atol=1e-9), "the flange does not move with the TCP"
+    tcp = arm.read_tcp_pose()
+    assert abs(np.linalg.norm(tcp[:3, 3] - flange0[:3, 3]) - 0.2) < 1e-9
+    assert np.allclose(tcp[:3, 3], flange0[:3, 3] + 0.2 * flange0[:3, 2], atol=1e-9), "0.2 m along the flange z"
+
+
+def test_power_on_and_brake_release_at_connect() -> None:
+    with UrEmulator(powered=False) as e:
+        with pytest.raises(DeviceError, match=r"not running \(robot mode POWER_OFF\).*power_on=1"):
+            RtdeArm(e.address, timeout_s=1.0).connect()
+        with RtdeArm(e.address + "&power_on=1", timeout_s=2.0) as arm:
+            assert arm.rtde_values()["robot_mode"] == rp.RobotMode.RUNNING
+            cmds = [c for c, _r in e.dashboard_log]
+            assert cmds.index("power on") < cmds.index("brake release")
+            arm.servo(arm.read_state().q)
+
+
+def test_movej_blocks_its_thread_and_a_stop_still_stops_it(arm: RtdeArm, emu: UrEmulator) -> None:
+    """On a controller movej blocks the thread that runs it: the control program moves in a thread, so a
+    stop during the move is seen at once."""
+    q0 = arm.read_state().q
+    arm.movej(q0 + np.r_[0.8, 0, 0, 0, 0, 0], a=2.0, v=1.0)
+    time.sleep(0.4)
+    assert emu.model.mode == "movej"
+    arm.stop()
+    _until(lambda: emu.model.mode in ("idle", "stopping") and np.abs(emu.model.qd).max() < 1e-9, 1.0, "the stop")
+    assert 0.05 < emu.model.q[0] - q0[0] < 0.6, "stopped part-way"
+    assert emu.program is not None and {t.name for t in emu.program.threads} == {"<main>"}, "the move thread was killed"
+
+
+def test_urscript_movej_blocks_a_straight_program(emu: UrEmulator) -> None:
+    q = emu.model.q.copy()
+    target = q + np.r_[0.3, 0, 0, 0, 0, 0]
+    prog = ("def p():\n  movej([" + ", ".join(f"{x:.6f}" for x in target) + "], a=2.0, v=1.0)\n"
+            "  write_output_integer_register(3, 7)\nend\n")
+    with socket.create_connection(("127.0.0.1", emu.ports["realtime"])) as s:  # 30003 takes scripts as well
+        s.sendall(prog.encode())
+    _until(lambda: emu.model.mode == "movej", 1.0, "the move")
+    assert emu.int_out[3] == 0, "the line after movej waits for the move"
+    _until(lambda: emu.int_out[3] == 7, 3.0, "the move to end")
+    assert abs(emu.model.q[0] - target[0]) < 1e-6

@@ -1,0 +1,5 @@
+"""``python -m drivers.arm.ur_emulator``: the UR10 controller emulator on loopback."""
+
+from drivers.arm.ur_emulator.emulator import main
+
+main()

@@ -1,0 +1,481 @@
+"""The UR10 controller emulator: servers, control loop, and the URScript functions it provides."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import socket
+import struct
+import sys
+import threading
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any, Self
+
+import numpy as np
+
+from drivers.arm import rtde_protocol as rp
+from drivers.arm.ur_emulator.dashboard import DashboardServer
+from drivers.arm.ur_emulator.plant import (
+    HOME_Q,
+    PROTECTIVE_DECEL,
+    Ur10Model,
+    _Dynamics,
+    matrix_from_pose,
+    pose_vector,
+    ur10_fk,
+)
+from drivers.arm.ur_emulator.rtde_server import RtdeServer, _RtdeClient
+from drivers.arm.ur_emulator.urscript import Program, ScriptError, Wait, parse, program_complete
+from shared.errors import ConfigError
+
+log = logging.getLogger("drivers.arm.ur_emulator")
+
+CONTROLLERS = {"e-series": 500.0, "cb3": 125.0}
+#: the controller's own ports, as offsets from a port base of 30000
+PORT_OFFSETS = {"dashboard": -1, "primary": 1, "script": 2, "realtime": 3, "rtde": 4}
+SCRIPT_INTERFACES = ("primary", "script", "realtime")  # 30001, 30002, 30003 all take URScript
+
+
+def _is_loopback(host: str) -> bool:
+    return host == "localhost" or (host.startswith("127.") and host.count(".") == 3)
+
+
+class UrEmulator(RtdeServer, DashboardServer):
+    """A UR10 controller on loopback: RTDE, script interfaces and Dashboard server (see the package doc)."""
+
+    def __init__(self, host: str = "127.0.0.1", rtde_port: int = 0, script_port: int = 0, dashboard_port: int = 0,
+                 rate_hz: float | None = None, unlock_delay_s: float = 5.0, q0: np.ndarray | None = None,
+                 primary_port: int = 0, realtime_port: int = 0, controller: str | None = None,
+                 powered: bool = True, remote_control: bool = True, program_dir: str | Path | None = None,
+                 fieldbus_inputs: tuple[str, ...] = ()) -> None:
+        if not _is_loopback(host):
+            raise ConfigError(f"UrEmulator serves loopback only: expected host 127.0.0.1 (or another 127.x.y.z), "
+                              f"got {host!r}")
+        if controller is None:
+            if rate_hz not in (None, 125.0, 500.0):
+                raise ConfigError(f"UrEmulator rate_hz: expected 125 (CB3) or 500 (e-Series), got {rate_hz}")
+            controller = "cb3" if rate_hz == 125.0 else "e-series"
+        if controller not in CONTROLLERS:
+            raise ConfigError(f"UrEmulator controller: expected one of {sorted(CONTROLLERS)}, got {controller!r}")
+        self.controller = controller
+        self.host = "127.0.0.1" if host == "localhost" else host
+        self.rate_hz = CONTROLLERS[controller]
+        self.dt = 1.0 / self.rate_hz
+        self.unlock_delay_s = float(unlock_delay_s)
+        self.model = Ur10Model(HOME_Q if q0 is None else q0)
+        self._dyn = _Dynamics()
+        self.lock = threading.RLock()
+        self.int_in = np.zeros(48, dtype=np.int64)
+        self.double_in = np.zeros(48)
+        self.int_out = np.zeros(48, dtype=np.int64)
+        self.double_out = np.zeros(48)
+        self.bit_in = np.zeros(128, dtype=bool)
+        self.bit_out = np.zeros(128, dtype=bool)
+        self.fieldbus_inputs = set(fieldbus_inputs)  # inputs a (pretend) fieldbus adapter holds: IN_USE
+        self.safety_mode = rp.SafetyMode.NORMAL
+        self.robot_mode = rp.RobotMode.RUNNING if powered else rp.RobotMode.POWER_OFF
+        self._mode_change: tuple[float, rp.RobotMode] | None = None
+        self.remote_control = bool(remote_control)
+        self.program_dir = Path(program_dir) if program_dir is not None else None
+        self.loaded_program: str | None = None
+        self.loaded_path: Path | None = None
+        self.tcp_offset = [0.0] * 6
+        self.tcp_T = np.eye(4)
+        self.payload_kg = 0.0
+        self.payload_cog = [0.0, 0.0, 0.0]
+        self.protective_since: float | None = None
+        self.popup = False
+        self.program: Program | None = None
+        self.cycle = 0
+        self.started_at = time.monotonic()
+        self.scripts: list[str] = []  # names of programs received, in order
+        self.script_errors: list[str] = []
+        self.messages: list[str] = []  # textmsg() output
+        self.dashboard_log: list[tuple[str, str]] = []
+        self.decode_errors: list[str] = []
+        self.inputs_received = 0  # input DATA_PACKAGEs applied to the registers
+        self._inject: deque[bytes] = deque()
+        self._input_owner: dict[str, _RtdeClient] = {}
+        self._clients: list[_RtdeClient] = []
+        self._other_socks: list[socket.socket] = []
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._servers: dict[str, socket.socket] = {}
+        for name, port in (("rtde", rtde_port), ("script", script_port), ("dashboard", dashboard_port),
+                           ("primary", primary_port), ("realtime", realtime_port)):
+            self._servers[name] = self._listen(port)
+        self.ports = {name: s.getsockname()[1] for name, s in self._servers.items()}
+
+    @classmethod
+    def at_port_base(cls, base: int, **kwargs: Any) -> UrEmulator:
+        """An emulator on the controller's port layout shifted to ``base`` (30000 gives 29999, 30001-30004)."""
+        if not (1 <= base - 1 and base + 4 <= 65535):
+            raise ConfigError(f"port base {base}: expected BASE-1 .. BASE+4 within 1-65535")
+        return cls(**{f"{n}_port": base + off for n, off in PORT_OFFSETS.items()}, **kwargs)
+
+    # ---------------------------------------------------------------------------------- lifecycle
+    def _listen(self, port: int) -> socket.socket:
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((self.host, port))
+        except OSError:
+            s.close()
+            for other in self._servers.values():
+                other.close()
+            raise
+        s.listen(8)
+        s.settimeout(0.2)
+        return s
+
+    @property
+    def address(self) -> str:
+        """The ``rtde://`` address that reaches this emulator."""
+        p = self.ports
+        return (f"rtde://{self.host}?rtde_port={p['rtde']}&script_port={p['script']}"
+                f"&dashboard_port={p['dashboard']}&rate_hz={self.rate_hz:g}")
+
+    def start(self) -> Self:
+        if self._threads:
+            return self
+        for name, srv in self._servers.items():
+            handler = {"rtde": self._serve_rtde, "dashboard": self._serve_dashboard}.get(name, self._serve_script)
+            self._spawn(self._accept_loop, srv, handler, name=f"ur-emu-accept-{name}")
+        self._spawn(self._control_loop, name="ur-emu-control")
+        return self
+
+    def _spawn(self, fn: Any, *args: Any, name: str) -> None:
+        t = threading.Thread(target=fn, args=args, name=name, daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def close(self) -> None:
+        self._stop.set()
+        for s in self._servers.values():
+            s.close()
+        self.drop_clients()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self._threads.clear()
+
+    def __enter__(self) -> Self:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------------------------- test hooks
+    def push(self, q: np.ndarray | list[float]) -> None:
+        """Move the arm by hand (only in freedrive; otherwise refused like a real arm that holds)."""
+        with self.lock:
+            if self.model.mode != "freedrive":
+                raise RuntimeError(f"push(): the arm is not in freedrive (mode {self.model.mode})")
+            self.model.push(np.asarray(q, dtype=float))
+
+    def trigger_protective_stop(self, reason: str = "external") -> None:
+        """Enter a protective stop: brake, halt the program, refuse motion until the dashboard unlock."""
+        with self.lock:
+            if self.safety_mode == rp.SafetyMode.PROTECTIVE_STOP:
+                return
+            self.safety_mode = rp.SafetyMode.PROTECTIVE_STOP
+            self.protective_since = time.monotonic()
+            self.popup = True
+            self.model.freedrive(False)
+            self.model.brake(PROTECTIVE_DECEL)
+            self._end_program()
+            self._broadcast_text(f"C153A1: Protective stop ({reason})", rp.MessageLevel.ERROR)
+
+    def inject_rtde(self, data: bytes) -> None:
+        """Send raw bytes to every streaming RTDE client between two data packages."""
+        self._inject.append(bytes(data))
+
+    def drop_clients(self) -> None:
+        """Close every client connection (a dropped link)."""
+        with self.lock:
+            socks = [c.sock for c in self._clients] + self._other_socks
+            for c in self._clients:
+                c.alive = False
+            self._clients.clear()
+            self._other_socks.clear()
+            self._input_owner.clear()
+        for s in socks:
+            try:
+                s.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            s.close()
+
+    @property
+    def runtime_state(self) -> rp.RuntimeState:
+        return rp.RuntimeState.PLAYING if self.program is not None else rp.RuntimeState.STOPPED
+
+    def packages_sent(self) -> int:
+        with self.lock:
+            return sum(c.sent for c in self._clients)
+
+    # ----------------------------------------------------------------------------------- servers
+    def _accept_loop(self, srv: socket.socket, handler: Any) -> None:
+        while not self._stop.is_set():
+            try:
+                sock, peer = srv.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            if not peer[0].startswith("127."):  # loopback only, even if bound otherwise
+                sock.close()
+                continue
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            sock.settimeout(None)
+            # a client that stops reading is dropped after 1 s instead of stalling the control loop
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, struct.pack("ll", 1, 0))
+            self._spawn(handler, sock, peer, name=f"ur-emu-{handler.__name__}-{peer[1]}")
+
+    def _serve_script(self, sock: socket.socket, peer: tuple[str, int]) -> None:
+        with self.lock:
+            self._other_socks.append(sock)
+        buf = ""
+        try:
+            while not self._stop.is_set():
+                data = sock.recv(65536)
+                if not data:
+                    break
+                buf += data.decode("utf-8", errors="replace")
+                while "\n" in buf:
+                    # take the shortest prefix of whole lines that forms a complete unit
+                    lines = buf.split("\n")
+                    for k in range(1, len(lines)):
+                        unit = "\n".join(lines[:k])
+                        if program_complete(unit):
+                            buf = "\n".join(lines[k:])
+                            self._load_program(unit)
+                            break
+                    else:
+                        break
+        except OSError:
+            pass
+        finally:
+            with self.lock:
+                if sock in self._other_socks:
+                    self._other_socks.remove(sock)
+            sock.close()
+
+    def _load_program(self, text: str, source: str = "script") -> None:
+        try:
+            parsed = parse(text)
+        except ScriptError as exc:
+            self.script_errors.append(str(exc))
+            self._broadcast_text(f"URScript compile error: {exc}", rp.MessageLevel.ERROR)
+            return
+        with self.lock:
+            self.scripts.append(parsed.name)
+            refusal = None
+            if self.safety_mode != rp.SafetyMode.NORMAL:
+                refusal = f"robot is in {self.safety_mode.name}"
+            elif self.robot_mode != rp.RobotMode.RUNNING:
+                refusal = f"robot is not ready (robot mode {self.robot_mode.name}; power on and release the brakes)"
+            if refusal:
+                msg = f"program {parsed.name} refused: {refusal}"
+                self.script_errors.append(msg)
+                self._broadcast_text(msg, rp.MessageLevel.ERROR)
+                return
+            self.program = Program(parsed, self)  # a new program replaces the running one (and its threads)
+            if source == "script":
+                self.loaded_program = self.loaded_path = None
+
+    def _end_program(self) -> None:
+        self.program = None
+
+    def _broadcast_text(self, msg: str, level: rp.MessageLevel) -> None:
+        log.info("emulator: %s", msg)
+        self._inject.append(rp.pack(rp.PacketType.TEXT_MESSAGE, rp.encode_text_message(msg[:255], "Controller", level)))
+
+    # ------------------------------------------------------------------------------ control loop
+    def _control_loop(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            # catch up after a stall of the host machine (so rates hold on average), unless it was long
+            if now - next_t > 0.5:
+                next_t = now
+            while next_t <= now:
+                self._cycle(next_t)
+                next_t += self.dt
+            time.sleep(max(0.0, next_t - time.monotonic()))
+
+    def _cycle(self, t: float) -> None:
+        with self.lock:
+            if self._mode_change is not None and time.monotonic() >= self._mode_change[0]:
+                self.robot_mode = self._mode_change[1]
+                self._mode_change = None
+            p = self.program
+            if p is not None:
+                try:
+                    p.step()
+                except ScriptError as exc:
+                    self.script_errors.append(f"{p.name}: {exc}")
+                    self._broadcast_text(f"runtime error in {p.name}: {exc}", rp.MessageLevel.ERROR)
+                    self._end_program()
+                    self.model.stop(4.0)
+                if self.program is p and p.finished:
+                    self._end_program()
+            self.model.step(self.dt)
+            self.cycle += 1
+        self._stream(t)
+
+    # ------------------------------------------------------------------ URScript functions (ScriptHost)
+    def _cycles(self, seconds: float) -> Wait:
+        """A wait of ``seconds`` of controller time (at least one cycle)."""
+        end = self.cycle + max(1, math.ceil(float(seconds) / self.dt - 1e-9))
+        return lambda: self.cycle >= end
+
+    def call(self, fn: str, args: list[Any], kw: dict[str, Any], line: int) -> Wait | None:
+        def arg(i: int, name: str, default: Any = None) -> Any:
+            if name in kw:
+                return kw[name]
+            if i < len(args):
+                return args[i]
+            if default is None:
+                raise ScriptError(f"line {line}: {fn}() needs its argument {name!r}")
+            return default
+
+        motion_ok = self.safety_mode == rp.SafetyMode.NORMAL and self.robot_mode == rp.RobotMode.RUNNING
+        m = self.model
+        if fn == "write_output_integer_register":
+            self.int_out[self._reg(arg(0, "address"), 48, line)] = int(arg(1, "value"))
+        elif fn == "write_output_float_register":
+            self.double_out[self._reg(arg(0, "address"), 48, line)] = float(arg(1, "value"))
+        elif fn == "write_output_boolean_register":
+            self.bit_out[self._reg(arg(0, "address"), 128, line)] = bool(arg(1, "value"))
+        elif fn == "textmsg":
+            self.messages.append("".join(str(a) for a in args))
+        elif fn == "sleep":
+            return self._cycles(float(arg(0, "t")))
+        elif fn == "servoj":
+            q = self._joint_vector(arg(0, "q"), line)
+            t = float(arg(3, "t", 0.002))
+            if motion_ok and m.mode != "freedrive":
+                m.servo(q, t)
+            return self._cycles(t)  # servoj blocks its thread for t
+        elif fn == "movej":
+            q = self._joint_vector(arg(0, "q"), line)
+            if motion_ok and m.mode != "freedrive":
+                m.movej(q, float(arg(1, "a", 1.4)), float(arg(2, "v", 1.05)))
+                return lambda: m.mode != "movej"  # movej blocks its thread until the move is done
+        elif fn == "stopj":
+            m.stop(float(arg(0, "a")))
+            return lambda: m.mode != "stopping"
+        elif fn == "freedrive_mode":
+            if motion_ok:
+                m.freedrive(True)
+        elif fn == "end_freedrive_mode":
+            m.freedrive(False)
+        elif fn == "protective_stop":
+            self.trigger_protective_stop("protective_stop() called by the program")
+            return lambda: False  # the program has ended
+        elif fn == "set_tcp":
+            self.tcp_offset = [float(x) for x in self._vector(arg(0, "pose"), 6, line)]
+            self.tcp_T = matrix_from_pose(self.tcp_offset)
+        elif fn == "set_payload":
+            self.payload_kg = float(arg(0, "m"))
+            if len(args) > 1 or "cog" in kw:
+                self.payload_cog = [float(x) for x in self._vector(arg(1, "cog"), 3, line)]
+        elif fn in ("enter_critical", "exit_critical"):
+            pass
+        else:  # the parser only lets known functions through
+            raise ScriptError(f"line {line}: unknown function {fn}()")
+        return None
+
+    def value(self, fn: str, args: list[Any], line: int) -> Any:
+        if fn in ("read_input_integer_register", "read_input_float_register", "read_input_boolean_register"):
+            if len(args) != 1:
+                raise ScriptError(f"line {line}: {fn}() takes one register address")
+            if fn == "read_input_boolean_register":
+                return bool(self.bit_in[self._reg(args[0], 128, line)])
+            i = self._reg(args[0], 48, line)
+            return int(self.int_in[i]) if fn == "read_input_integer_register" else float(self.double_in[i])
+        if fn in ("get_actual_joint_positions", "get_target_joint_positions"):
+            return [float(x) for x in self.model.q]
+        if fn == "get_actual_tcp_pose":
+            return pose_vector(ur10_fk(self.model.q) @ self.tcp_T)
+        raise ScriptError(f"line {line}: unknown function {fn}()")
+
+    @staticmethod
+    def _reg(i: Any, n: int, line: int) -> int:
+        i = int(i)
+        if not 0 <= i < n:
+            raise ScriptError(f"line {line}: register {i} out of range 0-{n - 1}")
+        return i
+
+    @staticmethod
+    def _vector(v: Any, n: int, line: int) -> list[float]:
+        if not isinstance(v, list) or len(v) != n:
+            raise ScriptError(f"line {line}: expected a list of {n} numbers, got {v!r}")
+        return v
+
+    @staticmethod
+    def _joint_vector(v: Any, line: int) -> np.ndarray:
+        q = np.asarray(v, dtype=float)
+        if q.shape != (6,) or not np.all(np.isfinite(q)):
+            raise ScriptError(f"line {line}: expected 6 finite joint positions, got {v!r}")
+        return q
+
+
+# ------------------------------------------------------------------------------------------- command line
+
+
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--host", default="127.0.0.1", help="a loopback address (127.x.y.z)")
+    ap.add_argument("--port-base", type=int, default=30000,
+                    help="dashboard BASE-1, primary BASE+1, secondary BASE+2, realtime BASE+3, RTDE BASE+4 "
+                         "(default 30000: the controller's own ports); 0 picks free ports")
+    ap.add_argument("--controller", choices=sorted(CONTROLLERS), default="e-series",
+                    help="e-series (RTDE up to 500 Hz, URSoftware 5.11) or cb3 (125 Hz, 3.15)")
+    ap.add_argument("--rate-hz", type=float, default=None, help=argparse.SUPPRESS)  # old spelling of --controller
+    ap.add_argument("--unlock-delay-s", type=float, default=5.0, help="time before a protective stop can be unlocked")
+    ap.add_argument("--power-off", action="store_true", help="start powered off with the brakes on, as after boot")
+    ap.add_argument("--local-control", action="store_true", help="in local control: load/play/stop are refused")
+    ap.add_argument("--program-dir", default=None, help="directory of programs for the dashboard's 'load'")
+
+
+def run(a: argparse.Namespace) -> int:
+    controller = a.controller
+    if a.rate_hz is not None:
+        if a.rate_hz not in (125.0, 500.0):
+            print(f"error: --rate-hz: expected 125 (CB3) or 500 (e-Series), got {a.rate_hz:g}", file=sys.stderr)
+            return 2
+        controller = "cb3" if a.rate_hz == 125.0 else "e-series"
+    kw: dict[str, Any] = dict(host=a.host, controller=controller, unlock_delay_s=a.unlock_delay_s,
+                              powered=not a.power_off, remote_control=not a.local_control, program_dir=a.program_dir)
+    try:
+        emu = UrEmulator.at_port_base(a.port_base, **kw) if a.port_base else UrEmulator(**kw)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"error: cannot listen on {a.host} (port base {a.port_base}): {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    with emu:
+        p = emu.ports
+        print(f"{emu.address}\nUR10 emulator ({controller}, {emu.rate_hz:g} Hz) on {emu.host}: RTDE {p['rtde']}, "
+              f"primary {p['primary']}, secondary {p['script']}, realtime {p['realtime']}, dashboard "
+              f"{p['dashboard']}; Ctrl-C to stop", flush=True)
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m drivers.arm.ur_emulator",
+                                 description="A UR10 controller emulator on loopback (RTDE, script interfaces, "
+                                             "dashboard).")
+    add_arguments(ap)
+    a = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    raise SystemExit(run(a))
