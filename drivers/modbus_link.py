@@ -35,19 +35,52 @@ class ModbusSerialLink:
 
     def read_input_registers(self, register: int, count: int) -> list[int]:
         """``count`` input registers from ``register`` (function 04), or a DeviceError saying what came back."""
-        from pymodbus.exceptions import ModbusException
+        return self._read(4, register, count)
 
+    def read_holding_registers(self, register: int, count: int) -> list[int]:
+        """``count`` holding registers from ``register`` (function 03), or a DeviceError saying what came back."""
+        return self._read(3, register, count)
+
+    def read_registers(self, function: int, register: int, count: int) -> list[int]:
+        """Function 03 or 04, as the device's register map says."""
+        if function not in (3, 4):
+            raise ValueError(f"function code {function}: expected 3 or 4")
+        return self._read(function, register, count)
+
+    def _client_or_fail(self) -> Any:
         if self._client is None:
             raise DeviceError(f"{self.what}: the serial link to {self.port} is not open")
+        return self._client
+
+    def _read(self, fn: int, register: int, count: int) -> list[int]:
+        from pymodbus.exceptions import ModbusException
+
+        client = self._client_or_fail()
+        call = client.read_input_registers if fn == 4 else client.read_holding_registers
+        kind = "input" if fn == 4 else "holding"
         with self._io:
             try:
-                rr = self._client.read_input_registers(register, count=count, device_id=self.slave)
+                rr = call(register, count=count, device_id=self.slave)
             except ModbusException as exc:
                 raise DeviceError(f"{self.what}: no Modbus answer from slave {self.slave} on {self.port}: {exc}") from exc
         if rr.isError() or len(getattr(rr, "registers", [])) != count:
-            raise DeviceError(f"{self.what}: expected {count} input registers from {register} of slave {self.slave}, "
-                              f"got the reply {rr}")
+            raise DeviceError(f"{self.what}: expected {count} {kind} registers (function {fn:02d}) from {register} of "
+                              f"slave {self.slave}, got the reply {rr}")
         return list(rr.registers)
+
+    def write_registers(self, register: int, values: list[int]) -> None:
+        """Function 16 (write multiple registers), or a DeviceError saying what came back."""
+        from pymodbus.exceptions import ModbusException
+
+        client = self._client_or_fail()
+        with self._io:
+            try:
+                rr = client.write_registers(register, values, device_id=self.slave)
+            except ModbusException as exc:
+                raise DeviceError(f"{self.what}: no Modbus answer from slave {self.slave} on {self.port}: {exc}") from exc
+        if rr.isError():
+            raise DeviceError(f"{self.what}: writing {values} to register {register} of slave {self.slave} (function "
+                              f"16) was refused: {rr}")
 
 
 class ModbusBackend:
