@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 import typer
 from rich.console import Console
@@ -118,6 +118,98 @@ def emulate_ur(host: str = typer.Option("127.0.0.1", help="a loopback address (1
                                   unlock_delay_s=unlock_delay_s, power_off=power_off, local_control=local_control,
                                   program_dir=str(program_dir) if program_dir else None))
     raise typer.Exit(code)
+
+
+def _serve_until_interrupted(close: Any) -> None:
+    import signal
+
+    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        close()
+
+
+class _SimCell:
+    """The MuJoCo cell stepped in real time, for emulators asked to be backed by it (--sim)."""
+
+    def __init__(self, seed: int = 0) -> None:
+        from drivers.sim.runner import WorldRunner
+        from drivers.sim.world import World
+
+        self.world = World(seed=seed)
+        self.runner = WorldRunner(self.world, rtf=1.0).start()
+
+    def close(self) -> None:
+        self.runner.stop()
+        self.world.close()
+
+
+@emulate_app.command("toolchanger")
+def emulate_toolchanger(pty: bool = typer.Option(False, "--pty", help="serve python-can slcan on a pty pair; "
+                                                                           "prints the path a client opens"),
+                        interface: str = typer.Option("slcan", help="without --pty: a python-can interface "
+                                                                    "(socketcan, slcan, virtual ...)"),
+                        channel: Optional[str] = typer.Option(None, help="without --pty: its channel (can0, "
+                                                                         "/dev/ttyACM0)"),
+                        node: str = typer.Option("0x21", help="CANopen node id 1..127"),
+                        bitrate: int = typer.Option(500000, help="CAN bit rate"),
+                        tool: str = typer.Option("none", help="the mounted tool without --sim: none, "
+                                                              "vacuum_gripper, screwdriver, winding_nozzle"),
+                        sim: bool = typer.Option(False, "--sim", help="back it with the MuJoCo cell's tool rig")) -> None:
+    """The tool changer as a CANopen device (CiA 301/401, the shipped EDS). First line: the channel path."""
+    from drivers.toolchanger.can_emulator import CanToolChangerEmulator
+
+    try:
+        nid = int(node, 0)
+    except ValueError:
+        nid = -1
+    if not 1 <= nid <= 127:
+        _fail(f"--node: expected a CANopen node id 1..127 (e.g. 0x21), got {node!r}")
+    if not pty and not channel:
+        _fail("expected --pty, or --interface and --channel of a CAN interface")
+    cell = None
+    if sim:
+        from drivers.toolchanger.toolchanger_sim import SimToolChanger
+
+        cell = _SimCell()
+        device: Any = SimToolChanger("sim://toolchanger", world=cell.world).connect()
+    else:
+        from drivers.toolchanger.logic_device import LogicToolChanger
+
+        try:
+            device = LogicToolChanger(None if tool == "none" else tool).connect()
+        except ValueError as exc:
+            _fail(f"--tool: {exc}")
+    bridge = None
+    if pty:
+        from drivers.modbus_rtu import PtyBridge
+
+        bridge = PtyBridge("slcan-pty")
+        interface, channel, client_path = "slcan", bridge.a, bridge.b
+    else:
+        client_path = str(channel)
+    try:
+        emu = CanToolChangerEmulator(device, str(channel), nid, interface=interface, bitrate=bitrate)
+    except Exception as exc:  # noqa: BLE001 - python-can raises many kinds; one line, not a traceback
+        _fail(f"cannot open CAN interface {interface} channel {channel}: {exc}")
+    print(client_path, flush=True)
+    print(f"tool changer CANopen node 0x{nid:02X} on {interface} {client_path} ({bitrate} bit/s); a master opens "
+          f"can://{interface}{client_path if client_path.startswith('/') else '/' + client_path}?node=0x{nid:02X}; "
+          "Ctrl-C to stop", flush=True)
+
+    def close() -> None:
+        emu.close()
+        device.close()
+        if bridge is not None:
+            bridge.close()
+        if cell is not None:
+            cell.close()
+
+    _serve_until_interrupted(close)
 
 
 def _fail(message: str, code: int = 2) -> None:

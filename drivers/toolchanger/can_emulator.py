@@ -1,115 +1,178 @@
-"""A CAN tool-changer device emulator: speaks :mod:`.protocol` on a python-can bus, backed by any
-ToolChanger driver (e.g. the sim one), so that the CAN backend can be tested against the real protocol.
+"""The tool changer's CANopen device end: a ``canopen`` LocalNode on the shipped EDS, backed by any
+ToolChanger driver (e.g. the sim one), so the CAN backend is tested against CiA 301 / CiA 401 as a real
+master sees them (NMT, heartbeat, SDO server, PDOs, EMCY).
 
     with CanToolChangerEmulator(SimToolChanger("sim://toolchanger", world=w).connect(), "cell0", 0x21):
         tc = CanToolChanger("can://virtual/cell0?node=0x21").connect()
+
+Across processes it runs on python-can's ``slcan`` interface over one end of a pty pair (see
+``flexcell emulate toolchanger --pty``); on real wiring on ``socketcan``.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
+from typing import Any
 
 from drivers.toolchanger.base import ToolChanger
 from drivers.toolchanger.protocol import (
-    COMMAND_BASE,
-    EMCY_BASE,
-    STATUS_BASE,
-    Cmd,
-    decode_command,
-    encode_status,
+    EDS,
+    EMCY_REFUSED_BASE,
+    IDX_ANALOG_IN,
+    IDX_ANALOG_OUT,
+    IDX_INPUTS,
+    IDX_OUTPUTS,
+    TOOL_IDS,
+    VACUUM_FULL_SCALE,
+    In,
+    Out,
 )
 from shared.errors import FlexcellError, LimitViolation, ValidationFailed
+
+log = logging.getLogger(__name__)
+
+
+def _var(pdo_map: Any, index: int, sub: int) -> Any:
+    for v in pdo_map:
+        if v.index == index and v.subindex == sub:
+            return v
+    raise KeyError(f"0x{index:04X}:{sub:02X} is not mapped in {pdo_map.name}")
+
+
+def can_bus_kwargs(interface: str, bitrate: int) -> dict[str, Any]:
+    """python-can Bus keyword arguments per interface (the virtual bus takes no bit rate)."""
+    if interface == "virtual":
+        return {"receive_own_messages": False}
+    return {"bitrate": bitrate}
 
 
 class CanToolChangerEmulator:
     def __init__(self, device: ToolChanger, channel: str, node: int, interface: str = "virtual",
-                 period_s: float = 0.05) -> None:
-        import can
+                 bitrate: int = 500000) -> None:
+        import canopen
 
-        self.device, self.node, self.period = device, node, period_s
-        self.bus = can.Bus(interface=interface, channel=channel)
-        self.bus.set_filters([{"can_id": COMMAND_BASE + node, "can_mask": 0x7FF}])
+        self.device, self.node_id = device, node
+        self.network = canopen.Network()
+        self.network.connect(interface=interface, channel=channel, **can_bus_kwargs(interface, bitrate))
+        self.node = canopen.LocalNode(node, str(EDS))
+        self.network.add_node(self.node)
+        self.node.rpdo.read(from_od=True)
+        self.node.tpdo.read(from_od=True)
+        self.node.rpdo[1].add_callback(self._on_outputs)
+        self.node.rpdo[2].add_callback(self._on_setpoints)
+        self.network.subscribe(0, self._on_nmt)
+        self._outputs = 0
+        self._setpoints = (0, 0)
+        self._lock = threading.RLock()
         self._stop = threading.Event()
-        self._lock = threading.Lock()
-        self._counter = 0
         self.commands = 0
-        self._rx = threading.Thread(target=self._receive, name="can-emu-rx", daemon=True)
-        self._tx = threading.Thread(target=self._periodic, name="can-emu-tx", daemon=True)
-        self._rx.start()
+        self.refusals: list[tuple[int, int]] = []
+        self.tpdos_sent = 0
+        self._boot()
+        self._tx = threading.Thread(target=self._periodic, name="canopen-tc-tpdo", daemon=True)
         self._tx.start()
 
-    def _send(self, arb: int, data: bytes) -> None:
-        import can
+    # ---------------------------------------------------------------------------------------- NMT
+    def _boot(self) -> None:
+        nmt = self.node.nmt
+        nmt.send_command(0x81)  # INITIALISING: sends the boot-up message
+        nmt.send_command(0x80)  # then PRE-OPERATIONAL, as a CiA 301 device does by itself
 
+    def _on_nmt(self, can_id: int, data: bytes, timestamp: float) -> None:
+        if len(data) >= 2 and data[1] in (0, self.node_id) and data[0] in (0x81, 0x82):
+            self._boot()  # reset node / reset communication: boot again
+
+    @property
+    def operational(self) -> bool:
+        return self.node.nmt.state == "OPERATIONAL"
+
+    # ---------------------------------------------------------------------------------------- PDOs
+    def _on_setpoints(self, pdo_map: Any) -> None:
+        if not self.operational:
+            return  # CiA 301: PDOs are processed only in OPERATIONAL
         with self._lock:
-            self.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+            self._setpoints = (int(_var(pdo_map, IDX_ANALOG_OUT, 1).raw), int(_var(pdo_map, IDX_ANALOG_OUT, 2).raw))
+            for sub, v in enumerate(self._setpoints, start=1):
+                self.node.sdo[IDX_ANALOG_OUT][sub].raw = v
 
-    def _status(self) -> None:
+    def _on_outputs(self, pdo_map: Any) -> None:
+        if not self.operational:
+            return
+        new = Out(int(_var(pdo_map, IDX_OUTPUTS, 1).raw) & 0x1F)
+        with self._lock:
+            old = Out(self._outputs)
+            self._outputs = int(new)
+            self.node.sdo[IDX_OUTPUTS][1].raw = int(new)
+            rising = new & ~old
+            self.commands += 1
+            turns, torque = self._setpoints
+            steps: list[tuple[Out, Any]] = []
+            if Out.LOCK in rising:
+                steps.append((Out.LOCK, lambda: self.device.lock()))
+            if Out.UNLOCK in rising:
+                steps.append((Out.UNLOCK, lambda: self.device.unlock(force=Out.UNLOCK_FORCE in new)))
+            if (Out.VACUUM in new) != (Out.VACUUM in old):
+                steps.append((Out.VACUUM, lambda: self.device.vacuum(Out.VACUUM in new)))
+            if Out.SCREW_START in rising:
+                steps.append((Out.SCREW_START, lambda: self.device.screwdriver_run(
+                    turns / 10.0 if turns > 0 else None, torque / 1000.0 if torque > 0 else None)))
+            for bit, step in steps:
+                try:
+                    step()
+                except LimitViolation:
+                    self._refuse(bit, 3)
+                except ValidationFailed:
+                    self._refuse(bit, 1 if bit in (Out.VACUUM, Out.SCREW_START) else 4)
+                except FlexcellError:
+                    self._refuse(bit, 4)
+            self._send_status()
+
+    def _refuse(self, bit: Out, reason: int) -> None:
+        self.refusals.append((int(bit), reason))
+        self.node.emcy.send(EMCY_REFUSED_BASE + reason, 0x01, bytes([int(bit), reason]))
+
+    def _send_status(self) -> None:
         s = self.device.state()
-        self._counter += 1
-        self._send(STATUS_BASE + self.node, encode_status(s.locked, s.tool_present, s.vacuum_on, s.part_held,
-                                                          s.screwdriver_running, s.tool, s.vacuum_level,
-                                                          s.screwdriver_torque_nm, s.screwdriver_turns, self._counter))
-
-    def _emcy(self, cmd: int, code: int) -> None:
-        self._send(EMCY_BASE + self.node, bytes([cmd & 0xFF, code, 0, 0, 0, 0, 0, 0]))
-
-    def _handle(self, data: bytes) -> None:
-        try:
-            cmd, a, b = decode_command(data)
-        except ValueError:
-            self._emcy(0, 3)
-            return
-        self.commands += 1
-        try:
-            if cmd == Cmd.LOCK:
-                self.device.lock()
-            elif cmd == Cmd.UNLOCK:
-                self.device.unlock()
-            elif cmd == Cmd.UNLOCK_FORCE:
-                self.device.unlock(force=True)
-            elif cmd == Cmd.VACUUM_ON:
-                self.device.vacuum(True)
-            elif cmd == Cmd.VACUUM_OFF:
-                self.device.vacuum(False)
-            elif cmd == Cmd.SCREW_RUN:
-                self.device.screwdriver_run(a / 10.0 if a else None, b / 1000.0 if b else None)
-            elif cmd != Cmd.STATUS:
-                self._emcy(cmd, 2)
-                return
-        except LimitViolation:
-            self._emcy(cmd, 3)
-            return
-        except ValidationFailed:
-            self._emcy(cmd, 1 if cmd in (Cmd.VACUUM_ON, Cmd.SCREW_RUN) else 4)
-            return
-        except FlexcellError:
-            self._emcy(cmd, 4)
-            return
-        self._status()
-
-    def _receive(self) -> None:
-        while not self._stop.is_set():
-            msg = self.bus.recv(timeout=0.05)
-            if msg is not None and msg.arbitration_id == COMMAND_BASE + self.node:
-                self._handle(msg.data)
+        flags = (In.LOCKED if s.locked else 0) | (In.TOOL_PRESENT if s.tool_present else 0) | \
+            (In.VACUUM_ON if s.vacuum_on else 0) | (In.PART_HELD if s.part_held else 0) | \
+            (In.SCREW_RUNNING if s.screwdriver_running else 0)
+        values = {(IDX_INPUTS, 1): int(flags), (IDX_INPUTS, 2): TOOL_IDS.get(s.tool, 0),
+                  (IDX_ANALOG_IN, 1): int(round(max(0.0, min(1.0, s.vacuum_level)) * VACUUM_FULL_SCALE)),
+                  (IDX_ANALOG_IN, 2): int(max(-32768, min(32767, round(s.screwdriver_torque_nm * 1000)))),
+                  (IDX_ANALOG_IN, 3): int(max(-32768, min(32767, round(s.screwdriver_turns * 10))))}
+        tpdo = self.node.tpdo[1]
+        with self._lock:
+            for (idx, sub), v in values.items():
+                _var(tpdo, idx, sub).raw = v
+                self.node.sdo[idx][sub].raw = v  # SDO reads of the inputs agree with the PDO
+            if self.operational:
+                tpdo.transmit()
+                self.tpdos_sent += 1
 
     def _periodic(self) -> None:
-        while not self._stop.wait(self.period):
+        period = max(0.005, self.node.sdo[0x1800][5].raw / 1000.0)  # the event timer of TPDO1
+        while not self._stop.wait(period):
+            if not self.operational:
+                continue
             try:
-                self._status()
-            except Exception:  # noqa: BLE001 - bus shut down while stopping
+                self._send_status()
+            except Exception as exc:  # noqa: BLE001 - the bus went away while stopping
                 if self._stop.is_set():
                     return
+                log.warning("tool changer emulator: status not sent: %s", exc)
 
     def close(self) -> None:
         self._stop.set()
-        self._rx.join(timeout=1.0)
         self._tx.join(timeout=1.0)
-        self.bus.shutdown()
+        self.node.nmt.stop_heartbeat()
+        self.network.disconnect()
 
     def __enter__(self) -> CanToolChangerEmulator:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+__all__ = ["CanToolChangerEmulator", "can_bus_kwargs"]

@@ -1,70 +1,57 @@
-"""The tool changer's CAN protocol (CANopen-style PDOs on an 11-bit bus), shared by backend and emulator.
+"""The tool changer as a CANopen device (CiA 301 communication, CiA 401 generic I/O profile).
 
-Node id ``N`` (1..127, the ``node=`` option of the address):
+The object dictionary is the EDS file shipped next to this module (:data:`EDS`), read by both ends: the
+backend (a ``canopen`` RemoteNode, the master) and the emulator (a ``canopen`` LocalNode, the device).
 
-* command frame, id ``0x200 + N`` (RPDO1), 8 bytes: ``[cmd, a0, a1, b0, b1, 0, 0, 0]``
-  with ``cmd`` one of :class:`Cmd`; for ``SCREW_RUN`` ``a`` = turns x 10 (uint16 LE, 0 = until seated)
-  and ``b`` = clutch torque in mN m (uint16 LE, 0 = the tool's maximum).
-* status frame, id ``0x180 + N`` (TPDO1), 8 bytes, sent by the device after every command and at 20 Hz:
-  ``[flags, tool, vacuum, torque0, torque1, turns0, turns1, counter]`` with ``flags`` bits
-  0 locked, 1 tool present, 2 vacuum on, 3 part held, 4 screwdriver running; ``tool`` a :data:`TOOL_CODES`
-  code; ``vacuum`` the level x 255; torque in mN m, turns x 10 (uint16 LE); ``counter`` increments per frame.
-* a command the device refuses is answered with an error frame, id ``0x080 + N`` (EMCY):
-  ``[cmd, code, 0, ...]`` (code 1: tool not mounted, 2: unknown command, 3: value out of range).
+* NMT: the device boots PRE-OPERATIONAL (boot-up message 0x700+N); the master sets its producer heartbeat
+  time (0x1017) by SDO, checks the identity object (0x1018: vendor 0x0F1C, product 0x5357) and starts it
+  (OPERATIONAL). PDOs flow only while OPERATIONAL; heartbeats (0x700+N) carry the NMT state.
+* RPDO1 (0x200+N) -> 0x6200:01 "Write output 8-bit": :class:`Out` bits (levels; the screwdriver starts on
+  a rising edge of ``SCREW_START``). RPDO2 (0x300+N) -> 0x6411:01/02 "Write analog output 16-bit":
+  screwdriver turns x 10 (0 = until seated) and clutch torque in mN m (0 = the tool's maximum).
+* TPDO1 (0x180+N, event-driven, event timer 50 ms): 0x6000:01 status bits (:class:`In`), 0x6000:02 the
+  tool ID coding pins (:data:`TOOL_CODES`), 0x6401:01..03 vacuum level (0..32767), screwdriver torque
+  (mN m) and turns x 10.
+* A command the device refuses is answered with an EMCY (0x080+N): error code 0xFF00 + :data:`REFUSALS`
+  key (manufacturer-specific), error register bit 0 (generic), data byte 0 the output bit concerned.
 """
 
 from __future__ import annotations
 
 import enum
-import struct
+from pathlib import Path
 
-STATUS_BASE = 0x180
-COMMAND_BASE = 0x200
-EMCY_BASE = 0x080
+EDS = Path(__file__).with_name("flexcell_toolchanger.eds")
+VENDOR_ID = 0x00000F1C
+PRODUCT_CODE = 0x00005357
+DEVICE_TYPE = 0x00070191  # CiA 401, digital inputs + outputs + analog inputs
+
+IDX_INPUTS, IDX_OUTPUTS, IDX_ANALOG_IN, IDX_ANALOG_OUT = 0x6000, 0x6200, 0x6401, 0x6411
+VACUUM_FULL_SCALE = 32767
 
 TOOL_CODES = {0: None, 1: "vacuum_gripper", 2: "screwdriver", 3: "winding_nozzle"}
 TOOL_IDS = {v: k for k, v in TOOL_CODES.items()}
 
 
-class Cmd(enum.IntEnum):
+class In(enum.IntFlag):
+    """0x6000:01 status bits."""
+
+    LOCKED = 1
+    TOOL_PRESENT = 2
+    VACUUM_ON = 4
+    PART_HELD = 8
+    SCREW_RUNNING = 16
+
+
+class Out(enum.IntFlag):
+    """0x6200:01 output bits."""
+
     LOCK = 1
     UNLOCK = 2
-    VACUUM_ON = 3
-    VACUUM_OFF = 4
-    SCREW_RUN = 5
-    STATUS = 6
-    UNLOCK_FORCE = 7
+    VACUUM = 4
+    SCREW_START = 8
+    UNLOCK_FORCE = 16
 
 
-EMCY_CODES = {1: "tool not mounted", 2: "unknown command", 3: "value out of range", 4: "refused"}
-
-
-def encode_command(cmd: Cmd, a: int = 0, b: int = 0) -> bytes:
-    return struct.pack("<BHHxxx", int(cmd), a, b)
-
-
-def decode_command(data: bytes) -> tuple[int, int, int]:
-    if len(data) != 8:
-        raise ValueError(f"expected an 8-byte command frame, got {len(data)} bytes")
-    cmd, a, b = struct.unpack("<BHHxxx", bytes(data))
-    return cmd, a, b
-
-
-def encode_status(locked: bool, present: bool, vacuum_on: bool, held: bool, running: bool, tool: str | None,
-                  vacuum: float, torque_nm: float, turns: float, counter: int) -> bytes:
-    flags = int(locked) | int(present) << 1 | int(vacuum_on) << 2 | int(held) << 3 | int(running) << 4
-    return struct.pack("<BBBHHB", flags, TOOL_IDS.get(tool, 0), max(0, min(255, round(vacuum * 255))),
-                       max(0, min(65535, round(torque_nm * 1000))), max(0, min(65535, round(turns * 10))),
-                       counter & 0xFF)
-
-
-def decode_status(data: bytes) -> dict[str, object]:
-    if len(data) != 8:
-        raise ValueError(f"expected an 8-byte status frame, got {len(data)} bytes")
-    flags, tool, vac, torque, turns, counter = struct.unpack("<BBBHHB", bytes(data))
-    if tool not in TOOL_CODES:
-        raise ValueError(f"unknown tool code {tool}")
-    return {"locked": bool(flags & 1), "tool_present": bool(flags & 2), "vacuum_on": bool(flags & 4),
-            "part_held": bool(flags & 8), "screwdriver_running": bool(flags & 16), "tool": TOOL_CODES[tool],
-            "vacuum_level": vac / 255.0, "screwdriver_torque_nm": torque / 1000.0, "screwdriver_turns": turns / 10.0,
-            "counter": counter}
+EMCY_REFUSED_BASE = 0xFF00
+REFUSALS = {1: "tool not mounted", 2: "unknown command", 3: "value out of range", 4: "refused"}
