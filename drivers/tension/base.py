@@ -2,7 +2,9 @@
 
 The base class decides the state from the raw tension so that every backend classifies alike:
 ``broken`` (the backend saw the wire break; latched by the backend), ``over_limit`` (above the range),
-``in_range``, ``slack`` (below the range). :meth:`TensionSensor.set_range` validates the range against the
+``in_range``, ``slack`` (below the range). A reading slightly below zero (a tared load cell, unloaded,
+within the backend's ``zero_band_n``) is reported as 0 N with ``below_zero`` set and the raw value kept;
+further below zero is a fault. :meth:`TensionSensor.set_range` validates the range against the
 wire's breaking load. Backends implement ``_read_raw`` (tension, broken flag, wire paid out).
 """
 
@@ -27,6 +29,7 @@ class TensionFeatures:
     max_tension_n: float
     breaking_load_n: float
     default_range_n: tuple[float, float]
+    zero_band_n: float = 0.0  # a tared cell's noise below zero: readings down to -zero_band_n are 0 N
     units: dict[str, str] = field(default_factory=lambda: {"tension": "N", "wire_out": "m"})
     states: tuple[str, ...] = STATES
 
@@ -38,6 +41,8 @@ class TensionData:
     wire_out_m: float
     range_n: tuple[float, float]
     time_s: float = 0.0
+    below_zero: bool = False  # the device read below 0 N (within the zero band): reported as 0 N
+    raw_tension_n: float | None = None  # what the device read, when it was below zero
 
 
 def classify(tension: float, broken: bool, range_n: tuple[float, float]) -> str:
@@ -61,10 +66,15 @@ class TensionSensor(Driver):
     def read(self) -> TensionData:
         self._require()
         t, broken, out, stamp = self._read_raw()
-        if not np.isfinite(t) or t < -1e-6 or t > 2 * self.features.max_tension_n:
-            raise DeviceError(f"tension {self.address}: reading {t!r} N is outside 0..{2 * self.features.max_tension_n} N")
-        t = max(float(t), 0.0)
-        return TensionData(t, classify(t, broken, self._range), float(out), self._range, stamp)
+        band = self.features.zero_band_n
+        if not np.isfinite(t) or t < -band - 1e-6 or t > 2 * self.features.max_tension_n:
+            raise DeviceError(f"tension {self.address}: reading {t!r} N is outside {-band:g}..{2 * self.features.max_tension_n} "
+                              "N (a cell read far below zero is miswired or was tared under load)")
+        below = float(t) < 0.0
+        raw = float(t)
+        t = max(raw, 0.0)  # a tared cell reads a little below zero unloaded: that is 0 N, flagged
+        return TensionData(t, classify(t, broken, self._range), float(out), self._range, stamp, below_zero=below,
+                           raw_tension_n=raw if below else None)
 
     def set_range(self, low: float, high: float) -> None:
         self._require()
