@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import time
 from pathlib import Path
 from typing import Any, Optional
@@ -34,9 +35,21 @@ def check(address: str = typer.Argument(..., help="device address, e.g. sim://ur
     from drivers.address import parse_address
     from drivers.registry import load_class, resolve
     from drivers.testing import check_backend
+    from shared.errors import FlexcellError
 
-    backend, addr = resolve(address)
-    cls = load_class(backend)
+    # the table and one error line are the output: libraries' own log lines (canopen's SDO abort, ...) are not
+    logging.getLogger().addHandler(logging.NullHandler())
+    try:
+        backend, addr = resolve(address)
+        cls = load_class(backend)
+        if addr.scheme != "sim":
+            probe = cls(addr)  # reach the device once: an address it cannot reach is one line, not a traceback
+            probe.connect()
+            probe.close()
+    except FlexcellError as exc:
+        _fail(f"{address}: {exc}")
+    except OSError as exc:  # e.g. a serial or CAN interface the OS refuses
+        _fail(f"{address}: {exc.strerror or exc}")
     world = None
     if addr.scheme == "sim":
         from drivers.sim.world import World
@@ -54,6 +67,8 @@ def check(address: str = typer.Argument(..., help="device address, e.g. sim://ur
         advance = time.sleep
     try:
         report = check_backend(address, make=make, advance=advance)
+    except FlexcellError as exc:  # the device went away during the checks
+        _fail(f"{address}: {exc}")
     finally:
         if world is not None:
             world.close()
@@ -212,6 +227,130 @@ def emulate_toolchanger(pty: bool = typer.Option(False, "--pty", help="serve pyt
     _serve_until_interrupted(close)
 
 
+def _floats(text: str, n: int, what: str) -> list[float]:
+    try:
+        vals = [float(x) for x in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != n:
+        _fail(f"{what}: expected {n} comma-separated numbers, got {text!r}")
+    return vals
+
+
+def _serial_target(pty: bool, serial: Optional[str]) -> Optional[str]:
+    if pty == bool(serial):
+        _fail("expected exactly one of --pty (a pty pair; the path a client opens is printed first) or "
+              "--serial DEV (a real serial port)")
+    return serial
+
+
+@emulate_app.command("robotiq-ft")
+def emulate_robotiq_ft(pty: bool = typer.Option(False, "--pty", help="a pty; prints the path a client opens"),
+                       serial: Optional[str] = typer.Option(None, "--serial", help="a serial device (RS-485 adapter)"),
+                       slave: int = typer.Option(9, help="Modbus slave id (the FT 300 ships as 9)"),
+                       load: str = typer.Option("0,0,0,0,0,0", help="without --sim: the wrench fx,fy,fz,tx,ty,tz "
+                                                                    "(N, N m)"),
+                       stream_at_boot: bool = typer.Option(False, help="stream from power-up, as a sensor left "
+                                                                       "streaming does"),
+                       sim: bool = typer.Option(False, "--sim", help="the MuJoCo cell's flange FT sensor")) -> None:
+    """A Robotiq FT 300: Modbus RTU (FC03/FC04/FC16) and its 100 Hz stream. First line: the device path."""
+    import numpy as np
+
+    from drivers.ft.robotiq_protocol import FT300Emulator
+
+    dev = _serial_target(pty, serial)
+    if not 1 <= slave <= 247:
+        _fail(f"--slave: expected a Modbus slave id 1..247, got {slave}")
+    w = np.array(_floats(load, 6, "--load"))
+    cell = ft = None
+    if sim:
+        from drivers.ft.ft_sim import SimFT
+
+        cell = _SimCell()
+        ft = SimFT("sim://ft", world=cell.world).connect()
+
+        def source() -> np.ndarray:
+            r = ft.read()
+            return np.r_[r.force, r.torque]
+    else:
+        def source() -> np.ndarray:
+            return w
+    try:
+        emu = FT300Emulator(source, slave=slave, stream_at_boot=stream_at_boot, serial_device=dev)
+    except OSError as exc:
+        _fail(f"cannot open {dev}: {exc.strerror or exc}")
+    print(emu.port, flush=True)
+    print(f"Robotiq FT 300 on {emu.port} (slave {slave}, 19200 8N1); a client opens robotiq-ft:/{emu.port}; "
+          "Ctrl-C to stop", flush=True)
+
+    def close() -> None:
+        emu.close()
+        if ft is not None:
+            ft.close()
+        if cell is not None:
+            cell.close()
+
+    _serve_until_interrupted(close)
+
+
+@emulate_app.command("tension")
+def emulate_tension(pty: bool = typer.Option(False, "--pty", help="a pty; prints the path a client opens"),
+                    serial: Optional[str] = typer.Option(None, "--serial", help="a serial device (RS-485 adapter)"),
+                    slave: int = typer.Option(1, help="Modbus slave id"),
+                    map_file: Optional[Path] = typer.Option(None, "--map", help="a TOML register map"),
+                    map_options: str = typer.Option("", help="register map options as in the address, e.g. "
+                                                            "'function=3&register=40&type=float32'"),
+                    tension: float = typer.Option(5.0, help="without --sim: the tension in N"),
+                    max_n: float = typer.Option(100.0, help="the transmitter's range in N (overload above)"),
+                    sim: bool = typer.Option(False, "--sim", help="the MuJoCo cell's wire model")) -> None:
+    """A wire-tension transmitter on Modbus RTU with any register map. First line: the device path."""
+    from urllib.parse import parse_qsl
+
+    from drivers.tension.modbus_protocol import ADDRESS_KEYS, TensionTransmitterEmulator, load_map
+    from shared.errors import ConfigError
+
+    dev = _serial_target(pty, serial)
+    opts = dict(parse_qsl(map_options, keep_blank_values=True))
+    unknown = sorted(set(opts) - set(ADDRESS_KEYS))
+    if unknown:
+        _fail(f"--map-options: unknown keys {unknown}; expected some of {sorted(ADDRESS_KEYS)}")
+    try:
+        m = load_map(str(map_file) if map_file else None, opts)
+    except ConfigError as exc:
+        _fail(str(exc))
+    cell = ts = None
+    if sim:
+        from drivers.tension.tension_sim import SimTension
+
+        cell = _SimCell()
+        ts = SimTension("sim://tension", world=cell.world).connect()
+
+        def source() -> tuple[float, bool, float]:
+            r = ts.read()
+            return r.tension_n, r.state == "broken", r.wire_out_m
+    else:
+        def source() -> tuple[float, bool, float]:
+            return tension, False, 0.0
+    try:
+        emu = TensionTransmitterEmulator(source, slave=slave, max_n=max_n, register_map=m, serial_device=dev)
+    except OSError as exc:
+        _fail(f"cannot open {dev}: {exc.strerror or exc}")
+    q = "&".join(f"{k}={v}" for k, v in opts.items())
+    print(emu.port, flush=True)
+    print(f"tension transmitter on {emu.port} (slave {slave}, function {m.function:02d} from register {m.start}, "
+          f"{m.type}); a client opens modbus-tension:/{emu.port}?slave={slave}{'&' + q if q else ''}"
+          f"{f'&map={map_file}' if map_file else ''}; Ctrl-C to stop", flush=True)
+
+    def close() -> None:
+        emu.close()
+        if ts is not None:
+            ts.close()
+        if cell is not None:
+            cell.close()
+
+    _serve_until_interrupted(close)
+
+
 def _fail(message: str, code: int = 2) -> None:
-    Console(stderr=True).print(f"[red]error:[/red] {message}", highlight=False)
+    Console(stderr=True, soft_wrap=True).print(f"[red]error:[/red] {message}", highlight=False, markup=True)
     raise typer.Exit(code)

@@ -49,6 +49,8 @@ class LogicToolChanger(ToolChanger):
     def _send_lock(self, lock: bool) -> None:
         with self._lk:
             self._locked = lock
+            if not lock:
+                self._tool, self._vacuum_on = None, False  # unlocked: the tool stays in its rack
 
     def _send_vacuum(self, on: bool) -> None:
         with self._lk:

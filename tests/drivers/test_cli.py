@@ -22,7 +22,7 @@ def test_check_a_sim_device() -> None:
 
 def test_check_unknown_scheme_fails_with_hint() -> None:
     r = CliRunner().invoke(app, ["check", "sm://ur10"])
-    assert r.exit_code != 0 and "did you mean" in str(r.exception)
+    assert r.exit_code == 2 and "did you mean" in r.output and "Traceback" not in r.output
 
 
 def test_render_writes_png(tmp_path: Path) -> None:

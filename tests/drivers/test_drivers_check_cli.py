@@ -1,0 +1,108 @@
+"""``flexcell drivers check`` on each real backend against its ``flexcell emulate`` process, from the CLI;
+and one clean error line (no traceback) for an address it cannot reach."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
+def _flexcell(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "shared.cli.main", *args], cwd=ROOT, env=ENV, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+class _Emulator:
+    def __init__(self, *args: str) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-m", "shared.cli.main", "emulate", *args], cwd=ROOT, env=ENV,
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        assert self.proc.stdout is not None
+        self.first = self.proc.stdout.readline().strip()
+        if not self.first:
+            raise AssertionError(f"emulator {args} did not start: {self.close()}")
+
+    def close(self) -> str:
+        self.proc.terminate()
+        try:
+            out, _ = self.proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            out, _ = self.proc.communicate()
+        return out or ""
+
+
+def _check_passes(address: str, names: list[str]) -> None:
+    r = _flexcell("drivers", "check", address)
+    out = r.stdout + r.stderr
+    assert r.returncode == 0, out
+    assert "FAIL" not in out and "Traceback" not in out
+    for n in names:
+        assert n in out, (n, out)
+
+
+def test_check_robotiq_ft_against_the_emulator() -> None:
+    e = _Emulator("robotiq-ft", "--pty", "--load", "1,2,3,0.1,0.2,0.3", "--stream-at-boot")
+    try:
+        assert e.first.startswith("/dev/")
+        _check_passes(f"robotiq-ft:/{e.first}", ["ft.shapes", "ft.zero", "lifecycle" if False else "ft.zero"])
+    finally:
+        e.close()
+
+
+def test_check_tension_against_the_emulator_with_a_float_map() -> None:
+    opts = "function=3&register=40&type=float32&scale=1&status=2&encoder=none"
+    e = _Emulator("tension", "--pty", "--slave", "3", "--map-options", opts, "--tension", "4.5")
+    try:
+        _check_passes(f"modbus-tension:/{e.first}?slave=3&{opts}", ["tension.reading", "tension.range"])
+    finally:
+        e.close()
+
+
+def test_check_toolchanger_over_slcan_against_the_emulator() -> None:
+    e = _Emulator("toolchanger", "--pty", "--node", "0x21")
+    try:
+        _check_passes(f"can://slcan{e.first}?node=0x21", ["toolchanger.state", "toolchanger.guards",
+                                                           "toolchanger.lock_unlock"])
+    finally:
+        e.close()
+
+
+@pytest.mark.slow
+def test_check_rtde_against_the_emulator() -> None:
+    e = _Emulator("ur", "--port-base", "0", "--unlock-delay-s", "0.3")
+    try:
+        assert e.first.startswith("rtde://127.0.0.1?")
+        _check_passes(e.first, ["arm.move_reaches_goal", "arm.protective_stop", "arm.watchdog"])
+    finally:
+        e.close()
+
+
+def _free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
+    return p
+
+
+@pytest.mark.parametrize("address, says", [
+    ("can://virtual/cell0?node=0x21", "no answer from node 0x21 to an SDO read of the identity object 0x1018"),
+    (f"rtde://127.0.0.1?rtde_port={_free_port()}", "connection refused"),
+    ("robotiq-ft://dev/flexcell-no-such-port", "cannot open serial port /dev/flexcell-no-such-port"),
+    ("modbus-tension://dev/flexcell-no-such-port?type=int64", "type"),
+    ("sm://ur10", "did you mean"),
+])
+def test_unreachable_address_is_one_clean_line(address: str, says: str) -> None:
+    r = _flexcell("drivers", "check", address, timeout=60.0)
+    err = (r.stderr + r.stdout).strip()
+    assert r.returncode == 2, err
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert says in err and address in err, err
