@@ -129,6 +129,7 @@ def emulate_ur(host: str = typer.Option("127.0.0.1", help="a loopback address (1
 
     if controller not in CONTROLLERS:
         _fail(f"--controller: expected one of {', '.join(sorted(CONTROLLERS))}, got {controller!r}")
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     code = run(argparse.Namespace(host=host, port_base=port_base, controller=controller, rate_hz=None,
                                   unlock_delay_s=unlock_delay_s, power_off=power_off, local_control=local_control,
                                   program_dir=str(program_dir) if program_dir else None))
