@@ -1,0 +1,54 @@
+"""Process kind ``foxglove``: the Foxglove live view of the cell (see :mod:`services.foxglove.bridge`).
+
+Deployment options (``[[process]] kind = "foxglove"``)::
+
+    host = "127.0.0.1"     # where the WebSocket server listens (loopback by default)
+    port = 8765            # Foxglove's default port
+    tf_hz = 30             # rate of the arm's frame transforms (the arm state itself goes at full rate)
+    jpeg_quality = 80      # RGB frames are sent to Foxglove as JPEG
+    cell = "deploy/cell.toml"   # the cell description shown as the 3D scene (default: the packaged one)
+    log_dir = "var/sim/logs"    # process log files shown on /log (default <data_dir>/logs)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from shared.errors import ConfigError
+from shared.processes import ProcessContext
+
+
+class FoxgloveOptions(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    host: str = Field(default="127.0.0.1", description="listen address of the WebSocket server")
+    port: int = Field(default=8765, ge=0, lt=65536)
+    tf_hz: float = Field(default=30.0, gt=0)
+    jpeg_quality: int = Field(default=80, ge=1, le=100)
+    cell: Path | None = None
+    log_dir: Path | None = None
+    scene_period_s: float = Field(default=5.0, gt=0)
+
+
+def options(ctx: ProcessContext) -> FoxgloveOptions:
+    try:
+        return FoxgloveOptions(**ctx.options)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise ConfigError(f"process {ctx.process.name!r} (foxglove): {'.'.join(map(str, err['loc']))}: {err['msg']} "
+                          f"(got {err.get('input')!r})") from None
+
+
+def run(ctx: ProcessContext) -> None:
+    from services.foxglove.bridge import FoxgloveBridge
+
+    opt = options(ctx)
+    assert ctx.bus is not None
+    bridge = FoxgloveBridge(ctx.bus, ctx.deployment, host=opt.host, port=opt.port, cell_file=opt.cell,
+                            log_dir=opt.log_dir, tf_hz=opt.tf_hz, jpeg_quality=opt.jpeg_quality,
+                            scene_period_s=opt.scene_period_s, name=ctx.process.name)
+    with bridge:
+        ctx.log.info("Foxglove live view: open ws://%s:%d in Foxglove (Open connection -> Foxglove WebSocket)",
+                     opt.host, bridge.port)
+        ctx.stop.wait()

@@ -1,0 +1,128 @@
+"""The Foxglove bridge as a deployment process (`kind = "foxglove"`), seen by a plain websockets client
+speaking foxglove.websocket.v1: serverInfo, advertisements, subscriptions, decodable messages."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+
+from shared.bus import Bus
+from shared.synthetic_cell import SyntheticCell
+from shared.testing_bus import free_port, start_process, stop_process, wait_port, write_deployment
+from tests.tools.fox_client import watch
+
+DEVICES = {"arm": "sim://ur10", "ft": "sim://ft", "tension": "sim://tension", "camera_left": "sim://camera/left",
+           "camera_depth": "sim://camera/depth", "toolchanger": "sim://toolchanger"}
+
+
+@pytest.fixture
+def bridge_cell(tmp_path, router, zcfg):
+    port = int(router.rsplit(":", 1)[1])
+    ws_port = free_port()
+    dep = write_deployment(tmp_path / "deploy.toml", port, [{"name": "fox", "kind": "foxglove", "port": ws_port}],
+                           cell="fx", devices=DEVICES)
+    p = start_process(dep, "fox")
+    try:
+        assert wait_port(f"tcp/127.0.0.1:{ws_port}", 30.0), (tmp_path / "fox.log").read_text()
+        with Bus.open(zcfg, cell="fx", process="synthetic") as bus:
+            with SyntheticCell(bus, cameras={"left": "rgb", "depth": "depth"}, camera_fps=10) as cell:
+                yield ws_port, cell, tmp_path
+    finally:
+        stop_process(p)
+
+
+def test_client_sees_channels_and_decodes_messages(bridge_cell):
+    ws_port, cell, tmp = bridge_cell
+    want = ["/arm/state", "/tension/reading", "/ft/wrench", "/camera_left/rgb", "/camera_depth/depth", "/tf", "/scene"]
+    s = watch(ws_port, subscribe=[*want, "/robot", "/log", "/camera_left/calibration"], wait_topics=want, seconds=4.0)
+    assert s.server_info is not None and s.server_info["op"] == "serverInfo"
+    for t in want:
+        assert t in s.channels, f"{t} not advertised: {sorted(s.channels)}"
+    arm = s.channels["/arm/state"]
+    assert arm["encoding"] == "json" and arm["schemaName"] == "flexcell.ArmState"
+    schema = json.loads(arm["schema"])
+    assert "q" in schema["properties"] and "joint_names" in schema["required"]
+    assert s.channels["/camera_left/rgb"]["schemaName"] == "foxglove.CompressedImage"
+    assert s.channels["/camera_depth/depth"]["schemaName"] == "foxglove.RawImage"
+
+    states = [json.loads(p) for _, p in s.messages.get("/arm/state", [])]
+    assert len(states) > 100, f"{len(states)} arm states in 4 s at 125 Hz"
+    assert len(states[-1]["q"]) == 6 and states[-1]["tool"] == "winding_nozzle"
+    tension = [json.loads(p)["tension_n"] for _, p in s.messages["/tension/reading"]]
+    assert all(3.0 - 1e-9 <= v <= 5.0 + 1e-9 for v in tension) and len(tension) > 80
+    # log time is the capture stamp
+    t_log, payload = s.messages["/arm/state"][-1]
+    assert t_log == json.loads(payload)["stamp_ns"]
+
+    import cv2
+    import numpy as np
+
+    jpeg = s.messages["/camera_left/rgb"]
+    assert len(jpeg) >= 5, f"{len(jpeg)} rgb frames in 4 s at 10 fps"
+    # protobuf foxglove.CompressedImage: data = field 2, format = field 3
+    assert _proto_field(jpeg[-1][1], 3) == b"jpeg"
+    data = _proto_field(jpeg[-1][1], 2)
+    rgb = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    assert rgb is not None and rgb.shape == (480, 640, 3)
+    depth_raw = s.messages["/camera_depth/depth"][-1][1]
+    assert len(depth_raw) > 480 * 640 * 4  # raw float32 metres, uncompressed
+    tf = s.messages["/tf"]
+    assert tf, "no frame transforms"
+    tf_bytes = b"".join(p for _, p in tf)
+    for frame in (b"world", b"base_link", b"shoulder_link", b"wrist_3_link", b"tool0", b"tcp", b"camera_left"):
+        assert frame in tf_bytes, frame
+    scene = b"".join(p for _, p in s.messages["/scene"])
+    for ent in (b"cell/peg_grid", b"cell/stator", b"cell/coil_frames", b"cell/table"):
+        assert ent in scene, ent
+    assert s.messages.get("/robot"), "no robot meshes"
+    assert any(b"winding_lab" in p for _, p in s.messages.get("/log", [])), "job events not on /log"
+
+
+def _proto_field(buf: bytes, field_no: int) -> bytes:
+    """The bytes of a length-delimited protobuf field (enough to read CompressedImage.data = field 2)."""
+    i = 0
+    while i < len(buf):
+        key, i = _varint(buf, i)
+        fno, wt = key >> 3, key & 7
+        if wt == 2:
+            n, i = _varint(buf, i)
+            if fno == field_no:
+                return buf[i:i + n]
+            i += n
+        elif wt == 0:
+            _, i = _varint(buf, i)
+        elif wt == 1:
+            i += 8
+        elif wt == 5:
+            i += 4
+        else:
+            raise ValueError(f"wire type {wt}")
+    raise KeyError(field_no)
+
+
+def _varint(buf: bytes, i: int) -> tuple[int, int]:
+    shift = out = 0
+    while True:
+        b = buf[i]
+        i += 1
+        out |= (b & 0x7F) << shift
+        if not b & 0x80:
+            return out, i
+        shift += 7
+
+
+def test_camera_is_subscribed_on_the_bus_only_while_watched(bridge_cell):
+    """The sim renders a camera only while its key has a subscriber: the bridge must not hold one."""
+    ws_port, cell, tmp = bridge_cell
+    from shared.messages import keys
+
+    key = keys.camera("fx", "left", "rgb")
+    watch(ws_port, subscribe=["/arm/state"], wait_topics=["/arm/state"], seconds=1.0)
+    time.sleep(0.5)
+    assert not cell.bus.has_subscribers(key, reliable=False)
+    s = watch(ws_port, subscribe=["/camera_left/rgb"], wait_topics=["/camera_left/rgb"], seconds=1.5)
+    assert s.messages.get("/camera_left/rgb")
+    time.sleep(1.0)  # the client is gone: the bridge dropped its camera subscription
+    assert not cell.bus.has_subscribers(key, reliable=False)
