@@ -85,7 +85,16 @@ def _talking(bus: Bus, seconds: float) -> Counter[str]:
     return seen
 
 
-def _sequence(sup: Supervisor, quick: bool, result: list[int], done: threading.Event) -> None:
+def _start_recording(bus: Bus, dep):  # noqa: ANN202 - a shared.record.Recorder
+    """The demo's own recording, <data_dir>/demo/run.mcap: every non-camera stream (a camera subscriber
+    would make the sim render all five cameras for the whole run)."""
+    from shared.record import Recorder
+    from shared.topics import stream_exprs
+
+    return Recorder(bus, dep.data_dir / "demo" / "run.mcap", stream_exprs(dep)).start()
+
+
+def _sequence(sup: Supervisor, quick: bool, result: list[int], done: threading.Event, record: bool = True) -> None:
     dep = sup.dep
     try:
         with Bus.open(dep.zenoh, cell=dep.cell.name, process="demo", timeout=30.0) as bus:
@@ -108,7 +117,14 @@ def _sequence(sup: Supervisor, quick: bool, result: list[int], done: threading.E
                 console.print("the scheduler's demonstration is not installed: the cell is up and talking; stopping")
                 result.append(0)
                 return
-            result.append(int(demo.run(deploy=str(sup.path), quick=quick, console=console) or 0))
+            rec = _start_recording(bus, dep) if record else None
+            try:
+                result.append(int(demo.run(deploy=str(sup.path), quick=quick, console=console) or 0))
+            finally:
+                if rec is not None:
+                    st = rec.stop()
+                    console.print(f"recorded {st.messages} messages to {rec.out} (open it in Foxglove; "
+                                  f"`flexcell replay {rec.out}` plays it back)")
     except Exception as exc:  # noqa: BLE001 - report and stop the cell
         console.print_exception()
         console.print(f"[red]demo failed: {exc}[/red]")
@@ -121,7 +137,7 @@ def sup_logs(sup: Supervisor) -> Path:
     return sup.dep.data_dir / "logs"
 
 
-def run_demo(deploy: str | Path, *, quick: bool = False) -> int:
+def run_demo(deploy: str | Path, *, quick: bool = False, record: bool = True) -> int:
     sink: _LogSink | None = None
     sup = Supervisor(deploy, None, grace_s=5.0)
     sink = _LogSink(sup_logs(sup))
@@ -130,7 +146,7 @@ def run_demo(deploy: str | Path, *, quick: bool = False) -> int:
                   f"logs in {sup_logs(sup)}; router at {', '.join(sup.dep.router.listen)}")
     done = threading.Event()
     result: list[int] = []
-    worker = threading.Thread(target=_sequence, args=(sup, quick, result, done), daemon=True)
+    worker = threading.Thread(target=_sequence, args=(sup, quick, result, done, record), daemon=True)
     started = threading.Event()
 
     def until() -> bool:

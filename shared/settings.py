@@ -157,7 +157,9 @@ def load_deployment(path: str | os.PathLike[str] | None = None, **overrides: Any
     data: dict[str, Any] = {}
     src: Path | None = None
     if path is not None:
-        src = Path(path)
+        from shared.deploy_files import resolve_deploy_path
+
+        src = resolve_deploy_path(path)  # deploy/<file> falls back to the packaged copy
         try:
             data = tomllib.loads(src.read_text())
         except FileNotFoundError as exc:

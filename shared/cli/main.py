@@ -17,6 +17,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from shared.cli import tools as _tools
 from shared.errors import FlexcellError
 
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -34,11 +35,25 @@ DEFAULT_DEPLOY = "deploy/sim.toml"
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
                   help="flexcell: a robot cell taught by demonstration (Zenoh microservices).")
 console = Console()
-err_console = Console(stderr=True)
+err_console = Console(stderr=True, soft_wrap=True)  # soft_wrap: an error stays one line, whatever the width
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", is_eager=True, help="print the version and exit",
+                                 callback=_tools.version_callback),
+) -> None:
+    """flexcell: a robot cell taught by demonstration (Zenoh microservices)."""
+
+
+def _error_line(message: str) -> None:
+    from rich.markup import escape
+
+    err_console.print(f"[red]error:[/red] {escape(message)}")
 
 
 def fail(message: str, code: int = 2) -> None:
-    err_console.print(f"[red]error:[/red] {message}")
+    _error_line(message)
     raise typer.Exit(code)
 
 
@@ -265,12 +280,13 @@ def bench(
 def demo(
     deploy: Path = typer.Option(Path(DEFAULT_DEPLOY), "--deploy", "-d"),
     quick: bool = typer.Option(False, help="a shorter run"),
+    record: bool = typer.Option(True, "--record/--no-record", help="record the run to <data_dir>/demo/run.mcap"),
 ) -> None:
     """Run the whole simulated cell: start every process, run the demonstration, stop everything."""
     from shared.demo import run_demo
 
     try:
-        code = run_demo(deploy, quick=quick)
+        code = run_demo(deploy, quick=quick, record=record)
     except FlexcellError as exc:
         fail(str(exc))
     raise typer.Exit(code)
@@ -301,8 +317,21 @@ def main() -> None:
             _register(name)
         else:
             _placeholder(name, help_text)
-    app()
+    try:
+        app()
+    except FlexcellError as exc:  # a command that did not catch its own: still one line, no traceback
+        _error_line(str(exc))
+        raise SystemExit(2) from None
+    except Exception as exc:  # noqa: BLE001 - last resort; FLEXCELL_DEBUG=1 shows the traceback
+        import os
 
+        if os.environ.get("FLEXCELL_DEBUG"):
+            raise
+        _error_line(f"{type(exc).__name__}: {exc} (FLEXCELL_DEBUG=1 shows the traceback)")
+        raise SystemExit(1) from None
+
+
+_tools.register(app)  # keys, hz, record, replay, foxglove, init
 
 if __name__ == "__main__":
     main()

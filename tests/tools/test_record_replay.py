@@ -1,0 +1,168 @@
+"""`flexcell record` / `flexcell replay` as real CLI processes against a real router: the MCAP read back
+with the `mcap` library has a schema on every channel and exactly the messages a subscriber saw in the
+same window; a replay is received with the same payloads and the recorded timing (within 5 %)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+
+import msgpack
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from shared.bus import Bus
+from shared.synthetic_cell import SyntheticCell
+from shared.testing_bus import REPO, write_deployment
+
+CLI = [sys.executable, "-m", "shared.cli.main"]
+
+
+def _deploy(tmp_path, router, cell="rec"):
+    port = int(router.rsplit(":", 1)[1])
+    return write_deployment(tmp_path / "deploy.toml", port, [], cell=cell,
+                            devices={"arm": "sim://ur10", "tension": "sim://tension", "camera_left": "sim://camera/left"})
+
+
+class Seen:
+    """A plain subscriber: every (key, seq) -> payload and receive time."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.msgs: dict[str, dict[int, tuple[bytes, float]]] = defaultdict(dict)
+
+    def __call__(self, key: str, payload: bytes) -> None:
+        seq = msgpack.unpackb(payload)["body"]["seq"]
+        with self.lock:
+            self.msgs[key][seq] = (payload, time.perf_counter())
+
+
+def _record(dep, out, seconds, extra=()):
+    return subprocess.run([*CLI, "record", str(out), "--duration", str(seconds), "--deploy", str(dep), "--json", *extra],
+                          cwd=REPO, capture_output=True, text=True, timeout=120)
+
+
+def test_record_has_schemas_and_the_subscribers_messages(tmp_path, router, zcfg):
+    dep = _deploy(tmp_path, router)
+    out = tmp_path / "run.mcap"
+    seen = Seen()
+    with Bus.open(zcfg, cell="rec", process="watcher") as watcher, Bus.open(zcfg, cell="rec", process="cell") as bus:
+        watcher.subscribe_raw("flexcell/rec/**", seen)
+        with SyntheticCell(bus, cameras={"left": "rgb"}, camera_fps=10):
+            r = _record(dep, out, 4.0)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        s = reader.get_summary()
+        assert s is not None
+        for ch in s.channels.values():
+            assert ch.schema_id != 0, f"channel {ch.topic} has no schema"
+            sch = s.schemas[ch.schema_id]
+            assert sch.encoding in ("jsonschema", "protobuf") and sch.data
+        raw = {c.id: c for c in s.channels.values() if c.message_encoding == "msgpack"}
+        topics = {c.topic for c in raw.values()}
+        assert {"flexcell/rec/arm/state", "flexcell/rec/tension/reading", "flexcell/rec/camera_left/rgb",
+                "flexcell/rec/scheduler/jobs"} <= topics
+        view = {c.topic: c for c in s.channels.values() if c.message_encoding != "msgpack"}
+        assert view["/arm/state"].message_encoding == "json"
+        assert s.schemas[view["/camera_left/rgb"].schema_id].name == "foxglove.CompressedImage"
+        assert s.schemas[view["/tf"].schema_id].name == "foxglove.FrameTransforms"
+        assert "/scene" in view and "/robot" in view
+        got: dict[str, dict[int, bytes]] = defaultdict(dict)
+        for _sch, ch, m in reader.iter_messages(topics=sorted(topics)):
+            env = msgpack.unpackb(m.data)
+            assert m.log_time == env["body"]["stamp_ns"]  # the capture stamp is the log time
+            got[ch.topic][env["body"]["seq"]] = bytes(m.data)
+    assert sum(len(v) for v in got.values()) == summary["messages"]
+    for key, recs in got.items():
+        lo, hi = min(recs), max(recs)
+        window = {q: p for q, (p, _t) in seen.msgs[key].items() if lo <= q <= hi}
+        assert set(recs) == set(window), f"{key}: recorder {len(recs)}, subscriber {len(window)} in the same window"
+        assert all(recs[q] == window[q] for q in recs), f"{key}: payloads differ"
+        assert len(recs) == hi - lo + 1, f"{key}: gaps in the recorded sequence"
+    assert len(got["flexcell/rec/arm/state"]) > 3 * 125 * 0.8
+
+
+def test_replay_same_payloads_and_timing(tmp_path, router, zcfg):
+    dep = _deploy(tmp_path, router)
+    out = tmp_path / "run.mcap"
+    with Bus.open(zcfg, cell="rec", process="cell") as bus:
+        with SyntheticCell(bus):
+            r = _record(dep, out, 3.0, ["--keys", "flexcell/rec/arm/**,flexcell/rec/tension/**"])
+    assert r.returncode == 0, r.stderr
+    recorded: dict[str, list[tuple[int, bytes]]] = defaultdict(list)
+    received: dict[str, list[int]] = defaultdict(list)  # publish_time: when the recorder got it
+    with open(out, "rb") as f:
+        for _s, ch, m in make_reader(f).iter_messages(log_time_order=True):
+            if ch.message_encoding == "msgpack":
+                recorded[ch.topic.replace("flexcell/rec/", "")].append((m.log_time, bytes(m.data)))
+                received[ch.topic.replace("flexcell/rec/", "")].append(m.publish_time)
+    seen = Seen()
+    with Bus.open(zcfg, cell="again", process="watcher") as watcher:
+        watcher.subscribe_raw("flexcell/again/**", seen)
+        time.sleep(0.5)
+        p = subprocess.run([*CLI, "replay", str(out), "--cell", "again", "--deploy", str(dep), "--json"],
+                           cwd=REPO, capture_output=True, text=True, timeout=120)
+        time.sleep(0.5)
+    assert p.returncode == 0, p.stderr
+    for rest in ("arm/state", "tension/reading"):
+        rec = recorded[rest]
+        got = sorted(seen.msgs[f"flexcell/again/{rest}"].items())
+        assert [pl for _t, pl in rec] == [pl for _q, (pl, _r) in got], f"{rest}: replayed payloads differ"
+        t_rec = np.array([t for t, _ in rec], dtype=float) / 1e9
+        t_got = np.array([r for _q, (_p, r) in got])
+        span_rec, span_got = t_rec[-1] - t_rec[0], t_got[-1] - t_got[0]
+        assert abs(span_got - span_rec) <= 0.05 * span_rec, (rest, span_rec, span_got)
+        d_rec, d_got = np.diff(t_rec), np.diff(t_got)
+        # inter-message timing: the median interval within 5 %; the replayer's own schedule within 5 % of an
+        # interval; each interval at the subscriber within 5 % beyond the jitter the bus itself adds (measured
+        # on the live stream: the recorder's receive times against the capture stamps, same run)
+        med = float(np.median(d_rec))
+        assert abs(np.median(d_got) - med) <= 0.05 * med, (rest, med, float(np.median(d_got)))
+        stats = json.loads(p.stdout.strip().splitlines()[-1])
+        assert stats["late_median_ms"] <= 0.05 * med * 1e3, stats
+        live = float(np.median(np.abs(np.diff(np.array(received[rest], dtype=float) / 1e9) - d_rec)))
+        err = float(np.median(np.abs(d_got - d_rec)))
+        assert err <= 0.05 * med + live, (f"{rest}: median interval error {err * 1e3:.2f} ms of {med * 1e3:.2f} ms; "
+                                          f"live bus jitter {live * 1e3:.2f} ms")
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["record", "x.txt", "--duration", "1"], "expected an output file ending in .mcap"),
+    (["record", "x.mcap", "--keys", "arm/state"], "expected a key expression under 'flexcell/'"),
+    (["replay", "missing.mcap"], "does not exist"),
+    (["replay", "MCAP", "--rate", "0"], "--rate: expected a number > 0"),
+    (["replay", "MCAP", "--cell", "a/b"], "--cell: expected letters"),
+    (["replay", "NOTMCAP"], "expected an MCAP file"),
+    (["hz", "flexcell/rec/**/x**y"], "expected a key expression"),
+    (["init", "EXISTING"], "already has"),
+])
+def test_bad_input_is_one_clean_line(tmp_path, router, args, expected):
+    dep = _deploy(tmp_path, router)
+    (tmp_path / "junk.mcap").write_bytes(b"not an mcap file at all")
+    (tmp_path / "EXISTING" / "deploy").mkdir(parents=True)
+    (tmp_path / "EXISTING" / "deploy" / "sim.toml").write_text("")
+    mcap_ok = tmp_path / "ok.mcap"
+    from mcap.writer import Writer
+
+    with open(mcap_ok, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("flexcell.Ping", "jsonschema", b"{}")
+        cid = w.register_channel("flexcell/rec/x/ping", "msgpack", sid)
+        w.add_message(cid, log_time=1, data=b"\x80", publish_time=1)
+        w.finish()
+    args = [str(tmp_path / a) if a in ("x.txt", "x.mcap", "missing.mcap", "EXISTING") else a for a in args]
+    args = [str(mcap_ok) if a == "MCAP" else str(tmp_path / "junk.mcap") if a == "NOTMCAP" else a for a in args]
+    r = subprocess.run([*CLI, *args, *([] if args[0] == "init" else ["--deploy", str(dep)])], cwd=REPO,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0
+    err = " ".join(r.stderr.split())
+    assert expected in err, r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) <= 2, r.stderr
