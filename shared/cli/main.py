@@ -317,18 +317,33 @@ def main() -> None:
             _register(name)
         else:
             _placeholder(name, help_text)
+    from typer.exceptions import Abort
+
     try:
-        app()
+        # not standalone: usage errors come back here and are printed as one line, not a rich panel
+        rc = app(prog_name="flexcell", standalone_mode=False)
+    except Abort:
+        raise SystemExit(130) from None
     except FlexcellError as exc:  # a command that did not catch its own: still one line, no traceback
         _error_line(str(exc))
         raise SystemExit(2) from None
     except Exception as exc:  # noqa: BLE001 - last resort; FLEXCELL_DEBUG=1 shows the traceback
         import os
 
+        if hasattr(exc, "format_message") and isinstance(getattr(exc, "exit_code", None), int):
+            # a usage error of (typer's vendored) click: bad option, missing argument, no such command
+            if type(exc).__name__ == "NoArgsIsHelpError":
+                print(exc.format_message())
+                raise SystemExit(2) from None
+            ctx = getattr(exc, "ctx", None)
+            where = f" (see `{ctx.command_path} --help`)" if ctx is not None else ""
+            _error_line(f"{exc.format_message()}{where}")
+            raise SystemExit(exc.exit_code) from None
         if os.environ.get("FLEXCELL_DEBUG"):
             raise
         _error_line(f"{type(exc).__name__}: {exc} (FLEXCELL_DEBUG=1 shows the traceback)")
         raise SystemExit(1) from None
+    raise SystemExit(rc if isinstance(rc, int) else 0)
 
 
 _tools.register(app)  # keys, hz, record, replay, foxglove, init
