@@ -307,3 +307,5 @@ def run(quick: bool = False) -> dict[str, Figure]:
                                         notes={"sent": sent, "received": got, "seconds": t_cam}),
     }
 
+
+run = __import__("shared.bench_record", fromlist=["with_record_figures"]).with_record_figures(run)  # + record/foxglove

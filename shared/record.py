@@ -34,8 +34,8 @@ from shared.errors import ConfigError, DecodeError
 log = logging.getLogger("flexcell.record")
 
 RAW_ENCODING = "msgpack"
-# view previews of camera frames are skipped while more than this many messages wait for the writer
-VIEW_BACKLOG = 8
+# a camera frame's preview (JPEG for the view channel) is skipped when the writer is this far behind
+VIEW_LAG_NS = 300_000_000
 
 
 @dataclass
@@ -227,7 +227,7 @@ class Recorder:
         try:
             topic = v.view_topic(key)
             if schema == "flexcell.CameraFrame":
-                if self._q.qsize() > VIEW_BACKLOG:
+                if time.time_ns() - recv_ns > VIEW_LAG_NS:
                     self.stats.view_frames_skipped += 1
                     return
                 self._fox(topic, self._img.image(body), stamp, recv_ns)

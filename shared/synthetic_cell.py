@@ -28,6 +28,28 @@ JOINTS = ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_j
 HOME = np.array([0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
 
 
+def test_pattern(size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """A frame that compresses like a render of the cell (smooth shading, a few objects, mild sensor
+    noise), not like white noise: JPEG and lz4 costs then resemble the real streams'."""
+    import cv2
+
+    h, w = size
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    base = np.stack([90 + 60 * yy / h, 100 + 40 * xx / w, 110 + 30 * (xx + yy) / (w + h)], axis=-1)
+    img = np.ascontiguousarray(base.astype(np.uint8))
+    for i in range(12):
+        c = tuple(int(v) for v in rng.integers(30, 230, 3))
+        x, y = int(rng.integers(0, w - 80)), int(rng.integers(0, h - 80))
+        if i % 2:
+            cv2.rectangle(img, (x, y), (x + int(rng.integers(20, 120)), y + int(rng.integers(20, 90))), c, -1)
+        else:
+            cv2.circle(img, (x + 40, y + 40), int(rng.integers(8, 40)), c, -1)
+    img = np.clip(img.astype(np.int16) + rng.integers(-3, 4, img.shape), 0, 255).astype(np.uint8)
+    depth = (1.2 + 0.3 * yy / h + 0.001 * rng.standard_normal((h, w))).astype(np.float32)
+    return img, depth
+
+
 class SyntheticCell:
     def __init__(self, bus: Any, *, cameras: dict[str, str] | None = None, camera_fps: float = 15.0,
                  arm_hz: float = 125.0, sensor_hz: float = 100.0, size: tuple[int, int] = (480, 640),
@@ -41,10 +63,7 @@ class SyntheticCell:
         self.sent: Counter[str] = Counter()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
-        rng = np.random.default_rng(0)
-        h, w = size
-        self._rgb = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
-        self._depth = (1.0 + rng.random((h, w), dtype=np.float32)).astype(np.float32)
+        self._rgb, self._depth = test_pattern(size)
 
     def _loop(self, rate: float, fn: Any) -> None:
         period = 1.0 / rate

@@ -1,0 +1,182 @@
+"""Figures of `flexcell bench bus` for the tools of issue 15 (called from shared/bench_bus.py):
+
+- ``record_frames_dropped``: camera frames lost while `flexcell record` (a real CLI process) records every
+  camera of deploy/sim.toml (5 RGB + the depth stream, 640x480, at the drivers' ``camera_fps``) for 30 s:
+  frames the publisher sent minus raw frames in the MCAP file, read back with the `mcap` library. Goal 0.
+- ``foxglove_cpu_pct``: CPU of the Foxglove bridge process (kind ``foxglove`` under ``shared.runner``)
+  while it serves the whole cell (arm 125 Hz, wrench and tension 100 Hz, tool changer, jobs, every camera)
+  to one WebSocket client subscribed to every channel; percent of one core, psutil over the window.
+
+The traffic comes from :mod:`shared.synthetic_cell` in its own process (real flexcell messages at the sim's
+rates), so the figure is the tool's cost, not MuJoCo's.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from shared.benchmark import Figure
+from shared.testing_bus import REPO, free_port, router_process, stop_process, wait_port, write_deployment
+
+CELL = "bench"
+CAMS = {"left": "rgb", "right": "rgb", "depth": "rgb+depth", "hand_left": "rgb", "hand_right": "rgb"}
+
+
+def _sim_camera_fps() -> float:
+    from shared.deploy_files import packaged_deploy_dir
+    from shared.settings import load_deployment
+
+    dep = load_deployment(packaged_deploy_dir() / "sim.toml")
+    for p in dep.process:
+        if p.kind == "drivers":
+            return float(p.options.get("camera_fps", 15))
+    return 15.0
+
+
+def _publisher(ep: str, seconds: float, fps: float, only_cameras: bool) -> subprocess.Popen[str]:
+    p = subprocess.Popen([sys.executable, "-m", "shared.synthetic_cell", ep, CELL, str(seconds), str(fps),
+                          json.dumps(CAMS), "cameras" if only_cameras else "all"],
+                         cwd=REPO, stdout=subprocess.PIPE, text=True, start_new_session=True)
+    assert p.stdout is not None
+    if "ready" not in p.stdout.readline():
+        raise RuntimeError("synthetic cell did not start")
+    return p
+
+
+def _record_dropped(ep: str, tmp: Path, seconds: float, fps: float) -> tuple[float, dict]:
+    from mcap.reader import make_reader
+
+    port = int(ep.rsplit(":", 1)[1])
+    dep = write_deployment(tmp / "rec.toml", port, [], cell=CELL)
+    out = tmp / "cams.mcap"
+    rec = subprocess.Popen([sys.executable, "-m", "shared.cli.main", "record", str(out), "--keys",
+                            f"flexcell/{CELL}/camera_$*/**", "--duration", str(seconds + 8.0), "--deploy", str(dep), "--json"],
+                           cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + 30
+    while not out.exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    time.sleep(1.5)  # subscribed (the file is opened just before the subscriptions)
+    pub = _publisher(ep, seconds, fps, only_cameras=True)
+    assert pub.stdout is not None
+    sent = json.loads(pub.stdout.readline())
+    pub.wait(30)
+    rec_out, rec_err = rec.communicate(timeout=seconds + 120)
+    if rec.returncode != 0:
+        raise RuntimeError(f"flexcell record failed: {rec_err.strip()[-500:]}")
+    with open(out, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    got = {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()
+           if summary.channels[c].message_encoding == "msgpack"}
+    stats = json.loads(rec_out.strip().splitlines()[-1])
+    size = out.stat().st_size
+    out.unlink()
+    dropped = sum(sent.values()) - sum(got.get(k, 0) for k in sent)
+    return float(dropped), {"sent": sum(sent.values()), "recorded": sum(got.values()), "streams": len(sent),
+                            "fps": fps, "seconds": seconds, "mcap_mb": round(size / 1e6, 1),
+                            "view_frames_skipped": stats.get("view_frames_skipped")}
+
+
+async def _client(port: int, seconds: float) -> dict:
+    import websockets
+
+    counts: dict[int, int] = {}
+    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.websocket.v1"], max_size=None) as ws:
+        channels: dict[str, dict] = {}
+        t_adv = time.monotonic() + 5.0
+        while time.monotonic() < t_adv:
+            try:
+                raw = await asyncio.wait_for(ws.recv(), timeout=0.5)
+            except asyncio.TimeoutError:
+                continue
+            if isinstance(raw, str):
+                msg = json.loads(raw)
+                if msg.get("op") == "advertise":
+                    channels.update({c["topic"]: c for c in msg["channels"]})
+        subs = [{"id": i, "channelId": c["id"]} for i, c in enumerate(channels.values(), start=1)]
+        await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            try:
+                raw = await asyncio.wait_for(ws.recv(), timeout=0.5)
+            except asyncio.TimeoutError:
+                continue
+            if isinstance(raw, bytes) and raw[0] == 1:
+                sid = int.from_bytes(raw[1:5], "little")
+                counts[sid] = counts.get(sid, 0) + 1
+        names = {i: t for i, t in enumerate(channels, start=1)}
+        return {names.get(k, str(k)): v for k, v in counts.items()}
+
+
+def _foxglove_cpu(ep: str, tmp: Path, seconds: float, fps: float) -> tuple[float, dict]:
+    import psutil
+
+    port = int(ep.rsplit(":", 1)[1])
+    ws_port = free_port()
+    devices = {"arm": "sim://ur10", "ft": "sim://ft", "tension": "sim://tension", "toolchanger": "sim://toolchanger",
+               **{f"camera_{c}": f"sim://camera/{c}" for c in CAMS}}
+    dep = write_deployment(tmp / "fox.toml", port, [{"name": "foxglove", "kind": "foxglove", "port": ws_port}],
+                           cell=CELL, devices=devices)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    log = open(tmp / "foxglove.log", "wb")  # noqa: SIM115
+    fox = subprocess.Popen([sys.executable, "-m", "shared.runner", "--deploy", str(dep), "--process", "foxglove"],
+                           cwd=REPO, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    try:
+        if not wait_port(f"tcp/127.0.0.1:{ws_port}", 60.0):
+            raise RuntimeError(f"the bridge did not listen: {(tmp / 'foxglove.log').read_text()[-500:]}")
+        pub = _publisher(ep, seconds + 12.0, fps, only_cameras=False)
+        proc = psutil.Process(fox.pid)
+        result: dict = {}
+
+        async def measure() -> None:
+            task = asyncio.create_task(_client(ws_port, seconds + 3.0))
+            await asyncio.sleep(6.0)  # advertisements (5 s) + the first second of streaming
+            t0, c0 = time.monotonic(), proc.cpu_times()
+            await asyncio.sleep(seconds)
+            t1, c1 = time.monotonic(), proc.cpu_times()
+            result["cpu_pct"] = 100.0 * ((c1.user - c0.user) + (c1.system - c0.system)) / (t1 - t0)
+            result["received"] = await task
+
+        asyncio.run(measure())
+        stop_process(pub)
+    finally:
+        stop_process(fox)
+        log.close()
+    rec = result["received"]
+    frames = sum(v for k, v in rec.items() if k.endswith("/rgb") or k.endswith("/depth"))
+    return float(result["cpu_pct"]), {"client_msgs": sum(rec.values()), "client_frames": frames,
+                                      "client_arm_states": rec.get("/arm/state", 0), "seconds": seconds,
+                                      "channels_with_data": len(rec)}
+
+
+def run_record_figures(quick: bool = False) -> dict[str, Figure]:
+    seconds = 5.0 if quick else 30.0
+    fps = _sim_camera_fps()
+    with tempfile.TemporaryDirectory(prefix="flexcell-bench-record-") as d, router_process(free_port()) as ep:
+        tmp = Path(d)
+        dropped, notes = _record_dropped(ep, tmp, seconds, fps)
+        cpu, fnotes = _foxglove_cpu(ep, tmp, 10.0 if quick else 30.0, fps)
+    return {
+        "record_frames_dropped": Figure(dropped, "frames", goal=f"0 of 6 camera streams @ {fps:g} fps, {seconds:g} s",
+                                        notes=notes),
+        "foxglove_cpu_pct": Figure(cpu, "% of a core", goal="the whole cell to one client", notes=fnotes),
+    }
+
+
+def with_record_figures(run_bus):  # noqa: ANN001, ANN201 - wraps shared.bench_bus.run
+    """``run(quick)`` of the bus benchmark plus the two figures above (bench_bus.py wraps its run with it)."""
+
+    def run(quick: bool = False) -> dict[str, Figure]:
+        figures = dict(run_bus(quick=quick))
+        figures.update(run_record_figures(quick=quick))
+        return figures
+
+    run.__doc__ = run_bus.__doc__
+    return run
