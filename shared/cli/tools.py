@@ -126,7 +126,8 @@ def hz_cmd(
                     print(json.dumps({"key": k, **v}), flush=True)
                 elif v["min_s"] is not None:
                     m.console.print(f"[cyan]{k}[/cyan] average rate: {v['rate_hz']:.3f} Hz  min: {v['min_s'] * 1e3:.2f} ms  "
-                                    f"max: {v['max_s'] * 1e3:.2f} ms  std dev: {v['std_s'] * 1e3:.2f} ms  window: {v['window']}")
+                                    f"max: {v['max_s'] * 1e3:.2f} ms  std dev: {v['std_s'] * 1e3:.2f} ms  window: {v['window']}",
+                                    soft_wrap=True)
     except KeyboardInterrupt:
         pass
     finally:
