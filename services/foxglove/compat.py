@@ -88,11 +88,15 @@ class SubprotocolProxy:
         self._thread.join(timeout=2.0)
 
     def _accept(self) -> None:
+        self.sock.settimeout(0.25)  # closing a socket does not wake a blocked accept() on Linux
         while not self._stop.is_set():
             try:
                 client, _ = self.sock.accept()
+            except TimeoutError:
+                continue
             except OSError:
                 return
+            client.settimeout(None)
             threading.Thread(target=self._serve, args=(client,), name="fox-conn", daemon=True).start()
 
     def _serve(self, client: socket.socket) -> None:

@@ -126,3 +126,38 @@ def test_camera_is_subscribed_on_the_bus_only_while_watched(bridge_cell):
     assert s.messages.get("/camera_left/rgb")
     time.sleep(1.0)  # the client is gone: the bridge dropped its camera subscription
     assert not cell.bus.has_subscribers(key, reliable=False)
+
+
+def _layout_topics(layout: dict) -> set[str]:
+    topics: set[str] = set()
+    for panel_id, cfg in layout["configById"].items():
+        im = cfg.get("imageMode") or {}
+        topics.update(t for t in (im.get("imageTopic"), im.get("calibrationTopic")) if t)
+        topics.update(p["value"].split(".", 1)[0] for p in cfg.get("paths", []))
+        topics.update(t for t in (cfg.get("topicPath", "").split(".", 1)[0], cfg.get("topicToRender")) if t)
+        if panel_id.startswith("3D!"):
+            topics.update(t for t, v in cfg.get("topics", {}).items() if v.get("visible"))
+    return topics
+
+
+def test_the_shipped_layout_uses_topics_the_bridge_serves_for_sim_toml(router):
+    """deploy/foxglove/cell-layout.json against a bridge of deploy/sim.toml (its cameras, devices)."""
+    import json as _json
+
+    from services.foxglove.bridge import FoxgloveBridge
+    from shared.deploy_files import packaged_deploy_dir
+    from shared.settings import load_deployment
+
+    layout = _json.loads((packaged_deploy_dir() / "foxglove" / "cell-layout.json").read_text())
+    used = _layout_topics(layout)
+    assert {"/camera_left/rgb", "/tension/reading", "/scene", "/robot", "/log", "/scheduler/jobs"} <= used
+    dep = load_deployment(packaged_deploy_dir() / "sim.toml", zenoh={"connect": [router]})
+    foxes = [p for p in dep.process if p.kind == "foxglove"]
+    assert foxes and foxes[0].options.get("port") == 8765 and foxes[0].host == "laptop"
+    with Bus.open(dep.zenoh, cell=dep.cell.name, process="fox-test", alive=False) as bus:
+        with FoxgloveBridge(bus, dep, port=free_port()) as bridge:
+            s = watch(bridge.port, subscribe=[], wait_topics=sorted(used), seconds=0.1, advertise_timeout=10.0)
+    missing = used - set(s.channels)
+    assert not missing, f"layout topics the bridge does not advertise: {missing}"
+    assert s.channels["/tension/reading"]["schemaName"] == "flexcell.TensionReading"
+    assert "tension_n" in _json.loads(s.channels["/tension/reading"]["schema"])["properties"]
