@@ -88,10 +88,15 @@ def _talking(bus: Bus, seconds: float) -> Counter[str]:
 def _start_recording(bus: Bus, dep):  # noqa: ANN202 - a shared.record.Recorder
     """The demo's own recording, <data_dir>/demo/run.mcap: every non-camera stream (a camera subscriber
     would make the sim render all five cameras for the whole run)."""
+    from shared.errors import FlexcellError
     from shared.record import Recorder
     from shared.topics import stream_exprs
 
-    return Recorder(bus, dep.data_dir / "demo" / "run.mcap", stream_exprs(dep)).start()
+    try:
+        return Recorder(bus, dep.data_dir / "demo" / "run.mcap", stream_exprs(dep)).start()
+    except FlexcellError as exc:  # a recording that cannot be written does not stop the demonstration
+        console.print(f"[yellow]not recording the run: {exc}[/yellow]")
+        return None
 
 
 def _sequence(sup: Supervisor, quick: bool, result: list[int], done: threading.Event, record: bool = True) -> None:

@@ -166,3 +166,31 @@ def test_bad_input_is_one_clean_line(tmp_path, router, args, expected):
     err = " ".join(r.stderr.split())
     assert expected in err, r.stderr
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) <= 2, r.stderr
+
+
+def test_the_demo_records_every_stream_but_the_cameras(tmp_path, router, zcfg):
+    """`flexcell demo` records to <data_dir>/demo/run.mcap (unless --no-record) without holding a camera
+    subscription, which would make the sim render every camera for the whole run."""
+    from shared.demo import _start_recording
+    from shared.messages import keys
+    from shared.settings import load_deployment
+
+    dep = load_deployment(_deploy(tmp_path, router))
+    with Bus.open(zcfg, cell="rec", process="cell") as bus:
+        with SyntheticCell(bus, cameras={"left": "rgb"}, camera_fps=10):
+            rec = _start_recording(bus, dep)
+            time.sleep(1.5)
+            cam = keys.camera("rec", "left", "rgb")
+            assert not bus.has_subscribers(cam, reliable=False)
+            probe = bus.subscribe_raw(cam, lambda k, p: None)  # the check can tell: a subscriber shows
+            time.sleep(0.5)
+            assert bus.has_subscribers(cam, reliable=False)
+            probe.close()
+            stats = rec.stop()
+    out = dep.data_dir / "demo" / "run.mcap"
+    assert rec.out == out and out.is_file() and stats.messages > 100
+    with open(out, "rb") as f:
+        topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
+    assert "flexcell/rec/arm/state" in topics and not any("camera_" in t for t in topics)
+    r = subprocess.run([*CLI, "demo", "--help"], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert "--no-record" in r.stdout
