@@ -20,6 +20,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from shared.benchmark import Figure
@@ -94,7 +95,7 @@ async def _client(port: int, seconds: float) -> dict:
         while time.monotonic() < t_adv:
             try:
                 raw = await asyncio.wait_for(ws.recv(), timeout=0.5)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 continue
             if isinstance(raw, str):
                 msg = json.loads(raw)
@@ -106,7 +107,7 @@ async def _client(port: int, seconds: float) -> dict:
         while time.monotonic() < end:
             try:
                 raw = await asyncio.wait_for(ws.recv(), timeout=0.5)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 continue
             if isinstance(raw, bytes) and raw[0] == 1:
                 sid = int.from_bytes(raw[1:5], "little")
@@ -170,7 +171,7 @@ def run_record_figures(quick: bool = False) -> dict[str, Figure]:
     }
 
 
-def with_record_figures(run_bus):  # noqa: ANN001, ANN201 - wraps shared.bench_bus.run
+def with_record_figures(run_bus: Callable[..., dict[str, Figure]]) -> Callable[..., dict[str, Figure]]:
     """``run(quick)`` of the bus benchmark plus the two figures above (bench_bus.py wraps its run with it)."""
 
     def run(quick: bool = False) -> dict[str, Figure]:

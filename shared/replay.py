@@ -13,9 +13,11 @@ inter-message timing within a few percent of the recording.
 
 from __future__ import annotations
 
+import queue
 import threading
 import time
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -87,7 +89,7 @@ class Recording:
     def topics(self, exprs: list[Any]) -> list[str]:
         return sorted(ch.topic for ch in self.raw.values() if _matches(ch.topic, exprs))
 
-    def messages(self, topics: list[str]):
+    def messages(self, topics: list[str]) -> Iterator[tuple[str, int, bytes]]:
         for _schema, channel, message in self.reader.iter_messages(topics=topics, log_time_order=True):
             if channel.message_encoding == RAW_ENCODING:
                 yield channel.topic, message.log_time, message.data
@@ -100,22 +102,20 @@ class _Prefetch:
     """Read messages on a thread, up to ``ahead`` of them queued: decompressing a chunk must not stall the
     schedule."""
 
-    def __init__(self, it, stop: threading.Event, ahead: int = 4096) -> None:  # noqa: ANN001 - an iterator
-        import queue
-
+    def __init__(self, it: Iterator[tuple[str, int, bytes]], stop: threading.Event, ahead: int = 4096) -> None:
         self.q: queue.Queue = queue.Queue(maxsize=ahead)
         self.stop = stop
         self.error: BaseException | None = None
         threading.Thread(target=self._run, args=(it,), daemon=True, name="replay-read").start()
 
-    def _run(self, it) -> None:  # noqa: ANN001
+    def _run(self, it: Iterator[tuple[str, int, bytes]]) -> None:
         try:
             for item in it:
                 while not self.stop.is_set():
                     try:
                         self.q.put(item, timeout=0.2)
                         break
-                    except Exception:  # noqa: BLE001 - queue.Full: the player is behind; wait
+                    except queue.Full:  # the player is behind (a slow rate): wait for it
                         continue
                 if self.stop.is_set():
                     return
@@ -124,7 +124,7 @@ class _Prefetch:
         finally:
             self.q.put(None)
 
-    def __iter__(self):
+    def __iter__(self) -> Iterator[tuple[str, int, bytes]]:
         while True:
             item = self.q.get()
             if item is None:

@@ -21,8 +21,16 @@ from typing import Any
 
 import numpy as np
 
-from shared.messages import (ArmState, CameraFrame, JobEvent, TensionReading, ToolChangerState, WireState, Wrench,
-                             keys)
+from shared.messages import (
+    ArmState,
+    CameraFrame,
+    JobEvent,
+    TensionReading,
+    ToolChangerState,
+    WireState,
+    Wrench,
+    keys,
+)
 
 JOINTS = ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint"]
 HOME = np.array([0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
@@ -113,7 +121,7 @@ class SyntheticCell:
                   CameraFrame(camera=cam, encoding="rgb8" if stream == "rgb" else "depth32f", data=data, K=K,
                               world_T_camera=T.ravel().tolist(), frame_index=i))
 
-    def start(self) -> "SyntheticCell":
+    def start(self) -> SyntheticCell:
         loops: list[tuple[float, Any]] = []
         if not self.only_cameras:
             loops += [(self.arm_hz, self._arm), (self.sensor_hz, self._sensors), (20.0, self._slow)]
@@ -131,7 +139,7 @@ class SyntheticCell:
         for th in self._threads:
             th.join(timeout=2.0)
 
-    def __enter__(self) -> "SyntheticCell":
+    def __enter__(self) -> SyntheticCell:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

@@ -23,12 +23,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+from services.foxglove import view
 from shared.errors import ConfigError, DecodeError
 from shared.messages import keys
 from shared.settings import Deployment
 from shared.topics import camera_streams, stream_exprs
-
-from services.foxglove import view
 
 log = logging.getLogger("flexcell.foxglove")
 
@@ -83,10 +82,16 @@ class FoxgloveBridge:
 
     # ------------------------------------------------------------------ lifecycle
 
-    def start(self) -> "FoxgloveBridge":
+    def start(self) -> FoxgloveBridge:
         import foxglove
-        from foxglove.channels import (CameraCalibrationChannel, CompressedImageChannel, FrameTransformsChannel,
-                                       LogChannel, RawImageChannel, SceneUpdateChannel)
+        from foxglove.channels import (
+            CameraCalibrationChannel,
+            CompressedImageChannel,
+            FrameTransformsChannel,
+            LogChannel,
+            RawImageChannel,
+            SceneUpdateChannel,
+        )
 
         from shared.cell import load_cell
 
@@ -154,7 +159,7 @@ class FoxgloveBridge:
             self.server.stop()
             self.server = None
 
-    def __enter__(self) -> "FoxgloveBridge":
+    def __enter__(self) -> FoxgloveBridge:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:
@@ -284,13 +289,13 @@ class _Listener:
     def on_subscribe(self, client: Any, channel: Any) -> None:
         try:
             self.bridge.client_subscribed(channel.topic)
-        except Exception:  # noqa: BLE001 - never raise into the SDK's thread
+        except Exception:  # never raise into the SDK's thread
             log.exception("foxglove: subscribe of %s failed", channel.topic)
 
     def on_unsubscribe(self, client: Any, channel: Any) -> None:
         try:
             self.bridge.client_unsubscribed(channel.topic)
-        except Exception:  # noqa: BLE001
+        except Exception:
             log.exception("foxglove: unsubscribe of %s failed", channel.topic)
 
 

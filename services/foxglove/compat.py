@@ -69,7 +69,7 @@ class SubprotocolProxy:
         self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._accept, name="fox-front", daemon=True)
 
-    def start(self) -> "SubprotocolProxy":
+    def start(self) -> SubprotocolProxy:
         self._thread.start()
         return self
 

@@ -11,14 +11,14 @@ import signal
 import threading
 import time
 from pathlib import Path
-from typing import Optional
+from types import ModuleType
 
 import typer
 
 DEFAULT_DEPLOY = "deploy/sim.toml"
 
 
-def _main():  # noqa: ANN202 - the CLI's main module (helpers)
+def _main() -> ModuleType:
     from shared.cli import main
 
     return main
@@ -31,7 +31,7 @@ def _stop_on_signals() -> threading.Event:
     return stop
 
 
-def _keys_opt(text: Optional[str]) -> list[str]:
+def _keys_opt(text: str | None) -> list[str]:
     from shared.topics import parse_key_list
 
     try:
@@ -136,8 +136,8 @@ def hz_cmd(
 
 def record_cmd(
     out: Path = typer.Argument(..., help="output file, e.g. run.mcap"),
-    keys: Optional[str] = typer.Option(None, "--keys", help="key expression(s), comma separated (default: flexcell/<cell>/**)"),
-    duration: Optional[float] = typer.Option(None, "--duration", min=0.0, help="seconds to record (default: until Ctrl-C)"),
+    keys: str | None = typer.Option(None, "--keys", help="key expression(s), comma separated (default: flexcell/<cell>/**)"),
+    duration: float | None = typer.Option(None, "--duration", min=0.0, help="seconds to record (default: until Ctrl-C)"),
     deploy: str = typer.Option(DEFAULT_DEPLOY, "--deploy", "-d"),
     view: bool = typer.Option(True, "--view/--no-view", help="also write the Foxglove view channels (JSON, images, /tf, /scene)"),
     as_json: bool = typer.Option(False, "--json", help="print the statistics as one JSON line at the end"),
@@ -172,8 +172,8 @@ def replay_cmd(
     src: Path = typer.Argument(..., help="a recording from `flexcell record`"),
     rate: float = typer.Option(1.0, "--rate", help="speed factor (2 = twice as fast)"),
     loop: bool = typer.Option(False, "--loop", help="start over at the end, until Ctrl-C"),
-    keys: Optional[str] = typer.Option(None, "--keys", help="only these key expressions (comma separated; recorded keys)"),
-    cell: Optional[str] = typer.Option(None, "--cell", help="publish under this cell name (default: the deployment's)"),
+    keys: str | None = typer.Option(None, "--keys", help="only these key expressions (comma separated; recorded keys)"),
+    cell: str | None = typer.Option(None, "--cell", help="publish under this cell name (default: the deployment's)"),
     deploy: str = typer.Option(DEFAULT_DEPLOY, "--deploy", "-d"),
     as_json: bool = typer.Option(False, "--json", help="print the statistics as one JSON line at the end"),
 ) -> None:

@@ -42,7 +42,7 @@ async def _run(url: str, subscribe: list[str] | None, wait_topics: list[str], se
             timeout = (end if end is not None else deadline) - now
             try:
                 raw = await asyncio.wait_for(ws.recv(), timeout=max(timeout, 0.01))
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 continue
             if isinstance(raw, str):
                 msg = json.loads(raw)

@@ -92,9 +92,8 @@ def test_record_has_schemas_and_the_subscribers_messages(tmp_path, router, zcfg)
 def test_replay_same_payloads_and_timing(tmp_path, router, zcfg):
     dep = _deploy(tmp_path, router)
     out = tmp_path / "run.mcap"
-    with Bus.open(zcfg, cell="rec", process="cell") as bus:
-        with SyntheticCell(bus):
-            r = _record(dep, out, 3.0, ["--keys", "flexcell/rec/arm/**,flexcell/rec/tension/**"])
+    with Bus.open(zcfg, cell="rec", process="cell") as bus, SyntheticCell(bus):
+        r = _record(dep, out, 3.0, ["--keys", "flexcell/rec/arm/**,flexcell/rec/tension/**"])
     assert r.returncode == 0, r.stderr
     recorded: dict[str, list[tuple[int, bytes]]] = defaultdict(list)
     received: dict[str, list[int]] = defaultdict(list)  # publish_time: when the recorder got it
