@@ -28,6 +28,7 @@ PROCESS_KINDS: dict[str, str] = {
     "vision": "services.vision.main:run",
     "quality": "services.quality.main:run",
     "scheduler": "services.scheduler.main:run",
+    "console": "services.console.main:run",
 }
 
 

@@ -1,0 +1,231 @@
+"""The console in headless chromium against real processes (router, scheduler, console) on loopback.
+
+The cell's streams the console shows (safety, tension, verdicts, camera frames) are published by the test
+on the real bus, as the vision, tension and camera drivers would; the jobs are the scheduler's own ``wait``
+jobs. The whole simulated cell winding a lab path is tests/console/test_console_cell.py (slow).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.scheduler import api as sched_api
+from shared.bus import Bus
+from shared.messages import CameraFrame, QualityVerdict, SafetyState, TensionReading, WireState, keys
+from shared.settings import load_deployment
+from shared.testing_bus import wait_until
+from tests.console.conftest import console_processes, login
+
+DOCS = Path(__file__).resolve().parents[2] / "docs"
+DEVICES = {"camera_left": "sim://camera/left"}  # the console shows the deployment's cameras
+
+
+@pytest.fixture
+def cell(tmp_path: Path):
+    name = f"ct{int(time.time() * 1000) % 100000}"
+    with console_processes(tmp_path, [{"name": "scheduler", "kind": "scheduler", "poll_s": 0.05}], cell=name,
+                           devices=DEVICES) as c:
+        dep = load_deployment(c.deploy)
+        with Bus.open(dep.zenoh, cell=name, process="test", alive=False) as bus:
+            assert wait_until(lambda: _scheduler_answers(bus), 30, 0.2), "the scheduler did not come up"
+            yield c, bus
+
+
+def _scheduler_answers(bus: Bus) -> bool:
+    try:
+        bus.call(keys.rpc(bus.cell, "scheduler", "list"), sched_api.ListRequest(), sched_api.ListReply, timeout=1.0)
+        return True
+    except Exception:  # noqa: BLE001 - still starting
+        return False
+
+
+def _jobs(bus: Bus) -> list[sched_api.JobInfo]:
+    return bus.call(keys.rpc(bus.cell, "scheduler", "list"), sched_api.ListRequest(), sched_api.ListReply).jobs
+
+
+def test_login_roles_jobs_validation_and_safety_banner(cell, browser) -> None:
+    c, bus = cell
+    # a wrong password is refused with a message, no session
+    ctx = browser.new_context()
+    page = ctx.new_page()
+    page.goto(c.url + "/")
+    page.fill("#login-user", "operator")
+    page.fill("#login-password", "not-the-password")
+    page.click("#login-submit")
+    page.wait_for_selector("#login-error:has-text('unknown user or wrong password')", timeout=10000)
+    assert page.request.get(c.url + "/api/state").status == 401
+    ctx.close()
+
+    viewer = login(browser, c.url, "viewer")
+    operator = login(browser, c.url, "operator")
+    assert viewer.inner_text("#whoami") == "viewer (viewer)"
+    assert operator.inner_text("#whoami") == "operator (operator)"
+    assert not viewer.is_visible("#submit-card") and operator.is_visible("#submit-card")
+
+    # bad input is refused in the form with the scheduler model's message; nothing reaches the scheduler
+    operator.select_option("#submit-kind", "winding_lab")
+    operator.fill("#p-poles", "3, 8, 30")
+    operator.fill("#p-tension_min_n", "-1")
+    operator.click("#submit-button")
+    operator.wait_for_selector("#submit-error:has-text('poles are numbered 1..25')", timeout=5000)
+    err = operator.inner_text("#submit-error")
+    assert "got [30]" in err and "tension_min_n: Input should be greater than or equal to 0" in err, err
+    operator.select_option("#submit-kind", "winding_industrial")
+    operator.fill("#p-motor", "M9")
+    operator.click("#submit-button")
+    operator.wait_for_selector("#submit-error:has-text(\"unknown motor type 'M9'\")", timeout=5000)
+    assert _jobs(bus) == [], "a refused form must not submit anything"
+
+    # the operator submits jobs from the form and watches them reach done in the live table
+    operator.select_option("#submit-kind", "wait")
+    operator.fill("#p-steps", "3")
+    operator.fill("#p-seconds", "0.6")
+    operator.click("#submit-button")
+    operator.wait_for_selector("#submit-ok:has-text('queued wait: job 1')", timeout=5000)
+    operator.wait_for_selector("tr[data-job-id='1'] td.state:has-text('running')", timeout=10000)
+    viewer.wait_for_selector("tr[data-job-id='1'] td.state:has-text('running')", timeout=10000)
+    operator.wait_for_selector("tr[data-job-id='1'] td.state:has-text('done')", timeout=20000)
+    viewer.wait_for_selector("tr[data-job-id='1'] td.state:has-text('done')", timeout=5000)
+    assert "100%" in viewer.inner_text("tr[data-job-id='1'] td.progress")
+    jobs = _jobs(bus)
+    assert [(j.id, j.kind, j.state, j.params) for j in jobs] == [(1, "wait", "done", {"steps": 3, "seconds": 0.6, "fail_at": None})]
+
+    # pause and resume from the table
+    operator.fill("#p-steps", "2")
+    operator.fill("#p-seconds", "3")
+    operator.click("#submit-button")
+    operator.wait_for_selector("tr[data-job-id='2'] button[data-action='pause']", timeout=10000)
+    operator.click("tr[data-job-id='2'] button[data-action='pause']")
+    operator.wait_for_selector("tr[data-job-id='2'] td.state:has-text('paused')", timeout=10000)
+    operator.click("tr[data-job-id='2'] button[data-action='resume']")
+    operator.wait_for_selector("tr[data-job-id='2'] td.state:has-text('running')", timeout=10000)
+
+    # the viewer changes nothing: no controls, and the server refuses the calls themselves
+    assert viewer.locator("tr[data-job-id='2'] button").count() == 0 or not viewer.is_visible("tr[data-job-id='2'] button")
+    r = viewer.request.post(c.url + "/api/jobs", data=json.dumps({"kind": "wait", "params": {}}),
+                            headers={"Content-Type": "application/json"})
+    assert r.status == 403 and "viewer" in r.json()["detail"]
+    assert viewer.request.post(c.url + "/api/safety/reset").status == 403
+    assert viewer.request.post(c.url + "/api/jobs/2/abort").status == 403
+    assert len(_jobs(bus)) == 2
+
+    # the job's detail page: its steps and results
+    operator.wait_for_selector("tr[data-job-id='1']").click()
+    operator.wait_for_selector("#job-title:has-text('Job 1: wait')", timeout=5000)
+    operator.wait_for_selector("#job-steps tbody tr:nth-child(3):has-text('wait_3')", timeout=5000)
+    assert '"waited_s"' in operator.inner_text("#job-result")
+    operator.goto(c.url + "/#/jobs")
+    operator.wait_for_selector("#conn.live", timeout=10000)
+
+    # a safety stop on the bus shows the banner within 1 s, in both browsers; only the operator can reset
+    operator.wait_for_selector("tr[data-job-id='2'] td.state:has-text('running')", timeout=10000)
+    t0 = time.monotonic()
+    bus.publish(keys.safety(c.cell), SafetyState(stop=True, zone_clear=False, reason="person in the danger zone (0.4 m)"))
+    operator.wait_for_selector("#safety-banner:not([hidden])", timeout=1000)
+    dt_operator = time.monotonic() - t0
+    viewer.wait_for_selector("#safety-banner:not([hidden])", timeout=1000)
+    assert dt_operator < 1.0
+    assert "person in the danger zone (0.4 m)" in operator.inner_text("#safety-reason")
+    assert operator.is_visible("#safety-reset") and not viewer.is_visible("#safety-reset")
+    operator.wait_for_selector("tr[data-job-id='2'] td.state:has-text('paused')", timeout=5000)
+    operator.screenshot(path=str(c.tmp / "console-safety.png"))
+    bus.publish(keys.safety(c.cell), SafetyState(stop=False, zone_clear=True))
+    operator.wait_for_selector("#safety-banner[hidden]", state="attached", timeout=2000)
+    operator.screenshot(path=str(c.tmp / "console-jobs.png"))
+    print(f"safety banner after {dt_operator * 1000:.0f} ms")
+
+
+def test_tension_plot_verdicts_and_camera(cell, browser) -> None:
+    c, bus = cell
+    page = login(browser, c.url, "operator")
+    page.click("nav a[data-page='winding']")
+    page.wait_for_selector("#page-winding:not([hidden])")
+    assert page.get_attribute("#tension-plot", "data-points") == "0"
+    stop = threading.Event()
+
+    def tension() -> None:  # what the tension driver publishes during a winding: 100 Hz, with the range
+        k = 0
+        while not stop.is_set():
+            f = 6.2 + 0.5 * np.sin(k / 15.0) + (1.6 if k % 400 == 200 else 0.0)
+            bus.publish(keys.tension(c.cell), TensionReading(tension_n=float(f), state=WireState.in_range,
+                                                             wire_out_m=k * 0.0007, range_n=(4.1, 8.2)))
+            k += 1
+            time.sleep(0.01)
+
+    th = threading.Thread(target=tension, daemon=True)
+    th.start()
+    try:
+        assert wait_until(lambda: int(page.get_attribute("#tension-plot", "data-points")) > 100, 10, 0.2)
+        first = int(page.get_attribute("#tension-plot", "data-points"))
+        time.sleep(1.0)
+        assert int(page.get_attribute("#tension-plot", "data-points")) > first + 50, "the plot keeps receiving points"
+        assert page.inner_text("#tension-range") == "4.1 - 8.2"
+        bus.publish(keys.quality(c.cell), QualityVerdict(
+            item_id="stator-1-slot0-job7", kind="coil", passed=True,
+            metrics={"turns": 208, "turns_expected": 208, "tension_in_range": 0.995, "round_uniformity": 0.96, "cff": 0.448}))
+        bus.publish(keys.quality(c.cell), QualityVerdict(
+            item_id="stator-1-slot1-job8", kind="coil", passed=False, reasons=["turns: 205 of 208"],
+            metrics={"turns": 205, "turns_expected": 208, "tension_in_range": 0.97, "round_uniformity": 0.91, "cff": 0.441}))
+        page.wait_for_selector("#verdicts tr[data-item='stator-1-slot1-job8'] td:has-text('failed')", timeout=5000)
+        row = page.inner_text("#verdicts tr[data-item='stator-1-slot0-job7']")
+        assert "passed" in row and "208 / 208" in row and "99.5 %" in row and "0.448" in row, row
+        time.sleep(4.0)  # a few seconds of trace on the plot for the picture
+        page.screenshot(path=str(c.tmp / "console-winding.png"))
+    finally:
+        stop.set()
+        th.join(2)
+
+    # cameras: the browser asks for the next frame when it has shown the last one
+    published = [0]
+
+    def frames() -> None:
+        h, w = 240, 320
+        yy, xx = np.mgrid[0:h, 0:w]
+        while not stop.is_set():
+            k = published[0]
+            img = np.stack([(xx + 4 * k) % 256, yy % 256, np.full_like(xx, 90)], axis=-1).astype(np.uint8)
+            bus.publish(keys.camera(c.cell, "left", "rgb"), CameraFrame(
+                camera="left", encoding="rgb8", data=img, K=[300, 0, 160, 0, 300, 120, 0, 0, 1],
+                world_T_camera=list(np.eye(4).ravel()), frame_index=k), reliable=False)
+            published[0] += 1
+            time.sleep(0.05)
+
+    stop.clear()
+    th = threading.Thread(target=frames, daemon=True)
+    th.start()
+    try:
+        page.click("nav a[data-page='cameras']")
+        assert wait_until(lambda: int(page.get_attribute("#cam-left", "data-frame") or -1) >= 0, 15, 0.2)
+        f0 = int(page.get_attribute("#cam-left", "data-frame"))
+        time.sleep(2.0)
+        f1 = int(page.get_attribute("#cam-left", "data-frame"))
+        assert f1 > f0, "the camera view is live"
+        shown = page.evaluate("document.getElementById('cam-left').naturalWidth")
+        assert shown == 320
+    finally:
+        stop.set()
+        th.join(2)
+
+
+def test_bad_console_options_are_one_line(tmp_path: Path) -> None:
+    from shared.errors import ConfigError
+    from services.console.main import parse_options
+
+    with pytest.raises(ConfigError, match="process 'console' \\(console\\): port: Input should be less than or equal to 65535"):
+        parse_options("console", {"port": 70000})
+    with pytest.raises(ConfigError, match="HTTPS needs both tls_cert and tls_key"):
+        parse_options("console", {"tls_cert": "a.pem"})
+    from services.console.auth import load_users
+
+    (tmp_path / "u.toml").write_text('[users.anna]\nrole = "operator"\npassword = "secret"\n')
+    with pytest.raises(ConfigError, match="users.anna.password: Value error, expected a scrypt hash"):
+        load_users(tmp_path / "u.toml")
+    with pytest.raises(ConfigError, match="does not exist; create it with"):
+        load_users(tmp_path / "missing.toml")
