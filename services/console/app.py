@@ -24,7 +24,7 @@ from sse_starlette.sse import EventSourceResponse
 
 from services.console import forms
 from services.console.auth import Session, Sessions
-from services.console.hub import Hub, _jsonable, decimate
+from services.console.hub import Hub, _jsonable
 from services.scheduler import api as sched_api
 from shared.errors import FlexcellError, NotFound, RpcTimeout, SafetyStop, ValidationFailed
 from shared.messages import Ack
@@ -134,6 +134,15 @@ def make_app(hub: Hub, sessions: Sessions, *, secure_cookie: bool = False, camer
     @app.get("/api/me")
     async def me(s: Session = Depends(session)) -> dict[str, Any]:
         return {"user": s.user, "role": s.role, "cell": hub.cell, "deployment": deployment_name}
+
+    @app.get("/api/stats")
+    async def stats(_s: Session = Depends(session)) -> dict[str, Any]:
+        """This process's CPU time (for `flexcell bench cell`'s console_cpu_pct) and its browsers."""
+        import os
+        import time
+
+        return {"cpu_s": time.process_time(), "monotonic_s": time.monotonic(), "pid": os.getpid(),
+                "clients": len(hub.clients), "cameras_watched": sorted(n for n, c in hub.cameras.items() if c.sub)}
 
     # ------------------------------------------------------------------ state and events
 

@@ -9,6 +9,7 @@ stream. A slow browser gets its queue trimmed (tension batches first), never a s
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import re
 import threading
@@ -53,6 +54,17 @@ def _jsonable(v: Any) -> Any:
     if hasattr(v, "value") and not isinstance(v, (str, int, float, bool)):
         return v.value
     return v
+
+
+@functools.lru_cache(maxsize=8)
+def _motor_turns(motor: str) -> int | None:
+    """The turns a coil of ``motor`` should have (the job's own rule, the cell's wire)."""
+    try:
+        from services.scheduler.jobs.common import coil_for_motor
+
+        return coil_for_motor(motor).turns
+    except Exception:  # noqa: BLE001 - an unknown motor in an old job: no expectation shown
+        return None
 
 
 def decimate(t: np.ndarray, y: np.ndarray, n: int = 1500) -> tuple[list[float], list[float]]:
@@ -238,6 +250,11 @@ class Hub:
         d = {"item_id": v.item_id, "kind": v.kind, "passed": v.passed, "reasons": list(v.reasons),
              "metrics": _jsonable(dict(v.metrics)), "stamp_ns": v.stamp_ns, "job_id": int(m.group(1)) if m else None}
         with self._lock:
+            row = self.jobs.get(d["job_id"]) if d["job_id"] is not None else None
+        motor = ((row or {}).get("params") or {}).get("motor")
+        if motor and "turns_expected" not in d["metrics"]:
+            d["metrics"]["turns_expected"] = _motor_turns(motor)
+        with self._lock:
             self.verdicts.appendleft(d)
         self._emit("verdict", d, urgent=True)
 
@@ -303,12 +320,7 @@ class Hub:
         if isinstance(target, dict) and target.get("turns"):
             out["target"] = target["turns"]
         elif w["kind"] == "winding_industrial" and (w.get("params") or {}).get("motor"):
-            try:
-                from services.scheduler.jobs.common import coil_for_motor
-
-                out["target"] = coil_for_motor(w["params"]["motor"]).turns
-            except Exception:  # noqa: BLE001 - an odd motor name in an old job
-                pass
+            out["target"] = _motor_turns(w["params"]["motor"])
         if out.get("turns") is None and out.get("target"):
             out["turns"] = round(float(w["progress"]) * out["target"])
         self.turns = out
@@ -394,7 +406,8 @@ class Hub:
                 tension, self._tension_pending = self._tension_pending, []
                 rng = self.tension_range
             if tension:
-                pending.append(("tension", {"points": tension, "range_n": list(rng) if rng else None}))
+                pending.append(("tension", {"points": tension, "range_n": list(rng) if rng else None,
+                                            "state": self.tension_state}))
             for c in list(self.clients):
                 for topic, data in pending:
                     c.put(topic, data)

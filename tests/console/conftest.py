@@ -26,11 +26,13 @@ class Console:
 
 
 def http_up(url: str) -> bool:
+    import ssl
     import urllib.error
     import urllib.request
 
+    unverified = ssl._create_unverified_context()  # a test's self-signed certificate  # noqa: S323
     try:
-        with urllib.request.urlopen(url + "/api/me", timeout=1.0):
+        with urllib.request.urlopen(url + "/api/me", timeout=1.0, context=unverified):
             return True
     except urllib.error.HTTPError as exc:
         return exc.code == 401  # up, and asking for a login
@@ -50,8 +52,7 @@ def console_processes(tmp: Path, processes: list[dict[str, Any]], *, cell: str, 
     with router_process(port):
         procs = [start_process(dep, p["name"], env={"OMP_NUM_THREADS": "1"}) for p in procs_cfg]
         try:
-            if scheme == "http":
-                assert wait_until(lambda: http_up(url), 40, 0.2), (tmp / "console.log").read_text()
+            assert wait_until(lambda: http_up(url), 40, 0.2), (tmp / "console.log").read_text()
             yield Console(url=url, deploy=dep, cell=cell, tmp=tmp)
         finally:
             for p in reversed(procs):

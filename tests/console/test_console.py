@@ -163,19 +163,21 @@ def test_tension_plot_verdicts_and_camera(cell, browser) -> None:
     th.start()
     try:
         assert wait_until(lambda: int(page.get_attribute("#tension-plot", "data-points")) > 100, 10, 0.2)
-        first = int(page.get_attribute("#tension-plot", "data-points"))
+        first = int(page.get_attribute("#tension-plot", "data-received"))
         time.sleep(1.0)
-        assert int(page.get_attribute("#tension-plot", "data-points")) > first + 50, "the plot keeps receiving points"
+        assert int(page.get_attribute("#tension-plot", "data-received")) > first + 50, "the plot keeps receiving points"
         assert page.inner_text("#tension-range") == "4.1 - 8.2"
         bus.publish(keys.quality(c.cell), QualityVerdict(
             item_id="stator-1-slot0-job7", kind="coil", passed=True,
-            metrics={"turns": 208, "turns_expected": 208, "tension_in_range": 0.995, "round_uniformity": 0.96, "cff": 0.448}))
+            metrics={"turns": 208, "turns_exact": 208.02, "tension_in_range": 0.995, "tension_peaks": 0,
+                     "round_uniformity": 0.96, "cff": 0.448}))
         bus.publish(keys.quality(c.cell), QualityVerdict(
-            item_id="stator-1-slot1-job8", kind="coil", passed=False, reasons=["turns: 205 of 208"],
-            metrics={"turns": 205, "turns_expected": 208, "tension_in_range": 0.97, "round_uniformity": 0.91, "cff": 0.441}))
+            item_id="stator-1-slot1-job8", kind="coil", passed=False, reasons=["turns: counted 205 (205.10), expected 208"],
+            metrics={"turns": 205, "turns_exact": 205.1, "tension_in_range": 0.97, "tension_peaks": 0,
+                     "round_uniformity": 0.91, "cff": 0.441}))
         page.wait_for_selector("#verdicts tr[data-item='stator-1-slot1-job8'] td:has-text('failed')", timeout=5000)
         row = page.inner_text("#verdicts tr[data-item='stator-1-slot0-job7']")
-        assert "passed" in row and "208 / 208" in row and "99.5 %" in row and "0.448" in row, row
+        assert "passed" in row and "208" in row and "99.5 %" in row and "0.448" in row, row
         time.sleep(4.0)  # a few seconds of trace on the plot for the picture
         page.screenshot(path=str(c.tmp / "console-winding.png"))
     finally:
@@ -229,3 +231,20 @@ def test_bad_console_options_are_one_line(tmp_path: Path) -> None:
         load_users(tmp_path / "u.toml")
     with pytest.raises(ConfigError, match="does not exist; create it with"):
         load_users(tmp_path / "missing.toml")
+
+
+def test_https_when_the_deployment_gives_a_certificate(tmp_path: Path, browser) -> None:
+    import subprocess
+    import urllib.error
+    import urllib.request
+
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1", "-subj", "/CN=127.0.0.1",
+                    "-keyout", str(key), "-out", str(cert)], check=True, capture_output=True)
+    with console_processes(tmp_path, [], cell="tlscell", scheme="https",
+                           console_options={"tls_cert": str(cert), "tls_key": str(key)}) as c:
+        page = login(browser, c.url, "operator")
+        cookie = next(k for k in page.context.cookies() if k["name"] == "flexcell_session")
+        assert cookie["secure"] and cookie["httpOnly"] and cookie["sameSite"] == "Strict"
+        with pytest.raises((urllib.error.URLError, ConnectionError)):  # no clear-text HTTP on that port
+            urllib.request.urlopen(c.url.replace("https://", "http://") + "/api/me", timeout=3)

@@ -1,7 +1,7 @@
 // flexcell operator console: one page, hash routes, live updates over server-sent events.
 "use strict";
 const S = { me: null, jobs: new Map(), forms: [], tension: [], range: null, verdicts: [], cameras: [],
-            es: null, camOn: false, job: null, teachJob: null };
+            received: 0, es: null, camOn: false, job: null, teachJob: null };
 const $ = sel => document.querySelector(sel);
 const el = (tag, attrs = {}, ...kids) => {
   const e = document.createElement(tag);
@@ -70,8 +70,8 @@ function connect() {
   es.addEventListener("job", m => { const j = JSON.parse(m.data); mergeJob(j);
     if (S.job === j.id) loadJob(j.id); if (j.kind === "teach") renderTeachJobs(); });
   es.addEventListener("safety", m => renderSafety(JSON.parse(m.data)));
-  es.addEventListener("tension", m => { const d = JSON.parse(m.data); for (const p of d.points) S.tension.push(p);
-    if (d.range_n) S.range = d.range_n; trimTension(); renderTension(); });
+  es.addEventListener("tension", m => { const d = JSON.parse(m.data); for (const p of d.points) S.tension.push(p); S.received += d.points.length;
+    if (d.range_n) S.range = d.range_n; if (d.state) $("#tension-state").textContent = d.state; trimTension(); renderTension(); });
   es.addEventListener("turns", m => { const d = JSON.parse(m.data); $("#turns").textContent = d.turns !== undefined ? `${fmt(d.turns, 0)}${d.target ? " / " + d.target : ""}` : "-"; });
   es.addEventListener("verdict", m => { S.verdicts.unshift(JSON.parse(m.data)); renderVerdicts(); });
   es.addEventListener("model", () => { if (location.hash.startsWith("#/teaching")) renderTeachJobs(); });
@@ -236,6 +236,7 @@ function renderTension(view) {
   }
   const c = $("#tension-plot");
   c.dataset.points = String(S.tension.length);
+  c.dataset.received = String(S.received);  // every point this page received (the plot keeps 30 s)
   $("#tension-count").textContent = String(S.tension.length);
   const last = S.tension[S.tension.length - 1];
   $("#tension-now").textContent = last ? last[1].toFixed(2) : "-";

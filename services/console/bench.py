@@ -1,0 +1,117 @@
+"""``console_cpu_pct``: the console process's CPU with one browser connected, while the cell runs.
+
+Used by ``flexcell bench cell`` (services/scheduler/bench.py) around its job sequence::
+
+    from services.console.bench import ConsoleLoad
+    with ConsoleLoad(dep) as load:          # headless chromium logged in, on the winding page
+        out = run_sequence(session, ...)
+    figures["console_cpu_pct"] = load.figure()
+
+The CPU time is the console's own (``time.process_time()`` through ``/api/stats``) over the wall time the
+browser was connected: share of one core, in percent. Goal < 15 % (issue 16). Chromium is Debian's
+(``/usr/bin/chromium``, or ``$FLEXCELL_CHROMIUM``); the login is ``$FLEXCELL_CONSOLE_USER`` /
+``$FLEXCELL_CONSOLE_PASSWORD`` (default: the simulation's viewer/viewer).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+from shared.benchmark import Figure
+from shared.errors import ConfigError
+from shared.settings import Deployment
+
+GOAL_PCT = 15.0
+
+
+def console_url(dep: Deployment) -> str:
+    """The console's address from the deployment (its first process of kind console)."""
+    proc = next((p for p in dep.process if p.kind == "console"), None)
+    if proc is None:
+        raise ConfigError("the deployment has no process of kind 'console'")
+    opts = proc.options
+    scheme = "https" if opts.get("tls_cert") else "http"
+    host = str(opts.get("host", "127.0.0.1"))
+    return f"{scheme}://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{int(opts.get('port', 8080))}"
+
+
+class ConsoleLoad:
+    """One headless browser logged in to the console on ``page`` (winding: the live tension plot and the
+    job table) for the duration of the ``with`` block; :meth:`figure` is the console's CPU meanwhile."""
+
+    def __init__(self, dep: Deployment, *, page: str = "winding", url: str | None = None,
+                 user: str | None = None, password: str | None = None, chromium: str | None = None,
+                 browser: Any = None) -> None:
+        self.url = url or console_url(dep)
+        self.page_name = page
+        self.user = user or os.environ.get("FLEXCELL_CONSOLE_USER", "viewer")
+        self.password = password or os.environ.get("FLEXCELL_CONSOLE_PASSWORD", "viewer")
+        self.chromium = chromium or os.environ.get("FLEXCELL_CHROMIUM", "/usr/bin/chromium")
+        self._pw: Any = None
+        self._browser: Any = browser  # a Playwright browser already running (tests), else launched here
+        self._own = browser is None
+        self.page: Any = None
+        self.start: dict[str, Any] | None = None
+        self.end: dict[str, Any] | None = None
+
+    def _stats(self) -> dict[str, Any]:
+        r = self.page.request.get(self.url + "/api/stats")
+        if not r.ok:
+            raise ConfigError(f"console {self.url}/api/stats answered {r.status}: {r.text()[:200]}")
+        return r.json()
+
+    def __enter__(self) -> ConsoleLoad:
+        if self._own:
+            from playwright.sync_api import sync_playwright
+
+            self._pw = sync_playwright().start()
+            self._browser = self._pw.chromium.launch(executable_path=self.chromium, headless=True,
+                                                     args=["--no-sandbox"])
+        self._ctx = self._browser.new_context(viewport={"width": 1400, "height": 900}, ignore_https_errors=True)
+        self.page = self._ctx.new_page()
+        self.page.goto(self.url + "/")
+        self.page.fill("#login-user", self.user)
+        self.page.fill("#login-password", self.password)
+        self.page.click("#login-submit")
+        self.page.wait_for_selector("#conn.live", timeout=15000)
+        self.page.goto(f"{self.url}/#/{self.page_name}")
+        self.page.wait_for_selector(f"#page-{self.page_name}:not([hidden])", timeout=10000)
+        self.start = self._stats()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        try:
+            if self.page is not None and self.start is not None:
+                self.end = self._stats()
+        finally:
+            if self.page is not None:
+                self._ctx.close()
+            if self._own and self._browser is not None:
+                self._browser.close()
+            if self._pw is not None:
+                self._pw.stop()
+
+    def cpu_pct(self) -> float:
+        if self.start is None or self.end is None:
+            return float("nan")
+        wall = self.end["monotonic_s"] - self.start["monotonic_s"]
+        return 100.0 * (self.end["cpu_s"] - self.start["cpu_s"]) / wall if wall > 0 else float("nan")
+
+    def figure(self) -> Figure:
+        wall = (self.end["monotonic_s"] - self.start["monotonic_s"]) if self.start and self.end else None
+        return Figure(self.cpu_pct(), "% of one core", goal=f"< {GOAL_PCT:g} %",
+                      notes={"page": self.page_name, "browsers": 1, "wall_s": wall, "url": self.url})
+
+
+def run(quick: bool = False) -> dict[str, Figure]:
+    """The console's CPU for ``quick`` 30 s / 120 s with one browser, against a running cell
+    (``$FLEXCELL_DEPLOY`` or deploy/sim.toml); the cell's jobs are whatever it is doing."""
+    import time
+
+    from shared.settings import load_deployment
+
+    dep = load_deployment(os.environ.get("FLEXCELL_DEPLOY", "deploy/sim.toml"))
+    with ConsoleLoad(dep) as load:
+        time.sleep(30.0 if quick else 120.0)
+    return {"console_cpu_pct": load.figure()}
