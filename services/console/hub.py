@@ -311,9 +311,12 @@ class Hub:
         out: dict[str, Any] = {"job_id": w["id"]}
         try:
             rep = self.call("sim", "get_wire", GetWireRequest(), GetWireReply, timeout=1.0)
-            out.update(source="sim wire model", wraps={x.post: round(abs(x.turns), 1) for x in rep.wraps if abs(x.turns) >= 0.5})
-            out["turns"] = round(sum(abs(x.turns) for x in rep.wraps if x.post.startswith("coil_frame")), 1) \
-                if any(x.post.startswith("coil_frame") for x in rep.wraps) else None
+            wraps = {x.post: abs(x.turns) for x in rep.wraps}
+            coil = {k: v for k, v in wraps.items() if k.startswith("coil_frame")}
+            # an industrial coil: turns round its frame; a lab path: the wraps round the poles of the grid
+            counted = coil or {k: v for k, v in wraps.items() if v >= 0.5}
+            out.update(source="sim wire model", wraps={k: round(v, 1) for k, v in counted.items()},
+                       turns=round(sum(counted.values()), 1))
         except FlexcellError:
             out["source"] = "progress"
         target = (w.get("params") or {}).get("coil", {}) or {}

@@ -136,8 +136,42 @@ def test_login_roles_jobs_validation_and_safety_banner(cell, browser) -> None:
     assert operator.is_visible("#safety-reset") and not viewer.is_visible("#safety-reset")
     operator.wait_for_selector("tr[data-job-id='2'] td.state:has-text('paused')", timeout=5000)
     operator.screenshot(path=str(c.tmp / "console-safety.png"))
+
+    # the operator's reset asks vision (refused while the zone is not clear), then the arm driver; both are
+    # served here by the test on the bus, as the vision process and the arm driver serve them
+    from drivers.api import ResetProtectiveStopRequest
+    from services.vision.api import ResumeSafetyRequest
+    from shared.messages import Ack, ArmState
+
+    zone = {"clear": False}
+    calls: list[str] = []
+
+    def resume_safety(req: ResumeSafetyRequest) -> Ack:
+        calls.append(f"vision:{req.operator}")
+        return Ack(ok=zone["clear"], detail="reset" if zone["clear"] else "the danger zone is not clear (person at 0.4 m)")
+
+    def reset_arm(_req: ResetProtectiveStopRequest) -> Ack:
+        calls.append("arm")
+        return Ack()
+
+    bus.serve(keys.rpc(c.cell, "vision", "resume_safety"), ResumeSafetyRequest, resume_safety)
+    bus.serve(keys.rpc(c.cell, "arm", "reset_protective_stop"), ResetProtectiveStopRequest, reset_arm)
+    time.sleep(0.3)
+    operator.click("#safety-reset")
+    operator.wait_for_selector("#safety-reset-msg:has-text('vision refused the reset: the danger zone is not clear')", timeout=5000)
+    assert calls == ["vision:console:operator"], calls
+    # the zone clears; the arm's own protective stop (ArmState.safety_mode) still shows the banner
+    zone["clear"] = True
     bus.publish(keys.safety(c.cell), SafetyState(stop=False, zone_clear=True))
-    operator.wait_for_selector("#safety-banner[hidden]", state="attached", timeout=2000)
+    arm = dict(joint_names=[f"j{i}" for i in range(6)], q=[0.0] * 6, dq=[0.0] * 6, tau=[0.0] * 6, tcp_pose=[0, 0, 1, 0, 0, 0, 1])
+    bus.publish(keys.arm_state(c.cell), ArmState(**arm, safety_mode="protective_stop"))
+    viewer.wait_for_function("document.getElementById('safety-reason').textContent === 'arm in protective stop'", timeout=2000)
+    assert viewer.is_visible("#safety-banner")
+    operator.click("#safety-reset")
+    operator.wait_for_selector("#safety-reset-msg:has-text('arm: protective stop reset')", timeout=5000)
+    assert calls[1:] == ["vision:console:operator", "arm"], calls
+    bus.publish(keys.arm_state(c.cell), ArmState(**arm, safety_mode="normal"))
+    viewer.wait_for_selector("#safety-banner[hidden]", state="attached", timeout=2000)
     operator.screenshot(path=str(c.tmp / "console-jobs.png"))
     print(f"safety banner after {dt_operator * 1000:.0f} ms")
 
