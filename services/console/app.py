@@ -13,7 +13,7 @@ import json
 import logging
 from contextlib import asynccontextmanager
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 from fastapi import Depends, FastAPI, HTTPException, Request, Response
@@ -65,6 +65,25 @@ def _bus_error(exc: FlexcellError) -> HTTPException:
     return HTTPException(502, f"{type(exc).__name__}: {exc}")
 
 
+def current_session(request: Request) -> Session:
+    s = request.app.state.sessions.get(request.cookies.get(COOKIE))
+    if s is None:
+        raise HTTPException(401, "log in first")
+    return s
+
+
+Viewer = Annotated[Session, Depends(current_session)]
+
+
+def operator_session(s: Viewer) -> Session:
+    if s.role != "operator":
+        raise HTTPException(403, f"{s.user} is a viewer: only an operator can change the cell")
+    return s
+
+
+Operator = Annotated[Session, Depends(operator_session)]
+
+
 def make_app(hub: Hub, sessions: Sessions, *, secure_cookie: bool = False, camera_width: int = 320,
              deployment_name: str = "") -> FastAPI:
     @asynccontextmanager
@@ -92,16 +111,7 @@ def make_app(hub: Hub, sessions: Sessions, *, secure_cookie: bool = False, camer
     app = FastAPI(title="flexcell console", lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
-    def session(request: Request) -> Session:
-        s = sessions.get(request.cookies.get(COOKIE))
-        if s is None:
-            raise HTTPException(401, "log in first")
-        return s
-
-    def operator(s: Session = Depends(session)) -> Session:
-        if s.role != "operator":
-            raise HTTPException(403, f"{s.user} is a viewer: only an operator can change the cell")
-        return s
+    app.state.sessions = sessions
 
     @app.exception_handler(FlexcellError)
     async def _flexcell_error(_req: Request, exc: FlexcellError) -> JSONResponse:
@@ -132,11 +142,11 @@ def make_app(hub: Hub, sessions: Sessions, *, secure_cookie: bool = False, camer
         return {"ok": True}
 
     @app.get("/api/me")
-    async def me(s: Session = Depends(session)) -> dict[str, Any]:
+    async def me(s: Viewer) -> dict[str, Any]:
         return {"user": s.user, "role": s.role, "cell": hub.cell, "deployment": deployment_name}
 
     @app.get("/api/stats")
-    async def stats(_s: Session = Depends(session)) -> dict[str, Any]:
+    async def stats(_s: Viewer) -> dict[str, Any]:
         """This process's CPU time (for `flexcell bench cell`'s console_cpu_pct) and its browsers."""
         import os
         import time
@@ -147,7 +157,7 @@ def make_app(hub: Hub, sessions: Sessions, *, secure_cookie: bool = False, camer
     # ------------------------------------------------------------------ state and events
 
     @app.get("/api/state")
-    def state(s: Session = Depends(session)) -> dict[str, Any]:
+    def state(s: Viewer) -> dict[str, Any]:
         try:
             jobs = hub.refresh_jobs()
             sched_error = None
@@ -158,7 +168,7 @@ def make_app(hub: Hub, sessions: Sessions, *, secure_cookie: bool = False, camer
                 "models": list(hub.models), "cameras": sorted(hub.cameras), "forms": forms.job_forms()}
 
     @app.get("/api/events")
-    async def events(request: Request, _s: Session = Depends(session)) -> EventSourceResponse:
+    async def events(request: Request, _s: Viewer) -> EventSourceResponse:
         client = hub.add_client()
 
         async def stream():
@@ -174,11 +184,11 @@ def make_app(hub: Hub, sessions: Sessions, *, secure_cookie: bool = False, camer
     # ------------------------------------------------------------------ jobs
 
     @app.get("/api/forms")
-    async def job_forms(_s: Session = Depends(session)) -> list[dict[str, Any]]:
+    async def job_forms(_s: Viewer) -> list[dict[str, Any]]:
         return forms.job_forms()
 
     @app.post("/api/jobs")
-    def submit(body: SubmitBody, s: Session = Depends(operator)) -> dict[str, Any]:
+    def submit(body: SubmitBody, s: Operator) -> dict[str, Any]:
         try:
             params = forms.validate(body.kind, body.params)
         except ValidationFailed as exc:
@@ -188,7 +198,7 @@ def make_app(hub: Hub, sessions: Sessions, *, secure_cookie: bool = False, camer
         return {"job_ids": rep.job_ids}
 
     @app.post("/api/jobs/{job_id}/{action}")
-    def job_action(job_id: int, action: str, s: Session = Depends(operator)) -> dict[str, Any]:
+    def job_action(job_id: int, action: str, s: Operator) -> dict[str, Any]:
         if action not in ("pause", "resume", "cancel", "abort"):
             raise HTTPException(404, f"unknown action {action!r}: expected pause, resume, cancel or abort")
         rep = hub.sched(action, sched_api.JobRequest(job_id=job_id), timeout=40.0 if action == "resume" else 5.0)
@@ -196,7 +206,7 @@ def make_app(hub: Hub, sessions: Sessions, *, secure_cookie: bool = False, camer
         return {"job": Hub._row_from_info(rep.job)}
 
     @app.get("/api/jobs/{job_id}")
-    def job_detail(job_id: int, _s: Session = Depends(session)) -> dict[str, Any]:
+    def job_detail(job_id: int, _s: Viewer) -> dict[str, Any]:
         job = hub.sched("show", sched_api.JobRequest(job_id=job_id)).job
         d = _jsonable(job.model_dump(mode="json"))
         steps = {st["name"]: st for st in d.get("steps", [])}
@@ -213,7 +223,7 @@ def make_app(hub: Hub, sessions: Sessions, *, secure_cookie: bool = False, camer
     # ------------------------------------------------------------------ safety
 
     @app.post("/api/safety/reset")
-    def safety_reset(s: Session = Depends(operator)) -> dict[str, Any]:
+    def safety_reset(s: Operator) -> dict[str, Any]:
         """What the scheduler's resume does before it resumes a job: vision resets its latched stop
         (refused while the zone is not clear), then the arm driver its protective stop."""
         import time
@@ -249,7 +259,7 @@ def make_app(hub: Hub, sessions: Sessions, *, secure_cookie: bool = False, camer
     # ------------------------------------------------------------------ cameras
 
     @app.get("/api/cameras/{name}.jpg")
-    async def camera(name: str, after: int = -1, width: int = 0, _s: Session = Depends(session)) -> Response:
+    async def camera(_s: Viewer, name: str, after: int = -1, width: int = 0) -> Response:
         """The camera's next frame after ``after`` as a downscaled JPEG. The page asks for the next one when
         it has shown this one, so each browser gets the frame rate it can take."""
         if name not in hub.cameras:
@@ -270,21 +280,21 @@ def make_app(hub: Hub, sessions: Sessions, *, secure_cookie: bool = False, camer
     # ------------------------------------------------------------------ winding and quality
 
     @app.get("/api/tension")
-    async def tension(window_s: float = 30.0, _s: Session = Depends(session)) -> dict[str, Any]:
+    async def tension(_s: Viewer, window_s: float = 30.0) -> dict[str, Any]:
         return hub.tension_view(window_s)
 
     @app.get("/api/report")
-    def report(batch: str | None = None, _s: Session = Depends(session)) -> dict[str, Any]:
+    def report(_s: Viewer, batch: str | None = None) -> dict[str, Any]:
         return batch_report(hub, batch)
 
     # ------------------------------------------------------------------ teaching
 
     @app.get("/api/teach/{job_id}/reproduction")
-    def reproduction(job_id: int, _s: Session = Depends(session)) -> dict[str, Any]:
+    def reproduction(job_id: int, _s: Viewer) -> dict[str, Any]:
         return teach_reproduction(hub, job_id)
 
     @app.post("/api/teach/{job_id}/decision")
-    def decision(job_id: int, body: DecisionBody, s: Session = Depends(operator)) -> dict[str, Any]:
+    def decision(job_id: int, body: DecisionBody, s: Operator) -> dict[str, Any]:
         job = hub.sched("show", sched_api.JobRequest(job_id=job_id)).job
         if job.kind != "teach" or job.state != "done":
             raise HTTPException(409, f"job {job_id} is a {job.state} {job.kind} job: expected a done teach job")

@@ -3,9 +3,12 @@
 Used by ``flexcell bench cell`` (services/scheduler/bench.py) around its job sequence::
 
     from services.console.bench import ConsoleLoad
-    with ConsoleLoad(dep) as load:          # headless chromium logged in, on the winding page
+    with console_load(dep) as load:         # headless chromium logged in, on the winding page
         out = run_sequence(session, ...)
     figures["console_cpu_pct"] = load.figure()
+
+(``console_load`` gives a stand-in whose figure is NaN, with the reason in its notes, when the deployment has
+no console process, or chromium / playwright are missing, or the console does not answer.)
 
 The CPU time is the console's own (``time.process_time()`` through ``/api/stats``) over the wall time the
 browser was connected: share of one core, in percent. Goal < 15 % (issue 16). Chromium is Debian's
@@ -61,7 +64,7 @@ class ConsoleLoad:
             raise ConfigError(f"console {self.url}/api/stats answered {r.status}: {r.text()[:200]}")
         return r.json()
 
-    def __enter__(self) -> ConsoleLoad:
+    def __enter__(self) -> ConsoleLoad:  # noqa: PYI034 - a final class
         if self._own:
             from playwright.sync_api import sync_playwright
 
@@ -112,6 +115,53 @@ def run(quick: bool = False) -> dict[str, Figure]:
     from shared.settings import load_deployment
 
     dep = load_deployment(os.environ.get("FLEXCELL_DEPLOY", "deploy/sim.toml"))
-    with ConsoleLoad(dep) as load:
+    with console_load(dep) as load:
         time.sleep(30.0 if quick else 120.0)
     return {"console_cpu_pct": load.figure()}
+
+
+class _Unmeasured:
+    """What :func:`console_load` gives when the console cannot be measured: a NaN figure saying why."""
+
+    def __init__(self, reason: str) -> None:
+        self.reason = reason
+
+    def __enter__(self) -> _Unmeasured:  # noqa: PYI034
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+    def figure(self) -> Figure:
+        return Figure(float("nan"), "% of one core", goal=f"< {GOAL_PCT:g} %", notes={"not_measured": self.reason})
+
+
+def console_load(dep: Deployment, **kwargs: Any) -> _Entered | _Unmeasured:
+    """A :class:`ConsoleLoad` already entered, or an :class:`_Unmeasured` naming why not (never raises)."""
+    load: ConsoleLoad | None = None
+    try:
+        load = ConsoleLoad(dep, **kwargs)
+        return _Entered(load.__enter__())
+    except Exception as exc:  # noqa: BLE001 - a benchmark run must not die for its optional figure
+        if load is not None:
+            try:
+                load.__exit__(None, None, None)  # the browser it may have started
+            except Exception:  # noqa: BLE001, S110 - cleanup of a failed start
+                pass
+        return _Unmeasured(f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
+
+
+class _Entered:
+    """An entered ConsoleLoad as a context manager that only exits it."""
+
+    def __init__(self, load: ConsoleLoad) -> None:
+        self.load = load
+
+    def __enter__(self) -> ConsoleLoad:
+        return self.load
+
+    def __exit__(self, *exc: object) -> None:
+        self.load.__exit__(*exc)
+
+    def figure(self) -> Figure:
+        return self.load.figure()

@@ -419,5 +419,5 @@ class Hub:
                 last_house = now
                 try:
                     await asyncio.to_thread(housekeeping)
-                except Exception:  # noqa: BLE001 - a bad poll must not end the fan-out
+                except Exception:
                     log.exception("console housekeeping failed")

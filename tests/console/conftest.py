@@ -11,7 +11,14 @@ from typing import Any
 
 import pytest
 
-from shared.testing_bus import free_port, router_process, start_process, stop_process, wait_until, write_deployment
+from shared.testing_bus import (
+    free_port,
+    router_process,
+    start_process,
+    stop_process,
+    wait_until,
+    write_deployment,
+)
 
 CHROMIUM = os.environ.get("FLEXCELL_CHROMIUM", "/usr/bin/chromium")
 USERS = Path(__file__).resolve().parents[2] / "services" / "console" / "sim_users.toml"  # viewer/viewer, operator/operator
@@ -30,7 +37,7 @@ def http_up(url: str) -> bool:
     import urllib.error
     import urllib.request
 
-    unverified = ssl._create_unverified_context()  # a test's self-signed certificate  # noqa: S323
+    unverified = ssl._create_unverified_context()  # a test's self-signed certificate
     try:
         with urllib.request.urlopen(url + "/api/me", timeout=1.0, context=unverified):
             return True

@@ -8,7 +8,6 @@ jobs. The whole simulated cell winding a lab path is tests/console/test_console_
 from __future__ import annotations
 
 import json
-import shutil
 import threading
 import time
 from pathlib import Path
@@ -163,7 +162,8 @@ def test_login_roles_jobs_validation_and_safety_banner(cell, browser) -> None:
     # the zone clears; the arm's own protective stop (ArmState.safety_mode) still shows the banner
     zone["clear"] = True
     bus.publish(keys.safety(c.cell), SafetyState(stop=False, zone_clear=True))
-    arm = dict(joint_names=[f"j{i}" for i in range(6)], q=[0.0] * 6, dq=[0.0] * 6, tau=[0.0] * 6, tcp_pose=[0, 0, 1, 0, 0, 0, 1])
+    arm = {"joint_names": [f"j{i}" for i in range(6)], "q": [0.0] * 6, "dq": [0.0] * 6, "tau": [0.0] * 6,
+           "tcp_pose": [0, 0, 1, 0, 0, 0, 1]}
     bus.publish(keys.arm_state(c.cell), ArmState(**arm, safety_mode="protective_stop"))
     viewer.wait_for_function("document.getElementById('safety-reason').textContent === 'arm in protective stop'", timeout=2000)
     assert viewer.is_visible("#safety-banner")
@@ -251,8 +251,8 @@ def test_tension_plot_verdicts_and_camera(cell, browser) -> None:
 
 
 def test_bad_console_options_are_one_line(tmp_path: Path) -> None:
-    from shared.errors import ConfigError
     from services.console.main import parse_options
+    from shared.errors import ConfigError
 
     with pytest.raises(ConfigError, match="process 'console' \\(console\\): port: Input should be less than or equal to 65535"):
         parse_options("console", {"port": 70000})
