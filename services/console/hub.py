@@ -302,13 +302,13 @@ class Hub:
         cell has no turn counter, so the count is then the job's progress times the coil's turns."""
         w = self.running_winding()
         if w is None:
-            if self.turns:
-                self.turns = {}
-                self._emit("turns", {}, urgent=False)
+            if self.turns.get("running"):  # the count of the winding that just ended stays on the page
+                self.turns = {**self.turns, "running": False}
+                self._emit("turns", self.turns, urgent=False)
             return
         from drivers.api import GetWireReply, GetWireRequest
 
-        out: dict[str, Any] = {"job_id": w["id"]}
+        out: dict[str, Any] = {"job_id": w["id"], "running": True}
         try:
             rep = self.call("sim", "get_wire", GetWireRequest(), GetWireReply, timeout=1.0)
             wraps = {x.post: abs(x.turns) for x in rep.wraps}

@@ -29,8 +29,8 @@ DEVICES = {"camera_left": "sim://camera/left"}  # the console shows the deployme
 @pytest.fixture
 def cell(tmp_path: Path):
     name = f"ct{int(time.time() * 1000) % 100000}"
-    with console_processes(tmp_path, [{"name": "scheduler", "kind": "scheduler", "poll_s": 0.05}], cell=name,
-                           devices=DEVICES) as c:
+    with console_processes(tmp_path, [{"name": "scheduler", "kind": "scheduler", "poll_s": 0.05},
+                                      {"name": "quality", "kind": "quality"}], cell=name, devices=DEVICES) as c:
         dep = load_deployment(c.deploy)
         with Bus.open(dep.zenoh, cell=name, process="test", alive=False) as bus:
             assert wait_until(lambda: _scheduler_answers(bus), 30, 0.2), "the scheduler did not come up"
@@ -248,6 +248,32 @@ def test_tension_plot_verdicts_and_camera(cell, browser) -> None:
     finally:
         stop.set()
         th.join(2)
+
+
+def test_batch_report_beside_the_papers_tables(cell, browser) -> None:
+    """Coils inspected by the real quality service; the Report page shows its Table 3 beside the paper's."""
+    from services.quality.api import InspectCoilReply, InspectCoilRequest
+    from services.quality.coil import CoilSpec, synthetic_coil
+
+    c, bus = cell
+    spec = CoilSpec(turns=40, wire_diameter_mm=0.5, slot_base_mm=4.0, slot_height_mm=6.0, tension_min_n=4.1,
+                    tension_max_n=8.2)
+    for k in range(2):
+        path, t, f = synthetic_coil(spec, rng=np.random.default_rng(k))
+        rep = bus.call(keys.rpc(c.cell, "quality", "inspect_coil"), InspectCoilRequest(
+            item_id=f"stator-T-slot{k}-job{k + 1}", batch="stator-T", spec=spec, path=path, t=t, tension=f,
+            extra={"cycle_s": 240.0}), InspectCoilReply, timeout=20)
+        assert rep.passed, rep.reasons
+    page = login(browser, c.url, "viewer")
+    page.click("nav a[data-page='report']")
+    page.wait_for_selector("#table3 tbody tr:nth-child(4)", timeout=10000)
+    rows = [page.inner_text(f"#table3 tbody tr:nth-child({i})") for i in range(1, 5)]
+    assert rows[0].startswith("Number of stators wound (8 hours)\t7\t15\t"), rows
+    assert rows[1] == "Correct wound coils\t90%\t50%\t100%", rows
+    assert "Metric II: model update [s]\t2.2\t-" in page.inner_text("#table2"), "no teach job ran: no figure"
+    assert "2 coils, 2 correct" in page.inner_text("#report-note")
+    page.click("nav a[data-page='winding']")
+    page.wait_for_selector("#verdicts tr[data-item='stator-T-slot1-job2']", timeout=5000)
 
 
 def test_bad_console_options_are_one_line(tmp_path: Path) -> None:

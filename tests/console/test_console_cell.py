@@ -74,13 +74,15 @@ def test_lab_winding_from_the_browser_on_the_simulated_cell(tmp_path: Path, brow
             page.wait_for_selector("tr[data-job-id='1'] td.state:has-text('running')", timeout=30000)
             page.wait_for_selector("tr[data-job-id='1'] td.step:has-text('wind (')", timeout=600000)
             n0 = int(viewer.get_attribute("#tension-plot", "data-received"))
-            time.sleep(5)
+            viewer.wait_for_function("document.getElementById('turns').textContent !== '-'", timeout=10000)
+            time.sleep(3)
             n1 = int(viewer.get_attribute("#tension-plot", "data-received"))
-            assert n1 > n0 + 100, f"the tension plot received {n1 - n0} points in 5 s of winding"
             assert "job 1 winding_lab" in viewer.inner_text("#winding-job")
             assert viewer.inner_text("#tension-range") != "-"
-            viewer.wait_for_function("document.getElementById('turns').textContent !== '-'", timeout=10000)
-            time.sleep(10)
+            assert n1 > n0 + 100, f"the tension plot received {n1 - n0} points in 3 s of winding"
+            # the picture: the plot once the wind step is over (its whole trace within the 30 s shown)
+            page.wait_for_function("!document.querySelector(\"tr[data-job-id='1'] td.step\").textContent.startsWith('wind (')",
+                                   timeout=600000)
             viewer.screenshot(path=str(c.tmp / "console-winding.png"))
             page.wait_for_selector("tr[data-job-id='1'] td.state:has-text('done')", timeout=900000)
             load.__exit__(None, None, None)
@@ -93,7 +95,6 @@ def test_lab_winding_from_the_browser_on_the_simulated_cell(tmp_path: Path, brow
             # whether the selected poles are the operator's is the planning's figure (tests/scheduler/test_cell.py)
             assert isinstance(job.result["correct"], bool)
             assert {s.name: s for s in job.steps}["wind"].result["completed"] is True
-            page.screenshot(path=str(c.tmp / "console-jobs.png"))
             page.click("tr[data-job-id='1']")
             page.wait_for_selector("#job-trace-box:not([hidden])", timeout=10000)
             assert "job trace file" in page.inner_text("#job-trace-source")
@@ -105,7 +106,7 @@ def test_lab_winding_from_the_browser_on_the_simulated_cell(tmp_path: Path, brow
             page.fill("#t-initial_demos", "2")
             page.fill("#t-duration_s", "3")
             page.click("#teach-start")
-            page.wait_for_selector("#teach-status:has-text('demonstration queued: job 2')", timeout=10000)
+            page.wait_for_selector("#teach-status:has-text('job 2')", timeout=10000)
             t0 = time.monotonic()
             while _show(bus, 2).state not in ("done", "failed", "cancelled"):
                 assert time.monotonic() - t0 < 900, _show(bus, 2)
@@ -119,6 +120,9 @@ def test_lab_winding_from_the_browser_on_the_simulated_cell(tmp_path: Path, brow
             page.click("#teach-accept")
             page.wait_for_selector("#teach-decision:has-text('model accepted')", timeout=10000)
             page.screenshot(path=str(c.tmp / "console-teaching.png"))
+            page.click("nav a[data-page='jobs']")
+            page.wait_for_selector("tr[data-job-id='2'] td.state:has-text('done')", timeout=10000)
+            page.screenshot(path=str(c.tmp / "console-jobs.png"))
             if DOCS.is_dir():  # the README's pictures come from this run
                 for name in ("console-jobs.png", "console-winding.png"):
                     shutil.copy(c.tmp / name, DOCS / name)

@@ -72,7 +72,8 @@ function connect() {
   es.addEventListener("safety", m => renderSafety(JSON.parse(m.data)));
   es.addEventListener("tension", m => { const d = JSON.parse(m.data); for (const p of d.points) S.tension.push(p); S.received += d.points.length;
     if (d.range_n) S.range = d.range_n; if (d.state) $("#tension-state").textContent = d.state; trimTension(); renderTension(); });
-  es.addEventListener("turns", m => { const d = JSON.parse(m.data); $("#turns").textContent = d.turns !== undefined ? `${fmt(d.turns, 0)}${d.target ? " / " + d.target : ""}` : "-"; });
+  es.addEventListener("turns", m => { const d = JSON.parse(m.data);
+    $("#turns").textContent = d.turns !== undefined && d.turns !== null ? `${fmt(d.turns, d.turns % 1 ? 1 : 0)}${d.target ? " / " + d.target : ""}${d.running === false ? ` (job ${d.job_id}, ended)` : ""}` : "-"; });
   es.addEventListener("verdict", m => { S.verdicts.unshift(JSON.parse(m.data)); renderVerdicts(); });
   es.addEventListener("model", () => { if (location.hash.startsWith("#/teaching")) renderTeachJobs(); });
 }
@@ -116,7 +117,7 @@ function renderJobs() {
     const p = Math.round(100 * (j.progress || 0));
     tr.querySelector(".bar > i").style.width = `${p}%`;
     tr.querySelector(".pct").textContent = ` ${p}%`;
-    tr.querySelector(".message").textContent = j.message || "";
+    tr.querySelector(".message").textContent = j.message || resultSummary(j.result);
     const acts = tr.querySelector(".actions"), want = actionsFor(j.state).join(",");
     if (acts.dataset.set !== want) {
       acts.dataset.set = want;
@@ -125,6 +126,18 @@ function renderJobs() {
     }
   }
   for (const tr of rows.values()) tr.remove();
+}
+// a done job's result in a few words: its first scalar figures
+function resultSummary(r) {
+  if (!r) return "";
+  const parts = [];
+  for (const [k, v] of Object.entries(r)) {
+    if (parts.length >= 4) break;
+    if (typeof v === "number") parts.push(`${k} ${Math.abs(v) >= 100 || Number.isInteger(v) ? v.toFixed(0) : v.toPrecision(3)}`);
+    else if (typeof v === "boolean") parts.push(`${k} ${v ? "yes" : "no"}`);
+    else if (Array.isArray(v) && v.length <= 6 && v.every(x => typeof x === "number")) parts.push(`${k} [${v.join(", ")}]`);
+  }
+  return parts.join(", ");
 }
 // a reply and the job events race: the newer record (the scheduler's time stamp) wins
 function mergeJob(j) {
@@ -316,10 +329,10 @@ function renderTeachJobs() {
 $("#teach-job").addEventListener("change", () => loadRepro());
 async function loadRepro() {
   const id = $("#teach-job").value;
-  $("#repro-plots").replaceChildren(); $("#repro-info").textContent = "";
-  if (!id) return;
+  if (!id) { $("#repro-plots").replaceChildren(); $("#repro-info").textContent = ""; return; }
   try {
     const d = await api(`/api/teach/${id}/reproduction`);
+    $("#repro-plots").replaceChildren();  // replaced once the new data is here: no blank page meanwhile
     $("#repro-title").textContent = `${d.task} v${d.version}, ${d.n_components} components`;
     $("#repro-info").textContent = `correlation ${fmt(d.correlation, 3)} (${d.reproduces ? "reproduces" : "does not reproduce"} the task)` +
       (d.demo_files_missing ? "; the demonstrations are not on this host" : `; ${d.demos.length} demonstrations`) +
@@ -331,7 +344,7 @@ async function loadRepro() {
       series.push({ x: d.t, y: d.model[k], color: "#c62828", width: 2.5, label: "model (GMR)" });
       plotLines(c, series, { xlabel: "t", ylabel: "rad" });
     });
-  } catch (e) { $("#repro-info").textContent = e.message; }
+  } catch (e) { $("#repro-plots").replaceChildren(); $("#repro-info").textContent = e.message; }
 }
 async function decide(accept) {
   const id = $("#teach-job").value;

@@ -28,7 +28,8 @@ function plotLines(canvas, series, opts = {}) {
   for (let i = 0; i <= 4; i++) {
     const y = ymin + (ymax - ymin) * i / 4, x = xmin + (xmax - xmin) * i / 4;
     ctx.fillText(y.toFixed(Math.abs(ymax - ymin) < 5 ? 2 : 1), 2, py(y) + 4);
-    ctx.fillText(x.toFixed(Math.abs(xmax - xmin) < 5 ? 2 : 0), px(x) - 10, H - B + 14);
+    const xr = Math.abs(xmax - xmin);
+    ctx.fillText(x.toFixed(xr < 2 ? 2 : xr < 20 ? 1 : 0), px(x) - 10, H - B + 14);
   }
   if (opts.xlabel) ctx.fillText(opts.xlabel, W - R - 60, H - 2);
   if (opts.ylabel) ctx.fillText(opts.ylabel, L + 4, T + 10);
