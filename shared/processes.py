@@ -30,6 +30,7 @@ PROCESS_KINDS: dict[str, str] = {
     "quality": "services.quality.main:run",
     "scheduler": "services.scheduler.main:run",
     "foxglove": "services.foxglove.main:run",
+    "console": "services.console.main:run",
 }
 
 
