@@ -122,7 +122,7 @@ def result_msg(r: Result) -> TrajectoryResult:
                             tracking_error_median_rad=r.tracking_error_median_rad,
                             tracking_error_max_rad=r.tracking_error_max_rad, final_error_rad=r.final_error_rad,
                             pauses=r.pauses, mean_speed_scale=r.mean_speed_scale, trace_t=r.trace_t,
-                            trace_f=r.trace_f, trace_tau=r.trace_tau, turns=r.turns,
+                            trace_f=r.trace_f, trace_tau=r.trace_tau, trace_q=r.trace_q, turns=r.turns,
                             started_ns=r.started_ns)
 
 

@@ -266,6 +266,8 @@ class TrajectoryResult(Message):
     trace_t: NDArray = Field(description="(k,) s from the goal's start: tension samples of the winding loop")
     trace_f: NDArray = Field(description="(k,) N")
     trace_tau: NDArray = Field(description="(k,) trajectory time of each sample [s]")
+    trace_q: NDArray | None = Field(default=None, description="(k, 6) measured joints at each sample [rad]: the "
+                                    "path that was wound, across pauses")
     turns: list[dict[str, float]] = Field(default_factory=list, description="per-turn tension statistics")
     started_ns: int = Field(default=0, description="wall clock when the goal was accepted")
 

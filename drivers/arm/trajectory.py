@@ -177,6 +177,7 @@ class Result:
     trace_t: np.ndarray  # tension trace: controller-clock seconds from the goal's start
     trace_f: np.ndarray  # N
     trace_tau: np.ndarray  # trajectory time of each sample
+    trace_q: np.ndarray  # (k, dof) the measured joints at each sample: what was wound, across pauses
     turns: list[dict[str, float]] = field(default_factory=list)  # per-turn tension statistics
     started_ns: int = 0  # wall clock when the goal was accepted
 
@@ -229,6 +230,7 @@ class _Run:
         self.scale = 1.0
         self.scales: list[float] = []
         self.trace: list[tuple[float, float, float]] = []
+        self.trace_q: list[np.ndarray] = []
         self.tension_now: float | None = None
 
 
@@ -447,6 +449,7 @@ class TrajectoryController:
                 r.tension_now = f
                 if sample is not None and sample.age_s <= tl.stale_s:
                     r.trace.append((now - r.t_accept, float(sample.tension_n), r.tau))
+                    r.trace_q.append(q_act.copy())
                 r.scales.append(r.scale)
         scale = r.scale * g.speed_scale * self.slider
         if r.t_end_reached is None:
@@ -496,7 +499,8 @@ class TrajectoryController:
                      tracking_error_median_rad=float(np.median(r.errors)) if r.errors else 0.0,
                      tracking_error_max_rad=r.err_max, final_error_rad=float(np.max(np.abs(q_act - q_end))),
                      pauses=r.pauses, mean_speed_scale=float(np.mean(r.scales)) if r.scales else 1.0,
-                     trace_t=tr[:, 0].copy(), trace_f=tr[:, 1].copy(), trace_tau=tr[:, 2].copy(), turns=turns,
+                     trace_t=tr[:, 0].copy(), trace_f=tr[:, 1].copy(), trace_tau=tr[:, 2].copy(),
+                     trace_q=np.array(r.trace_q, dtype=float).reshape(-1, len(self.joint_names)), turns=turns,
                      started_ns=r.started_ns, _lo_hi=lo_hi)
         self._results[g.goal_id] = res
         while len(self._results) > KEEP_RESULTS:

@@ -346,4 +346,5 @@ def wind(ctx: JobContext, t: Any, q: Any, lo: float, hi: float, what: str, resum
             "tension_in_range": inside, "tension_max_n": float(ff.max()) if ff.size else float("nan"),
             "tracking_error_median_rad": res.tracking_error_median_rad,
             "tracking_error_max_rad": res.tracking_error_max_rad, "pauses": res.pauses, "goal_id": gid,
-            "trace_t": np.asarray(res.trace_t, dtype=float), "trace_f": ff, "trace_t0": res.started_ns * 1e-9}
+            "trace_t": np.asarray(res.trace_t, dtype=float), "trace_f": ff, "trace_t0": res.started_ns * 1e-9,
+            "trace_q": np.asarray(res.trace_q if res.trace_q is not None else np.zeros((0, 6)), dtype=float)}

@@ -103,6 +103,8 @@ def test_a_paused_winding_resumes_where_it_stopped_and_a_new_goal_can_start_at_t
     res = ctl.result(gid)
     assert res is not None and res.outcome == "succeeded" and res.pauses == 1
     assert res.tau_end == pytest.approx(t[-1])
+    # the trace (tension and the measured joints) covers the whole winding, before and after the pause
+    assert res.trace_q.shape == (res.trace_f.size, 6) and res.trace_tau.min() < 0.1 and res.trace_tau.max() > 7.9
     # a driver that lost the goal: a new one starts at the saved tau (after a short approach)
     k = int(np.searchsorted(t, 4.0))
     gid2 = ctl.submit(Goal(t=t, q=q, start_tau=4.0, tension=TensionLoop(16.5, 33.0)), q[k] + 0.01, 0.0)

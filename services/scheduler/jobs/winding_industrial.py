@@ -48,7 +48,6 @@ from services.scheduler.grasp import Footprint, Gripper, choose_grasp, tcp_at
 from services.scheduler.jobs.base import Job, JobParams, Step
 from services.scheduler.jobs.common import CoilParams, call, check_motor, coils_per_stator
 from shared.errors import DeviceError, ValidationFailed
-from shared.messages import ArmState, keys
 
 NOZZLE = "winding_nozzle"
 FLANGE_CLEARANCE_M = 0.006  # bottom flange of the frame plus the nozzle's clearance above it
@@ -297,17 +296,20 @@ class WindingIndustrialJob(Job):
         seg = np.r_[0.0, np.linalg.norm(np.diff(np.vstack([kin.fk_world(qs[0], tcp)[:3, 3], pts]), axis=0), axis=1)]
         t = np.cumsum(seg) / self.p.nozzle_speed_mps
         lo, hi, why = self._tension_range()
-        with ctx.clients.record(keys.arm_state(ctx.clients.cell), ArmState) as states:
-            out = motions.wind(ctx, t, qs, lo, hi, "coil winding")
-        if len(states) < 10:
-            raise DeviceError(f"recorded {len(states)} arm states during the winding; expected the arm's stream")
+        out = motions.wind(ctx, t, qs, lo, hi, "coil winding")
+        # the wound path from the joints the driver measured with each tension sample: the whole winding,
+        # across safety pauses (a recording of the bus stream would start again at each resume)
+        q_meas = out.pop("trace_q")
+        if len(q_meas) < 10:
+            raise DeviceError(f"the winding goal returned {len(q_meas)} joint samples; expected its trace")
         W_inv = np.linalg.inv(self._coil_frame())
-        nozzle = np.array([kin.fk_world(np.asarray(m.q[:6]), tcp)[:3, 3] for m in states])
+        nozzle = np.array([kin.fk_world(np.asarray(qm[:6]), tcp)[:3, 3] for qm in q_meas])
         path = nozzle @ W_inv[:3, :3].T + W_inv[:3, 3]
         out_dir = ctx.data_dir / "coils"
         out_dir.mkdir(parents=True, exist_ok=True)
         trace = out_dir / f"job{ctx.job_id}.npz"
-        path_t = np.array([m.stamp_ns for m in states], dtype=float) * 1e-9 - out.pop("trace_t0")
+        out.pop("trace_t0")
+        path_t = out["trace_t"]  # the path is sampled with the tension: one clock for both
         np.savez_compressed(trace, path=path, path_t=path_t, t=out.pop("trace_t"), tension=out.pop("trace_f"))
         return {**out, "trace": str(trace), "tension_range_n": [lo, hi], "tension_note": why,
                 "planned_cff": float(layout.cff), "layers": int(layout.layers), "path_samples": len(pts)}

@@ -178,6 +178,7 @@ class WindingLabJob(Job):
         trace = ctx.data_dir / "lab" / f"job{ctx.job_id}_tension.npz"
         np.savez_compressed(trace, t=out.pop("trace_t"), tension=out.pop("trace_f"))
         out.pop("trace_t0", None)
+        out.pop("trace_q", None)
         return {**out, "trace": str(trace), "start_index": k}
 
     def verify(self, ctx: JobContext) -> dict[str, Any]:
