@@ -178,7 +178,9 @@ def select_poles_circling(xy: np.ndarray, grid: Grid, still_eps: float | None = 
                 swept, idx_sum, n_in = 0.0, 0.0, 0
             elif prev is not None:
                 da = (ang[i] - ang[prev] + math.pi) % (2 * math.pi) - math.pi
-                if abs(da) < math.pi / 2:
+                # a tracker that lost frames (a loaded machine: 7 fps of 15) takes steps of 90-150 deg
+                # round a pole; such a step counts when it turns the way the stay has turned so far
+                if abs(da) < math.pi / 2 or (abs(da) < 0.85 * math.pi and swept * da > 0):
                     swept += da
             if i < len(kept):
                 idx_sum += i

@@ -95,3 +95,19 @@ def test_bad_trajectories(bad):
 def test_bad_grid(args):
     with pytest.raises(ValidationFailed):
         Grid(*args)
+
+
+def test_circling_survives_a_tracker_that_lost_frames() -> None:
+    """On a loaded machine the tracker saw 7 of 15 frames a second: big angular steps round each pole."""
+    grid = LAB_GRID
+    rng = np.random.default_rng(11)
+    ok = 0
+    trials = 0
+    for seq in LAB_PATHS:
+        for _ in range(4):
+            d = generate_demo(seq, rng)
+            keep = np.sort(rng.choice(len(d.xy), size=len(d.xy) * 7 // 30, replace=False))  # 7 of 30 Hz
+            got = select_poles_circling(d.xy[keep], grid)
+            ok += tuple(got) == d.sequence
+            trials += 1
+    assert ok / trials >= 0.6, f"{ok} of {trials}"  # 14 of 20; the rule without direction: 7 of 20
