@@ -31,9 +31,10 @@ from typing import Any, TypeVar
 
 import zenoh
 
-from shared.errors import ConfigError, DecodeError, FlexcellError, RemoteError, RpcTimeout, error_from_code
+from shared.errors import (AccessDenied, ConfigError, DecodeError, FlexcellError, RemoteError, RpcTimeout,
+                           ValidationFailed, error_from_code)
 from shared.messages import Message, RpcError, keys
-from shared.settings import ZenohConfig
+from shared.settings import TlsFiles, ZenohConfig
 
 log = logging.getLogger("flexcell.bus")
 
@@ -41,9 +42,36 @@ M = TypeVar("M", bound=Message)
 R = TypeVar("R", bound=Message)
 
 
-def zenoh_config(cfg: ZenohConfig, *, mode: str | None = None, listen: list[str] | None = None) -> zenoh.Config:
-    """A zenoh.Config from our settings. Multicast scouting stays off unless the settings turn it on."""
-    zc = zenoh.Config()
+def tls_section(tls: TlsFiles, *, listen: bool) -> dict[str, Any]:
+    """``transport.link.tls`` of zenoh for one identity: mutual TLS, the cell CA as the only trust root."""
+    sec: dict[str, Any] = {
+        "root_ca_certificate": str(tls.root_ca),
+        "enable_mtls": True,
+        "connect_certificate": str(tls.certificate),
+        "connect_private_key": str(tls.private_key),
+        "verify_name_on_connect": bool(tls.verify_name_on_connect),
+    }
+    if listen:
+        sec["listen_certificate"] = str(tls.certificate)
+        sec["listen_private_key"] = str(tls.private_key)
+    return sec
+
+
+def zenoh_config(cfg: ZenohConfig, *, mode: str | None = None, listen: list[str] | None = None,
+                 extra: dict[str, Any] | None = None) -> zenoh.Config:
+    """A zenoh.Config from our settings. Multicast scouting stays off unless the settings turn it on.
+
+    ``cfg.config_file`` (a raw zenoh JSON5 file) is the base, for what the deployment does not model; the
+    settings modelled here are inserted on top of it, and ``extra`` (``{"path/in/config": value}``, e.g.
+    the router's ``access_control``) last.
+    """
+    if cfg.config_file is not None:
+        try:
+            zc = zenoh.Config.from_file(str(cfg.config_file))
+        except (zenoh.ZError, OSError, ValueError) as exc:
+            raise ConfigError(f"zenoh.config_file {cfg.config_file}: expected a zenoh JSON5 configuration ({exc})") from None
+    else:
+        zc = zenoh.Config()
     mode = mode or cfg.mode
     zc.insert_json5("mode", json.dumps(mode))
     zc.insert_json5("scouting/multicast/enabled", json.dumps(bool(cfg.multicast_scouting)))
@@ -56,7 +84,83 @@ def zenoh_config(cfg: ZenohConfig, *, mode: str | None = None, listen: list[str]
     if mode == "router":
         # a router with no peers to scout should not try to gossip to the multicast group either
         zc.insert_json5("scouting/gossip/enabled", "true")
+    if cfg.tls is not None:
+        zc.insert_json5("transport/link/tls", json.dumps(tls_section(cfg.tls, listen=mode != "client" or bool(lst))))
+    for path, value in (extra or {}).items():
+        try:
+            zc.insert_json5(path, json.dumps(value))
+        except zenoh.ZError as exc:
+            raise ConfigError(f"zenoh refused the generated {path} section: {exc}") from None
     return zc
+
+
+def _endpoint_host_port(ep: str) -> tuple[str, int] | None:
+    proto, _, rest = ep.partition("/")
+    if proto not in ("tcp", "tls") or ":" not in rest:
+        return None
+    host, _, port = rest.rpartition(":")
+    return host.strip("[]"), int(port.split("#")[0])
+
+
+def diagnose_open(cfg: ZenohConfig, endpoints: list[str], exc: Exception) -> str:
+    """One line saying why a client session did not open: nobody listening, or which side of the TLS
+    handshake refused which certificate. Zenoh itself only says "Unable to connect to any of [...]"."""
+    import socket
+    import ssl
+
+    tls = cfg.tls
+    who = f"identity {tls.identity!r}" if tls else "a session without a TLS identity"
+    for ep in endpoints:
+        hp = _endpoint_host_port(ep)
+        if hp is None:
+            continue
+        try:
+            sock = socket.create_connection(hp, timeout=1.0)
+        except OSError as err:
+            return f"{who}: nothing accepts connections at {ep} ({err.strerror or err}); is the cell's router running there?"
+        with sock:
+            if not ep.startswith("tls/"):
+                continue
+            if tls is None:
+                return (f"{who}: the router at {ep} speaks TLS and requires a client certificate: pass "
+                        "--identity NAME (see `flexcell pki`)")
+            ctx = ssl.create_default_context(cafile=str(tls.root_ca))
+            ctx.check_hostname = bool(tls.verify_name_on_connect)
+            try:
+                ctx.load_cert_chain(str(tls.certificate), str(tls.private_key))
+            except (ssl.SSLError, OSError) as err:
+                return f"{who}: cannot load its certificate {tls.certificate} / key {tls.private_key}: {err}"
+            try:
+                with ctx.wrap_socket(sock, server_hostname=hp[0]) as ss:
+                    ss.settimeout(1.0)
+                    try:
+                        ss.recv(1)  # TLS 1.3: the server's verdict on our certificate arrives after the handshake
+                    except (TimeoutError, socket.timeout):
+                        pass
+            except ssl.SSLCertVerificationError as err:
+                return (f"{who}: the router at {ep} presented a certificate this cell's CA {tls.root_ca} does not "
+                        f"accept ({err.verify_message}): is it another cell's router, or a stale PKI?")
+            except (ssl.SSLError, OSError) as err:
+                reason = getattr(err, "reason", None) or str(err)
+                return (f"{who}: the router at {ep} refused the TLS handshake ({reason}): its CA does not know "
+                        f"the certificate {tls.certificate} (issued by another CA, or revoked by a new PKI)")
+    where = ", ".join(endpoints)
+    return f"{who}: could not open a zenoh session with {where}: {exc}"
+
+
+def _check_identity(cfg: ZenohConfig, endpoints: list[str]) -> None:
+    """Before zenoh sees them: a tls/ endpoint needs an identity, and its files must be this CA's."""
+    if cfg.tls is None:
+        tls_eps = [e for e in endpoints if e.startswith("tls/")]
+        if tls_eps:
+            raise ConfigError(f"{tls_eps[0]} is a TLS endpoint and this session has no identity: pass --identity "
+                              "NAME or set [security] tls = true with its identities in the deployment")
+        return
+    from shared.pki import Pki
+
+    root = cfg.tls.root_ca.parent
+    if cfg.tls.certificate.parent.parent == root:  # our own layout: check the files against the CA
+        Pki(root).check(cfg.tls.identity)
 
 
 @dataclass
@@ -98,6 +202,9 @@ class Bus:
         self._pool = ThreadPoolExecutor(max_workers=rpc_workers, thread_name_prefix=f"rpc-{process}")
         self._token: zenoh.LivelinessToken | None = None
         self._closed = False
+        self.tls: TlsFiles | None = None  # the identity this session is (None: plain tcp)
+        self.endpoints: list[str] = []
+        self._allowed: dict[tuple[str, str], bool] = {}
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -112,9 +219,16 @@ class Bus:
         mode: str | None = None,
         listen: list[str] | None = None,
         timeout: float | None = None,
+        extra: dict[str, Any] | None = None,
     ) -> "Bus":
-        """Open a session, retrying until the router answers or ``timeout`` (default cfg.timeout_s)."""
-        zc = zenoh_config(cfg, mode=mode, listen=listen)
+        """Open a session, retrying until the router answers or ``timeout`` (default cfg.timeout_s).
+
+        With ``cfg.tls`` the session is mutual TLS as that identity; ``extra`` are further zenoh config
+        sections (the router's ``access_control``)."""
+        is_router = (mode or cfg.mode) == "router"
+        endpoints = list(listen if is_router and listen is not None else cfg.connect)
+        _check_identity(cfg, endpoints)
+        zc = zenoh_config(cfg, mode=mode, listen=listen, extra=extra)
         deadline = time.monotonic() + (cfg.timeout_s if timeout is None else timeout)
         last: Exception | None = None
         while True:
@@ -124,13 +238,15 @@ class Bus:
             except zenoh.ZError as exc:
                 last = exc
                 if time.monotonic() > deadline:
-                    where = listen if (mode or cfg.mode) == "router" else cfg.connect
-                    raise ConfigError(
-                        f"could not open a zenoh {(mode or cfg.mode)} session on {where}: {exc}. "
-                        "Is `flexcell router` running there (or is the port taken)?"
-                    ) from last
+                    if is_router:
+                        raise ConfigError(
+                            f"could not open a zenoh router session listening on {endpoints}: {exc}. "
+                            "Is the port taken (another router)?") from None
+                    raise ConfigError(diagnose_open(cfg, endpoints, exc)) from None
                 time.sleep(0.2)
         bus = cls(session, cell, process)
+        bus.tls = cfg.tls
+        bus.endpoints = endpoints
         if alive:
             bus._token = session.liveliness().declare_token(keys.alive(cell, process))
         return bus
@@ -165,11 +281,35 @@ class Bus:
     def closed(self) -> bool:
         return self._closed
 
+    # ------------------------------------------------------------------ access control (local view)
+
+    def _may(self, what: str, key: str) -> bool:
+        """Whether the cell's ACL lets this identity do ``what`` on ``key`` (True without an ACL)."""
+        g = self.tls.grants if self.tls is not None else None
+        if g is None:
+            return True
+        ck = (what, key)
+        ok = self._allowed.get(ck)
+        if ok is None:
+            ok = self._allowed[ck] = bool(g.allows(what, key))
+        return ok
+
+    def _denied(self, what: str, key: str) -> str:
+        assert self.tls is not None
+        return (f"identity {self.tls.identity!r} (role {self.tls.role}) may not {what} {key} on the router at "
+                f"{', '.join(self.endpoints)}: the cell's access control denies it (see `flexcell pki acl`)")
+
+    def _warn_denied(self, what: str, key: str) -> None:
+        if not self._may(what, key) and f"{what} {key}" not in self._warned:
+            self._warned.add(f"{what} {key}")
+            log.warning("%s; the router drops it", self._denied(what, key))
+
     # ------------------------------------------------------------------ pub/sub
 
     def _publisher(self, key: str, reliable: bool) -> zenoh.Publisher:
         pub = self._publishers.get(key)
         if pub is None:
+            self._warn_denied("publish", key)
             with self._lock:
                 pub = self._publishers.get(key)
                 if pub is None:
@@ -219,6 +359,7 @@ class Bus:
                 self.stats.callback_errors[k] += 1
                 log.exception("subscriber callback for %s failed", k)
 
+        self._warn_denied("subscribe", key)
         sub = self.session.declare_subscriber(key, on_sample)
         self._entities.append(sub)
         return Subscription(self, key, sub)
@@ -231,6 +372,7 @@ class Bus:
                 self.stats.callback_errors[str(sample.key_expr)] += 1
                 log.exception("raw subscriber callback for %s failed", sample.key_expr)
 
+        self._warn_denied("subscribe", key)
         sub = self.session.declare_subscriber(key, on_sample)
         self._entities.append(sub)
         return Subscription(self, key, sub)
@@ -265,11 +407,26 @@ class Bus:
                 query.drop()
 
         def on_query(query: zenoh.Query) -> None:
+            asked = str(query.key_expr)
+            if asked != key:
+                # a wildcard query (flexcell/sim/**/rpc/*) intersects every queryable: it must fire no
+                # handler, least of all a mutating one. The caller learns what was expected.
+                self.stats.rpc_errors[key] += 1
+                try:
+                    query.reply_err(RpcError(code=ValidationFailed.code, message=(
+                        f"{key} answers only a query addressed exactly to it, got {asked!r}: call one method "
+                        "by its full key")).encode())
+                finally:
+                    query.drop()
+                return
             try:
                 self._pool.submit(work, query)
             except RuntimeError:  # pool shut down: we are closing
                 pass
 
+        if "*" in key or "$" in key:
+            raise ConfigError(f"expected a concrete RPC key to serve, got the pattern {key!r}")
+        self._warn_denied("serve", key)
         qbl = self.session.declare_queryable(key, on_query)
         self._entities.append(qbl)
 
@@ -284,6 +441,8 @@ class Bus:
 
     def call(self, key: str, request: Message, reply_type: type[R], timeout: float = 5.0) -> R:
         """Send ``request`` to the queryable on ``key`` and return its typed reply (or raise its error)."""
+        if not self._may("call", key):
+            raise AccessDenied(self._denied("call", key), key=key)
         replies = self.session.get(key, payload=request.encode(), timeout=timeout,
                                    target=zenoh.QueryTarget.BEST_MATCHING)
         t0 = time.monotonic()
@@ -301,6 +460,10 @@ class Bus:
             raise error_from_code(e.code, e.message, e.details)
         waited = time.monotonic() - t0
         if waited < timeout * 0.5:
+            if self.tls is not None:
+                raise RpcTimeout(f"no service answers {key} for identity {self.tls.identity!r} at "
+                                 f"{', '.join(self.endpoints)}: nothing serves it, or the cell's access control "
+                                 "drops it on the way (see `flexcell status`, `flexcell pki acl`)", key=key)
             raise RpcTimeout(f"no service answers {key} (nothing is serving it; is the process running? "
                              "see `flexcell status`)", key=key)
         raise RpcTimeout(f"no reply from {key} within {timeout:.1f} s", key=key)

@@ -87,6 +87,12 @@ class JobError(FlexcellError):
     code = "job"
 
 
+class AccessDenied(FlexcellError):
+    """The cell's access control does not let this identity do that (the message names both)."""
+
+    code = "access_denied"
+
+
 def _all_subclasses(cls: type[FlexcellError]) -> list[type[FlexcellError]]:
     out: list[type[FlexcellError]] = []
     for sub in cls.__subclasses__():

@@ -54,7 +54,7 @@ def pick_host(dep: Deployment, host: str | None) -> str | None:
 
 
 def _endpoint_port(ep: str) -> tuple[str, int] | None:
-    if not ep.startswith("tcp/"):
+    if not ep.startswith(("tcp/", "tls/")):
         return None
     host, _, port = ep[4:].rpartition(":")
     return host.strip("[]"), int(port)
@@ -75,6 +75,34 @@ def wait_port(ep: str, timeout: float) -> bool:
     return False
 
 
+def router_hosts(dep: Deployment) -> list[str]:
+    """Names a router's certificate must carry: every address clients dial it at, and loopback."""
+    hosts = ["localhost", "127.0.0.1"]
+    for ep in [*dep.zenoh.connect, *dep.router.listen]:
+        host = ep.partition("/")[2].rpartition(":")[0].strip("[]")
+        if host and host not in ("0.0.0.0", "::"):
+            hosts.append(host)
+    return list(dict.fromkeys(hosts))
+
+
+def ensure_pki(dep: Deployment, host: str | None = None) -> list[str]:
+    """Make the cell CA if there is none and issue every identity of ``host`` (all hosts when None), plus
+    the deployment's clients, that has no certificate yet; returns the names issued now."""
+    from shared.pki import Pki
+
+    pki = Pki(dep.pki_path)
+    made = ["ca"] if pki.init(dep.cell.name) else []
+    for ident, (role, proc) in dep.identities().items():
+        mine = proc is None or host is None or proc.host == host
+        if ident.startswith("launcher-") and proc is None:
+            mine = host is None or ident == dep.launcher_identity(host)
+        if not mine or pki.files(ident).cert.exists():
+            continue
+        pki.issue(ident, role, hosts=router_hosts(dep) if role == "router" else None)
+        made.append(ident)
+    return made
+
+
 class Supervisor:
     def __init__(
         self,
@@ -90,6 +118,10 @@ class Supervisor:
         procs = self.dep.processes_for(self.host)
         if not procs:
             raise ConfigError(f"{self.path}: no [[process]] entries for host {self.host!r}")
+        if self.dep.security.tls and self.dep.security.auto_init:
+            made = ensure_pki(self.dep, self.host)
+            if made:
+                print(f"pki {self.dep.pki_path}: issued {', '.join(made)}", flush=True)
         # routers first, so that clients find them
         procs.sort(key=lambda p: p.kind != "router")
         self.children = [Child(p, _COLORS[i % len(_COLORS)]) for i, p in enumerate(procs)]
@@ -148,6 +180,7 @@ class Supervisor:
         try:
             from shared.bus import Bus
 
+            self.dep.use_identity(self.dep.launcher_identity(self.host))
             self._bus = Bus.open(self.dep.zenoh, cell=self.dep.cell.name,
                                  process=f"launcher-{self.host or 'local'}", timeout=10.0)
         except Exception as exc:  # noqa: BLE001 - status publishing is best effort

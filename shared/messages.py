@@ -387,6 +387,22 @@ class keys:  # noqa: N801 - a namespace of key-expression builders
         return f"{keys.ROOT}/{_seg(cell, 'cell name')}/alive/*"
 
     @staticmethod
+    def rpc_pattern(cell: str, service: str = "*", method: str = "*") -> str:
+        """A key-expression pattern over RPC keys, for access control: ``service`` / ``method`` may be a
+        zenoh wildcard chunk (``*``) or end in ``$*`` (``reset$*``)."""
+        for seg in (service, method):
+            if not seg or "/" in seg or seg != seg.strip():
+                raise ValueError(f"expected one key chunk (a name, '*' or 'name$*'), got {seg!r}")
+        return f"{keys.ROOT}/{_seg(cell, 'cell name')}/{service}/rpc/{method}"
+
+    @staticmethod
+    def topic_pattern(cell: str, source: str = "*", topic: str = "**") -> str:
+        """A key-expression pattern over streams, for access control (``camera_$*`` / ``*`` / ``**``)."""
+        if not source or "/" in source or source != source.strip():
+            raise ValueError(f"expected one key chunk (a name, '*' or 'name$*'), got {source!r}")
+        return f"{keys.ROOT}/{_seg(cell, 'cell name')}/{source}/{topic}"
+
+    @staticmethod
     def everything(cell: str) -> str:
         return f"{keys.ROOT}/{_seg(cell, 'cell name')}/**"
 

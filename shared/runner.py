@@ -33,6 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         dep = load_deployment(args.deploy)
         proc = dep.process_named(args.process)
+        dep.use_identity(dep.identity_of(proc.name))  # each process is its own TLS identity (no-op without TLS)
         run = resolve_kind(proc.kind)
     except FlexcellError as exc:
         log.error("%s", exc)

@@ -5,6 +5,7 @@ A deployment file (see deploy/sim.toml) has these tables::
     [cell]    name, data_dir
     [zenoh]   mode, connect, listen, multicast_scouting
     [router]  listen                       (the process of kind "router" listens here)
+    [security] tls, pki_dir, auto_init, acl, identities, clients, default_identity  (mutual TLS + ACL)
     [devices] <device> = "<address>"       (e.g. arm = "sim://ur10", arm = "rtde://10.0.0.5")
     [[process]] name, kind, host, + options of that process
 
@@ -57,8 +58,24 @@ class ZenohConfig(BaseModel):
     listen: list[str] = Field(default_factory=list)
     multicast_scouting: bool = Field(default=False, description="off unless a user turns it on on purpose")
     timeout_s: float = Field(default=5.0, gt=0, description="how long to wait for the router at open")
+    config_file: Path | None = Field(default=None, description="a raw zenoh configuration (JSON5) for what the "
+                                     "deployment does not model; the settings above are applied on top of it")
+    tls: TlsFiles | None = Field(default=None, description="set from [security] for the identity in use")
 
     _ep = field_validator("connect", "listen")(lambda v: [check_endpoint(e) for e in v])
+
+
+class TlsFiles(BaseModel):
+    """The TLS identity a session connects (or, for the router, listens) with; filled from [security]."""
+
+    model_config = ConfigDict(extra="forbid")
+    identity: str = Field(description="the certificate's common name: who this session is to the router")
+    role: str = ""
+    root_ca: Path
+    certificate: Path
+    private_key: Path
+    verify_name_on_connect: bool = True
+    grants: Any = Field(default=None, exclude=True, description="shared.acl.Grants of this identity")
 
 
 class RouterConfig(BaseModel):
@@ -66,6 +83,38 @@ class RouterConfig(BaseModel):
     listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
 
     _ep = field_validator("listen")(lambda v: [check_endpoint(e) for e in v])
+
+
+class ClientIdentity(BaseModel):
+    """An identity outside the deployment's processes: a dashboard, an operator's terminal, a tool."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: str
+    role: str
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v: str) -> str:
+        if not _NAME.match(v):
+            raise ValueError(f"expected letters, digits, '_' or '-', got {v!r}")
+        return v
+
+
+class SecurityConfig(BaseModel):
+    """Mutual TLS and access control (see README "A secure bus")."""
+
+    model_config = ConfigDict(extra="forbid")
+    tls: bool = Field(default=False, description="every link is tls/ with mutual authentication by certificate")
+    acl: bool = Field(default=True, description="with tls: the router enforces the ACL generated from the roles")
+    pki_dir: Path | None = Field(default=None, description="the cell's PKI directory (default <data_dir>/pki)")
+    auto_init: bool = Field(default=False, description="`flexcell up` makes the CA and every missing identity")
+    identities: dict[str, str] = Field(default_factory=dict,
+                                       description="process name -> certificate common name (default: the name)")
+    clients: list[ClientIdentity] = Field(default_factory=list, description="extra identities: dashboards, operators")
+    default_identity: str | None = Field(default=None, description="what client commands connect as (default: "
+                                         "the first client of role operator)")
+    verify_name_on_connect: bool = Field(default=True, description="clients check the router's certificate "
+                                         "names the address they dial")
 
 
 class ProcessConfig(BaseModel):
@@ -98,6 +147,7 @@ class Deployment(BaseSettings):
     cell: CellConfig = Field(default_factory=CellConfig)
     zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
     router: RouterConfig = Field(default_factory=RouterConfig)
+    security: SecurityConfig = Field(default_factory=SecurityConfig)
     devices: dict[str, str] = Field(default_factory=dict, description="device name -> address (sim://ur10 ...)")
     process: list[ProcessConfig] = Field(default_factory=list)
     source: Path | None = Field(default=None, exclude=True)
@@ -123,6 +173,90 @@ class Deployment(BaseSettings):
         for dev, addr in self.devices.items():
             if "://" not in addr:
                 raise ValueError(f"devices.{dev}: expected an address like 'sim://ur10' or 'rtde://10.0.0.5', got {addr!r}")
+        return self
+
+    @model_validator(mode="after")
+    def _tls_endpoints(self) -> "Deployment":
+        if self.security.tls:
+            for where, eps in (("zenoh.connect", self.zenoh.connect), ("router.listen", self.router.listen)):
+                bad = [e for e in eps if not e.startswith("tls/")]
+                if bad:
+                    raise ValueError(f"security.tls is on, so {where} must name tls/ endpoints, got {bad}")
+            names = [c.name for c in self.security.clients]
+            if len(set(names)) != len(names):
+                raise ValueError(f"security.clients: names must be unique, got {names}")
+        return self
+
+    # ------------------------------------------------------------------ identities
+
+    @property
+    def pki_path(self) -> Path:
+        d = self.security.pki_dir
+        if d is None:
+            return self.data_dir / "pki"
+        if not d.is_absolute() and self.source is not None:
+            d = (self.source.parent.parent / d) if self.source.parent.name == "deploy" else (self.source.parent / d)
+        return d.resolve()
+
+    def identity_of(self, process: str) -> str:
+        """The certificate common name process ``process`` runs as."""
+        return self.security.identities.get(process, process)
+
+    def launcher_identity(self, host: str | None) -> str:
+        return f"launcher-{host or 'local'}"
+
+    def identities(self) -> dict[str, tuple[str, ProcessConfig | None]]:
+        """``{identity: (role, its process or None)}`` of every identity this deployment names."""
+        from shared.acl import role_of_kind
+
+        out: dict[str, tuple[str, ProcessConfig | None]] = {}
+        for p in self.process:
+            out[self.identity_of(p.name)] = (role_of_kind(p.kind), p)
+        for host in sorted({p.host for p in self.process}):
+            out.setdefault(self.launcher_identity(host), ("launcher", None))
+        for c in self.security.clients:
+            if c.name in out:
+                raise ConfigError(f"security.clients: {c.name!r} is already the identity of a process")
+            out[c.name] = (c.role, None)
+        return out
+
+    @property
+    def default_identity(self) -> str | None:
+        if self.security.default_identity:
+            return self.security.default_identity
+        return next((c.name for c in self.security.clients if c.role == "operator"), None)
+
+    def grants_of(self, identity: str, role: str, process: ProcessConfig | None):  # noqa: ANN201
+        from shared.acl import RoleContext, grants
+
+        devices = dict(self.devices)
+        return grants(role, RoleContext(cell=self.cell.name, identity=identity,
+                                        process=process.name if process else None,
+                                        options=process.options if process else {}, devices=devices))
+
+    def use_identity(self, identity: str | None) -> "Deployment":
+        """Make ``self.zenoh`` connect as ``identity`` (a no-op without TLS). Unknown names fail here."""
+        if not self.security.tls:
+            return self
+        if identity is None:
+            raise ConfigError(f"{self.source or '<settings>'}: security.tls is on but no identity is given: pass "
+                              "--identity NAME or name a [[security.clients]] entry of role operator")
+        known = self.identities()
+        from shared.pki import Pki
+
+        pki = Pki(self.pki_path)
+        if identity in known:
+            role, proc = known[identity]
+        else:
+            role, proc = pki.role_of(identity) or "", None
+            if not role:
+                raise ConfigError(f"unknown identity {identity!r}: the deployment names {sorted(known)} and "
+                                  f"{pki.root} holds no certificate for it (`flexcell pki issue {identity} --role ROLE`)")
+        files = pki.files(identity)
+        self.zenoh = self.zenoh.model_copy(update={"tls": TlsFiles(
+            identity=identity, role=role, root_ca=files.ca, certificate=files.cert, private_key=files.key,
+            verify_name_on_connect=self.security.verify_name_on_connect,
+            grants=self.grants_of(identity, role, proc) if self.security.acl and role else None)})
         return self
 
     def processes_for(self, host: str | None) -> list[ProcessConfig]:
@@ -170,4 +304,13 @@ def load_deployment(path: str | os.PathLike[str] | None = None, **overrides: Any
     except ValidationError as exc:
         raise ConfigError(_format_errors(str(src or "<settings>"), exc)) from exc
     dep.source = src.resolve() if src else None
+    cf = dep.zenoh.config_file
+    if cf is not None and not cf.is_absolute() and dep.source is not None:
+        dep.zenoh.config_file = (dep.source.parent / cf).resolve()
+    if dep.security.tls:
+        # client commands connect as --identity NAME (FLEXCELL_IDENTITY) or the deployment's operator;
+        # the runner and the launcher switch to their own identity afterwards
+        ident = os.environ.get("FLEXCELL_IDENTITY") or dep.default_identity
+        if ident:
+            dep.use_identity(ident)
     return dep

@@ -27,12 +27,15 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "job": ("services.scheduler.cli:app", "Submit, list, show, cancel, resume and watch jobs."),
     "quality": ("services.quality.cli:app", "Quality inspection reports."),
     "drivers": ("drivers.cli:app", "Device backends, conformance checks, sim camera frames."),
+    "pki": ("shared.cli.pki:app", "The cell CA, identity certificates, client configurations, the ACL."),
 }
 
 DEFAULT_DEPLOY = "deploy/sim.toml"
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
-                  help="flexcell: a robot cell taught by demonstration (Zenoh microservices).")
+                  help="flexcell: a robot cell taught by demonstration (Zenoh microservices). "
+                       "On a cell with [security] tls, every client command takes --identity NAME "
+                       "(default: the deployment's operator identity).")
 console = Console()
 err_console = Console(stderr=True)
 
@@ -294,7 +297,35 @@ def _register(name: str) -> None:
     app.add_typer(sub, name=name, help=help_text)
 
 
+def _take_identity(argv: list[str]) -> list[str]:
+    """``--identity NAME`` anywhere on the command line: the TLS identity every client command connects as
+    (through FLEXCELL_IDENTITY, which load_deployment reads), so that the packages' own commands need no
+    option of their own."""
+    import os
+
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        a = argv[i]
+        if a == "--identity":
+            if i + 1 >= len(argv) or argv[i + 1].startswith("-"):
+                fail("expected --identity NAME (an identity of the cell's PKI, e.g. operator or dashboard)")
+            os.environ["FLEXCELL_IDENTITY"] = argv[i + 1]
+            i += 2
+            continue
+        if a.startswith("--identity="):
+            os.environ["FLEXCELL_IDENTITY"] = a.split("=", 1)[1]
+        else:
+            out.append(a)
+        i += 1
+    return out
+
+
 def main() -> None:
+    try:
+        sys.argv[1:] = _take_identity(sys.argv[1:])
+    except typer.Exit as exc:
+        raise SystemExit(exc.exit_code) from None
     first = next((a for a in sys.argv[1:] if not a.startswith("-")), None)
     for name, (_, help_text) in SUBCOMMANDS.items():
         if name == first:

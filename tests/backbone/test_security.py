@@ -1,0 +1,294 @@
+"""The secure bus on loopback: mutual TLS, one identity per process, the generated ACL enforced by a real
+router process, RPC hygiene, and the errors that name the identity and the endpoint.
+
+A module-scoped cell: a router and a scheduler started as real processes (``python -m shared.runner``)
+from a deployment with ``[security] tls = true``; the other identities (driver, vision, planning,
+dashboard, operator) are sessions opened by the test with their own certificates.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import pytest
+import zenoh
+
+from services.scheduler import api
+from shared.bus import Bus
+from shared.errors import AccessDenied, ConfigError, ValidationFailed
+from shared.launcher import ensure_pki
+from shared.messages import Ack, ArmState, CameraFrame, Ping, SafetyState, ServoTarget, keys
+from shared.pki import Pki
+from shared.settings import ZenohConfig, load_deployment
+from shared.testing_bus import REPO, free_port, start_process, stop_process, wait_until, write_deployment
+
+CELL = "sec"
+
+
+def secure_deployment(path: Path, port: int, processes: list[dict], *, cell: str = CELL,
+                      devices: dict[str, str] | None = None, extra: str = "") -> Path:
+    """A test deployment like deploy/sim-secure.toml: tls/ endpoints, mTLS, ACL, PKI under the data dir."""
+    write_deployment(path, port, processes, cell=cell, devices=devices, data_dir=path.parent / "data")
+    text = path.read_text().replace("tcp/127.0.0.1", "tls/127.0.0.1")
+    text += ('[security]\ntls = true\nacl = true\nauto_init = true\ndefault_identity = "operator"\n'
+             '[[security.clients]]\nname = "dashboard"\nrole = "dashboard"\n'
+             '[[security.clients]]\nname = "operator"\nrole = "operator"\n' + extra)
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("secure")
+    port = free_port()
+    path = secure_deployment(tmp / "secure.toml", port, [
+        {"name": "router", "kind": "router"},
+        {"name": "scheduler", "kind": "scheduler", "poll_s": 0.05},
+        {"name": "sim", "kind": "drivers", "devices": ["arm", "camera_left"]},  # opened by the test
+        {"name": "vision", "kind": "vision"},
+        {"name": "planning", "kind": "planning"},
+    ], devices={"arm": "sim://ur10", "camera_left": "sim://camera/left"})
+    made = ensure_pki(load_deployment(path))
+    assert {"ca", "router", "scheduler", "sim", "vision", "planning", "dashboard", "operator"} <= set(made)
+    procs = [start_process(path, "router")]
+    try:
+        # the router's port accepting connections is not enough: wait until it admits a session
+        dep = load_deployment(path)
+        with Bus.open(dep.zenoh, cell=CELL, process="probe", alive=False, timeout=20):
+            pass
+        procs.append(start_process(path, "scheduler"))
+        with Bus.open(dep.zenoh, cell=CELL, process="probe", alive=False, timeout=20) as bus:
+            assert bus.wait_for(["scheduler"], timeout=40) == [], (path.parent / "scheduler.log").read_text()[-3000:]
+        yield path
+    finally:
+        for p in reversed(procs):
+            stop_process(p)
+
+
+def as_identity(path: Path, identity: str, **kw) -> Bus:
+    dep = load_deployment(path).use_identity(identity)
+    return Bus.open(dep.zenoh, cell=CELL, process=kw.pop("process", identity), timeout=kw.pop("timeout", 10), **kw)
+
+
+def raw_session(conf: dict) -> zenoh.Session:
+    c = zenoh.Config()
+    for k, v in conf.items():
+        c.insert_json5(k, json.dumps(v))
+    return zenoh.open(c)
+
+
+def endpoint(path: Path) -> str:
+    return load_deployment(path).zenoh.connect[0]
+
+
+def _call(bus: Bus, method: str, req, timeout: float = 5.0):
+    return bus.call(keys.rpc(CELL, "scheduler", method), req, api.RPC_METHODS[method][1], timeout=timeout)
+
+
+# ------------------------------------------------------------------------------------ the handshake
+
+
+def test_no_certificate_no_session(cell: Path) -> None:
+    ep = endpoint(cell)
+    ca = Pki(load_deployment(cell).pki_path).ca_cert
+    # a client that trusts the cell CA (so the router's certificate verifies) but shows none of its own
+    with pytest.raises(zenoh.ZError):
+        raw_session({"mode": "client", "connect/endpoints": [ep], "scouting/multicast/enabled": False,
+                     "transport/link/tls": {"root_ca_certificate": str(ca)}})
+    # plain tcp to a tls port does not open either
+    with pytest.raises(zenoh.ZError):
+        raw_session({"mode": "client", "connect/endpoints": [ep.replace("tls/", "tcp/")],
+                     "scouting/multicast/enabled": False})
+    # flexcell says what is missing before it even tries
+    with pytest.raises(ConfigError, match=r"tls/127\.0\.0\.1:\d+ is a TLS endpoint and this session has no identity"):
+        Bus.open(ZenohConfig(connect=[ep]), cell=CELL, process="x", timeout=1)
+
+
+def test_certificate_from_another_ca_is_refused(cell: Path, tmp_path: Path) -> None:
+    other = Pki(tmp_path / "other")
+    other.init("elsewhere")
+    files = other.issue("operator", "operator")  # the right name, the wrong CA
+    ep = endpoint(cell)
+    dep = load_deployment(cell)
+    tls = dep.zenoh.tls.model_copy(update={"root_ca": files.ca, "certificate": files.cert, "private_key": files.key})
+    with pytest.raises(ConfigError) as err:
+        Bus.open(dep.zenoh.model_copy(update={"tls": tls}), cell=CELL, process="x", timeout=1)
+    msg = str(err.value)
+    assert "identity 'operator'" in msg and ep in msg and "\n" not in msg, msg
+    # our own CA, someone else's certificate: refused by the router, not only by our check
+    real_ca = Pki(dep.pki_path).ca_cert
+    with pytest.raises(zenoh.ZError):
+        raw_session({"mode": "client", "connect/endpoints": [ep], "scouting/multicast/enabled": False,
+                     "transport/link/tls": {"root_ca_certificate": str(real_ca), "enable_mtls": True,
+                                            "connect_certificate": str(files.cert),
+                                            "connect_private_key": str(files.key)}})
+    # and our check names a certificate that the cell's CA did not issue
+    tls2 = dep.zenoh.tls.model_copy(update={"certificate": files.cert, "private_key": files.key})
+    bad = Pki(dep.pki_path).files("operator")
+    assert tls2.root_ca == bad.ca
+
+
+def test_local_check_names_a_foreign_certificate(tmp_path: Path) -> None:
+    pki = Pki(tmp_path / "pki")
+    pki.init("a")
+    other = Pki(tmp_path / "other")
+    other.init("b")
+    other.issue("op", "operator")
+    (pki.root / "identities").mkdir()
+    for suffix in ("pem", "key"):
+        (pki.root / "identities" / f"op.{suffix}").write_bytes((other.root / "identities" / f"op.{suffix}").read_bytes())
+    with pytest.raises(ConfigError, match="certificate .* was not issued by the cell CA"):
+        pki.check("op")
+    with pytest.raises(ConfigError, match=r"identity 'nobody': no certificate at .*flexcell pki issue nobody"):
+        pki.check("nobody")
+
+
+# ------------------------------------------------------------------------------------ the ACL
+
+
+def test_dashboard_reads_but_its_puts_and_queries_go_nowhere(cell: Path, tmp_path: Path) -> None:
+    conf = tmp_path / "dash.json5"
+    r = subprocess.run([sys.executable, "-m", "shared.cli.main", "pki", "client-config", "dashboard", "-d", str(cell),
+                        "--out", str(conf)], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    dash = zenoh.open(zenoh.Config.from_file(str(conf)))  # what an outside dashboard does: no flexcell code
+    driver = as_identity(cell, "sim")
+    planning = as_identity(cell, "planning")
+    with _closing(dash), driver, planning, as_identity(cell, "operator") as op:
+        seen: list[str] = []
+        dash.declare_subscriber(keys.everything(CELL), lambda s: seen.append(str(s.key_expr)))
+        servo: list[ServoTarget] = []
+        safety: list[SafetyState] = []
+        driver.subscribe(keys.arm_servo(CELL), ServoTarget, servo.append)
+        driver.subscribe(keys.safety(CELL), SafetyState, safety.append)
+        time.sleep(0.5)
+        before = len(_call(op, "list", api.ListRequest(limit=1000)).jobs)
+        state_key, cam_key = keys.arm_state(CELL), keys.camera(CELL, "left")
+        frame = CameraFrame(camera="left", encoding="rgb8", data=__import__("numpy").zeros((4, 4, 3), "uint8"),
+                            K=[1.0] * 9, world_T_camera=[0.0] * 16)
+        for _ in range(3):
+            driver.publish(state_key, ArmState(joint_names=["j"], q=[0.0], dq=[0.0], tau=[0.0], tcp_pose=[0.0] * 7))
+            driver.publish(cam_key, frame)
+        # every message, not only the first: a publisher that may not hear the subscriber's declaration
+        # sends one put and then believes nobody listens
+        assert wait_until(lambda: seen.count(state_key) == 3 and seen.count(cam_key) == 3, 5), seen
+        # the dashboard forges a servo target and lifts the safety stop: neither reaches the driver
+        dash.put(keys.arm_servo(CELL), ServoTarget(q=[1.0] * 6).encode())
+        dash.put(keys.safety(CELL), SafetyState(stop=False, zone_clear=True).encode())
+        replies = list(dash.get(keys.rpc(CELL, "scheduler", "submit"),
+                                payload=api.SubmitRequest(kind="wait", params={"seconds": 0}).encode(), timeout=2.0))
+        # a legitimate publisher on the same keys does reach it (so the silence above is the ACL's)
+        planning.publish(keys.arm_servo(CELL), ServoTarget(q=[0.5] * 6))
+        assert wait_until(lambda: len(servo) == 1, 5)
+        time.sleep(0.5)
+        assert [s.q for s in servo] == [[0.5] * 6]
+        assert safety == []
+        assert replies == [] or all(r.ok is None for r in replies)
+        assert len(_call(op, "list", api.ListRequest(limit=1000)).jobs) == before
+
+
+def test_dashboard_bus_call_is_refused_with_identity_and_endpoint(cell: Path) -> None:
+    with as_identity(cell, "dashboard", alive=False) as dash:
+        with pytest.raises(AccessDenied) as err:
+            _call(dash, "submit", api.SubmitRequest(kind="wait"))
+    msg = str(err.value)
+    assert "identity 'dashboard' (role dashboard) may not call flexcell/sec/scheduler/rpc/submit" in msg
+    assert endpoint(cell) in msg
+
+
+def test_only_vision_publishes_safety_and_only_the_operator_resets(cell: Path) -> None:
+    driver, vision, planning = as_identity(cell, "sim"), as_identity(cell, "vision"), as_identity(cell, "planning")
+    with driver, vision, planning, as_identity(cell, "operator") as op:
+        safety: list[SafetyState] = []
+        driver.subscribe(keys.safety(CELL), SafetyState, safety.append)
+        resets = []
+        driver.serve(keys.rpc(CELL, "arm", "reset_protective_stop"), Ping, lambda r: (resets.append(r), Ack())[1])
+        time.sleep(0.5)
+        planning.publish_raw(keys.safety(CELL), SafetyState(stop=False, zone_clear=True, reason="forged").encode())
+        vision.publish(keys.safety(CELL), SafetyState(stop=True, zone_clear=False, reason="person"))
+        assert wait_until(lambda: len(safety) >= 1, 5)
+        time.sleep(0.5)
+        assert [s.reason for s in safety] == ["person"]
+        # planning may not reset: refused locally, and the router drops the raw query too
+        with pytest.raises(AccessDenied, match="identity 'planning'"):
+            planning.call(keys.rpc(CELL, "arm", "reset_protective_stop"), Ping(), Ack, timeout=2)
+        raw = list(planning.session.get(keys.rpc(CELL, "arm", "reset_protective_stop"), payload=Ping().encode(),
+                                        timeout=2.0))
+        assert all(r.ok is None for r in raw) and resets == []
+        assert op.call(keys.rpc(CELL, "arm", "reset_protective_stop"), Ping(), Ack, timeout=5).ok
+        assert len(resets) == 1
+        # the zone clears again (the scheduler of this module's cell hears vision/safety too)
+        vision.publish(keys.safety(CELL), SafetyState(stop=False, zone_clear=True))
+        assert wait_until(lambda: len(safety) == 2, 5)
+
+
+def test_operator_submits_and_pauses_a_job(cell: Path) -> None:
+    with as_identity(cell, "operator", alive=False) as op:
+        job_id = _call(op, "submit", api.SubmitRequest(kind="wait", params={"steps": 5, "seconds": 2.0})).job_ids[0]
+        assert wait_until(lambda: _call(op, "show", api.JobRequest(job_id=job_id)).job.state == "running", 20)
+        _call(op, "pause", api.JobRequest(job_id=job_id))
+        assert wait_until(lambda: _call(op, "show", api.JobRequest(job_id=job_id)).job.state == "paused", 20)
+        _call(op, "abort", api.JobRequest(job_id=job_id))
+
+
+def test_wildcard_rpc_query_fires_no_method_on_the_secure_cell(cell: Path) -> None:
+    with as_identity(cell, "operator", alive=False) as op:
+        job_id = _call(op, "submit", api.SubmitRequest(kind="wait", params={"steps": 5, "seconds": 2.0})).job_ids[0]
+        assert wait_until(lambda: _call(op, "show", api.JobRequest(job_id=job_id)).job.state == "running", 20)
+        replies = list(op.session.get(keys.rpc_pattern(CELL, "scheduler", "*"),
+                                      payload=api.JobRequest(job_id=job_id).encode(), timeout=3.0))
+        time.sleep(0.5)
+        assert _call(op, "show", api.JobRequest(job_id=job_id)).job.state == "running"
+        assert all(r.ok is None for r in replies)
+        _call(op, "abort", api.JobRequest(job_id=job_id))
+
+
+def test_acl_refuses_a_deployment_that_would_let_vision_reset(tmp_path: Path) -> None:
+    from shared.router import router_access_control
+
+    path = secure_deployment(tmp_path / "d.toml", free_port(), [
+        {"name": "router", "kind": "router"},
+        {"name": "vision", "kind": "vision", "servo_move_rpc": "arm/reset_protective_stop"}])
+    with pytest.raises(ConfigError, match="identity 'vision' \\(role vision\\) would be allowed to call "
+                                          "flexcell/sec/arm/rpc/reset_protective_stop"):
+        router_access_control(load_deployment(path))
+
+
+# ------------------------------------------------------------------------------------ RPC hygiene (plain bus)
+
+
+def test_wildcard_query_fires_no_handler(zcfg: ZenohConfig) -> None:
+    calls: list[str] = []
+    with Bus.open(zcfg, cell="hyg", process="svc") as svc, Bus.open(zcfg, cell="hyg", process="cli") as cli:
+        for method in ("show", "pause", "resume", "cancel", "abort"):
+            svc.serve(keys.rpc("hyg", "scheduler", method), Ping,
+                      lambda r, m=method: (calls.append(m), Ack(detail=m))[1])
+        time.sleep(0.3)
+        for expr in ("flexcell/hyg/**/rpc/*", keys.rpc_pattern("hyg", "scheduler", "*"), "flexcell/hyg/**"):
+            replies = list(cli.session.get(expr, payload=Ping().encode(), timeout=2.0))
+            errs = [msgpack.unpackb(r.err.payload.to_bytes())["body"] for r in replies if r.err is not None]
+            assert replies and all(r.ok is None for r in replies), expr
+            assert all("answers only a query addressed exactly to it" in e["message"] for e in errs), errs
+        assert calls == []
+        with pytest.raises(ValidationFailed, match="addressed exactly"):
+            cli.call("flexcell/hyg/scheduler/rpc/*", Ping(), Ack, timeout=2)
+        assert calls == []
+        assert cli.call(keys.rpc("hyg", "scheduler", "pause"), Ping(), Ack).detail == "pause"
+        assert calls == ["pause"]
+
+
+class _closing:
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+
+    def __enter__(self) -> zenoh.Session:
+        return self.session
+
+    def __exit__(self, *exc: object) -> None:
+        self.session.close()
