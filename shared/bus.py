@@ -109,7 +109,7 @@ def diagnose_open(cfg: ZenohConfig, endpoints: list[str], exc: Exception) -> str
     import ssl
 
     tls = cfg.tls
-    who = f"identity {tls.identity!r}" if tls else "a session without a TLS identity"
+    who = f"identity {tls.identity!r}" if tls else "a zenoh client session (no TLS identity)"
     for ep in endpoints:
         hp = _endpoint_host_port(ep)
         if hp is None:
@@ -117,7 +117,8 @@ def diagnose_open(cfg: ZenohConfig, endpoints: list[str], exc: Exception) -> str
         try:
             sock = socket.create_connection(hp, timeout=1.0)
         except OSError as err:
-            return f"{who}: nothing accepts connections at {ep} ({err.strerror or err}); is the cell's router running there?"
+            return (f"{who}: nothing accepts connections at {ep} ({err.strerror or err}). Is `flexcell router` "
+                    "(or `flexcell up`) running there?")
         with sock:
             if not ep.startswith("tls/"):
                 continue

@@ -6,6 +6,7 @@ default ``jobs.db``), ``poll_s`` (worker poll period, default 0.2).
 
 from __future__ import annotations
 
+import threading
 import time
 
 from services.scheduler import api
@@ -41,8 +42,22 @@ def serve(bus, sched: Scheduler) -> None:
             out[kind] = {"description": cls.description, "params": cls.Params.model_json_schema()}
         return api.KindsReply(kinds=out)
 
-    handlers = {"kinds": kinds, "submit": submit, "list": list_, "show": one(sched.queue.get), "cancel": one(sched.cancel),
-                "pause": one(sched.pause), "resume": one(sched.resume), "abort": one(sched.abort)}
+    # mutating RPCs on one job run one at a time (the bus serves RPCs on a thread pool): a pause racing an
+    # abort left a job "running" once; different jobs still proceed in parallel
+    job_locks: dict[int, threading.Lock] = {}
+    guard = threading.Lock()
+
+    def serial(fn):
+        def run_one(job_id: int):
+            with guard:
+                lock = job_locks.setdefault(job_id, threading.Lock())
+            with lock:
+                return fn(job_id)
+        return run_one
+
+    handlers = {"kinds": kinds, "submit": submit, "list": list_, "show": one(sched.queue.get),
+                "cancel": one(serial(sched.cancel)), "pause": one(serial(sched.pause)),
+                "resume": one(serial(sched.resume)), "abort": one(serial(sched.abort))}
     bus.serve_methods("scheduler", api.RPC_METHODS, handlers)
     bus.subscribe(keys.safety(cell), SafetyState, sched.on_safety)
 

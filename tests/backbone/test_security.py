@@ -292,3 +292,138 @@ class _closing:
 
     def __exit__(self, *exc: object) -> None:
         self.session.close()
+
+
+def test_mutating_scheduler_rpcs_on_one_job_are_serialised(zcfg: ZenohConfig) -> None:
+    """Four mutating calls on one job at once (the bus has a pool of 4 RPC workers): never two inside."""
+    from services.scheduler.main import serve
+    from services.scheduler.queue import JobRecord
+
+    inside, peak, order = [0], [0], []
+    lock = threading.Lock()
+
+    class FakeSched:
+        class queue:  # noqa: N801 - what serve() reads
+            @staticmethod
+            def get(job_id: int) -> JobRecord:
+                return record(job_id)
+
+        def on_safety(self, _m: SafetyState) -> None: ...
+
+        def _mutate(self, name: str, job_id: int) -> JobRecord:
+            with lock:
+                inside[0] += 1
+                peak[0] = max(peak[0], inside[0])
+            time.sleep(0.2)  # long enough for the others to arrive while this one runs
+            with lock:
+                inside[0] -= 1
+                order.append(name)
+            return record(job_id)
+
+        cancel = lambda self, j: self._mutate("cancel", j)  # noqa: E731
+        pause = lambda self, j: self._mutate("pause", j)  # noqa: E731
+        resume = lambda self, j: self._mutate("resume", j)  # noqa: E731
+        abort = lambda self, j: self._mutate("abort", j)  # noqa: E731
+
+    def record(job_id: int) -> JobRecord:
+        return JobRecord(id=job_id, kind="wait", params={}, state="running", step_index=0, n_steps=1, batch=None,
+                         created_ns=0, started_ns=None, finished_ns=None, updated_ns=0, message="", error=None,
+                         result={})
+
+    with Bus.open(zcfg, cell="ser", process="scheduler") as svc, Bus.open(zcfg, cell="ser", process="cli") as cli:
+        serve(svc, FakeSched())
+        time.sleep(0.3)
+        threads = [threading.Thread(target=lambda m=m: cli.session.get(keys.rpc("ser", "scheduler", m),
+                                                                       payload=api.JobRequest(job_id=7).encode(),
+                                                                       timeout=5).recv())
+                   for m in ("pause", "abort", "resume", "cancel")]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(10)
+        assert wait_until(lambda: len(order) == 4, 5), order
+    assert peak[0] == 1, f"{peak[0]} mutating calls ran at once on job 7"
+
+
+# ------------------------------------------------------------------------------------ the CLI
+
+
+def _cli(*args: str, env: dict | None = None, timeout: float = 90) -> subprocess.CompletedProcess[str]:
+    import os
+
+    return subprocess.run([sys.executable, "-m", "shared.cli.main", *args], cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout, env={**os.environ, "COLUMNS": "400", **(env or {})})
+
+
+def test_pki_commands_make_a_ca_issue_and_write_a_loadable_client_config(tmp_path: Path) -> None:
+    d = tmp_path / "pki"
+    r = _cli("pki", "issue", "kiosk", "--role", "dashboard", "--dir", str(d))
+    assert r.returncode == 2 and "no cell CA in" in r.stderr and "flexcell pki init" in r.stderr, r.stderr
+    assert _cli("pki", "init", "--dir", str(d), "--cell", "t").returncode == 0
+    r = _cli("pki", "issue", "kiosk", "--role", "dashbord", "--dir", str(d))
+    assert r.returncode == 2 and "unknown role 'dashbord'" in r.stderr
+    r = _cli("pki", "issue", "kiosk", "--role", "dashboard", "--dir", str(d))
+    assert r.returncode == 0, r.stderr
+    assert Pki(d).identities() == {"kiosk": "dashboard"}
+    assert oct((d / "identities" / "kiosk.key").stat().st_mode & 0o777) == "0o600"
+    r = _cli("pki", "client-config", "kiosk", "--dir", str(d), "--out", str(tmp_path / "k.json5"))
+    assert r.returncode == 2 and "expected --connect tls/HOST:PORT" in r.stderr
+    r = _cli("pki", "client-config", "kiosk", "--dir", str(d), "--connect", "tls/127.0.0.1:7448",
+             "--out", str(tmp_path / "k.json5"))
+    assert r.returncode == 0, r.stderr
+    zenoh.Config.from_file(str(tmp_path / "k.json5"))  # a plain zenoh configuration
+    r = _cli("pki", "init", "-d", str(tmp_path / "nope.toml"))
+    assert r.returncode == 2 and "does not exist" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_client_commands_connect_as_the_operator_or_the_named_identity(cell: Path) -> None:
+    r = _cli("status", "-d", str(cell), "--json", "--wait", "1.0")
+    assert r.returncode == 0, r.stderr
+    alive = {x["process"] for x in json.loads(r.stdout) if x["alive"]}
+    assert {"router", "scheduler"} <= alive
+    r = _cli("job", "list", "-d", str(cell), "--identity", "dashboard")
+    assert r.returncode != 0
+    assert "identity 'dashboard' (role dashboard) may not call flexcell/sec/scheduler/rpc/list" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
+    r = _cli("status", "-d", str(cell), "--identity", "mallory")
+    assert r.returncode == 2 and "unknown identity 'mallory'" in r.stderr, r.stderr
+    r = _cli("pki", "acl", "-d", str(cell), "--json")
+    acl = json.loads(r.stdout)
+    assert acl["default_permission"] == "deny" and {"cn:dashboard", "cn:operator", "cn:sim"} <= {
+        s["id"] for s in acl["subjects"]}
+
+
+def test_up_makes_the_pki_on_first_start_and_every_process_is_its_own_identity(tmp_path: Path) -> None:
+    import signal
+
+    from shared.messages import ProcessStatus
+
+    port = free_port()
+    path = secure_deployment(tmp_path / "up.toml", port, [
+        {"name": "router", "kind": "router"},
+        {"name": "hb1", "kind": "heartbeat", "period_s": 0.2},
+    ], cell="upsec")
+    assert not (tmp_path / "data" / "pki").exists()
+    up = subprocess.Popen([sys.executable, "-m", "shared.cli.main", "up", str(path), "--grace", "3"], cwd=REPO,
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        assert wait_until(lambda: (tmp_path / "data" / "pki" / "identities" / "operator.pem").exists(), 30)
+        dep = load_deployment(path)  # connects as the deployment's operator
+        with Bus.open(dep.zenoh, cell="upsec", process="probe", alive=False, timeout=30) as bus:
+            status: dict[str, ProcessStatus] = {}
+            bus.subscribe(keys.process_status_all("upsec"), ProcessStatus, lambda m: status.__setitem__(m.process, m))
+            assert bus.wait_for(["router", "hb1"], timeout=30) == []
+            pings: list[Ping] = []
+            bus.subscribe(keys.topic("upsec", "hb1", "ping"), Ping, pings.append)
+            assert wait_until(lambda: len(pings) >= 3, 10)  # the heartbeat's own identity may publish its pings
+            assert wait_until(lambda: "hb1" in status and status["hb1"].state == "running", 10)  # the launcher's
+        assert Pki(dep.pki_path).identities() == {
+            "router": "router", "hb1": "heartbeat", "launcher-test": "launcher", "dashboard": "dashboard",
+            "operator": "operator"}
+        up.send_signal(signal.SIGINT)
+        up.wait(20)
+        out = up.stdout.read().decode()  # type: ignore[union-attr]
+        assert "issued ca, router, hb1, launcher-test, dashboard, operator" in out, out
+        assert "mutual TLS as 'router'; access control: 4 identities, default deny" in out, out
+    finally:
+        stop_process(up)
