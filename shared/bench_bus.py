@@ -12,6 +12,9 @@ and for raw zenoh-python publishing the same encoded bytes (the anchor).
 - one_way_p99_us: ArmState at 500 Hz, the peer records receive time - stamp (one clock: same host).
 - throughput_msgs_s: small messages (a 6-joint state) published back to back, counted by the peer.
 - camera_frames_dropped: three 640x480 RGB streams at 30 fps, frames sent - frames received.
+- tls_rtt_median_us / tls_throughput_msgs_s: the same flexcell round trip and stream through a second router
+  that speaks mutual TLS (a cell PKI made for the run, one certificate per side), against flexcell over
+  plain tcp in the same run, alternating ping by ping (goal: TLS costs at most 1.3x latency).
 """
 
 from __future__ import annotations
@@ -19,8 +22,12 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import tempfile
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -48,7 +55,13 @@ def _raw_state(template: dict) -> bytes:
 # ------------------------------------------------------------------------------------------ peer side
 
 
-def peer_main(endpoint: str, impl: str, test: str, arg: float) -> None:
+def _cfg(endpoint: str, tls: dict | None):  # noqa: ANN202
+    from shared.settings import TlsFiles, ZenohConfig
+
+    return ZenohConfig(connect=[endpoint], tls=TlsFiles(**tls) if tls else None)
+
+
+def peer_main(endpoint: str, impl: str, test: str, arg: float, tls: dict | None = None) -> None:
     """Run in the peer process; prints one JSON line of results when done."""
     import zenoh
 
@@ -65,7 +78,7 @@ def peer_main(endpoint: str, impl: str, test: str, arg: float) -> None:
     if impl == "flexcell":
         from shared.bus import Bus
 
-        bus = Bus.open(ZenohConfig(connect=[endpoint]), cell=CELL, process=f"peer-{test}", alive=False)
+        bus = Bus.open(_cfg(endpoint, tls), cell=CELL, process=f"peer-{test}", alive=False)
         if test == "rtt":
             bus.subscribe(ping, ArmState, lambda m: bus.publish(pong, m))
         elif test == "oneway":
@@ -123,9 +136,10 @@ def peer_main(endpoint: str, impl: str, test: str, arg: float) -> None:
 
 
 class _Peer:
-    def __init__(self, endpoint: str, impl: str, test: str) -> None:
+    def __init__(self, endpoint: str, impl: str, test: str, tls: dict | None = None) -> None:
         self.p = subprocess.Popen(
-            [sys.executable, "-c", f"from shared.bench_bus import peer_main; peer_main({endpoint!r}, {impl!r}, {test!r}, 0)"],
+            [sys.executable, "-c",
+             f"from shared.bench_bus import peer_main; peer_main({endpoint!r}, {impl!r}, {test!r}, 0, {tls!r})"],
             cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, start_new_session=True)
         assert self.p.stdout is not None
         line = self.p.stdout.readline()
@@ -145,16 +159,14 @@ class _Peer:
 class _Side:
     """Publisher + subscriber for one implementation in this process."""
 
-    def __init__(self, endpoint: str, impl: str) -> None:
+    def __init__(self, endpoint: str, impl: str, tls: dict | None = None) -> None:
         import zenoh
-
-        from shared.settings import ZenohConfig
 
         self.impl = impl
         if impl == "flexcell":
             from shared.bus import Bus
 
-            self.bus = Bus.open(ZenohConfig(connect=[endpoint]), cell=CELL, process=f"bench-{impl}", alive=False)
+            self.bus = Bus.open(_cfg(endpoint, tls), cell=CELL, process=f"bench-{impl}", alive=False)
             self.session = None
         else:
             conf = zenoh.Config()
@@ -212,6 +224,75 @@ def _rtt_pair(endpoint: str, n: int) -> tuple[list[float], list[float]]:
     for peer in peers:
         peer.finish()
     return out
+
+
+def _rtt_tls(plain: str, secure: str, tls: tuple[dict, dict], n: int) -> tuple[list[float], list[float]]:
+    """flexcell round trips over plain tcp and over mutual TLS, alternating ping by ping."""
+    from shared.messages import keys
+
+    eps, ids = (plain, secure), (None, tls)
+    peers = [_Peer(ep, "flexcell", "rtt", ident[1] if ident else None) for ep, ident in zip(eps, ids)]
+    sides = [_Side(ep, "flexcell", ident[0] if ident else None) for ep, ident in zip(eps, ids)]
+    events = [threading.Event(), threading.Event()]
+    pong = keys.topic(CELL, "bench", "flexcell/pong")
+    for side, ev in zip(sides, events):
+        side.subscribe(pong, lambda _m, ev=ev: ev.set())
+    msg = _state()
+    ping = keys.topic(CELL, "bench", "flexcell/ping")
+    out: tuple[list[float], list[float]] = ([], [])
+    for i in range(n + 50):
+        for j in (0, 1) if i % 2 == 0 else (1, 0):
+            events[j].clear()
+            t0 = time.perf_counter()
+            sides[j].publish(ping, msg)
+            if events[j].wait(2.0) and i >= 50:
+                out[j].append((time.perf_counter() - t0) * 1e6)
+    for side in sides:
+        side.close()
+    for peer in peers:
+        peer.finish()
+    return out
+
+
+def _throughput_tls(endpoint: str, tls: tuple[dict, dict] | None, n: int) -> float:
+    from shared.messages import keys
+
+    peer = _Peer(endpoint, "flexcell", "throughput", tls[1] if tls else None)
+    side = _Side(endpoint, "flexcell", tls[0] if tls else None)
+    ping = keys.topic(CELL, "bench", "flexcell/ping")
+    msg = _state()
+    for _ in range(n):
+        side.publish(ping, msg)
+    side.close()
+    return float(peer.finish()["rate"])
+
+
+@contextmanager
+def _tls_router(tmp: Path) -> Iterator[tuple[str, tuple[dict, dict]]]:
+    """A router process speaking mutual TLS (no ACL: this measures the link), and two client identities."""
+    from shared.launcher import ensure_pki
+    from shared.settings import load_deployment
+    from shared.testing_bus import start_process, write_deployment
+
+    port = free_port()
+    path = write_deployment(tmp / "bench-tls.toml", port, [{"name": "router", "kind": "router"}], cell=CELL,
+                            data_dir=tmp / "data")
+    path.write_text(path.read_text().replace("tcp/", "tls/") + "[security]\ntls = true\nacl = false\n"
+                    '[[security.clients]]\nname = "bench-a"\nrole = "dashboard"\n'
+                    '[[security.clients]]\nname = "bench-b"\nrole = "dashboard"\n')
+    dep = load_deployment(path)
+    ensure_pki(dep)
+    ids = tuple(load_deployment(path).use_identity(n).zenoh.tls.model_dump(mode="json")  # type: ignore[union-attr]
+                for n in ("bench-a", "bench-b"))
+    p = start_process(path, "router")
+    try:
+        from shared.bus import Bus
+
+        with Bus.open(_cfg(dep.zenoh.connect[0], ids[0]), cell=CELL, process="probe", alive=False, timeout=20):
+            pass  # the router admits TLS sessions
+        yield dep.zenoh.connect[0], ids  # type: ignore[misc]
+    finally:
+        stop_process(p)
 
 
 def _oneway(endpoint: str, impl: str, seconds: float, rate: float = 500.0) -> list[float]:
@@ -295,7 +376,15 @@ def run(quick: bool = False) -> dict[str, Figure]:
             tp_f.append(_throughput(ep, "flexcell", n_tp // 3))
             tp_r.append(_throughput(ep, "raw", n_tp // 3))
         sent, got = _camera(ep, t_cam)
+        with tempfile.TemporaryDirectory(prefix="flexcell-bench-tls-") as tmp, _tls_router(Path(tmp)) as (tep, ids):
+            rtt_plain, rtt_tls = _rtt_tls(ep, tep, ids, n_rtt)
+            tp_plain: list[float] = []
+            tp_tls: list[float] = []
+            for _ in range(3):
+                tp_plain.append(_throughput_tls(ep, None, n_tp // 3))
+                tp_tls.append(_throughput_tls(tep, ids, n_tp // 3))
     anchor = "raw zenoh-python (same bytes)"
+    plain = "flexcell over plain tcp (same run)"
     return {
         "rtt_median_us": Figure(float(np.median(rtt_f)), "us", anchor, float(np.median(rtt_r)), "ratio <= 1.5"),
         "rtt_p99_us": Figure(percentile(rtt_f, 99), "us", anchor, percentile(rtt_r, 99), "ratio <= 1.5"),
@@ -305,5 +394,11 @@ def run(quick: bool = False) -> dict[str, Figure]:
                                     notes={"rounds_flexcell": tp_f, "rounds_raw": tp_r}),
         "camera_frames_dropped": Figure(float(sent - got), "frames", goal="0 of 3 x 640x480 RGB @ 30 fps",
                                         notes={"sent": sent, "received": got, "seconds": t_cam}),
+        "tls_rtt_median_us": Figure(float(np.median(rtt_tls)), "us", plain, float(np.median(rtt_plain)), "ratio <= 1.3",
+                                    notes={"tls_p99_us": percentile(rtt_tls, 99),
+                                           "plain_p99_us": percentile(rtt_plain, 99),
+                                           "link": "mutual TLS (ECDSA P-256, rustls), no ACL"}),
+        "tls_throughput_msgs_s": Figure(float(np.median(tp_tls)), "msg/s", plain, float(np.median(tp_plain)),
+                                        "ratio >= 0.7", notes={"rounds_tls": tp_tls, "rounds_plain": tp_plain}),
     }
 

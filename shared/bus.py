@@ -118,7 +118,7 @@ def diagnose_open(cfg: ZenohConfig, endpoints: list[str], exc: Exception) -> str
             sock = socket.create_connection(hp, timeout=1.0)
         except OSError as err:
             return (f"{who}: nothing accepts connections at {ep} ({err.strerror or err}). Is `flexcell router` "
-                    "(or `flexcell up`) running there?")
+                    "running there (or `flexcell up`)?")
         with sock:
             if not ep.startswith("tls/"):
                 continue
