@@ -62,9 +62,10 @@ class RoleContext:
 
 # ------------------------------------------------------------------------------------ the roles
 
-# streams a device may publish under its own name (``keys.topic(cell, <device>, <stream>)``): whatever
-# its kind, a device never publishes ``servo`` (that is the arm's command stream, which it consumes)
-_DEVICE_STREAMS = ("state", "wrench", "reading", "rgb", "depth")
+# streams a device may publish under its own name (``keys.topic(cell, <device>, <stream>)``): never
+# ``servo``, the arm's command stream, which it consumes. Cameras publish under ``camera_<camera name>``
+# (the backend's name, not necessarily the device's), so the driver role gets the camera pattern.
+_DEVICE_STREAMS = ("state", "wrench", "reading")
 
 
 def _reset_calls(cell: str) -> list[str]:
@@ -78,11 +79,14 @@ def _own(ctx: RoleContext) -> list[str]:
 
 def _driver(ctx: RoleContext) -> Grants:
     devs = list(ctx.options.get("devices") or ctx.devices)
-    g = Grants(subscribe=[keys.safety(ctx.cell)], liveliness=_own(ctx))
+    g = Grants(subscribe=[keys.safety(ctx.cell)], liveliness=_own(ctx),
+               publish=[keys.topic_pattern(ctx.cell, "camera_$*", "rgb"), keys.topic_pattern(ctx.cell, "camera_$*", "depth")])
     for d in devs:
-        g.publish += [keys.topic(ctx.cell, d, s) for s in _DEVICE_STREAMS]
         g.serve.append(keys.rpc_pattern(ctx.cell, d, "*"))
-        g.subscribe.append(keys.arm_servo(ctx.cell, d))  # only an arm's ever carries traffic; reading is harmless
+        if d.startswith("camera"):
+            continue
+        g.publish += [keys.topic(ctx.cell, d, s) for s in _DEVICE_STREAMS]
+        g.subscribe.append(keys.arm_servo(ctx.cell, d))  # only an arm's carries traffic; reading is harmless
     if any(ctx.devices.get(d, "").startswith("sim://") for d in devs):
         # the MuJoCo world's own RPCs, and its simulated operator (demonstrations, stator swaps)
         g.serve += [keys.rpc_pattern(ctx.cell, "sim", "*"), keys.rpc_pattern(ctx.cell, "operator", "*")]

@@ -137,11 +137,11 @@ def acl(deploy: Path = typer.Option(..., "--deploy", "-d", help="deployment file
     if as_json:
         print(json.dumps(router_access_control(dep), indent=2))
         return
-    t = Table(title=f"access control of cell {dep.cell.name} (default deny)")
-    for col in ("identity", "role", "publish", "subscribe", "serve", "call"):
-        t.add_column(col, overflow="fold")
     prefix = f"flexcell/{dep.cell.name}/"
-    short = lambda ks: "\n".join(k.removeprefix(prefix) for k in ks) or "-"  # noqa: E731
+    console.print(f"[bold]access control of cell {dep.cell.name}[/bold] (keys under {prefix}; anything else: denied)")
     for ident, (role, g) in sorted(identity_table(dep).items()):
-        t.add_row(ident, role, short(g.publish), short(g.subscribe), short(g.serve), short(g.call))
-    console.print(t)
+        console.print(f"[cyan]{ident}[/cyan] (role {role})", highlight=False)
+        for what in ("publish", "subscribe", "serve", "call"):
+            ks = [k.removeprefix(prefix) for k in getattr(g, what)]
+            if ks:
+                console.print(f"    {what:9} {', '.join(ks)}", highlight=False, soft_wrap=True)
