@@ -99,6 +99,15 @@ class ClientIdentity(BaseModel):
             raise ValueError(f"expected letters, digits, '_' or '-', got {v!r}")
         return v
 
+    @field_validator("role")
+    @classmethod
+    def _role(cls, v: str) -> str:
+        from shared.acl import ROLES
+
+        if v not in ROLES:
+            raise ValueError(f"expected one of the roles {sorted(ROLES)}, got {v!r}")
+        return v
+
 
 class SecurityConfig(BaseModel):
     """Mutual TLS and access control (see README "A secure bus")."""

@@ -427,3 +427,16 @@ def test_up_makes_the_pki_on_first_start_and_every_process_is_its_own_identity(t
         assert "mutual TLS as 'router'; access control: 4 identities, default deny" in out, out
     finally:
         stop_process(up)
+
+
+def test_bad_security_settings_are_one_clear_line(tmp_path: Path) -> None:
+    port = free_port()
+    path = secure_deployment(tmp_path / "a.toml", port, [{"name": "router", "kind": "router"}])
+    path.write_text(path.read_text().replace(f'connect = ["tls/127.0.0.1:{port}"]', f'connect = ["tcp/127.0.0.1:{port}"]'))
+    r = _cli("status", "-d", str(path))
+    assert r.returncode == 2 and "security.tls is on, so zenoh.connect must name tls/ endpoints" in r.stderr, r.stderr
+    path = secure_deployment(tmp_path / "b.toml", port, [{"name": "router", "kind": "router"}],
+                             extra='[[security.clients]]\nname = "kiosk"\nrole = "dashbord"\n')
+    r = _cli("status", "-d", str(path))
+    assert r.returncode == 2 and "expected one of the roles" in r.stderr and "'dashbord'" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
