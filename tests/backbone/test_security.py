@@ -440,3 +440,25 @@ def test_bad_security_settings_are_one_clear_line(tmp_path: Path) -> None:
     r = _cli("status", "-d", str(path))
     assert r.returncode == 2 and "expected one of the roles" in r.stderr and "'dashbord'" in r.stderr, r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_a_router_of_another_cell_is_named_as_such(tmp_path: Path) -> None:
+    from shared.bus import zenoh_config
+    from shared.settings import TlsFiles
+
+    ours, theirs = Pki(tmp_path / "ours"), Pki(tmp_path / "theirs")
+    ours.init("a")
+    theirs.init("b")
+    me = ours.issue("operator", "operator")
+    rf = theirs.issue("router", "router", hosts=["127.0.0.1"])
+    ep = f"tls/127.0.0.1:{free_port()}"
+    rtls = TlsFiles(identity="router", root_ca=rf.ca, certificate=rf.cert, private_key=rf.key)
+    router = zenoh.open(zenoh_config(ZenohConfig(connect=[], tls=rtls), mode="router", listen=[ep]))
+    try:
+        tls = TlsFiles(identity="operator", role="operator", root_ca=me.ca, certificate=me.cert, private_key=me.key)
+        with pytest.raises(ConfigError) as err:
+            Bus.open(ZenohConfig(connect=[ep], tls=tls), cell=CELL, process="x", timeout=1)
+        msg = str(err.value)
+        assert f"identity 'operator': the router at {ep} presented a certificate this cell's CA" in msg, msg
+    finally:
+        router.close()
