@@ -65,7 +65,9 @@ class RoleContext:
 # streams a device may publish under its own name (``keys.topic(cell, <device>, <stream>)``): never
 # ``servo``, the arm's command stream, which it consumes. Cameras publish under ``camera_<camera name>``
 # (the backend's name, not necessarily the device's), so the driver role gets the camera pattern.
-_DEVICE_STREAMS = ("state", "wrench", "reading")
+_DEVICE_STREAMS = ("state", "wrench", "reading", "trajectory/feedback", "trajectory/result")
+# the arm driver's trajectory goals, which planning's execute forwards (its controller runs in the driver)
+_GOAL_CALLS = ("follow_trajectory", "trajectory_result", "pause_trajectory", "resume_trajectory", "cancel_trajectory")
 
 
 def _reset_calls(cell: str) -> list[str]:
@@ -100,12 +102,15 @@ def _learning(ctx: RoleContext) -> Grants:
 
 def _planning(ctx: RoleContext) -> Grants:
     return Grants(serve=[keys.rpc_pattern(ctx.cell, "planning", "*")],
-                  publish=[keys.arm_servo(ctx.cell), keys.topic(ctx.cell, "planning", "progress")],
+                  publish=[keys.topic(ctx.cell, "planning", "progress")],
+                  call=[keys.rpc(ctx.cell, "arm", m) for m in _GOAL_CALLS],
                   subscribe=[keys.arm_state(ctx.cell), keys.safety(ctx.cell)], liveliness=_own(ctx))
 
 
 def _vision(ctx: RoleContext) -> Grants:
-    g = Grants(serve=[keys.rpc_pattern(ctx.cell, "vision", "*")], publish=[keys.safety(ctx.cell)],
+    # vision may stream servo targets (position-based visual servoing with the arm's lease); the driver
+    # still refuses every target that does not carry the lease's token
+    g = Grants(serve=[keys.rpc_pattern(ctx.cell, "vision", "*")], publish=[keys.safety(ctx.cell), keys.arm_servo(ctx.cell)],
                subscribe=[keys.topic_pattern(ctx.cell, "camera_$*", "rgb"), keys.topic_pattern(ctx.cell, "camera_$*", "depth"),
                           keys.arm_state(ctx.cell)], liveliness=_own(ctx))
     move = str(ctx.options.get("servo_move_rpc", "planning/move_camera"))
@@ -121,10 +126,10 @@ def _quality(ctx: RoleContext) -> Grants:
 
 
 def _scheduler(ctx: RoleContext) -> Grants:
-    # job steps call any service or device by name (ctx.call(service, method)), stream servo targets
-    # for scripted motions and record device streams; a resume resets the latched stops for the operator
+    # job steps call any service or device by name (ctx.call(service, method)), send trajectory goals for
+    # scripted motions and windings and record device streams; a resume resets the latched stops for the operator
     return Grants(serve=[keys.rpc_pattern(ctx.cell, "scheduler", "*")],
-                  publish=[keys.job_events(ctx.cell), keys.arm_servo(ctx.cell)],
+                  publish=[keys.job_events(ctx.cell)],
                   subscribe=[keys.everything(ctx.cell)], call=[keys.rpc_pattern(ctx.cell, "*", "*")],
                   liveliness=_own(ctx), watch_liveliness=[keys.alive_all(ctx.cell)])
 
@@ -177,10 +182,10 @@ ROLE_HELP: dict[str, str] = {
     "router": "the cell's router (its own session is not filtered)",
     "driver": "publishes device streams, serves <device>/rpc/* (and sim/*, operator/* in simulation), hears arm/servo and vision/safety",
     "learning": "serves learning/rpc/*, publishes learning/models",
-    "planning": "serves planning/rpc/*, streams arm/servo, hears arm/state and vision/safety",
-    "vision": "serves vision/rpc/*, the only publisher of vision/safety, hears camera frames and arm/state",
+    "planning": "serves planning/rpc/*, sends the arm's trajectory goals (arm/rpc/*_trajectory), hears arm/state and vision/safety",
+    "vision": "serves vision/rpc/*, the only publisher of vision/safety, may stream arm/servo (with the arm's lease), hears camera frames and arm/state",
     "quality": "serves quality/rpc/*, publishes quality/verdicts",
-    "scheduler": "serves scheduler/rpc/*, publishes scheduler/jobs and arm/servo, calls any RPC (incl. the resets for `job resume`), reads everything",
+    "scheduler": "serves scheduler/rpc/*, publishes scheduler/jobs, calls any RPC (trajectory goals, the resets for `job resume`), reads everything",
     "operator": "calls scheduler/rpc/*, quality/rpc/*, operator/rpc/* and the resets (*/rpc/reset*, vision/rpc/resume_safety); reads everything",
     "dashboard": "reads flexcell/<cell>/** and liveliness; no put, no query",
     "launcher": "publishes launcher/status/*",

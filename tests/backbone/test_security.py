@@ -159,8 +159,8 @@ def test_dashboard_reads_but_its_puts_and_queries_go_nowhere(cell: Path, tmp_pat
     assert r.returncode == 0, r.stderr
     dash = zenoh.open(zenoh.Config.from_file(str(conf)))  # what an outside dashboard does: no flexcell code
     driver = as_identity(cell, "sim")
-    planning = as_identity(cell, "planning")
-    with _closing(dash), driver, planning, as_identity(cell, "operator") as op:
+    vision = as_identity(cell, "vision")
+    with _closing(dash), driver, vision, as_identity(cell, "operator") as op:
         seen: list[str] = []
         dash.declare_subscriber(keys.everything(CELL), lambda s: seen.append(str(s.key_expr)))
         servo: list[ServoTarget] = []
@@ -184,7 +184,7 @@ def test_dashboard_reads_but_its_puts_and_queries_go_nowhere(cell: Path, tmp_pat
         replies = list(dash.get(keys.rpc(CELL, "scheduler", "submit"),
                                 payload=api.SubmitRequest(kind="wait", params={"seconds": 0}).encode(), timeout=2.0))
         # a legitimate publisher on the same keys does reach it (so the silence above is the ACL's)
-        planning.publish(keys.arm_servo(CELL), ServoTarget(q=[0.5] * 6))
+        vision.publish(keys.arm_servo(CELL), ServoTarget(q=[0.5] * 6))
         assert wait_until(lambda: len(servo) == 1, 5)
         time.sleep(0.5)
         assert [s.q for s in servo] == [[0.5] * 6]
