@@ -110,7 +110,7 @@ class SelectPolesRequest(Message):
     cols: int | None = Field(default=None, ge=1)
     pitch: float | None = Field(default=None, gt=0)
     origin_xy: list[float] | None = Field(default=None, min_length=2, max_length=2)
-    method: Literal["paper", "circling"] = "paper"
+    method: Literal["paper", "circling"] = "circling"  # the robust selection; "paper" keeps Fig. 14 as printed
 
 
 class SelectPolesReply(Message):

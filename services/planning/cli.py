@@ -1,6 +1,6 @@
 """`flexcell poles` (pole selection on tracked trajectories) and `flexcell plan` (kinematics utilities).
 
-    flexcell poles detect TRAJ.csv --grid 5x5 --pitch 0.06 [--origin X,Y] [--method paper|circling]
+    flexcell poles detect TRAJ.csv --grid 5x5 --pitch 0.06 [--origin X,Y] [--method circling|paper]
     flexcell poles demo OUT.csv --path 3 [--seed 0]        # a generated lab-protocol demonstration
     flexcell plan fk 0 -1.57 1.57 -1.57 -1.57 0           # flange pose in the cell's world frame
     flexcell plan ik X Y Z [--rpy R,P,Y] [--tool NAME]     # nearest analytic IK solution
@@ -58,7 +58,8 @@ def detect(
     grid: str = typer.Option("5x5", "--grid", help="ROWSxCOLS of the peg grid"),
     pitch: float = typer.Option(..., "--pitch", help="distance between neighbouring pegs [m]"),
     origin: str = typer.Option("0,0", "--origin", help="X,Y of pole 1 in the trajectory's frame [m]"),
-    method: str = typer.Option("paper", "--method", help="paper (Fig. 14) or circling (robust variant)"),
+    method: str = typer.Option("circling", "--method", help="circling (default: robust to slow passes over a "
+                               "pole, pauses and tracker outliers) or paper (Fig. 14's count threshold as printed)"),
 ) -> None:
     """Print the poles the operator selected, in visiting order, as JSON."""
     from services.planning.poles import Grid, select_poles, select_poles_circling

@@ -97,3 +97,21 @@ def test_plan_fk_ik_roundtrip():
     assert np.allclose(json.loads(r.stdout)["q"], q, atol=1e-4)
     r = runner.invoke(plan_app, ["ik", "3", "0", "1"])
     assert r.exit_code == 2 and "reach" in r.output
+
+
+def test_detect_defaults_to_circling_and_method_paper_keeps_the_printed_algorithm(tmp_path):
+    """A held-out demonstration (seed 1, the 25th) where the tool passes slowly over pole 13: Fig. 14's count
+    threshold takes it for a wound pole, the circling selection does not; the CLI's default is circling."""
+    from services.planning.pole_demos import LAB_GRID, lab_protocol
+    from services.planning.poles import select_poles, select_poles_circling
+
+    d = lab_protocol(25, seed=1)[24]
+    paper, circling = select_poles(d.xy, LAB_GRID), select_poles_circling(d.xy, LAB_GRID)
+    assert tuple(circling) == d.sequence and paper != circling, "the demo must tell the two apart"
+    p = tmp_path / "held_out.csv"
+    write_trajectory_csv(p, d.t, d.xy)
+    default = runner.invoke(app, ["detect", str(p), "--grid", "5x5", "--pitch", "0.06"])
+    assert default.exit_code == 0, default.output
+    assert json.loads(default.stdout) == circling
+    printed = runner.invoke(app, ["detect", str(p), "--grid", "5x5", "--pitch", "0.06", "--method", "paper"])
+    assert json.loads(printed.stdout) == paper
