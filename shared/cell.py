@@ -30,6 +30,7 @@ SHAPES: dict[str, int] = {"box": 3, "cylinder": 2, "sphere": 1}
 TOOL_NAMES = ("vacuum_gripper", "screwdriver", "winding_nozzle")
 CAMERA_NAMES = ("left", "right", "depth")  # required; more cameras (e.g. the hand pair) may be described
 CAMERA_MOUNTS = ("world", "flange")
+MOTOR_LAYOUTS = ("orthogonal", "orthocyclic")  # coil layer layouts (shared/motors.py)
 
 
 # ------------------------------------------------------------------------------------------ pose helpers
@@ -191,6 +192,7 @@ class Motor:
     inner_diam_mm: float
     act_length_mm: float
     poles: int
+    layout: str = "orthogonal"  # the coil's layer layout: "orthogonal" | "orthocyclic" (shared/motors.py)
 
     @property
     def coil_size(self) -> np.ndarray:
@@ -512,7 +514,8 @@ def parse_cell(data: dict[str, Any], source: str = "<cell>") -> Cell:
             raise rd.fail(where, "a motor table", m)
         motors[mname] = Motor(mname, rd.num(m, "ext_diam_mm", where, positive=True),
                               rd.num(m, "inner_diam_mm", where, positive=True),
-                              rd.num(m, "act_length_mm", where, positive=True), rd.int_(m, "poles", where))
+                              rd.num(m, "act_length_mm", where, positive=True), rd.int_(m, "poles", where),
+                              rd.str_(m, "layout", where, MOTOR_LAYOUTS) if "layout" in m else "orthogonal")
         if motors[mname].inner_diam_mm >= motors[mname].ext_diam_mm:
             raise rd.fail(f"{where}.inner_diam_mm", "less than ext_diam_mm", motors[mname].inner_diam_mm)
     stator_motor = rd.str_(w, "stator_motor", "winding", tuple(motors))

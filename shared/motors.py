@@ -28,6 +28,15 @@ the paper; :func:`coil_spec` derives them from the table as follows (all documen
   same section (b, h), the turns for the same 0.45 fill with that wire, and the tension range of that
   wire, so the range never exceeds what the spool's wire holds. Without ``wire_diameter`` the slot's
   preferred IEC wire is used (the coil a production line would order its wire for).
+- **layer layout** (``layout``, per motor in deploy/cell.toml ``[winding.motors.<M>] layout``):
+  ``"orthogonal"`` lays each turn on top of the one below (layer pitch d, every layer floor(h / d) turns)
+  and takes the turns above. ``"orthocyclic"`` lays each turn of a layer in the groove between two turns
+  of the layer below: layer pitch d sqrt(3)/2, alternate layers offset by d/2 along the window and holding
+  floor(h / d - 1/2) turns (one fewer, unless the window has half a diameter to spare). The orthocyclic
+  coil keeps the orthogonal coil's radial build (its layers x d, so it fits the same slot with the same
+  clearance to the neighbouring coil side) and takes every turn its layers hold in that build:
+  ``layers = 1 + floor((build - d) / (d sqrt(3)/2))``. For M3 with the 0.5 mm wire: 208 turns (CFF 0.448)
+  orthogonal, 238 turns (CFF 0.513) orthocyclic, 7 layers of 34 in both.
 """
 
 from __future__ import annotations
@@ -35,6 +44,9 @@ from __future__ import annotations
 import difflib
 import math
 from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
 
 from shared.errors import NotFound, ValidationFailed
 
@@ -69,6 +81,68 @@ TABLE_1: dict[str, MotorSpec] = {
 IEC_WIRE_MM = (0.2, 0.25, 0.315, 0.355, 0.4, 0.45, 0.5, 0.56, 0.63, 0.71, 0.8, 0.9, 1.0)
 COPPER_YIELD_PA = 70e6
 TARGET_CFF = 0.45
+LAYOUTS = ("orthogonal", "orthocyclic")
+Layout = Literal["orthogonal", "orthocyclic"]
+
+
+def check_layout(layout: str) -> Layout:
+    if layout not in LAYOUTS:
+        raise ValidationFailed(f"expected a layer layout of {list(LAYOUTS)}, got {layout!r}")
+    return layout  # type: ignore[return-value]
+
+
+def layer_capacities(height: float, d: float, layout: str) -> tuple[int, int]:
+    """Turns on an even (first, third, ...) and on an odd layer of a ``height`` window with wire ``d``.
+
+    Orthogonal: every layer floor(h / d). Orthocyclic: odd layers lie in the grooves of the layer below,
+    offset by d/2, so they hold floor(h / d - 1/2): one turn fewer unless half a diameter is spare."""
+    check_layout(layout)
+    even = math.floor(height / d + 1e-9)
+    if layout == "orthocyclic":
+        return even, max(1, math.floor(height / d - 0.5 + 1e-9))
+    return even, even
+
+
+def layer_pitch(d: float, layout: str) -> float:
+    """Distance between the centres of two successive layers: d, or d sqrt(3)/2 in the grooves."""
+    return d * math.sqrt(3.0) / 2.0 if check_layout(layout) == "orthocyclic" else d
+
+
+def layers_in_build(build: float, d: float, layout: str) -> int:
+    """Layers whose wire fits a radial build ``build``: the first takes d, each next one the layer pitch."""
+    if build < d - 1e-12:
+        return 0
+    return 1 + math.floor((build - d) / layer_pitch(d, layout) + 1e-9)
+
+
+def layer_turns(layers: int, height: float, d: float, layout: str) -> int:
+    """Turns that ``layers`` full layers hold."""
+    even, odd = layer_capacities(height, d, layout)
+    return even * ((layers + 1) // 2) + odd * (layers // 2)
+
+
+def turn_positions(turns: int, d: float, height: float, layout: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(layer index, position along the window, distance from the core) of each turn's centre [m].
+
+    Layers are wound back and forth; orthocyclic odd layers are shifted by d/2 (into the grooves) and
+    stacked d sqrt(3)/2 apart. The one place these rules live: planning's layout, quality's design values
+    and the sim wire's layer build-up use it."""
+    even, odd = layer_capacities(height, d, layout)
+    layer: list[int] = []
+    pos: list[int] = []
+    k = 0
+    while len(layer) < turns:
+        cap = even if k % 2 == 0 else odd
+        n = min(cap, turns - len(layer))
+        j = range(n) if k % 2 == 0 else range(cap - 1, cap - 1 - n, -1)  # back and forth
+        layer += [k] * n
+        pos += list(j)
+        k += 1
+    layer_a = np.array(layer, dtype=int)
+    shift = np.where((layer_a % 2 == 1) & (layout == "orthocyclic"), 0.5 * d, 0.0)
+    height_a = (np.array(pos, dtype=float) + 0.5) * d + shift
+    offset = 0.5 * d + layer_a * layer_pitch(d, layout)
+    return layer_a, height_a, offset
 
 
 @dataclass(frozen=True)
@@ -85,6 +159,7 @@ class CoilSpec:
     wire_diameter: float
     tension_min_n: float
     tension_max_n: float
+    layout: str = "orthogonal"
 
     def __post_init__(self) -> None:
         for name in ("height", "width", "depth", "tooth_width", "wire_diameter"):
@@ -129,7 +204,7 @@ def slots_for_poles(poles: int) -> int:
     return max(3, 3 * round(0.9 * poles / 3))
 
 
-def coil_spec(name: str, wire_diameter: float | None = None) -> CoilSpec:
+def coil_spec(name: str, wire_diameter: float | None = None, layout: str = "orthogonal") -> CoilSpec:
     """The coil of motor ``name``'s stator, derived from Table 1 as the module docstring explains.
 
     ``wire_diameter`` [m]: wind it with this wire (the one on the cell's spool) instead of the slot's
@@ -152,5 +227,10 @@ def coil_spec(name: str, wire_diameter: float | None = None) -> CoilSpec:
     S = math.pi * wire ** 2 / 4
     fit = math.floor(h / wire) * math.floor(b / wire)
     turns = min(math.floor(TARGET_CFF * b * h / S), fit)
+    if check_layout(layout) == "orthocyclic":
+        # the orthogonal coil's radial build, filled with orthocyclic layers (module docstring)
+        build = math.ceil(turns / math.floor(h / wire + 1e-9) - 1e-9) * wire
+        turns = layer_turns(layers_in_build(build, wire, layout), h, wire, layout)
     yield_n = COPPER_YIELD_PA * S
-    return CoilSpec(m.name, q, h, b, m.act_length_mm / 1000.0, tooth, turns, wire, 0.3 * yield_n, 0.6 * yield_n)
+    return CoilSpec(m.name, q, h, b, m.act_length_mm / 1000.0, tooth, turns, wire, 0.3 * yield_n, 0.6 * yield_n,
+                    layout)

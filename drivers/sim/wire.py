@@ -50,7 +50,7 @@ class Post:
     bottom_z: float
     half_xy: tuple[float, float] = (0.0, 0.0)
     yaw: float = 0.0
-    layer_turns: int = 0
+    layer_turns: float = 0  # turns per layer (a mean: orthocyclic layers alternate n and n - 1)
     layer_step: float = 0.0
 
     @property

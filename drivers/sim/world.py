@@ -220,13 +220,16 @@ class World:
         d = self.cell.wire.diameter_mm / 1000.0
         for name, motor in self.cell.winding.motors.items():
             size = motor.coil_size
-            try:
-                per_layer = math.floor(motors.coil_spec(name, wire_diameter=d).height / d + 1e-9)
+            try:  # turns per layer and layer pitch of the motor's layout (orthocyclic: alternate layers one
+                # turn shorter, layers d sqrt(3)/2 apart; the post grows by the mean turns per layer)
+                h = motors.coil_spec(name, wire_diameter=d, layout=motor.layout).height
+                per_layer = 0.5 * sum(motors.layer_capacities(h, d, motor.layout))
+                step = motors.layer_pitch(d, motor.layout)
             except ValidationFailed:  # a wire that does not fit this coil: no layer build-up
-                per_layer = 0
+                per_layer, step = 0, d
             body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, f"coil_frame_{name}")
             post = Post(f"coil_frame_{name}", np.zeros(2), 0.5 * d, 0.0, 0.0,
-                        half_xy=(float(size[0]), float(size[1])), layer_turns=per_layer, layer_step=d)
+                        half_xy=(float(size[0]), float(size[1])), layer_turns=per_layer, layer_step=step)
             self._coil_posts.append((body, post, float(size[2])))
             posts.append(post)
         return posts

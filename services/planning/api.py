@@ -133,6 +133,8 @@ class CoilLayoutRequest(Message):
     turns: int | None = Field(default=None, ge=1)
     wire_diameter: float | None = Field(default=None, gt=0)
     samples_per_turn: int = Field(default=64, ge=8, le=1024)
+    layout: Literal["orthogonal", "orthocyclic"] | None = Field(
+        default=None, description="layer layout; default: the motor's (deploy/cell.toml), else orthogonal")
 
 
 class CoilLayoutReply(Message):
@@ -142,6 +144,7 @@ class CoilLayoutReply(Message):
     layers: int
     cff: float = Field(description="copper fill factor n S / (b h) of this coil")
     cff_max: float = Field(description="fill factor of the fullest layout the section allows")
+    layout: str = Field(default="orthogonal", description="the layer layout planned")
     wire_length_m: float
     turn_height: NDArray = Field(description="(n,) position of each turn along the winding height [m]")
     turn_offset: NDArray = Field(description="(n,) distance of each turn from the core [m]")

@@ -264,8 +264,15 @@ class PlanningService:
         from services.planning.winding import CoilGeometry, coil_plan
         from shared.motors import coil_spec
 
-        spec = coil_spec(req.motor) if req.motor is not None else None
-        vals = {}
+        layout = req.layout
+        if layout is None and req.motor is not None:
+            from shared.cell import load_cell
+
+            m = load_cell().winding.motors.get(req.motor)
+            layout = m.layout if m is not None else None
+        layout = layout or "orthogonal"
+        spec = coil_spec(req.motor, layout=layout) if req.motor is not None else None
+        vals: dict = {}
         for f in ("height", "width", "depth", "tooth_width", "turns", "wire_diameter"):
             v = getattr(req, f)
             if v is None and spec is not None:
@@ -273,9 +280,9 @@ class PlanningService:
             if v is None:
                 raise ValidationFailed(f"coil_layout needs {f!r} (or a motor M1..M5 to derive it from)")
             vals[f] = v
-        plan = coil_plan(CoilGeometry(**vals), samples_per_turn=req.samples_per_turn)
+        plan = coil_plan(CoilGeometry(**vals, layout=layout), samples_per_turn=req.samples_per_turn)
         return api.CoilLayoutReply(
-            turns=vals["turns"], turns_per_layer=plan.turns_per_layer, layers=plan.layers, cff=plan.cff,
+            turns=vals["turns"], turns_per_layer=plan.turns_per_layer, layers=plan.layers, cff=plan.cff, layout=layout,
             cff_max=plan.cff_max, wire_length_m=plan.wire_length, turn_height=plan.turn_height,
             turn_offset=plan.turn_offset, path=plan.path,
             tension_range_n=[spec.tension_min_n, spec.tension_max_n] if spec is not None else None)

@@ -19,9 +19,13 @@ every peg) to the cell of the target, and in.
 
 Coil winding (industrial scenario): a rectangular core of ``tooth_width`` x ``depth`` is wound over a
 winding height ``height`` with a slot-section base ``width`` available for the build-up. Turns are laid
-side by side along the height (turns per layer = floor(height / d)), layers stack outwards (each layer
-adds one wire diameter to the loop's offset from the core), direction alternating per layer. The
-copper fill factor of the section is ``CFF = n S / (b h)`` with S = pi d^2 / 4 (paper Sec. 4.3.2).
+side by side along the height, layers stack outwards, direction alternating per layer. The layer layout
+(``layout``, per motor in deploy/cell.toml) is ``"orthogonal"`` (turns per layer floor(height / d), each
+layer one wire diameter further from the core) or ``"orthocyclic"`` (each turn in the groove of the layer
+below: layers d sqrt(3)/2 apart, odd layers offset by d/2 along the height and holding floor(h / d - 1/2)
+turns): the rules are shared.motors.turn_positions. The copper fill factor of the section is
+``CFF = n S / (b h)`` with S = pi d^2 / 4 (paper Sec. 4.3.2); ``cff_max`` is the fullest coil the layout
+fits in the section b x h.
 """
 
 from __future__ import annotations
@@ -221,8 +225,13 @@ class CoilGeometry:
     turns: int
     wire_diameter: float
     tooth_width: float
+    layout: str = "orthogonal"  # "orthogonal" | "orthocyclic" (shared.motors.turn_positions)
 
     def __post_init__(self) -> None:
+        from shared.motors import LAYOUTS
+
+        if self.layout not in LAYOUTS:
+            raise ValidationFailed(f"coil layout must be one of {list(LAYOUTS)}, got {self.layout!r}")
         for name in ("height", "width", "depth", "wire_diameter", "tooth_width"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -251,22 +260,20 @@ class CoilPlan:
 
 def coil_plan(geo: CoilGeometry, samples_per_turn: int = 64, clearance: float = 0.0) -> CoilPlan:
     """Turn and layer positions, CFF and the helical tool path for a coil (raises if the turns do not fit)."""
+    from shared.motors import layer_turns, layers_in_build, turn_positions
+
     d = geo.wire_diameter
     tpl = math.floor(geo.height / d + 1e-9)
-    max_layers = math.floor(geo.width / d + 1e-9)
-    layers = math.ceil(geo.turns / tpl)
-    if layers > max_layers:
-        raise ValidationFailed(f"{geo.turns} turns of {d * 1e3:.2f} mm wire need {layers} layers of {tpl} but the "
-                               f"{geo.width * 1e3:.2f} mm section holds {max_layers} (at most {tpl * max_layers} turns)")
-    i = np.arange(geo.turns)
-    layer = i // tpl
-    j = i % tpl
-    j = np.where(layer % 2 == 0, j, tpl - 1 - j)  # back and forth
-    height = (j + 0.5) * d
-    offset = (layer + 0.5) * d
+    max_layers = layers_in_build(geo.width, d, geo.layout)
+    fit = layer_turns(max_layers, geo.height, d, geo.layout)
+    layer, height, offset = turn_positions(geo.turns, d, geo.height, geo.layout)
+    layers = int(layer.max()) + 1
+    if geo.turns > fit:
+        raise ValidationFailed(f"{geo.turns} turns of {d * 1e3:.2f} mm wire need {layers} {geo.layout} layers but the "
+                               f"{geo.width * 1e3:.2f} mm section holds {max_layers} (at most {fit} turns)")
     S = math.pi * d * d / 4
     cff = geo.turns * S / (geo.width * geo.height)
-    cff_max = tpl * max_layers * S / (geo.width * geo.height)
+    cff_max = fit * S / (geo.width * geo.height)
     # loop length around the rectangle (rounded corners of radius = offset)
     loop = 2 * (geo.tooth_width + geo.depth) + 2 * math.pi * offset
     path = []

@@ -21,6 +21,11 @@ Definitions (each one is what the verdict's metric of the same name holds):
 - ``cff``: copper fill factor CFF = n S / (b h) with n the counted turns, S = pi d^2 / 4 the copper area
   of one conductor of diameter d, and b x h the cross-section of the coil slot (b across the layers,
   h along the pole), Sec. 4.3.2.
+- electrical tests (services/quality/electrical.py, formulas and assumptions there), run when the spec
+  names the core the turns go round (``core_width_mm``, ``core_depth_mm``): ``resistance_ohm`` against
+  ``resistance_design_ohm``, ``inductance_mh`` against ``inductance_design_mh``, the high-voltage verdict
+  ``hv_pass`` from ``overtension_s`` and ``bend_radius_min_mm``; ``electrical_pass`` = all three (1/0).
+  A coil failing one of them fails (reasons ``resistance:``, ``inductance:``, ``hv:``).
 """
 
 from __future__ import annotations
@@ -28,9 +33,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from typing import Literal
+
 import numpy as np
+
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from services.quality import electrical as el
 from shared.errors import ValidationFailed
 
 
@@ -49,6 +58,18 @@ class CoilSpec(BaseModel):
     max_peaks: int = Field(default=0, ge=0, description="tension excursions above the range allowed")
     min_uniformity: float = Field(default=0.7, ge=0, le=1)
     turns_tolerance: int = Field(default=0, ge=0)
+    # electrical tests (services/quality/electrical.py): need the core the turns go round
+    core_width_mm: float | None = Field(default=None, gt=0, description="core (tooth/frame) width the turns go round")
+    core_depth_mm: float | None = Field(default=None, gt=0, description="core depth the turns go round")
+    layout: Literal["orthogonal", "orthocyclic"] = Field(default="orthogonal", description="the design's layer layout")
+    resistance_tolerance: float = Field(default=0.05, gt=0, lt=1, description="relative, against the design")
+    inductance_tolerance: float = Field(default=0.10, gt=0, lt=1, description="relative, against the design")
+    min_bend_radius_mm: float | None = Field(default=None, gt=0, description="wire centreline; default d/2")
+    hv_overtension_max_s: float = Field(default=0.0, ge=0, description="time above the range the enamel stands")
+
+    @property
+    def electrical(self) -> bool:
+        return self.core_width_mm is not None and self.core_depth_mm is not None
 
     @model_validator(mode="after")
     def _ranges(self) -> CoilSpec:
@@ -198,34 +219,136 @@ def inspect_coil(spec: CoilSpec, path: np.ndarray, t: np.ndarray, tension: np.nd
         reasons.append(f"{outside} turns outside the winding window (0..{spec.slot_height_mm:g} mm)")
     metrics = {"turns": float(turns), "turns_exact": exact, **stats, "round_uniformity": uniformity,
                "turns_outside_window": float(outside), "cff": cff, "cff_nominal": spec.nominal_cff}
+    if spec.electrical:
+        em, er = electrical_tests(spec, path, t, tension, turns, turn_z)
+        metrics.update(em)
+        reasons += er
     return Verdict(passed=not reasons, reasons=reasons, metrics=metrics)
+
+
+def design_electrical(spec: CoilSpec) -> dict[str, float]:
+    """Design resistance [ohm], inductance [H] and wire length [m] of ``spec``'s coil (needs the core)."""
+    if not spec.electrical:
+        raise ValidationFailed("the design's resistance and inductance need the core: core_width_mm and core_depth_mm")
+    d, h = spec.wire_diameter_mm / 1e3, spec.slot_height_mm / 1e3
+    w, dp = spec.core_width_mm / 1e3, spec.core_depth_mm / 1e3  # type: ignore[operator]
+    _, height, offset = el.design_offsets(spec.turns, d, h, spec.layout)
+    loops = 2 * (w + dp) + 2 * math.pi * offset
+    length = float(loops.sum())
+    a = float(loops.mean()) / (2 * math.pi)
+    span = float(height.max() - height.min()) + d
+    build = float(offset.max() - offset.min()) + d
+    return {"length_m": length, "resistance_ohm": el.resistance(length, d),
+            "inductance_h": el.wheeler_inductance(spec.turns, a, span, build)}
+
+
+def electrical_tests(spec: CoilSpec, path: np.ndarray, t: np.ndarray, tension: np.ndarray, turns: int,
+                     turn_z: np.ndarray) -> tuple[dict[str, float], list[str]]:
+    """Resistance, inductance and HV insulation of the wound coil against its design (module
+    services.quality.electrical); (metrics, reasons)."""
+    p = _as_path(path)
+    d = spec.wire_diameter_mm / 1e3
+    design = design_electrical(spec)
+    reasons: list[str] = []
+    # resistance: the wound length
+    length = float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+    r, r0 = el.resistance(length, d), design["resistance_ohm"]
+    r_ok = abs(r - r0) <= spec.resistance_tolerance * r0
+    if not r_ok:
+        reasons.append(f"resistance: {r:.3f} ohm at 20 C from {length:.2f} m of wire, design {r0:.3f} ohm "
+                       f"({design['length_m']:.2f} m) +- {100 * spec.resistance_tolerance:.0f}%")
+    # inductance: turns and the wound geometry
+    ang = turn_angles(p)
+    swept = ang - ang[0]
+    if swept[-1] < 0:
+        swept = -swept
+    loops = el.per_turn_lengths(p, swept)
+    if loops.size >= 1 and turn_z.size >= 1:
+        a = float(loops.mean()) / (2 * math.pi)
+        span = float(turn_z.max() - turn_z.min()) + d
+        build = float(loops.max() - loops.min()) / (2 * math.pi) + d
+        ind = el.wheeler_inductance(turns, a, span, build)
+    else:
+        ind = 0.0
+    i0 = design["inductance_h"]
+    i_ok = abs(ind - i0) <= spec.inductance_tolerance * i0
+    if not i_ok:
+        reasons.append(f"inductance: {ind * 1e3:.3f} mH (air core, Wheeler) from {turns} turns, design "
+                       f"{i0 * 1e3:.3f} mH +- {100 * spec.inductance_tolerance:.0f}%")
+    # high voltage: the wire's history (over-tension, tight bends)
+    tt, f = np.asarray(t, dtype=float), np.asarray(tension, dtype=float)
+    dt = np.diff(tt)
+    over = float(np.sum(dt * (f[:-1] > spec.tension_max_n))) + (0.0 if f[-1] <= spec.tension_max_n else
+                                                                  float(dt[-1]) if dt.size else 0.0)
+    bend = el.min_bend_radius(p, d)
+    bend_min = (spec.min_bend_radius_mm / 1e3) if spec.min_bend_radius_mm is not None else 0.5 * d
+    hv_ok = True
+    if over > spec.hv_overtension_max_s or (over > 0 and spec.hv_overtension_max_s == 0):
+        hv_ok = False
+        reasons.append(f"hv: the wire was above {spec.tension_max_n:g} N for {over:.3f} s (max "
+                       f"{float(f.max()):.2f} N): the enamel is strained, expected <= {spec.hv_overtension_max_s:g} s")
+    if bend < bend_min:
+        hv_ok = False
+        reasons.append(f"hv: the wire is bent at a {bend * 1e3:.3f} mm radius, below its minimum "
+                       f"{bend_min * 1e3:.3f} mm: the enamel cracks")
+    metrics = {"wound_length_m": length, "resistance_ohm": r, "resistance_design_ohm": r0,
+               "resistance_pass": float(r_ok), "inductance_mh": ind * 1e3, "inductance_design_mh": i0 * 1e3,
+               "inductance_pass": float(i_ok), "overtension_s": over,
+               "bend_radius_min_mm": bend * 1e3 if math.isfinite(bend) else 1e9, "hv_pass": float(hv_ok),
+               "electrical_pass": float(r_ok and i_ok and hv_ok)}
+    return metrics, reasons
+
+
+def _rounded_rect_points(hw: float, hd: float, r: float, u: np.ndarray) -> np.ndarray:
+    """Points at perimeter fractions ``u`` of a 2hw x 2hd rectangle grown by ``r`` with rounded corners,
+    from the middle of its +x side (angle 0 round the centre), counter-clockwise."""
+    sides = np.array([2 * hd, 0.5 * math.pi * r, 2 * hw, 0.5 * math.pi * r] * 2)
+    cum = np.r_[0.0, np.cumsum(sides)]
+    s = (np.asarray(u) * cum[-1] + hd) % cum[-1]
+    k = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, 7)
+    f = (s - cum[k]) / np.where(sides[k] > 0, sides[k], 1.0)
+    out = np.empty((len(s), 2))
+    straight = {0: lambda f: (hw + r + 0 * f, -hd + f * 2 * hd), 2: lambda f: (hw - f * 2 * hw, hd + r + 0 * f),
+                4: lambda f: (-hw - r + 0 * f, hd - f * 2 * hd), 6: lambda f: (-hw + f * 2 * hw, -hd - r + 0 * f)}
+    corner = {1: (hw, hd, 0.0), 3: (-hw, hd, 0.5 * math.pi), 5: (-hw, -hd, math.pi), 7: (hw, -hd, 1.5 * math.pi)}
+    for j in range(8):
+        m = k == j
+        if j in straight:
+            x, y = straight[j](f[m])
+        else:
+            cx, cy, a0 = corner[j]
+            a = a0 + f[m] * 0.5 * math.pi
+            x, y = cx + r * np.cos(a), cy + r * np.sin(a)
+        out[m, 0], out[m, 1] = x, y
+    return out
 
 
 def synthetic_coil(spec: CoilSpec, *, frame_w_m: float = 0.012, frame_d_m: float = 0.02, points_per_turn: int = 72,
                    tension_noise: float = 0.05, rng: np.random.Generator | None = None,
                    layered: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """An ideal layer-by-layer winding of ``spec`` around a rectangular frame: (path, t, tension).
+    """An ideal winding of ``spec`` round a rectangular core: (path, t, tension).
 
-    For tests and for checking the inspection itself: turns advance one wire diameter along the pole per
-    turn, layer after layer; tension sits mid-range with small noise.
+    For tests and for checking the inspection itself: the turns lie where the design puts them (layer by
+    layer, ``spec.layout``'s rules, services.quality.electrical.design_offsets), each turn the loop round
+    the core (``spec.core_width_mm`` x ``core_depth_mm``, else ``frame_w_m`` x ``frame_d_m``) at its layer's
+    offset; tension sits mid-range with small noise. ``layered = False`` piles every turn at one height.
     """
     rng = rng or np.random.default_rng(0)
     d = spec.wire_diameter_mm / 1000.0
-    per_layer = max(1, int(spec.slot_height_mm / spec.wire_diameter_mm))
-    n = spec.turns * points_per_turn
-    s = np.arange(n + 1) / points_per_turn  # turns done at each point
-    k = np.minimum(np.floor(s).astype(int), spec.turns - 1)
-    layer = k // per_layer
-    pos = k % per_layer
+    w = spec.core_width_mm / 1e3 if spec.core_width_mm is not None else frame_w_m
+    dp = spec.core_depth_mm / 1e3 if spec.core_depth_mm is not None else frame_d_m
+    _, height, offset = el.design_offsets(spec.turns, d, spec.slot_height_mm / 1e3, spec.layout)
     if not layered:
-        pos = np.zeros_like(pos)
-    z = (pos + 0.5) * d
-    ang = 2 * math.pi * s
-    half_w, half_d = frame_w_m / 2 + (layer + 0.5) * d, frame_d_m / 2 + (layer + 0.5) * d
-    # a rounded rectangle: the unit circle pushed out to the rectangle
-    c, si = np.cos(ang), np.sin(ang)
-    scale = 1.0 / np.maximum(np.abs(c) / half_w, np.abs(si) / half_d)
-    path = np.column_stack([c * scale, si * scale, z])
+        height = np.full_like(height, 0.5 * d)
+    n = spec.turns * points_per_turn
+    u = np.arange(points_per_turn) / points_per_turn
+    pts = []
+    for k in range(spec.turns):
+        z1 = height[k + 1] if k + 1 < spec.turns else height[k]
+        xy = _rounded_rect_points(w / 2, dp / 2, offset[k], u)
+        pts.append(np.column_stack([xy, height[k] + u * (z1 - height[k])]))
+    last = _rounded_rect_points(w / 2, dp / 2, offset[-1], np.array([0.0]))
+    path = np.vstack(pts + [np.c_[last, [height[-1]]]])
     t = np.linspace(0.0, spec.turns * 1.0, n + 1)
     mid = 0.5 * (spec.tension_min_n + spec.tension_max_n)
     span = spec.tension_max_n - spec.tension_min_n

@@ -12,6 +12,11 @@ Figures and how they are computed from the stored coil verdicts of one batch (a 
 - ``repeatability``: share of coils that reproduce the batch's typical coil: turns equal to the batch's
   most frequent count and CFF within 5 % of the batch median (Table 3: manufacturer 20 %, the paper
   100 %; the paper does not define it, this is our definition).
+- ``electrical_pass_rate``: share of the coils that passed all three electrical tests (resistance,
+  inductance and high-voltage insulation, services/quality/electrical.py); a coil inspected without them
+  (no core in its spec) counts as not passing. ``resistance_pass_rate``, ``inductance_pass_rate``,
+  ``hv_pass_rate`` per test, and the means of the measured values (Table 3: "High voltage Pass,
+  Resistance Pass" for the manufacturer and the paper's cell).
 """
 
 from __future__ import annotations
@@ -31,6 +36,11 @@ PAPER_TABLE3 = {  # metric -> (manufacturer, paper's robotic cell)
     "coils_correct_rate": (0.90, 0.50),
     "cff_mean": (0.2, 0.5),
     "repeatability": (0.20, 1.00),
+}
+PAPER_TABLE3_ELECTRICAL = {  # test -> (manufacturer, paper's robotic cell): Table 3 says "Pass"
+    "hv_pass_rate": ("Pass", "Pass"),
+    "resistance_pass_rate": ("Pass", "Pass"),
+    "inductance_pass_rate": ("-", "-"),  # compared with the manufacturer's standards (Sec. 4.3.2), no figure
 }
 PAPER_TABLE2 = {"metric1_s": 56.24, "metric2_s": 2.20, "metric3_demos": 0.0}
 
@@ -53,6 +63,16 @@ class BatchReport:
     failure_reasons: dict[str, int] = field(default_factory=dict)
     assemblies: int = 0
     assemblies_ok: int = 0
+    electrical_tested: int = 0
+    electrical_passed: int = 0
+    electrical_pass_rate: float = 0.0
+    resistance_pass_rate: float = 0.0
+    inductance_pass_rate: float = 0.0
+    hv_pass_rate: float = 0.0
+    resistance_mean_ohm: float | None = None
+    resistance_design_ohm: float | None = None
+    inductance_mean_mh: float | None = None
+    inductance_design_mh: float | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -73,7 +93,24 @@ class BatchReport:
              pct(self.coils_correct_rate)),
             ("Mean copper fill factor", num(m["cff_mean"][0], ".1f"), num(m["cff_mean"][1], ".1f"), num(self.cff_mean)),
             ("Repeatability", pct(m["repeatability"][0]), pct(m["repeatability"][1]), pct(self.repeatability)),
+            *self._electrical_rows(),
         ]
+
+    def _electrical_rows(self) -> list[tuple[str, str, str, str]]:
+        e = PAPER_TABLE3_ELECTRICAL
+
+        def verdict(rate: float, value: str = "") -> str:
+            if not self.electrical_tested:
+                return "-"
+            n_ok = round(rate * self.coils)
+            word = "Pass" if n_ok == self.coils else "Fail"
+            return f"{word} ({n_ok}/{self.coils}{', ' + value if value else ''})"
+
+        r = f"{self.resistance_mean_ohm:.3f} ohm" if self.resistance_mean_ohm is not None else ""
+        ind = f"{self.inductance_mean_mh:.3f} mH" if self.inductance_mean_mh is not None else ""
+        return [("High voltage", *e["hv_pass_rate"], verdict(self.hv_pass_rate)),
+                ("Resistance", *e["resistance_pass_rate"], verdict(self.resistance_pass_rate, r)),
+                ("Inductance", *e["inductance_pass_rate"], verdict(self.inductance_pass_rate, ind))]
 
 
 def _reason_kind(reason: str) -> str:
@@ -108,10 +145,35 @@ def batch_report(verdicts: Iterable[StoredVerdict], coils_per_stator: int, overh
     stators = n / coils_per_stator
     per_8h = (EIGHT_HOURS_S * stators / cell_time) if cycle and cell_time > 0 else None
     reasons = Counter(_reason_kind(r) for v in coils for r in v.reasons)
+    tested = [v for v in coils if "electrical_pass" in v.metrics]
+
+    def rate(key: str) -> float:
+        return sum(1 for v in tested if v.metrics.get(key, 0.0) >= 1.0) / n if n else 0.0
+
+    def mean(key: str) -> float | None:
+        vals = [float(v.metrics[key]) for v in tested if key in v.metrics]
+        return float(np.mean(vals)) if vals else None
     return BatchReport(
         batch=batch, coils=n, coils_correct=ok, coils_correct_rate=(ok / n) if n else 0.0,
         cff_mean=float(cffs.mean()) if cffs.size else 0.0, cff_std=float(cffs.std()) if cffs.size else 0.0,
         repeatability=repeat, coils_per_stator=coils_per_stator, stators=stators, cell_time_s=cell_time,
         stators_per_8h=per_8h, failure_reasons=dict(reasons), assemblies=len(assemblies),
         assemblies_ok=sum(1 for v in assemblies if v.passed),
+        electrical_tested=len(tested), electrical_passed=sum(1 for v in tested if v.metrics["electrical_pass"] >= 1.0),
+        electrical_pass_rate=rate("electrical_pass"), resistance_pass_rate=rate("resistance_pass"),
+        inductance_pass_rate=rate("inductance_pass"), hv_pass_rate=rate("hv_pass"),
+        resistance_mean_ohm=mean("resistance_ohm"), resistance_design_ohm=mean("resistance_design_ohm"),
+        inductance_mean_mh=mean("inductance_mh"), inductance_design_mh=mean("inductance_design_mh"),
     )
+
+
+def electrical_pass_rate(report: BatchReport | dict[str, Any]) -> float:
+    """Share of a batch's coils passing resistance, inductance and high-voltage insulation, from a
+    :class:`BatchReport` or its ``as_dict()`` (the quality service's ``report`` reply, the scheduler's
+    ``quality_report(...)["report"]``); NaN for a report without coils or from before the electrical tests."""
+    d = report.as_dict() if isinstance(report, BatchReport) else report
+    if not isinstance(d, dict):
+        raise ValidationFailed(f"expected a quality batch report (a dict with 'coils'), got {type(d).__name__}")
+    if not d.get("coils") or "electrical_pass_rate" not in d:
+        return float("nan")
+    return float(d["electrical_pass_rate"])

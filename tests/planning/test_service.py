@@ -160,9 +160,12 @@ def test_coil_layout_rpc(svc):
     from shared.motors import coil_spec
 
     r = svc.coil_layout(api.CoilLayoutRequest(motor="M3"))
-    spec = coil_spec("M3")
+    spec = coil_spec("M3", layout="orthocyclic")  # the motor's layout in deploy/cell.toml
+    assert r.layout == "orthocyclic"
     assert r.turns == spec.turns and abs(r.cff - spec.cff) < 1e-12 and r.tension_range_n[0] < r.tension_range_n[1]
     assert r.path.shape == (spec.turns * 64, 3) and r.layers * r.turns_per_layer >= r.turns
+    sq = svc.coil_layout(api.CoilLayoutRequest(motor="M3", layout="orthogonal"))
+    assert sq.layout == "orthogonal" and sq.turns == coil_spec("M3").turns < r.turns
     r2 = svc.coil_layout(api.CoilLayoutRequest(motor="M3", turns=10))
     assert r2.turns == 10 and r2.layers == 1
     with pytest.raises(NotFound, match="did you mean"):

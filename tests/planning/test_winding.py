@@ -145,3 +145,68 @@ def test_transits_pass_between_the_other_pegs(seq):
         assert ds.min() < 0.01  # without routing the transit runs into a peg
     with pytest.raises(ValidationFailed):
         pole_winding_path(g, seq, (0, 0), (1, 1), clearance=0.04)
+
+
+# ---------------------------------------------------------------------------------- orthocyclic layers
+
+
+def _plan(layout: str, height: float = 0.0174, turns: int = 238, width: float = 0.005236, d: float = 0.0005):
+    from services.planning.winding import CoilGeometry, coil_plan
+
+    return coil_plan(CoilGeometry(height, width, 0.0174, turns, d, 0.01319, layout), samples_per_turn=16)
+
+
+def test_orthocyclic_turns_lie_in_the_grooves_of_the_layer_below() -> None:
+    d = 0.0005
+    plan = _plan("orthocyclic", height=0.0170, turns=34 + 33 + 34)  # no spare: odd layers one turn fewer
+    layer, z, r = plan.turn_layer, plan.turn_height, plan.turn_offset
+    assert [int((layer == k).sum()) for k in range(3)] == [34, 33, 34]
+    assert np.allclose(np.diff(sorted(set(np.round(r, 9)))), d * math.sqrt(3) / 2), "layer pitch d sqrt(3)/2"
+    assert np.allclose(sorted(z[layer == 1]), (np.arange(33) + 1.0) * d), "odd layers offset by d/2"
+    centres = np.c_[z, r]
+    for k in np.flatnonzero(layer >= 1):
+        below = centres[layer == layer[k] - 1]
+        dist = np.sort(np.linalg.norm(below - centres[k], axis=1))
+        at_flange = abs(z[k] - d / 2) < 1e-9 or abs(z[k] + d / 2 - 0.0170) < 1e-9
+        if at_flange:  # the end turns of a full layer over a shorter one: on one turn and against the flange
+            assert dist[0] == pytest.approx(d, abs=1e-9) and dist[1] > d
+        else:
+            assert dist[:2] == pytest.approx([d, d], abs=1e-9), "touches two turns of the layer below: in their groove"
+    pair = np.linalg.norm(centres[:, None] - centres[None], axis=2) + np.eye(len(z))
+    assert pair.min() >= d - 1e-9, "no two turns overlap"
+    assert z.max() + d / 2 <= 0.0170 + 1e-9 and z.min() - d / 2 >= -1e-9, "inside the window"
+
+
+def test_orthocyclic_keeps_the_last_turn_where_half_a_diameter_is_spare() -> None:
+    plan = _plan("orthocyclic", height=0.0174, turns=68)
+    assert [int((plan.turn_layer == k).sum()) for k in range(2)] == [34, 34]
+    assert plan.turn_height.max() + 0.00025 <= 0.0174
+
+
+def test_orthocyclic_fills_more_of_the_m3_section_than_square_layers() -> None:
+    """CFF per motor from the slot section: the orthocyclic coil of the same radial build holds more turns."""
+    from services.quality.coil import CoilSpec, inspect_coil
+    from shared.motors import coil_spec
+
+    out = {}
+    for motor in ("M1", "M2", "M3", "M4", "M5"):
+        sq, oc = (coil_spec(motor, wire_diameter=0.0005, layout=lay) for lay in ("orthogonal", "orthocyclic"))
+        po, pc = _plan("orthogonal", sq.height, sq.turns, sq.width), _plan("orthocyclic", oc.height, oc.turns, oc.width)
+        assert pc.turn_offset.max() <= math.ceil(po.turn_offset.max() / 0.0005) * 0.0005, "same radial build"
+        assert pc.cff == pytest.approx(oc.cff) and oc.cff > sq.cff
+        q = CoilSpec(turns=oc.turns, wire_diameter_mm=0.5, slot_base_mm=oc.width * 1e3, slot_height_mm=oc.height * 1e3,
+                     tension_min_n=oc.tension_min_n, tension_max_n=oc.tension_max_n)
+        t = np.linspace(0, 10, 100)
+        v = inspect_coil(q, pc.path, t, np.full_like(t, 6.0))
+        assert v.passed, v.reasons
+        out[motor] = v.metrics["cff"]  # measured from the wound path, as for every coil
+    assert out["M3"] >= 0.5 and min(out.values()) >= 0.5, out
+
+
+def test_a_layout_that_does_not_exist_is_refused() -> None:
+    from services.planning.winding import CoilGeometry
+
+    with pytest.raises(ValidationFailed, match="orthocyclic"):
+        CoilGeometry(0.017, 0.005, 0.017, 10, 0.0005, 0.013, "hexagonal")
+    with pytest.raises(ValidationFailed, match="at most"):
+        _plan("orthocyclic", turns=1000)

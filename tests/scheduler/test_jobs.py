@@ -84,9 +84,11 @@ def test_motor_coils_come_from_the_motor_table() -> None:
 
     from shared.cell import load_cell
 
-    wire = load_cell().wire.diameter_mm / 1000.0
+    cell = load_cell()
+    wire = cell.wire.diameter_mm / 1000.0
     c = coil_for_motor("M3")
-    spec = coil_spec("M3", wire_diameter=wire)
+    spec = coil_spec("M3", wire_diameter=wire, layout=cell.winding.motors["M3"].layout)
+    assert c.layout == cell.winding.motors["M3"].layout == "orthocyclic", "the motor table's layout"
     assert c.turns == spec.turns and c.height_mm == pytest.approx(spec.height * 1000)
     assert c.wire_diameter_mm == pytest.approx(wire * 1000) and c.tension_max_n == pytest.approx(spec.tension_max_n)
     with pytest.raises(ValueError, match="does not fit"):

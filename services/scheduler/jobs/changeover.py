@@ -81,8 +81,9 @@ class ChangeoverJob(Job):
         c = coil_for_motor(self.p.to_motor)  # wound with the cell's wire: the same layout the coil jobs wind
         lay = call(ctx, "planning", "coil_layout", timeout=60, height=c.height_mm / 1e3, width=c.width_mm / 1e3,
                    depth=c.depth_mm / 1e3, tooth_width=(c.tooth_width_mm or c.width_mm) / 1e3, turns=c.turns,
-                   wire_diameter=c.wire_diameter_mm / 1e3)
+                   wire_diameter=c.wire_diameter_mm / 1e3, layout=c.layout)
         return {"turns": lay.turns, "layers": lay.layers, "turns_per_layer": lay.turns_per_layer, "cff": lay.cff,
+                "layout": lay.layout,
                 "wire_diameter_mm": c.wire_diameter_mm, "coils_per_stator": coils_per_stator(self.p.to_motor)}
 
     def check_reach(self, ctx: JobContext) -> dict[str, Any]:

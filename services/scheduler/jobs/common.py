@@ -5,7 +5,7 @@ from __future__ import annotations
 import difflib
 import time
 from functools import lru_cache
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -46,6 +46,8 @@ class CoilParams(BaseModel):
     wire_diameter_mm: float = Field(gt=0, le=5, description="copper wire diameter")
     tension_min_n: float = Field(ge=0, description="lower end of the allowed wire tension [N]")
     tension_max_n: float = Field(gt=0, description="upper end of the allowed wire tension [N]")
+    layout: Literal["orthogonal", "orthocyclic"] = Field(
+        default="orthogonal", description="layer layout (shared.motors): square layers or each turn in the groove below")
 
     @model_validator(mode="after")
     def _tension(self) -> CoilParams:
@@ -61,7 +63,7 @@ class CoilParams(BaseModel):
         """The fields of services.quality.coil.CoilSpec for this coil."""
         return {"turns": self.turns, "wire_diameter_mm": self.wire_diameter_mm, "slot_base_mm": self.width_mm,
                 "slot_height_mm": self.height_mm, "tension_min_n": self.tension_min_n,
-                "tension_max_n": self.tension_max_n}
+                "tension_max_n": self.tension_max_n, "layout": self.layout}
 
 
 def coil_for_motor(motor: str) -> CoilParams:
@@ -70,11 +72,13 @@ def coil_for_motor(motor: str) -> CoilParams:
     from shared.cell import load_cell
 
     # wound with the cell's own wire: turns and tension range follow its diameter (shared.motors.coil_spec)
-    spec = motors.coil_spec(motor, wire_diameter=load_cell().wire.diameter_mm / 1000.0)
+    # and in the motor's layer layout (deploy/cell.toml [winding.motors.<M>] layout)
+    cell = load_cell()
+    spec = motors.coil_spec(motor, wire_diameter=cell.wire.diameter_mm / 1000.0, layout=cell.winding.motors[motor].layout)
     return CoilParams(height_mm=spec.height * 1e3, width_mm=spec.width * 1e3, depth_mm=spec.depth * 1e3,
                       tooth_width_mm=spec.tooth_width * 1e3, turns=spec.turns,
                       wire_diameter_mm=spec.wire_diameter * 1e3, tension_min_n=spec.tension_min_n,
-                      tension_max_n=spec.tension_max_n)
+                      tension_max_n=spec.tension_max_n, layout=spec.layout)  # type: ignore[arg-type]
 
 
 def coils_per_stator(motor: str) -> int:

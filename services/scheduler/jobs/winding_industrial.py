@@ -84,14 +84,9 @@ class WindingIndustrialParams(JobParams):
         .coil_spec with the cell's wire diameter: turns and tension range belong to that wire)."""
         if self.coil is not None:
             return self.coil
-        from shared.cell import load_cell
-        from shared.motors import coil_spec
+        from services.scheduler.jobs.common import coil_for_motor
 
-        spec = coil_spec(self.motor or "", wire_diameter=load_cell().wire.diameter_mm / 1000.0)
-        return CoilParams(height_mm=spec.height * 1e3, width_mm=spec.width * 1e3, depth_mm=spec.depth * 1e3,
-                          tooth_width_mm=spec.tooth_width * 1e3, turns=spec.turns,
-                          wire_diameter_mm=spec.wire_diameter * 1e3, tension_min_n=spec.tension_min_n,
-                          tension_max_n=spec.tension_max_n)
+        return coil_for_motor(self.motor or "")  # the cell's wire, the motor's layer layout
 
     @property
     def frame_name(self) -> str:
@@ -262,7 +257,7 @@ class WindingIndustrialJob(Job):
         half = self._frame_half()  # the wire goes round the frame's core on the stage: its section is the core
         return call(ctx, "planning", "coil_layout", timeout=60, height=c.height_mm / 1e3, width=c.width_mm / 1e3,
                     depth=2.0 * float(half[1]), tooth_width=2.0 * float(half[0]),
-                    turns=c.turns, wire_diameter=c.wire_diameter_mm / 1e3, samples_per_turn=48)
+                    turns=c.turns, wire_diameter=c.wire_diameter_mm / 1e3, samples_per_turn=48, layout=c.layout)
 
     def _world_path(self, layout: Any) -> np.ndarray:
         W = self._coil_frame()
@@ -310,7 +305,8 @@ class WindingIndustrialJob(Job):
         path_t = np.array([m.stamp_ns for m in states], dtype=float) * 1e-9 - out.pop("trace_t0")
         np.savez_compressed(trace, path=path, path_t=path_t, t=out.pop("trace_t"), tension=out.pop("trace_f"))
         return {**out, "trace": str(trace), "tension_range_n": [lo, hi], "tension_note": why,
-                "planned_cff": float(layout.cff), "layers": int(layout.layers), "path_samples": len(pts)}
+                "planned_cff": float(layout.cff), "layers": int(layout.layers), "layout": layout.layout,
+                "planned_wire_length_m": float(layout.wire_length_m), "path_samples": len(pts)}
 
     def _lift_nozzle(self, ctx: JobContext, dz: float = 0.03, speed: float = 0.05) -> None:
         """Straight up out of the winding window on the servo stream: the nozzle ends the winding a few mm
@@ -328,7 +324,9 @@ class WindingIndustrialJob(Job):
         coil = self.p.coil_params()
         tr = np.load(ctx.results["wind"]["trace"])
         lo, hi = ctx.results["wind"]["tension_range_n"]
-        spec = {**coil.quality_spec(), "tension_min_n": lo, "tension_max_n": hi}
+        half = self._frame_half()  # the wound core: the frame's, as the layout went round it (electrical tests)
+        spec = {**coil.quality_spec(), "tension_min_n": lo, "tension_max_n": hi,
+                "core_width_mm": 2e3 * float(half[0]), "core_depth_mm": 2e3 * float(half[1])}
         t0 = ctx.results["pick_frame"].get("sim_t0")
         now = motions.sim_time(ctx)
         cycle_s = (now - t0) if (t0 is not None and now is not None) else \
@@ -360,6 +358,8 @@ class WindingIndustrialJob(Job):
         m = ins.get("metrics", {})
         return {"passed": ins.get("passed"), "reasons": ins.get("reasons", []), "turns": m.get("turns"),
                 "cff": m.get("cff"), "tension_in_range": m.get("tension_in_range"), "slot": self.p.slot,
+                "resistance_ohm": m.get("resistance_ohm"), "inductance_mh": m.get("inductance_mh"),
+                "hv_pass": m.get("hv_pass"), "electrical_pass": m.get("electrical_pass"),
                 "cycle_s": ins.get("cycle_s")}
 
 
