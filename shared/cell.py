@@ -202,6 +202,22 @@ class Motor:
         return np.array([0.5 * 0.7 * pitch, 0.5 * depth, 0.5 * (self.act_length_mm / 1000.0 + 0.006)])
 
 
+TENSIONERS = ("braked_spool", "servo_dancer")
+
+
+@dataclass(frozen=True, eq=False)
+class ServoDancerSpec:
+    """A production wire tensioner (drivers/sim/wire.py, drivers/README.md): a dancer arm loaded with the
+    set tension, its position held at mid-travel by a servo-driven spool (closed-loop bandwidth)."""
+
+    set_frac: float = 0.5  # set tension as a fraction of the prescribed range
+    dancer_rate_n_per_m: float = 20.0  # the arm's spring rate about its set load
+    dancer_travel_m: float = 0.06
+    friction_n: float = 0.1  # pivot and pulley friction, speed-independent
+    bandwidth_hz: float = 5.0  # closed loop of the spool servo on the dancer position
+    max_payout_mps: float = 3.0
+
+
 @dataclass(frozen=True, eq=False)
 class WindingStation:
     hub_frame: np.ndarray
@@ -213,6 +229,13 @@ class WindingStation:
     stator_slots: list[np.ndarray]  # world poses: x radial outward, z up, at the top face
     motors: dict[str, Motor]
     spool_eyelet: np.ndarray
+    tensioner: str = "braked_spool"  # TENSIONERS: the [wire] braked spool, or the servo dancer
+    servo_dancer: ServoDancerSpec = field(default_factory=ServoDancerSpec)
+
+    @property
+    def dancer(self) -> ServoDancerSpec | None:
+        """The servo dancer when it is the station's tensioner, else None (the braked spool)."""
+        return self.servo_dancer if self.tensioner == "servo_dancer" else None
 
 
 @dataclass(frozen=True, eq=False)
@@ -538,6 +561,8 @@ def parse_cell(data: dict[str, Any], source: str = "<cell>") -> Cell:
         stator_slots=stator_slot_poses(motors[stator_motor], stator_pose),
         motors=motors,
         spool_eyelet=rd.vec(w, "spool_eyelet", "winding", 3),
+        tensioner=rd.str_(w, "tensioner", "winding", TENSIONERS) if "tensioner" in w else "braked_spool",
+        servo_dancer=_servo_dancer(rd, w),
     )
 
     wire_t = rd.table(data, "wire", "")
@@ -580,6 +605,27 @@ def parse_cell(data: dict[str, Any], source: str = "<cell>") -> Cell:
     )
     _check_reach(cell, rd)
     return cell
+
+
+def _servo_dancer(rd: _Reader, w: dict) -> ServoDancerSpec:
+    if "servo_dancer" not in w:
+        return ServoDancerSpec()
+    t = rd.table(w, "servo_dancer", "winding")
+    where = "winding.servo_dancer"
+    keys = ("set_frac", "dancer_rate_n_per_m", "dancer_travel_m", "friction_n", "bandwidth_hz", "max_payout_mps")
+    extra = set(t) - set(keys)
+    if extra:
+        raise rd.fail(where, f"only the keys {list(keys)}", sorted(extra))
+    d = ServoDancerSpec()
+    vals = {k: rd.num(t, k, where, default=getattr(d, k)) for k in keys}
+    for k in ("dancer_travel_m", "bandwidth_hz", "max_payout_mps"):
+        if vals[k] <= 0:
+            raise rd.fail(f"{where}.{k}", "a positive number", vals[k])
+    if not 0 < vals["set_frac"] < 1:
+        raise rd.fail(f"{where}.set_frac", "a fraction of the range in (0, 1)", vals["set_frac"])
+    if vals["dancer_rate_n_per_m"] < 0 or vals["friction_n"] < 0:
+        raise rd.fail(where, "dancer_rate_n_per_m and friction_n >= 0", [vals["dancer_rate_n_per_m"], vals["friction_n"]])
+    return ServoDancerSpec(**vals)
 
 
 def _randomize(rd: _Reader, d: dict, where: str, keys: tuple[str, ...]) -> dict[str, float]:

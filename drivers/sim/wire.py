@@ -21,6 +21,20 @@ plane of the winding (xy), is:
   speed ``v`` settles at ``T = T_brake + c * v``; moving back makes the wire slack.
 * ``T`` above the breaking load breaks the wire (latched until :meth:`Wire.rethread`).
 
+That is the **braked spool** (``tensioner = "braked_spool"`` in deploy/cell.toml ``[winding]``): its
+tension grows with the pay-out speed. The second option, ``tensioner = "servo_dancer"``
+(:class:`shared.cell.ServoDancerSpec`), is the tensioner a production winding cell has: a dancer arm
+loaded with the set tension (a servo motor or a hysteresis brake holds the arm's torque), whose position a
+servo-driven spool keeps at the middle of its travel by paying out (or taking back) wire. The wire's
+tension is the dancer's load plus its spring rate times its displacement plus its pivot friction:
+``T = T_set + k_d (x - x_mid) + F_c sign(dx/dt)`` with ``x = L - l`` the wire the dancer has taken up
+over its travel (below 0 the wire is slack, beyond the travel it stretches as above). The spool speed is a
+PI of the dancer's displacement with a closed-loop bandwidth ``bandwidth_hz`` (critically damped:
+``v = 2 w e + w^2 int e``, ``w = 2 pi f``), limited to ``max_payout_mps``: in steady state the dancer sits at
+the middle at any wire speed, so the tension does not depend on the speed; while the speed changes it
+is off by ``k_d`` times the dancer's lag. ``T_set`` follows the prescribed range (``set_frac`` of it: the
+cell programs the tensioner with each coil's range, as it does the tension sensor).
+
 States: ``broken`` (latched), ``over_limit`` (T > range high), ``in_range``, ``slack`` (T < range low).
 """
 
@@ -31,7 +45,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared.cell import WireSpec
+from shared.cell import ServoDancerSpec, WireSpec
 
 
 @dataclass
@@ -159,12 +173,30 @@ class WireStatus:
 class Wire:
     """The wire model; call :meth:`update` every physics step with the nozzle tip position."""
 
-    def __init__(self, spec: WireSpec, posts: list[Post] | None = None) -> None:
+    def __init__(self, spec: WireSpec, posts: list[Post] | None = None, tensioner: ServoDancerSpec | None = None) -> None:
+        """``tensioner``: None is the braked spool of ``spec``; a :class:`ServoDancerSpec` the servo dancer."""
         self.spec = spec
         self.posts: list[Post] = list(posts or [])
-        self.range_n: tuple[float, float] = spec.default_range_n
+        self.dancer = tensioner
+        self._range_n: tuple[float, float] = spec.default_range_n
         self.brake_locked = False
         self.rethread()
+
+    @property
+    def range_n(self) -> tuple[float, float]:
+        return self._range_n
+
+    @range_n.setter
+    def range_n(self, value: tuple[float, float]) -> None:
+        self._range_n = (float(value[0]), float(value[1]))
+
+    @property
+    def set_tension_n(self) -> float:
+        """The servo dancer's set tension: ``set_frac`` of the prescribed range (NaN for the braked spool)."""
+        if self.dancer is None:
+            return math.nan
+        lo, hi = self._range_n
+        return lo + self.dancer.set_frac * (hi - lo)
 
     # -------------------------------------------------------------------------------------------- control
     def rethread(self) -> None:
@@ -177,6 +209,9 @@ class Wire:
         self._fixed_len = 0.0
         self._last_path = 0.0
         self.max_tension = 0.0
+        self._spool_v = 0.0  # servo dancer: spool pay-out speed [m/s] and the PI's integral of the offset
+        self._dancer_int = 0.0
+        self._dancer_x = 0.0
 
     def clamp(self, point: np.ndarray, nozzle: np.ndarray) -> None:
         """Clamp the free end at ``point`` with the nozzle at ``nozzle`` (wire just taut, no tension)."""
@@ -186,6 +221,10 @@ class Wire:
         self.wraps = []
         self._fixed_len = 0.0
         self.paid_out = self._path_length(np.asarray(nozzle, dtype=float))
+        if self.dancer is not None:  # the dancer takes the wire up to the middle of its travel
+            self.paid_out -= 0.5 * self.dancer.dancer_travel_m
+            self._dancer_x = 0.5 * self.dancer.dancer_travel_m
+            self._spool_v = self._dancer_int = 0.0
         self._last_path = self.paid_out
         self.tension = 0.0
 
@@ -281,6 +320,9 @@ class Wire:
         nozzle = np.asarray(nozzle, dtype=float)
         self._update_wraps(nozzle)
         path = self._path_length(nozzle)
+        if self.dancer is not None:
+            self._dancer_update(path, dt)
+            return
         spec, c = self.spec, self.spec.viscous_n_s_per_m
         x = path - self.paid_out
         T = spec.tension_at(x)
@@ -290,6 +332,39 @@ class Wire:
             k, T0 = spec.stiffness_at(x)
             self.paid_out = (self.paid_out + dt * (T0 + k * path - spec.brake_tension_n) / c) / (1.0 + dt * k / c)
             T = spec.tension_at(path - self.paid_out)
+        self.tension = T
+        self.max_tension = max(self.max_tension, T)
+        self._last_path = path
+        if T > self.spec.breaking_load_n:
+            self.broken = True
+            self.tension = 0.0
+
+    def _dancer_update(self, path: float, dt: float) -> None:
+        """One step of the servo dancer (module docstring): spool PI on the dancer's offset, then tension."""
+        ds = self.dancer
+        assert ds is not None
+        mid = 0.5 * ds.dancer_travel_m
+        w = 2 * math.pi * ds.bandwidth_hz
+        x = path - self.paid_out
+        e = x - mid
+        if not self.brake_locked:
+            self._dancer_int = float(np.clip(self._dancer_int + e * dt, -ds.max_payout_mps / (w * w),
+                                             ds.max_payout_mps / (w * w)))
+            self._spool_v = float(np.clip(2 * w * e + w * w * self._dancer_int, -ds.max_payout_mps, ds.max_payout_mps))
+        else:
+            self._spool_v = 0.0
+        self.paid_out += self._spool_v * dt
+        x = path - self.paid_out
+        xdot = (x - self._dancer_x) / dt if dt > 0 else 0.0
+        self._dancer_x = x
+        if x < 0.0:  # the dancer is at its stop and the wire is loose
+            T = 0.0
+        else:
+            T = self.set_tension_n + ds.dancer_rate_n_per_m * (min(x, ds.dancer_travel_m) - mid)
+            T += ds.friction_n * math.tanh(xdot / 0.005)  # pivot friction against the arm's motion (5 mm/s: smooth)
+            if x > ds.dancer_travel_m:  # past its travel the wire itself stretches
+                T += self.spec.wire_stiffness_n_per_m * (x - ds.dancer_travel_m)
+            T = max(T, 0.0)
         self.tension = T
         self.max_tension = max(self.max_tension, T)
         self._last_path = path

@@ -132,7 +132,7 @@ class World:
         self.arm = ArmServo(self)
         self.tools = ToolRig(self)
         self.person = Person(self)
-        self.wire = Wire(self.cell.wire, self._wire_posts())
+        self.wire = Wire(self.cell.wire, self._wire_posts(), tensioner=self.cell.winding.dancer)
         self._nozzle_site = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, "tcp_winding_nozzle")
         self._pre: list[Callable[[], None]] = []
         self._post: list[Callable[[float], None]] = []

@@ -311,3 +311,46 @@ def _rounded_rect(hw: float, hd: float, r: float, u: np.ndarray) -> np.ndarray:
             a = a0 + f * 0.5 * math.pi
             out[n] = (cx + r * math.cos(a), cy + r * math.sin(a))
     return out
+
+
+def limit_timed(pts: np.ndarray, q: np.ndarray, max_velocity: np.ndarray, max_acceleration: np.ndarray,
+                margin: float = 0.8, v_max: float | None = None) -> tuple[np.ndarray, dict[str, float]]:
+    """Times of a sampled tool path (``pts`` (n, 3) with its joint solutions ``q`` (n, 6)) run as fast as the
+    joints' velocity and acceleration limits allow, each scaled by ``margin`` (headroom for a tension loop
+    that speeds the path up, and for tracking).
+
+    Along the path s, q' = dq/ds and q'' = d2q/ds2 (finite differences between samples). At path speed v
+    and path acceleration a the joints move at q' v and accelerate at q'' v^2 + q' a. Half of each joint's
+    acceleration budget goes to the path's curvature (``v <= sqrt(0.5 A / |q''|)``, the corners of a coil
+    path), half to speeding up and slowing down (``|a| <= 0.5 A / |q'|``); with ``v <= V / |q'|`` these give
+    each sample's speed limit, and a forward and a backward pass (``v_next^2 <= v^2 + 2 a ds``) make it
+    reachable from rest at both ends. Returns (t, figures: mean/min/max path speed [m/s], duration [s])."""
+    pts = np.asarray(pts, dtype=float)
+    q = np.asarray(q, dtype=float)
+    if pts.ndim != 2 or q.ndim != 2 or len(pts) != len(q) or len(pts) < 3:
+        raise ValidationFailed(f"expected matching (n, 3) points and (n, joints) solutions with n >= 3, got "
+                               f"{pts.shape} and {q.shape}")
+    V = margin * np.asarray(max_velocity, dtype=float)
+    A = margin * np.asarray(max_acceleration, dtype=float)
+    ds = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    ds = np.maximum(ds, 1e-9)
+    qp = np.diff(q, axis=0) / ds[:, None]  # per segment
+    qpp = np.zeros_like(q)
+    qpp[1:-1] = np.diff(qp, axis=0) / (0.5 * (ds[1:] + ds[:-1]))[:, None]  # per sample
+    qp_s = np.vstack([qp[:1], 0.5 * (qp[1:] + qp[:-1]), qp[-1:]])  # per sample
+    with np.errstate(divide="ignore"):
+        v_vel = np.min(V / np.maximum(np.abs(qp_s), 1e-12), axis=1)
+        v_curv = np.min(np.sqrt(0.5 * A / np.maximum(np.abs(qpp), 1e-12)), axis=1)
+        a_tan = np.min(0.5 * A / np.maximum(np.abs(qp), 1e-12), axis=1)  # per segment
+    v = np.minimum(v_vel, v_curv)
+    if v_max is not None:
+        v = np.minimum(v, v_max)
+    v[0] = v[-1] = 0.0
+    for i in range(len(ds)):  # forward: reachable from rest
+        v[i + 1] = min(v[i + 1], math.sqrt(v[i] ** 2 + 2 * a_tan[i] * ds[i]))
+    for i in range(len(ds) - 1, -1, -1):  # backward: can stop at the end
+        v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2 * a_tan[i] * ds[i]))
+    vm = np.maximum(0.5 * (v[1:] + v[:-1]), 1e-6)
+    t = np.r_[0.0, np.cumsum(ds / vm)]
+    return t, {"mean_speed_mps": float(ds.sum() / t[-1]), "min_speed_mps": float(v[1:-1].min()),
+               "max_speed_mps": float(v.max()), "duration_s": float(t[-1])}

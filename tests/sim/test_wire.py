@@ -172,3 +172,104 @@ def test_winding_round_a_coil_core_pays_out_its_perimeter_per_turn_and_grows_by_
     steady = np.array(tensions[len(tensions) // 3:])
     assert steady.std() < 0.05 and steady.min() > spec.brake_tension_n
     assert abs(w.status().wraps[0][1]) > 6.0
+
+
+# ------------------------------------------------------------------------------ the servo dancer tensioner
+
+
+def _dancer_wire(range_n: tuple[float, float] = (4.12, 8.25)) -> Wire:
+    cell = load_cell()
+    w = Wire(cell.wire, tensioner=cell.winding.servo_dancer)
+    w.range_n = range_n
+    return w
+
+
+def test_the_servo_dancer_holds_its_set_tension_at_any_pull_speed() -> None:
+    """Steady pull: the braked spool's tension grows with the speed (T = T_b + c v), the dancer's does not."""
+    cell = load_cell()
+    ds = cell.winding.servo_dancer
+    got = {}
+    for v in (0.05, 0.3, 1.0):
+        w = _dancer_wire()
+        w.clamp(np.zeros(3), np.zeros(3))
+        _pull(w, np.zeros(3), np.array([v, 0, 0]), 2.0)
+        got[v] = w.tension
+        # at a steady speed the dancer rests at mid-travel: its pivot friction only acts while it moves
+        assert w.tension == pytest.approx(w.set_tension_n, abs=ds.friction_n), (v, w.tension)
+    assert w.set_tension_n == pytest.approx(4.12 + ds.set_frac * (8.25 - 4.12))
+    assert max(got.values()) - min(got.values()) < 0.05
+    spool = Wire(cell.wire)
+    spool.clamp(np.zeros(3), np.zeros(3))
+    _pull(spool, np.zeros(3), np.array([0.3, 0, 0]), 4.0)
+    assert spool.tension > 8.25, "the braked spool at 0.3 m/s is far above the 0.5 mm wire's range"
+
+
+def test_the_servo_dancer_takes_wire_back_and_goes_slack_past_its_travel() -> None:
+    ds = load_cell().winding.servo_dancer
+    w = _dancer_wire()
+    w.clamp(np.zeros(3), np.zeros(3))
+    p = _pull(w, np.zeros(3), np.array([0.2, 0, 0]), 1.0)
+    p = _pull(w, p, np.array([-0.02, 0, 0]), 1.0)  # a slow move back: the spool takes the wire back
+    assert w.tension == pytest.approx(w.set_tension_n, abs=ds.friction_n)
+    w.brake_locked = True  # the spool servo stops: moving back by more than the dancer's half travel goes slack
+    _pull(w, p, np.array([-0.1, 0, 0]), (0.5 * ds.dancer_travel_m + 0.01) / 0.1)
+    assert w.tension == 0.0 and w.state == "slack"
+
+
+def test_a_jammed_servo_spool_stretches_and_breaks_the_wire() -> None:
+    ds = load_cell().winding.servo_dancer
+    w = _dancer_wire()
+    w.clamp(np.zeros(3), np.zeros(3))
+    w.brake_locked = True
+    _pull(w, np.zeros(3), np.array([0.05, 0, 0]), (0.5 * ds.dancer_travel_m + 0.01) / 0.05)
+    assert w.broken and w.state == "broken"
+
+
+def _coil_run(tensioner: str, v: float, turns: int) -> dict[str, float]:
+    """The nozzle along the M3 coil's planned path (orthocyclic, 0.5 mm wire) at a constant ``v``, round the
+    frame's core: tension statistics after the first tenth (the start-up)."""
+    from services.planning.winding import CoilGeometry, coil_plan
+    from shared.motors import coil_spec, layer_capacities, layer_pitch
+
+    cell = load_cell()
+    d = cell.wire.diameter_mm / 1000.0
+    lay = cell.winding.motors["M3"].layout
+    s = coil_spec("M3", wire_diameter=d, layout=lay)
+    half = cell.winding.motors["M3"].coil_size
+    plan = coil_plan(CoilGeometry(s.height, s.width, 2 * half[1], s.turns, d, 2 * half[0], lay), samples_per_turn=48)
+    path = plan.path[: 48 * turns]
+    S = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))]
+    post = Post("core", np.zeros(2), 0.5 * d, 0.05, -0.01, half_xy=(float(half[0]), float(half[1])),
+                layer_turns=0.5 * sum(layer_capacities(s.height, d, lay)), layer_step=layer_pitch(d, lay))
+    w = Wire(cell.wire, [post], tensioner=cell.winding.servo_dancer if tensioner == "servo_dancer" else None)
+    w.range_n = (s.tension_min_n, s.tension_max_n)
+    w.clamp(path[0] + [0.004, 0.0, 0.0], path[0])
+    f = []
+    for k in range(int(S[-1] / v / DT)):
+        sk = v * k * DT
+        w.update(np.array([np.interp(sk, S, path[:, i]) for i in range(3)]), DT)
+        if k % 5 == 0:  # the sensor's 100 Hz
+            f.append(w.tension)
+    late = np.array(f[len(f) // 10:])
+    lo, hi = s.tension_min_n, s.tension_max_n
+    return {"mean": float(late.mean()), "std": float(late.std()), "min": float(late.min()), "max": float(late.max()),
+            "in_range": float(np.mean((late >= lo) & (late <= hi))), "broken": float(w.broken),
+            "turns": abs(dict(w.status().wraps).get("core", 0.0))}
+
+
+def test_on_the_coil_path_the_dancer_keeps_the_range_where_the_braked_spool_does_not() -> None:
+    fast_dancer = _coil_run("servo_dancer", 0.3, 6)
+    fast_spool = _coil_run("braked_spool", 0.3, 6)
+    assert fast_dancer["in_range"] == 1.0 and fast_dancer["std"] < 0.1, fast_dancer
+    assert fast_spool["in_range"] < 0.2 and fast_spool["mean"] > 8.25, fast_spool  # in range only on its way up
+    assert fast_dancer["turns"] > 5.0, "the wire wraps the core"
+
+
+@pytest.mark.slow
+def test_tension_statistics_over_speeds_on_the_m3_coil() -> None:
+    """The measurement of drivers/README.md: 20 turns at each speed, both tensioners."""
+    for v in (0.06, 0.1, 0.2, 0.3, 0.6, 1.0):
+        d = _coil_run("servo_dancer", v, 20)
+        assert d["in_range"] == 1.0 and abs(d["mean"] - 6.19) < 0.05 and d["std"] < 0.1, (v, d)
+    assert _coil_run("braked_spool", 0.1, 20)["in_range"] == 1.0
+    assert _coil_run("braked_spool", 0.2, 20)["in_range"] == 0.0

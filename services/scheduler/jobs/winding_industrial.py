@@ -12,7 +12,9 @@ Steps:
                        (x across the tooth, y along the depth, z along the winding height) around the core of
                        the frame actually on the stage (its tooth width and depth); placed on the
                        stage, solved by the analytic UR IK (services.planning.ik_ur) sample by sample, timed
-                       at the nominal nozzle speed and sent to the arm as one winding goal: its
+                       as fast as the UR10's joint velocity and acceleration limits allow along the path
+                       (or at ``nozzle_speed_mps``), the tension station programmed with the coil's range
+                       (tension.set_range), and sent to the arm as one winding goal: its
                        closed-loop tension control runs in the driver process (drivers/arm/trajectory.py).
                        The arm's joint stream is recorded and turned into the nozzle path (forward kinematics) for the inspection.
 5. ``cut``             the wire cut at the stage.
@@ -61,7 +63,10 @@ class WindingIndustrialParams(JobParams):
     slot: int | None = Field(default=None, ge=0, le=99, description="stator slot (0-based); default: 0")
     stator_id: str = Field(default="stator-1", pattern=r"^[A-Za-z0-9_\-]+$")
     batch: str | None = None
-    nozzle_speed_mps: float = Field(default=0.06, gt=0, le=0.5, description="nominal nozzle speed while winding")
+    nozzle_speed_mps: float | None = Field(
+        default=None, gt=0, le=0.5, description="constant nozzle speed while winding; default (None): as fast as the "
+        "UR10's joint velocity and acceleration limits allow along this motor's path (planning.winding.limit_timed, "
+        "80 % of each limit)")
     place: bool = Field(default=True, description="place the wound coil in the stator")
     handle_frames: bool = Field(default=True, description="the robot moves the frames (hub -> stage -> stator); "
                                 "false: the operator loads the stage and unloads the coil (sim.set_object_pose)")
@@ -289,9 +294,20 @@ class WindingIndustrialJob(Job):
                                   f"{np.round(x, 4).tolist()}")
             q.append(qi)
         qs = np.array(q)
-        seg = np.r_[0.0, np.linalg.norm(np.diff(np.vstack([kin.fk_world(qs[0], tcp)[:3, 3], pts]), axis=0), axis=1)]
-        t = np.cumsum(seg) / self.p.nozzle_speed_mps
+        way = np.vstack([kin.fk_world(qs[0], tcp)[:3, 3], pts])
+        if self.p.nozzle_speed_mps is None:  # the joints' limits along this path set the speed
+            from services.planning.winding import limit_timed
+            from shared.robot import limits
+
+            lim = limits()
+            t, speed = limit_timed(way, qs, lim.max_velocity, lim.max_acceleration)
+        else:
+            seg = np.r_[0.0, np.linalg.norm(np.diff(way, axis=0), axis=1)]
+            t = np.cumsum(seg) / self.p.nozzle_speed_mps
+            speed = {"mean_speed_mps": self.p.nozzle_speed_mps, "duration_s": float(t[-1])}
         lo, hi, why = self._tension_range()
+        # the tension station is programmed with the coil's range (a servo tensioner takes its set point from it)
+        call(ctx, "tension", "set_range", timeout=10, low_n=float(lo), high_n=float(hi))
         with ctx.clients.record(keys.arm_state(ctx.clients.cell), ArmState) as states:
             out = motions.wind(ctx, t, qs, lo, hi, "coil winding")
         if len(states) < 10:
@@ -306,7 +322,8 @@ class WindingIndustrialJob(Job):
         np.savez_compressed(trace, path=path, path_t=path_t, t=out.pop("trace_t"), tension=out.pop("trace_f"))
         return {**out, "trace": str(trace), "tension_range_n": [lo, hi], "tension_note": why,
                 "planned_cff": float(layout.cff), "layers": int(layout.layers), "layout": layout.layout,
-                "planned_wire_length_m": float(layout.wire_length_m), "path_samples": len(pts)}
+                "planned_wire_length_m": float(layout.wire_length_m), "path_samples": len(pts),
+                "nominal_speed": {k: round(float(v), 4) for k, v in speed.items()}}
 
     def _lift_nozzle(self, ctx: JobContext, dz: float = 0.03, speed: float = 0.05) -> None:
         """Straight up out of the winding window on the servo stream: the nozzle ends the winding a few mm
@@ -369,7 +386,7 @@ class StatorParams(JobParams):
     coils: int | None = Field(default=None, ge=1, le=99, description="coils to wind; default: the motor's slots")
     first_slot: int = Field(default=0, ge=0, le=99)
     handle_frames: bool = Field(default=True, description="see winding_industrial")
-    nozzle_speed_mps: float = Field(default=0.06, gt=0, le=0.5)
+    nozzle_speed_mps: float | None = Field(default=None, gt=0, le=0.5, description="see winding_industrial")
 
     @field_validator("motor")
     @classmethod
