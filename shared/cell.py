@@ -277,6 +277,7 @@ class PersonSpec:
     height: float
     radius: float
     walk_speed: float
+    handling: dict[str, float] = field(default_factory=dict)  # [person.handling]: shared/operator_model.py
 
 
 @dataclass(frozen=True, eq=False)
@@ -601,10 +602,25 @@ def parse_cell(data: dict[str, Any], source: str = "<cell>") -> Cell:
         ft_rate_hz=rd.num(rd.table(data, "ft_sensor", ""), "rate_hz", "ft_sensor", positive=True),
         person=PersonSpec(rd.vec(person_t, "start_xy", "person", 2), rd.num(person_t, "height_m", "person", positive=True),
                           rd.num(person_t, "radius_m", "person", positive=True),
-                          rd.num(person_t, "walk_speed_mps", "person", positive=True)),
+                          rd.num(person_t, "walk_speed_mps", "person", positive=True), _handling(rd, person_t)),
     )
     _check_reach(cell, rd)
     return cell
+
+
+def _handling(rd: _Reader, person_t: dict) -> dict[str, float]:
+    from shared.operator_model import HANDLING_KEYS
+
+    if "handling" not in person_t:
+        return {}
+    t = rd.table(person_t, "handling", "person")
+    extra = set(t) - set(HANDLING_KEYS)
+    if extra:
+        raise rd.fail("person.handling", f"only the keys {list(HANDLING_KEYS)}", sorted(extra))
+    out: dict[str, float] = {}
+    for k in t:
+        out[k] = rd.int_(t, k, "person.handling") if k == "clamps" else rd.num(t, k, "person.handling", positive=True)
+    return out
 
 
 def _servo_dancer(rd: _Reader, w: dict) -> ServoDancerSpec:

@@ -84,6 +84,7 @@ class Operator:
         self._wrist = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "wrist_3_link")
         self._demo_mocap = int(m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "demo_tool")])
         self._busy = False
+        self.last_swap: list[tuple[str, float]] = []  # (motion, sim s) of the last stator swap
 
     # --------------------------------------------------------------------------------------- helpers
     def _run(self, duration: float, hook: Callable[[], None], step: bool) -> None:
@@ -298,10 +299,9 @@ class Operator:
     # ------------------------------------------------------------------------------ changeover
     def stand_spot(self) -> np.ndarray:
         """Where the operator stands to change the stator: 0.5 m beyond the stand, seen from the robot."""
-        c = self.world.object_pose("stator")[:2, 3]
-        base = self.world.cell.robot_base[:2, 3]
-        d = (c - base) / max(float(np.linalg.norm(c - base)), 1e-9)
-        return c + 0.5 * d
+        from shared.operator_model import stand_spot
+
+        return stand_spot(self.world.cell)
 
     def _walk(self, xy: np.ndarray, timeout_s: float = 120.0) -> None:
         w = self.world
@@ -313,11 +313,15 @@ class Operator:
             time.sleep(0.02)
 
     def swap_stator(self, motor: str, handling_s: float = 0.0) -> tuple[str, float]:
-        """Change the stator on the stand: the operator walks in from where they are (round the cell's side,
-        at 2 m from the robot, to the stand), spends ``handling_s`` of sim time there (unbolting the wound
-        stator and bolting the new one; the swap itself happens half way), and walks back out. The safety
-        monitor sees all of it. ``handling_s = 0``: an instant swap, nobody walks. Returns the previous motor
-        and the sim time it took."""
+        """Change the stator on the stand. ``handling_s = 0``: an instant swap, nobody walks. Otherwise the
+        operator does it, motion by motion as shared/operator_model.py times them (walks at the cell's walking
+        speed round the cell's side to the stand, unclamps, takes the wound stator to the rack, brings the next
+        one, seats and clamps it, walks back): the walks are the person walking in the world, the handling
+        motions take their modelled sim time, stretched so that they last ``handling_s`` in total when that
+        is longer than the model's (a slower operator, an extra check). The safety monitor sees all of it.
+        Returns the previous motor and the sim time it took (``last_swap`` keeps the motions' times)."""
+        from shared.operator_model import handling_model, swap_plan
+
         w = self.world
         if handling_s <= 0:
             return w.swap_stator(motor), 0.0
@@ -328,21 +332,24 @@ class Operator:
         self._busy = True
         t0 = w.time
         try:
-            home = w.person.position
-            spot = self.stand_spot()
-            side = np.array([home[0], spot[1] - 1.0])  # round the cell, away from the arm
-            way = [side, np.array([spot[0], side[1]]), spot]
-            for p in way:
-                self._walk(p)
-            self._run(0.5 * handling_s, lambda: None, False)
-            prev = w.swap_stator(motor)
-            self._run(0.5 * handling_s, lambda: None, False)
-            for p in [*way[::-1][1:], home]:
-                self._walk(p)
+            plan = swap_plan(w.cell, w.person.position, handling_model(w.cell))
+            model_handling = plan.breakdown["handling_s"]
+            stretch = max(1.0, handling_s / model_handling) if model_handling > 0 else 1.0
+            prev = w.stator_motor
+            done: list[tuple[str, float]] = []
+            for m in plan.motions:
+                ts = w.time
+                if m.kind == "walk" and m.to_xy is not None:
+                    self._walk(np.asarray(m.to_xy))
+                else:
+                    self._run(m.duration_s * stretch, lambda: None, False)
+                if m.swap_here:
+                    prev = w.swap_stator(motor)
+                done.append((m.name, w.time - ts))
+            self.last_swap = done
             return prev, w.time - t0
         finally:
             self._busy = False
-
 
     def demonstrate_winding_rpc(self, r: Any) -> Any:
         from drivers.api import DemonstrateWindingReply

@@ -44,7 +44,7 @@ def sequence(quick: bool = False, motor_a: str = "M3", motor_b: str = "M1", tag:
     steps.append(Step(f"stator {motor_a}", "stator",
                       {"motor": motor_a, "stator_id": f"{tag}-{motor_a}", **frames, **({"coils": 2} if quick else {})}))
     steps.append(Step(f"changeover {motor_a}->{motor_b}", "changeover",
-                      {"from_motor": motor_a, "to_motor": motor_b, "operator_handling_s": 20.0 if quick else 120.0}))
+                      {"from_motor": motor_a, "to_motor": motor_b}))  # the operator's motions modelled
     steps.append(Step(f"first {motor_b} coil", "winding_industrial",
                       {"motor": motor_b, "slot": 0, "stator_id": f"{tag}-{motor_b}", **frames}))
     return steps

@@ -16,6 +16,7 @@ from services.scheduler import api
 from shared.bus import Bus
 from shared.errors import SafetyStop
 from shared.messages import ArmState, SafetyState, keys
+from shared.cell import load_cell as load_cell_
 from shared.settings import load_deployment
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -184,7 +185,7 @@ def test_changeover_the_operator_walks_in_and_swaps_the_stator(rig) -> None:
     """Last in this module: it leaves the M3 stator on the stand again for whatever runs next."""
     bus, _ = rig
     job_id = call(bus, "submit", api.SubmitRequest(kind="changeover", params={
-        "from_motor": "M3", "to_motor": "M1", "operator_handling_s": 4.0})).job_ids[0]
+        "from_motor": "M3", "to_motor": "M1"})).job_ids[0]  # the operator's motions timed by the model
     job = wait_job(bus, job_id, {"done", "failed"}, 300)
     assert job.state == "done", job.error
     steps = {s.name: s.result for s in job.steps}
@@ -192,9 +193,15 @@ def test_changeover_the_operator_walks_in_and_swaps_the_stator(rig) -> None:
     from services.scheduler.jobs.common import coil_for_motor
 
     assert steps["new_program"]["turns"] == coil_for_motor("M1").turns, "the program winds the cell's wire"
-    walk = 2 * 8.0 / 1.3  # about 8 m each way round the cell at the cell's walking speed (1.2 m/s)
-    assert steps["swap_stator"]["operator_s"] >= 4.0 + walk, steps["swap_stator"]
-    assert job.result["changeover_s"] >= steps["swap_stator"]["operator_s"], job.result
+    from shared.operator_model import handling_model, swap_plan
+
+    c = load_cell_()
+    plan = swap_plan(c, c.person.start_xy, handling_model(c))
+    assert steps["swap_stator"]["operator_s"] == pytest.approx(plan.total_s, rel=0.1), steps["swap_stator"]
+    b = job.result["breakdown"]
+    assert b["operator_in_zone_s"] == pytest.approx(plan.in_zone_s, rel=0.2) and b["robot_tool_change_s"] > 0
+    assert job.result["changeover_s"] == pytest.approx(b["park_arm_s"] + b["robot_or_walk_s"] + b["operator_in_zone_s"]
+                                                       + b["safety_reset_s"]), job.result
     back = call(bus, "submit", api.SubmitRequest(kind="changeover", params={
         "from_motor": "M1", "to_motor": "M3", "operator_handling_s": 0.0})).job_ids[0]
     job = wait_job(bus, back, {"done", "failed"}, 300)

@@ -79,3 +79,26 @@ def test_bad_poles_refused(op) -> None:
         op.demonstrate_winding([3, 3], step=True)
     with pytest.raises(ValidationFailed, match="pick_insert"):
         op.demonstrate(task="juggle", step=True)
+
+
+def test_the_stator_swap_takes_the_modelled_motions(rig, op) -> None:
+    """The operator walks the route in the world and spends each handling motion's modelled time; the sim time
+    of the swap is the model's total, and the stator changes on the stand."""
+    from drivers.sim.runner import WorldRunner
+    from shared.operator_model import handling_model, swap_plan
+
+    w = rig.world
+    plan = swap_plan(w.cell, w.person.position, handling_model(w.cell))
+    runner = WorldRunner(w, rtf=2.0).start()  # 2x real time: the operator polls the clock every 10-20 ms
+    try:
+        prev, took = op.swap_stator("M1", plan.breakdown["handling_s"])
+    finally:
+        runner.stop()
+    assert prev == "M3" and w.stator_motor == "M1"
+    assert took == pytest.approx(plan.total_s, abs=0.1 * len(plan.motions))
+    assert [name for name, _ in op.last_swap] == [m.name for m in plan.motions]
+    for (name, got), m in zip(op.last_swap, plan.motions):
+        assert got == pytest.approx(m.duration_s, abs=0.15), name
+    assert np.linalg.norm(w.person.position - w.cell.person.start_xy) < 1e-6, "back where they started"
+    with pytest.raises(ValidationFailed, match="expected a motor"):
+        op.swap_stator("M9", 1.0)

@@ -1,23 +1,34 @@
 """``changeover``: switch production from one motor type to another (paper: about 15 minutes, against
-hours to a day for winding machines); the job's result is how long it took.
+hours to a day for winding machines); the job's result is how long it took, with the breakdown of its
+modelled steps.
 
 Steps:
 1. ``park_arm``      the arm to its home configuration.
-2. ``swap_stator``   (collaborative) the operator walks into the cell to the stator stand, takes the wound
-                     stator off and puts the new motor's on (``operator_handling_s`` of their time there,
-                     an assumption of the simulated operator, default 120 s), and walks out; the vision
-                     safety monitor stops the arm while they are in the zone, and the latched stop is reset
-                     once the zone is clear.
-3. ``new_program``   the new coil's layout from the motor table (planning.coil_layout): the "program" of the
-                     new product, for which a winding machine would need new tooling.
+2. ``change_tool``   the robot puts the winding nozzle back and takes the tool the next product's first job
+                     starts with (``next_tool``, the vacuum gripper that picks the coil frame).
+3. ``new_program``   the new coil's layout from the motor table (planning.coil_layout, the motor's layer
+                     layout): the "program" of the new product, for which a winding machine would need new
+                     tooling.
 4. ``check_reach``   the winding stage and the new stator's slots are reachable with the nozzle (planning.ik).
+5. ``swap_stator``   (collaborative) the operator walks to the stator stand, takes the wound stator off, takes
+                     it to the stator rack, brings the new motor's, seats and clamps it, and walks out; every
+                     motion timed by the model of shared/operator_model.py (walking speed, reach, grasp, lift,
+                     carry, position, clamps: deploy/cell.toml ``[person]`` and ``[person.handling]``). The
+                     vision safety monitor stops the arm while they are in the danger zone; the latched stop is
+                     reset once the zone is clear.
 
-The changeover time is the cell's (simulated) clock from the first step to the last.
+The changeover time is the critical path of that: ``park + max(robot's tool change and program load, the
+operator's walk up to the danger zone) + the operator's time inside the zone + the safety reset``: the
+robot prepares while the operator walks up (in the simulation the two run one after the other, as the
+operator's swap is one request; the overlap is the model's walk outside the zone), and the operator may
+only enter once the robot is parked. Every other term is the cell's simulated clock. ``operator_handling_s``
+(the old assumed constant) makes the handling last at least that long; 0 swaps the stator instantly with
+nobody walking in.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field, field_validator, model_validator
 
@@ -30,9 +41,12 @@ from services.scheduler.jobs.common import call, check_motor, coil_for_motor, co
 class ChangeoverParams(JobParams):
     from_motor: str = Field(description="motor type produced until now")
     to_motor: str = Field(description="motor type to produce next")
-    operator_handling_s: float = Field(
-        default=120.0, ge=0, le=3600, description="sim: the operator's time at the stator stand (unbolt the "
-        "wound stator, bolt the new one); they walk in and out as well. 0: an instant swap, nobody walks")
+    operator_handling_s: float | None = Field(
+        default=None, ge=0, le=3600, description="sim: None (default) the operator's motions at the stand timed "
+        "by the model (shared/operator_model.py); a number: the handling lasts at least that long; 0: an instant "
+        "swap, nobody walks")
+    next_tool: Literal["vacuum_gripper", "winding_nozzle", "screwdriver"] = Field(
+        default="vacuum_gripper", description="the tool the next product's first job starts with")
 
     @field_validator("from_motor", "to_motor")
     @classmethod
@@ -46,69 +60,126 @@ class ChangeoverParams(JobParams):
         return self
 
 
+def _plan() -> Any:
+    """The operator's swap as the model times it (from the cell's operator start position)."""
+    from shared.cell import load_cell
+    from shared.operator_model import handling_model, swap_plan
+
+    cell = load_cell()
+    return swap_plan(cell, cell.person.start_xy, handling_model(cell))
+
+
 class ChangeoverJob(Job):
     kind = "changeover"
     Params = ChangeoverParams
-    description = "switch production to another motor type; reports the changeover time"
+    description = "switch production to another motor type; reports the changeover time and its breakdown"
 
     @property
     def p(self) -> ChangeoverParams:
         return self.params  # type: ignore[return-value]
 
     def steps(self) -> list[Step]:
-        return [Step("park_arm", self.park_arm),
-                Step("swap_stator", self.swap_stator, collaborative=True),
-                Step("new_program", self.new_program), Step("check_reach", self.check_reach)]
+        return [Step("park_arm", self.park_arm), Step("change_tool", self.change_tool),
+                Step("new_program", self.new_program), Step("check_reach", self.check_reach),
+                Step("swap_stator", self.swap_stator, collaborative=True)]
+
+    @staticmethod
+    def _timed(ctx: JobContext, fn: Any) -> dict[str, Any]:
+        t0 = motions.sim_time(ctx)
+        out = fn()
+        t1 = motions.sim_time(ctx)
+        return {**out, "sim_s": (t1 - t0) if (t0 is not None and t1 is not None) else None}
 
     def park_arm(self, ctx: JobContext) -> dict[str, Any]:
         t0 = motions.sim_time(ctx)
         ctx.save_checkpoint({"t0": ctx.checkpoint_data.get("t0", t0)})
         motions.home(ctx)
-        return {"sim_t0": ctx.checkpoint_data.get("t0", t0)}
+        t1 = motions.sim_time(ctx)
+        t0 = ctx.checkpoint_data.get("t0", t0)
+        return {"sim_t0": t0, "sim_s": (t1 - t0) if (t0 is not None and t1 is not None) else None}
 
-    def swap_stator(self, ctx: JobContext) -> dict[str, Any]:
-        """The operator walks into the cell to the stator stand, changes the stator and leaves (a person in
-        the danger zone is expected here: the arm is parked and its driver holds it stopped); once the zone
-        is clear the latched safety stop is reset."""
-        rep = call(ctx, "operator", "swap_stator", timeout=self.p.operator_handling_s * 3 + 120, motor=self.p.to_motor,
-                   handling_s=self.p.operator_handling_s)
-        safety = ctx.reset_safety(timeout=60.0) if self.p.operator_handling_s > 0 else "nobody entered"
-        return {"stator": self.p.to_motor, "previous": rep.previous, "slots": rep.n_slots,
-                "operator_s": rep.sim_s, "safety": safety}
+    def change_tool(self, ctx: JobContext) -> dict[str, Any]:
+        """The next product's first tool from the rack (the nozzle goes back to its slot)."""
+        return self._timed(ctx, lambda: {**motions.mount(ctx, self.p.next_tool), "parked": motions.home(ctx) or True})
 
     def new_program(self, ctx: JobContext) -> dict[str, Any]:
         """The new product's winding 'program': its coil layout from the motor table (no new tooling)."""
-        c = coil_for_motor(self.p.to_motor)  # wound with the cell's wire: the same layout the coil jobs wind
-        lay = call(ctx, "planning", "coil_layout", timeout=60, height=c.height_mm / 1e3, width=c.width_mm / 1e3,
-                   depth=c.depth_mm / 1e3, tooth_width=(c.tooth_width_mm or c.width_mm) / 1e3, turns=c.turns,
-                   wire_diameter=c.wire_diameter_mm / 1e3, layout=c.layout)
-        return {"turns": lay.turns, "layers": lay.layers, "turns_per_layer": lay.turns_per_layer, "cff": lay.cff,
-                "layout": lay.layout,
-                "wire_diameter_mm": c.wire_diameter_mm, "coils_per_stator": coils_per_stator(self.p.to_motor)}
+        def load() -> dict[str, Any]:
+            c = coil_for_motor(self.p.to_motor)  # wound with the cell's wire: the same layout the coil jobs wind
+            lay = call(ctx, "planning", "coil_layout", timeout=60, height=c.height_mm / 1e3, width=c.width_mm / 1e3,
+                       depth=c.depth_mm / 1e3, tooth_width=(c.tooth_width_mm or c.width_mm) / 1e3, turns=c.turns,
+                       wire_diameter=c.wire_diameter_mm / 1e3, layout=c.layout)
+            return {"turns": lay.turns, "layers": lay.layers, "turns_per_layer": lay.turns_per_layer, "cff": lay.cff,
+                    "layout": lay.layout, "wire_diameter_mm": c.wire_diameter_mm,
+                    "coils_per_stator": coils_per_stator(self.p.to_motor)}
+
+        return self._timed(ctx, load)
 
     def check_reach(self, ctx: JobContext) -> dict[str, Any]:
         """The new coil frame's winding start and the new stator's slots are reachable (planning.ik)."""
         from shared.cell import load_cell, stator_slot_poses
 
-        cell = load_cell()
-        targets = {"stage": cell.winding.stage_pose[:3, 3] + [0.0, 0.0, 0.02]}
-        slots = stator_slot_poses(cell.winding.motors[self.p.to_motor], cell.winding.stator_pose)
-        if slots:
-            targets["stator slot 1"] = slots[0][:3, 3] + [0.0, 0.0, 0.05]
-        out = {}
-        for name, xyz in targets.items():
-            rep = call(ctx, "planning", "ik", timeout=30, pose=motions.down_at(xyz), tool="winding_nozzle",
-                       check_collision=False)
-            out[name] = rep.n_solutions
+        def reach() -> dict[str, Any]:
+            cell = load_cell()
+            targets = {"stage": cell.winding.stage_pose[:3, 3] + [0.0, 0.0, 0.02]}
+            slots = stator_slot_poses(cell.winding.motors[self.p.to_motor], cell.winding.stator_pose)
+            if slots:
+                targets["stator slot 1"] = slots[0][:3, 3] + [0.0, 0.0, 0.05]
+            out = {}
+            for name, xyz in targets.items():
+                rep = call(ctx, "planning", "ik", timeout=30, pose=motions.down_at(xyz), tool="winding_nozzle",
+                           check_collision=False)
+                out[name] = rep.n_solutions
+            return {"ik_solutions": out}
+
+        return self._timed(ctx, reach)
+
+    def swap_stator(self, ctx: JobContext) -> dict[str, Any]:
+        """The operator walks in, changes the stator motion by motion (shared/operator_model.py) and leaves (a
+        person in the danger zone is expected here: the arm is parked and its driver holds it stopped); once
+        the zone is clear the latched safety stop is reset."""
+        plan = _plan()
+        handling = plan.breakdown["handling_s"] if self.p.operator_handling_s is None else self.p.operator_handling_s
+        rep = call(ctx, "operator", "swap_stator", timeout=3 * (plan.total_s + handling) + 120, motor=self.p.to_motor,
+                   handling_s=handling)
+        t0 = motions.sim_time(ctx)
+        safety = ctx.reset_safety(timeout=60.0) if handling > 0 else "nobody entered"
         t1 = motions.sim_time(ctx)
-        t0 = ctx.results["park_arm"].get("sim_t0")
-        return {"ik_solutions": out, "sim_t1": t1,
-                "changeover_sim_s": (t1 - t0) if (t0 is not None and t1 is not None) else None}
+        return {"stator": self.p.to_motor, "previous": rep.previous, "slots": rep.n_slots,
+                "operator_s": rep.sim_s, "safety": safety,
+                "safety_reset_s": (t1 - t0) if (t0 is not None and t1 is not None) else 0.0,
+                "handling_s": handling, "sim_t1": t1}
 
     def summarize(self, results: dict[str, dict[str, Any]]) -> dict[str, Any]:
         wall = sum(float(r.get("step_s", 0.0)) for r in results.values())
-        sim = results.get("check_reach", {}).get("changeover_sim_s")
-        return {"from": self.p.from_motor, "to": self.p.to_motor,
-                "changeover_s": sim if sim is not None else wall, "changeover_wall_s": wall,
-                "operator_s": results.get("swap_stator", {}).get("operator_s"),
-                "operator_handling_s": self.p.operator_handling_s}
+        sw = results.get("swap_stator", {})
+
+        def sim(step: str) -> float | None:
+            v = results.get(step, {}).get("sim_s")
+            return float(v) if isinstance(v, (int, float)) else None
+
+        park, prep = sim("park_arm"), [sim(s) for s in ("change_tool", "new_program", "check_reach")]
+        operator_s = sw.get("operator_s")
+        out: dict[str, Any] = {"from": self.p.from_motor, "to": self.p.to_motor, "changeover_wall_s": wall,
+                               "operator_s": operator_s, "operator_handling_s": self.p.operator_handling_s}
+        if park is None or any(p is None for p in prep) or not isinstance(operator_s, (int, float)):
+            out["changeover_s"] = wall  # no sim clock (a real cell): the wall-clock time of the steps
+            return out
+        robot_s = float(sum(p for p in prep if p is not None))
+        if operator_s > 0:
+            plan = _plan()
+            outside_in, outside_out = plan.walk_in_outside_zone_s, plan.walk_out_outside_zone_s
+            in_zone = max(0.0, float(operator_s) - outside_in - outside_out)
+            breakdown = {"park_arm_s": park, "robot_tool_change_s": prep[0], "robot_new_program_s": prep[1],
+                         "robot_check_reach_s": prep[2], "operator_walk_to_zone_s": outside_in,
+                         "robot_or_walk_s": max(robot_s, outside_in), "operator_in_zone_s": in_zone,
+                         "safety_reset_s": float(sw.get("safety_reset_s", 0.0)),
+                         "operator_walk_out_outside_zone_s": outside_out,
+                         "operator_motions_s": {m.name: round(m.duration_s, 3) for m in plan.motions},
+                         "operator_model": {k: round(v, 3) for k, v in plan.breakdown.items()}}
+            total = park + max(robot_s, outside_in) + in_zone + breakdown["safety_reset_s"]
+        else:
+            breakdown = {"park_arm_s": park, "robot_tool_change_s": prep[0], "robot_new_program_s": prep[1],
+                         "robot_check_reach_s": prep[2], "operator_in_zone_s": 0.0}
+            total = park + robot_s
+        return {**out, "changeover_s": total, "breakdown": breakdown}
