@@ -210,3 +210,33 @@ def test_a_layout_that_does_not_exist_is_refused() -> None:
         CoilGeometry(0.017, 0.005, 0.017, 10, 0.0005, 0.013, "hexagonal")
     with pytest.raises(ValidationFailed, match="at most"):
         _plan("orthocyclic", turns=1000)
+
+
+def test_limit_timed_runs_a_circle_at_the_speed_its_curvature_allows() -> None:
+    """Joints proportional to the tool position (q = k x): on a circle of radius R the joint acceleration is
+    k v^2 / R, so half the budget A allows v = sqrt(0.5 A R / k); velocity V allows V / k."""
+    from services.planning.winding import limit_timed
+
+    R, k = 0.01, 2.0
+    a = np.linspace(0, 2 * math.pi * 20, 20 * 400 + 1)
+    pts = np.c_[R * np.cos(a), R * np.sin(a), np.zeros_like(a)]
+    q = np.c_[k * pts[:, 0], k * pts[:, 1], np.zeros((len(a), 4))]
+    V, A = np.full(6, 2.0), np.full(6, 2.5)
+    t, fig = limit_timed(pts, q, V, A, margin=1.0)
+    # per joint: the x joint alone takes the full k v^2 / R where the circle crosses the x axis (the slowest
+    # point), both share it at 45 degrees (2^(1/4) faster)
+    v_expected = min(2.0 / k, math.sqrt(0.5 * 2.5 * R / k))
+    v = np.linalg.norm(np.diff(pts, axis=0), axis=1) / np.diff(t)
+    middle = v[len(v) // 4: 3 * len(v) // 4]
+    assert middle.min() == pytest.approx(v_expected, rel=0.02)
+    assert middle.max() == pytest.approx(v_expected * 2 ** 0.25, rel=0.02)
+    assert fig["mean_speed_mps"] > v_expected
+    # the joints, differentiated in time, stay within the limits
+    qd = np.diff(q, axis=0) / np.diff(t)[:, None]
+    tm = 0.5 * (t[1:] + t[:-1])
+    qdd = np.diff(qd, axis=0) / np.diff(tm)[:, None]
+    assert np.abs(qd).max() <= 2.0 * 1.01 and np.abs(qdd).max() <= 2.5 * 1.05
+    slower, _ = limit_timed(pts, q, V, A, margin=2 / 3)
+    assert slower[-1] > t[-1] * 1.15
+    with pytest.raises(ValidationFailed, match="matching"):
+        limit_timed(pts[:2], q[:2], V, A)

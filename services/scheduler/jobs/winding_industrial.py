@@ -52,6 +52,7 @@ from services.scheduler.jobs.common import CoilParams, call, check_motor, coils_
 from shared.errors import DeviceError, ValidationFailed
 
 NOZZLE = "winding_nozzle"
+TENSION_MAX_SCALE = 1.5  # drivers/arm/trajectory.py TensionLoop.max_scale: the fastest the tension loop runs a path
 FLANGE_CLEARANCE_M = 0.006  # bottom flange of the frame plus the nozzle's clearance above it
 
 
@@ -64,8 +65,8 @@ class WindingIndustrialParams(JobParams):
     batch: str | None = None
     nozzle_speed_mps: float | None = Field(
         default=None, gt=0, le=0.5, description="constant nozzle speed while winding; default (None): as fast as the "
-        "UR10's joint velocity and acceleration limits allow along this motor's path (planning.winding.limit_timed, "
-        "80 % of each limit)")
+        "UR10's joint velocity and acceleration limits allow along this motor's path (planning.winding.limit_timed at "
+        "2/3 of each limit: the tension loop may speed it up 1.5x)")
     place: bool = Field(default=True, description="place the wound coil in the stator")
     handle_frames: bool = Field(default=True, description="the robot moves the frames (hub -> stage -> stator); "
                                 "false: the operator loads the stage and unloads the coil (sim.set_object_pose)")
@@ -299,7 +300,10 @@ class WindingIndustrialJob(Job):
             from shared.robot import limits
 
             lim = limits()
-            t, speed = limit_timed(way, qs, lim.max_velocity, lim.max_acceleration)
+            # the driver's tension loop may speed the path up to TensionLoop.max_scale (1.5): timed at 1/1.5 of
+            # each limit, the joints stay within them whatever the loop does (measured on an M3 coil with the
+            # servo dancer: the loop ran it at 1.21x on average)
+            t, speed = limit_timed(way, qs, lim.max_velocity, lim.max_acceleration, margin=1.0 / TENSION_MAX_SCALE)
         else:
             seg = np.r_[0.0, np.linalg.norm(np.diff(way, axis=0), axis=1)]
             t = np.cumsum(seg) / self.p.nozzle_speed_mps
