@@ -30,6 +30,7 @@ SHAPES: dict[str, int] = {"box": 3, "cylinder": 2, "sphere": 1}
 TOOL_NAMES = ("vacuum_gripper", "screwdriver", "winding_nozzle")
 CAMERA_NAMES = ("left", "right", "depth")  # required; more cameras (e.g. the hand pair) may be described
 CAMERA_MOUNTS = ("world", "flange")
+MOTOR_LAYOUTS = ("orthogonal", "orthocyclic")  # coil layer layouts (shared/motors.py)
 
 
 # ------------------------------------------------------------------------------------------ pose helpers
@@ -191,6 +192,7 @@ class Motor:
     inner_diam_mm: float
     act_length_mm: float
     poles: int
+    layout: str = "orthogonal"  # the coil's layer layout: "orthogonal" | "orthocyclic" (shared/motors.py)
 
     @property
     def coil_size(self) -> np.ndarray:
@@ -198,6 +200,22 @@ class Motor:
         pitch = math.pi * self.inner_diam_mm / self.poles / 1000.0
         depth = (self.ext_diam_mm - self.inner_diam_mm) / 2000.0 * 0.6
         return np.array([0.5 * 0.7 * pitch, 0.5 * depth, 0.5 * (self.act_length_mm / 1000.0 + 0.006)])
+
+
+TENSIONERS = ("braked_spool", "servo_dancer")
+
+
+@dataclass(frozen=True, eq=False)
+class ServoDancerSpec:
+    """A production wire tensioner (drivers/sim/wire.py, drivers/README.md): a dancer arm loaded with the
+    set tension, its position held at mid-travel by a servo-driven spool (closed-loop bandwidth)."""
+
+    set_frac: float = 0.5  # set tension as a fraction of the prescribed range
+    dancer_rate_n_per_m: float = 20.0  # the arm's spring rate about its set load
+    dancer_travel_m: float = 0.06
+    friction_n: float = 0.1  # pivot and pulley friction, speed-independent
+    bandwidth_hz: float = 5.0  # closed loop of the spool servo on the dancer position
+    max_payout_mps: float = 3.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -211,6 +229,13 @@ class WindingStation:
     stator_slots: list[np.ndarray]  # world poses: x radial outward, z up, at the top face
     motors: dict[str, Motor]
     spool_eyelet: np.ndarray
+    tensioner: str = "braked_spool"  # TENSIONERS: the [wire] braked spool, or the servo dancer
+    servo_dancer: ServoDancerSpec = field(default_factory=ServoDancerSpec)
+
+    @property
+    def dancer(self) -> ServoDancerSpec | None:
+        """The servo dancer when it is the station's tensioner, else None (the braked spool)."""
+        return self.servo_dancer if self.tensioner == "servo_dancer" else None
 
 
 @dataclass(frozen=True, eq=False)
@@ -252,6 +277,7 @@ class PersonSpec:
     height: float
     radius: float
     walk_speed: float
+    handling: dict[str, float] = field(default_factory=dict)  # [person.handling]: shared/operator_model.py
 
 
 @dataclass(frozen=True, eq=False)
@@ -512,7 +538,8 @@ def parse_cell(data: dict[str, Any], source: str = "<cell>") -> Cell:
             raise rd.fail(where, "a motor table", m)
         motors[mname] = Motor(mname, rd.num(m, "ext_diam_mm", where, positive=True),
                               rd.num(m, "inner_diam_mm", where, positive=True),
-                              rd.num(m, "act_length_mm", where, positive=True), rd.int_(m, "poles", where))
+                              rd.num(m, "act_length_mm", where, positive=True), rd.int_(m, "poles", where),
+                              rd.str_(m, "layout", where, MOTOR_LAYOUTS) if "layout" in m else "orthogonal")
         if motors[mname].inner_diam_mm >= motors[mname].ext_diam_mm:
             raise rd.fail(f"{where}.inner_diam_mm", "less than ext_diam_mm", motors[mname].inner_diam_mm)
     stator_motor = rd.str_(w, "stator_motor", "winding", tuple(motors))
@@ -535,6 +562,8 @@ def parse_cell(data: dict[str, Any], source: str = "<cell>") -> Cell:
         stator_slots=stator_slot_poses(motors[stator_motor], stator_pose),
         motors=motors,
         spool_eyelet=rd.vec(w, "spool_eyelet", "winding", 3),
+        tensioner=rd.str_(w, "tensioner", "winding", TENSIONERS) if "tensioner" in w else "braked_spool",
+        servo_dancer=_servo_dancer(rd, w),
     )
 
     wire_t = rd.table(data, "wire", "")
@@ -573,10 +602,46 @@ def parse_cell(data: dict[str, Any], source: str = "<cell>") -> Cell:
         ft_rate_hz=rd.num(rd.table(data, "ft_sensor", ""), "rate_hz", "ft_sensor", positive=True),
         person=PersonSpec(rd.vec(person_t, "start_xy", "person", 2), rd.num(person_t, "height_m", "person", positive=True),
                           rd.num(person_t, "radius_m", "person", positive=True),
-                          rd.num(person_t, "walk_speed_mps", "person", positive=True)),
+                          rd.num(person_t, "walk_speed_mps", "person", positive=True), _handling(rd, person_t)),
     )
     _check_reach(cell, rd)
     return cell
+
+
+def _handling(rd: _Reader, person_t: dict) -> dict[str, float]:
+    from shared.operator_model import HANDLING_KEYS
+
+    if "handling" not in person_t:
+        return {}
+    t = rd.table(person_t, "handling", "person")
+    extra = set(t) - set(HANDLING_KEYS)
+    if extra:
+        raise rd.fail("person.handling", f"only the keys {list(HANDLING_KEYS)}", sorted(extra))
+    out: dict[str, float] = {}
+    for k in t:
+        out[k] = rd.int_(t, k, "person.handling") if k == "clamps" else rd.num(t, k, "person.handling", positive=True)
+    return out
+
+
+def _servo_dancer(rd: _Reader, w: dict) -> ServoDancerSpec:
+    if "servo_dancer" not in w:
+        return ServoDancerSpec()
+    t = rd.table(w, "servo_dancer", "winding")
+    where = "winding.servo_dancer"
+    keys = ("set_frac", "dancer_rate_n_per_m", "dancer_travel_m", "friction_n", "bandwidth_hz", "max_payout_mps")
+    extra = set(t) - set(keys)
+    if extra:
+        raise rd.fail(where, f"only the keys {list(keys)}", sorted(extra))
+    d = ServoDancerSpec()
+    vals = {k: rd.num(t, k, where, default=getattr(d, k)) for k in keys}
+    for k in ("dancer_travel_m", "bandwidth_hz", "max_payout_mps"):
+        if vals[k] <= 0:
+            raise rd.fail(f"{where}.{k}", "a positive number", vals[k])
+    if not 0 < vals["set_frac"] < 1:
+        raise rd.fail(f"{where}.set_frac", "a fraction of the range in (0, 1)", vals["set_frac"])
+    if vals["dancer_rate_n_per_m"] < 0 or vals["friction_n"] < 0:
+        raise rd.fail(where, "dancer_rate_n_per_m and friction_n >= 0", [vals["dancer_rate_n_per_m"], vals["friction_n"]])
+    return ServoDancerSpec(**vals)
 
 
 def _randomize(rd: _Reader, d: dict, where: str, keys: tuple[str, ...]) -> dict[str, float]:

@@ -19,9 +19,13 @@ every peg) to the cell of the target, and in.
 
 Coil winding (industrial scenario): a rectangular core of ``tooth_width`` x ``depth`` is wound over a
 winding height ``height`` with a slot-section base ``width`` available for the build-up. Turns are laid
-side by side along the height (turns per layer = floor(height / d)), layers stack outwards (each layer
-adds one wire diameter to the loop's offset from the core), direction alternating per layer. The
-copper fill factor of the section is ``CFF = n S / (b h)`` with S = pi d^2 / 4 (paper Sec. 4.3.2).
+side by side along the height, layers stack outwards, direction alternating per layer. The layer layout
+(``layout``, per motor in deploy/cell.toml) is ``"orthogonal"`` (turns per layer floor(height / d), each
+layer one wire diameter further from the core) or ``"orthocyclic"`` (each turn in the groove of the layer
+below: layers d sqrt(3)/2 apart, odd layers offset by d/2 along the height and holding floor(h / d - 1/2)
+turns): the rules are shared.motors.turn_positions. The copper fill factor of the section is
+``CFF = n S / (b h)`` with S = pi d^2 / 4 (paper Sec. 4.3.2); ``cff_max`` is the fullest coil the layout
+fits in the section b x h.
 """
 
 from __future__ import annotations
@@ -221,8 +225,13 @@ class CoilGeometry:
     turns: int
     wire_diameter: float
     tooth_width: float
+    layout: str = "orthogonal"  # "orthogonal" | "orthocyclic" (shared.motors.turn_positions)
 
     def __post_init__(self) -> None:
+        from shared.motors import LAYOUTS
+
+        if self.layout not in LAYOUTS:
+            raise ValidationFailed(f"coil layout must be one of {list(LAYOUTS)}, got {self.layout!r}")
         for name in ("height", "width", "depth", "wire_diameter", "tooth_width"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -251,22 +260,20 @@ class CoilPlan:
 
 def coil_plan(geo: CoilGeometry, samples_per_turn: int = 64, clearance: float = 0.0) -> CoilPlan:
     """Turn and layer positions, CFF and the helical tool path for a coil (raises if the turns do not fit)."""
+    from shared.motors import layer_turns, layers_in_build, turn_positions
+
     d = geo.wire_diameter
     tpl = math.floor(geo.height / d + 1e-9)
-    max_layers = math.floor(geo.width / d + 1e-9)
-    layers = math.ceil(geo.turns / tpl)
-    if layers > max_layers:
-        raise ValidationFailed(f"{geo.turns} turns of {d * 1e3:.2f} mm wire need {layers} layers of {tpl} but the "
-                               f"{geo.width * 1e3:.2f} mm section holds {max_layers} (at most {tpl * max_layers} turns)")
-    i = np.arange(geo.turns)
-    layer = i // tpl
-    j = i % tpl
-    j = np.where(layer % 2 == 0, j, tpl - 1 - j)  # back and forth
-    height = (j + 0.5) * d
-    offset = (layer + 0.5) * d
+    max_layers = layers_in_build(geo.width, d, geo.layout)
+    fit = layer_turns(max_layers, geo.height, d, geo.layout)
+    layer, height, offset = turn_positions(geo.turns, d, geo.height, geo.layout)
+    layers = int(layer.max()) + 1
+    if geo.turns > fit:
+        raise ValidationFailed(f"{geo.turns} turns of {d * 1e3:.2f} mm wire need {layers} {geo.layout} layers but the "
+                               f"{geo.width * 1e3:.2f} mm section holds {max_layers} (at most {fit} turns)")
     S = math.pi * d * d / 4
     cff = geo.turns * S / (geo.width * geo.height)
-    cff_max = tpl * max_layers * S / (geo.width * geo.height)
+    cff_max = fit * S / (geo.width * geo.height)
     # loop length around the rectangle (rounded corners of radius = offset)
     loop = 2 * (geo.tooth_width + geo.depth) + 2 * math.pi * offset
     path = []
@@ -304,3 +311,46 @@ def _rounded_rect(hw: float, hd: float, r: float, u: np.ndarray) -> np.ndarray:
             a = a0 + f * 0.5 * math.pi
             out[n] = (cx + r * math.cos(a), cy + r * math.sin(a))
     return out
+
+
+def limit_timed(pts: np.ndarray, q: np.ndarray, max_velocity: np.ndarray, max_acceleration: np.ndarray,
+                margin: float = 0.8, v_max: float | None = None) -> tuple[np.ndarray, dict[str, float]]:
+    """Times of a sampled tool path (``pts`` (n, 3) with its joint solutions ``q`` (n, 6)) run as fast as the
+    joints' velocity and acceleration limits allow, each scaled by ``margin`` (headroom for a tension loop
+    that speeds the path up, and for tracking).
+
+    Along the path s, q' = dq/ds and q'' = d2q/ds2 (finite differences between samples). At path speed v
+    and path acceleration a the joints move at q' v and accelerate at q'' v^2 + q' a. Half of each joint's
+    acceleration budget goes to the path's curvature (``v <= sqrt(0.5 A / |q''|)``, the corners of a coil
+    path), half to speeding up and slowing down (``|a| <= 0.5 A / |q'|``); with ``v <= V / |q'|`` these give
+    each sample's speed limit, and a forward and a backward pass (``v_next^2 <= v^2 + 2 a ds``) make it
+    reachable from rest at both ends. Returns (t, figures: mean/min/max path speed [m/s], duration [s])."""
+    pts = np.asarray(pts, dtype=float)
+    q = np.asarray(q, dtype=float)
+    if pts.ndim != 2 or q.ndim != 2 or len(pts) != len(q) or len(pts) < 3:
+        raise ValidationFailed(f"expected matching (n, 3) points and (n, joints) solutions with n >= 3, got "
+                               f"{pts.shape} and {q.shape}")
+    V = margin * np.asarray(max_velocity, dtype=float)
+    A = margin * np.asarray(max_acceleration, dtype=float)
+    ds = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    ds = np.maximum(ds, 1e-9)
+    qp = np.diff(q, axis=0) / ds[:, None]  # per segment
+    qpp = np.zeros_like(q)
+    qpp[1:-1] = np.diff(qp, axis=0) / (0.5 * (ds[1:] + ds[:-1]))[:, None]  # per sample
+    qp_s = np.vstack([qp[:1], 0.5 * (qp[1:] + qp[:-1]), qp[-1:]])  # per sample
+    with np.errstate(divide="ignore"):
+        v_vel = np.min(V / np.maximum(np.abs(qp_s), 1e-12), axis=1)
+        v_curv = np.min(np.sqrt(0.5 * A / np.maximum(np.abs(qpp), 1e-12)), axis=1)
+        a_tan = np.min(0.5 * A / np.maximum(np.abs(qp), 1e-12), axis=1)  # per segment
+    v = np.minimum(v_vel, v_curv)
+    if v_max is not None:
+        v = np.minimum(v, v_max)
+    v[0] = v[-1] = 0.0
+    for i in range(len(ds)):  # forward: reachable from rest
+        v[i + 1] = min(v[i + 1], math.sqrt(v[i] ** 2 + 2 * a_tan[i] * ds[i]))
+    for i in range(len(ds) - 1, -1, -1):  # backward: can stop at the end
+        v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2 * a_tan[i] * ds[i]))
+    vm = np.maximum(0.5 * (v[1:] + v[:-1]), 1e-6)
+    t = np.r_[0.0, np.cumsum(ds / vm)]
+    return t, {"mean_speed_mps": float(ds.sum() / t[-1]), "min_speed_mps": float(v[1:-1].min()),
+               "max_speed_mps": float(v.max()), "duration_s": float(t[-1])}

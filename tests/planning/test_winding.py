@@ -145,3 +145,98 @@ def test_transits_pass_between_the_other_pegs(seq):
         assert ds.min() < 0.01  # without routing the transit runs into a peg
     with pytest.raises(ValidationFailed):
         pole_winding_path(g, seq, (0, 0), (1, 1), clearance=0.04)
+
+
+# ---------------------------------------------------------------------------------- orthocyclic layers
+
+
+def _plan(layout: str, height: float = 0.0174, turns: int = 238, width: float = 0.005236, d: float = 0.0005):
+    from services.planning.winding import CoilGeometry, coil_plan
+
+    return coil_plan(CoilGeometry(height, width, 0.0174, turns, d, 0.01319, layout), samples_per_turn=16)
+
+
+def test_orthocyclic_turns_lie_in_the_grooves_of_the_layer_below() -> None:
+    d = 0.0005
+    plan = _plan("orthocyclic", height=0.0170, turns=34 + 33 + 34)  # no spare: odd layers one turn fewer
+    layer, z, r = plan.turn_layer, plan.turn_height, plan.turn_offset
+    assert [int((layer == k).sum()) for k in range(3)] == [34, 33, 34]
+    assert np.allclose(np.diff(sorted(set(np.round(r, 9)))), d * math.sqrt(3) / 2), "layer pitch d sqrt(3)/2"
+    assert np.allclose(sorted(z[layer == 1]), (np.arange(33) + 1.0) * d), "odd layers offset by d/2"
+    centres = np.c_[z, r]
+    for k in np.flatnonzero(layer >= 1):
+        below = centres[layer == layer[k] - 1]
+        dist = np.sort(np.linalg.norm(below - centres[k], axis=1))
+        at_flange = abs(z[k] - d / 2) < 1e-9 or abs(z[k] + d / 2 - 0.0170) < 1e-9
+        if at_flange:  # the end turns of a full layer over a shorter one: on one turn and against the flange
+            assert dist[0] == pytest.approx(d, abs=1e-9) and dist[1] > d
+        else:
+            assert dist[:2] == pytest.approx([d, d], abs=1e-9), "touches two turns of the layer below: in their groove"
+    pair = np.linalg.norm(centres[:, None] - centres[None], axis=2) + np.eye(len(z))
+    assert pair.min() >= d - 1e-9, "no two turns overlap"
+    assert z.max() + d / 2 <= 0.0170 + 1e-9 and z.min() - d / 2 >= -1e-9, "inside the window"
+
+
+def test_orthocyclic_keeps_the_last_turn_where_half_a_diameter_is_spare() -> None:
+    plan = _plan("orthocyclic", height=0.0174, turns=68)
+    assert [int((plan.turn_layer == k).sum()) for k in range(2)] == [34, 34]
+    assert plan.turn_height.max() + 0.00025 <= 0.0174
+
+
+def test_orthocyclic_fills_more_of_the_m3_section_than_square_layers() -> None:
+    """CFF per motor from the slot section: the orthocyclic coil of the same radial build holds more turns."""
+    from services.quality.coil import CoilSpec, inspect_coil
+    from shared.motors import coil_spec
+
+    out = {}
+    for motor in ("M1", "M2", "M3", "M4", "M5"):
+        sq, oc = (coil_spec(motor, wire_diameter=0.0005, layout=lay) for lay in ("orthogonal", "orthocyclic"))
+        po, pc = _plan("orthogonal", sq.height, sq.turns, sq.width), _plan("orthocyclic", oc.height, oc.turns, oc.width)
+        assert pc.turn_offset.max() <= math.ceil(po.turn_offset.max() / 0.0005) * 0.0005, "same radial build"
+        assert pc.cff == pytest.approx(oc.cff) and oc.cff > sq.cff
+        q = CoilSpec(turns=oc.turns, wire_diameter_mm=0.5, slot_base_mm=oc.width * 1e3, slot_height_mm=oc.height * 1e3,
+                     tension_min_n=oc.tension_min_n, tension_max_n=oc.tension_max_n)
+        t = np.linspace(0, 10, 100)
+        v = inspect_coil(q, pc.path, t, np.full_like(t, 6.0))
+        assert v.passed, v.reasons
+        out[motor] = v.metrics["cff"]  # measured from the wound path, as for every coil
+    assert out["M3"] >= 0.5 and min(out.values()) >= 0.5, out
+
+
+def test_a_layout_that_does_not_exist_is_refused() -> None:
+    from services.planning.winding import CoilGeometry
+
+    with pytest.raises(ValidationFailed, match="orthocyclic"):
+        CoilGeometry(0.017, 0.005, 0.017, 10, 0.0005, 0.013, "hexagonal")
+    with pytest.raises(ValidationFailed, match="at most"):
+        _plan("orthocyclic", turns=1000)
+
+
+def test_limit_timed_runs_a_circle_at_the_speed_its_curvature_allows() -> None:
+    """Joints proportional to the tool position (q = k x): on a circle of radius R the joint acceleration is
+    k v^2 / R, so half the budget A allows v = sqrt(0.5 A R / k); velocity V allows V / k."""
+    from services.planning.winding import limit_timed
+
+    R, k = 0.01, 2.0
+    a = np.linspace(0, 2 * math.pi * 20, 20 * 400 + 1)
+    pts = np.c_[R * np.cos(a), R * np.sin(a), np.zeros_like(a)]
+    q = np.c_[k * pts[:, 0], k * pts[:, 1], np.zeros((len(a), 4))]
+    V, A = np.full(6, 2.0), np.full(6, 2.5)
+    t, fig = limit_timed(pts, q, V, A, margin=1.0)
+    # per joint: the x joint alone takes the full k v^2 / R where the circle crosses the x axis (the slowest
+    # point), both share it at 45 degrees (2^(1/4) faster)
+    v_expected = min(2.0 / k, math.sqrt(0.5 * 2.5 * R / k))
+    v = np.linalg.norm(np.diff(pts, axis=0), axis=1) / np.diff(t)
+    middle = v[len(v) // 4: 3 * len(v) // 4]
+    assert middle.min() == pytest.approx(v_expected, rel=0.02)
+    assert middle.max() == pytest.approx(v_expected * 2 ** 0.25, rel=0.02)
+    assert fig["mean_speed_mps"] > v_expected
+    # the joints, differentiated in time, stay within the limits
+    qd = np.diff(q, axis=0) / np.diff(t)[:, None]
+    tm = 0.5 * (t[1:] + t[:-1])
+    qdd = np.diff(qd, axis=0) / np.diff(tm)[:, None]
+    assert np.abs(qd).max() <= 2.0 * 1.01 and np.abs(qdd).max() <= 2.5 * 1.05
+    slower, _ = limit_timed(pts, q, V, A, margin=2 / 3)
+    assert slower[-1] > t[-1] * 1.15
+    with pytest.raises(ValidationFailed, match="matching"):
+        limit_timed(pts[:2], q[:2], V, A)

@@ -12,7 +12,9 @@ Steps:
                        (x across the tooth, y along the depth, z along the winding height) around the core of
                        the frame actually on the stage (its tooth width and depth); placed on the
                        stage, solved by the analytic UR IK (services.planning.ik_ur) sample by sample, timed
-                       at the nominal nozzle speed and sent to the arm as one winding goal: its
+                       as fast as the UR10's joint velocity and acceleration limits allow along the path
+                       (or at ``nozzle_speed_mps``), the tension station programmed with the coil's range
+                       (tension.set_range), and sent to the arm as one winding goal: its
                        closed-loop tension control runs in the driver process (drivers/arm/trajectory.py).
                        The arm's joint stream is recorded and turned into the nozzle path (forward kinematics) for the inspection.
 5. ``cut``             the wire cut at the stage.
@@ -50,6 +52,7 @@ from services.scheduler.jobs.common import CoilParams, call, check_motor, coils_
 from shared.errors import DeviceError, ValidationFailed
 
 NOZZLE = "winding_nozzle"
+TENSION_MAX_SCALE = 1.5  # drivers/arm/trajectory.py TensionLoop.max_scale: the fastest the tension loop runs a path
 FLANGE_CLEARANCE_M = 0.006  # bottom flange of the frame plus the nozzle's clearance above it
 
 
@@ -60,7 +63,10 @@ class WindingIndustrialParams(JobParams):
     slot: int | None = Field(default=None, ge=0, le=99, description="stator slot (0-based); default: 0")
     stator_id: str = Field(default="stator-1", pattern=r"^[A-Za-z0-9_\-]+$")
     batch: str | None = None
-    nozzle_speed_mps: float = Field(default=0.06, gt=0, le=0.5, description="nominal nozzle speed while winding")
+    nozzle_speed_mps: float | None = Field(
+        default=None, gt=0, le=0.5, description="constant nozzle speed while winding; default (None): as fast as the "
+        "UR10's joint velocity and acceleration limits allow along this motor's path (planning.winding.limit_timed at "
+        "2/3 of each limit: the tension loop may speed it up 1.5x)")
     place: bool = Field(default=True, description="place the wound coil in the stator")
     handle_frames: bool = Field(default=True, description="the robot moves the frames (hub -> stage -> stator); "
                                 "false: the operator loads the stage and unloads the coil (sim.set_object_pose)")
@@ -83,14 +89,9 @@ class WindingIndustrialParams(JobParams):
         .coil_spec with the cell's wire diameter: turns and tension range belong to that wire)."""
         if self.coil is not None:
             return self.coil
-        from shared.cell import load_cell
-        from shared.motors import coil_spec
+        from services.scheduler.jobs.common import coil_for_motor
 
-        spec = coil_spec(self.motor or "", wire_diameter=load_cell().wire.diameter_mm / 1000.0)
-        return CoilParams(height_mm=spec.height * 1e3, width_mm=spec.width * 1e3, depth_mm=spec.depth * 1e3,
-                          tooth_width_mm=spec.tooth_width * 1e3, turns=spec.turns,
-                          wire_diameter_mm=spec.wire_diameter * 1e3, tension_min_n=spec.tension_min_n,
-                          tension_max_n=spec.tension_max_n)
+        return coil_for_motor(self.motor or "")  # the cell's wire, the motor's layer layout
 
     @property
     def frame_name(self) -> str:
@@ -261,7 +262,7 @@ class WindingIndustrialJob(Job):
         half = self._frame_half()  # the wire goes round the frame's core on the stage: its section is the core
         return call(ctx, "planning", "coil_layout", timeout=60, height=c.height_mm / 1e3, width=c.width_mm / 1e3,
                     depth=2.0 * float(half[1]), tooth_width=2.0 * float(half[0]),
-                    turns=c.turns, wire_diameter=c.wire_diameter_mm / 1e3, samples_per_turn=48)
+                    turns=c.turns, wire_diameter=c.wire_diameter_mm / 1e3, samples_per_turn=48, layout=c.layout)
 
     def _world_path(self, layout: Any) -> np.ndarray:
         W = self._coil_frame()
@@ -293,9 +294,23 @@ class WindingIndustrialJob(Job):
                                   f"{np.round(x, 4).tolist()}")
             q.append(qi)
         qs = np.array(q)
-        seg = np.r_[0.0, np.linalg.norm(np.diff(np.vstack([kin.fk_world(qs[0], tcp)[:3, 3], pts]), axis=0), axis=1)]
-        t = np.cumsum(seg) / self.p.nozzle_speed_mps
+        way = np.vstack([kin.fk_world(qs[0], tcp)[:3, 3], pts])
+        if self.p.nozzle_speed_mps is None:  # the joints' limits along this path set the speed
+            from services.planning.winding import limit_timed
+            from shared.robot import limits
+
+            lim = limits()
+            # the driver's tension loop may speed the path up to TensionLoop.max_scale (1.5): timed at 1/1.5 of
+            # each limit, the joints stay within them whatever the loop does (measured on an M3 coil with the
+            # servo dancer: the loop ran it at 1.21x on average)
+            t, speed = limit_timed(way, qs, lim.max_velocity, lim.max_acceleration, margin=1.0 / TENSION_MAX_SCALE)
+        else:
+            seg = np.r_[0.0, np.linalg.norm(np.diff(way, axis=0), axis=1)]
+            t = np.cumsum(seg) / self.p.nozzle_speed_mps
+            speed = {"mean_speed_mps": self.p.nozzle_speed_mps, "duration_s": float(t[-1])}
         lo, hi, why = self._tension_range()
+        # the tension station is programmed with the coil's range (a servo tensioner takes its set point from it)
+        call(ctx, "tension", "set_range", timeout=10, low_n=float(lo), high_n=float(hi))
         out = motions.wind(ctx, t, qs, lo, hi, "coil winding")
         # the wound path from the joints the driver measured with each tension sample: the whole winding,
         # across safety pauses (a recording of the bus stream would start again at each resume)
@@ -312,7 +327,9 @@ class WindingIndustrialJob(Job):
         path_t = out["trace_t"]  # the path is sampled with the tension: one clock for both
         np.savez_compressed(trace, path=path, path_t=path_t, t=out.pop("trace_t"), tension=out.pop("trace_f"))
         return {**out, "trace": str(trace), "tension_range_n": [lo, hi], "tension_note": why,
-                "planned_cff": float(layout.cff), "layers": int(layout.layers), "path_samples": len(pts)}
+                "planned_cff": float(layout.cff), "layers": int(layout.layers), "layout": layout.layout,
+                "planned_wire_length_m": float(layout.wire_length_m), "path_samples": len(pts),
+                "nominal_speed": {k: round(float(v), 4) for k, v in speed.items()}}
 
     def _lift_nozzle(self, ctx: JobContext, dz: float = 0.03, speed: float = 0.05) -> None:
         """Straight up out of the winding window on the servo stream: the nozzle ends the winding a few mm
@@ -330,7 +347,9 @@ class WindingIndustrialJob(Job):
         coil = self.p.coil_params()
         tr = np.load(ctx.results["wind"]["trace"])
         lo, hi = ctx.results["wind"]["tension_range_n"]
-        spec = {**coil.quality_spec(), "tension_min_n": lo, "tension_max_n": hi}
+        half = self._frame_half()  # the wound core: the frame's, as the layout went round it (electrical tests)
+        spec = {**coil.quality_spec(), "tension_min_n": lo, "tension_max_n": hi,
+                "core_width_mm": 2e3 * float(half[0]), "core_depth_mm": 2e3 * float(half[1])}
         t0 = ctx.results["pick_frame"].get("sim_t0")
         now = motions.sim_time(ctx)
         cycle_s = (now - t0) if (t0 is not None and now is not None) else \
@@ -362,6 +381,8 @@ class WindingIndustrialJob(Job):
         m = ins.get("metrics", {})
         return {"passed": ins.get("passed"), "reasons": ins.get("reasons", []), "turns": m.get("turns"),
                 "cff": m.get("cff"), "tension_in_range": m.get("tension_in_range"), "slot": self.p.slot,
+                "resistance_ohm": m.get("resistance_ohm"), "inductance_mh": m.get("inductance_mh"),
+                "hv_pass": m.get("hv_pass"), "electrical_pass": m.get("electrical_pass"),
                 "cycle_s": ins.get("cycle_s")}
 
 
@@ -371,7 +392,7 @@ class StatorParams(JobParams):
     coils: int | None = Field(default=None, ge=1, le=99, description="coils to wind; default: the motor's slots")
     first_slot: int = Field(default=0, ge=0, le=99)
     handle_frames: bool = Field(default=True, description="see winding_industrial")
-    nozzle_speed_mps: float = Field(default=0.06, gt=0, le=0.5)
+    nozzle_speed_mps: float | None = Field(default=None, gt=0, le=0.5, description="see winding_industrial")
 
     @field_validator("motor")
     @classmethod
