@@ -6,10 +6,14 @@ repository), so ``deploy/sim.toml`` and ``deploy/cell.toml`` are found from anyw
 - a path that exists (absolute, or relative to the current directory) is used as given;
 - a relative ``deploy/<file>`` that does not exist here falls back to the packaged ``deploy/<file>``;
 - otherwise the error names every place that was looked at, and how to get a copy (`flexcell init DIR`).
+
+An installed package's deploy/ is read-only in spirit: its relative ``data_dir`` (var/sim) resolves under
+the user's data directory (:func:`installed_data_root`), not inside site-packages.
 """
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
@@ -20,6 +24,24 @@ PACKAGED = Path(__file__).resolve().parent.parent / "deploy"
 
 def packaged_deploy_dir() -> Path:
     return PACKAGED
+
+
+def installed_data_root() -> Path:
+    """Where the packaged deployments keep their relative data_dir (var/sim): the user's data directory
+    (``$XDG_DATA_HOME/flexcell``, default ``~/.local/share/flexcell``), the same for every process of a cell
+    whatever its working directory. A deploy/ of one's own (`flexcell init DIR`) keeps it beside itself."""
+    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
+    return Path(base) / "flexcell"
+
+
+def is_installed_copy(path: Path) -> bool:
+    """Whether ``path`` is in the deploy/ of an installed package (not of a source checkout, whose
+    deploy/ sits beside pyproject.toml); its relative data_dir then resolves against the current directory."""
+    try:
+        Path(path).resolve().relative_to(PACKAGED)
+    except ValueError:
+        return False
+    return not (PACKAGED.parent / "pyproject.toml").exists()
 
 
 def resolve_deploy_path(path: str | Path, what: str = "deployment file") -> Path:

@@ -137,7 +137,11 @@ class Deployment(BaseSettings):
     @property
     def data_dir(self) -> Path:
         d = self.cell.data_dir
-        if not d.is_absolute() and self.source is not None:
+        from shared.deploy_files import installed_data_root, is_installed_copy
+
+        if not d.is_absolute() and self.source is not None and is_installed_copy(self.source):
+            d = installed_data_root() / d  # the installed package's deploy/: not into site-packages
+        elif not d.is_absolute() and self.source is not None:
             d = (self.source.parent.parent / d) if self.source.parent.name == "deploy" else (self.source.parent / d)
         return d.resolve()
 
