@@ -157,13 +157,27 @@ def _foxglove_cpu(ep: str, tmp: Path, seconds: float, fps: float) -> tuple[float
                                       "channels_with_data": len(rec)}
 
 
+def machine_starvation(cpu_s: float = 0.2) -> float:
+    """Wall time over CPU time of a busy loop in this process: 1.0 on a machine with a core to spare; the
+    machines these figures are taken on are shared, and at 3-10 no real-time figure means much."""
+    w0, c0 = time.perf_counter(), time.process_time()
+    x = 0
+    while time.process_time() - c0 < cpu_s:
+        x += 1
+    return round((time.perf_counter() - w0) / max(time.process_time() - c0, 1e-9), 2)
+
+
 def run_record_figures(quick: bool = False) -> dict[str, Figure]:
     seconds = 5.0 if quick else 30.0
     fps = _sim_camera_fps()
     with tempfile.TemporaryDirectory(prefix="flexcell-bench-record-") as d, router_process(free_port()) as ep:
         tmp = Path(d)
+        load = [machine_starvation(), os.getloadavg()[0]]
         dropped, notes = _record_dropped(ep, tmp, seconds, fps)
+        notes["machine_starvation_before_after"] = [load[0], machine_starvation()]
+        notes["loadavg_1min_before"] = round(load[1], 1)
         cpu, fnotes = _foxglove_cpu(ep, tmp, 10.0 if quick else 30.0, fps)
+        fnotes["loadavg_1min_after"] = round(os.getloadavg()[0], 1)
     return {
         "record_frames_dropped": Figure(dropped, "frames", goal=f"0 of 6 camera streams @ {fps:g} fps, {seconds:g} s",
                                         notes=notes),
