@@ -1,14 +1,17 @@
 """`flexcell replay IN.mcap`: a recording's raw channels published back on the bus, with the recorded timing.
 
 The raw channels of a `flexcell record` file (message encoding ``msgpack``, topic = the original key) are
-published with their payloads unchanged, under the chosen cell (``flexcell/<cell>/...``; default the
-deployment's), in log-time order (the capture stamps), ``rate`` times as fast, once or in a loop. So
+published with their payloads unchanged, under the chosen cell (``flexcell/<cell>/...``; the CLI's
+default is ``replay``, not the live cell), in log-time order (the capture stamps), ``rate`` times as fast, once or in a loop. So
 services and dashboards run against a recording as they would against the cell (vision's tracker on a
 recorded demonstration, the Foxglove bridge on yesterday's run).
 
 The schedule is absolute (message i goes out at ``t0 + (log_time_i - log_time_0) / rate``), so a late
 message does not delay the ones after it; the last millisecond before each is spun, not slept, to keep
 inter-message timing within a few percent of the recording.
+
+Commands to devices (``flexcell.ServoTarget`` on ``<arm>/servo``) are not replayed unless asked for
+(``commands=True``, `--commands`): replayed into a cell with a live arm driver they would move the arm.
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ from typing import Any
 from shared.errors import ConfigError
 
 RAW_ENCODING = "msgpack"
+# streams a driver obeys: replaying them into a live cell would move the hardware
+COMMAND_SCHEMAS = frozenset({"flexcell.ServoTarget"})
 
 
 @dataclass
@@ -33,6 +38,7 @@ class ReplayStats:
     loops: int = 0
     late_max_ms: float = 0.0
     late_ms: list[float] = field(default_factory=list)
+    skipped_commands: list[str] = field(default_factory=list)
     seconds: float = 0.0
 
     @property
@@ -42,7 +48,8 @@ class ReplayStats:
 
     def as_dict(self) -> dict[str, Any]:
         return {"messages": sum(self.published.values()), "keys": len(self.published), "loops": self.loops,
-                "late_max_ms": self.late_max_ms, "late_median_ms": self.late_median_ms, "seconds": self.seconds, "published": dict(self.published)}
+                "late_max_ms": self.late_max_ms, "late_median_ms": self.late_median_ms, "seconds": self.seconds,
+                "skipped_commands": self.skipped_commands, "published": dict(self.published)}
 
 
 def _retarget(key: str, cell: str | None) -> str:
@@ -86,8 +93,13 @@ class Recording:
         self.end_ns = st.message_end_time if st else 0
         self.counts = {self.raw[c].topic: n for c, n in (st.channel_message_counts.items() if st else []) if c in self.raw}
 
-    def topics(self, exprs: list[Any]) -> list[str]:
-        return sorted(ch.topic for ch in self.raw.values() if _matches(ch.topic, exprs))
+    def topics(self, exprs: list[Any], *, commands: bool = False) -> list[str]:
+        return sorted(ch.topic for ch in self.raw.values() if _matches(ch.topic, exprs)
+                      and (commands or self.schema_of(ch) not in COMMAND_SCHEMAS))
+
+    def schema_of(self, channel: Any) -> str:
+        sch = self.summary.schemas.get(channel.schema_id)
+        return channel.metadata.get("flexcell_schema") or (sch.name if sch is not None else "?")
 
     def messages(self, topics: list[str]) -> Iterator[tuple[str, int, bytes]]:
         for _schema, channel, message in self.reader.iter_messages(topics=topics, log_time_order=True):
@@ -146,7 +158,8 @@ def _wait_until(t: float, stop: threading.Event) -> None:
 
 
 def replay(bus: Any, path: str | Path, *, rate: float = 1.0, loop: bool = False, keys: list[str] | None = None,
-           cell: str | None = None, stop: threading.Event | None = None, progress: bool = True) -> ReplayStats:
+           cell: str | None = None, stop: threading.Event | None = None, progress: bool = True,
+           commands: bool = False) -> ReplayStats:
     """Publish the recording's raw messages on ``bus`` (see the module doc); returns what was published."""
     import zenoh
     from rich.console import Console
@@ -158,10 +171,12 @@ def replay(bus: Any, path: str | Path, *, rate: float = 1.0, loop: bool = False,
     rec = Recording(path)
     stop = stop or threading.Event()
     stats = ReplayStats()
-    topics = rec.topics(exprs)
+    topics = rec.topics(exprs, commands=commands)
+    stats.skipped_commands = sorted(set(rec.topics(exprs, commands=True)) - set(topics))
     if not topics:
         rec.close()
-        raise ConfigError(f"no channel of {rec.path} matches {keys}; it has {sorted(ch.topic for ch in rec.raw.values())}")
+        raise ConfigError(f"no channel of {rec.path} matches {keys or 'everything'} (device commands left out unless "
+                          f"--commands); it has {sorted(ch.topic for ch in rec.raw.values())}")
     span = max(rec.end_ns - rec.start_ns, 1) / 1e9 / rate
     cols = [TextColumn(f"[bold]replaying[/bold] {rec.path.name} as cell {cell or bus.cell}"), BarColumn(),
             TextColumn("{task.percentage:>3.0f}% {task.fields[msgs]} msgs, loop {task.fields[loop]}"), TimeElapsedColumn()]

@@ -173,7 +173,8 @@ def replay_cmd(
     rate: float = typer.Option(1.0, "--rate", help="speed factor (2 = twice as fast)"),
     loop: bool = typer.Option(False, "--loop", help="start over at the end, until Ctrl-C"),
     keys: str | None = typer.Option(None, "--keys", help="only these key expressions (comma separated; recorded keys)"),
-    cell: str | None = typer.Option(None, "--cell", help="publish under this cell name (default: the deployment's)"),
+    cell: str = typer.Option("replay", "--cell", help="publish under this cell name (the live cell only if you name it)"),
+    commands: bool = typer.Option(False, "--commands", help="also replay device commands (arm/servo): moves a live arm"),
     deploy: str = typer.Option(DEFAULT_DEPLOY, "--deploy", "-d"),
     as_json: bool = typer.Option(False, "--json", help="print the statistics as one JSON line at the end"),
 ) -> None:
@@ -185,11 +186,10 @@ def replay_cmd(
     m = _main()
     if not rate > 0:
         m.fail(f"--rate: expected a number > 0 (1 = recorded speed), got {rate}")
-    if cell is not None:
-        try:
-            CellConfig(name=cell)
-        except Exception:  # noqa: BLE001 - pydantic says why; one line is enough here
-            m.fail(f"--cell: expected letters, digits, '_' or '-', got {cell!r}")
+    try:
+        CellConfig(name=cell)
+    except Exception:  # noqa: BLE001 - pydantic says why; one line is enough here
+        m.fail(f"--cell: expected letters, digits, '_' or '-', got {cell!r}")
     exprs = _keys_opt(keys)
     if not src.is_file():
         m.fail(f"recording {src} does not exist (expected an .mcap file from `flexcell record`)")
@@ -197,8 +197,8 @@ def replay_cmd(
     bus = m._client(dep, "replay")
     stop = _stop_on_signals()
     try:
-        stats = replay(bus, src, rate=rate, loop=loop, keys=exprs, cell=cell or dep.cell.name, stop=stop,
-                       progress=not as_json)
+        stats = replay(bus, src, rate=rate, loop=loop, keys=exprs, cell=cell, stop=stop, progress=not as_json,
+                       commands=commands)
     except FlexcellError as exc:
         bus.close()
         m.fail(str(exc))
@@ -206,10 +206,12 @@ def replay_cmd(
     bus.close()
     d = stats.as_dict()
     if as_json:
-        print(json.dumps({k: d[k] for k in ("messages", "keys", "loops", "late_max_ms", "late_median_ms", "seconds")}))
+        print(json.dumps({k: d[k] for k in ("messages", "keys", "loops", "late_max_ms", "late_median_ms", "seconds",
+                                            "skipped_commands")}))
     else:
-        m.console.print(f"published {d['messages']} messages on {d['keys']} keys in {d['seconds']:.1f} s "
-                        f"({d['loops']} pass{'es' if d['loops'] != 1 else ''}, latest {d['late_max_ms']:.1f} ms behind schedule)")
+        m.console.print(f"published {d['messages']} messages on {d['keys']} keys as cell {cell} in {d['seconds']:.1f} s "
+                        f"({d['loops']} pass{'es' if d['loops'] != 1 else ''}, latest {d['late_max_ms']:.1f} ms behind schedule)"
+                        + (f"; left out device commands {d['skipped_commands']} (--commands)" if d["skipped_commands"] else ""))
 
 
 def foxglove_cmd(

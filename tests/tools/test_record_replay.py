@@ -220,3 +220,37 @@ def test_the_demo_records_every_stream_but_the_cameras(tmp_path, router, zcfg):
     assert "flexcell/rec/arm/state" in topics and not any("camera_" in t for t in topics)
     r = subprocess.run([*CLI, "demo", "--help"], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert "--no-record" in r.stdout
+
+
+def test_replay_leaves_device_commands_out_unless_asked(tmp_path, router, zcfg):
+    """A replayed ServoTarget stream would move a live arm: it is replayed only with --commands."""
+    from shared.messages import ServoTarget, TensionReading, keys
+
+    dep = _deploy(tmp_path, router)
+    out = tmp_path / "servo.mcap"
+    stop = threading.Event()
+    with Bus.open(zcfg, cell="rec", process="planner") as bus:
+        def stream() -> None:
+            while not stop.is_set():
+                bus.publish(keys.arm_servo("rec"), ServoTarget(q=[0.0] * 6))
+                bus.publish(keys.tension("rec"), TensionReading(tension_n=2.0, state="in_range"))
+                time.sleep(0.01)
+        th = threading.Thread(target=stream, daemon=True)
+        th.start()
+        r = _record(dep, out, 1.5)
+        stop.set()
+        th.join()
+    assert r.returncode == 0, r.stderr
+    for extra, servo_expected in (([], False), (["--commands"], True)):
+        seen = Seen()
+        with Bus.open(zcfg, cell="again", process="watcher") as watcher:
+            watcher.subscribe_raw("flexcell/again/**", seen)
+            time.sleep(0.3)
+            p = subprocess.run([*CLI, "replay", str(out), "--cell", "again", "--deploy", str(dep), "--json", *extra],
+                               cwd=REPO, capture_output=True, text=True, timeout=60)
+            time.sleep(0.3)
+        assert p.returncode == 0, p.stderr
+        stats = json.loads(p.stdout.strip().splitlines()[-1])
+        assert seen.msgs["flexcell/again/tension/reading"]
+        assert bool(seen.msgs.get("flexcell/again/arm/servo")) is servo_expected, extra
+        assert stats["skipped_commands"] == ([] if servo_expected else ["flexcell/rec/arm/servo"])
