@@ -161,3 +161,34 @@ def test_the_shipped_layout_uses_topics_the_bridge_serves_for_sim_toml(router):
     assert not missing, f"layout topics the bridge does not advertise: {missing}"
     assert s.channels["/tension/reading"]["schemaName"] == "flexcell.TensionReading"
     assert "tension_n" in _json.loads(s.channels["/tension/reading"]["schema"])["properties"]
+
+
+def test_flexcell_foxglove_command(tmp_path, router, zcfg):
+    """`flexcell foxglove --port P`: a bridge of its own against a running cell; a taken port is one line."""
+    import socket
+    import subprocess
+    import sys
+
+    from shared.testing_bus import REPO
+
+    port = int(router.rsplit(":", 1)[1])
+    dep = write_deployment(tmp_path / "d.toml", port, [], cell="fc", devices={"arm": "sim://ur10"})
+    ws_port = free_port()
+    p = subprocess.Popen([sys.executable, "-m", "shared.cli.main", "foxglove", "--port", str(ws_port), "--deploy", str(dep)],
+                         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        assert wait_port(f"tcp/127.0.0.1:{ws_port}", 30.0)
+        with Bus.open(zcfg, cell="fc", process="synthetic") as bus, SyntheticCell(bus):
+            s = watch(ws_port, subscribe=["/arm/state"], wait_topics=["/arm/state"], seconds=1.0)
+        assert s.server_info is not None and len(s.messages["/arm/state"]) > 50
+        with socket.socket() as taken:
+            taken.bind(("127.0.0.1", 0))
+            taken.listen()
+            busy = taken.getsockname()[1]
+            r = subprocess.run([sys.executable, "-m", "shared.cli.main", "foxglove", "--port", str(busy), "--deploy",
+                                str(dep)], cwd=REPO, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and "could not listen on 127.0.0.1:" in r.stderr and "--port" in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    finally:
+        stop_process(p)
+    assert p.returncode == 0 or p.returncode == -15, p.stderr.read()
