@@ -19,12 +19,16 @@ import base64
 import math
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import msgpack
 import numpy as np
 
 from shared.errors import DecodeError
+
+if TYPE_CHECKING:  # foxglove is imported where used: `flexcell record --no-view` never loads it
+    from foxglove.messages import (CameraCalibration, Color, CompressedImage, FrameTransform, FrameTransforms, Log,
+                                   Pose, RawImage, SceneUpdate, Timestamp, Vector3)
 
 CAMERA_PREFIX = "camera_"
 WORLD = "world"
@@ -114,7 +118,7 @@ def body_schema_json(schema_name: str) -> str | None:
     return json.dumps(schema, default=str)
 
 
-def ts(stamp_ns: int):
+def ts(stamp_ns: int) -> Timestamp:
     from foxglove.messages import Timestamp
 
     return Timestamp(int(stamp_ns // 1_000_000_000), int(stamp_ns % 1_000_000_000))
@@ -142,7 +146,7 @@ def _quat(R: np.ndarray) -> tuple[float, float, float, float]:
     return x, y, z, w
 
 
-def pose(T: np.ndarray):
+def pose(T: np.ndarray) -> Pose:
     from foxglove.messages import Pose, Quaternion, Vector3
 
     x, y, z, w = _quat(T[:3, :3])
@@ -150,7 +154,7 @@ def pose(T: np.ndarray):
                 orientation=Quaternion(x=x, y=y, z=z, w=w))
 
 
-def transform(parent: str, child: str, T: np.ndarray, stamp_ns: int):
+def transform(parent: str, child: str, T: np.ndarray, stamp_ns: int) -> FrameTransform:
     from foxglove.messages import FrameTransform, Quaternion, Vector3
 
     x, y, z, w = _quat(T[:3, :3])
@@ -179,7 +183,7 @@ class ArmFrames:
         self.links = [(i, f.name) for i, f in enumerate(self.model.frames)
                       if f.type == pin.FrameType.BODY and f.name not in ("world", BASE)]
 
-    def transforms(self, q: list[float], tool: str | None, stamp_ns: int):
+    def transforms(self, q: list[float], tool: str | None, stamp_ns: int) -> FrameTransforms:
         from foxglove.messages import FrameTransforms
 
         pin = self._pin
@@ -195,7 +199,7 @@ class ArmFrames:
         out.append(transform("tool0", TCP, flange_T_tcp, stamp_ns))
         return FrameTransforms(transforms=out)
 
-    def robot_scene(self, stamp_ns: int):
+    def robot_scene(self, stamp_ns: int) -> SceneUpdate:
         """The UR10's collision meshes (STL, embedded) locked to their link frames."""
         from foxglove.messages import Color, ModelPrimitive, SceneEntity, SceneUpdate
 
@@ -215,19 +219,19 @@ class ArmFrames:
         return SceneUpdate(entities=ents)
 
 
-def _v3(x: float, y: float, z: float):
+def _v3(x: float, y: float, z: float) -> Vector3:
     from foxglove.messages import Vector3
 
     return Vector3(x=float(x), y=float(y), z=float(z))
 
 
-def _color(r: float, g: float, b: float, a: float = 1.0):
+def _color(r: float, g: float, b: float, a: float = 1.0) -> Color:
     from foxglove.messages import Color
 
     return Color(r=r, g=g, b=b, a=a)
 
 
-def _primitive(entity: dict[str, list], shape: str, size: np.ndarray, T: np.ndarray, color) -> None:
+def _primitive(entity: dict[str, list], shape: str, size: np.ndarray, T: np.ndarray, color: Color) -> None:
     from foxglove.messages import CubePrimitive, CylinderPrimitive, SpherePrimitive
 
     s = np.asarray(size, dtype=float)
@@ -243,7 +247,7 @@ def _primitive(entity: dict[str, list], shape: str, size: np.ndarray, T: np.ndar
 _STATION_COLORS = {"table": (0.45, 0.42, 0.38, 1.0), "stator": (0.72, 0.45, 0.2, 1.0)}
 
 
-def cell_scene(cell: Any, stamp_ns: int):
+def cell_scene(cell: Any, stamp_ns: int) -> SceneUpdate:
     """The cell description as a SceneUpdate in the world frame: one entity per station/part group."""
     from foxglove.messages import SceneEntity, SceneUpdate, TextPrimitive
 
@@ -314,7 +318,7 @@ class ImageView:
     def __init__(self, jpeg_quality: int = 80) -> None:
         self.jpeg_quality = int(jpeg_quality)
 
-    def image(self, body: dict[str, Any]):
+    def image(self, body: dict[str, Any]) -> CompressedImage | RawImage:
         """foxglove CompressedImage (rgb8 as JPEG) or RawImage (depth32f as 32FC1, mono8)."""
         import cv2
         from foxglove.messages import CompressedImage, RawImage
@@ -339,7 +343,7 @@ class ImageView:
         raise DecodeError(f"expected a camera encoding rgb8, depth32f or mono8, got {enc!r}")
 
     @staticmethod
-    def calibration(body: dict[str, Any]):
+    def calibration(body: dict[str, Any]) -> CameraCalibration:
         from foxglove.messages import CameraCalibration
 
         shape = body["data"]["shape"]
@@ -350,7 +354,7 @@ class ImageView:
                                  D=[0.0] * 5, K=K, R=[1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0], P=P)
 
     @staticmethod
-    def camera_transform(body: dict[str, Any]):
+    def camera_transform(body: dict[str, Any]) -> FrameTransform | None:
         """world -> camera_<name> (OpenCV optical frame, as Foxglove's image projection expects), or None."""
         T = np.asarray(body.get("world_T_camera", []), dtype=float)
         if T.size != 16 or not np.all(np.isfinite(T)):
@@ -361,7 +365,7 @@ class ImageView:
 # ------------------------------------------------------------------------------------------------ logs
 
 
-def log_for(schema: str, body: dict[str, Any], previous: dict[str, str]):
+def log_for(schema: str, body: dict[str, Any], previous: dict[str, str]) -> Log | None:
     """A foxglove Log for an event worth a log line (job events, process state changes, safety changes,
     verdicts), or None. ``previous`` remembers the last state per source to log only changes."""
     from foxglove.messages import Log, LogLevel
@@ -401,7 +405,7 @@ def log_for(schema: str, body: dict[str, Any], previous: dict[str, str]):
 _LEVELS = {"DEBUG": "Debug", "INFO": "Info", "WARNING": "Warning", "ERROR": "Error", "CRITICAL": "Fatal"}
 
 
-def log_line(process: str, line: str, stamp_ns: int):
+def log_line(process: str, line: str, stamp_ns: int) -> Log:
     """A process's log line (``... LEVEL name: message``, shared.runner's format) as a foxglove Log."""
     from foxglove.messages import Log, LogLevel
 
