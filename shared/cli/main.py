@@ -322,7 +322,7 @@ def main() -> None:
     try:
         # not standalone: usage errors come back here and are printed as one line, not a rich panel
         rc = app(prog_name="flexcell", standalone_mode=False)
-    except Abort:
+    except (Abort, KeyboardInterrupt):
         raise SystemExit(130) from None
     except FlexcellError as exc:  # a command that did not catch its own: still one line, no traceback
         _error_line(str(exc))
