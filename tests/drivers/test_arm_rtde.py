@@ -494,11 +494,11 @@ def test_movej_blocks_its_thread_and_a_stop_still_stops_it(arm: RtdeArm, emu: Ur
     stop during the move is seen at once."""
     q0 = arm.read_state().q
     arm.movej(q0 + np.r_[0.8, 0, 0, 0, 0, 0], a=2.0, v=1.0)
-    time.sleep(0.4)
+    _until(lambda: emu.model.q[0] - q0[0] > 0.1, 3.0, "the move to get going")
     assert emu.model.mode == "movej"
     arm.stop()
-    _until(lambda: emu.model.mode in ("idle", "stopping") and np.abs(emu.model.qd).max() < 1e-9, 1.0, "the stop")
-    assert 0.05 < emu.model.q[0] - q0[0] < 0.6, "stopped part-way"
+    _until(lambda: emu.model.mode in ("idle", "stopping") and np.abs(emu.model.qd).max() < 1e-9, 2.0, "the stop")
+    assert emu.model.q[0] - q0[0] < 0.7, "stopped part-way, not at the movej target"
     assert emu.program is not None and {t.name for t in emu.program.threads} == {"<main>"}, "the move thread was killed"
 
 

@@ -61,7 +61,8 @@ def test_reads_the_sim_wrench_through_modbus(emulated) -> None:
         b = mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_BODY, "tool0")
         world.data.xfrc_applied[b, 2] = -19.62
         world.advance(0.05)
-        f = ft.read().force
+        for _ in range(3):  # the stream's latency is a frame or two (frames carry no time stamp)
+            f = ft.read().force
         assert abs(np.linalg.norm(f) - 19.62) < 0.1, f
 
 
