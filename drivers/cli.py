@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import typer
 from rich.console import Console
@@ -121,7 +121,8 @@ def emulate_ur(host: str = typer.Option("127.0.0.1", help="a loopback address (1
                unlock_delay_s: float = typer.Option(5.0, help="seconds before a protective stop can be unlocked"),
                power_off: bool = typer.Option(False, help="start powered off, brakes on (as after boot)"),
                local_control: bool = typer.Option(False, help="local control: dashboard load/play/stop refused"),
-               program_dir: Optional[Path] = typer.Option(None, help="programs for the dashboard's 'load'")) -> None:
+               program_dir: Path | None = typer.Option(None, help="programs for the dashboard's 'load'"),
+               sim: bool = typer.Option(False, "--sim", help="drive the MuJoCo cell's UR10 (the digital twin)")) -> None:
     """A UR10 controller: RTDE, script interfaces (30001-30003), Dashboard server. Prints its rtde:// address."""
     import argparse
 
@@ -132,7 +133,7 @@ def emulate_ur(host: str = typer.Option("127.0.0.1", help="a loopback address (1
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     code = run(argparse.Namespace(host=host, port_base=port_base, controller=controller, rate_hz=None,
                                   unlock_delay_s=unlock_delay_s, power_off=power_off, local_control=local_control,
-                                  program_dir=str(program_dir) if program_dir else None))
+                                  program_dir=str(program_dir) if program_dir else None, sim=sim))
     raise typer.Exit(code)
 
 
@@ -169,7 +170,7 @@ def emulate_toolchanger(pty: bool = typer.Option(False, "--pty", help="serve pyt
                                                                            "prints the path a client opens"),
                         interface: str = typer.Option("slcan", help="without --pty: a python-can interface "
                                                                     "(socketcan, slcan, virtual ...)"),
-                        channel: Optional[str] = typer.Option(None, help="without --pty: its channel (can0, "
+                        channel: str | None = typer.Option(None, help="without --pty: its channel (can0, "
                                                                          "/dev/ttyACM0)"),
                         node: str = typer.Option("0x21", help="CANopen node id 1..127"),
                         bitrate: int = typer.Option(500000, help="CAN bit rate"),
@@ -238,7 +239,7 @@ def _floats(text: str, n: int, what: str) -> list[float]:
     return vals
 
 
-def _serial_target(pty: bool, serial: Optional[str]) -> Optional[str]:
+def _serial_target(pty: bool, serial: str | None) -> str | None:
     if pty == bool(serial):
         _fail("expected exactly one of --pty (a pty pair; the path a client opens is printed first) or "
               "--serial DEV (a real serial port)")
@@ -247,7 +248,7 @@ def _serial_target(pty: bool, serial: Optional[str]) -> Optional[str]:
 
 @emulate_app.command("robotiq-ft")
 def emulate_robotiq_ft(pty: bool = typer.Option(False, "--pty", help="a pty; prints the path a client opens"),
-                       serial: Optional[str] = typer.Option(None, "--serial", help="a serial device (RS-485 adapter)"),
+                       serial: str | None = typer.Option(None, "--serial", help="a serial device (RS-485 adapter)"),
                        slave: int = typer.Option(9, help="Modbus slave id (the FT 300 ships as 9)"),
                        load: str = typer.Option("0,0,0,0,0,0", help="without --sim: the wrench fx,fy,fz,tx,ty,tz "
                                                                     "(N, N m)"),
@@ -296,9 +297,9 @@ def emulate_robotiq_ft(pty: bool = typer.Option(False, "--pty", help="a pty; pri
 
 @emulate_app.command("tension")
 def emulate_tension(pty: bool = typer.Option(False, "--pty", help="a pty; prints the path a client opens"),
-                    serial: Optional[str] = typer.Option(None, "--serial", help="a serial device (RS-485 adapter)"),
+                    serial: str | None = typer.Option(None, "--serial", help="a serial device (RS-485 adapter)"),
                     slave: int = typer.Option(1, help="Modbus slave id"),
-                    map_file: Optional[Path] = typer.Option(None, "--map", help="a TOML register map"),
+                    map_file: Path | None = typer.Option(None, "--map", help="a TOML register map"),
                     map_options: str = typer.Option("", help="register map options as in the address, e.g. "
                                                             "'function=3&register=40&type=float32'"),
                     tension: float = typer.Option(5.0, help="without --sim: the tension in N"),

@@ -17,6 +17,7 @@ Every Modbus error, timeout, or a stream that stops is a DeviceError naming the 
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from typing import Any, ClassVar
@@ -38,6 +39,7 @@ from drivers.ft.robotiq_protocol import (
 from drivers.modbus_link import ModbusSerialLink
 from shared.errors import ConfigError, DeviceError
 
+log = logging.getLogger(__name__)
 QUIET_S = 0.1  # a line silent this long is not streaming (rq_sensor_com waits 80 ms)
 JAM_TRIES = 10
 
@@ -150,8 +152,8 @@ class RobotiqFT(FTSensor):
                 self._serial.write(JAM)  # back to Modbus mode for the next client
                 self._serial.flush()
                 self.jams_sent += 1
-            except Exception:  # noqa: BLE001 - a dead port cannot be jammed; closing must not fail
-                pass
+            except Exception as exc:  # noqa: BLE001 - a dead port cannot be jammed; closing must not fail
+                log.debug("%s: no jam on close: %s", self._what, exc)
             self._serial.close()
             self._serial = None
 

@@ -104,14 +104,14 @@ class TensionRegisterMap(BaseModel):
         else:
             lo, hi = {"int16": (-(2**15), 2**15 - 1), "uint16": (0, 2**16 - 1), "int32": (-(2**31), 2**31 - 1),
                       "uint32": (0, 2**32 - 1)}[self.type]
-            raw = struct.pack(_FMT[self.type], max(lo, min(hi, int(round(value)))))
+            raw = struct.pack(_FMT[self.type], max(lo, min(hi, round(value))))
         n = _WORDS[self.type]
         regs[:n] = self._words(raw)
         if self.status is not None:
             regs[self.status] = ((1 << self.break_bit) if broken and self.break_bit is not None else 0) | \
                 ((1 << self.overload_bit) if overload and self.overload_bit is not None else 0)
         if self.encoder is not None:
-            c = max(0, min(2**32 - 1, int(round(wire_out_m / self.m_per_count))))
+            c = max(0, min(2**32 - 1, round(wire_out_m / self.m_per_count)))
             regs[self.encoder:self.encoder + 2] = self._words(struct.pack(">I", c))
         return regs
 

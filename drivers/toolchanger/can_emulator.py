@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from typing import Any
+from typing import Any, Self
 
 from drivers.toolchanger.base import ToolChanger
 from drivers.toolchanger.protocol import (
@@ -138,7 +138,7 @@ class CanToolChangerEmulator:
             (In.VACUUM_ON if s.vacuum_on else 0) | (In.PART_HELD if s.part_held else 0) | \
             (In.SCREW_RUNNING if s.screwdriver_running else 0)
         values = {(IDX_INPUTS, 1): int(flags), (IDX_INPUTS, 2): TOOL_IDS.get(s.tool, 0),
-                  (IDX_ANALOG_IN, 1): int(round(max(0.0, min(1.0, s.vacuum_level)) * VACUUM_FULL_SCALE)),
+                  (IDX_ANALOG_IN, 1): round(max(0.0, min(1.0, s.vacuum_level)) * VACUUM_FULL_SCALE),
                   (IDX_ANALOG_IN, 2): int(max(-32768, min(32767, round(s.screwdriver_torque_nm * 1000)))),
                   (IDX_ANALOG_IN, 3): int(max(-32768, min(32767, round(s.screwdriver_turns * 10))))}
         tpdo = self.node.tpdo[1]
@@ -168,7 +168,7 @@ class CanToolChangerEmulator:
         self.node.nmt.stop_heartbeat()
         self.network.disconnect()
 
-    def __enter__(self) -> CanToolChangerEmulator:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:

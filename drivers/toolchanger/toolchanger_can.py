@@ -14,6 +14,7 @@ is a DeviceError at the next read.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from typing import Any, ClassVar
@@ -37,6 +38,8 @@ from drivers.toolchanger.protocol import (
     Out,
 )
 from shared.errors import ConfigError, DeviceError, ValidationFailed
+
+log = logging.getLogger(__name__)
 
 
 def _node(v: str) -> int:
@@ -141,13 +144,13 @@ class CanToolChanger(ToolChanger):
         if self._node is not None and self._network is not None:
             try:
                 self._node.nmt.state = "PRE-OPERATIONAL"  # PDOs stop; the node stays configurable
-            except Exception:  # noqa: BLE001 - closing must not fail on a dead bus
-                pass
+            except Exception as exc:  # noqa: BLE001 - closing must not fail on a dead bus
+                log.debug("%s: NMT pre-operational on close failed: %s", self._what, exc)
         if self._network is not None:
             try:
                 self._network.disconnect()
-            except Exception:  # noqa: BLE001
-                pass
+            except Exception as exc:  # noqa: BLE001 - closing must not fail on a dead bus
+                log.debug("%s: CAN disconnect failed: %s", self._what, exc)
         self._network = self._node = None
         self._status = None
 

@@ -439,7 +439,7 @@ def test_cb3_is_detected_and_streams_at_125_hz() -> None:
 
 
 def test_cb3_asked_for_500_hz_says_so() -> None:
-    with UrEmulator(controller="cb3") as e:
+    with UrEmulator(controller="cb3") as e:  # noqa: SIM117 - the raises block must run with the emulator up
         with pytest.raises(DeviceError, match=r"CB3 \(URControl 3\.15\.7\).*at most 125 Hz.*rate_hz=125"):
             RtdeArm(_without_rate(e.address) + "&rate_hz=500", timeout_s=1.0).connect()
 
@@ -513,3 +513,24 @@ def test_urscript_movej_blocks_a_straight_program(emu: UrEmulator) -> None:
     assert emu.int_out[3] == 0, "the line after movej waits for the move"
     _until(lambda: emu.int_out[3] == 7, 3.0, "the move to end")
     assert abs(emu.model.q[0] - target[0]) < 1e-6
+
+
+def test_sim_backed_emulator_drives_the_digital_twin() -> None:
+    """--sim: the controller's motion goes through the MuJoCo arm; RTDE reports the physics' joints."""
+    from drivers.sim.world import World
+
+    world = World(seed=1)
+    try:
+        with UrEmulator(world=world) as e, RtdeArm(e.address) as arm:
+            q0 = arm.read_state().q
+            assert np.abs(q0 - world.arm.q()).max() < 1e-6
+            goal = q0 + np.r_[0.15, -0.1, 0.1, 0, 0, 0.2]
+            arm.movej(goal, a=3.0, v=1.0)
+            arm.wait_until_idle(5.0)
+            time.sleep(0.2)
+            s = arm.read_state()
+            assert np.abs(s.q - goal).max() < 2e-3, s.q - goal
+            assert np.abs(world.arm.q() - s.q).max() < 1e-3, "RTDE's actual_q is the simulated arm's"
+            assert abs(s.tau[1]) > 1.0, "the simulated motors hold the arm against gravity"
+    finally:
+        world.close()

@@ -17,7 +17,7 @@ ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
 def _flexcell(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "shared.cli.main", *args], cwd=ROOT, env=ENV, capture_output=True,
-                          text=True, timeout=timeout)
+                          text=True, timeout=timeout, check=False)
 
 
 class _Emulator:
@@ -25,7 +25,7 @@ class _Emulator:
         self.proc = subprocess.Popen([sys.executable, "-m", "shared.cli.main", "emulate", *args], cwd=ROOT, env=ENV,
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         assert self.proc.stdout is not None
-        self.first = self.proc.stdout.readline().strip()
+        self.first = _first_line(self.proc, ("rtde://", "/dev/"))
         if not self.first:
             raise AssertionError(f"emulator {args} did not start: {self.close()}")
 
@@ -106,3 +106,15 @@ def test_unreachable_address_is_one_clean_line(address: str, says: str) -> None:
     assert r.returncode == 2, err
     assert "Traceback" not in err and len(err.splitlines()) == 1, err
     assert says in err and address in err, err
+
+
+def _first_line(proc: subprocess.Popen, prefix: str | tuple[str, ...]) -> str:
+    """The emulator's first stdout line (its address or path); log lines on stderr (merged here) are skipped."""
+    assert proc.stdout is not None
+    for _ in range(100):
+        line = proc.stdout.readline()
+        if not line:
+            return ""
+        if line.strip().startswith(prefix):
+            return line.strip()
+    return ""

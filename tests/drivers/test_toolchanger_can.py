@@ -4,6 +4,7 @@ interface over a pty pair (``flexcell emulate toolchanger --pty``)."""
 
 from __future__ import annotations
 
+import itertools
 import os
 import subprocess
 import sys
@@ -67,6 +68,9 @@ def test_registry_opens_can_backend_and_runs_nmt(emulated) -> None:
         assert st.locked and emu.commands >= 1
         with pytest.raises(ValidationFailed, match="vacuum gripper"):
             tc.vacuum(True)  # no vacuum gripper mounted: refused before anything is sent
+    end = time.monotonic() + 2.0  # the NMT command is a broadcast frame: the node acts on it when it arrives
+    while emu.node.nmt.state != "PRE-OPERATIONAL" and time.monotonic() < end:
+        time.sleep(0.01)
     assert emu.node.nmt.state == "PRE-OPERATIONAL", "close stops the PDOs (NMT pre-operational)"
 
 
@@ -121,7 +125,7 @@ class _EmulatorProcess:
                                       *args], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                      text=True)
         assert self.proc.stdout is not None
-        self.path = self.proc.stdout.readline().strip()
+        self.path = _first_line(self.proc, "/dev/")
         if not self.path.startswith("/dev/"):
             self.close()
             raise AssertionError(f"emulator did not start: {self.path!r}")
@@ -168,7 +172,7 @@ def test_canopen_master_reads_identity_and_sees_heartbeat_over_slcan(emulator_pr
         assert got.wait(1.0), "TPDO1 once OPERATIONAL"
         time.sleep(0.3)
         assert node.nmt.state == "OPERATIONAL"
-        periods = [b[0] - a[0] for a, b in zip(beats, beats[1:])]
+        periods = [b[0] - a[0] for a, b in itertools.pairwise(beats)]
         assert len(beats) >= 6 and all(0.05 < p < 0.2 for p in periods[1:]), periods
         assert beats[-1][1] == 5, "the heartbeat carries NMT state OPERATIONAL"
     finally:
@@ -181,3 +185,15 @@ def test_backend_over_slcan_across_processes(emulator_process) -> None:
         assert st.locked and st.tool_present is False
         st = tc.unlock()
         assert not st.locked
+
+
+def _first_line(proc: subprocess.Popen, prefix: str | tuple[str, ...]) -> str:
+    """The emulator's first stdout line (its address or path); log lines on stderr (merged here) are skipped."""
+    assert proc.stdout is not None
+    for _ in range(100):
+        line = proc.stdout.readline()
+        if not line:
+            return ""
+        if line.strip().startswith(prefix):
+            return line.strip()
+    return ""

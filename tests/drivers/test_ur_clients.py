@@ -8,6 +8,7 @@ hold the GIL while they block, so a server in the test's own process could not a
 
 from __future__ import annotations
 
+import itertools
 import os
 import random
 import socket
@@ -54,7 +55,7 @@ class Emulator:
                                       *args], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                      text=True)
         assert self.proc.stdout is not None
-        self.address = self.proc.stdout.readline().strip()
+        self.address = _first_line(self.proc, "rtde://")
         if not self.address.startswith("rtde://"):
             self.close()
             raise AssertionError(f"emulator did not start: {self.address} {self.proc.stdout.read()}")
@@ -114,8 +115,9 @@ def test_rtde_receive_default_variables_at_500_hz(emu: Emulator) -> None:
             time.sleep(0.0005)
         wall = time.monotonic() - t0
         ts = sorted(seen)
-        gaps = [round((b - a) / 0.002) for a, b in zip(ts, ts[1:])]
-        assert all(abs((b - a) / 0.002 - g) < 1e-3 for a, b, g in zip(ts, ts[1:], gaps)), "timestamps on the 2 ms grid"
+        pairs = list(itertools.pairwise(ts))
+        gaps = [round((b - a) / 0.002) for a, b in pairs]
+        assert all(abs((b - a) / 0.002 - g) < 1e-3 for (a, b), g in zip(pairs, gaps, strict=True)), "2 ms grid"
         # a gap longer than 0.1 s would be the sender skipping cycles (it does after a 0.5 s stall): not counted
         decoded = 1 + sum(g for g in gaps if g <= 50)
         rate, sampled = decoded / wall, len(ts) / wall
@@ -179,3 +181,15 @@ def _until(pred, timeout: float, what: str) -> None:
         if time.monotonic() > end:
             raise AssertionError(f"timed out waiting for {what}")
         time.sleep(0.02)
+
+
+def _first_line(proc: subprocess.Popen, prefix: str | tuple[str, ...]) -> str:
+    """The emulator's first stdout line (its address or path); log lines on stderr (merged here) are skipped."""
+    assert proc.stdout is not None
+    for _ in range(100):
+        line = proc.stdout.readline()
+        if not line:
+            return ""
+        if line.strip().startswith(prefix):
+            return line.strip()
+    return ""

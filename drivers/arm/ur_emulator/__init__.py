@@ -33,7 +33,28 @@ or ``python -m drivers.arm.ur_emulator`` with the same options.
 
 from drivers.arm.ur_emulator.emulator import CONTROLLERS, PORT_OFFSETS, UrEmulator, main
 from drivers.arm.ur_emulator.plant import HOME_Q, Ur10Model, pose_vector, ur10_fk
-from drivers.arm.ur_emulator.urscript import Program, ScriptError, Stmt, parse, parse_program, program_complete
+from drivers.arm.ur_emulator.urscript import (
+           Program,
+           ScriptError,
+           Stmt,
+           parse,
+           parse_program,
+           program_complete,
+)
 
-__all__ = ["CONTROLLERS", "HOME_Q", "PORT_OFFSETS", "Program", "ScriptError", "Stmt", "UrEmulator", "Ur10Model",
-           "main", "parse", "parse_program", "pose_vector", "program_complete", "ur10_fk"]
+__all__ = [
+           "CONTROLLERS",
+           "HOME_Q",
+           "PORT_OFFSETS",
+           "Program",
+           "ScriptError",
+           "Stmt",
+           "Ur10Model",
+           "UrEmulator",
+           "main",
+           "parse",
+           "parse_program",
+           "pose_vector",
+           "program_complete",
+           "ur10_fk",
+]

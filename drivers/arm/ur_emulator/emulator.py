@@ -21,6 +21,8 @@ from drivers.arm.ur_emulator.dashboard import DashboardServer
 from drivers.arm.ur_emulator.plant import (
     HOME_Q,
     PROTECTIVE_DECEL,
+    PoseCache,
+    SimPlant,
     Ur10Model,
     _Dynamics,
     matrix_from_pose,
@@ -50,7 +52,7 @@ class UrEmulator(RtdeServer, DashboardServer):
                  rate_hz: float | None = None, unlock_delay_s: float = 5.0, q0: np.ndarray | None = None,
                  primary_port: int = 0, realtime_port: int = 0, controller: str | None = None,
                  powered: bool = True, remote_control: bool = True, program_dir: str | Path | None = None,
-                 fieldbus_inputs: tuple[str, ...] = ()) -> None:
+                 fieldbus_inputs: tuple[str, ...] = (), world: Any = None) -> None:
         if not _is_loopback(host):
             raise ConfigError(f"UrEmulator serves loopback only: expected host 127.0.0.1 (or another 127.x.y.z), "
                               f"got {host!r}")
@@ -65,8 +67,11 @@ class UrEmulator(RtdeServer, DashboardServer):
         self.rate_hz = CONTROLLERS[controller]
         self.dt = 1.0 / self.rate_hz
         self.unlock_delay_s = float(unlock_delay_s)
-        self.model = Ur10Model(HOME_Q if q0 is None else q0)
+        # world: a drivers.sim World to drive (the digital twin); otherwise a kinematic UR10
+        self.world = world
+        self.model: Ur10Model = SimPlant(world) if world is not None else Ur10Model(HOME_Q if q0 is None else q0)
         self._dyn = _Dynamics()
+        self._pose_actual, self._pose_target = PoseCache(), PoseCache()
         self.lock = threading.RLock()
         self.int_in = np.zeros(48, dtype=np.int64)
         self.double_in = np.zeros(48)
@@ -397,10 +402,12 @@ class UrEmulator(RtdeServer, DashboardServer):
                 return bool(self.bit_in[self._reg(args[0], 128, line)])
             i = self._reg(args[0], 48, line)
             return int(self.int_in[i]) if fn == "read_input_integer_register" else float(self.double_in[i])
-        if fn in ("get_actual_joint_positions", "get_target_joint_positions"):
+        if fn == "get_actual_joint_positions":
+            return [float(x) for x in self.model.actual_q]
+        if fn == "get_target_joint_positions":
             return [float(x) for x in self.model.q]
         if fn == "get_actual_tcp_pose":
-            return pose_vector(ur10_fk(self.model.q) @ self.tcp_T)
+            return pose_vector(ur10_fk(self.model.actual_q) @ self.tcp_T)
         raise ScriptError(f"line {line}: unknown function {fn}()")
 
     @staticmethod
@@ -439,6 +446,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--power-off", action="store_true", help="start powered off with the brakes on, as after boot")
     ap.add_argument("--local-control", action="store_true", help="in local control: load/play/stop are refused")
     ap.add_argument("--program-dir", default=None, help="directory of programs for the dashboard's 'load'")
+    ap.add_argument("--sim", action="store_true", help="drive the MuJoCo cell's UR10 (the digital twin)")
 
 
 def run(a: argparse.Namespace) -> int:
@@ -448,8 +456,14 @@ def run(a: argparse.Namespace) -> int:
             print(f"error: --rate-hz: expected 125 (CB3) or 500 (e-Series), got {a.rate_hz:g}", file=sys.stderr)
             return 2
         controller = "cb3" if a.rate_hz == 125.0 else "e-series"
-    kw: dict[str, Any] = dict(host=a.host, controller=controller, unlock_delay_s=a.unlock_delay_s,
-                              powered=not a.power_off, remote_control=not a.local_control, program_dir=a.program_dir)
+    kw: dict[str, Any] = {"host": a.host, "controller": controller, "unlock_delay_s": a.unlock_delay_s,
+                          "powered": not a.power_off, "remote_control": not a.local_control,
+                          "program_dir": a.program_dir}
+    world = None
+    if getattr(a, "sim", False):
+        from drivers.sim.world import World
+
+        world = kw["world"] = World(seed=0)
     try:
         emu = UrEmulator.at_port_base(a.port_base, **kw) if a.port_base else UrEmulator(**kw)
     except ConfigError as exc:
@@ -460,6 +474,9 @@ def run(a: argparse.Namespace) -> int:
         return 2
     with emu:
         p = emu.ports
+        if world is not None:
+            print(f"# backed by the MuJoCo cell: the world steps with the controller ({emu.rate_hz:g} Hz)",
+                  file=sys.stderr, flush=True)
         print(f"{emu.address}\nUR10 emulator ({controller}, {emu.rate_hz:g} Hz) on {emu.host}: RTDE {p['rtde']}, "
               f"primary {p['primary']}, secondary {p['script']}, realtime {p['realtime']}, dashboard "
               f"{p['dashboard']}; Ctrl-C to stop", flush=True)
@@ -468,6 +485,8 @@ def run(a: argparse.Namespace) -> int:
                 time.sleep(1.0)
         except KeyboardInterrupt:
             pass
+    if world is not None:
+        world.close()
     return 0
 
 

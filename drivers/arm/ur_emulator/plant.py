@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import math
 import threading
 from typing import Any
 
@@ -22,20 +23,52 @@ HOME_Q = np.array([0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
 TORQUE_CONSTANT = np.array([13.2, 13.2, 9.3, 4.6, 4.6, 4.6])  # N m per A at the output (rough, for actual_current)
 
 
+_CA, _SA = np.cos(DH_ALPHA), np.sin(DH_ALPHA)
+
+
 def ur10_fk(q: np.ndarray) -> np.ndarray:
     """Flange pose in the controller's base frame (4x4) from the nominal DH parameters."""
     T = np.eye(4)
     for i in range(6):
-        ct, st = np.cos(q[i]), np.sin(q[i])
-        ca, sa = np.cos(DH_ALPHA[i]), np.sin(DH_ALPHA[i])
+        ct, st = math.cos(q[i]), math.sin(q[i])
+        ca, sa = _CA[i], _SA[i]
         T = T @ np.array([[ct, -st * ca, st * sa, DH_A[i] * ct], [st, ct * ca, -ct * sa, DH_A[i] * st],
                           [0.0, sa, ca, DH_D[i]], [0.0, 0.0, 0.0, 1.0]])
     return T
 
 
 def pose_vector(T: np.ndarray) -> list[float]:
-    """A UR pose [x, y, z, rx, ry, rz] (axis-angle) from a 4x4 transform."""
-    return [*T[:3, 3].tolist(), *Rotation.from_matrix(T[:3, :3]).as_rotvec().tolist()]
+    """A UR pose [x, y, z, rx, ry, rz] (axis-angle) from a 4x4 transform.
+
+    Computed directly (the control loop does this every 2 ms; scipy's Rotation costs ~10x more); near an
+    angle of pi, where the skew part vanishes, scipy's robust conversion is used."""
+    R = T[:3, :3]
+    c = max(-1.0, min(1.0, (R[0, 0] + R[1, 1] + R[2, 2] - 1.0) * 0.5))
+    angle = math.acos(c)
+    if angle < 1e-9:
+        rv = [0.0, 0.0, 0.0]
+    elif angle > math.pi - 1e-4:
+        rv = Rotation.from_matrix(R).as_rotvec().tolist()
+    else:
+        k = angle / (2.0 * math.sin(angle))
+        rv = [k * (R[2, 1] - R[1, 2]), k * (R[0, 2] - R[2, 0]), k * (R[1, 0] - R[0, 1])]
+    return [float(T[0, 3]), float(T[1, 3]), float(T[2, 3]), *rv]
+
+
+class PoseCache:
+    """The TCP pose of the last joint vector (an arm standing still costs no kinematics)."""
+
+    def __init__(self) -> None:
+        self._key: bytes | None = None
+        self._tcp: bytes | None = None
+        self._pose: tuple[float, ...] = ()
+
+    def tcp_pose(self, q: np.ndarray, tcp_T: np.ndarray) -> tuple[float, ...]:
+        key, tk = np.asarray(q, dtype=float).tobytes(), tcp_T.tobytes()
+        if key != self._key or tk != self._tcp:
+            self._key, self._tcp = key, tk
+            self._pose = tuple(pose_vector(ur10_fk(q) @ tcp_T))
+        return self._pose
 
 
 class _Dynamics:
@@ -65,6 +98,17 @@ class _Dynamics:
 
 class Ur10Model:
     """The joints of the emulated arm; ``step(dt)`` advances the active motion by one controller period."""
+
+    actual_tau: np.ndarray | None = None  # joint moments measured by a physical plant (SimPlant)
+
+    @property
+    def actual_q(self) -> np.ndarray:
+        """The joints as measured (the kinematic model tracks its targets exactly)."""
+        return self.q
+
+    @property
+    def actual_qd(self) -> np.ndarray:
+        return self.qd
 
     def __init__(self, q0: np.ndarray) -> None:
         self.q = np.array(q0, dtype=float)
@@ -181,3 +225,53 @@ def matrix_from_pose(p: Any) -> np.ndarray:
     T[:3, :3] = Rotation.from_rotvec(np.asarray(p[3:6], dtype=float)).as_matrix()
     T[:3, 3] = np.asarray(p[:3], dtype=float)
     return T
+
+
+class SimPlant(Ur10Model):
+    """The emulated controller driving the MuJoCo cell's UR10 (``--sim``): the motion generator above plans
+    the joint targets (servoj tracking, movej profile, stopj) and the simulated arm's servo follows them
+    through the physics; the actual joints, speeds and moments are the simulation's. In freedrive the sim
+    arm is compliant and the generator follows what the physics (the simulated operator's hand) does.
+
+    ``step`` advances the world by one controller period, so the world runs at the controller's clock."""
+
+    def __init__(self, world: Any) -> None:
+        self.world = world
+        with world.lock:
+            q0 = world.arm.q()
+        super().__init__(q0)
+        self._actual_q, self._actual_qd = q0.copy(), np.zeros(6)
+
+    @property
+    def actual_q(self) -> np.ndarray:
+        return self._actual_q
+
+    @property
+    def actual_qd(self) -> np.ndarray:
+        return self._actual_qd
+
+    def freedrive(self, on: bool) -> None:
+        super().freedrive(on)
+        with self.world.lock:
+            if self.world.arm.freedrive != on:
+                self.world.arm.set_freedrive(on)
+
+    def push(self, q: np.ndarray) -> None:
+        raise RuntimeError("push(): the sim-backed arm is moved by forces in the world (the simulated operator)")
+
+    def step(self, dt: float) -> None:
+        w = self.world
+        if self.mode == "freedrive":
+            with w.lock:
+                w.advance(dt)
+                self.q, self.qd = w.arm.q(), w.arm.dq()
+            self.qdd = np.zeros(6)
+        else:
+            super().step(dt)
+            with w.lock:
+                w.arm.set_target(self.q, self.qd, self.qdd)
+                w.advance(dt)
+        with w.lock:
+            self._actual_q, self._actual_qd = w.arm.q(), w.arm.dq()
+            self.actual_tau = w.arm.tau()
+

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from drivers.arm import rtde_protocol as rp
-from drivers.arm.ur_emulator.plant import TORQUE_CONSTANT, pose_vector, ur10_fk
+from drivers.arm.ur_emulator.plant import TORQUE_CONSTANT, PoseCache
 from shared.errors import DecodeError
 
 if TYPE_CHECKING:
@@ -61,6 +61,8 @@ class RtdeServer:
     _clients: list[_RtdeClient]
     _input_owner: dict[str, _RtdeClient]
     _inject: deque[bytes]
+    _pose_actual: PoseCache
+    _pose_target: PoseCache
 
     @property
     def controller_version(self: UrEmulator) -> tuple[int, int, int, int]:
@@ -217,7 +219,7 @@ class RtdeServer:
         running = self.program is not None
         out: dict[str, Any] = {
             "timestamp": t - self.started_at, "target_q": tuple(m.q), "target_qd": tuple(m.qd),
-            "target_qdd": tuple(m.qdd), "actual_q": tuple(m.q), "actual_qd": tuple(m.qd),
+            "target_qdd": tuple(m.qdd), "actual_q": tuple(m.actual_q), "actual_qd": tuple(m.actual_qd),
             "actual_TCP_speed": zeros6, "target_TCP_speed": zeros6, "actual_TCP_force": zeros6,
             "ft_raw_wrench": zeros6, "joint_control_output": zeros6,
             "target_speed_fraction": m.speed_fraction, "speed_scaling": m.speed_fraction,
@@ -241,18 +243,20 @@ class RtdeServer:
             "actual_current_window": zeros6,
         }
         if names & {"target_moment", "actual_current", "target_current", "actual_current_as_torque"}:
-            tau = self._dyn.moments(m.q, m.qd, m.qdd)
+            tau = m.actual_tau if m.actual_tau is not None else self._dyn.moments(m.q, m.qd, m.qdd)
             out["target_moment"] = out["actual_current_as_torque"] = tuple(tau)
             out["actual_current"] = out["target_current"] = tuple(tau / TORQUE_CONSTANT)
-        if names & {"actual_TCP_pose", "target_TCP_pose"}:
-            out["actual_TCP_pose"] = out["target_TCP_pose"] = tuple(pose_vector(ur10_fk(m.q) @ self.tcp_T))
+        if "actual_TCP_pose" in names:
+            out["actual_TCP_pose"] = self._pose_actual.tcp_pose(m.actual_q, self.tcp_T)
+        if "target_TCP_pose" in names:
+            out["target_TCP_pose"] = self._pose_target.tcp_pose(m.q, self.tcp_T)
         for n in names:
             if n not in out and "register" in n:
                 out[n] = self._register_output(n)
         return out
 
     def _register_output(self: UrEmulator, n: str) -> Any:
-        if n.endswith("registers0_to_31") or n.endswith("registers32_to_63"):
+        if n.endswith(("registers0_to_31", "registers32_to_63")):
             return 0  # the bit registers 0-63 belong to fieldbus/PLC programs here: always clear
         prefix, _, idx = n.rpartition("_")
         i = int(idx)
