@@ -118,3 +118,19 @@ def _first_line(proc: subprocess.Popen, prefix: str | tuple[str, ...]) -> str:
         if line.strip().startswith(prefix):
             return line.strip()
     return ""
+
+
+@pytest.mark.parametrize("args, says", [
+    (["ur", "--host", "10.0.0.1"], "loopback only"),
+    (["ur", "--controller", "cb2"], "--controller: expected one of cb3, e-series"),
+    (["robotiq-ft"], "expected exactly one of --pty"),
+    (["robotiq-ft", "--pty", "--load", "1,2"], "--load: expected 6 comma-separated numbers"),
+    (["tension", "--pty", "--map-options", "type=int64"], "type: Input should be"),
+    (["tension", "--pty", "--map-options", "colour=red"], "--map-options: unknown keys ['colour']"),
+    (["toolchanger", "--pty", "--node", "200"], "--node: expected a CANopen node id 1..127"),
+])
+def test_emulate_bad_input_is_one_clean_line(args: list[str], says: str) -> None:
+    r = _flexcell("emulate", *args, timeout=60.0)
+    err = (r.stderr + r.stdout).strip()
+    assert r.returncode == 2, err
+    assert "Traceback" not in err and len(err.splitlines()) == 1 and says in err, err
