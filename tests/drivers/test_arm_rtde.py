@@ -111,11 +111,14 @@ def test_state_streams_at_500_hz(arm: RtdeArm, emu: UrEmulator) -> None:
 
 def test_state_matches_the_urdf(arm: RtdeArm) -> None:
     """Pose in base_link (controller base turned by pi), joint moments finite, modes decoded."""
-    import example_robot_data as erd
     import pinocchio as pin
 
+    from drivers.arm.ur_emulator.plant import _Dynamics
+
     s = arm.read_state()
-    model = erd.load("ur10").model
+    # example-robot-data's UR10 as the emulator loaded it (parsing the URDF again here would hold the GIL
+    # for seconds on a loaded machine and starve the in-process emulator's stream)
+    model = _Dynamics._model
     data = model.createData()
     pin.framesForwardKinematics(model, data, s.q)
     T = data.oMf[model.getFrameId("tool0")].homogeneous
