@@ -112,13 +112,8 @@ def test_streaming_is_the_default_at_100_hz() -> None:
             assert 4 not in emu.function_codes, "registers 180-185 are read with function 03"
             r = ft.read()
             assert np.allclose(np.r_[r.force, r.torque], load.w, atol=1e-3)
-            n, t0 = 0, time.monotonic()
-            while time.monotonic() - t0 < 1.0:
-                ft.read()
-                n += 1
-            rate = n / (time.monotonic() - t0)
-            assert 90.0 <= rate <= 110.0, f"{rate:.1f} readings/s from the stream, expected the sensor's 100"
             load.w = np.array([0.0, 0.0, -19.62, 0.0, 0.0, 0.0])
+            ft.read()
             bias = ft.zero(samples=5)
             assert np.allclose(bias, load.w, atol=1e-2)
             assert np.allclose(ft.read().force, 0.0, atol=1e-2), "zeroed on the host: the FT 300 has no zero register"
@@ -129,6 +124,39 @@ def test_streaming_is_the_default_at_100_hz() -> None:
         assert emu.bad_frames == 0
     finally:
         emu.close()
+
+
+def test_stream_rate_from_an_emulator_process() -> None:
+    """The sensor's 100 Hz, read by the backend from ``flexcell emulate robotiq-ft`` in its own process (an
+    in-process emulator shares the GIL with the reader, so its frames come in bursts on a loaded machine)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.Popen([sys.executable, "-m", "shared.cli.main", "emulate", "robotiq-ft", "--pty", "--load",
+                             "1,2,3,0.1,0.2,0.3"], cwd=root, env={**os.environ, "PYTHONPATH": str(root)},
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert proc.stdout is not None
+        path = proc.stdout.readline().strip()
+        assert path.startswith("/dev/"), path
+        with RobotiqFT(f"robotiq-ft:/{path}") as ft:
+            ft.read()
+            n, f0, t0 = 0, ft.decoder.frames, time.monotonic()
+            while time.monotonic() - t0 < 2.0:
+                r = ft.read()
+                n += 1
+            dt = time.monotonic() - t0
+            rate, frames = n / dt, (ft.decoder.frames - f0) / dt
+            print(f"FT 300 stream: {frames:.1f} frames/s received, {rate:.1f} readings/s")
+            assert 90.0 <= frames <= 110.0, f"{frames:.1f} frames/s received, expected the sensor's 100"
+            assert rate >= 0.9 * frames, f"{rate:.1f} readings/s of {frames:.1f} frames/s"
+            assert np.allclose(r.force, [1, 2, 3], atol=1e-2) and ft.decoder.bad_crc == 0
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
 
 
 def test_a_sensor_streaming_from_power_up_is_jammed_at_connect() -> None:
