@@ -282,7 +282,7 @@ class RtdeArm(Arm):
         self.host = host
         self._reg = int(self.options["registers"][0])
         self._rate_explicit = "rate_hz" in self.address.options
-        self.controller: str | None = None  # "e-series" | "cb3", from the controller version at connect
+        self.controller_kind: str | None = None  # "e-series" | "cb3", from the controller version at connect
         self._rtde: socket.socket | None = None
         self._dash: _Dashboard | None = None
         self._reader: threading.Thread | None = None
@@ -344,7 +344,7 @@ class RtdeArm(Arm):
                               "(expected a CB3 >= 3.5 or an e-Series controller)")
         self.controller_version = rp.decode_urcontrol_version(self._request(T.GET_URCONTROL_VERSION))
         self._detect_controller(self.controller_version)
-        names = outputs(self._reg, e_series=self.controller == "e-series")
+        names = outputs(self._reg, e_series=self.controller_kind == "e-series")
         rid, types = rp.decode_setup_reply(
             self._request(T.CONTROL_PACKAGE_SETUP_OUTPUTS, rp.encode_setup_outputs(self.features.rate_hz, names)),
             "CONTROL_PACKAGE_SETUP_OUTPUTS")
@@ -358,8 +358,8 @@ class RtdeArm(Arm):
         """CB3 (URControl 3.x, RTDE at most 125 Hz) or e-Series (5.x, 500 Hz): the stream's rate follows it
         unless the address asked for one; asking a CB3 for 500 Hz is an error that says so."""
         major = version[0]
-        self.controller = "e-series" if major >= E_SERIES_MAJOR else "cb3"
-        max_hz = 500.0 if self.controller == "e-series" else 125.0
+        self.controller_kind = "e-series" if major >= E_SERIES_MAJOR else "cb3"
+        max_hz = 500.0 if self.controller_kind == "e-series" else 125.0
         ver = ".".join(str(v) for v in version[:3])
         if self.features.rate_hz > max_hz:
             if self._rate_explicit:
@@ -369,7 +369,7 @@ class RtdeArm(Arm):
             self.features = dataclasses.replace(self.features, rate_hz=max_hz)
         elif not self._rate_explicit and self.features.rate_hz != max_hz:
             self.features = dataclasses.replace(self.features, rate_hz=max_hz)
-        log.info("%s: %s controller, URControl %s: RTDE at %g Hz", self.address, self.controller, ver,
+        log.info("%s: %s controller, URControl %s: RTDE at %g Hz", self.address, self.controller_kind, ver,
                  self.features.rate_hz)
 
     def _power_on(self) -> None:

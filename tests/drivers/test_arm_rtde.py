@@ -430,7 +430,7 @@ def _without_rate(address: str) -> str:
 
 def test_cb3_is_detected_and_streams_at_125_hz() -> None:
     with UrEmulator(controller="cb3", unlock_delay_s=0.3) as e, RtdeArm(_without_rate(e.address)) as arm:
-        assert arm.controller == "cb3" and arm.controller_version[0] == 3 and arm.features.rate_hz == 125.0
+        assert arm.controller_kind == "cb3" and arm.controller_version[0] == 3 and arm.features.rate_hz == 125.0
         n0, t0 = arm.packages, time.monotonic()
         time.sleep(0.8)
         rate = (arm.packages - n0) / (time.monotonic() - t0)
@@ -449,7 +449,7 @@ def test_cb3_asked_for_500_hz_says_so() -> None:
 
 def test_e_series_is_detected(emu: UrEmulator) -> None:
     with RtdeArm(_without_rate(emu.address) + "&rate_hz=125") as arm:  # slower than the controller: allowed
-        assert arm.controller == "e-series" and arm.features.rate_hz == 125.0
+        assert arm.controller_kind == "e-series" and arm.features.rate_hz == 125.0
 
 
 def test_registers_default_to_the_upper_range_and_follow_the_option() -> None:
