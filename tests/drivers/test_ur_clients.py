@@ -118,8 +118,9 @@ def test_rtde_receive_default_variables_at_500_hz(emu: Emulator) -> None:
         pairs = list(itertools.pairwise(ts))
         gaps = [round((b - a) / 0.002) for a, b in pairs]
         assert all(abs((b - a) / 0.002 - g) < 1e-3 for (a, b), g in zip(pairs, gaps, strict=True)), "2 ms grid"
-        # a gap longer than 0.1 s would be the sender skipping cycles (it does after a 0.5 s stall): not counted
-        decoded = 1 + sum(g for g in gaps if g <= 50)
+        # the emulator sends every cycle's package, catching up after a stall of its process shorter than
+        # 0.5 s (longer ones skip cycles, so a gap of more than 250 cycles is not counted as delivered)
+        decoded = 1 + sum(g for g in gaps if g <= 250)
         rate, sampled = decoded / wall, len(ts) / wall
         print(f"ur_rtde RTDEReceiveInterface, {len(DEFAULT_GETTERS)} getters' default variables: {decoded} packages in "
               f"{wall:.2f} s = {rate:.1f} Hz ({sampled:.1f} Hz sampled individually; controller clock advanced "
