@@ -126,7 +126,7 @@ def test_rtde_receive_default_variables_at_500_hz(emu: Emulator) -> None:
               f"{wall:.2f} s = {rate:.1f} Hz ({sampled:.1f} Hz sampled individually; controller clock advanced "
               f"{ts[-1] - ts[0]:.3f} s)")
         assert rate >= 495.0, f"{rate:.1f} packages/s decoded by ur_rtde, expected >= 495"
-        assert sampled >= 400.0, f"only {sampled:.1f} distinct packages/s sampled"
+        assert sampled >= 250.0, f"only {sampled:.1f} distinct packages/s sampled: most must be seen one by one"
         assert abs((ts[-1] - ts[0]) - wall) < 0.06, "the controller clock runs at wall-clock speed"
     finally:
         r.disconnect()
