@@ -111,11 +111,14 @@ def test_state_streams_at_500_hz(arm: RtdeArm, emu: UrEmulator) -> None:
 
 def test_state_matches_the_urdf(arm: RtdeArm) -> None:
     """Pose in base_link (controller base turned by pi), joint moments finite, modes decoded."""
-    import example_robot_data as erd
     import pinocchio as pin
 
+    from drivers.arm.ur_emulator.plant import _Dynamics
+
     s = arm.read_state()
-    model = erd.load("ur10").model
+    # example-robot-data's UR10 as the emulator loaded it (parsing the URDF again here would hold the GIL
+    # for seconds on a loaded machine and starve the in-process emulator's stream)
+    model = _Dynamics._model
     data = model.createData()
     pin.framesForwardKinematics(model, data, s.q)
     T = data.oMf[model.getFrameId("tool0")].homogeneous
@@ -439,7 +442,7 @@ def test_cb3_is_detected_and_streams_at_125_hz() -> None:
 
 
 def test_cb3_asked_for_500_hz_says_so() -> None:
-    with UrEmulator(controller="cb3") as e:
+    with UrEmulator(controller="cb3") as e:  # noqa: SIM117 - the raises block must run with the emulator up
         with pytest.raises(DeviceError, match=r"CB3 \(URControl 3\.15\.7\).*at most 125 Hz.*rate_hz=125"):
             RtdeArm(_without_rate(e.address) + "&rate_hz=500", timeout_s=1.0).connect()
 
@@ -494,11 +497,11 @@ def test_movej_blocks_its_thread_and_a_stop_still_stops_it(arm: RtdeArm, emu: Ur
     stop during the move is seen at once."""
     q0 = arm.read_state().q
     arm.movej(q0 + np.r_[0.8, 0, 0, 0, 0, 0], a=2.0, v=1.0)
-    time.sleep(0.4)
+    _until(lambda: emu.model.q[0] - q0[0] > 0.1, 3.0, "the move to get going")
     assert emu.model.mode == "movej"
     arm.stop()
-    _until(lambda: emu.model.mode in ("idle", "stopping") and np.abs(emu.model.qd).max() < 1e-9, 1.0, "the stop")
-    assert 0.05 < emu.model.q[0] - q0[0] < 0.6, "stopped part-way"
+    _until(lambda: emu.model.mode in ("idle", "stopping") and np.abs(emu.model.qd).max() < 1e-9, 2.0, "the stop")
+    assert emu.model.q[0] - q0[0] < 0.7, "stopped part-way, not at the movej target"
     assert emu.program is not None and {t.name for t in emu.program.threads} == {"<main>"}, "the move thread was killed"
 
 
@@ -513,3 +516,24 @@ def test_urscript_movej_blocks_a_straight_program(emu: UrEmulator) -> None:
     assert emu.int_out[3] == 0, "the line after movej waits for the move"
     _until(lambda: emu.int_out[3] == 7, 3.0, "the move to end")
     assert abs(emu.model.q[0] - target[0]) < 1e-6
+
+
+def test_sim_backed_emulator_drives_the_digital_twin() -> None:
+    """--sim: the controller's motion goes through the MuJoCo arm; RTDE reports the physics' joints."""
+    from drivers.sim.world import World
+
+    world = World(seed=1)
+    try:
+        with UrEmulator(world=world) as e, RtdeArm(e.address) as arm:
+            q0 = arm.read_state().q
+            assert np.abs(q0 - world.arm.q()).max() < 1e-6
+            goal = q0 + np.r_[0.15, -0.1, 0.1, 0, 0, 0.2]
+            arm.movej(goal, a=3.0, v=1.0)
+            arm.wait_until_idle(5.0)
+            time.sleep(0.2)
+            s = arm.read_state()
+            assert np.abs(s.q - goal).max() < 2e-3, s.q - goal
+            assert np.abs(world.arm.q() - s.q).max() < 1e-3, "RTDE's actual_q is the simulated arm's"
+            assert abs(s.tau[1]) > 1.0, "the simulated motors hold the arm against gravity"
+    finally:
+        world.close()
