@@ -75,7 +75,13 @@ def build(ctx: ProcessContext):
 
 
 def run(ctx: ProcessContext) -> None:
-    import uvicorn
+    try:
+        import fastapi  # noqa: F401
+        import sse_starlette  # noqa: F401
+        import uvicorn
+    except ModuleNotFoundError as exc:
+        raise ConfigError(f"the console needs fastapi, uvicorn and sse-starlette ({exc}); "
+                          "`pip install -e .` installs them") from None
 
     if ctx.bus is None:
         raise RuntimeError("the console process needs a bus")

@@ -43,6 +43,7 @@ def _show(bus: Bus, job_id: int) -> sched_api.JobInfo:
                     sched_api.JobReply, timeout=10).job
 
 
+@pytest.mark.timeout(1800)  # minutes of cell time; more on a loaded machine
 def test_lab_winding_from_the_browser_on_the_simulated_cell(tmp_path: Path, browser) -> None:
     with console_processes(tmp_path, PROCESSES, cell="consolecell", devices=DEVICES) as c:
         dep = load_deployment(c.deploy)
