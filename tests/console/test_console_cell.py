@@ -13,7 +13,7 @@ import pytest
 
 from services.scheduler import api as sched_api
 from shared.bus import Bus
-from shared.messages import keys
+from shared.messages import TensionReading, keys
 from shared.settings import load_deployment
 from tests.console.conftest import console_processes, login
 
@@ -67,20 +67,32 @@ def test_lab_winding_from_the_browser_on_the_simulated_cell(tmp_path: Path, brow
             page.select_option("#submit-kind", "winding_lab")
             page.fill("#p-path", "1")
             page.fill("#p-duration_s", "20")
+            # Fig. 14's count threshold: on a loaded machine the tracking thins out and circling found no pole
+            # in one run (the job then fails at plan); the console, not the pole selection, is under test here
+            page.select_option("#p-pole_method", "paper")
             from services.console.bench import ConsoleLoad
 
             load = ConsoleLoad(dep, url=c.url, browser=browser).__enter__()  # a third browser: console_cpu_pct over the winding job
             page.click("#submit-button")
             page.wait_for_selector("#submit-ok:has-text('queued winding_lab: job 1')", timeout=10000)
             page.wait_for_selector("tr[data-job-id='1'] td.state:has-text('running')", timeout=30000)
-            page.wait_for_selector("tr[data-job-id='1'] td.step:has-text('wind (')", timeout=600000)
-            n0 = int(viewer.get_attribute("#tension-plot", "data-received"))
+            page.wait_for_function("(() => { const r = document.querySelector(\"tr[data-job-id='1']\");"
+                                   " return r && (r.querySelector('.step').textContent.startsWith('wind (') ||"
+                                   " ['failed', 'cancelled'].includes(r.querySelector('.state').textContent)); })()",
+                                   timeout=900000)
+            assert page.inner_text("tr[data-job-id='1'] td.state") == "running", _show(bus, 1).error
+            on_bus = [0]
+            bus.subscribe(keys.tension(c.cell), TensionReading, lambda _m: on_bus.__setitem__(0, on_bus[0] + 1))
+            time.sleep(0.5)
+            n0, b0 = int(viewer.get_attribute("#tension-plot", "data-received")), on_bus[0]
             viewer.wait_for_function("document.getElementById('turns').textContent !== '-'", timeout=10000)
             time.sleep(3)
-            n1 = int(viewer.get_attribute("#tension-plot", "data-received"))
+            n1, b1 = int(viewer.get_attribute("#tension-plot", "data-received")), on_bus[0]
             assert "job 1 winding_lab" in viewer.inner_text("#winding-job")
             assert viewer.inner_text("#tension-range") != "-"
-            assert n1 > n0 + 100, f"the tension plot received {n1 - n0} points in 3 s of winding"
+            # the sim publishes slower on a loaded machine: the browser must get what the bus carried
+            assert b1 - b0 > 10 and n1 - n0 >= 0.8 * (b1 - b0) - 20, \
+                f"the tension plot received {n1 - n0} points while the bus carried {b1 - b0} in 3 s of winding"
             # the picture: the plot once the wind step is over (its whole trace within the 30 s shown)
             page.wait_for_function("!document.querySelector(\"tr[data-job-id='1'] td.step\").textContent.startsWith('wind (')",
                                    timeout=600000)
