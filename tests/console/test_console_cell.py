@@ -4,6 +4,7 @@ it winds; the camera views are live; a teach job's reproduction is plotted and a
 
 from __future__ import annotations
 
+import os
 import shutil
 import sys
 import time
@@ -136,6 +137,6 @@ def test_lab_winding_from_the_browser_on_the_simulated_cell(tmp_path: Path, brow
             page.click("nav a[data-page='jobs']")
             page.wait_for_selector("tr[data-job-id='2'] td.state:has-text('done')", timeout=10000)
             page.screenshot(path=str(c.tmp / "console-jobs.png"))
-            if DOCS.is_dir():  # the README's pictures come from this run
+            if os.environ.get("FLEXCELL_UPDATE_DOCS") == "1":  # the README's pictures come from such a run
                 for name in ("console-jobs.png", "console-winding.png"):
                     shutil.copy(c.tmp / name, DOCS / name)
