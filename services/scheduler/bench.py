@@ -21,7 +21,10 @@ from the jobs' results and the quality service's report:
 - ``tracking_error_median_rad`` / ``tracking_error_max_rad``: over every trajectory goal of the run (door,
   winding and transfer motions), the median of the goals' medians and the largest error, from the driver's
   ``arm/trajectory/result`` messages;
-- ``door_assembly_passed``: 1 when the door assembly job passed its inspection.
+- ``door_assembly_passed``: 1 when the door assembly job passed its inspection;
+- ``electrical_pass_rate``: coils of the stator passing resistance, inductance and high-voltage insulation;
+- ``console_cpu_pct``: the operator console's CPU with one browser on its winding page during the run
+  (NaN, with the reason, when the deployment has no console).
 
 A slow link between the drivers and the router: ``flexcell up deploy/sim-delayed.toml`` and
 ``FLEXCELL_DEPLOY=deploy/sim-delayed.toml flexcell bench cell``.
@@ -37,6 +40,7 @@ from shared.benchmark import Figure
 
 
 def run(quick: bool = False) -> dict[str, Figure]:
+    from services.quality.report import electrical_pass_rate
     from services.scheduler.demo import run_sequence, sequence, summary
     from services.scheduler.session import CellSession
     from shared.bus import Bus
@@ -54,7 +58,11 @@ def run(quick: bool = False) -> dict[str, Figure]:
         bus.subscribe(keys.arm_result(dep.cell.name), TrajectoryResult, goals.append)
         session = CellSession(bus)
         session.wait_ready(timeout=10.0)
-        out = run_sequence(session, steps)
+        from services.console.bench import console_load
+
+        with console_load(dep) as console:  # one browser on the console's winding page (NaN without one)
+            out = run_sequence(session, steps)
+        console_fig = console.figure()
     s = summary(out)
     stator = next((r for r in s["stators"].values() if "report" in r), None)
     rep = stator["report"] if stator else {}
@@ -87,6 +95,11 @@ def run(quick: bool = False) -> dict[str, Figure]:
                                             notes={"goals": len(goals), "outcomes": figs["outcomes"]}),
         "tracking_error_max_rad": Figure(figs["tracking_error_max_rad"], "rad"),
         "door_assembly_passed": Figure(figs["door_assembly_passed"], "", goal="1"),
+        "electrical_pass_rate": Figure(electrical_pass_rate(rep) if rep else nan, "share", goal=">= 0.95",
+                                       notes={"resistance": rep.get("resistance_pass_rate"),
+                                              "inductance": rep.get("inductance_pass_rate"),
+                                              "hv": rep.get("hv_pass_rate")}),
+        "console_cpu_pct": console_fig,
         "cff_mean": Figure(val(rep.get("cff_mean")), "", anchor="paper Table 3", anchor_value=0.5,
                            goal=">= 0.45 (standard production 0.2)"),
         "changeover_s": Figure(val(s["changeover_s"]), "s", anchor="paper Sec. 4.3.2 (about 15 min)",
