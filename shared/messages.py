@@ -76,7 +76,9 @@ def _to_ndarray(value: Any) -> np.ndarray:
 
 def _from_ndarray(arr: np.ndarray) -> dict[str, Any]:
     arr = np.ascontiguousarray(arr)
-    return {"dtype": arr.dtype.str, "shape": list(arr.shape), "data": memoryview(arr).cast("B")}
+    # an empty array of several dimensions has no byte view to cast (memoryview refuses zeros in its shape)
+    data = memoryview(arr).cast("B") if arr.size else b""
+    return {"dtype": arr.dtype.str, "shape": list(arr.shape), "data": data}
 
 
 NDArray = Annotated[

@@ -81,3 +81,16 @@ def test_key_builders_refuse_bad_segments():
         with pytest.raises(ValueError, match="expected a cell name"):
             keys.arm_state(bad)
     assert envelope_schema(ArmState)["properties"]["schema"]["const"] == "flexcell.ArmState"
+
+
+def test_empty_arrays_of_any_shape_round_trip() -> None:
+    """A trajectory goal without a tension loop returns an empty (0, 6) joint trace."""
+    import numpy as np
+
+    from shared.messages import TrajectoryResult
+
+    m = TrajectoryResult(goal_id="g", outcome="succeeded", tau_end=1.0, duration=1.0, elapsed_s=1.0,
+                         tracking_error_median_rad=0.0, tracking_error_max_rad=0.0, final_error_rad=0.0,
+                         trace_t=np.zeros(0), trace_f=np.zeros(0), trace_tau=np.zeros(0), trace_q=np.zeros((0, 6)))
+    back = TrajectoryResult.decode(m.encode())
+    assert back.trace_q.shape == (0, 6) and back.trace_t.shape == (0,)
