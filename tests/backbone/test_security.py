@@ -462,3 +462,26 @@ def test_a_router_of_another_cell_is_named_as_such(tmp_path: Path) -> None:
         assert f"identity 'operator': the router at {ep} presented a certificate this cell's CA" in msg, msg
     finally:
         router.close()
+
+
+@pytest.mark.parametrize("name", ["sim-secure.toml", "lab.toml"])
+def test_shipped_secure_deployments_generate_an_acl_zenoh_accepts(name: str) -> None:
+    from shared.bus import zenoh_config
+    from shared.router import identity_table, router_extra
+
+    dep = load_deployment(REPO / "deploy" / name)
+    assert dep.security.tls and dep.security.acl
+    assert all(e.startswith("tls/") for e in [*dep.zenoh.connect, *dep.router.listen])
+    table = identity_table(dep)
+    roles = {ident: role for ident, (role, _g) in table.items()}
+    assert roles["dashboard"] == "dashboard" and roles["operator"] == "operator" and roles["vision"] == "vision"
+    cell = dep.cell.name
+    # only vision publishes the safety stream; only operator and scheduler may call the arm's reset
+    assert [i for i, (_r, g) in table.items() if g.allows("publish", keys.safety(cell))] == ["vision"]
+    reset = keys.rpc(cell, "arm", "reset_protective_stop")
+    assert sorted(i for i, (_r, g) in table.items() if g.allows("call", reset)) == ["operator", "scheduler"]
+    assert not table["dashboard"][1].call and not table["dashboard"][1].publish
+    extra = router_extra(dep)
+    assert extra["access_control"]["default_permission"] == "deny"
+    dep.use_identity("router")
+    zenoh_config(dep.zenoh, mode="router", listen=dep.router.listen, extra=extra)  # zenoh validates the section
