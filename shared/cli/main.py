@@ -66,8 +66,11 @@ def _client(dep, name: str):
 
 @app.command()
 def router(
-    listen: list[str] = typer.Option(["tcp/127.0.0.1:7447"], "--listen", "-l", help="endpoint(s) to listen on"),
+    listen: list[str] = typer.Option([], "--listen", "-l", help="endpoint(s) to listen on (default "
+                                     "tcp/127.0.0.1:7447, or the deployment's [router] listen)"),
     cell: str = typer.Option("sim", help="cell name (for the router's liveliness token)"),
+    deploy: Optional[str] = typer.Option(None, "--deploy", "-d", help="run this deployment's router: its "
+                                         "endpoints, and with [security] tls its mutual TLS and access control"),
 ) -> None:
     """Run a Zenoh router (a zenoh session in router mode) until Ctrl-C."""
     import signal
@@ -80,12 +83,29 @@ def router(
         eps = [check_endpoint(e) for e in listen]
     except ValueError as exc:
         fail(str(exc))
+    zcfg, extra, how = ZenohConfig(connect=[]), {}, "multicast scouting off"
+    if deploy is not None:
+        from shared.router import router_extra
+
+        dep = _deployment(deploy)
+        cell = dep.cell.name
+        eps = eps or list(dep.router.listen)
+        try:
+            if dep.security.tls:
+                name = next((p.name for p in dep.process if p.kind == "router"), "router")
+                dep.use_identity(dep.identity_of(name))
+                extra = router_extra(dep)
+                how += f"; mutual TLS as {dep.zenoh.tls.identity!r}" + ("; access control, default deny" if extra else "")
+        except FlexcellError as exc:
+            fail(str(exc))
+        zcfg = dep.zenoh.model_copy(update={"connect": []})
+    eps = eps or ["tcp/127.0.0.1:7447"]
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     try:
-        with Bus.open(ZenohConfig(connect=[]), cell=cell, process="router", mode="router", listen=eps):
-            console.print(f"router listening on {', '.join(eps)} (multicast scouting off); Ctrl-C stops it")
+        with Bus.open(zcfg, cell=cell, process="router", mode="router", listen=eps, extra=extra):
+            console.print(f"router listening on {', '.join(eps)} ({how}); Ctrl-C stops it")
             stop.wait()
     except FlexcellError as exc:
         fail(str(exc))
