@@ -66,8 +66,6 @@ def peer_main(endpoint: str, impl: str, test: str, arg: float, tls: dict | None 
     import zenoh
 
     from shared.messages import ArmState, CameraFrame, keys
-    from shared.settings import ZenohConfig
-
     ping, pong = keys.topic(CELL, "bench", f"{impl}/ping"), keys.topic(CELL, "bench", f"{impl}/pong")
     stats: dict[str, object] = {}
     lat: list[float] = []

@@ -31,8 +31,16 @@ from typing import Any, TypeVar
 
 import zenoh
 
-from shared.errors import (AccessDenied, ConfigError, DecodeError, FlexcellError, RemoteError, RpcTimeout,
-                           ValidationFailed, error_from_code)
+from shared.errors import (
+    AccessDenied,
+    ConfigError,
+    DecodeError,
+    FlexcellError,
+    RemoteError,
+    RpcTimeout,
+    ValidationFailed,
+    error_from_code,
+)
 from shared.messages import Message, RpcError, keys
 from shared.settings import TlsFiles, ZenohConfig
 
@@ -136,7 +144,7 @@ def diagnose_open(cfg: ZenohConfig, endpoints: list[str], exc: Exception) -> str
                     ss.settimeout(1.0)
                     try:
                         ss.recv(1)  # TLS 1.3: the server's verdict on our certificate arrives after the handshake
-                    except (TimeoutError, socket.timeout):
+                    except TimeoutError:
                         pass
             except ssl.SSLCertVerificationError as err:
                 return (f"{who}: the router at {ep} presented a certificate this cell's CA {tls.root_ca} does not "
@@ -231,13 +239,11 @@ class Bus:
         _check_identity(cfg, endpoints)
         zc = zenoh_config(cfg, mode=mode, listen=listen, extra=extra)
         deadline = time.monotonic() + (cfg.timeout_s if timeout is None else timeout)
-        last: Exception | None = None
         while True:
             try:
                 session = zenoh.open(zc)
                 break
             except zenoh.ZError as exc:
-                last = exc
                 if time.monotonic() > deadline:
                     if is_router:
                         raise ConfigError(

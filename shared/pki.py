@@ -101,7 +101,7 @@ class Pki:
         key = ec.generate_private_key(ec.SECP256R1())
         name = x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "flexcell"),
                           x509.NameAttribute(NameOID.COMMON_NAME, f"flexcell {cell} cell CA")])
-        now = dt.datetime.now(dt.timezone.utc)
+        now = dt.datetime.now(dt.UTC)
         cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
                 .serial_number(x509.random_serial_number())
                 .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=CA_DAYS))
@@ -144,7 +144,7 @@ class Pki:
         subject = x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "flexcell"),
                              x509.NameAttribute(NameOID.ORGANIZATIONAL_UNIT_NAME, role),
                              x509.NameAttribute(NameOID.COMMON_NAME, name)])
-        now = dt.datetime.now(dt.timezone.utc)
+        now = dt.datetime.now(dt.UTC)
         sans = _san([*(hosts or []), name])
         cert = (x509.CertificateBuilder().subject_name(subject).issuer_name(ca_cert.subject)
                 .public_key(key.public_key()).serial_number(x509.random_serial_number())
@@ -208,7 +208,7 @@ class Pki:
         except (ValueError, TypeError, InvalidSignature):
             raise ConfigError(f"identity {name!r}: certificate {files.cert} was not issued by the cell CA "
                               f"{files.ca}; re-issue it with `flexcell pki issue {name} --role ROLE`") from None
-        now = dt.datetime.now(dt.timezone.utc)
+        now = dt.datetime.now(dt.UTC)
         if not cert.not_valid_before_utc <= now <= cert.not_valid_after_utc:
             raise ConfigError(f"identity {name!r}: certificate {files.cert} is valid only from "
                               f"{cert.not_valid_before_utc:%Y-%m-%d} to {cert.not_valid_after_utc:%Y-%m-%d}")
