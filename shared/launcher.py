@@ -91,6 +91,12 @@ def ensure_pki(dep: Deployment, host: str | None = None) -> list[str]:
     from shared.pki import Pki
 
     pki = Pki(dep.pki_path)
+    routers = {p.host for p in dep.process if p.kind == "router"}
+    if host is not None and not pki.exists and routers and host not in routers:
+        # one CA per cell: a second host making its own would split the cell into two that refuse each other
+        raise ConfigError(f"security.auto_init: no cell CA in {pki.root} on host {host!r}; it is made on the "
+                          f"router's host ({', '.join(sorted(routers))}): copy its ca.pem and this host's "
+                          "identities/<name>.pem + .key here (or `flexcell pki issue NAME --role ROLE` there)")
     made = ["ca"] if pki.init(dep.cell.name) else []
     for ident, (role, proc) in dep.identities().items():
         mine = proc is None or host is None or proc.host == host

@@ -485,3 +485,14 @@ def test_shipped_secure_deployments_generate_an_acl_zenoh_accepts(name: str) -> 
     assert extra["access_control"]["default_permission"] == "deny"
     dep.use_identity("router")
     zenoh_config(dep.zenoh, mode="router", listen=dep.router.listen, extra=extra)  # zenoh validates the section
+
+
+def test_auto_init_makes_the_ca_only_on_the_routers_host(tmp_path: Path) -> None:
+    path = secure_deployment(tmp_path / "two.toml", free_port(), [
+        {"name": "router", "kind": "router", "host": "a"}, {"name": "hb", "kind": "heartbeat", "host": "b"}])
+    dep = load_deployment(path)
+    with pytest.raises(ConfigError, match="no cell CA in .* on host 'b'; it is made on the router's host \\(a\\)"):
+        ensure_pki(dep, "b")
+    made = ensure_pki(dep, "a")
+    assert made[:2] == ["ca", "router"] and "hb" not in made and "launcher-a" in made and "launcher-b" not in made
+    assert "hb" in ensure_pki(dep, "b")  # with the CA (and its key) present, host b's identities are issued
