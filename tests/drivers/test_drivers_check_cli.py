@@ -3,40 +3,18 @@ and one clean error line (no traceback) for an address it cannot reach."""
 
 from __future__ import annotations
 
-import os
 import socket
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
-ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+from tests.drivers.emulators import ENV, ROOT, EmulatorProcess
 
 
 def _flexcell(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "shared.cli.main", *args], cwd=ROOT, env=ENV, capture_output=True,
                           text=True, timeout=timeout, check=False)
-
-
-class _Emulator:
-    def __init__(self, *args: str) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-m", "shared.cli.main", "emulate", *args], cwd=ROOT, env=ENV,
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        assert self.proc.stdout is not None
-        self.first = _first_line(self.proc, ("rtde://", "/dev/"))
-        if not self.first:
-            raise AssertionError(f"emulator {args} did not start: {self.close()}")
-
-    def close(self) -> str:
-        self.proc.terminate()
-        try:
-            out, _ = self.proc.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            out, _ = self.proc.communicate()
-        return out or ""
 
 
 def _check_passes(address: str, names: list[str]) -> None:
@@ -49,7 +27,7 @@ def _check_passes(address: str, names: list[str]) -> None:
 
 
 def test_check_robotiq_ft_against_the_emulator() -> None:
-    e = _Emulator("robotiq-ft", "--pty", "--load", "1,2,3,0.1,0.2,0.3", "--stream-at-boot")
+    e = EmulatorProcess("robotiq-ft", "--pty", "--load", "1,2,3,0.1,0.2,0.3", "--stream-at-boot")
     try:
         assert e.first.startswith("/dev/")
         _check_passes(f"robotiq-ft:/{e.first}", ["ft.shapes", "ft.zero", "lifecycle" if False else "ft.zero"])
@@ -59,7 +37,7 @@ def test_check_robotiq_ft_against_the_emulator() -> None:
 
 def test_check_tension_against_the_emulator_with_a_float_map() -> None:
     opts = "function=3&register=40&type=float32&scale=1&status=2&encoder=none"
-    e = _Emulator("tension", "--pty", "--slave", "3", "--map-options", opts, "--tension", "4.5")
+    e = EmulatorProcess("tension", "--pty", "--slave", "3", "--map-options", opts, "--tension", "4.5")
     try:
         _check_passes(f"modbus-tension:/{e.first}?slave=3&{opts}", ["tension.reading", "tension.range"])
     finally:
@@ -67,7 +45,7 @@ def test_check_tension_against_the_emulator_with_a_float_map() -> None:
 
 
 def test_check_toolchanger_over_slcan_against_the_emulator() -> None:
-    e = _Emulator("toolchanger", "--pty", "--node", "0x21")
+    e = EmulatorProcess("toolchanger", "--pty", "--node", "0x21")
     try:
         _check_passes(f"can://slcan{e.first}?node=0x21", ["toolchanger.state", "toolchanger.guards",
                                                            "toolchanger.lock_unlock"])
@@ -77,7 +55,7 @@ def test_check_toolchanger_over_slcan_against_the_emulator() -> None:
 
 @pytest.mark.slow
 def test_check_rtde_against_the_emulator() -> None:
-    e = _Emulator("ur", "--port-base", "0", "--unlock-delay-s", "0.3")
+    e = EmulatorProcess("ur", "--port-base", "0", "--unlock-delay-s", "0.3")
     try:
         assert e.first.startswith("rtde://127.0.0.1?")
         _check_passes(e.first, ["arm.move_reaches_goal", "arm.protective_stop", "arm.watchdog"])
@@ -106,18 +84,6 @@ def test_unreachable_address_is_one_clean_line(address: str, says: str) -> None:
     assert r.returncode == 2, err
     assert "Traceback" not in err and len(err.splitlines()) == 1, err
     assert says in err and address in err, err
-
-
-def _first_line(proc: subprocess.Popen, prefix: str | tuple[str, ...]) -> str:
-    """The emulator's first stdout line (its address or path); log lines on stderr (merged here) are skipped."""
-    assert proc.stdout is not None
-    for _ in range(100):
-        line = proc.stdout.readline()
-        if not line:
-            return ""
-        if line.strip().startswith(prefix):
-            return line.strip()
-    return ""
 
 
 @pytest.mark.parametrize("args, says", [

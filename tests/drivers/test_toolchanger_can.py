@@ -5,9 +5,6 @@ interface over a pty pair (``flexcell emulate toolchanger --pty``)."""
 from __future__ import annotations
 
 import itertools
-import os
-import subprocess
-import sys
 import threading
 import time
 import uuid
@@ -23,6 +20,7 @@ from drivers.toolchanger.protocol import EDS, PRODUCT_CODE, VENDOR_ID
 from drivers.toolchanger.toolchanger_can import CanToolChanger
 from drivers.toolchanger.toolchanger_sim import SimToolChanger
 from shared.errors import ConfigError, DeviceError, ValidationFailed
+from tests.drivers.emulators import EmulatorProcess
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -118,31 +116,9 @@ def test_address_checks() -> None:
 # ------------------------------------------------------------------------------------ across processes
 
 
-class _EmulatorProcess:
-    def __init__(self, *args: str) -> None:
-        env = {**os.environ, "PYTHONPATH": str(ROOT)}
-        self.proc = subprocess.Popen([sys.executable, "-m", "shared.cli.main", "emulate", "toolchanger", "--pty",
-                                      *args], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     text=True)
-        assert self.proc.stdout is not None
-        self.path = _first_line(self.proc, "/dev/")
-        if not self.path.startswith("/dev/"):
-            self.close()
-            raise AssertionError(f"emulator did not start: {self.path!r}")
-
-    def close(self) -> str:
-        self.proc.terminate()
-        try:
-            out, _ = self.proc.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            out, _ = self.proc.communicate()
-        return out or ""
-
-
 @pytest.fixture
 def emulator_process():
-    e = _EmulatorProcess("--node", "0x21")
+    e = EmulatorProcess("toolchanger", "--pty", "--node", "0x21", expect="/dev/")
     yield e
     e.close()
 
@@ -152,7 +128,7 @@ def test_canopen_master_reads_identity_and_sees_heartbeat_over_slcan(emulator_pr
     import canopen
 
     net = canopen.Network()
-    net.connect(interface="slcan", channel=emulator_process.path, bitrate=500000)
+    net.connect(interface="slcan", channel=emulator_process.first, bitrate=500000)
     try:
         node = canopen.RemoteNode(0x21, str(EDS))
         net.add_node(node)
@@ -180,20 +156,10 @@ def test_canopen_master_reads_identity_and_sees_heartbeat_over_slcan(emulator_pr
 
 
 def test_backend_over_slcan_across_processes(emulator_process) -> None:
-    with CanToolChanger(f"can://slcan{emulator_process.path}?node=0x21", timeout_s=2.0) as tc:
+    with CanToolChanger(f"can://slcan{emulator_process.first}?node=0x21", timeout_s=2.0) as tc:
         st = tc.lock()
         assert st.locked and st.tool_present is False
         st = tc.unlock()
         assert not st.locked
 
 
-def _first_line(proc: subprocess.Popen, prefix: str | tuple[str, ...]) -> str:
-    """The emulator's first stdout line (its address or path); log lines on stderr (merged here) are skipped."""
-    assert proc.stdout is not None
-    for _ in range(100):
-        line = proc.stdout.readline()
-        if not line:
-            return ""
-        if line.strip().startswith(prefix):
-            return line.strip()
-    return ""

@@ -12,13 +12,13 @@ import itertools
 import os
 import random
 import socket
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+from tests.drivers.emulators import EmulatorProcess
 
 rtde_receive = pytest.importorskip("rtde_receive")
 dashboard_client = pytest.importorskip("dashboard_client")
@@ -47,27 +47,13 @@ def _free_loopback_host() -> str:
     raise RuntimeError("no free loopback address with the UR ports free")
 
 
-class Emulator:
+class Emulator(EmulatorProcess):
+    """`flexcell emulate ur` on a free loopback host; ``address`` is the rtde:// address it prints."""
+
     def __init__(self, *args: str) -> None:
         self.host = _free_loopback_host()
-        env = {**os.environ, "PYTHONPATH": str(ROOT)}
-        self.proc = subprocess.Popen([sys.executable, "-m", "shared.cli.main", "emulate", "ur", "--host", self.host,
-                                      *args], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     text=True)
-        assert self.proc.stdout is not None
-        self.address = _first_line(self.proc, "rtde://")
-        if not self.address.startswith("rtde://"):
-            self.close()
-            raise AssertionError(f"emulator did not start: {self.address} {self.proc.stdout.read()}")
-
-    def close(self) -> str:
-        self.proc.terminate()
-        try:
-            out, _ = self.proc.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            out, _ = self.proc.communicate()
-        return out or ""
+        super().__init__("ur", "--host", self.host, *args, expect="rtde://")
+        self.address = self.first
 
 
 @pytest.fixture
@@ -184,13 +170,3 @@ def _until(pred, timeout: float, what: str) -> None:
         time.sleep(0.02)
 
 
-def _first_line(proc: subprocess.Popen, prefix: str | tuple[str, ...]) -> str:
-    """The emulator's first stdout line (its address or path); log lines on stderr (merged here) are skipped."""
-    assert proc.stdout is not None
-    for _ in range(100):
-        line = proc.stdout.readline()
-        if not line:
-            return ""
-        if line.strip().startswith(prefix):
-            return line.strip()
-    return ""
