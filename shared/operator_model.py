@@ -26,12 +26,12 @@ walks up to the zone; then the operator's time inside the zone; the robot resume
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field, fields
+from typing import TYPE_CHECKING
 
 import numpy as np
-
-from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from shared.cell import Cell
@@ -101,7 +101,7 @@ def route(cell: Cell, start_xy: np.ndarray) -> list[np.ndarray]:
 def _length_outside(points: list[np.ndarray], centre: np.ndarray, radius: float, step: float = 0.005) -> tuple[float, float]:
     """(length before the polyline first enters the circle, total length)."""
     before, total, inside = 0.0, 0.0, False
-    for a, b in zip(points[:-1], points[1:]):
+    for a, b in itertools.pairwise(points):
         seg = float(np.linalg.norm(b - a))
         n = max(1, math.ceil(seg / step))
         for k in range(n):
@@ -127,7 +127,7 @@ def swap_plan(cell: Cell, start_xy: np.ndarray, model: HandlingModel | None = No
     lift = m.lift_m / m.lift_speed_mps
     carry = m.rack_distance_m / m.carry_speed_mps
     motions = [Motion(f"walk to waypoint {i + 1}", "walk", float(np.linalg.norm(b - a)) / v, (float(b[0]), float(b[1])))
-               for i, (a, b) in enumerate(zip(way_in[:-1], way_in[1:]))]
+               for i, (a, b) in enumerate(itertools.pairwise(way_in))]
     motions += [
         Motion("unclamp the wound stator", "handle", m.clamps * m.unclamp_s),
         Motion("reach to the wound stator", "handle", reach),
@@ -144,7 +144,7 @@ def swap_plan(cell: Cell, start_xy: np.ndarray, model: HandlingModel | None = No
         Motion("clamp the new stator", "handle", m.clamps * m.clamp_s),
     ]
     motions += [Motion(f"walk back to waypoint {i + 1}", "walk", float(np.linalg.norm(b - a)) / v,
-                       (float(b[0]), float(b[1]))) for i, (a, b) in enumerate(zip(way_out[:-1], way_out[1:]))]
+                       (float(b[0]), float(b[1]))) for i, (a, b) in enumerate(itertools.pairwise(way_out))]
     walk_in = walk_out = in_len / v
     handling = float(sum(x.duration_s for x in motions if x.kind == "handle"))
     breakdown = {"walk_in_s": walk_in, "remove_stator_s": float(sum(x.duration_s for x in motions[len(way_in) - 1:][:6])),

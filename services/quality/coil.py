@@ -32,11 +32,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-
 from typing import Literal
 
 import numpy as np
-
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from services.quality import electrical as el

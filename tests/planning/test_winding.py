@@ -189,8 +189,8 @@ def test_orthocyclic_fills_more_of_the_m3_section_than_square_layers() -> None:
     from shared.motors import coil_spec
 
     out = {}
-    for motor in ("M1", "M2", "M3", "M4", "M5"):
-        sq, oc = (coil_spec(motor, wire_diameter=0.0005, layout=lay) for lay in ("orthogonal", "orthocyclic"))
+    for name in ("M1", "M2", "M3", "M4", "M5"):
+        sq, oc = (coil_spec(name, wire_diameter=0.0005, layout=lay) for lay in ("orthogonal", "orthocyclic"))
         po, pc = _plan("orthogonal", sq.height, sq.turns, sq.width), _plan("orthocyclic", oc.height, oc.turns, oc.width)
         assert pc.turn_offset.max() <= math.ceil(po.turn_offset.max() / 0.0005) * 0.0005, "same radial build"
         assert pc.cff == pytest.approx(oc.cff) and oc.cff > sq.cff
@@ -199,7 +199,7 @@ def test_orthocyclic_fills_more_of_the_m3_section_than_square_layers() -> None:
         t = np.linspace(0, 10, 100)
         v = inspect_coil(q, pc.path, t, np.full_like(t, 6.0))
         assert v.passed, v.reasons
-        out[motor] = v.metrics["cff"]  # measured from the wound path, as for every coil
+        out[name] = v.metrics["cff"]  # measured from the wound path, as for every coil
     assert out["M3"] >= 0.5 and min(out.values()) >= 0.5, out
 
 

@@ -39,7 +39,7 @@ def test_wheeler_matches_its_published_form_in_inches() -> None:
 def test_design_values_follow_the_layout_rules() -> None:
     s = m3()
     d = design_electrical(s)
-    layer, height, offset = el.design_offsets(238, 0.5e-3, 17.4e-3, "orthocyclic")
+    _, _, offset = el.design_offsets(238, 0.5e-3, 17.4e-3, "orthocyclic")
     loops = 2 * (13.19e-3 + 17.4e-3) + 2 * math.pi * offset
     assert d["length_m"] == pytest.approx(loops.sum())
     assert d["resistance_ohm"] == pytest.approx(el.resistance(loops.sum(), 0.5e-3))
