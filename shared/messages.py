@@ -76,7 +76,9 @@ def _to_ndarray(value: Any) -> np.ndarray:
 
 def _from_ndarray(arr: np.ndarray) -> dict[str, Any]:
     arr = np.ascontiguousarray(arr)
-    return {"dtype": arr.dtype.str, "shape": list(arr.shape), "data": memoryview(arr).cast("B")}
+    # an empty array of several dimensions has no byte view to cast (memoryview refuses zeros in its shape)
+    data = memoryview(arr).cast("B") if arr.size else b""
+    return {"dtype": arr.dtype.str, "shape": list(arr.shape), "data": data}
 
 
 NDArray = Annotated[
@@ -427,6 +429,22 @@ class keys:  # noqa: N801 - a namespace of key-expression builders
     @staticmethod
     def alive_all(cell: str) -> str:
         return f"{keys.ROOT}/{_seg(cell, 'cell name')}/alive/*"
+
+    @staticmethod
+    def rpc_pattern(cell: str, service: str = "*", method: str = "*") -> str:
+        """A key-expression pattern over RPC keys, for access control: ``service`` / ``method`` may be a
+        zenoh wildcard chunk (``*``) or end in ``$*`` (``reset$*``)."""
+        for seg in (service, method):
+            if not seg or "/" in seg or seg != seg.strip():
+                raise ValueError(f"expected one key chunk (a name, '*' or 'name$*'), got {seg!r}")
+        return f"{keys.ROOT}/{_seg(cell, 'cell name')}/{service}/rpc/{method}"
+
+    @staticmethod
+    def topic_pattern(cell: str, source: str = "*", topic: str = "**") -> str:
+        """A key-expression pattern over streams, for access control (``camera_$*`` / ``*`` / ``**``)."""
+        if not source or "/" in source or source != source.strip():
+            raise ValueError(f"expected one key chunk (a name, '*' or 'name$*'), got {source!r}")
+        return f"{keys.ROOT}/{_seg(cell, 'cell name')}/{source}/{topic}"
 
     @staticmethod
     def everything(cell: str) -> str:

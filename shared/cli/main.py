@@ -29,12 +29,15 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "quality": ("services.quality.cli:app", "Quality inspection reports."),
     "drivers": ("drivers.cli:app", "Device backends, conformance checks, sim camera frames."),
     "emulate": ("drivers.cli:emulate_app", "Device emulators speaking the real protocols (UR, FT 300, CANopen)."),
+    "pki": ("shared.cli.pki:app", "The cell CA, identity certificates, client configurations, the ACL."),
 }
 
 DEFAULT_DEPLOY = "deploy/sim.toml"
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
-                  help="flexcell: a robot cell taught by demonstration (Zenoh microservices).")
+                  help="flexcell: a robot cell taught by demonstration (Zenoh microservices). "
+                       "On a cell with [security] tls, every client command takes --identity NAME "
+                       "(default: the deployment's operator identity).")
 console = Console()
 err_console = Console(stderr=True, soft_wrap=True)  # soft_wrap: an error stays one line, whatever the width
 
@@ -79,8 +82,11 @@ def _client(dep, name: str):
 
 @app.command()
 def router(
-    listen: list[str] = typer.Option(["tcp/127.0.0.1:7447"], "--listen", "-l", help="endpoint(s) to listen on"),
+    listen: list[str] = typer.Option([], "--listen", "-l", help="endpoint(s) to listen on (default "
+                                     "tcp/127.0.0.1:7447, or the deployment's [router] listen)"),
     cell: str = typer.Option("sim", help="cell name (for the router's liveliness token)"),
+    deploy: Optional[str] = typer.Option(None, "--deploy", "-d", help="run this deployment's router: its "
+                                         "endpoints, and with [security] tls its mutual TLS and access control"),
 ) -> None:
     """Run a Zenoh router (a zenoh session in router mode) until Ctrl-C."""
     import signal
@@ -93,12 +99,29 @@ def router(
         eps = [check_endpoint(e) for e in listen]
     except ValueError as exc:
         fail(str(exc))
+    zcfg, extra, how = ZenohConfig(connect=[]), {}, "multicast scouting off"
+    if deploy is not None:
+        from shared.router import router_extra
+
+        dep = _deployment(deploy)
+        cell = dep.cell.name
+        eps = eps or list(dep.router.listen)
+        try:
+            if dep.security.tls:
+                name = next((p.name for p in dep.process if p.kind == "router"), "router")
+                dep.use_identity(dep.identity_of(name))
+                extra = router_extra(dep)
+                how += f"; mutual TLS as {dep.zenoh.tls.identity!r}" + ("; access control, default deny" if extra else "")
+        except FlexcellError as exc:
+            fail(str(exc))
+        zcfg = dep.zenoh.model_copy(update={"connect": []})
+    eps = eps or ["tcp/127.0.0.1:7447"]
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     try:
-        with Bus.open(ZenohConfig(connect=[]), cell=cell, process="router", mode="router", listen=eps):
-            console.print(f"router listening on {', '.join(eps)} (multicast scouting off); Ctrl-C stops it")
+        with Bus.open(zcfg, cell=cell, process="router", mode="router", listen=eps, extra=extra):
+            console.print(f"router listening on {', '.join(eps)} ({how}); Ctrl-C stops it")
             stop.wait()
     except FlexcellError as exc:
         fail(str(exc))
@@ -311,7 +334,35 @@ def _register(name: str) -> None:
     app.add_typer(sub, name=name, help=help_text)
 
 
+def _take_identity(argv: list[str]) -> list[str]:
+    """``--identity NAME`` anywhere on the command line: the TLS identity every client command connects as
+    (through FLEXCELL_IDENTITY, which load_deployment reads), so that the packages' own commands need no
+    option of their own."""
+    import os
+
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        a = argv[i]
+        if a == "--identity":
+            if i + 1 >= len(argv) or argv[i + 1].startswith("-"):
+                fail("expected --identity NAME (an identity of the cell's PKI, e.g. operator or dashboard)")
+            os.environ["FLEXCELL_IDENTITY"] = argv[i + 1]
+            i += 2
+            continue
+        if a.startswith("--identity="):
+            os.environ["FLEXCELL_IDENTITY"] = a.split("=", 1)[1]
+        else:
+            out.append(a)
+        i += 1
+    return out
+
+
 def main() -> None:
+    try:
+        sys.argv[1:] = _take_identity(sys.argv[1:])
+    except typer.Exit as exc:
+        raise SystemExit(exc.exit_code) from None
     first = next((a for a in sys.argv[1:] if not a.startswith("-")), None)
     for name, (_, help_text) in SUBCOMMANDS.items():
         if name == first:
@@ -323,7 +374,7 @@ def main() -> None:
     try:
         # not standalone: usage errors come back here and are printed as one line, not a rich panel
         rc = app(prog_name="flexcell", standalone_mode=False)
-    except Abort:
+    except (Abort, KeyboardInterrupt):
         raise SystemExit(130) from None
     except FlexcellError as exc:  # a command that did not catch its own: still one line, no traceback
         _error_line(str(exc))
