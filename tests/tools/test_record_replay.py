@@ -254,3 +254,25 @@ def test_replay_leaves_device_commands_out_unless_asked(tmp_path, router, zcfg):
         assert seen.msgs["flexcell/again/tension/reading"]
         assert bool(seen.msgs.get("flexcell/again/arm/servo")) is servo_expected, extra
         assert stats["skipped_commands"] == ([] if servo_expected else ["flexcell/rec/arm/servo"])
+
+
+def test_record_until_ctrl_c_leaves_a_complete_file(tmp_path, router, zcfg):
+    import signal
+
+    dep = _deploy(tmp_path, router)
+    out = tmp_path / "open.mcap"
+    with Bus.open(zcfg, cell="rec", process="cell") as bus, SyntheticCell(bus):
+        p = subprocess.Popen([*CLI, "record", str(out), "--deploy", str(dep), "--json"], cwd=REPO,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 60
+        while not (out.exists() and out.stat().st_size > 100_000) and time.monotonic() < deadline:
+            time.sleep(0.2)  # the file grows chunk by chunk once messages flow
+        p.send_signal(signal.SIGINT)
+        stdout, stderr = p.communicate(timeout=60)
+    assert p.returncode == 0, stderr
+    stats = json.loads(stdout.strip().splitlines()[-1])
+    with open(out, "rb") as f:
+        s = make_reader(f).get_summary()
+    assert s is not None and s.statistics is not None
+    raw = sum(n for c, n in s.statistics.channel_message_counts.items() if s.channels[c].message_encoding == "msgpack")
+    assert raw == stats["messages"] > 0
