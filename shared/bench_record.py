@@ -64,9 +64,15 @@ def _record_dropped(ep: str, tmp: Path, seconds: float, fps: float) -> tuple[flo
     while not out.exists() and time.monotonic() < deadline:
         time.sleep(0.1)
     time.sleep(1.5)  # subscribed (the file is opened just before the subscriptions)
+    import psutil
+
+    proc = psutil.Process(rec.pid)
     pub = _publisher(ep, seconds, fps, only_cameras=True)
+    c0, t0 = proc.cpu_times(), time.monotonic()
     assert pub.stdout is not None
     sent = json.loads(pub.stdout.readline())
+    c1, t1 = proc.cpu_times(), time.monotonic()
+    recorder_cpu = 100.0 * ((c1.user - c0.user) + (c1.system - c0.system)) / (t1 - t0)
     pub.wait(30)
     rec_out, rec_err = rec.communicate(timeout=seconds + 120)
     if rec.returncode != 0:
@@ -82,6 +88,7 @@ def _record_dropped(ep: str, tmp: Path, seconds: float, fps: float) -> tuple[flo
     dropped = sum(sent.values()) - sum(got.get(k, 0) for k in sent)
     return float(dropped), {"sent": sum(sent.values()), "recorded": sum(got.values()), "streams": len(sent),
                             "fps": fps, "seconds": seconds, "mcap_mb": round(size / 1e6, 1),
+                            "recorder_cpu_pct": round(recorder_cpu, 1),
                             "view_frames_skipped": stats.get("view_frames_skipped")}
 
 
