@@ -13,8 +13,8 @@ Every message's log time is the original capture stamp (``stamp_ns`` of the body
 moment the recorder received it, its sequence the publisher's ``seq``.
 
 Raw messages are never dropped: the subscription callbacks only queue the payload and one writer thread
-writes them. If the writer falls behind, the camera *previews* of the view channels are skipped
-(counted as ``view_frames_skipped``), never the raw frames.
+writes them. Camera *previews* on the view channels (JPEG) are thinned to ``preview_hz`` per camera, and
+skipped while the writer is more than 1 s behind (counted as ``view_frames_skipped``), never the raw frames.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ log = logging.getLogger("flexcell.record")
 
 RAW_ENCODING = "msgpack"
 # a camera frame's preview (JPEG for the view channel) is skipped when the writer is this far behind
-VIEW_LAG_NS = 300_000_000
+VIEW_LAG_NS = 1_000_000_000
 
 
 @dataclass
@@ -65,7 +65,8 @@ class Recorder:
     """Subscribe to ``exprs`` on ``bus`` and write everything to ``out`` until :meth:`stop`."""
 
     def __init__(self, bus: Any, out: str | Path, exprs: list[str], *, view: bool = True,
-                 cell_file: str | Path | None = None, tf_hz: float = 30.0, compression: str = "zstd") -> None:
+                 cell_file: str | Path | None = None, tf_hz: float = 30.0, compression: str = "zstd",
+                 preview_hz: float = 5.0) -> None:
         from mcap.writer import CompressionType, Writer
 
         self.bus = bus
@@ -73,6 +74,9 @@ class Recorder:
         self.exprs = list(exprs)
         self.view = view
         self.tf_period_ns = int(1e9 / tf_hz)
+        # a JPEG preview costs ~3 ms of CPU: a few per second and camera show the scene in Foxglove
+        self.preview_period_ns = int(1e9 / preview_hz) if preview_hz > 0 else 1 << 62
+        self._last_preview: dict[str, int] = {}
         if self.out.suffix.lower() != ".mcap":
             raise ConfigError(f"expected an output file ending in .mcap, got {str(out)!r}")
         if self.out.is_dir():
@@ -108,6 +112,8 @@ class Recorder:
         self.stats.started_ns = time.time_ns()
         self.writer.add_metadata("flexcell", {"cell": str(self.bus.cell), "keys": json.dumps(self.exprs),
                                               "started_ns": str(self.stats.started_ns)})
+        if self.view:
+            self._init_view()  # loads the cell and the UR10 (~1.5 s): before subscribing, not as a first backlog
         self._thread.start()
         for e in self.exprs:
             self._subs.append(self.bus.subscribe_raw(e, self._on_raw))
@@ -228,9 +234,12 @@ class Recorder:
         try:
             topic = v.view_topic(key)
             if schema == "flexcell.CameraFrame":
+                if stamp - self._last_preview.get(key, 0) < self.preview_period_ns:
+                    return  # previews are thinned to preview_hz: the raw frames are the record
                 if time.time_ns() - recv_ns > VIEW_LAG_NS:
                     self.stats.view_frames_skipped += 1
                     return
+                self._last_preview[key] = stamp
                 self._fox(topic, self._img.image(body), stamp, recv_ns)
                 self._fox(topic.rsplit("/", 1)[0] + "/calibration", self._img.calibration(body), stamp, recv_ns)
                 tf = self._img.camera_transform(body)

@@ -37,14 +37,16 @@ HOME = np.array([0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
 
 
 def test_pattern(size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """A frame that compresses like a render of the cell (smooth shading, a few objects, mild sensor
-    noise), not like white noise: JPEG and lz4 costs then resemble the real streams'."""
+    """A frame that compresses like the sim's renders of the cell (smooth shading, a few objects, no sensor
+    noise: MuJoCo adds none), not like white noise: zstd and JPEG costs then resemble the real streams'
+    (measured: a render of camera left takes 24 KB and 0.6 ms per frame with zstd, this pattern 43 KB and 1.0 ms)."""
     import cv2
 
     h, w = size
     rng = np.random.default_rng(0)
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    base = np.stack([90 + 60 * yy / h, 100 + 40 * xx / w, 110 + 30 * (xx + yy) / (w + h)], axis=-1)
+    texture = 12 * np.sin(xx / 5.0) * np.cos(yy / 3.0) * (yy > h / 2)  # a textured floor, like the cell's table
+    base = np.stack([90 + 60 * yy / h + texture, 100 + 40 * xx / w + texture, 110 + 30 * (xx + yy) / (w + h)], axis=-1)
     img = np.ascontiguousarray(base.astype(np.uint8))
     for i in range(12):
         c = tuple(int(v) for v in rng.integers(30, 230, 3))
@@ -53,8 +55,7 @@ def test_pattern(size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
             cv2.rectangle(img, (x, y), (x + int(rng.integers(20, 120)), y + int(rng.integers(20, 90))), c, -1)
         else:
             cv2.circle(img, (x + 40, y + 40), int(rng.integers(8, 40)), c, -1)
-    img = np.clip(img.astype(np.int16) + rng.integers(-3, 4, img.shape), 0, 255).astype(np.uint8)
-    depth = (1.2 + 0.3 * yy / h + 0.001 * rng.standard_normal((h, w))).astype(np.float32)
+    depth = (1.2 + 0.3 * yy / h).astype(np.float32)
     return img, depth
 
 
