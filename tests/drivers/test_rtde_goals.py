@@ -74,6 +74,6 @@ def test_a_driver_process_for_a_real_arm_does_not_import_mujoco() -> None:
 
     code = ("import sys; import drivers.node, drivers.arm.arm_rtde, drivers.arm.trajectory; "
             "print('mujoco' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    out = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
