@@ -115,6 +115,7 @@ def test_ft_sees_the_tool_weight(rig) -> None:
 
 def test_tension_rises_when_nozzle_pulls_and_wire_breaks(rig) -> None:
     w = rig.world
+    w.wire.dancer = None  # the braked spool's physics (the cell's station has the servo dancer)
     _mount(rig, "winding_nozzle")
     w.wire_clamp()
     assert rig.tension.read().state == "slack"
@@ -138,6 +139,7 @@ def test_tension_rises_when_nozzle_pulls_and_wire_breaks(rig) -> None:
 
 def test_fast_pull_breaks_the_wire(rig) -> None:
     w = rig.world
+    w.wire.dancer = None  # the braked spool's physics (the cell's station has the servo dancer)
     _mount(rig, "winding_nozzle")
     w.wire_clamp()
     T = w.flange_pose()
