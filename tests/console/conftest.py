@@ -66,8 +66,10 @@ def console_processes(tmp: Path, processes: list[dict[str, Any]], *, cell: str, 
                 stop_process(p, timeout=8.0)
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser():
+    # per module: Playwright's sync API runs an event loop in the main thread while it is open, and later
+    # tests of the session (the Foxglove client) start their own with asyncio.run
     pw_api = pytest.importorskip("playwright.sync_api")
     if not Path(CHROMIUM).exists():
         pytest.skip(f"no chromium at {CHROMIUM} (apt-get install -y chromium)")
