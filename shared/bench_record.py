@@ -41,6 +41,23 @@ def _sim_camera_fps() -> float:
     return 15.0
 
 
+# a bare zenoh-python subscriber (no flexcell code) counting frames per key: the transport's own losses
+_CONTROL = """
+import json, sys, zenoh
+from collections import Counter
+c = zenoh.Config()
+c.insert_json5("mode", '"client"')
+c.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+c.insert_json5("scouting/multicast/enabled", "false")
+s = zenoh.open(c)
+n = Counter()
+s.declare_subscriber("flexcell/bench/camera_$*/**", lambda smp: n.update([str(smp.key_expr)]))
+print("ready", flush=True)
+sys.stdin.readline()
+print(json.dumps(dict(n)), flush=True)
+"""
+
+
 def _publisher(ep: str, seconds: float, fps: float, only_cameras: bool) -> subprocess.Popen[str]:
     p = subprocess.Popen([sys.executable, "-m", "shared.synthetic_cell", ep, CELL, str(seconds), str(fps),
                           json.dumps(CAMS), "cameras" if only_cameras else "all"],
@@ -67,6 +84,10 @@ def _record_dropped(ep: str, tmp: Path, seconds: float, fps: float) -> tuple[flo
     import psutil
 
     proc = psutil.Process(rec.pid)
+    control = subprocess.Popen([sys.executable, "-c", _CONTROL, ep], cwd=REPO, stdin=subprocess.PIPE,
+                               stdout=subprocess.PIPE, text=True, start_new_session=True)
+    assert control.stdout is not None and control.stdin is not None
+    control.stdout.readline()  # "ready"
     pub = _publisher(ep, seconds, fps, only_cameras=True)
     c0, t0 = proc.cpu_times(), time.monotonic()
     assert pub.stdout is not None
@@ -74,6 +95,11 @@ def _record_dropped(ep: str, tmp: Path, seconds: float, fps: float) -> tuple[flo
     c1, t1 = proc.cpu_times(), time.monotonic()
     recorder_cpu = 100.0 * ((c1.user - c0.user) + (c1.system - c0.system)) / (t1 - t0)
     pub.wait(30)
+    time.sleep(1.0)
+    control.stdin.write("done\n")
+    control.stdin.flush()
+    control_got = json.loads(control.stdout.readline())
+    stop_process(control)
     rec_out, rec_err = rec.communicate(timeout=seconds + 120)
     if rec.returncode != 0:
         raise RuntimeError(f"flexcell record failed: {rec_err.strip()[-500:]}")
@@ -89,6 +115,9 @@ def _record_dropped(ep: str, tmp: Path, seconds: float, fps: float) -> tuple[flo
     return float(dropped), {"sent": sum(sent.values()), "recorded": sum(got.values()), "streams": len(sent),
                             "fps": fps, "seconds": seconds, "mcap_mb": round(size / 1e6, 1),
                             "recorder_cpu_pct": round(recorder_cpu, 1),
+                            # the same streams counted by a bare zenoh subscriber beside the recorder: what the
+                            # transport itself lost on this machine in this run
+                            "plain_subscriber_dropped": sum(sent.values()) - sum(control_got.get(k, 0) for k in sent),
                             "view_frames_skipped": stats.get("view_frames_skipped")}
 
 
