@@ -12,10 +12,13 @@ Per flexcell key the file has two channels:
 Every message's log time is the original capture stamp (``stamp_ns`` of the body), its publish time the
 moment the recorder received it, its sequence the publisher's ``seq``.
 
-Raw messages are never dropped by the recorder: zenoh holds the samples in its own FIFO (no Python and no
-GIL on its receive path), a drain thread moves them to the writer's queue, one writer thread writes them.
-Beside a bare zenoh subscriber counting the same six camera streams on a loaded 2-core machine, the
-recorder lost 0-19 frames more per 1360 with the FIFO, 0-168 with a Python callback (A/B, same runs). Camera *previews* on the view channels (JPEG) are thinned to ``preview_hz`` per camera, and
+The recorder itself never discards a raw message: zenoh holds the samples in its own FIFO (no Python and
+no GIL on its receive path), a drain thread moves them to the writer's queue, one writer thread writes
+them (the queue is unbounded). What a starved process still loses is upstream: the frames zenoh drops
+(camera streams are published with congestion control DROP) when the recorder cannot take them fast
+enough. Beside a bare zenoh subscriber counting the same six camera streams on a loaded 2-core machine,
+the recorder lost 0-19 frames more per 1360 with the FIFO, 0-168 with a Python callback (A/B, same runs).
+Camera *previews* on the view channels (JPEG) are thinned to ``preview_hz`` per camera, and
 skipped while the writer is more than 1 s behind (counted as ``view_frames_skipped``), never the raw frames.
 """
 
