@@ -25,6 +25,7 @@ BENCH_AREAS: dict[str, str] = {
     "vision": "services.vision.bench:run",
     "sim": "drivers.sim.bench:run",
     "cell": "services.scheduler.bench:run",
+    "console": "services.console.bench:run",
 }
 
 
