@@ -303,7 +303,7 @@ class DriverNode:
 
         def on_servo(msg: ServoTarget) -> None:
             try:
-                self._check_lease(msg.lease, "servo target")
+                self._check_lease(msg.lease, "servo target", stream=True)
                 arm.servo(msg.q, msg.dq, stamp_s=msg.stamp_ns * 1e-9)
             except FlexcellError as exc:
                 self.servo_errors += 1
@@ -430,8 +430,8 @@ class DriverNode:
 
         self._every(f"{name}-goals", 20.0, publish)
 
-    def _check_lease(self, token: str, what: str) -> None:
-        """Streams need the lease's token; goals and moves are refused while anyone holds it."""
+    def _check_lease(self, token: str, what: str, stream: bool = False) -> None:
+        """A stream needs the lease's token; goals and moves are refused while anyone holds it."""
         with self._lease_lock:
             held = self._lease
             if held is not None and held[2] <= time.monotonic():
@@ -442,8 +442,8 @@ class DriverNode:
                     raise LeaseHeld(f"{what} refused: that lease does not hold the arm ({who})")
             elif held is not None:
                 raise LeaseHeld(f"{what} refused: the arm is leased to {held[0]!r}", holder=held[0])
-            elif what == "servo target":
-                raise LeaseHeld("servo target refused: take the arm's lease first (arm/rpc/acquire_lease)")
+            elif stream:
+                raise LeaseHeld(f"{what} refused: take the arm's lease first (arm/rpc/acquire_lease)")
 
     def _tension_source(self, sensor: str) -> Callable[[], TensionSample | None]:
         if self.kinds.get(sensor) != "tension":

@@ -181,12 +181,6 @@ class Result:
     turns: list[dict[str, float]] = field(default_factory=list)  # per-turn tension statistics
     started_ns: int = 0  # wall clock when the goal was accepted
 
-    @property
-    def tension_in_range(self) -> float:
-        return _turn_stats(self.trace_f, self._lo_hi)["in_range"] if self._lo_hi else float("nan")
-
-    _lo_hi: tuple[float, float] | None = None
-
 
 def _turn_stats(f: np.ndarray, lo_hi: tuple[float, float]) -> dict[str, float]:
     lo, hi = lo_hi
@@ -501,7 +495,7 @@ class TrajectoryController:
                      pauses=r.pauses, mean_speed_scale=float(np.mean(r.scales)) if r.scales else 1.0,
                      trace_t=tr[:, 0].copy(), trace_f=tr[:, 1].copy(), trace_tau=tr[:, 2].copy(),
                      trace_q=np.array(r.trace_q, dtype=float).reshape(-1, len(self.joint_names)), turns=turns,
-                     started_ns=r.started_ns, _lo_hi=lo_hi)
+                     started_ns=r.started_ns)
         self._results[g.goal_id] = res
         while len(self._results) > KEEP_RESULTS:
             self._results.popitem(last=False)

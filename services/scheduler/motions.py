@@ -243,10 +243,7 @@ def strictly_timed(t: Any, q: Any) -> tuple[np.ndarray, np.ndarray]:
     for i in range(1, t.size):
         if t[i] - t[keep[-1]] > 1e-6:
             keep.append(i)
-    if keep[-1] != t.size - 1:
-        keep[-1] = t.size - 1  # the last sample is the end: keep it at the time of the one it replaces
-        t = t.copy()
-        t[-1] = max(t[-1], t[keep[-2]] + 1e-3) if len(keep) > 1 else t[-1]
+    keep[-1] = t.size - 1  # the end is the last sample (its time is within 1e-6 s of the one it replaces)
     return t[keep] - t[0], q[keep]
 
 
