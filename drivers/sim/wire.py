@@ -332,6 +332,10 @@ class Wire:
             k, T0 = spec.stiffness_at(x)
             self.paid_out = (self.paid_out + dt * (T0 + k * path - spec.brake_tension_n) / c) / (1.0 + dt * k / c)
             T = spec.tension_at(path - self.paid_out)
+        self._settle(T, path)
+
+    def _settle(self, T: float, path: float) -> None:
+        """Take this step's tension (either tensioner): keep its maximum, break the wire above the load."""
         self.tension = T
         self.max_tension = max(self.max_tension, T)
         self._last_path = path
@@ -365,12 +369,7 @@ class Wire:
             if x > ds.dancer_travel_m:  # past its travel the wire itself stretches
                 T += self.spec.wire_stiffness_n_per_m * (x - ds.dancer_travel_m)
             T = max(T, 0.0)
-        self.tension = T
-        self.max_tension = max(self.max_tension, T)
-        self._last_path = path
-        if T > self.spec.breaking_load_n:
-            self.broken = True
-            self.tension = 0.0
+        self._settle(T, path)
 
     # ------------------------------------------------------------------------------------------- readings
     @property
