@@ -28,6 +28,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -209,19 +210,7 @@ def _rtt_pair(endpoint: str, n: int) -> tuple[list[float], list[float]]:
     msg = _state()
     template = msgpack.unpackb(msg.encode())
     pings = [keys.topic(CELL, "bench", "flexcell/ping"), keys.topic(CELL, "bench", "raw/ping")]
-    out: tuple[list[float], list[float]] = ([], [])
-    for i in range(n + 50):
-        for j in (0, 1) if i % 2 == 0 else (1, 0):
-            events[j].clear()
-            t0 = time.perf_counter()
-            sides[j].publish(pings[j], msg if j == 0 else _raw_state(template))
-            if events[j].wait(2.0) and i >= 50:
-                out[j].append((time.perf_counter() - t0) * 1e6)
-    for side in sides:
-        side.close()
-    for peer in peers:
-        peer.finish()
-    return out
+    return _alternate(sides, peers, events, lambda j: sides[j].publish(pings[j], msg if j == 0 else _raw_state(template)), n)
 
 
 def _rtt_tls(plain: str, secure: str, tls: tuple[dict, dict], n: int) -> tuple[list[float], list[float]]:
@@ -237,12 +226,18 @@ def _rtt_tls(plain: str, secure: str, tls: tuple[dict, dict], n: int) -> tuple[l
         side.subscribe(pong, lambda _m, ev=ev: ev.set())
     msg = _state()
     ping = keys.topic(CELL, "bench", "flexcell/ping")
+    return _alternate(sides, peers, events, lambda j: sides[j].publish(ping, msg), n)
+
+
+def _alternate(sides: list[Any], peers: list[Any], events: list[threading.Event], send: Any,
+               n: int) -> tuple[list[float], list[float]]:
+    """Round trips of two sides, alternating ping by ping (50 warm-up pings), in microseconds; closes both."""
     out: tuple[list[float], list[float]] = ([], [])
     for i in range(n + 50):
         for j in (0, 1) if i % 2 == 0 else (1, 0):
             events[j].clear()
             t0 = time.perf_counter()
-            sides[j].publish(ping, msg)
+            send(j)
             if events[j].wait(2.0) and i >= 50:
                 out[j].append((time.perf_counter() - t0) * 1e6)
     for side in sides:
