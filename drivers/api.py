@@ -182,12 +182,13 @@ class MountRequest(Message):
 
     schema_name: ClassVar[str] = "flexcell.drivers.MountRequest"
     tool: Literal["vacuum_gripper", "screwdriver", "winding_nozzle"]
-    duration_s: float = Field(default=2.5, gt=0.2, le=30.0, description="time of each transfer move")
+    duration_s: float | None = Field(default=None, gt=0.2, le=30.0,
+                                     description="time of each transfer move; default: timed from the joint limits")
 
 
 class UnmountRequest(Message):
     schema_name: ClassVar[str] = "flexcell.drivers.UnmountRequest"
-    duration_s: float = Field(default=2.5, gt=0.2, le=30.0)
+    duration_s: float | None = Field(default=None, gt=0.2, le=30.0)
 
 
 class VacuumRequest(Message):

@@ -3,6 +3,12 @@
 They use the same UR10 kinematics as the sim (Pinocchio on example-robot-data's URDF) and the rack poses
 of the cell description, and only the public driver APIs, so they run against real devices as well.
 The approach is along the tool axis: 12 cm above the rack pose, straight down, lock, straight up.
+
+Each move is timed from the robot's joint limits (shared.robot) unless the caller gives a duration: the
+arm's spline through the waypoints peaks at 1.5x the mean joint speed and 6 x distance / T^2 in
+acceleration, so the time is the least that keeps both within ``LIMIT_SHARE`` of each joint's limits, and
+the straight docking moves are held below ``DOCK_SPEED_MPS`` at the tool (the changer's pins seat at
+walking pace, as a tool changer's maker asks for).
 """
 
 from __future__ import annotations
@@ -16,12 +22,33 @@ from shared.cell import Cell
 from shared.errors import DeviceError
 
 APPROACH_M = 0.12
+LIMIT_SHARE = 0.5
+DOCK_SPEED_MPS = 0.25
+MIN_MOVE_S = 0.3
 
 
-def _move(arm: Arm, kin: ArmKinematics, target: np.ndarray, duration: float, n: int = 1) -> None:
+def limit_timed_duration(q0: np.ndarray, qs: np.ndarray, dist_m: float = 0.0, max_tool_speed: float | None = None) -> float:
+    """The shortest duration of a rest-to-rest spline move from ``q0`` through ``qs`` within ``LIMIT_SHARE``
+    of the joints' velocity and acceleration limits (and, for a straight move of ``dist_m``, below
+    ``max_tool_speed`` at the tool)."""
+    from shared.robot import limits
+
+    lim = limits()
+    path = np.vstack([q0, qs])
+    dq = np.abs(path - path[0]).max(axis=0)  # the farthest each joint goes from the start
+    t_vel = 1.5 * dq / (LIMIT_SHARE * lim.max_velocity)
+    t_acc = np.sqrt(6.0 * dq / (LIMIT_SHARE * lim.max_acceleration))
+    t = max(float(np.max(t_vel)), float(np.max(t_acc)), MIN_MOVE_S)
+    if max_tool_speed:
+        t = max(t, 1.5 * dist_m / max_tool_speed)
+    return t
+
+
+def _move(arm: Arm, kin: ArmKinematics, target: np.ndarray, duration: float | None, n: int = 1) -> None:
     q = arm.read_state().q
+    q_start = np.asarray(q, dtype=float)
     T0 = kin.fk(q)
-    qs, ts = [], []
+    qs, fr = [], []
     for i in range(1, n + 1):
         s = i / n
         T = target.copy()
@@ -30,8 +57,11 @@ def _move(arm: Arm, kin: ArmKinematics, target: np.ndarray, duration: float, n: 
             T[:3, 3] = (1 - s) * T0[:3, 3] + s * target[:3, 3]
         q = kin.ik(T, q)
         qs.append(q)
-        ts.append(duration * i / n)
-    arm.move_joints(ts, qs)
+        fr.append(i / n)
+    if duration is None:
+        straight = float(np.linalg.norm(target[:3, 3] - T0[:3, 3])) if n > 1 else 0.0
+        duration = limit_timed_duration(q_start, np.array(qs), straight, DOCK_SPEED_MPS if n > 1 else None)
+    arm.move_joints([duration * f for f in fr], qs)
     arm.wait_until_idle(timeout=duration / arm.speed_scaling + 10.0)
 
 
@@ -42,7 +72,12 @@ def _above(cell: Cell, tool: str) -> tuple[np.ndarray, np.ndarray]:
     return rack, above
 
 
-def unmount_tool(arm: Arm, tc: ToolChanger, cell: Cell, kin: ArmKinematics, duration: float = 2.5) -> ToolChangerStatus:
+def _dock(duration: float | None) -> float | None:
+    return None if duration is None else duration * 0.6
+
+
+def unmount_tool(arm: Arm, tc: ToolChanger, cell: Cell, kin: ArmKinematics,
+                 duration: float | None = None) -> ToolChangerStatus:
     """Put the mounted tool back into its rack slot; no-op when none is mounted."""
     st = tc.state()
     if st.tool is None:
@@ -51,16 +86,16 @@ def unmount_tool(arm: Arm, tc: ToolChanger, cell: Cell, kin: ArmKinematics, dura
         return tc.state()
     rack, above = _above(cell, st.tool)
     _move(arm, kin, above, duration)
-    _move(arm, kin, rack, duration * 0.6, n=8)
+    _move(arm, kin, rack, _dock(duration), n=8)
     st = tc.unlock(force=False)
-    _move(arm, kin, above, duration * 0.6, n=8)
+    _move(arm, kin, above, _dock(duration), n=8)
     if st.tool_present:
         raise DeviceError(f"unmount: the tool changer still reports a tool after unlocking: {st}")
     return tc.state()
 
 
 def mount_tool(arm: Arm, tc: ToolChanger, cell: Cell, kin: ArmKinematics, tool: str,
-               duration: float = 2.5) -> ToolChangerStatus:
+               duration: float | None = None) -> ToolChangerStatus:
     """Fetch ``tool`` from the rack (after returning another mounted tool)."""
     st = tc.state()
     if st.tool == tool:
@@ -69,10 +104,10 @@ def mount_tool(arm: Arm, tc: ToolChanger, cell: Cell, kin: ArmKinematics, tool: 
         unmount_tool(arm, tc, cell, kin, duration)
     rack, above = _above(cell, tool)
     _move(arm, kin, above, duration)
-    _move(arm, kin, rack, duration * 0.6, n=8)
+    _move(arm, kin, rack, _dock(duration), n=8)
     st = tc.lock()
     if st.tool != tool:
         tc.unlock(force=True)
         raise DeviceError(f"mount: locking at the {tool} rack slot did not pick up the tool (changer reports {st.tool})")
-    _move(arm, kin, above, duration * 0.6, n=8)
+    _move(arm, kin, above, _dock(duration), n=8)
     return tc.state()

@@ -3,8 +3,9 @@
 Every part that needs the arm's kinematics or limits takes them from here: the drivers' limit checks and
 trajectory controller, the MuJoCo cell (which imports the same URDF), the simulated operator, planning
 and vision. Joint position, velocity and effort limits are the URDF's; acceleration limits are not in the
-URDF, and UR publishes none per joint for the UR10, so conservative values (rad/s^2) are set here: 2.5 for
-the two big shoulder joints, 3.0 for the elbow, 4.0 for the wrists.
+URDF: the arm itself limits only torques. The values here are those Universal Robots' own ROS 2 driver
+gives MoveIt for time parameterisation (ur_moveit_config/config/joint_limits.yaml: 5 rad/s^2 on every
+joint, "chosen conservatively to work in most use cases").
 
 This module imports no MuJoCo: a process that drives a real arm loads Pinocchio only.
 """
@@ -19,7 +20,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 FLANGE_FRAME = "tool0"
-ACC_LIMITS = {"ur10": np.array([2.5, 2.5, 3.0, 4.0, 4.0, 4.0])}
+ACC_LIMITS = {"ur10": np.full(6, 5.0)}
 HOME_Q = np.array([0.0, -np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, 0.0])  # the UR's upright "home"
 
 

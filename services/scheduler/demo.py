@@ -84,11 +84,24 @@ def run_sequence(session: CellSession, steps: list[Step], console: Console | Non
     out = Outcome(submitted, jobs, operator_resumes=list(duty.resumes))
     from shared.motors import coil_spec
 
+    change = [r.get("changeover_s") for r in out.results_of("changeover") if r["state"] == "done"]
+    change_s = _mean(change) or 0.0
     for s in submitted:
         if s.kind == "stator":
-            rep, err = safe(session.quality_report, s.params["stator_id"], coil_spec(s.params["motor"]).slots)
-            out.reports[s.params["stator_id"]] = rep if rep is not None else {"error": err}
+            overhead = stator_overhead_s(job_results({i: jobs[i] for i in s.job_ids if i in jobs}), change_s)
+            rep, err = safe(session.quality_report, s.params["stator_id"], coil_spec(s.params["motor"]).slots,
+                            overhead["overhead_s"])
+            out.reports[s.params["stator_id"]] = ({**rep, "overhead": overhead} if rep is not None
+                                                  else {"error": err})
     return out
+
+
+def stator_overhead_s(coils: list[dict[str, Any]], changeover_s: float) -> dict[str, Any]:
+    """Cell time of a stator outside its coils' inspected cycles (pick -> inspect): each coil's placing
+    into the stator, and one changeover (the stator swap at least) per stator."""
+    place = [float(r["place_s"]) for r in coils if isinstance(r.get("place_s"), (int, float))]
+    return {"overhead_s": float(sum(place)) + float(changeover_s), "place_s_total": float(sum(place)),
+            "coils_placed": len(place), "changeover_s": float(changeover_s)}
 
 
 def summary(out: Outcome) -> dict[str, Any]:

@@ -17,7 +17,9 @@ def test_a_motor_coil_is_wound_with_the_spools_wire_and_its_range() -> None:
     c = WindingIndustrialParams(motor="M3").coil_params()
     assert c.wire_diameter_mm == wire.diameter_mm
     assert 0 < c.tension_min_n < c.tension_max_n < wire.breaking_load_n
-    assert c.turns > 150, "a 0.5 mm wire needs about four times the 52 turns of 1 mm for the same fill"
+    from shared.motors import coil_spec
+
+    assert c.turns == coil_spec("M3", wire_diameter=wire.diameter_mm / 1e3, layout=c.layout).turns
 
 
 def test_explicit_coil_params_are_kept() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -13,9 +14,17 @@ from shared.cell import load_cell
 DT = 0.002
 
 
+def lab_wire():  # noqa: ANN201
+    """The cell's wire made 0.5 mm (breaking at 30 N): the figures below were measured on that wire, and
+    the model must keep them whatever wire the shipped cell loads."""
+    w = load_cell().wire
+    upd = {"diameter_mm": 0.5, "breaking_load_n": 30.0}
+    return dataclasses.replace(w, **upd) if dataclasses.is_dataclass(w) else w.model_copy(update=upd)
+
+
 @pytest.fixture
 def wire() -> Wire:
-    return Wire(load_cell().wire)
+    return Wire(lab_wire())
 
 
 def _pull(w: Wire, start: np.ndarray, v: np.ndarray, seconds: float) -> np.ndarray:
@@ -83,7 +92,7 @@ def test_breaks_above_breaking_load_and_latches(wire: Wire) -> None:
 
 
 def test_winding_round_a_pole_pays_out_wire_and_counts_turns() -> None:
-    spec = load_cell().wire
+    spec = lab_wire()
     post = Post("pole", np.array([0.1, 0.0]), 0.006, top_z=0.05, bottom_z=0.0)
     w = Wire(spec, [post])
     w.clamp(np.array([0.0, 0.0, 0.02]), np.array([0.0, 0.0, 0.02]))
@@ -137,7 +146,7 @@ def test_free_span_of_a_rounded_rectangle_matches_the_brute_force_tangent(sense:
 def test_winding_round_a_coil_core_pays_out_its_perimeter_per_turn_and_grows_by_layers() -> None:
     """The nozzle circles a 24 x 10 mm core at the wire's offset: each turn pays out the rounded
     perimeter (not a circle's) of wire path, the tension stays flat, and a second layer adds 2 pi d per turn."""
-    spec = load_cell().wire
+    spec = lab_wire()
     d = spec.diameter_mm / 1000.0
     a, b = 0.012, 0.005
     post = Post("core", np.zeros(2), 0.5 * d, 0.05, -0.05, half_xy=(a, b), layer_turns=3, layer_step=d)
@@ -179,7 +188,7 @@ def test_winding_round_a_coil_core_pays_out_its_perimeter_per_turn_and_grows_by_
 
 def _dancer_wire(range_n: tuple[float, float] = (4.12, 8.25)) -> Wire:
     cell = load_cell()
-    w = Wire(cell.wire, tensioner=cell.winding.servo_dancer)
+    w = Wire(lab_wire(), tensioner=cell.winding.servo_dancer)
     w.range_n = range_n
     return w
 
@@ -198,7 +207,7 @@ def test_the_servo_dancer_holds_its_set_tension_at_any_pull_speed() -> None:
         assert w.tension == pytest.approx(w.set_tension_n, abs=ds.friction_n), (v, w.tension)
     assert w.set_tension_n == pytest.approx(4.12 + ds.set_frac * (8.25 - 4.12))
     assert max(got.values()) - min(got.values()) < 0.05
-    spool = Wire(cell.wire)
+    spool = Wire(lab_wire())
     spool.clamp(np.zeros(3), np.zeros(3))
     _pull(spool, np.zeros(3), np.array([0.3, 0, 0]), 4.0)
     assert spool.tension > 8.25, "the braked spool at 0.3 m/s is far above the 0.5 mm wire's range"
@@ -232,7 +241,7 @@ def _coil_run(tensioner: str, v: float, turns: int) -> dict[str, float]:
     from shared.motors import coil_spec, layer_capacities, layer_pitch
 
     cell = load_cell()
-    d = cell.wire.diameter_mm / 1000.0
+    d = lab_wire().diameter_mm / 1000.0
     lay = cell.winding.motors["M3"].layout
     s = coil_spec("M3", wire_diameter=d, layout=lay)
     half = cell.winding.motors["M3"].coil_size
@@ -241,7 +250,7 @@ def _coil_run(tensioner: str, v: float, turns: int) -> dict[str, float]:
     S = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))]
     post = Post("core", np.zeros(2), 0.5 * d, 0.05, -0.01, half_xy=(float(half[0]), float(half[1])),
                 layer_turns=0.5 * sum(layer_capacities(s.height, d, lay)), layer_step=layer_pitch(d, lay))
-    w = Wire(cell.wire, [post], tensioner=cell.winding.servo_dancer if tensioner == "servo_dancer" else None)
+    w = Wire(lab_wire(), [post], tensioner=cell.winding.servo_dancer if tensioner == "servo_dancer" else None)
     w.range_n = (s.tension_min_n, s.tension_max_n)
     w.clamp(path[0] + [0.004, 0.0, 0.0], path[0])
     f = []

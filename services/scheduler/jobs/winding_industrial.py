@@ -362,6 +362,14 @@ class WindingIndustrialJob(Job):
     def place_in_stator(self, ctx: JobContext) -> dict[str, Any]:
         if not self.p.place:
             return {"placed": False}
+        t0 = motions.sim_time(ctx)
+        out = self._place_in_stator(ctx)
+        t1 = motions.sim_time(ctx)
+        # the coil's verdict (inspect) is stored before it is placed: the batch report adds this step's time
+        # to the stator's cell time (services.scheduler.demo), so that every step of the cycle counts
+        return {**out, "place_s": (t1 - t0) if (t0 is not None and t1 is not None) else out.get("step_s")}
+
+    def _place_in_stator(self, ctx: JobContext) -> dict[str, Any]:
         tops = self._stator_slot_tops()
         k = self.p.slot or 0
         if k >= len(tops):
@@ -383,7 +391,7 @@ class WindingIndustrialJob(Job):
                 "cff": m.get("cff"), "tension_in_range": m.get("tension_in_range"), "slot": self.p.slot,
                 "resistance_ohm": m.get("resistance_ohm"), "inductance_mh": m.get("inductance_mh"),
                 "hv_pass": m.get("hv_pass"), "electrical_pass": m.get("electrical_pass"),
-                "cycle_s": ins.get("cycle_s")}
+                "cycle_s": ins.get("cycle_s"), "place_s": results.get("place_in_stator", {}).get("place_s")}
 
 
 class StatorParams(JobParams):
