@@ -15,6 +15,9 @@ and for raw zenoh-python publishing the same encoded bytes (the anchor).
 - tls_rtt_median_us / tls_throughput_msgs_s: the same flexcell round trip and stream through a second router
   that speaks mutual TLS (a cell PKI made for the run, one certificate per side), against flexcell over
   plain tcp in the same run, alternating ping by ping (goal: TLS costs at most 1.3x latency).
+- acl_rpc_rtt_median_us: an RPC round trip (an operator identity calling ``scheduler/rpc/ping``, served by
+  a scheduler identity) through a mutual-TLS router that enforces the ACL generated from the roles, against
+  the same call through a mutual-TLS router without ACL, alternating call by call (goal: at most 1.2x).
 """
 
 from __future__ import annotations
@@ -56,7 +59,7 @@ def _raw_state(template: dict) -> bytes:
 # ------------------------------------------------------------------------------------------ peer side
 
 
-def _cfg(endpoint: str, tls: dict | None):  # noqa: ANN202
+def _cfg(endpoint: str, tls: dict | None):
     from shared.settings import TlsFiles, ZenohConfig
 
     return ZenohConfig(connect=[endpoint], tls=TlsFiles(**tls) if tls else None)
@@ -73,7 +76,6 @@ def peer_main(endpoint: str, impl: str, test: str, arg: float, tls: dict | None 
     count = [0]
     span: list[float] = []
     per_cam: dict[str, int] = {}
-    done = threading.Event()
     if impl == "flexcell":
         from shared.bus import Bus
 
@@ -91,6 +93,8 @@ def peer_main(endpoint: str, impl: str, test: str, arg: float, tls: dict | None 
             def on_frame(m: CameraFrame) -> None:
                 per_cam[m.camera] = per_cam.get(m.camera, 0) + 1
             bus.subscribe(keys.topic(CELL, "bench", "cam/*"), CameraFrame, on_frame)
+        elif test == "rpc":
+            bus.serve(keys.rpc(CELL, "scheduler", "ping"), ArmState, lambda m: m)
         close = bus.close
     else:
         conf = zenoh.Config()
@@ -175,7 +179,7 @@ class _Side:
             self.session = zenoh.open(conf)
             self.pubs: dict[str, object] = {}
 
-    def publish(self, key: str, msg) -> None:  # noqa: ANN001
+    def publish(self, key: str, msg) -> None:
         if self.session is None:
             self.bus.publish(key, msg)
         else:
@@ -186,7 +190,7 @@ class _Side:
                 pub = self.pubs[key] = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
             pub.put(msg)  # type: ignore[attr-defined]  # raw: msg is already bytes
 
-    def subscribe(self, key: str, cb) -> None:  # noqa: ANN001
+    def subscribe(self, key: str, cb) -> None:
         from shared.messages import ArmState
 
         if self.session is None:
@@ -247,6 +251,31 @@ def _alternate(sides: list[Any], peers: list[Any], events: list[threading.Event]
     return out
 
 
+def _rpc_rtt(a: tuple[str, tuple[dict, dict]], b: tuple[str, tuple[dict, dict]], n: int) -> tuple[list[float], list[float]]:
+    """RPC round trips through routers ``a`` and ``b`` (endpoint, (caller, server) identities), alternating
+    call by call (50 warm-up calls), in microseconds."""
+    from shared.bus import Bus
+    from shared.messages import ArmState, keys
+
+    peers = [_Peer(ep, "flexcell", "rpc", ids[1]) for ep, ids in (a, b)]
+    buses = [Bus.open(_cfg(ep, ids[0]), cell=CELL, process="bench-caller", alive=False) for ep, ids in (a, b)]
+    key, msg = keys.rpc(CELL, "scheduler", "ping"), _state()
+    out: tuple[list[float], list[float]] = ([], [])
+    try:
+        for i in range(n + 50):
+            for j in (0, 1) if i % 2 == 0 else (1, 0):
+                t0 = time.perf_counter()
+                buses[j].call(key, msg, ArmState, timeout=5.0)
+                if i >= 50:
+                    out[j].append((time.perf_counter() - t0) * 1e6)
+    finally:
+        for bus in buses:
+            bus.close()
+        for peer in peers:
+            peer.finish()
+    return out
+
+
 def _throughput_tls(endpoint: str, tls: tuple[dict, dict] | None, n: int) -> float:
     from shared.messages import keys
 
@@ -261,18 +290,22 @@ def _throughput_tls(endpoint: str, tls: tuple[dict, dict] | None, n: int) -> flo
 
 
 @contextmanager
-def _tls_router(tmp: Path) -> Iterator[tuple[str, tuple[dict, dict]]]:
-    """A router process speaking mutual TLS (no ACL: this measures the link), and two client identities."""
+def _tls_router(tmp: Path, acl: bool = False) -> Iterator[tuple[str, tuple[dict, dict]]]:
+    """A router process speaking mutual TLS and two client identities: without ACL (this measures the link)
+    both are dashboards; with ``acl`` the router enforces the generated ACL, the first identity is an
+    operator and the second a scheduler (the first may call the second's RPCs)."""
     from shared.launcher import ensure_pki
     from shared.settings import load_deployment
     from shared.testing_bus import start_process, write_deployment
 
+    tmp.mkdir(parents=True, exist_ok=True)
     port = free_port()
     path = write_deployment(tmp / "bench-tls.toml", port, [{"name": "router", "kind": "router"}], cell=CELL,
                             data_dir=tmp / "data")
-    path.write_text(path.read_text().replace("tcp/", "tls/") + "[security]\ntls = true\nacl = false\n"
-                    '[[security.clients]]\nname = "bench-a"\nrole = "dashboard"\n'
-                    '[[security.clients]]\nname = "bench-b"\nrole = "dashboard"\n')
+    roles = ("operator", "scheduler") if acl else ("dashboard", "dashboard")
+    path.write_text(path.read_text().replace("tcp/", "tls/") + f"[security]\ntls = true\nacl = {str(acl).lower()}\n"
+                    f'[[security.clients]]\nname = "bench-a"\nrole = "{roles[0]}"\n'
+                    f'[[security.clients]]\nname = "bench-b"\nrole = "{roles[1]}"\n')
     dep = load_deployment(path)
     ensure_pki(dep)
     ids = tuple(load_deployment(path).use_identity(n).zenoh.tls.model_dump(mode="json")  # type: ignore[union-attr]
@@ -376,6 +409,13 @@ def run(quick: bool = False) -> dict[str, Figure]:
             for _ in range(3):
                 tp_plain.append(_throughput_tls(ep, None, n_tp // 3))
                 tp_tls.append(_throughput_tls(tep, ids, n_tp // 3))
+            with _tls_router(Path(tmp) / "plain-tls", acl=False) as no_acl, \
+                    _tls_router(Path(tmp) / "acl", acl=True) as with_acl:
+                rpc_no_acl, rpc_acl = [], []
+                for k in range(4):  # which router leads each pair alternates too (the first one is slower)
+                    x, y = _rpc_rtt(no_acl, with_acl, n_rtt // 2) if k % 2 == 0 else _rpc_rtt(with_acl, no_acl, n_rtt // 2)[::-1]
+                    rpc_no_acl += x
+                    rpc_acl += y
     anchor = "raw zenoh-python (same bytes)"
     plain = "flexcell over plain tcp (same run)"
     return {
@@ -391,6 +431,11 @@ def run(quick: bool = False) -> dict[str, Figure]:
                                     notes={"tls_p99_us": percentile(rtt_tls, 99),
                                            "plain_p99_us": percentile(rtt_plain, 99),
                                            "link": "mutual TLS (ECDSA P-256, rustls), no ACL"}),
+        "acl_rpc_rtt_median_us": Figure(float(np.median(rpc_acl)), "us", "mutual TLS without ACL (same run)",
+                                        float(np.median(rpc_no_acl)), "ratio <= 1.2",
+                                        notes={"acl_p99_us": percentile(rpc_acl, 99),
+                                               "no_acl_p99_us": percentile(rpc_no_acl, 99),
+                                               "call": "operator -> scheduler/rpc/ping (an ArmState each way)"}),
         "tls_throughput_msgs_s": Figure(float(np.median(tp_tls)), "msg/s", plain, float(np.median(tp_plain)),
                                         "ratio >= 0.7", notes={"rounds_tls": tp_tls, "rounds_plain": tp_plain}),
     }

@@ -14,7 +14,7 @@ from shared.cell import load_cell
 DT = 0.002
 
 
-def lab_wire():  # noqa: ANN201
+def lab_wire():
     """The cell's wire made 0.5 mm (breaking at 30 N): the figures below were measured on that wire, and
     the model must keep them whatever wire the shipped cell loads."""
     w = load_cell().wire
