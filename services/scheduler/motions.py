@@ -293,7 +293,8 @@ def _follow(ctx: JobContext, goal_id: str, what: str, on_feedback: Any = None) -
             raise
 
 
-def wind(ctx: JobContext, t: Any, q: Any, lo: float, hi: float, what: str, resume_key: str = "tau") -> dict[str, Any]:
+def wind(ctx: JobContext, t: Any, q: Any, lo: float, hi: float, what: str, resume_key: str = "tau",
+         max_scale: float | None = None) -> dict[str, Any]:
     """Wind: one trajectory goal with the driver's tension loop (Sec. 4.1.3), which scales the path speed
     from the tension reading at the sensor's rate beside the arm. The scheduler only waits for the result.
 
@@ -321,7 +322,8 @@ def wind(ctx: JobContext, t: Any, q: Any, lo: float, hi: float, what: str, resum
         except NotFound:
             gid = None
     if not gid:
-        gid = ctx.call("arm", "follow_trajectory", timeout=10, t=t, q=q, start_tau=min(tau0, float(t[-1])), tension={"lo": float(lo), "hi": float(hi)},
+        loop = {"lo": float(lo), "hi": float(hi), **({"max_scale": float(max_scale)} if max_scale else {})}
+        gid = ctx.call("arm", "follow_trajectory", timeout=10, t=t, q=q, start_tau=min(tau0, float(t[-1])), tension=loop,
                        holder=f"scheduler job {ctx.job_id}").goal_id
         ctx.save_checkpoint({**cp, resume_key: tau0, f"{resume_key}_goal": gid})
     last = [tau0]

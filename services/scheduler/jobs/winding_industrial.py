@@ -141,6 +141,18 @@ class WindingIndustrialJob(Job):
         T[:3, 3] += T[:3, :3] @ [0.0, 0.0, FLANGE_CLEARANCE_M]
         return T
 
+    def _timing_margin(self) -> tuple[float, float]:
+        """(share of the joint limits the path is timed at, the fastest the driver's tension loop may run it).
+
+        The braked spool's tension grows with the wire speed: its loop speeds the path up to raise it, so
+        the path is timed at 1/TENSION_MAX_SCALE of the limits and the loop may run it up to that scale. The
+        servo dancer holds the set tension whatever the speed (its loop ran M3 coils at 1.00x on average),
+        so the path is timed at 0.9 of the limits and the loop may speed it up by 1/sqrt(0.9): the corners'
+        acceleration grows with the square of the speed, and stays within the limits."""
+        if self._cell().winding.tensioner == "servo_dancer":
+            return 0.9, 0.9 ** -0.5
+        return 1.0 / TENSION_MAX_SCALE, TENSION_MAX_SCALE
+
     def _tension_range(self) -> tuple[float, float, str]:
         coil = self.p.coil_params()
         wire = self._cell().wire
@@ -295,15 +307,13 @@ class WindingIndustrialJob(Job):
             q.append(qi)
         qs = np.array(q)
         way = np.vstack([kin.fk_world(qs[0], tcp)[:3, 3], pts])
+        margin, max_scale = self._timing_margin()
         if self.p.nozzle_speed_mps is None:  # the joints' limits along this path set the speed
             from services.planning.winding import limit_timed
             from shared.robot import limits
 
             lim = limits()
-            # the driver's tension loop may speed the path up to TensionLoop.max_scale (1.5): timed at 1/1.5 of
-            # each limit, the joints stay within them whatever the loop does (measured on an M3 coil with the
-            # servo dancer: the loop ran it at 1.21x on average)
-            t, speed = limit_timed(way, qs, lim.max_velocity, lim.max_acceleration, margin=1.0 / TENSION_MAX_SCALE)
+            t, speed = limit_timed(way, qs, lim.max_velocity, lim.max_acceleration, margin=margin)
         else:
             seg = np.r_[0.0, np.linalg.norm(np.diff(way, axis=0), axis=1)]
             t = np.cumsum(seg) / self.p.nozzle_speed_mps
@@ -311,7 +321,7 @@ class WindingIndustrialJob(Job):
         lo, hi, why = self._tension_range()
         # the tension station is programmed with the coil's range (a servo tensioner takes its set point from it)
         call(ctx, "tension", "set_range", timeout=10, low_n=float(lo), high_n=float(hi))
-        out = motions.wind(ctx, t, qs, lo, hi, "coil winding")
+        out = motions.wind(ctx, t, qs, lo, hi, "coil winding", max_scale=max_scale)
         # the wound path from the joints the driver measured with each tension sample: the whole winding,
         # across safety pauses (a recording of the bus stream would start again at each resume)
         q_meas = out.pop("trace_q")
