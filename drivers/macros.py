@@ -62,7 +62,8 @@ def _move(arm: Arm, kin: ArmKinematics, target: np.ndarray, duration: float | No
         straight = float(np.linalg.norm(target[:3, 3] - T0[:3, 3])) if n > 1 else 0.0
         duration = limit_timed_duration(q_start, np.array(qs), straight, DOCK_SPEED_MPS if n > 1 else None)
     arm.move_joints([duration * f for f in fr], qs)
-    arm.wait_until_idle(timeout=duration / arm.speed_scaling + 10.0)
+    # the wait is on the wall clock: a simulated arm on a loaded machine runs slower than real time
+    arm.wait_until_idle(timeout=3.0 * duration / arm.speed_scaling + 20.0)
 
 
 def _above(cell: Cell, tool: str) -> tuple[np.ndarray, np.ndarray]:

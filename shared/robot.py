@@ -5,7 +5,11 @@ trajectory controller, the MuJoCo cell (which imports the same URDF), the simula
 and vision. Joint position, velocity and effort limits are the URDF's; acceleration limits are not in the
 URDF: the arm itself limits only torques. The values here are those Universal Robots' own ROS 2 driver
 gives MoveIt for time parameterisation (ur_moveit_config/config/joint_limits.yaml: 5 rad/s^2 on every
-joint, "chosen conservatively to work in most use cases").
+joint, "chosen conservatively to work in most use cases"). Planned point-to-point motions (transfers,
+approaches to contact, tool changes) use ``MOTION_ACC_SCALING`` of them, as MoveIt's acceleration scaling
+factor does: at the full limits a vacuum cup arrived at a part still moving, and the contact failed (vacuum
+levels 0.06-0.20 on 3 of 30 picks in the cell benchmark); the coil winding path, which is what sets the
+cycle, runs at the full limits.
 
 This module imports no MuJoCo: a process that drives a real arm loads Pinocchio only.
 """
@@ -21,6 +25,7 @@ from scipy.spatial.transform import Rotation
 
 FLANGE_FRAME = "tool0"
 ACC_LIMITS = {"ur10": np.full(6, 5.0)}
+MOTION_ACC_SCALING = 0.6
 HOME_Q = np.array([0.0, -np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, 0.0])  # the UR's upright "home"
 
 

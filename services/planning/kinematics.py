@@ -20,9 +20,9 @@ import numpy as np
 import pinocchio as pin
 
 from shared.errors import ValidationFailed
-from shared.robot import ACC_LIMITS, FLANGE_FRAME, HOME_Q, load_robot  # noqa: F401 - re-exported
+from shared.robot import ACC_LIMITS, FLANGE_FRAME, HOME_Q, MOTION_ACC_SCALING, load_robot  # noqa: F401 - re-exported
 
-UR10_ACC_LIMITS = ACC_LIMITS["ur10"]
+UR10_ACC_LIMITS = ACC_LIMITS["ur10"] * MOTION_ACC_SCALING  # planned motions (shared.robot)
 
 
 @dataclass
