@@ -81,6 +81,7 @@ from drivers.api import (
 from drivers.arm.base import Arm, ArmStateData
 from drivers.arm.trajectory import Goal, Result, TensionLoop, TensionSample
 from drivers.base import Driver
+from drivers.kind import DriversOptions
 from drivers.camera.base import Camera, Frame
 from drivers.ft.base import FTSensor
 from drivers.registry import kind_of, open_device
@@ -184,11 +185,12 @@ class Periodic(threading.Thread):
 class DriverNode:
     """Opens the devices of a deployment and serves them over one bus."""
 
-    def __init__(self, bus: Any, deployment: Any, options: dict[str, Any]) -> None:
+    def __init__(self, bus: Any, deployment: Any, options: DriversOptions | dict[str, Any]) -> None:
         self.bus = bus
         self.cell_name = bus.cell
         self.deployment = deployment
-        self.options = dict(options)
+        # typed at load; a dict (benches, tests) is validated here the same way
+        self.options = options if isinstance(options, DriversOptions) else DriversOptions.model_validate(options)
         self.devices: dict[str, Driver] = {}
         self.kinds: dict[str, str] = {}
         self.world = None
@@ -201,7 +203,7 @@ class DriverNode:
         self.zone_clear = True  # the latest SafetyState said stop=false
         self.safety_reason = ""
         self.safety_heard_at: float | None = None  # monotonic time of the last SafetyState
-        self.safety_timeout_s = float(self.options.get("safety_timeout_s", 2.0))
+        self.safety_timeout_s = self.options.safety_timeout_s
         self.servo_errors = 0
         self._latest_tension: dict[str, tuple[Any, float, Callable[[], float]]] = {}
         self._lease: tuple[str, str, float] | None = None  # holder, token, expiry (monotonic)
@@ -211,9 +213,7 @@ class DriverNode:
 
     # --------------------------------------------------------------------------------------- opening
     def _open(self) -> None:
-        names = self.options.get("devices") or list(self.deployment.devices)
-        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
-            raise ConfigError(f"drivers: option 'devices' must be a list of device names, got {names!r}")
+        names = self.options.devices or list(self.deployment.devices)
         addrs = {}
         for n in names:
             if n not in self.deployment.devices:
@@ -226,10 +226,10 @@ class DriverNode:
             from drivers.sim.world import World
             from shared.cell import load_cell
 
-            cell = load_cell(self.options.get("cell_file"))
-            self.world = World(cell=cell, seed=int(self.options.get("seed", 0)))
+            cell = load_cell(self.options.cell_file)
+            self.world = World(cell=cell, seed=self.options.seed)
             set_shared_world(self.world)
-            rtf = float(self.options.get("realtime_factor", 1.0))
+            rtf = self.options.realtime_factor
             self.runner = WorldRunner(self.world, rtf=None if rtf <= 0 else rtf)
         for n, a in addrs.items():
             kind = kind_of(a)
@@ -528,12 +528,12 @@ class DriverNode:
         cam_name = cam.features.name
         rgb_key = keys.camera(self.cell_name, cam_name, "rgb")
         depth_key = keys.camera(self.cell_name, cam_name, "depth")
-        depth_on = name in self.options.get("depth_cameras", ["camera_depth"]) and cam.features.has_depth
-        fps = float(cam.address.options.get("fps", self.options.get("camera_fps", cam.features.fps)))
+        depth_on = name in self.options.depth_cameras and cam.features.has_depth
+        fps = float(cam.address.options.get("fps", self.options.camera_fps or cam.features.fps))
         if fps <= 0:
             raise ConfigError(f"drivers: camera_fps must be positive, got {fps}")
 
-        on_demand = bool(self.options.get("render_on_demand", True))
+        on_demand = self.options.render_on_demand
 
         def pub() -> None:
             # rendering is the node's largest cost (a CPU core for three cameras): skip frames nobody takes
@@ -629,7 +629,7 @@ class DriverNode:
             return self.world.cell
         from shared.cell import load_cell
 
-        return load_cell(self.options.get("cell_file"))
+        return load_cell(self.options.cell_file)
 
     def _need_world(self, what: str) -> Any:
         if self.world is None:

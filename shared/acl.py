@@ -1,7 +1,9 @@
 """Roles and the router's access-control list, generated from the deployment.
 
-Each process kind (and each client role) declares here, in one table, what it publishes, what it
-subscribes to, which RPCs it serves and which it calls (:data:`ROLES`). Every key expression comes from
+Each process kind declares, in its own package (``ProcessKind.grants``, see shared/processes.py), what it
+publishes, what it subscribes to, which RPCs it serves and which it calls; the roles of clients that are
+no process (operator, dashboard, launcher) are declared here (:data:`CLIENT_ROLES`); :func:`roles` joins
+both. Every key expression comes from
 ``shared.messages.keys``. :func:`access_control` turns the grants of every identity of a deployment into
 zenoh's ``access_control`` section (subjects matched by certificate common name; ``default_permission:
 "deny"``), which the router loads; :class:`shared.bus.Bus` checks its own calls against the same table so
@@ -56,89 +58,27 @@ class RoleContext:
     cell: str
     identity: str
     process: str | None = None
-    options: dict[str, Any] = field(default_factory=dict)
+    options: Any = None  # the process's typed options (its kind's model), None for a client
     devices: dict[str, str] = field(default_factory=dict)  # device name -> address (a drivers process)
 
 
 # ------------------------------------------------------------------------------------ the roles
 
-# streams a device may publish under its own name (``keys.topic(cell, <device>, <stream>)``): never
-# ``servo``, the arm's command stream, which it consumes. Cameras publish under ``camera_<camera name>``
-# (the backend's name, not necessarily the device's), so the driver role gets the camera pattern.
-_DEVICE_STREAMS = ("state", "wrench", "reading", "trajectory/feedback", "trajectory/result")
-# the arm driver's trajectory goals, which planning's execute forwards (its controller runs in the driver)
-_GOAL_CALLS = ("follow_trajectory", "trajectory_result", "pause_trajectory", "resume_trajectory", "cancel_trajectory")
-
-
-def _reset_calls(cell: str) -> list[str]:
+def reset_calls(cell: str) -> list[str]:
     """The RPCs that clear a safety stop: only an operator (or the scheduler acting for one) calls them."""
     return [keys.rpc_pattern(cell, "*", "reset$*"), keys.rpc(cell, "vision", "resume_safety")]
 
 
-def _own(ctx: RoleContext) -> list[str]:
+def own_liveliness(ctx: RoleContext) -> list[str]:
+    """The liveliness token a process declares under its own name."""
     return [keys.alive(ctx.cell, ctx.process or ctx.identity)]
-
-
-def _driver(ctx: RoleContext) -> Grants:
-    devs = list(ctx.options.get("devices") or ctx.devices)
-    g = Grants(subscribe=[keys.safety(ctx.cell)], liveliness=_own(ctx),
-               publish=[keys.topic_pattern(ctx.cell, "camera_$*", "rgb"), keys.topic_pattern(ctx.cell, "camera_$*", "depth")])
-    for d in devs:
-        g.serve.append(keys.rpc_pattern(ctx.cell, d, "*"))
-        if d.startswith("camera"):
-            continue
-        g.publish += [keys.topic(ctx.cell, d, s) for s in _DEVICE_STREAMS]
-        g.subscribe.append(keys.arm_servo(ctx.cell, d))  # only an arm's carries traffic; reading is harmless
-    if any(ctx.devices.get(d, "").startswith("sim://") for d in devs):
-        # the MuJoCo world's own RPCs, and its simulated operator (demonstrations, stator swaps)
-        g.serve += [keys.rpc_pattern(ctx.cell, "sim", "*"), keys.rpc_pattern(ctx.cell, "operator", "*")]
-    return g
-
-
-def _learning(ctx: RoleContext) -> Grants:
-    return Grants(serve=[keys.rpc_pattern(ctx.cell, "learning", "*")], publish=[keys.model_events(ctx.cell)],
-                  liveliness=_own(ctx))
-
-
-def _planning(ctx: RoleContext) -> Grants:
-    return Grants(serve=[keys.rpc_pattern(ctx.cell, "planning", "*")],
-                  publish=[keys.topic(ctx.cell, "planning", "progress")],
-                  call=[keys.rpc(ctx.cell, "arm", m) for m in _GOAL_CALLS],
-                  subscribe=[keys.arm_state(ctx.cell), keys.safety(ctx.cell)], liveliness=_own(ctx))
-
-
-def _vision(ctx: RoleContext) -> Grants:
-    # vision may stream servo targets (position-based visual servoing with the arm's lease); the driver
-    # still refuses every target that does not carry the lease's token
-    g = Grants(serve=[keys.rpc_pattern(ctx.cell, "vision", "*")], publish=[keys.safety(ctx.cell), keys.arm_servo(ctx.cell)],
-               subscribe=[keys.topic_pattern(ctx.cell, "camera_$*", "rgb"), keys.topic_pattern(ctx.cell, "camera_$*", "depth"),
-                          keys.arm_state(ctx.cell)], liveliness=_own(ctx))
-    move = str(ctx.options.get("servo_move_rpc", "planning/move_camera"))
-    if "/" in move:  # the RPC that moves the servoing camera (PBVS), named in the process's options
-        service, method = move.split("/", 1)
-        g.call.append(keys.rpc(ctx.cell, service, method))
-    return g
-
-
-def _quality(ctx: RoleContext) -> Grants:
-    return Grants(serve=[keys.rpc_pattern(ctx.cell, "quality", "*")], publish=[keys.quality(ctx.cell)],
-                  liveliness=_own(ctx))
-
-
-def _scheduler(ctx: RoleContext) -> Grants:
-    # job steps call any service or device by name (ctx.call(service, method)), send trajectory goals for
-    # scripted motions and windings and record device streams; a resume resets the latched stops for the operator
-    return Grants(serve=[keys.rpc_pattern(ctx.cell, "scheduler", "*")],
-                  publish=[keys.job_events(ctx.cell)],
-                  subscribe=[keys.everything(ctx.cell)], call=[keys.rpc_pattern(ctx.cell, "*", "*")],
-                  liveliness=_own(ctx), watch_liveliness=[keys.alive_all(ctx.cell)])
 
 
 def _operator(ctx: RoleContext) -> Grants:
     # a person at the cell: the job RPCs, the quality report, the simulated operator and the resets
     return Grants(call=[keys.rpc_pattern(ctx.cell, "scheduler", "*"), keys.rpc_pattern(ctx.cell, "quality", "*"),
-                        keys.rpc_pattern(ctx.cell, "operator", "*"), *_reset_calls(ctx.cell)],
-                  subscribe=[keys.everything(ctx.cell)], liveliness=_own(ctx),
+                        keys.rpc_pattern(ctx.cell, "operator", "*"), *reset_calls(ctx.cell)],
+                  subscribe=[keys.everything(ctx.cell)], liveliness=own_liveliness(ctx),
                   watch_liveliness=[keys.alive_all(ctx.cell)])
 
 
@@ -147,61 +87,52 @@ def _dashboard(ctx: RoleContext) -> Grants:
 
 
 def _launcher(ctx: RoleContext) -> Grants:
-    return Grants(publish=[keys.process_status_all(ctx.cell)], liveliness=_own(ctx),
+    return Grants(publish=[keys.process_status_all(ctx.cell)], liveliness=own_liveliness(ctx),
                   watch_liveliness=[keys.alive_all(ctx.cell)])
 
 
-def _heartbeat(ctx: RoleContext) -> Grants:
-    name = ctx.process or ctx.identity
-    return Grants(serve=[keys.rpc_pattern(ctx.cell, name, "*")], publish=[keys.topic(ctx.cell, name, "ping")],
-                  liveliness=_own(ctx))
+def _nothing(ctx: RoleContext) -> Grants:
+    return Grants()
 
 
-def _router(ctx: RoleContext) -> Grants:
-    return Grants()  # the router's own session is local to it: access control does not filter it
+@dataclass(frozen=True)
+class Role:
+    grants: Callable[[RoleContext], Grants]
+    help: str = ""
 
 
-ROLES: dict[str, Callable[[RoleContext], Grants]] = {
-    "router": _router,
-    "driver": _driver,
-    "learning": _learning,
-    "planning": _planning,
-    "vision": _vision,
-    "quality": _quality,
-    "scheduler": _scheduler,
-    "operator": _operator,
-    "dashboard": _dashboard,
-    "launcher": _launcher,
-    "heartbeat": _heartbeat,
+#: the roles of identities that are no process of the deployment; each process kind brings its own role
+#: (shared.processes.ProcessKind.role/grants, registered by entry point)
+CLIENT_ROLES: dict[str, Role] = {
+    "operator": Role(_operator, "calls scheduler/rpc/*, quality/rpc/*, operator/rpc/* and the resets "
+                     "(*/rpc/reset*, vision/rpc/resume_safety); reads everything"),
+    "dashboard": Role(_dashboard, "reads flexcell/<cell>/** and liveliness; no put, no query"),
+    "launcher": Role(_launcher, "publishes launcher/status/*"),
 }
 
-ROLE_OF_KIND: dict[str, str] = {"drivers": "driver"}
-"""A process kind's role (the kind's own name unless listed here)."""
 
-ROLE_HELP: dict[str, str] = {
-    "router": "the cell's router (its own session is not filtered)",
-    "driver": "publishes device streams, serves <device>/rpc/* (and sim/*, operator/* in simulation), hears arm/servo and vision/safety",
-    "learning": "serves learning/rpc/*, publishes learning/models",
-    "planning": "serves planning/rpc/*, sends the arm's trajectory goals (arm/rpc/*_trajectory), hears arm/state and vision/safety",
-    "vision": "serves vision/rpc/*, the only publisher of vision/safety, may stream arm/servo (with the arm's lease), hears camera frames and arm/state",
-    "quality": "serves quality/rpc/*, publishes quality/verdicts",
-    "scheduler": "serves scheduler/rpc/*, publishes scheduler/jobs, calls any RPC (trajectory goals, the resets for `job resume`), reads everything",
-    "operator": "calls scheduler/rpc/*, quality/rpc/*, operator/rpc/* and the resets (*/rpc/reset*, vision/rpc/resume_safety); reads everything",
-    "dashboard": "reads flexcell/<cell>/** and liveliness; no put, no query",
-    "launcher": "publishes launcher/status/*",
-    "heartbeat": "a test process: serves <name>/rpc/*, publishes <name>/ping",
-}
+def roles() -> dict[str, Role]:
+    """Every role: the client roles above and the role of each registered process kind."""
+    from shared.processes import kinds
+
+    out = dict(CLIENT_ROLES)
+    for name, kind in kinds().items():
+        out.setdefault(kind.role or name, Role(kind.grants or _nothing, kind.role_help))
+    return out
 
 
 def role_of_kind(kind: str) -> str:
-    return ROLE_OF_KIND.get(kind, kind)
+    from shared.processes import role_of_kind as of
+
+    return of(kind)
 
 
 def grants(role: str, ctx: RoleContext) -> Grants:
-    fn = ROLES.get(role)
-    if fn is None:
-        raise ConfigError(f"unknown role {role!r}: expected one of {sorted(ROLES)}")
-    return fn(ctx)
+    known = roles()
+    r = known.get(role)
+    if r is None:
+        raise ConfigError(f"unknown role {role!r}: expected one of {sorted(known)}")
+    return r.grants(ctx)
 
 
 # ------------------------------------------------------------------------------------ zenoh's ACL
@@ -230,7 +161,7 @@ def _intersects(a: str, b: str) -> bool:
 def check_invariants(cell: str, table: dict[str, tuple[str, Grants]]) -> None:
     """Refuse a list that would break a safety invariant (see the module docstring), naming the grant."""
     safety = keys.safety(cell)
-    resets = _reset_calls(cell)
+    resets = reset_calls(cell)
     for ident, (role, g) in table.items():
         if role != "vision" and any(_intersects(k, safety) for k in g.publish):
             raise ConfigError(f"identity {ident!r} (role {role}) would be allowed to publish {safety}: only the "

@@ -37,7 +37,7 @@ def _sim_camera_fps() -> float:
     dep = load_deployment(packaged_deploy_dir() / "sim.toml")
     for p in dep.process:
         if p.kind == "drivers":
-            return float(p.options.get("camera_fps", 15))
+            return float(p.options.camera_fps or 15)
     return 15.0
 
 

@@ -1,6 +1,8 @@
 """Helpers shared by every `flexcell bench <area>` command.
 
-A benchmark area is a module with ``run(quick: bool = False) -> dict[str, Figure]``. The CLI pins BLAS
+A benchmark area is a function ``run(quick: bool = False) -> dict[str, Figure]`` registered by the package
+that owns it under the entry-point group ``flexcell.bench`` (``cell = "services.scheduler.bench:run"``,
+named by `flexcell bench cell`). The CLI pins BLAS
 threads to one before importing it (2-core machines: two BLAS threads oversubscribe and double the
 variance), then prints a rich table or, with ``--json``, one object in the DESIGN.md shape.
 """
@@ -13,20 +15,31 @@ import statistics
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from importlib.metadata import EntryPoint, entry_points
 from typing import Any
 
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
                "VECLIB_MAXIMUM_THREADS")
 
-BENCH_AREAS: dict[str, str] = {
-    "bus": "shared.bench_bus:run",
-    "learning": "services.learning.bench:run",
-    "planning": "services.planning.bench:run",
-    "vision": "services.vision.bench:run",
-    "sim": "drivers.sim.bench:run",
-    "cell": "services.scheduler.bench:run",
-    "console": "services.console.bench:run",
-}
+ENTRY_POINT_GROUP = "flexcell.bench"
+
+
+def bench_areas() -> dict[str, EntryPoint]:
+    return {ep.name: ep for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name)}
+
+
+def bench_area(name: str) -> EntryPoint:
+    """The entry point of area ``name`` (load() imports its module), or the closest known one in the error."""
+    import difflib
+
+    from shared.errors import ConfigError
+
+    areas = bench_areas()
+    if name not in areas:
+        close = difflib.get_close_matches(name, areas, n=1)
+        raise ConfigError(f"unknown benchmark area {name!r}: expected one of {sorted(areas)}"
+                          + (f"; did you mean {close[0]!r}?" if close else ""))
+    return areas[name]
 
 
 @dataclass

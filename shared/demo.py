@@ -3,18 +3,19 @@
 1. starts every process of the deployment as supervised OS processes (their logs go to
    ``<data_dir>/logs/<process>.log``; errors are echoed to the console),
 2. waits until every process is alive on the bus and shows which keys are talking,
-3. runs the production demonstration through the scheduler (``services.scheduler.demo``): teaching,
-   door assembly, the lab winding of the paper's five paths, a stator of one motor type, a changeover
-   and the final report,
+3. runs a demonstration script, ``script(deploy=..., quick=..., console=...) -> exit status``; the
+   `flexcell demo` command (registered by the scheduler, services/scheduler/demo.py) passes the
+   production demonstration: teaching, door assembly, the lab winding of the paper's five paths, a stator
+   of one motor type, a changeover and the final report,
 4. stops everything cleanly. The jobs stay in the scheduler's database (``flexcell job list``).
 """
 
 from __future__ import annotations
 
-import importlib
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 from typing import IO
 
@@ -99,7 +100,11 @@ def _start_recording(bus: Bus, dep):  # noqa: ANN202 - a shared.record.Recorder
         return None
 
 
-def _sequence(sup: Supervisor, quick: bool, result: list[int], done: threading.Event, record: bool = True) -> None:
+Script = Callable[..., int]
+
+
+def _sequence(sup: Supervisor, quick: bool, result: list[int], done: threading.Event, record: bool = True,
+              script: Script | None = None) -> None:
     dep = sup.dep
     try:
         with Bus.open(dep.zenoh, cell=dep.cell.name, process="demo", timeout=30.0) as bus:
@@ -116,15 +121,13 @@ def _sequence(sup: Supervisor, quick: bool, result: list[int], done: threading.E
             for k, n in sorted(seen.items()):
                 t.add_row(k, str(n))
             console.print(t)
-            try:
-                demo = importlib.import_module("services.scheduler.demo")
-            except ModuleNotFoundError:
-                console.print("the scheduler's demonstration is not installed: the cell is up and talking; stopping")
+            if script is None:
+                console.print("no demonstration script: the cell is up and talking; stopping")
                 result.append(0)
                 return
             rec = _start_recording(bus, dep) if record else None
             try:
-                result.append(int(demo.run(deploy=str(sup.path), quick=quick, console=console) or 0))
+                result.append(int(script(deploy=str(sup.path), quick=quick, console=console) or 0))
             finally:
                 if rec is not None:
                     st = rec.stop()
@@ -142,7 +145,7 @@ def sup_logs(sup: Supervisor) -> Path:
     return sup.dep.data_dir / "logs"
 
 
-def run_demo(deploy: str | Path, *, quick: bool = False, record: bool = True) -> int:
+def run_demo(deploy: str | Path, *, quick: bool = False, record: bool = True, script: Script | None = None) -> int:
     sink: _LogSink | None = None
     sup = Supervisor(deploy, None, grace_s=5.0)
     sink = _LogSink(sup_logs(sup))
@@ -151,7 +154,7 @@ def run_demo(deploy: str | Path, *, quick: bool = False, record: bool = True) ->
                   f"logs in {sup_logs(sup)}; router at {', '.join(sup.dep.router.listen)}")
     done = threading.Event()
     result: list[int] = []
-    worker = threading.Thread(target=_sequence, args=(sup, quick, result, done, record), daemon=True)
+    worker = threading.Thread(target=_sequence, args=(sup, quick, result, done, record, script), daemon=True)
     started = threading.Event()
 
     def until() -> bool:

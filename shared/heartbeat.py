@@ -10,7 +10,7 @@ from shared.processes import ProcessContext
 def run(ctx: ProcessContext) -> None:
     assert ctx.bus is not None
     bus = ctx.bus
-    period = float(ctx.options.get("period_s", 1.0))
+    period = ctx.options.period_s
     bus.serve(keys.rpc(ctx.cell, ctx.process.name, "ping"), Ping, lambda req: Ack(detail=f"pong {len(req.payload)}"))
     key = keys.topic(ctx.cell, ctx.process.name, "ping")
     while not ctx.stop.wait(period):

@@ -6,6 +6,16 @@ doubling to 10 s; reset after 30 s of good running) according to its ``restart``
 supervisor publishes a :class:`ProcessStatus` for each process once a second, which `flexcell status`
 shows beside the liveliness tokens. SIGINT/SIGTERM stop everything: SIGTERM to each child, SIGKILL
 after ``grace_s``; the router goes last.
+
+A process that exits with :data:`~shared.processes.EXIT_CONFIG` (78: its configuration is wrong) is not
+restarted whatever its policy: the same file would fail the same way. The launcher says so in one line,
+with the process's own error.
+
+Under systemd (deploy/systemd/flexcell@.service) the launcher is the one supervisor of the processes and
+systemd supervises only the launcher: the unit is ``Type=notify`` (:func:`sd_notify` sends READY=1 once
+every process is started, STOPPING=1 at the end) and does not restart a launcher that exited with 78. With
+``restart=False`` (``flexcell up --no-restart``) nothing is restarted: the launcher stops everything and
+exits with the status of the first process that ended, for a supervisor above it that restarts the host.
 """
 
 from __future__ import annotations
@@ -22,6 +32,7 @@ from pathlib import Path
 from typing import IO, Callable
 
 from shared.errors import ConfigError
+from shared.processes import EXIT_CONFIG
 from shared.messages import ProcessStatus, keys
 from shared.settings import Deployment, ProcessConfig, load_deployment
 
@@ -40,13 +51,20 @@ class Child:
     next_start: float = 0.0
     backoff: float = 0.5
     threads: list[threading.Thread] = field(default_factory=list)
+    last_error: str = ""  # the last line the process logged at ERROR: why it stopped, for the launcher's note
 
 
 def pick_host(dep: Deployment, host: str | None) -> str | None:
     hosts = sorted({p.host for p in dep.process})
     if host is not None:
         if host not in hosts:
-            raise ConfigError(f"no process is assigned to host {host!r}; the deployment's hosts are {hosts}")
+            import difflib
+
+            declared = sorted(set(hosts) | set(dep.hosts))
+            close = difflib.get_close_matches(host, declared, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise ConfigError(f"--host {host}: no process is assigned to host {host!r}; expected one of "
+                              f"{hosts}{hint}")
         return host
     if len(hosts) > 1:
         raise ConfigError(f"this deployment spans hosts {hosts}: pass --host NAME to say which one this is")
@@ -73,6 +91,23 @@ def wait_port(ep: str, timeout: float) -> bool:
         except OSError:
             time.sleep(0.1)
     return False
+
+
+def sd_notify(state: str) -> bool:
+    """Tell systemd (``Type=notify`` units) about the launcher's state, e.g. ``READY=1``; a no-op (False)
+    outside systemd. The protocol is one datagram on the unix socket named by $NOTIFY_SOCKET."""
+    addr = os.environ.get("NOTIFY_SOCKET")
+    if not addr:
+        return False
+    if addr.startswith("@"):
+        addr = "\0" + addr[1:]  # an abstract socket
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+            s.connect(addr)
+            s.sendall(state.encode())
+        return True
+    except OSError:
+        return False
 
 
 def router_hosts(dep: Deployment) -> list[str]:
@@ -117,10 +152,14 @@ class Supervisor:
         *,
         grace_s: float = 5.0,
         echo: Callable[[str, str, str], None] | None = None,
+        restart: bool = True,
     ) -> None:
         self.path = Path(deploy_path)
         self.dep = load_deployment(self.path)
+        self.dep.check(deep=True)  # device address options too: refuse a bad file before anything starts
         self.host = pick_host(self.dep, host)
+        self.restart = restart
+        self.exit_code: int | None = None  # with restart=False: the status of the first process that ended
         procs = self.dep.processes_for(self.host)
         if not procs:
             raise ConfigError(f"{self.path}: no [[process]] entries for host {self.host!r}")
@@ -152,6 +191,8 @@ class Supervisor:
             if "nanobind: leaked" in line or line.startswith("nanobind: "):
                 continue
             if line:
+                if " ERROR " in line:
+                    child.last_error = line.split(": ", 1)[-1]
                 self._echo(child.cfg.name, child.color, line)
         stream.close()
 
@@ -177,7 +218,7 @@ class Supervisor:
         for child in self.children:
             self._spawn(child)
             if child.cfg.kind == "router":
-                listen = child.cfg.options.get("listen") or self.dep.router.listen
+                listen = child.cfg.options.listen or self.dep.router.listen
                 if not wait_port(listen[0], 10.0):
                     raise ConfigError(f"router {child.cfg.name} did not start listening on {listen[0]}")
         self._connect_status_bus()
@@ -200,7 +241,18 @@ class Supervisor:
                 child.last_exit = p.returncode
                 policy = child.cfg.restart
                 failed = p.returncode != 0
-                if policy == "always" or (policy == "on-failure" and failed):
+                if p.returncode == EXIT_CONFIG:
+                    child.state = "failed"
+                    why = f": {child.last_error}" if child.last_error else ""
+                    self._echo("launcher", "red", f"{child.cfg.name} exited with a configuration error "
+                               f"({EXIT_CONFIG}); not restarting it (fix the deployment){why}")
+                    self._no_restart(p.returncode)
+                elif not self.restart:
+                    child.state = "failed" if failed else "stopped"
+                    self._echo("launcher", "red" if failed else "white", f"{child.cfg.name} exited with "
+                               f"{p.returncode}; --no-restart: stopping every process")
+                    self._no_restart(p.returncode)
+                elif policy == "always" or (policy == "on-failure" and failed):
                     if now - child.started_at > 30.0:
                         child.backoff = 0.5
                     child.state = "backoff"
@@ -214,6 +266,12 @@ class Supervisor:
                 child.restarts += 1
                 self._spawn(child)
                 self._echo("launcher", "yellow", f"{child.cfg.name} restarted (restart #{child.restarts})")
+
+    def _no_restart(self, code: int) -> None:
+        if self.exit_code is None:
+            self.exit_code = code
+        if not self.restart:
+            self.stopping.set()  # a supervisor above restarts the host's processes together
 
     def publish_status(self) -> None:
         if self._bus is None:
@@ -274,6 +332,7 @@ class Supervisor:
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
             self.start()
+            sd_notify(f"READY=1\nSTATUS=supervising {len(self.children)} processes of host {self.host or 'local'}")
             last_status = 0.0
             while not self.stopping.is_set():
                 self.poll()
@@ -284,6 +343,7 @@ class Supervisor:
                     break
                 self.stopping.wait(0.1)
         finally:
+            sd_notify("STOPPING=1")
             self.stop()
             for s, h in old.items():
                 signal.signal(s, h)

@@ -161,13 +161,7 @@ class DelayProxy:
 
 def run(ctx: object) -> None:
     """Process entry point (``kind = "linkproxy"``): forward until ``ctx.stop`` is set."""
-    from pydantic import ValidationError
-
-    try:
-        opts = LinkProxyOptions(**ctx.options)  # type: ignore[attr-defined]
-    except ValidationError as exc:
-        e = exc.errors()[0]
-        raise ConfigError(f"linkproxy option {'.'.join(str(p) for p in e['loc'])}: {e['msg']}") from None
+    opts: LinkProxyOptions = ctx.options  # type: ignore[attr-defined]  # validated at load
     with DelayProxy(opts.listen, opts.to, opts.delay_ms, opts.jitter_ms, opts.seed) as p:
         ctx.log.info("linkproxy %s -> %s, delay %.1f +- %.1f ms", opts.listen, opts.to,  # type: ignore[attr-defined]
                      opts.delay_ms, opts.jitter_ms)
@@ -176,5 +170,3 @@ def run(ctx: object) -> None:
             ctx.log.info("linkproxy: %d connections, %d chunks, %.1f MB in %.0f s",  # type: ignore[attr-defined]
                          p.stats.connections, p.stats.chunks, p.stats.bytes / 1e6, time.monotonic() - t0)
 
-
-run.needs_bus = False  # type: ignore[attr-defined]

@@ -8,7 +8,8 @@ numpy arrays inside a body are msgpack maps ``{"dtype": "<f4", "shape": [h, w, 3
 (C order, numpy dtype string). Every body has ``stamp_ns`` (wall clock, ns) and ``seq`` (per publisher).
 
 Service RPC request/reply models live in ``services/<name>/api.py`` and ``drivers/api.py``; they subclass
-:class:`Message` too and are collected by :func:`all_message_types` through :data:`API_MODULES`.
+:class:`Message` too and are collected by :func:`all_message_types` from the modules registered under the
+entry-point group ``flexcell.api`` (pyproject.toml).
 """
 
 from __future__ import annotations
@@ -529,19 +530,19 @@ _spec("flexcell/<cell>/alive/<process>", "-", "liveliness", "liveliness token of
 
 # ------------------------------------------------------------------------------------------ schema export
 
-API_MODULES: list[str] = [
-    "drivers.api",
-    "services.learning.api",
-    "services.planning.api",
-    "services.vision.api",
-    "services.quality.api",
-    "services.scheduler.api",
-]
+API_ENTRY_POINT_GROUP = "flexcell.api"
+
+
+def api_modules() -> list[str]:
+    """The modules of RPC models each package registers (``learning = "services.learning.api"``)."""
+    from importlib.metadata import entry_points
+
+    return sorted(ep.value for ep in entry_points(group=API_ENTRY_POINT_GROUP))
 
 
 def all_message_types() -> dict[str, type[Message]]:
-    """Every registered message, after importing the service API modules that exist."""
-    for mod in API_MODULES:
+    """Every registered message, after importing the API modules registered under ``flexcell.api``."""
+    for mod in api_modules():
         try:
             importlib.import_module(mod)
         except ModuleNotFoundError as exc:

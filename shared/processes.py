@@ -1,37 +1,126 @@
 """Process kinds a deployment file can name, and the context each process runs in.
 
-Adding a service: write ``run(ctx: ProcessContext) -> None`` in its ``main.py`` and add one line to
-:data:`PROCESS_KINDS`. ``run`` must return soon after ``ctx.stop`` is set.
+A process kind is a :class:`ProcessKind` registered under the entry-point group ``flexcell.processes``
+by the package that owns it (pyproject.toml)::
+
+    [project.entry-points."flexcell.processes"]
+    vision = "services.vision.kind:KIND"
+
+Adding a service ``foo``:
+
+1. write ``run(ctx: ProcessContext) -> None`` in ``services/foo/main.py``; it must return soon after
+   ``ctx.stop`` is set. ``ctx.options`` is the process's typed options (an instance of the kind's model);
+2. write ``services/foo/kind.py`` with a pydantic ``FooOptions`` model (``extra="forbid"``, defaults,
+   descriptions) and ``KIND = ProcessKind(run="services.foo.main:run", options=FooOptions,
+   grants=_grants, role_help="...")``; ``_grants(ctx: RoleContext) -> Grants`` says what the process may
+   publish, subscribe, serve and call on a secure bus (shared/acl.py). Keep the module light: it is
+   imported whenever a deployment is loaded, the main module only when the process starts;
+3. add ``foo = "services.foo.kind:KIND"`` to ``[project.entry-points."flexcell.processes"]`` and refresh
+   the installed metadata (``pip install -e .``).
+
+``load_deployment`` then refuses an unknown kind (with the closest known one) and options that do not fit
+the model, naming the process, the field and the expected form.
 """
 
 from __future__ import annotations
 
 import difflib
+import functools
 import importlib
 import logging
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from shared.bus import Bus
+from pydantic import BaseModel, ConfigDict
+
 from shared.errors import ConfigError
-from shared.settings import Deployment, ProcessConfig
 
-PROCESS_KINDS: dict[str, str] = {
-    "router": "shared.router:run",
-    "linkproxy": "shared.linkproxy:run",
-    "heartbeat": "shared.heartbeat:run",
-    "drivers": "drivers.node:run",
-    "learning": "services.learning.main:run",
-    "planning": "services.planning.main:run",
-    "vision": "services.vision.main:run",
-    "quality": "services.quality.main:run",
-    "scheduler": "services.scheduler.main:run",
-    "foxglove": "services.foxglove.main:run",
-    "console": "services.console.main:run",
-}
+if TYPE_CHECKING:
+    from shared.acl import Grants, RoleContext
+    from shared.bus import Bus
+    from shared.settings import Deployment, ProcessConfig
+
+ENTRY_POINT_GROUP = "flexcell.processes"
+
+#: exit status of a process whose configuration is wrong (sysexits EX_CONFIG): the launcher does not
+#: restart it, since the same file would fail the same way
+EXIT_CONFIG = 78
+
+
+class NoOptions(BaseModel):
+    """The options model of a kind that takes none."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+@dataclass(frozen=True)
+class ProcessKind:
+    """What a deployment's ``kind = "<name>"`` means: how to run it, its options, its grants on the bus."""
+
+    run: str  # "module:function", imported only when a process of this kind starts
+    options: type[BaseModel] = NoOptions
+    #: the role its certificate carries (default: the kind's name) and what that role may do
+    role: str | None = None
+    grants: Callable[[RoleContext], Grants] | None = None
+    role_help: str = ""
+    #: False for the router (it is the bus) and a link proxy (it sits under the bus)
+    needs_bus: bool = True
+    #: more checks against the whole deployment (e.g. the drivers' device addresses); raises ValueError
+    check: Callable[[BaseModel, Deployment, bool], None] | None = None
+    summary: str = ""
+
+    def load_run(self) -> Callable[[ProcessContext], None]:
+        module, _, func = self.run.partition(":")
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as exc:
+            raise ConfigError(f"process kind needs module {module}, which is not installed ({exc})") from exc
+        fn = getattr(mod, func, None)
+        if not callable(fn):
+            raise ConfigError(f"process kind entry {self.run}: {module} has no function {func!r}")
+        return fn
+
+
+@functools.cache
+def kinds() -> dict[str, ProcessKind]:
+    """Every registered process kind, by name (entry-point group ``flexcell.processes``)."""
+    out: dict[str, ProcessKind] = {}
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        try:
+            obj = ep.load()
+        except Exception as exc:  # noqa: BLE001 - a broken plugin is named, not a traceback
+            raise ConfigError(f"process kind {ep.name!r} ({ep.value}) cannot be loaded: {exc}") from exc
+        if not isinstance(obj, ProcessKind):
+            raise ConfigError(f"entry point {ep.name!r} in group {ENTRY_POINT_GROUP} is {ep.value}, "
+                              "expected a shared.processes.ProcessKind")
+        out[ep.name] = obj
+    if not out:
+        raise ConfigError(f"no process kind is registered (entry-point group {ENTRY_POINT_GROUP}): the flexcell "
+                          "package metadata is missing; run `pip install -e .` in the repository")
+    return out
+
+
+def get_kind(name: str) -> ProcessKind:
+    known = kinds()
+    kind = known.get(name)
+    if kind is None:
+        close = difflib.get_close_matches(name, known, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise ConfigError(f"unknown process kind {name!r}: expected one of {sorted(known)}{hint}")
+    return kind
+
+
+def role_of_kind(name: str) -> str:
+    return get_kind(name).role or name
+
+
+def resolve_kind(name: str) -> Callable[[ProcessContext], None]:
+    """The ``run`` function of kind ``name`` (imports its main module)."""
+    return get_kind(name).load_run()
 
 
 @dataclass
@@ -43,7 +132,8 @@ class ProcessContext:
     log: logging.Logger = field(default_factory=lambda: logging.getLogger("flexcell"))
 
     @property
-    def options(self) -> dict[str, Any]:
+    def options(self) -> Any:
+        """The process's options as its kind's model (validated when the deployment was loaded)."""
         return self.process.options
 
     @property
@@ -55,17 +145,3 @@ class ProcessContext:
         d = self.deployment.data_dir
         d.mkdir(parents=True, exist_ok=True)
         return d
-
-
-def resolve_kind(kind: str) -> Callable[[ProcessContext], None]:
-    target = PROCESS_KINDS.get(kind)
-    if target is None:
-        close = difflib.get_close_matches(kind, PROCESS_KINDS, n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise ConfigError(f"unknown process kind {kind!r}: expected one of {sorted(PROCESS_KINDS)}{hint}")
-    module, _, func = target.partition(":")
-    try:
-        mod = importlib.import_module(module)
-    except ModuleNotFoundError as exc:
-        raise ConfigError(f"process kind {kind!r} needs module {module}, which is not installed or not written yet ({exc})") from exc
-    return getattr(mod, func)

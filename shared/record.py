@@ -45,6 +45,21 @@ FIFO_SAMPLES = 4096
 VIEW_LAG_NS = 1_000_000_000
 
 
+VIEW_ENTRY_POINT_GROUP = "flexcell.views"
+
+
+def view_module() -> Any:
+    """The module that turns bodies into a viewer's channels, registered under ``flexcell.views`` (the
+    Foxglove view, services/foxglove/view.py, registers as ``foxglove``)."""
+    import importlib
+    from importlib.metadata import entry_points
+
+    eps = sorted(entry_points(group=VIEW_ENTRY_POINT_GROUP), key=lambda e: e.name)
+    if not eps:
+        raise ConfigError(f"no view is registered under the entry-point group {VIEW_ENTRY_POINT_GROUP}")
+    return importlib.import_module(eps[0].value)
+
+
 @dataclass
 class RecordStats:
     received: Counter[str] = field(default_factory=Counter)
@@ -208,10 +223,9 @@ class Recorder:
     def _init_view(self) -> None:
         self._view_ready = True
         try:
-            from services.foxglove import view
             from shared.cell import load_cell
 
-            self._v = view
+            self._v = view = view_module()
             self._cell = load_cell(self._cell_file)
             self._arm = view.ArmFrames(self._cell)
             self._img = view.ImageView()

@@ -49,7 +49,7 @@ def router_extra(dep: Deployment) -> dict[str, Any]:
 
 def run(ctx: ProcessContext) -> None:
     dep = ctx.deployment
-    listen = list(ctx.options.get("listen") or dep.router.listen)
+    listen = list(ctx.options.listen or dep.router.listen)
     if dep.security.tls:
         dep.use_identity(dep.identity_of(ctx.process.name))
     extra = router_extra(dep)
@@ -62,5 +62,3 @@ def run(ctx: ProcessContext) -> None:
         ctx.log.info("router listening on %s%s", ", ".join(listen), how)
         ctx.stop.wait()
 
-
-run.needs_bus = False  # type: ignore[attr-defined]

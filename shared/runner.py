@@ -1,7 +1,9 @@
 """Entry point of one supervised process: ``python -m shared.runner --deploy FILE --process NAME``.
 
 Loads the deployment, opens the bus (the router opens its own session), and calls the process kind's
-``run(ctx)`` until SIGTERM/SIGINT sets ``ctx.stop``.
+``run(ctx)`` until SIGTERM/SIGINT sets ``ctx.stop``. A configuration error (shared.errors.ConfigError, at
+load or from ``run``) exits with :data:`~shared.processes.EXIT_CONFIG` (78), which the launcher does not
+restart; other flexcell errors exit with 2.
 """
 
 from __future__ import annotations
@@ -14,8 +16,8 @@ import sys
 import threading
 
 from shared.bus import Bus
-from shared.errors import FlexcellError
-from shared.processes import ProcessContext, resolve_kind
+from shared.errors import ConfigError, FlexcellError
+from shared.processes import EXIT_CONFIG, ProcessContext, get_kind
 from shared.settings import load_deployment
 
 
@@ -34,10 +36,11 @@ def main(argv: list[str] | None = None) -> int:
         dep = load_deployment(args.deploy)
         proc = dep.process_named(args.process)
         dep.use_identity(dep.identity_of(proc.name))  # each process is its own TLS identity (no-op without TLS)
-        run = resolve_kind(proc.kind)
+        kind = get_kind(proc.kind)
+        run = kind.load_run()
     except FlexcellError as exc:
         log.error("%s", exc)
-        return 2
+        return EXIT_CONFIG if isinstance(exc, ConfigError) else 2
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -48,12 +51,15 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     bus = None
     try:
-        if getattr(run, "needs_bus", True):  # a router is the bus; a link proxy sits under it
+        if kind.needs_bus:  # a router is the bus; a link proxy sits under it
             bus = Bus.open(dep.zenoh, cell=dep.cell.name, process=proc.name, timeout=max(dep.zenoh.timeout_s, 15.0))
         ctx = ProcessContext(deployment=dep, process=proc, bus=bus, stop=stop, log=log)
         log.info("started (kind %s, pid %d)", proc.kind, os.getpid())
         run(ctx)
         return 0
+    except ConfigError as exc:
+        log.error("configuration error: %s", exc)
+        return EXIT_CONFIG
     except FlexcellError as exc:
         log.error("%s", exc)
         return 2

@@ -7,7 +7,14 @@ A deployment file (see deploy/sim.toml) has these tables::
     [router]  listen                       (the process of kind "router" listens here)
     [security] tls, pki_dir, auto_init, acl, identities, clients, default_identity  (mutual TLS + ACL)
     [devices] <device> = "<address>"       (e.g. arm = "sim://ur10", arm = "rtde://10.0.0.5")
-    [[process]] name, kind, host, + options of that process
+    [hosts]   <host> = { address = "...", description = "..." }   (optional: the machines processes may name)
+    [[process]] name, kind, host, restart, env, + options of that process (typed by its kind's model)
+
+Everything is checked when the file is loaded (:func:`load_deployment`): the tables and their fields, each
+process's kind (registered by entry point, see shared/processes.py) and its options against the kind's
+model, the hosts processes name (when ``[hosts]`` lists them), endpoints, the device addresses a drivers
+process serves (scheme and simulated device via drivers/registry.py) and the environment overrides; every
+mistake is one line naming the field and the expected form, before anything starts.
 
 Environment overrides use the prefix ``FLEXCELL_`` and ``__`` as the nesting separator, for example
 ``FLEXCELL_CELL__NAME=line2`` or ``FLEXCELL_ZENOH__CONNECT='["tcp/127.0.0.1:7500"]'`` or
@@ -22,8 +29,10 @@ import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
-from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+import difflib
+
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict, SettingsError
 
 from shared.errors import ConfigError
 
@@ -102,10 +111,11 @@ class ClientIdentity(BaseModel):
     @field_validator("role")
     @classmethod
     def _role(cls, v: str) -> str:
-        from shared.acl import ROLES
+        from shared.acl import roles
 
-        if v not in ROLES:
-            raise ValueError(f"expected one of the roles {sorted(ROLES)}, got {v!r}")
+        known = roles()
+        if v not in known:
+            raise ValueError(f"expected one of the roles {sorted(known)}, got {v!r}")
         return v
 
 
@@ -126,8 +136,30 @@ class SecurityConfig(BaseModel):
                                          "names the address they dial")
 
 
+class HostConfig(BaseModel):
+    """A machine of the cell, named by the processes' ``host`` (``flexcell up --host NAME``)."""
+
+    model_config = ConfigDict(extra="forbid")
+    address: str | None = Field(default=None, description="its address on the cell's network (documentation)")
+    description: str = ""
+
+
+def _option_error(err: dict[str, Any], model: type[BaseModel]) -> str:
+    """One pydantic error on a process option as 'option X: expected ..., got ...'."""
+    loc = ".".join(str(p) for p in err["loc"])
+    if err["type"] == "extra_forbidden":
+        known = sorted(model.model_fields)
+        close = difflib.get_close_matches(str(err["loc"][0]), known, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        return f"unknown option {loc!r}; expected one of {known}{hint}"
+    msg = err["msg"].removeprefix("Value error, ").replace("Input should be", "expected")
+    got = err.get("input")
+    return f"option {loc}: {msg}" + ("" if isinstance(got, dict) or "got " in msg else f", got {got!r}")
+
+
 class ProcessConfig(BaseModel):
-    """One process of a deployment; fields beyond name/kind/host are the process's own options."""
+    """One process of a deployment; fields beyond name/kind/host/restart/env are the process's own options,
+    validated against its kind's options model (``options`` is that model)."""
 
     model_config = ConfigDict(extra="allow")
     name: str
@@ -135,6 +167,7 @@ class ProcessConfig(BaseModel):
     host: str = "localhost"
     restart: Literal["always", "on-failure", "never"] = "on-failure"
     env: dict[str, str] = Field(default_factory=dict)
+    _options: Any = PrivateAttr(default=None)
 
     @field_validator("name", "host")
     @classmethod
@@ -143,9 +176,30 @@ class ProcessConfig(BaseModel):
             raise ValueError(f"expected letters, digits, '_' or '-', got {v!r}")
         return v
 
+    @model_validator(mode="after")
+    def _typed_options(self) -> "ProcessConfig":
+        from shared.processes import get_kind
+
+        try:
+            kind = get_kind(self.kind)
+        except ConfigError as exc:
+            raise ValueError(f"process {self.name!r}: {exc}") from None
+        try:
+            self._options = kind.options.model_validate(self.raw_options)
+        except ValidationError as exc:
+            raise ValueError(f"process {self.name!r} (kind {self.kind}): "
+                             + "; ".join(_option_error(e, kind.options) for e in exc.errors())) from None
+        return self
+
     @property
-    def options(self) -> dict[str, Any]:
+    def raw_options(self) -> dict[str, Any]:
+        """The options as written in the file."""
         return dict(self.model_extra or {})
+
+    @property
+    def options(self) -> Any:
+        """The options as the kind's model (defaults filled in)."""
+        return self._options
 
 
 class Deployment(BaseSettings):
@@ -158,6 +212,8 @@ class Deployment(BaseSettings):
     router: RouterConfig = Field(default_factory=RouterConfig)
     security: SecurityConfig = Field(default_factory=SecurityConfig)
     devices: dict[str, str] = Field(default_factory=dict, description="device name -> address (sim://ur10 ...)")
+    hosts: dict[str, HostConfig] = Field(default_factory=dict, description="the cell's machines; when given, "
+                                         "every process's host must be one of them")
     process: list[ProcessConfig] = Field(default_factory=list)
     source: Path | None = Field(default=None, exclude=True)
 
@@ -183,6 +239,36 @@ class Deployment(BaseSettings):
             if "://" not in addr:
                 raise ValueError(f"devices.{dev}: expected an address like 'sim://ur10' or 'rtde://10.0.0.5', got {addr!r}")
         return self
+
+    @model_validator(mode="after")
+    def _hosts_and_kinds(self) -> "Deployment":
+        for i, p in enumerate(self.process):
+            if self.hosts and p.host not in self.hosts:
+                close = difflib.get_close_matches(p.host, self.hosts, n=1)
+                hint = f"; did you mean {close[0]!r}?" if close else ""
+                raise ValueError(f"process.{i}.host: process {p.name!r} names host {p.host!r}, which [hosts] does "
+                                 f"not declare; expected one of {sorted(self.hosts)}{hint}")
+            self._check_process(i, p, deep=False)
+        return self
+
+    def _check_process(self, i: int, p: ProcessConfig, *, deep: bool) -> None:
+        from shared.processes import get_kind
+
+        kind = get_kind(p.kind)
+        if kind.check is not None:
+            try:
+                kind.check(p.options, self, deep)
+            except ValueError as exc:
+                raise ValueError(f"process.{i}: process {p.name!r} (kind {p.kind}): {exc}") from None
+
+    def check(self, *, deep: bool = True) -> None:
+        """The checks that need the backends' code (device address options): `flexcell check`, `flexcell up`
+        and the drivers process run them; loading the file runs the cheap ones."""
+        for i, p in enumerate(self.process):
+            try:
+                self._check_process(i, p, deep=deep)
+            except ValueError as exc:
+                raise ConfigError(f"{self.source or '<settings>'}: {exc}") from None
 
     @model_validator(mode="after")
     def _tls_endpoints(self) -> "Deployment":
@@ -241,7 +327,7 @@ class Deployment(BaseSettings):
         devices = dict(self.devices)
         return grants(role, RoleContext(cell=self.cell.name, identity=identity,
                                         process=process.name if process else None,
-                                        options=process.options if process else {}, devices=devices))
+                                        options=process.options if process else None, devices=devices))
 
     def use_identity(self, identity: str | None) -> "Deployment":
         """Make ``self.zenoh`` connect as ``identity`` (a no-op without TLS). Unknown names fail here."""
@@ -290,13 +376,28 @@ class Deployment(BaseSettings):
 
 
 def _format_errors(path: str, exc: ValidationError) -> str:
+    """One line per mistake (one line in all for one mistake): where, what was expected, what was given."""
     lines = []
     for err in exc.errors():
         loc = ".".join(str(p) for p in err["loc"])
+        msg = err["msg"].removeprefix("Value error, ")
         got = err.get("input")
-        got_s = "" if isinstance(got, dict) else f" (got {got!r})"
-        lines.append(f"  {loc or '<file>'}: {err['msg']}{got_s}")
-    return f"{path}: invalid deployment file\n" + "\n".join(lines)
+        got_s = "" if isinstance(got, dict) or err["type"] == "value_error" else f" (got {got!r})"
+        lines.append(f"{loc or '<file>'}: {msg}{got_s}")
+    if len(lines) == 1:
+        return f"{path}: invalid deployment file: {lines[0]}"
+    return f"{path}: invalid deployment file\n" + "\n".join(f"  {line}" for line in lines)
+
+
+def _env_error(exc: SettingsError) -> str:
+    """A FLEXCELL_* override pydantic-settings could not parse (a list or table that is not JSON)."""
+    m = re.search(r'field "(\w+)"', str(exc))
+    section = m.group(1) if m else ""
+    names = sorted(k for k in os.environ if k.upper().startswith(f"FLEXCELL_{section.upper()}__"))
+    which = ", ".join(f"{k}={os.environ[k]!r}" for k in names) or f"a FLEXCELL_{section.upper()}__* variable"
+    return (f"environment override {which}: expected JSON for a list or table, e.g. "
+            f"FLEXCELL_ZENOH__CONNECT='[\"tcp/127.0.0.1:7447\"]' (a plain value such as FLEXCELL_CELL__NAME=line2 "
+            "needs no quotes)")
 
 
 def load_deployment(path: str | os.PathLike[str] | None = None, **overrides: Any) -> Deployment:
@@ -317,7 +418,9 @@ def load_deployment(path: str | os.PathLike[str] | None = None, **overrides: Any
     try:
         dep = Deployment(**data)
     except ValidationError as exc:
-        raise ConfigError(_format_errors(str(src or "<settings>"), exc)) from exc
+        raise ConfigError(_format_errors(str(src or "<settings>"), exc)) from None
+    except SettingsError as exc:
+        raise ConfigError(_env_error(exc)) from None
     dep.source = src.resolve() if src else None
     cf = dep.zenoh.config_file
     if cf is not None and not cf.is_absolute() and dep.source is not None:

@@ -47,7 +47,7 @@ def camera_streams(dep: Deployment) -> dict[str, str]:
     drivers = [p for p in dep.process if p.kind == "drivers"]
     depth: set[str] = set() if drivers else {"camera_depth"}  # the drivers' default when no process says
     for p in drivers:
-        depth.update(p.options.get("depth_cameras", ["camera_depth"]))
+        depth.update(p.options.depth_cameras)
     out: dict[str, str] = {}
     for dev in sorted(dep.devices):
         if dev.startswith(CAMERA_PREFIX):

@@ -34,9 +34,9 @@ def console_url(dep: Deployment) -> str:
     if proc is None:
         raise ConfigError("the deployment has no process of kind 'console'")
     opts = proc.options
-    scheme = "https" if opts.get("tls_cert") else "http"
-    host = str(opts.get("host", "127.0.0.1"))
-    return f"{scheme}://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{int(opts.get('port', 8080))}"
+    scheme = "https" if opts.tls_cert else "http"
+    host = opts.host
+    return f"{scheme}://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{opts.port}"
 
 
 class ConsoleLoad:

@@ -14,30 +14,16 @@ from __future__ import annotations
 import threading
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import ValidationError
 
+from services.console.kind import ConsoleOptions
 from shared.errors import ConfigError
 from shared.processes import ProcessContext
 
 
-class ConsoleOptions(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    host: str = "127.0.0.1"
-    port: int = Field(default=8080, ge=1, le=65535)
-    users: str = "services/console/sim_users.toml"
-    tls_cert: str | None = None
-    tls_key: str | None = None
-    session_hours: float = Field(default=12.0, gt=0, le=24 * 30)
-    camera_width: int = Field(default=320, ge=64, le=1280)
-
-    @model_validator(mode="after")
-    def _tls_pair(self) -> ConsoleOptions:
-        if (self.tls_cert is None) != (self.tls_key is None):
-            raise ValueError("HTTPS needs both tls_cert and tls_key (PEM files)")
-        return self
-
-
-def parse_options(name: str, raw: dict) -> ConsoleOptions:
+def parse_options(name: str, raw: dict | ConsoleOptions) -> ConsoleOptions:
+    if isinstance(raw, ConsoleOptions):
+        return raw  # validated when the deployment was loaded
     try:
         return ConsoleOptions.model_validate(raw)
     except ValidationError as exc:

@@ -12,32 +12,13 @@ Deployment options (``[[process]] kind = "foxglove"``)::
 
 from __future__ import annotations
 
-from pathlib import Path
-
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
-
-from shared.errors import ConfigError
+from services.foxglove.kind import FoxgloveOptions
 from shared.processes import ProcessContext
 
 
-class FoxgloveOptions(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    host: str = Field(default="127.0.0.1", description="listen address of the WebSocket server")
-    port: int = Field(default=8765, ge=0, lt=65536)
-    tf_hz: float = Field(default=30.0, gt=0)
-    jpeg_quality: int = Field(default=80, ge=1, le=100)
-    cell: Path | None = None
-    log_dir: Path | None = None
-    scene_period_s: float = Field(default=5.0, gt=0)
-
-
 def options(ctx: ProcessContext) -> FoxgloveOptions:
-    try:
-        return FoxgloveOptions(**ctx.options)
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        raise ConfigError(f"process {ctx.process.name!r} (foxglove): {'.'.join(map(str, err['loc']))}: {err['msg']} "
-                          f"(got {err.get('input')!r})") from None
+    """The process's options (validated against FoxgloveOptions when the deployment was loaded)."""
+    return ctx.options
 
 
 def run(ctx: ProcessContext) -> None:

@@ -17,7 +17,7 @@ def run(ctx: ProcessContext) -> None:
     bus = ctx.bus
     if bus is None:
         raise RuntimeError("the learning process needs a bus")
-    root = ctx.data_dir / str(ctx.options.get("dir", "learning"))
+    root = ctx.data_dir / ctx.options.dir
     svc = LearningService(root, publish=lambda ev: bus.publish(keys.model_events(ctx.cell), ev))
     bus.serve_methods("learning", RPC_METHODS, svc)
     ctx.log.info("learning: serving %s, data in %s", sorted(RPC_METHODS), root)

@@ -70,10 +70,10 @@ def run(ctx: ProcessContext) -> None:
     bus = ctx.bus
     if bus is None:
         raise RuntimeError("the planning process needs a bus")
-    cell = load_cell(ctx.options.get("cell"))
+    cell = load_cell(ctx.options.cell)
     svc = PlanningService(
         cell,
-        margin=float(ctx.options.get("margin_m", 0.01)),
+        margin=ctx.options.margin_m,
         arm_rpc=lambda method, req, reply, timeout: bus.call(keys.rpc(ctx.cell, "arm", method), req, reply,
                                                            timeout=timeout),
         publish_progress=lambda m: bus.publish(progress_key(ctx.cell), m),
@@ -81,8 +81,8 @@ def run(ctx: ProcessContext) -> None:
     subs = [bus.subscribe(keys.arm_state(ctx.cell), ArmState, svc.on_arm_state),
             bus.subscribe(keys.safety(ctx.cell), SafetyState, svc.on_safety)]
     bus.serve_methods("planning", RPC_METHODS, svc)
-    mover = CameraMover(svc, speed_scale=float(ctx.options.get("camera_speed_scale", 1.0)),
-                        settle_tol_rad=float(ctx.options.get("camera_settle_tol_rad", 5e-5)))
+    mover = CameraMover(svc, speed_scale=ctx.options.camera_speed_scale,
+                        settle_tol_rad=ctx.options.camera_settle_tol_rad)
     bus.serve_methods("planning", CAMERA_RPC_METHODS, mover)
     bus.serve(keys.rpc(ctx.cell, "planning", "door_motion"), DoorMotionRequest, lambda req: door_motion(svc, req))
     ctx.log.info("planning: serving %s", sorted(RPC_METHODS) + sorted(CAMERA_RPC_METHODS))

@@ -12,7 +12,7 @@ def run(ctx: ProcessContext) -> None:
     bus = ctx.bus
     if bus is None:
         raise RuntimeError("the quality process needs a bus")
-    db = ctx.data_dir / str(ctx.options.get("db", "quality.db"))
+    db = ctx.data_dir / ctx.options.db
     svc = QualityService(db, publish=lambda v: bus.publish(keys.quality(ctx.cell), v))
     bus.serve_methods("quality", RPC_METHODS, svc)
     ctx.log.info("quality: serving %s, verdicts in %s", sorted(RPC_METHODS), db)

@@ -14,8 +14,10 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
+import typer
 from rich.console import Console
 from rich.table import Table
 
@@ -171,3 +173,20 @@ if __name__ == "__main__":  # pragma: no cover - manual entry point
     ap.add_argument("--quick", action="store_true")
     a = ap.parse_args()
     raise SystemExit(run(a.deploy, a.quick))
+
+
+def demo_command(
+    deploy: Path = typer.Option(Path("deploy/sim.toml"), "--deploy", "-d"),
+    quick: bool = typer.Option(False, help="a shorter run"),
+    record: bool = typer.Option(True, "--record/--no-record", help="record the run to <data_dir>/demo/run.mcap"),
+) -> None:
+    """`flexcell demo` (registered under flexcell.cli): the whole simulated cell runs this demonstration."""
+    from shared.cli.main import fail
+    from shared.demo import run_demo
+    from shared.errors import FlexcellError
+
+    try:
+        code = run_demo(deploy, quick=quick, record=record, script=run)
+    except FlexcellError as exc:
+        fail(str(exc))
+    raise typer.Exit(code)

@@ -66,7 +66,7 @@ def run(ctx: ProcessContext) -> None:
     bus = ctx.bus
     if bus is None:
         raise RuntimeError("the scheduler process needs a bus")
-    db = ctx.data_dir / str(ctx.options.get("db", "jobs.db"))
+    db = ctx.data_dir / ctx.options.db
     clients = Clients(bus, ctx.cell)
 
     def reset_safety() -> tuple[bool | None, str]:
@@ -102,7 +102,7 @@ def run(ctx: ProcessContext) -> None:
 
     sched = Scheduler(JobQueue(db), clients=clients, reset_safety=reset_safety,
                       publish=lambda ev: bus.publish(keys.job_events(ctx.cell), ev),
-                      data_dir=ctx.data_dir, poll_s=float(ctx.options.get("poll_s", 0.2)), logger=ctx.log)
+                      data_dir=ctx.data_dir, poll_s=ctx.options.poll_s, logger=ctx.log)
     if sched.interrupted_at_start:
         ctx.log.warning("jobs %s were running when the scheduler stopped: shown as interrupted; "
                         "`flexcell job resume ID` or `flexcell job abort ID`", sched.interrupted_at_start)

@@ -37,6 +37,7 @@ import numpy as np
 
 from services.vision import api
 from services.vision.camera import PinholeCamera, StereoRig
+from services.vision.kind import VisionOptions
 from services.vision.locate import locate_object
 from services.vision.safety import SafetyMonitor, Zone, arm_filter
 from services.vision.servo import servo
@@ -54,17 +55,17 @@ def _flat(T: np.ndarray) -> list[float]:
 class VisionService:
     """State of the running service: latest frames, trained models, safety monitor, tracking session."""
 
-    def __init__(self, bus: Any, data_dir: Path, options: dict[str, Any], zone: Zone | None, log: Any) -> None:
+    def __init__(self, bus: Any, data_dir: Path, options: VisionOptions | dict[str, Any], zone: Zone | None,
+                 log: Any) -> None:
+        if not isinstance(options, VisionOptions):  # a dict (benches, tests): validated as at load
+            options = VisionOptions.model_validate(options)
         self.bus, self.log, self.opts = bus, log, options
-        self.stereo = tuple(options.get("stereo", ("left", "right")))
-        self.servo_stereo = tuple(options.get("servo_stereo", self.stereo))
-        for opt, pair in (("stereo", self.stereo), ("servo_stereo", self.servo_stereo)):
-            if len(pair) != 2 or not all(isinstance(c, str) and c for c in pair):
-                raise ValidationFailed(f"option {opt}: expected two camera names [left, right], got {list(pair)}")
-        self.servo_suffix = str(options.get("servo_suffix", ".hand"))
-        self.depth_name = str(options.get("depth", "depth"))
-        self.stale_stop_s = float(options.get("stale_stop_s", 1.0))
-        self.tick_period_s = 1.0 / float(options.get("safety_hz", 10.0))
+        self.stereo = options.stereo
+        self.servo_stereo = options.servo_stereo or self.stereo
+        self.servo_suffix = options.servo_suffix
+        self.depth_name = options.depth
+        self.stale_stop_s = options.stale_stop_s
+        self.tick_period_s = 1.0 / options.safety_hz
         self._last_tick: float | None = None
         self._stale_deferred = False
         self.model_dir = Path(data_dir) / "vision" / "models"
@@ -78,9 +79,9 @@ class VisionService:
         self.lock = threading.Lock()
         self.latest: dict[tuple[str, str], CameraFrame] = {}
         self.subs: dict[tuple[str, str], list[Any]] = {}  # (camera, stream) -> [Subscription, last use]
-        self.frame_timeout_s = float(options.get("frame_timeout_s", 3.0))
-        self.idle_unsubscribe_s = float(options.get("idle_unsubscribe_s", 10.0))
-        self.settle_s = float(options.get("servo_settle_s", 0.15))
+        self.frame_timeout_s = options.frame_timeout_s
+        self.idle_unsubscribe_s = options.idle_unsubscribe_s
+        self.settle_s = options.servo_settle_s
         self.zone = zone
         self.monitor: SafetyMonitor | None = None
         self.last_depth_t = 0.0
@@ -94,9 +95,9 @@ class VisionService:
         self.arm_tool: str | None = None  # the mounted tool (ArmState.tool), part of the self-filter
         self._tools: dict[str, Any] = {}
         self._kin: Any = None
-        self.use_arm_filter = bool(options.get("arm_filter", True))
-        self.held_radius_m = float(options.get("held_part_radius_m", 0.1))
-        self.person_min_height_m = float(options.get("person_min_height_m", 0.5))
+        self.use_arm_filter = options.arm_filter
+        self.held_radius_m = options.held_part_radius_m
+        self.person_min_height_m = options.person_min_height_m
         self._depth_cv = threading.Condition()
         self._publish_lock = threading.Lock()
         self._depth_next: CameraFrame | None = None
@@ -357,7 +358,7 @@ class VisionService:
 
     def servo_to(self, req: api.ServoToObjectRequest) -> api.ServoToObjectReply:
         m = self.model(req.name)
-        rpc = str(self.opts.get("servo_move_rpc", ""))
+        rpc = self.opts.servo_move_rpc
         if "/" not in rpc:
             raise Unreachable("expected option servo_move_rpc = '<service>/<method>' naming the RPC that moves the "
                               "servoing camera by a displacement (MoveCameraRequest -> Ack); none configured")
@@ -378,7 +379,7 @@ class VisionService:
             def move(self, c_T_target: np.ndarray) -> None:
                 svc.bus.call(keys.rpc(svc.bus.cell, service, method),
                              api.MoveCameraRequest(camera=camera, c_T_target=_flat(c_T_target)), Ack,
-                             timeout=float(svc.opts.get("servo_move_timeout_s", 30.0)))
+                             timeout=svc.opts.servo_move_timeout_s)
                 self.after = time.time() + svc.settle_s
 
         K = np.asarray(self.frame(camera).K).reshape(3, 3)
@@ -407,15 +408,15 @@ class VisionService:
     def track(self, req: api.TrackDemonstrationRequest) -> api.TrackDemonstrationReply:
         if req.action == "start":
             rig, fl, fr = self.rig()
-            cfg = TrackerConfig(tip_radius_m=float(self.opts.get("tool_tip_radius_m", 0.014)),
-                                diff_threshold=int(self.opts.get("tool_diff_threshold", 20)))
+            cfg = TrackerConfig(tip_radius_m=self.opts.tool_tip_radius_m,
+                                diff_threshold=self.opts.tool_diff_threshold)
             tracker = ToolTracker(rig, np.asarray(fl.data), np.asarray(fr.data), np.array([0.0, 0.0, req.plane_z]),
                                   config=cfg)
             with self.lock:
                 self.track_rows, self.track_pairs = [], 0
                 self.track_stats = dict.fromkeys(("frames_left", "frames_right", "no_tip_left", "no_tip_right",
                                                   "unmatched", "inconsistent"), 0)
-                self.tip_sync = TipSync(max_gap_ns=int(float(self.opts.get("pair_gap_ms", 400.0)) * 1e6))
+                self.tip_sync = TipSync(max_gap_ns=int(self.opts.pair_gap_ms * 1e6))
                 self.tracker = tracker
             return api.TrackDemonstrationReply(action="start")
         t0 = time.perf_counter()
@@ -460,10 +461,9 @@ class VisionService:
                     xy = tracker.project_to_plane(p)
                     self.track_rows.append((stamp, float(xy[0]), float(xy[1])))
 
-def _zone(options: dict[str, Any]) -> Zone | None:
-    if "zone_radius_m" in options:
-        c = options.get("zone_center_xy", [0.0, 0.0])
-        return Zone(np.asarray(c, float), float(options["zone_radius_m"]))
+def _zone(options: VisionOptions) -> Zone | None:
+    if options.zone_radius_m is not None:
+        return Zone(np.asarray(options.zone_center_xy, float), options.zone_radius_m)
     try:
         from shared.cell import load_cell
         return Zone.from_cell(load_cell().danger_zone)
@@ -490,8 +490,8 @@ def run(ctx: Any) -> None:
     """Process entry point (``kind = "vision"``); returns soon after ``ctx.stop`` is set."""
     import cv2
 
-    cv2.setNumThreads(int(ctx.options.get("opencv_threads", 1)))  # small images: pool hand-offs cost more
-    service = VisionService(ctx.bus, ctx.data_dir, dict(ctx.options), _zone(dict(ctx.options)), ctx.log)
+    cv2.setNumThreads(ctx.options.opencv_threads)  # small images: pool hand-offs cost more
+    service = VisionService(ctx.bus, ctx.data_dir, ctx.options, _zone(ctx.options), ctx.log)
     service.preload()
     worker = service.start_worker(ctx.stop)
     wire(ctx.bus, service)

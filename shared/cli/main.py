@@ -1,12 +1,12 @@
 """The `flexcell` command.
 
-Core commands live here; each package's own commands are a typer app registered in SUBCOMMANDS and
-imported only when used, so `flexcell status` does not pay for importing MuJoCo or Pinocchio.
+Core commands live here; each package registers its own commands under the entry-point group
+``flexcell.cli`` (shared/cli/registry.py), imported only when used, so `flexcell status` does not pay for
+importing MuJoCo or Pinocchio.
 """
 
 from __future__ import annotations
 
-import importlib
 import json
 import sys
 import time
@@ -18,19 +18,8 @@ from rich.console import Console
 from rich.table import Table
 
 from shared.cli import tools as _tools
+from shared.cli.registry import SubCommand, subcommands
 from shared.errors import FlexcellError
-
-SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "learn": ("services.learning.cli:app", "Fit, update, predict and evaluate GMM/GMR models on files."),
-    "poles": ("services.planning.cli:app", "Pole selection (Fig. 14) on tracked tool trajectories."),
-    "plan": ("services.planning.cli:plan_app", "Kinematics and motion planning utilities."),
-    "vision": ("services.vision.cli:app", "Camera calibration and demonstration tracking."),
-    "job": ("services.scheduler.cli:app", "Submit, list, show, cancel, resume and watch jobs."),
-    "quality": ("services.quality.cli:app", "Quality inspection reports."),
-    "drivers": ("drivers.cli:app", "Device backends, conformance checks, sim camera frames."),
-    "emulate": ("drivers.cli:emulate_app", "Device emulators speaking the real protocols (UR, FT 300, CANopen)."),
-    "pki": ("shared.cli.pki:app", "The cell CA, identity certificates, client configurations, the ACL."),
-}
 
 DEFAULT_DEPLOY = "deploy/sim.toml"
 
@@ -132,18 +121,57 @@ def up(
     deploy: Path = typer.Argument(Path(DEFAULT_DEPLOY), help="deployment file"),
     host: Optional[str] = typer.Option(None, help="which host of the deployment this machine is"),
     grace: float = typer.Option(5.0, help="seconds a process gets to stop before it is killed"),
+    no_restart: bool = typer.Option(False, "--no-restart", help="restart no process: when one ends, stop them "
+                                    "all and exit with its status (for a supervisor above that restarts the host)"),
 ) -> None:
-    """Start and supervise every process the deployment assigns to this host; Ctrl-C stops them all."""
+    """Start and supervise every process the deployment assigns to this host; Ctrl-C stops them all.
+
+    The file is checked first (`flexcell check`): a bad one starts nothing and exits with 78 (EX_CONFIG)."""
+    from shared.errors import ConfigError
     from shared.launcher import Supervisor
+    from shared.processes import EXIT_CONFIG
 
     try:
-        sup = Supervisor(deploy, host, grace_s=grace)
+        sup = Supervisor(deploy, host, grace_s=grace, restart=not no_restart)
         names = ", ".join(c.cfg.name for c in sup.children)
         console.print(f"[bold]flexcell up[/bold] {deploy} host={sup.host}: {names}")
         sup.run_forever()
+    except ConfigError as exc:
+        fail(str(exc), EXIT_CONFIG)
     except FlexcellError as exc:
         fail(str(exc))
     console.print("all processes stopped")
+    if no_restart and sup.exit_code:
+        raise typer.Exit(sup.exit_code)
+
+
+@app.command()
+def check(
+    deploy: Path = typer.Argument(Path(DEFAULT_DEPLOY), help="deployment file"),
+    host: Optional[str] = typer.Option(None, help="only this host"),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Validate a deployment file (kinds, options, hosts, endpoints, device addresses, environment
+    overrides) and show what each host would run; exits with 78 (EX_CONFIG) and one line if it is wrong."""
+    from shared.checking import plan
+    from shared.errors import ConfigError
+    from shared.processes import EXIT_CONFIG
+
+    try:
+        rows = plan(deploy, host)
+    except ConfigError as exc:
+        fail(str(exc), EXIT_CONFIG)
+    if as_json:
+        print(json.dumps(rows))
+        return
+    t = Table(title=f"{deploy}: {len(rows)} processes on {len({r['host'] for r in rows})} hosts")
+    for col in ("host", "process", "kind", "identity", "endpoints", "devices"):
+        t.add_column(col)
+    for r in rows:
+        t.add_row(r["host"], r["process"], r["kind"], r["identity"], "\n".join(r["endpoints"]) or "-",
+                  "\n".join(f"{k} = {v}" for k, v in r["devices"].items()) or "-")
+    console.print(t)
+    console.print(f"[green]ok[/green]: {deploy} is valid")
 
 
 @app.command()
@@ -263,22 +291,20 @@ def schema(out: Path = typer.Option(Path("schema"), "--out", "-o", help="directo
 
 @app.command()
 def bench(
-    area: str = typer.Argument(..., help="bus | learning | planning | vision | sim | cell"),
+    area: str = typer.Argument(..., help="an area registered under flexcell.bench: bus, learning, planning, "
+                               "vision, sim, cell, console, ..."),
     as_json: bool = typer.Option(False, "--json"),
     quick: bool = typer.Option(False, help="smaller sizes, for a smoke run"),
 ) -> None:
     """Run a benchmark area; figures beside the established library measured in the same run."""
-    import difflib
+    from shared.benchmark import bench_area, machine_info, pin_threads
 
-    from shared.benchmark import BENCH_AREAS, machine_info, pin_threads
-
-    if area not in BENCH_AREAS:
-        close = difflib.get_close_matches(area, BENCH_AREAS, n=1)
-        fail(f"unknown benchmark area {area!r}: expected one of {sorted(BENCH_AREAS)}" + (f"; did you mean {close[0]!r}?" if close else ""))
-    pin_threads(1)
-    module, _, func = BENCH_AREAS[area].partition(":")
     try:
-        run = getattr(importlib.import_module(module), func)
+        ep = bench_area(area)
+        pin_threads(1)
+        run = ep.load()
+    except FlexcellError as exc:
+        fail(str(exc))
     except ModuleNotFoundError as exc:
         fail(f"benchmark {area!r} is not available: {exc}")
     try:
@@ -300,38 +326,23 @@ def bench(
     console.print(t)
 
 
-@app.command()
-def demo(
-    deploy: Path = typer.Option(Path(DEFAULT_DEPLOY), "--deploy", "-d"),
-    quick: bool = typer.Option(False, help="a shorter run"),
-    record: bool = typer.Option(True, "--record/--no-record", help="record the run to <data_dir>/demo/run.mcap"),
-) -> None:
-    """Run the whole simulated cell: start every process, run the demonstration, stop everything."""
-    from shared.demo import run_demo
-
-    try:
-        code = run_demo(deploy, quick=quick, record=record)
-    except FlexcellError as exc:
-        fail(str(exc))
-    raise typer.Exit(code)
-
-
 def _placeholder(name: str, help_text: str) -> None:
     @app.command(name=name, help=help_text, context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
     def _cmd() -> None:  # pragma: no cover - only shown in --help
         fail(f"`flexcell {name}` could not be loaded")
 
 
-def _register(name: str) -> None:
-    target, help_text = SUBCOMMANDS[name]
-    module, _, attr = target.partition(":")
+def _register(name: str, sub: SubCommand) -> None:
     try:
-        sub = getattr(importlib.import_module(module), attr)
+        target = sub.load()
     except (ModuleNotFoundError, AttributeError) as exc:
-        _placeholder(name, help_text)
+        _placeholder(name, sub.help)
         err_console.print(f"[red]error:[/red] `flexcell {name}` is not available in this installation ({exc})")
         raise SystemExit(2) from exc
-    app.add_typer(sub, name=name, help=help_text)
+    if isinstance(target, typer.Typer):
+        app.add_typer(target, name=name, help=sub.help)
+    else:  # one function: a single command
+        app.command(name=name, help=sub.help)(target)
 
 
 def _take_identity(argv: list[str]) -> list[str]:
@@ -364,11 +375,11 @@ def main() -> None:
     except typer.Exit as exc:
         raise SystemExit(exc.exit_code) from None
     first = next((a for a in sys.argv[1:] if not a.startswith("-")), None)
-    for name, (_, help_text) in SUBCOMMANDS.items():
+    for name, sub in subcommands().items():
         if name == first:
-            _register(name)
+            _register(name, sub)
         else:
-            _placeholder(name, help_text)
+            _placeholder(name, sub.help)
     from typer.exceptions import Abort
 
     try:
@@ -398,7 +409,7 @@ def main() -> None:
     raise SystemExit(rc if isinstance(rc, int) else 0)
 
 
-_tools.register(app)  # keys, hz, record, replay, foxglove, init
+_tools.register(app)  # keys, hz, record, replay, init
 
 if __name__ == "__main__":
     main()

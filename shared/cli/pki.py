@@ -59,11 +59,11 @@ def issue(name: str = typer.Argument(..., help="the identity: the certificate's 
                                          "(a router's: where clients dial it)"),
           deploy: Optional[Path] = DeployOpt, directory: Optional[Path] = DirOpt) -> None:
     """Issue (or re-issue) the certificate and key of one identity."""
-    from shared.acl import ROLES
+    from shared.acl import roles
     from shared.launcher import router_hosts
 
-    if role not in ROLES:
-        raise ConfigError(f"unknown role {role!r}: expected one of {sorted(ROLES)}")
+    if role not in roles():
+        raise ConfigError(f"unknown role {role!r}: expected one of {sorted(roles())}")
     dep, pki = _where(deploy, directory)
     hosts = list(host)
     if role == "router" and dep is not None:

@@ -1,4 +1,4 @@
-"""`flexcell keys | hz | record | replay | foxglove | init`: the tools users know from `ros2 topic` / `ros2 bag`.
+"""`flexcell keys | hz | record | replay | init`: the tools users know from `ros2 topic` / `ros2 bag`.
 
 Registered on the main app by :func:`register` (shared/cli/main.py); helpers of main (``fail``,
 ``_deployment``, ``_client``) are imported lazily since main imports this module.
@@ -24,7 +24,7 @@ def _main() -> ModuleType:
     return main
 
 
-def _stop_on_signals() -> threading.Event:
+def stop_on_signals() -> threading.Event:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -152,7 +152,7 @@ def record_cmd(
     dep = m._deployment(deploy)
     exprs = exprs or [K.everything(dep.cell.name)]
     bus = m._client(dep, "record")
-    stop = _stop_on_signals()
+    stop = stop_on_signals()
     try:
         stats = record(bus, out, exprs, duration=duration, view=view, stop=stop, progress=not as_json)
     except FlexcellError as exc:
@@ -195,7 +195,7 @@ def replay_cmd(
         m.fail(f"recording {src} does not exist (expected an .mcap file from `flexcell record`)")
     dep = m._deployment(deploy)
     bus = m._client(dep, "replay")
-    stop = _stop_on_signals()
+    stop = stop_on_signals()
     try:
         stats = replay(bus, src, rate=rate, loop=loop, keys=exprs, cell=cell, stop=stop, progress=not as_json,
                        commands=commands)
@@ -212,33 +212,6 @@ def replay_cmd(
         m.console.print(f"published {d['messages']} messages on {d['keys']} keys as cell {cell} in {d['seconds']:.1f} s "
                         f"({d['loops']} pass{'es' if d['loops'] != 1 else ''}, latest {d['late_max_ms']:.1f} ms behind schedule)"
                         + (f"; left out device commands {d['skipped_commands']} (--commands)" if d["skipped_commands"] else ""))
-
-
-def foxglove_cmd(
-    port: int = typer.Option(8765, "--port", "-p", min=0, max=65535, help="WebSocket port (0: any free one)"),
-    host: str = typer.Option("127.0.0.1", "--host", help="listen address"),
-    deploy: str = typer.Option(DEFAULT_DEPLOY, "--deploy", "-d"),
-    tf_hz: float = typer.Option(30.0, "--tf-hz", min=0.1, help="rate of the arm's frame transforms"),
-) -> None:
-    """Serve the cell to Foxglove (ws://HOST:PORT) until Ctrl-C: images, 3D robot and cell, plots, logs."""
-    from shared.errors import FlexcellError
-
-    m = _main()
-    dep = m._deployment(deploy)
-    bus = m._client(dep, "foxglove")
-    stop = _stop_on_signals()
-    try:
-        from services.foxglove.bridge import FoxgloveBridge
-
-        with FoxgloveBridge(bus, dep, host=host, port=port, tf_hz=tf_hz) as bridge:
-            m.console.print(f"Foxglove live view of cell {dep.cell.name} on ws://{host}:{bridge.port} "
-                            f"(Foxglove: Open connection -> Foxglove WebSocket; layout: deploy/foxglove/cell-layout.json); "
-                            "Ctrl-C stops it")
-            stop.wait()
-    except FlexcellError as exc:
-        m.fail(str(exc))
-    finally:
-        bus.close()
 
 
 def init_cmd(
@@ -275,5 +248,4 @@ def register(app: typer.Typer) -> None:
     app.command(name="hz")(hz_cmd)
     app.command(name="record")(record_cmd)
     app.command(name="replay")(replay_cmd)
-    app.command(name="foxglove")(foxglove_cmd)
     app.command(name="init")(init_cmd)

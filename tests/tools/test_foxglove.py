@@ -153,7 +153,7 @@ def test_the_shipped_layout_uses_topics_the_bridge_serves_for_sim_toml(router):
     assert {"/camera_left/rgb", "/tension/reading", "/scene", "/robot", "/log", "/scheduler/jobs"} <= used
     dep = load_deployment(packaged_deploy_dir() / "sim.toml", zenoh={"connect": [router]})
     foxes = [p for p in dep.process if p.kind == "foxglove"]
-    assert foxes and foxes[0].options.get("port") == 8765 and foxes[0].host == "laptop"
+    assert foxes and foxes[0].options.port == 8765 and foxes[0].host == "laptop"
     with Bus.open(dep.zenoh, cell=dep.cell.name, process="fox-test", alive=False) as bus:
         with FoxgloveBridge(bus, dep, port=free_port()) as bridge:
             s = watch(bridge.port, subscribe=[], wait_topics=sorted(used), seconds=0.1, advertise_timeout=10.0)

@@ -1,0 +1,34 @@
+"""Process kind ``scheduler`` (entry point in pyproject.toml): its options, its role, its commands."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from shared.acl import Grants, RoleContext, own_liveliness
+from shared.cli.registry import SubCommand
+from shared.messages import keys
+from shared.processes import ProcessKind
+
+
+class SchedulerOptions(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    db: str = Field(default="jobs.db", description="the job queue's SQLite file, in the cell's data directory")
+    poll_s: float = Field(default=0.2, gt=0, description="how often the runner looks for the next queued job")
+
+
+def _grants(ctx: RoleContext) -> Grants:
+    # job steps call any service or device by name (ctx.call(service, method)), send trajectory goals for
+    # scripted motions and windings and record device streams; a resume resets the latched stops for the operator
+    return Grants(serve=[keys.rpc_pattern(ctx.cell, "scheduler", "*")],
+                  publish=[keys.job_events(ctx.cell)],
+                  subscribe=[keys.everything(ctx.cell)], call=[keys.rpc_pattern(ctx.cell, "*", "*")],
+                  liveliness=own_liveliness(ctx), watch_liveliness=[keys.alive_all(ctx.cell)])
+
+
+KIND = ProcessKind(run="services.scheduler.main:run", options=SchedulerOptions, grants=_grants,
+                   role_help="serves scheduler/rpc/*, publishes scheduler/jobs, calls any RPC (trajectory goals, "
+                             "the resets for `job resume`), reads everything",
+                   summary="the job queue and its runner")
+CLI = SubCommand("services.scheduler.cli:app", "Submit, list, show, cancel, resume and watch jobs.")
+DEMO_CLI = SubCommand("services.scheduler.demo:demo_command",
+                      "Run the whole simulated cell: start every process, run the demonstration, stop everything.")
