@@ -269,7 +269,7 @@ class Supervisor:
 
     def _no_restart(self, code: int) -> None:
         if self.exit_code is None:
-            self.exit_code = code
+            self.exit_code = 128 - code if code < 0 else code  # killed by signal N: 128 + N, as a shell says
         if not self.restart:
             self.stopping.set()  # a supervisor above restarts the host's processes together
 

@@ -383,10 +383,20 @@ def _format_errors(path: str, exc: ValidationError) -> str:
         msg = err["msg"].removeprefix("Value error, ")
         got = err.get("input")
         got_s = "" if isinstance(got, dict) or err["type"] == "value_error" else f" (got {got!r})"
-        lines.append(f"{loc or '<file>'}: {msg}{got_s}")
+        lines.append(f"{loc or '<file>'}: {msg}{got_s}{_from_env(err['loc'])}")
     if len(lines) == 1:
         return f"{path}: invalid deployment file: {lines[0]}"
     return f"{path}: invalid deployment file\n" + "\n".join(f"  {line}" for line in lines)
+
+
+def _from_env(loc: tuple[Any, ...]) -> str:
+    """' (from FLEXCELL_X__Y)' when an environment override set the value at ``loc`` (it beats the file)."""
+    parts = [str(p) for p in loc if not isinstance(p, int)]
+    for n in range(len(parts), 0, -1):
+        name = "FLEXCELL_" + "__".join(parts[:n]).upper()
+        if name in os.environ:
+            return f" (from the environment: {name}={os.environ[name]!r})"
+    return ""
 
 
 def _env_error(exc: SettingsError) -> str:

@@ -47,8 +47,10 @@ def write_deployment(
     cell: str = "test",
     devices: dict[str, str] | None = None,
     data_dir: Path | None = None,
+    hosts: dict[str, dict[str, Any]] | None = None,
 ) -> Path:
-    """Write a deployment TOML for tests: a router on 127.0.0.1:port, the given processes."""
+    """Write a deployment TOML for tests: a router on 127.0.0.1:port, the given processes (and a [hosts]
+    table when ``hosts`` is given)."""
     ep = f"tcp/127.0.0.1:{port}"
     lines = [
         "[cell]", f"name = {_toml_value(cell)}", f"data_dir = {_toml_value(str(data_dir or path.parent / 'data'))}",
@@ -57,6 +59,8 @@ def write_deployment(
         "[devices]",
     ]
     lines += [f"{k} = {_toml_value(v)}" for k, v in (devices or {}).items()]
+    if hosts is not None:
+        lines += ["[hosts]"] + [f"{k} = {_toml_value(v)}" for k, v in hosts.items()]
     for p in processes:
         lines.append("[[process]]")
         p = {"host": "test", **p}
