@@ -6,6 +6,7 @@ import time
 
 from shared.bus import Bus
 from shared.messages import Ack, Ping, ProcessStatus, keys
+from shared.processes import EXIT_CONFIG
 from shared.settings import ZenohConfig
 from shared.testing_bus import REPO, free_port, stop_process, wait_until, write_deployment
 
@@ -50,7 +51,11 @@ def test_up_refuses_unknown_host_and_bad_kind(tmp_path):
     dep = write_deployment(tmp_path / "d.toml", free_port(), [{"name": "x", "kind": "routr"}])
     r = subprocess.run([sys.executable, "-m", "shared.cli.main", "up", str(dep), "--host", "other"], cwd=REPO,
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "no process is assigned to host 'other'" in r.stderr
-    r = subprocess.run([sys.executable, "-m", "shared.runner", "--deploy", str(dep), "--process", "x"], cwd=REPO,
+    assert r.returncode == EXIT_CONFIG and "unknown process kind 'routr'" in r.stderr  # the file, before the host
+    dep = write_deployment(tmp_path / "d.toml", free_port(), [{"name": "x", "kind": "heartbeat"}])
+    r = subprocess.run([sys.executable, "-m", "shared.cli.main", "up", str(dep), "--host", "other"], cwd=REPO,
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "did you mean 'router'" in r.stderr
+    assert r.returncode == EXIT_CONFIG and "no process is assigned to host 'other'" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "shared.runner", "--deploy", str(dep), "--process", "y"], cwd=REPO,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == EXIT_CONFIG and "no process named 'y'" in r.stderr

@@ -24,7 +24,7 @@ def test_shipped_deployment_loads_with_scouting_off():
     ('[cell]\nname = "a/b"\n', "cell.name"),
     ('[devices]\narm = "ur10"\n', "expected an address like 'sim://ur10'"),
     ('[[process]]\nname = "x"\n', "process.0.kind"),
-    ('[[process]]\nname = "x"\nkind = "a"\n[[process]]\nname = "x"\nkind = "b"\n', "unique"),
+    ('[[process]]\nname = "x"\nkind = "router"\n[[process]]\nname = "x"\nkind = "heartbeat"\n', "unique"),
     ('[cel]\nname = "x"\n', "cel"),
     ("this is = not toml [", "expected TOML"),
 ])

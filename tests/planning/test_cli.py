@@ -78,10 +78,10 @@ def test_missing_file(tmp_path):
 
 
 def test_registered_under_flexcell_poles(demo_csv):
-    from shared.cli.main import SUBCOMMANDS
+    from shared.cli.registry import subcommands
 
-    assert SUBCOMMANDS["poles"][0] == "services.planning.cli:app"
-    assert SUBCOMMANDS["plan"][0] == "services.planning.cli:plan_app"
+    assert subcommands()["poles"].target == "services.planning.cli:app"
+    assert subcommands()["plan"].target == "services.planning.cli:plan_app"
 
 
 def test_plan_fk_ik_roundtrip():

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from services.vision import api, se3
+from services.vision.kind import VisionOptions
 from services.vision.main import run
 from services.vision.scenarios import displace_object
 from services.vision.scene import top_corners, view_pose
@@ -69,7 +70,7 @@ def service(zcfg, tmp_path: Path):
     """run(ctx) of the vision service in a thread, with a servo-move RPC served by the test."""
     with Bus.open(zcfg, cell=CELL, process="vision") as vbus, Bus.open(zcfg, cell=CELL, process="tester") as tbus:
         ctx = SimpleNamespace(bus=vbus, data_dir=tmp_path, log=logging.getLogger("vision-test"), stop=threading.Event(),
-                              options={"zone_radius_m": 0.9, "servo_move_rpc": "tester/move_camera", "safety_hz": 20})
+                              options=VisionOptions(zone_radius_m=0.9, servo_move_rpc="tester/move_camera", safety_hz=20))
         th = threading.Thread(target=run, args=(ctx,), daemon=True)
         th.start()
         yield tbus
@@ -214,7 +215,7 @@ def test_frames_are_taken_by_capture_stamp_not_arrival(service: Bus, fresh):
 def test_servo_without_a_mover_is_unreachable(zcfg, tmp_path):
     with Bus.open(zcfg, cell=CELL, process="vision") as vbus, Bus.open(zcfg, cell=CELL, process="tester") as tbus:
         ctx = SimpleNamespace(bus=vbus, data_dir=tmp_path, log=logging.getLogger("t"), stop=threading.Event(),
-                              options={"zone_radius_m": 0.9})
+                              options=VisionOptions(zone_radius_m=0.9))
         th = threading.Thread(target=run, args=(ctx,), daemon=True)
         th.start()
         try:
