@@ -37,9 +37,9 @@ class LinkProxyOptions(BaseModel):
     model_config = {"extra": "forbid"}
     listen: str = Field(description="host:port to accept connections on")
     to: str = Field(description="host:port to forward them to (the router)")
-    delay_ms: float = Field(default=10.0, ge=0.0, le=10_000.0)
-    jitter_ms: float = Field(default=5.0, ge=0.0, le=10_000.0)
-    seed: int = 0
+    delay_ms: float = Field(default=10.0, ge=0.0, le=10_000.0, description="mean one-way delay added")
+    jitter_ms: float = Field(default=5.0, ge=0.0, le=10_000.0, description="spread of the delay")
+    seed: int = Field(default=0, description="seed of the delay's randomness")
 
     @field_validator("listen", "to")
     @classmethod

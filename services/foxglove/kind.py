@@ -13,12 +13,14 @@ from shared.processes import ProcessKind
 class FoxgloveOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
     host: str = Field(default="127.0.0.1", description="listen address of the WebSocket server")
-    port: int = Field(default=8765, ge=0, lt=65536)
-    tf_hz: float = Field(default=30.0, gt=0)
-    jpeg_quality: int = Field(default=80, ge=1, le=100)
-    cell: Path | None = None
-    log_dir: Path | None = None
-    scene_period_s: float = Field(default=5.0, gt=0)
+    port: int = Field(default=8765, ge=0, lt=65536, description="the WebSocket port (Foxglove's default 8765)")
+    tf_hz: float = Field(default=30.0, gt=0, description="rate of the arm's frame transforms")
+    jpeg_quality: int = Field(default=80, ge=1, le=100, description="RGB frames go to Foxglove as JPEG")
+    cell: Path | None = Field(default=None, description="the cell description shown as the 3D scene "
+                              "(default: the packaged one)")
+    log_dir: Path | None = Field(default=None, description="process log files shown on /log "
+                                 "(default <data_dir>/logs)")
+    scene_period_s: float = Field(default=5.0, gt=0, description="how often the scene is sent again")
 
 
 KIND = ProcessKind(run="services.foxglove.main:run", options=FoxgloveOptions, role="dashboard",

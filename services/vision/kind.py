@@ -22,25 +22,29 @@ class VisionOptions(BaseModel):
                               "and located in the servoing pair")
     servo_move_rpc: str = Field(default="", description="'<service>/<method>' that moves the servoing camera, "
                                 "e.g. 'planning/move_camera' (empty: servo_to_object answers Unreachable)")
-    servo_move_timeout_s: float = Field(default=30.0, gt=0)
+    servo_move_timeout_s: float = Field(default=30.0, gt=0, description="longest wait for one camera move")
     servo_settle_s: float = Field(default=0.15, ge=0, description="wait after each camera move")
     depth: str = Field(default="depth", description="the depth camera's name")
     safety_hz: float = Field(default=10.0, gt=0, description="safety state rate when frames are missing")
     stale_stop_s: float = Field(default=1.0, gt=0, description="stop when no depth frame came for this long")
-    frame_timeout_s: float = Field(default=3.0, gt=0)
+    frame_timeout_s: float = Field(default=3.0, gt=0, description="longest wait for a fresh frame")
     idle_unsubscribe_s: float = Field(default=10.0, gt=0, description="an RGB stream nobody asked for in this "
                                       "long is unsubscribed")
     zone_radius_m: float | None = Field(default=None, gt=0, description="danger zone radius (default: the cell's)")
-    zone_center_xy: tuple[float, float] = Field(default=(0.0, 0.0))
+    zone_center_xy: tuple[float, float] = Field(default=(0.0, 0.0), description="danger zone centre (with "
+                                                "zone_radius_m)")
     arm_filter: bool = Field(default=True, description="points near the arm, its tool and a held part are "
                              "not a person")
-    held_part_radius_m: float = Field(default=0.1, ge=0)
-    person_min_height_m: float = Field(default=0.5, ge=0)
-    tool_tip_radius_m: float = Field(default=0.014, gt=0)
-    tool_diff_threshold: int = Field(default=20, ge=0)
+    held_part_radius_m: float = Field(default=0.1, ge=0, description="a held part within this of the TCP "
+                                      "is not a person")
+    person_min_height_m: float = Field(default=0.5, ge=0, description="only foreground blobs at least this "
+                                       "tall count as a person")
+    tool_tip_radius_m: float = Field(default=0.014, gt=0, description="the demonstration tool's tip size")
+    tool_diff_threshold: int = Field(default=20, ge=0, description="the demonstration tool's contrast")
     pair_gap_ms: float = Field(default=400.0, gt=0, description="longest gap between two right frames a left "
                                "tip is interpolated across")
-    opencv_threads: int = Field(default=1, ge=0)
+    opencv_threads: int = Field(default=1, ge=0, description="OpenCV threads (small images: pool hand-offs "
+                                "cost more than they save)")
 
     @field_validator("stereo", "servo_stereo")
     @classmethod
