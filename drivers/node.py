@@ -81,9 +81,9 @@ from drivers.api import (
 from drivers.arm.base import Arm, ArmStateData
 from drivers.arm.trajectory import Goal, Result, TensionLoop, TensionSample
 from drivers.base import Driver
-from drivers.kind import DriversOptions
 from drivers.camera.base import Camera, Frame
 from drivers.ft.base import FTSensor
+from drivers.kind import DriversOptions
 from drivers.registry import kind_of, open_device
 from drivers.tension.base import TensionSensor
 from drivers.toolchanger.base import ToolChanger, ToolChangerStatus

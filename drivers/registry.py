@@ -13,7 +13,6 @@ fails with the expected forms and the closest known scheme.
 from __future__ import annotations
 
 import difflib
-import importlib
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from typing import Any
@@ -21,6 +20,7 @@ from typing import Any
 from drivers.address import Address, parse_address
 from drivers.base import Driver
 from shared.errors import ConfigError
+from shared.plugins import import_target
 
 ENTRY_POINT_GROUP = "flexcell.drivers"
 KINDS = ("arm", "ft", "tension", "camera", "toolchanger")
@@ -122,12 +122,7 @@ def resolve(address: Address | str, kind: str | None = None) -> tuple[Backend, A
 
 
 def load_class(backend: Backend) -> type[Driver]:
-    module, _, name = backend.target.partition(":")
-    try:
-        mod = importlib.import_module(module)
-    except ImportError as exc:
-        raise ConfigError(f"backend {backend.kind}/{backend.scheme} ({backend.target}) cannot be imported: {exc}") from exc
-    cls = getattr(mod, name, None)
+    cls = import_target(backend.target, f"backend {backend.kind}/{backend.scheme}")
     if not (isinstance(cls, type) and issubclass(cls, Driver)):
         raise ConfigError(f"backend {backend.target} is not a drivers.base.Driver subclass")
     return cls

@@ -32,8 +32,8 @@ from pathlib import Path
 from typing import IO, Callable
 
 from shared.errors import ConfigError
-from shared.processes import EXIT_CONFIG
 from shared.messages import ProcessStatus, keys
+from shared.processes import EXIT_CONFIG
 from shared.settings import Deployment, ProcessConfig, load_deployment
 
 _COLORS = ["cyan", "green", "magenta", "yellow", "blue", "bright_cyan", "bright_green", "bright_magenta"]

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import difflib
 import functools
-import importlib
 import logging
 import threading
 from collections.abc import Callable
@@ -38,6 +37,7 @@ from typing import TYPE_CHECKING, Any
 from pydantic import BaseModel, ConfigDict
 
 from shared.errors import ConfigError
+from shared.plugins import import_target
 
 if TYPE_CHECKING:
     from shared.acl import Grants, RoleContext
@@ -74,14 +74,9 @@ class ProcessKind:
     summary: str = ""
 
     def load_run(self) -> Callable[[ProcessContext], None]:
-        module, _, func = self.run.partition(":")
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as exc:
-            raise ConfigError(f"process kind needs module {module}, which is not installed ({exc})") from exc
-        fn = getattr(mod, func, None)
+        fn = import_target(self.run, "the run function of a process kind")
         if not callable(fn):
-            raise ConfigError(f"process kind entry {self.run}: {module} has no function {func!r}")
+            raise ConfigError(f"process kind entry {self.run}: expected a function run(ctx)")
         return fn
 
 
@@ -92,7 +87,7 @@ def kinds() -> dict[str, ProcessKind]:
     for ep in entry_points(group=ENTRY_POINT_GROUP):
         try:
             obj = ep.load()
-        except Exception as exc:  # noqa: BLE001 - a broken plugin is named, not a traceback
+        except Exception as exc:  # a broken plugin is named, not a traceback
             raise ConfigError(f"process kind {ep.name!r} ({ep.value}) cannot be loaded: {exc}") from exc
         if not isinstance(obj, ProcessKind):
             raise ConfigError(f"entry point {ep.name!r} in group {ENTRY_POINT_GROUP} is {ep.value}, "

@@ -23,15 +23,22 @@ Environment overrides use the prefix ``FLEXCELL_`` and ``__`` as the nesting sep
 
 from __future__ import annotations
 
+import difflib
 import os
 import re
 import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-import difflib
-
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict, SettingsError
 
 from shared.errors import ConfigError
@@ -177,7 +184,7 @@ class ProcessConfig(BaseModel):
         return v
 
     @model_validator(mode="after")
-    def _typed_options(self) -> "ProcessConfig":
+    def _typed_options(self) -> ProcessConfig:
         from shared.processes import get_kind
 
         try:
@@ -241,7 +248,7 @@ class Deployment(BaseSettings):
         return self
 
     @model_validator(mode="after")
-    def _hosts_and_kinds(self) -> "Deployment":
+    def _hosts_and_kinds(self) -> Deployment:
         for i, p in enumerate(self.process):
             if self.hosts and p.host not in self.hosts:
                 close = difflib.get_close_matches(p.host, self.hosts, n=1)

@@ -19,7 +19,7 @@ from rich.table import Table
 
 from shared.cli import tools as _tools
 from shared.cli.registry import SubCommand, subcommands
-from shared.errors import FlexcellError
+from shared.errors import ConfigError, FlexcellError
 
 DEFAULT_DEPLOY = "deploy/sim.toml"
 
@@ -127,7 +127,6 @@ def up(
     """Start and supervise every process the deployment assigns to this host; Ctrl-C stops them all.
 
     The file is checked first (`flexcell check`): a bad one starts nothing and exits with 78 (EX_CONFIG)."""
-    from shared.errors import ConfigError
     from shared.launcher import Supervisor
     from shared.processes import EXIT_CONFIG
 
@@ -148,13 +147,12 @@ def up(
 @app.command()
 def check(
     deploy: Path = typer.Argument(Path(DEFAULT_DEPLOY), help="deployment file"),
-    host: Optional[str] = typer.Option(None, help="only this host"),
+    host: str | None = typer.Option(None, help="only this host"),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Validate a deployment file (kinds, options, hosts, endpoints, device addresses, environment
     overrides) and show what each host would run; exits with 78 (EX_CONFIG) and one line if it is wrong."""
     from shared.checking import plan
-    from shared.errors import ConfigError
     from shared.processes import EXIT_CONFIG
 
     try:
@@ -335,7 +333,7 @@ def _placeholder(name: str, help_text: str) -> None:
 def _register(name: str, sub: SubCommand) -> None:
     try:
         target = sub.load()
-    except (ModuleNotFoundError, AttributeError) as exc:
+    except ConfigError as exc:
         _placeholder(name, sub.help)
         err_console.print(f"[red]error:[/red] `flexcell {name}` is not available in this installation ({exc})")
         raise SystemExit(2) from exc

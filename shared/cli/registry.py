@@ -9,12 +9,12 @@ only when that command runs, so that `flexcell status` does not pay for importin
 from __future__ import annotations
 
 import functools
-import importlib
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from typing import Any
 
 from shared.errors import ConfigError
+from shared.plugins import import_target
 
 ENTRY_POINT_GROUP = "flexcell.cli"
 
@@ -25,8 +25,7 @@ class SubCommand:
     help: str
 
     def load(self) -> Any:
-        module, _, attr = self.target.partition(":")
-        return getattr(importlib.import_module(module), attr)
+        return import_target(self.target, "command")
 
 
 @functools.cache

@@ -146,7 +146,7 @@ def test_a_process_with_a_configuration_error_is_not_restarted(tmp_path):
     launches: list[str] = []
     spawn = sup._spawn
 
-    def counting_spawn(child):  # noqa: ANN001, ANN202 - count every launch of every process
+    def counting_spawn(child):  # count every launch of every process
         launches.append(child.cfg.name)
         spawn(child)
 

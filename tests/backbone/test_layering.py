@@ -24,10 +24,9 @@ def test_shared_and_drivers_import_no_service():
                 names = [a.name for a in node.names]
             elif isinstance(node, ast.ImportFrom) and node.module:
                 names = [node.module]
-            elif isinstance(node, ast.Constant) and isinstance(node.value, str):
-                # a module path in a table or importlib.import_module("services.x")
-                if node.value.startswith("services.") or node.value.startswith("services:"):
-                    names = [node.value]
+            elif isinstance(node, ast.Constant) and isinstance(node.value, str) and node.value.startswith(
+                    ("services.", "services:")):
+                names = [node.value]  # a module path in a table or importlib.import_module("services.x")
             bad += [f"{path.relative_to(REPO)}:{node.lineno}: {n}" for n in names
                     if n == "services" or n.startswith(("services.", "services:"))]
     assert not bad, "\n".join(bad)
@@ -48,7 +47,7 @@ def test_every_registry_is_filled_from_entry_points():
         for ep in entry_points(group=group):
             assert ep.load() is not None, ep
     for kind in kinds().values():
-        module, _, func = kind.run.partition(":")
+        module = kind.run.partition(":")[0]
         assert (REPO / (module.replace(".", "/") + ".py")).exists(), kind.run
 
 
