@@ -33,6 +33,7 @@ import zenoh
 
 from shared.errors import (
     AccessDenied,
+    BusUnavailable,
     ConfigError,
     DecodeError,
     FlexcellError,
@@ -246,10 +247,10 @@ class Bus:
             except zenoh.ZError as exc:
                 if time.monotonic() > deadline:
                     if is_router:
-                        raise ConfigError(
+                        raise BusUnavailable(
                             f"could not open a zenoh router session listening on {endpoints}: {exc}. "
                             "Is the port taken (another router)?") from None
-                    raise ConfigError(diagnose_open(cfg, endpoints, exc)) from None
+                    raise BusUnavailable(diagnose_open(cfg, endpoints, exc)) from None
                 time.sleep(0.2)
         bus = cls(session, cell, process)
         bus.tls = cfg.tls

@@ -25,6 +25,14 @@ class ConfigError(FlexcellError):
     code = "config"
 
 
+class BusUnavailable(ConfigError):
+    """A zenoh session could not be opened: no router answers yet, the port is taken, a TLS handshake was
+    refused. A ConfigError for callers (one line, what to check), but not a mistake in the file: a
+    supervised process that hits it exits to be restarted, unlike other configuration errors."""
+
+    code = "bus_unavailable"
+
+
 class DecodeError(FlexcellError):
     """A payload or file could not be decoded into the expected message/format."""
 

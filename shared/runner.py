@@ -16,7 +16,7 @@ import sys
 import threading
 
 from shared.bus import Bus
-from shared.errors import ConfigError, FlexcellError
+from shared.errors import BusUnavailable, ConfigError, FlexcellError
 from shared.processes import EXIT_CONFIG, ProcessContext, get_kind
 from shared.settings import load_deployment
 
@@ -57,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
         log.info("started (kind %s, pid %d)", proc.kind, os.getpid())
         run(ctx)
         return 0
+    except BusUnavailable as exc:  # the router is not there (yet, or again): worth a restart
+        log.error("%s", exc)
+        return 2
     except ConfigError as exc:
         log.error("configuration error: %s", exc)
         return EXIT_CONFIG

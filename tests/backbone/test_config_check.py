@@ -168,3 +168,12 @@ def test_a_process_with_a_configuration_error_is_not_restarted(tmp_path):
         assert router.state == "running" and router.popen is not None and router.popen.poll() is None
     finally:
         sup.stop()
+
+
+def test_a_router_that_is_not_there_yet_is_worth_a_restart(tmp_path):
+    """No router at the endpoint is no mistake in the file: the process exits with 2, which the launcher
+    restarts (a router restarting, a host coming up later), not with 78."""
+    path = write_deployment(tmp_path / "d.toml", free_port(), [{"name": "hb", "kind": "heartbeat"}])
+    r = subprocess.run([sys.executable, "-m", "shared.runner", "--deploy", str(path), "--process", "hb"], cwd=REPO,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "nothing accepts connections" in r.stderr, (r.returncode, r.stderr[-500:])
