@@ -37,9 +37,9 @@ class LinkProxyOptions(BaseModel):
     model_config = {"extra": "forbid"}
     listen: str = Field(description="host:port to accept connections on")
     to: str = Field(description="host:port to forward them to (the router)")
-    delay_ms: float = Field(default=10.0, ge=0.0, le=10_000.0)
-    jitter_ms: float = Field(default=5.0, ge=0.0, le=10_000.0)
-    seed: int = 0
+    delay_ms: float = Field(default=10.0, ge=0.0, le=10_000.0, description="mean one-way delay added")
+    jitter_ms: float = Field(default=5.0, ge=0.0, le=10_000.0, description="spread of the delay")
+    seed: int = Field(default=0, description="seed of the delay's randomness")
 
     @field_validator("listen", "to")
     @classmethod
@@ -161,13 +161,7 @@ class DelayProxy:
 
 def run(ctx: object) -> None:
     """Process entry point (``kind = "linkproxy"``): forward until ``ctx.stop`` is set."""
-    from pydantic import ValidationError
-
-    try:
-        opts = LinkProxyOptions(**ctx.options)  # type: ignore[attr-defined]
-    except ValidationError as exc:
-        e = exc.errors()[0]
-        raise ConfigError(f"linkproxy option {'.'.join(str(p) for p in e['loc'])}: {e['msg']}") from None
+    opts: LinkProxyOptions = ctx.options  # type: ignore[attr-defined]  # validated at load
     with DelayProxy(opts.listen, opts.to, opts.delay_ms, opts.jitter_ms, opts.seed) as p:
         ctx.log.info("linkproxy %s -> %s, delay %.1f +- %.1f ms", opts.listen, opts.to,  # type: ignore[attr-defined]
                      opts.delay_ms, opts.jitter_ms)
@@ -176,5 +170,3 @@ def run(ctx: object) -> None:
             ctx.log.info("linkproxy: %d connections, %d chunks, %.1f MB in %.0f s",  # type: ignore[attr-defined]
                          p.stats.connections, p.stats.chunks, p.stats.bytes / 1e6, time.monotonic() - t0)
 
-
-run.needs_bus = False  # type: ignore[attr-defined]
