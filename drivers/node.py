@@ -184,11 +184,15 @@ class Periodic(threading.Thread):
 class DriverNode:
     """Opens the devices of a deployment and serves them over one bus."""
 
-    def __init__(self, bus: Any, deployment: Any, options: dict[str, Any]) -> None:
+    def __init__(self, bus: Any, deployment: Any, options: dict[str, Any], cell: Any = None) -> None:
         self.bus = bus
         self.cell_name = bus.cell
         self.deployment = deployment
         self.options = dict(options)
+        if "cell_file" in self.options:
+            raise ConfigError("drivers: the option 'cell_file' is gone: name the cell description once for every "
+                              "process in the deployment's [cell] file = \"...\"")
+        self._cell_desc = cell  # shared.cell.Cell: the process's (ProcessContext.cell_description)
         self.devices: dict[str, Driver] = {}
         self.kinds: dict[str, str] = {}
         self.world = None
@@ -224,10 +228,7 @@ class DriverNode:
             from drivers.sim.hub import set_shared_world
             from drivers.sim.runner import WorldRunner
             from drivers.sim.world import World
-            from shared.cell import load_cell
-
-            cell = load_cell(self.options.get("cell_file"))
-            self.world = World(cell=cell, seed=int(self.options.get("seed", 0)))
+            self.world = World(cell=self._cell(), seed=int(self.options.get("seed", 0)))
             set_shared_world(self.world)
             rtf = float(self.options.get("realtime_factor", 1.0))
             self.runner = WorldRunner(self.world, rtf=None if rtf <= 0 else rtf)
@@ -627,9 +628,11 @@ class DriverNode:
     def _cell(self) -> Any:
         if self.world is not None:
             return self.world.cell
-        from shared.cell import load_cell
+        if self._cell_desc is None:  # a node made outside a process (a bench, a test): its deployment's cell
+            from shared.cell import load_cell, use_cell
 
-        return load_cell(self.options.get("cell_file"))
+            self._cell_desc = use_cell(load_cell(self.deployment.cell_file))
+        return self._cell_desc
 
     def _need_world(self, what: str) -> Any:
         if self.world is None:
@@ -745,7 +748,7 @@ class DriverNode:
 
 def run(ctx: Any) -> None:
     """Process entry point (``kind = "drivers"``): serve the devices until ``ctx.stop`` is set."""
-    node = DriverNode(ctx.bus, ctx.deployment, ctx.options)
+    node = DriverNode(ctx.bus, ctx.deployment, ctx.options, cell=ctx.cell_description)
     try:
         node.start()
         ctx.log.info("drivers: serving %s", ", ".join(f"{n} ({k})" for n, k in node.kinds.items()))

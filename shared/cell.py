@@ -13,13 +13,25 @@ Camera frames are OpenCV's (x right, y down, z forward).
 from __future__ import annotations
 
 import math
+import threading
 import tomllib
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    create_model,
+    field_validator,
+    model_validator,
+)
 from scipy.spatial.transform import Rotation
 
 from shared.errors import ConfigError
@@ -30,7 +42,6 @@ SHAPES: dict[str, int] = {"box": 3, "cylinder": 2, "sphere": 1}
 TOOL_NAMES = ("vacuum_gripper", "screwdriver", "winding_nozzle")
 CAMERA_NAMES = ("left", "right", "depth")  # required; more cameras (e.g. the hand pair) may be described
 CAMERA_MOUNTS = ("world", "flange")
-MOTOR_LAYOUTS = ("orthogonal", "orthocyclic")  # coil layer layouts (shared/motors.py)
 
 
 # ------------------------------------------------------------------------------------------ pose helpers
@@ -310,87 +321,6 @@ class Cell:
         return np.linalg.inv(self.robot_base)
 
 
-# ----------------------------------------------------------------------------------------------- parsing
-
-
-class _Reader:
-    """Reads typed fields out of nested TOML tables, naming the full field path in every error."""
-
-    def __init__(self, source: str) -> None:
-        self.source = source
-
-    def fail(self, where: str, expected: str, got: Any) -> ConfigError:
-        return ConfigError(f"{self.source}: {where}: expected {expected}, got {got!r}", field=where)
-
-    def table(self, d: dict, key: str, where: str) -> dict:
-        v = d.get(key)
-        if not isinstance(v, dict):
-            raise self.fail(f"{where}.{key}" if where else key, "a table", v)
-        return v
-
-    def num(self, d: dict, key: str, where: str, *, positive: bool = False, default: Any = ...) -> float:
-        path = f"{where}.{key}" if where else key
-        if key not in d:
-            if default is not ...:
-                return default
-            raise self.fail(path, "a number", None)
-        v = d[key]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise self.fail(path, "a number", v)
-        if positive and v <= 0:
-            raise self.fail(path, "a positive number", v)
-        return float(v)
-
-    def int_(self, d: dict, key: str, where: str, *, positive: bool = True) -> int:
-        path = f"{where}.{key}" if where else key
-        v = d.get(key)
-        if isinstance(v, bool) or not isinstance(v, int) or (positive and v <= 0):
-            raise self.fail(path, "a positive integer" if positive else "an integer", v)
-        return v
-
-    def vec(self, d: dict, key: str, where: str, n: int | None, *, positive: bool = False) -> np.ndarray:
-        path = f"{where}.{key}" if where else key
-        v = d.get(key)
-        ok = isinstance(v, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
-        if not ok or (n is not None and len(v) != n):
-            raise self.fail(path, f"a list of {n} numbers" if n else "a list of numbers", v)
-        arr = np.asarray(v, dtype=float)
-        if not np.all(np.isfinite(arr)) or (positive and np.any(arr <= 0)):
-            raise self.fail(path, "finite" + (" positive" if positive else "") + " numbers", v)
-        return arr
-
-    def points(self, d: dict, key: str, where: str, dim: int) -> np.ndarray:
-        path = f"{where}.{key}" if where else key
-        v = d.get(key)
-        if not isinstance(v, list) or not v:
-            raise self.fail(path, f"a non-empty list of [{', '.join('xyz'[:dim])}] points", v)
-        return np.array([self.vec({"p": p}, "p", f"{path}[{i}]", dim) for i, p in enumerate(v)])
-
-    def pose(self, d: dict, key: str, where: str) -> np.ndarray:
-        path = f"{where}.{key}" if where else key
-        v = d.get(key)
-        if not isinstance(v, dict) or set(v) - {"xyz", "rpy_deg"} or "xyz" not in v:
-            raise self.fail(path, "a pose table {xyz = [x, y, z], rpy_deg = [r, p, y]}", v)
-        xyz = self.vec(v, "xyz", path, 3)
-        rpy = self.vec(v, "rpy_deg", path, 3) if "rpy_deg" in v else np.zeros(3)
-        return make_pose(xyz, rpy)
-
-    def str_(self, d: dict, key: str, where: str, choices: tuple[str, ...] | None = None) -> str:
-        path = f"{where}.{key}" if where else key
-        v = d.get(key)
-        if not isinstance(v, str) or not v or (choices and v not in choices):
-            raise self.fail(path, f"one of {list(choices)}" if choices else "a non-empty string", v)
-        return v
-
-    def primitive(self, d: Any, where: str) -> Primitive:
-        if not isinstance(d, dict):
-            raise self.fail(where, "a primitive table {name, shape, size, pose}", d)
-        name = self.str_(d, "name", where)
-        shape = self.str_(d, "shape", where, tuple(SHAPES))
-        size = self.vec(d, "size", where, SHAPES[shape], positive=True)
-        return Primitive(name=name, shape=shape, size=size, pose=self.pose(d, "pose", where))
-
-
 def stator_slot_poses(motor: Motor, stator_pose: np.ndarray) -> list[np.ndarray]:
     """One pose per stator slot: on the bore's top face, x pointing radially outward, z up."""
     r = (motor.inner_diam_mm / 2000.0) + 0.6 * (motor.ext_diam_mm - motor.inner_diam_mm) / 4000.0
@@ -402,257 +332,418 @@ def stator_slot_poses(motor: Motor, stator_pose: np.ndarray) -> list[np.ndarray]
     return out
 
 
-def parse_cell(data: dict[str, Any], source: str = "<cell>") -> Cell:
-    """Build a :class:`Cell` from the parsed TOML mapping; raises ConfigError naming the bad field."""
-    rd = _Reader(source)
-    robot = rd.table(data, "robot", "")
-    home_q = rd.vec(robot, "home_q", "robot", 6)
-    dz = rd.table(data, "danger_zone", "")
-    obstacles = data.get("obstacles")
-    if not isinstance(obstacles, list) or not obstacles:
-        raise rd.fail("obstacles", "a non-empty array of tables [[obstacles]]", obstacles)
-    prims = [rd.primitive(o, f"obstacles[{i}]") for i, o in enumerate(obstacles)]
+# ------------------------------------------------------------------------------------ the file's schema
+# pydantic models of deploy/cell.toml, one per table; ``CellFile.build`` turns a validated file into the
+# frozen records above (numpy poses). Field order matters where a validator reads an earlier field.
 
-    pg = rd.table(data, "peg_grid", "")
-    grid = PegGrid(
-        rows=rd.int_(pg, "rows", "peg_grid"),
-        cols=rd.int_(pg, "cols", "peg_grid"),
-        pitch=rd.num(pg, "pitch", "peg_grid", positive=True),
-        origin_xy=rd.vec(pg, "origin_xy", "peg_grid", 2),
-        plane_z=rd.num(pg, "plane_z", "peg_grid"),
-        peg_radius=rd.num(pg, "peg_radius", "peg_grid", positive=True),
-        peg_height=rd.num(pg, "peg_height", "peg_grid", positive=True),
-    )
-    if grid.peg_radius * 2 >= grid.pitch:
-        raise rd.fail("peg_grid.peg_radius", f"less than pitch/2 = {grid.pitch / 2}", grid.peg_radius)
-    for k in range(1, grid.n_poles + 1):
-        xy = grid.pole_xy(k)
-        prims.append(Primitive(f"peg_{k}", "cylinder", np.array([grid.peg_radius, grid.peg_height / 2]),
-                               make_pose([xy[0], xy[1], grid.plane_z - grid.peg_height / 2])))
-    names = [p.name for p in prims]
-    dup = {n for n in names if names.count(n) > 1}
-    if dup:
-        raise rd.fail("obstacles", "unique obstacle names", sorted(dup))
+Num = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+Pos = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0)]
+PosInt = Annotated[int, Field(strict=True, gt=0)]
+Name = Annotated[str, Field(strict=True, min_length=1)]
 
-    tools_t = rd.table(data, "tools", "")
-    tools: dict[str, Tool] = {}
-    for tname in TOOL_NAMES:
-        t = rd.table(tools_t, tname, "tools")
-        where = f"tools.{tname}"
-        geo = t.get("geometry")
-        if not isinstance(geo, list) or not geo:
-            raise rd.fail(f"{where}.geometry", "a non-empty list of primitives", geo)
-        extra = {k: v for k, v in t.items() if k not in {"mass_kg", "tcp", "rack_pose", "geometry"}}
-        if tname == "vacuum_gripper":
-            extra["cups"] = rd.points(t, "cups", where, 2)
-            extra["cup_radius"] = rd.num(t, "cup_radius", where, positive=True)
-            extra["cup_height"] = rd.num(t, "cup_height", where, positive=True)
-            if len(extra["cups"]) != 6:
-                raise rd.fail(f"{where}.cups", "six suction cups", len(extra["cups"]))
-        if tname == "screwdriver":
-            extra["max_torque_nm"] = rd.num(t, "max_torque_nm", where, positive=True)
-            extra["speed_rps"] = rd.num(t, "speed_rps", where, positive=True)
-        prims_t = [rd.primitive(g, f"{where}.geometry[{i}]") for i, g in enumerate(geo)]
-        tcp = rd.pose(t, "tcp", where)
-        if tname == "vacuum_gripper":
-            # the cups are part of the tool's collision volume: their rims are at the TCP
-            r, h = extra["cup_radius"], extra["cup_height"]
-            prims_t += [Primitive(f"cup_{i}", "cylinder", np.array([r, h / 2]),
-                                  make_pose([x, y, tcp[2, 3] - h / 2])) for i, (x, y) in enumerate(extra["cups"], 1)]
-        tools[tname] = Tool(
-            name=tname,
-            mass=rd.num(t, "mass_kg", where, positive=True),
-            flange_T_tcp=tcp,
-            geometry=prims_t,
-            rack_pose=rd.pose(t, "rack_pose", where),
-            extra=extra,
-        )
-    unknown_tools = set(tools_t) - set(TOOL_NAMES)
-    if unknown_tools:
-        raise rd.fail("tools", f"only the tools {list(TOOL_NAMES)}", sorted(unknown_tools))
 
-    cams_t = rd.table(data, "cameras", "")
-    cameras: dict[str, CameraSpec] = {}
-    missing = [c for c in CAMERA_NAMES if c not in cams_t]
-    if missing:
-        raise rd.fail(f"cameras.{missing[0]}", "a table", None)
-    for cname in list(CAMERA_NAMES) + [c for c in cams_t if c not in CAMERA_NAMES]:
-        c = rd.table(cams_t, cname, "cameras")
-        where = f"cameras.{cname}"
-        mount = rd.str_(c, "mount", where, CAMERA_MOUNTS) if "mount" in c else "world"
-        try:  # world cameras: pose in the world; flange cameras: pose in the flange frame (tool0)
-            T = look_at(rd.vec(c, "position", where, 3), rd.vec(c, "look_at", where, 3),
-                        rd.vec(c, "up", where, 3) if "up" in c else (0.0, 0.0, 1.0))
+def _list(item: Any, n: int | None = None, at_least: int = 0) -> Any:
+    """A list of ``n`` items (or of at least ``at_least``)."""
+    if n is None:
+        return Annotated[list[item], Field(min_length=at_least)]
+
+    def exactly(v: list[Any]) -> list[Any]:
+        if len(v) != n:
+            raise ValueError(f"expected a list of {n} items")
+        return v
+
+    return Annotated[list[item], AfterValidator(exactly)]
+
+
+Vec2, Vec3 = _list(Num, 2), _list(Num, 3)
+
+
+class _Table(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class PoseTable(_Table):
+    xyz: Vec3
+    rpy_deg: Vec3 = [0.0, 0.0, 0.0]
+
+    @property
+    def T(self) -> np.ndarray:
+        return make_pose(self.xyz, self.rpy_deg)
+
+
+class PrimitiveTable(_Table):
+    name: Name
+    shape: Literal["box", "cylinder", "sphere"]
+    size: list[Pos]
+    pose: PoseTable
+
+    @field_validator("size")
+    @classmethod
+    def _size(cls, v: list[float], info: ValidationInfo) -> list[float]:
+        n = SHAPES.get(info.data.get("shape", ""))
+        if n is not None and len(v) != n:
+            raise ValueError(f"expected {n} positive numbers for a {info.data['shape']}")
+        return v
+
+    def build(self) -> Primitive:
+        return Primitive(self.name, self.shape, np.array(self.size), self.pose.T)
+
+
+class RobotTable(_Table):
+    model: Name
+    base: PoseTable
+    reach_m: Pos
+    home_q: _list(Num, 6)
+
+
+class DangerZoneTable(_Table):
+    center_xy: Vec2
+    radius_m: Pos
+
+
+class PegGridTable(_Table):
+    rows: PosInt
+    cols: PosInt
+    pitch: Pos
+    origin_xy: Vec2
+    plane_z: Num
+    peg_radius: Pos
+    peg_height: Pos
+
+    @field_validator("peg_radius")
+    @classmethod
+    def _fits(cls, v: float, info: ValidationInfo) -> float:
+        pitch = info.data.get("pitch")
+        if pitch is not None and 2 * v >= pitch:
+            raise ValueError(f"expected less than pitch/2 = {pitch / 2}")
+        return v
+
+
+class ToolTable(_Table):
+    mass_kg: Pos
+    tcp: PoseTable
+    rack_pose: PoseTable
+    geometry: _list(PrimitiveTable, at_least=1)
+
+    def build(self, name: str) -> Tool:
+        extra = self.model_dump(exclude={"mass_kg", "tcp", "rack_pose", "geometry"})
+        return Tool(name, self.mass_kg, self.tcp.T, [g.build() for g in self.geometry], self.rack_pose.T, extra)
+
+
+class VacuumGripperTable(ToolTable):
+    cups: _list(Vec2, 6)
+    cup_radius: Pos
+    cup_height: Pos
+
+    def build(self, name: str) -> Tool:
+        tool = super().build(name)
+        tool.extra["cups"] = np.array(self.cups)
+        # the cups are part of the tool's collision volume: their rims are at the TCP
+        r, h, z = self.cup_radius, self.cup_height, tool.flange_T_tcp[2, 3]
+        tool.geometry.extend(Primitive(f"cup_{i}", "cylinder", np.array([r, h / 2]), make_pose([x, y, z - h / 2]))
+                             for i, (x, y) in enumerate(self.cups, 1))
+        return tool
+
+
+class ScrewdriverTable(ToolTable):
+    max_torque_nm: Pos
+    speed_rps: Pos
+
+
+class ToolsTable(_Table):
+    vacuum_gripper: VacuumGripperTable
+    screwdriver: ScrewdriverTable
+    winding_nozzle: ToolTable
+
+
+class CameraTable(_Table):
+    """World cameras: pose in the world; flange cameras: pose in the flange frame (tool0)."""
+
+    mount: Literal["world", "flange"] = "world"
+    position: Vec3
+    look_at: Vec3
+    up: Vec3 = [0.0, 0.0, 1.0]
+    fovy_deg: Annotated[float, Field(strict=True, gt=0, lt=170)]
+    width: PosInt
+    height: PosInt
+
+    @model_validator(mode="after")
+    def _pose(self) -> CameraTable:
+        self.pose()
+        return self
+
+    def pose(self) -> np.ndarray:
+        try:
+            return look_at(self.position, self.look_at, self.up)
         except ValueError as exc:
-            raise rd.fail(where, "a camera pose with distinct position/look_at and a usable up", str(exc)) from exc
-        fovy = rd.num(c, "fovy_deg", where, positive=True)
-        if fovy >= 170:
-            raise rd.fail(f"{where}.fovy_deg", "a vertical field of view below 170 degrees", fovy)
-        w, h = rd.int_(c, "width", where), rd.int_(c, "height", where)
-        if mount == "flange":
-            cameras[cname] = CameraSpec(cname, np.full((4, 4), np.nan), w, h, fovy, "flange", T)
-        else:
-            cameras[cname] = CameraSpec(cname, T, w, h, fovy)
+            raise ValueError(f"expected a camera pose with distinct position/look_at and a usable up ({exc})") from exc
 
-    door_t = rd.table(data, "door", "")
-    mod_t = rd.table(data, "module", "")
-    sf = rd.table(data, "screw_feeder", "")
-    screws = rd.points(sf, "screws", "screw_feeder", 3)
-    door_holes = rd.points(door_t, "screw_holes", "door", 3)
-    mod_holes = rd.points(mod_t, "screw_holes", "module", 3)
-    if len(door_holes) != 3 or len(mod_holes) != 3 or len(screws) != 3:
-        raise rd.fail("door.screw_holes", "three screw holes in door, module and feeder",
-                      (len(door_holes), len(mod_holes), len(screws)))
-    door = DoorStation(
-        door_nominal_pose=rd.pose(door_t, "nominal_pose", "door"),
-        door_size=rd.vec(door_t, "size", "door", 3, positive=True),
-        door_mass=rd.num(door_t, "mass_kg", "door", positive=True),
-        door_T_module_mount=rd.pose(door_t, "module_mount", "door"),
-        slots=rd.points(door_t, "slots", "door", 2),
-        slot_half_size=rd.vec(door_t, "slot_half_size", "door", 2, positive=True),
-        screw_holes=door_holes,
-        screw_hole_radius=rd.num(door_t, "screw_hole_radius", "door", positive=True),
-        door_randomize=_randomize(rd, door_t, "door", ("xy_m", "yaw_deg", "tilt_deg")),
-        module_nominal_pose=rd.pose(mod_t, "nominal_pose", "module"),
-        module_size=rd.vec(mod_t, "size", "module", 3, positive=True),
-        module_mass=rd.num(mod_t, "mass_kg", "module", positive=True),
-        module_pins=rd.points(mod_t, "pins", "module", 2),
-        pin_radius=rd.num(mod_t, "pin_radius", "module", positive=True),
-        pin_length=rd.num(mod_t, "pin_length", "module", positive=True),
-        module_screw_holes=mod_holes,
-        module_randomize=_randomize(rd, mod_t, "module", ("xy_m", "yaw_deg")),
-        screw_poses=[make_pose(p) for p in screws],
-        screw_shaft_radius=rd.num(sf, "shaft_radius", "screw_feeder", positive=True),
-        screw_shaft_length=rd.num(sf, "shaft_length", "screw_feeder", positive=True),
-        screw_head_radius=rd.num(sf, "head_radius", "screw_feeder", positive=True),
-        screw_head_height=rd.num(sf, "head_height", "screw_feeder", positive=True),
-        screw_mass=rd.num(sf, "mass_kg", "screw_feeder", positive=True),
-    )
-
-    w = rd.table(data, "winding", "")
-    motors_t = rd.table(w, "motors", "winding")
-    motors: dict[str, Motor] = {}
-    for mname, m in motors_t.items():
-        where = f"winding.motors.{mname}"
-        if not isinstance(m, dict):
-            raise rd.fail(where, "a motor table", m)
-        motors[mname] = Motor(mname, rd.num(m, "ext_diam_mm", where, positive=True),
-                              rd.num(m, "inner_diam_mm", where, positive=True),
-                              rd.num(m, "act_length_mm", where, positive=True), rd.int_(m, "poles", where),
-                              rd.str_(m, "layout", where, MOTOR_LAYOUTS) if "layout" in m else "orthogonal")
-        if motors[mname].inner_diam_mm >= motors[mname].ext_diam_mm:
-            raise rd.fail(f"{where}.inner_diam_mm", "less than ext_diam_mm", motors[mname].inner_diam_mm)
-    stator_motor = rd.str_(w, "stator_motor", "winding", tuple(motors))
-    hub = rd.pose(w, "hub_frame", "winding")
-    n = len(motors)
-    # the slots lie along the hub's x, ``hub_pitch_m`` apart (default 0.065 m). The vacuum gripper picks a
-    # frame with one cup; its other cups and plate reach 72/90 mm to either side, over the neighbours
-    # at 0.065 m (a pitch >= 0.11 m clears them)
-    pitch = rd.num(w, "hub_pitch_m", "winding", positive=True, default=0.065)
-    coil_slots = {name: hub @ make_pose([(i - (n - 1) / 2) * pitch, 0.0, 0.0]) for i, name in enumerate(motors)}
-    stator_pose = rd.pose(w, "stator_pose", "winding")
-    rng = rd.vec(w, "stage_height_range_m", "winding", 2)
-    winding = WindingStation(
-        hub_frame=hub,
-        coil_slots=coil_slots,
-        stage_pose=rd.pose(w, "stage_pose", "winding"),
-        stage_height_range=(float(rng[0]), float(rng[1])),
-        stator_motor=stator_motor,
-        stator_pose=stator_pose,
-        stator_slots=stator_slot_poses(motors[stator_motor], stator_pose),
-        motors=motors,
-        spool_eyelet=rd.vec(w, "spool_eyelet", "winding", 3),
-        tensioner=rd.str_(w, "tensioner", "winding", TENSIONERS) if "tensioner" in w else "braked_spool",
-        servo_dancer=_servo_dancer(rd, w),
-    )
-
-    wire_t = rd.table(data, "wire", "")
-    wr = rd.vec(wire_t, "default_range_n", "wire", 2)
-    wire = WireSpec(
-        diameter_mm=rd.num(wire_t, "diameter_mm", "wire", positive=True),
-        brake_tension_n=rd.num(wire_t, "brake_tension_n", "wire", positive=True),
-        viscous_n_s_per_m=rd.num(wire_t, "viscous_n_s_per_m", "wire", positive=True),
-        compliance_n_per_m=rd.num(wire_t, "compliance_n_per_m", "wire", positive=True),
-        breaking_load_n=rd.num(wire_t, "breaking_load_n", "wire", positive=True),
-        default_range_n=(float(wr[0]), float(wr[1])),
-        dancer_travel_m=rd.num(wire_t, "dancer_travel_m", "wire", positive=True, default=WireSpec.dancer_travel_m),
-        wire_stiffness_n_per_m=rd.num(wire_t, "wire_stiffness_n_per_m", "wire", positive=True,
-                                      default=WireSpec.wire_stiffness_n_per_m),
-    )
-    if not 0 <= wr[0] < wr[1] < wire.breaking_load_n:
-        raise rd.fail("wire.default_range_n", f"0 <= low < high < breaking_load_n ({wire.breaking_load_n})", list(wr))
-
-    person_t = rd.table(data, "person", "")
-    cell = Cell(
-        name=rd.str_(data, "name", ""),
-        source=Path(source),
-        robot_model=rd.str_(robot, "model", "robot"),
-        robot_base=rd.pose(robot, "base", "robot"),
-        reach=rd.num(robot, "reach_m", "robot", positive=True),
-        home_q=home_q,
-        obstacles=prims,
-        peg_grid=grid,
-        tools=tools,
-        cameras=cameras,
-        door=door,
-        winding=winding,
-        danger_zone=DangerZone(rd.vec(dz, "center_xy", "danger_zone", 2),
-                               rd.num(dz, "radius_m", "danger_zone", positive=True)),
-        wire=wire,
-        ft_rate_hz=rd.num(rd.table(data, "ft_sensor", ""), "rate_hz", "ft_sensor", positive=True),
-        person=PersonSpec(rd.vec(person_t, "start_xy", "person", 2), rd.num(person_t, "height_m", "person", positive=True),
-                          rd.num(person_t, "radius_m", "person", positive=True),
-                          rd.num(person_t, "walk_speed_mps", "person", positive=True), _handling(rd, person_t)),
-    )
-    _check_reach(cell, rd)
-    return cell
+    def build(self, name: str) -> CameraSpec:
+        if self.mount == "flange":
+            return CameraSpec(name, np.full((4, 4), np.nan), self.width, self.height, self.fovy_deg, "flange", self.pose())
+        return CameraSpec(name, self.pose(), self.width, self.height, self.fovy_deg)
 
 
-def _handling(rd: _Reader, person_t: dict) -> dict[str, float]:
+class DoorRandomize(_Table):
+    xy_m: Num = 0.0
+    yaw_deg: Num = 0.0
+    tilt_deg: Num = 0.0
+
+
+class ModuleRandomize(_Table):
+    xy_m: Num = 0.0
+    yaw_deg: Num = 0.0
+
+
+class DoorTable(_Table):
+    nominal_pose: PoseTable
+    size: _list(Pos, 3)
+    mass_kg: Pos
+    module_mount: PoseTable
+    slots: _list(Vec2, at_least=1)
+    slot_half_size: _list(Pos, 2)
+    screw_holes: _list(Vec3, 3)
+    screw_hole_radius: Pos
+    randomize: DoorRandomize
+
+
+class ModuleTable(_Table):
+    nominal_pose: PoseTable
+    size: _list(Pos, 3)
+    mass_kg: Pos
+    pins: _list(Vec2, at_least=1)
+    pin_radius: Pos
+    pin_length: Pos
+    screw_holes: _list(Vec3, 3)
+    randomize: ModuleRandomize
+
+
+class ScrewFeederTable(_Table):
+    screws: _list(Vec3, 3)
+    shaft_radius: Pos
+    shaft_length: Pos
+    head_radius: Pos
+    head_height: Pos
+    mass_kg: Pos
+
+
+class MotorTable(_Table):
+    ext_diam_mm: Pos
+    inner_diam_mm: Pos
+    act_length_mm: Pos
+    poles: PosInt
+    layout: Literal["orthogonal", "orthocyclic"] = "orthogonal"
+
+    @field_validator("inner_diam_mm")
+    @classmethod
+    def _inside(cls, v: float, info: ValidationInfo) -> float:
+        if "ext_diam_mm" in info.data and v >= info.data["ext_diam_mm"]:
+            raise ValueError(f"expected less than ext_diam_mm ({info.data['ext_diam_mm']})")
+        return v
+
+
+class ServoDancerTable(_Table):
+    set_frac: Annotated[float, Field(strict=True, gt=0, lt=1)] = ServoDancerSpec.set_frac
+    dancer_rate_n_per_m: Annotated[float, Field(strict=True, ge=0)] = ServoDancerSpec.dancer_rate_n_per_m
+    dancer_travel_m: Pos = ServoDancerSpec.dancer_travel_m
+    friction_n: Annotated[float, Field(strict=True, ge=0)] = ServoDancerSpec.friction_n
+    bandwidth_hz: Pos = ServoDancerSpec.bandwidth_hz
+    max_payout_mps: Pos = ServoDancerSpec.max_payout_mps
+
+
+class WindingTable(_Table):
+    hub_frame: PoseTable
+    # the slots lie along the hub's x, ``hub_pitch_m`` apart. The vacuum gripper picks a frame with one
+    # cup; its other cups and plate reach 72/90 mm to either side, over the neighbours at 0.065 m
+    # (a pitch >= 0.11 m clears them)
+    hub_pitch_m: Pos = 0.065
+    stage_pose: PoseTable
+    stage_height_range_m: Vec2
+    motors: Annotated[dict[str, MotorTable], Field(min_length=1)]
+    stator_motor: Name
+    stator_pose: PoseTable
+    spool_eyelet: Vec3
+    tensioner: Literal["braked_spool", "servo_dancer"] = "braked_spool"
+    servo_dancer: ServoDancerTable = ServoDancerTable()
+
+    @field_validator("stator_motor")
+    @classmethod
+    def _known(cls, v: str, info: ValidationInfo) -> str:
+        motors = info.data.get("motors")
+        if motors is not None and v not in motors:
+            raise ValueError(f"expected one of the motors {list(motors)}")
+        return v
+
+    def build(self) -> WindingStation:
+        motors = {n: Motor(n, **m.model_dump()) for n, m in self.motors.items()}
+        hub, n = self.hub_frame.T, len(motors)
+        slots = {name: hub @ make_pose([(i - (n - 1) / 2) * self.hub_pitch_m, 0.0, 0.0]) for i, name in enumerate(motors)}
+        stator = self.stator_pose.T
+        lo, hi = self.stage_height_range_m
+        return WindingStation(hub, slots, self.stage_pose.T, (lo, hi), self.stator_motor, stator,
+                              stator_slot_poses(motors[self.stator_motor], stator), motors,
+                              np.array(self.spool_eyelet), self.tensioner, ServoDancerSpec(**self.servo_dancer.model_dump()))
+
+
+class WireTable(_Table):
+    diameter_mm: Pos
+    brake_tension_n: Pos
+    viscous_n_s_per_m: Pos
+    compliance_n_per_m: Pos
+    breaking_load_n: Pos
+    dancer_travel_m: Pos = WireSpec.dancer_travel_m
+    wire_stiffness_n_per_m: Pos = WireSpec.wire_stiffness_n_per_m
+    default_range_n: Vec2
+
+    @field_validator("default_range_n")
+    @classmethod
+    def _range(cls, v: list[float], info: ValidationInfo) -> list[float]:
+        brk = info.data.get("breaking_load_n")
+        if brk is not None and not 0 <= v[0] < v[1] < brk:
+            raise ValueError(f"expected 0 <= low < high < breaking_load_n ({brk})")
+        return v
+
+    def build(self) -> WireSpec:
+        d = self.model_dump()
+        return WireSpec(**{**d, "default_range_n": tuple(d["default_range_n"])})
+
+
+def _handling_table() -> type[BaseModel]:
+    """[person.handling]: any of shared.operator_model's handling keys, each optional."""
     from shared.operator_model import HANDLING_KEYS
 
-    if "handling" not in person_t:
-        return {}
-    t = rd.table(person_t, "handling", "person")
-    extra = set(t) - set(HANDLING_KEYS)
-    if extra:
-        raise rd.fail("person.handling", f"only the keys {list(HANDLING_KEYS)}", sorted(extra))
-    out: dict[str, float] = {}
-    for k in t:
-        out[k] = rd.int_(t, k, "person.handling") if k == "clamps" else rd.num(t, k, "person.handling", positive=True)
-    return out
+    return create_model("HandlingTable", __base__=_Table,
+                        **{k: (PosInt | None if k == "clamps" else Pos | None, None) for k in HANDLING_KEYS})
 
 
-def _servo_dancer(rd: _Reader, w: dict) -> ServoDancerSpec:
-    if "servo_dancer" not in w:
-        return ServoDancerSpec()
-    t = rd.table(w, "servo_dancer", "winding")
-    where = "winding.servo_dancer"
-    keys = ("set_frac", "dancer_rate_n_per_m", "dancer_travel_m", "friction_n", "bandwidth_hz", "max_payout_mps")
-    extra = set(t) - set(keys)
-    if extra:
-        raise rd.fail(where, f"only the keys {list(keys)}", sorted(extra))
-    d = ServoDancerSpec()
-    vals = {k: rd.num(t, k, where, default=getattr(d, k)) for k in keys}
-    for k in ("dancer_travel_m", "bandwidth_hz", "max_payout_mps"):
-        if vals[k] <= 0:
-            raise rd.fail(f"{where}.{k}", "a positive number", vals[k])
-    if not 0 < vals["set_frac"] < 1:
-        raise rd.fail(f"{where}.set_frac", "a fraction of the range in (0, 1)", vals["set_frac"])
-    if vals["dancer_rate_n_per_m"] < 0 or vals["friction_n"] < 0:
-        raise rd.fail(where, "dancer_rate_n_per_m and friction_n >= 0", [vals["dancer_rate_n_per_m"], vals["friction_n"]])
-    return ServoDancerSpec(**vals)
+class PersonTable(_Table):
+    start_xy: Vec2
+    height_m: Pos
+    radius_m: Pos
+    walk_speed_mps: Pos
+    handling: _handling_table() | None = None  # type: ignore[valid-type]
+
+    def build(self) -> PersonSpec:
+        handling = self.handling.model_dump(exclude_none=True) if self.handling is not None else {}
+        return PersonSpec(np.array(self.start_xy), self.height_m, self.radius_m, self.walk_speed_mps, handling)
 
 
-def _randomize(rd: _Reader, d: dict, where: str, keys: tuple[str, ...]) -> dict[str, float]:
-    t = rd.table(d, "randomize", where)
-    extra = set(t) - set(keys)
-    if extra:
-        raise rd.fail(f"{where}.randomize", f"only the keys {list(keys)}", sorted(extra))
-    return {k: rd.num(t, k, f"{where}.randomize", default=0.0) for k in keys}
+class FtSensorTable(_Table):
+    rate_hz: Pos
 
 
-def _check_reach(cell: Cell, rd: _Reader) -> None:
+class CellFile(_Table):
+    """deploy/cell.toml as a whole."""
+
+    name: Name
+    robot: RobotTable
+    danger_zone: DangerZoneTable
+    obstacles: _list(PrimitiveTable, at_least=1)
+    peg_grid: PegGridTable
+    tools: ToolsTable
+    cameras: dict[str, CameraTable]
+    door: DoorTable
+    module: ModuleTable
+    screw_feeder: ScrewFeederTable
+    winding: WindingTable
+    wire: WireTable
+    ft_sensor: FtSensorTable
+    person: PersonTable
+
+    @field_validator("cameras")
+    @classmethod
+    def _required_cameras(cls, v: dict[str, CameraTable]) -> dict[str, CameraTable]:
+        missing = [c for c in CAMERA_NAMES if c not in v]
+        if missing:
+            raise ValueError(f"expected the cameras {list(CAMERA_NAMES)} (and any more), missing {missing}")
+        return v
+
+    def build(self, source: str) -> Cell:
+        g = self.peg_grid
+        grid = PegGrid(g.rows, g.cols, g.pitch, np.array(g.origin_xy), g.plane_z, g.peg_radius, g.peg_height)
+        prims = [o.build() for o in self.obstacles]
+        for k in range(1, grid.n_poles + 1):  # the pegs are obstacles too
+            x, y = grid.pole_xy(k)
+            prims.append(Primitive(f"peg_{k}", "cylinder", np.array([g.peg_radius, g.peg_height / 2]),
+                                   make_pose([x, y, g.plane_z - g.peg_height / 2])))
+        names = [p.name for p in prims]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise _fail(source, "obstacles", "unique obstacle names", dup)
+        d, m, sf = self.door, self.module, self.screw_feeder
+        door = DoorStation(
+            d.nominal_pose.T, np.array(d.size), d.mass_kg, d.module_mount.T, np.array(d.slots),
+            np.array(d.slot_half_size), np.array(d.screw_holes), d.screw_hole_radius, d.randomize.model_dump(),
+            m.nominal_pose.T, np.array(m.size), m.mass_kg, np.array(m.pins), m.pin_radius, m.pin_length,
+            np.array(m.screw_holes), m.randomize.model_dump(), [make_pose(p) for p in sf.screws],
+            sf.shaft_radius, sf.shaft_length, sf.head_radius, sf.head_height, sf.mass_kg)
+        r = self.robot
+        cameras = {n: self.cameras[n].build(n) for n in [*CAMERA_NAMES, *(c for c in self.cameras if c not in CAMERA_NAMES)]}
+        cell = Cell(
+            name=self.name, source=Path(source), robot_model=r.model, robot_base=r.base.T, reach=r.reach_m,
+            home_q=np.array(r.home_q), obstacles=prims, peg_grid=grid,
+            tools={n: getattr(self.tools, n).build(n) for n in TOOL_NAMES}, cameras=cameras, door=door,
+            winding=self.winding.build(),
+            danger_zone=DangerZone(np.array(self.danger_zone.center_xy), self.danger_zone.radius_m),
+            wire=self.wire.build(), ft_rate_hz=self.ft_sensor.rate_hz, person=self.person.build())
+        _check_reach(cell, source)
+        return cell
+
+
+# ---------------------------------------------------------------------------------------------- errors
+
+
+def _fail(source: str, where: str, expected: str, got: Any) -> ConfigError:
+    return ConfigError(f"{source}: {where}: expected {expected}, got {got!r}", field=where)
+
+
+def _where(loc: tuple[Any, ...]) -> str:
+    out = ""
+    for p in loc:
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
+    return out or "<file>"
+
+
+def _expected(err: Any) -> str:
+    """The expected form of a field, in words, from a pydantic error."""
+    t, ctx = err["type"], err.get("ctx") or {}
+    words = {
+        "float_type": "a number", "float_parsing": "a number", "finite_number": "a finite number",
+        "int_type": "an integer", "int_parsing": "an integer", "int_from_float": "an integer",
+        "string_type": "a string", "string_too_short": "a non-empty string", "model_type": "a table",
+        "dict_type": "a table", "list_type": "a list", "missing": "this field (it is missing)",
+    }
+    if t in words:
+        return words[t]
+    if t == "greater_than":
+        return "a positive number" if ctx["gt"] == 0 else f"a number above {ctx['gt']}"
+    if t in ("greater_than_equal", "less_than", "less_than_equal"):
+        op, key = {"greater_than_equal": (">=", "ge"), "less_than": ("<", "lt"), "less_than_equal": ("<=", "le")}[t]
+        return f"a number {op} {ctx[key]}"
+    if t == "literal_error":
+        return f"one of {ctx['expected']}"
+    if t == "too_short":
+        return f"at least {ctx['min_length']} items"
+    if t == "too_long":
+        return f"at most {ctx['max_length']} items"
+    msg = str(err["msg"])
+    return msg.removeprefix("Value error, ").removeprefix("expected ")
+
+
+def _config_error(source: str, exc: ValidationError) -> ConfigError:
+    """One line for the first bad field: which field, the expected form, what it got."""
+    err = exc.errors()[0]
+    got, where = err.get("input"), _where(err["loc"])
+    if err["type"] == "extra_forbidden":
+        return ConfigError(f"{source}: {where}: unexpected key (misspelt? deploy/cell.toml lists the known fields)",
+                           field=where)
+    if err["type"] == "missing" or isinstance(got, dict):
+        return ConfigError(f"{source}: {where}: expected {_expected(err)}", field=where)
+    text = repr(got)
+    return _fail(source, _where(err["loc"]), _expected(err), got if len(text) <= 120 else text[:117] + "...")
+
+
+def _check_reach(cell: Cell, source: str) -> None:
     """Every station the arm must work at lies within the UR10's reach from its base."""
     shoulder = cell.robot_base @ np.array([0.0, 0.0, 0.1273, 1.0])
     targets: dict[str, np.ndarray] = {
@@ -672,11 +763,26 @@ def _check_reach(cell: Cell, rd: _Reader) -> None:
     for name, p in targets.items():
         d = float(np.linalg.norm(p - shoulder[:3]))
         if d > cell.reach:
-            raise rd.fail(name, f"a point within the robot's reach ({cell.reach} m from the shoulder)", f"{d:.3f} m")
+            raise _fail(source, name, f"a point within the robot's reach ({cell.reach} m from the shoulder)", f"{d:.3f} m")
+
+
+# --------------------------------------------------------------------------------------------- loading
+
+
+def parse_cell(data: dict[str, Any], source: str = "<cell>") -> Cell:
+    """Build a :class:`Cell` from the parsed TOML mapping; raises ConfigError naming the bad field."""
+    try:
+        table = CellFile.model_validate(data)
+    except ValidationError as exc:
+        raise _config_error(source, exc) from None
+    return table.build(source)
 
 
 def load_cell(path: str | Path | None = None) -> Cell:
-    """Read the cell description (default ``deploy/cell.toml`` of this repository)."""
+    """Read a cell description file (default: the shipped ``deploy/cell.toml``).
+
+    A process reads its cell once, from its deployment's ``[cell] file``: ``ProcessContext.cell_description``;
+    library code takes the :class:`Cell` as an argument. Calling this directly is for CLIs and tests."""
     src = Path(path) if path is not None else DEFAULT_CELL_PATH
     try:
         data = tomllib.loads(src.read_text())
@@ -685,3 +791,28 @@ def load_cell(path: str | Path | None = None) -> Cell:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{src}: expected TOML ({exc})") from exc
     return parse_cell(data, str(src))
+
+
+_process_cell: Cell | None = None
+_process_cell_lock = threading.Lock()
+
+
+def use_cell(cell: Cell) -> Cell:
+    """Make ``cell`` this process's cell (:func:`process_cell`); ProcessContext.cell_description does it."""
+    global _process_cell
+    with _process_cell_lock:
+        _process_cell = cell
+    return cell
+
+
+def process_cell() -> Cell:
+    """The cell of this process: the one its ProcessContext read from the deployment's ``[cell] file``.
+
+    For code that runs where no cell can be handed in (a pydantic validator of job parameters, a sim
+    backend opened without a world). In a CLI or a test with no context it is the shipped
+    ``deploy/cell.toml``, read once."""
+    global _process_cell
+    with _process_cell_lock:
+        if _process_cell is None:
+            _process_cell = load_cell()
+        return _process_cell

@@ -12,12 +12,16 @@ import logging
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from shared.bus import Bus
 from shared.errors import ConfigError
 from shared.settings import Deployment, ProcessConfig
+
+if TYPE_CHECKING:
+    from shared.cell import Cell
 
 PROCESS_KINDS: dict[str, str] = {
     "router": "shared.router:run",
@@ -49,6 +53,14 @@ class ProcessContext:
     @property
     def cell(self) -> str:
         return self.deployment.cell.name
+
+    @cached_property
+    def cell_description(self) -> Cell:
+        """The cell description (deploy/cell.toml or the deployment's ``[cell] file``), read once per process:
+        every part of the process takes it from here, so the sim, planning and vision see one world."""
+        from shared.cell import load_cell, use_cell
+
+        return use_cell(load_cell(self.deployment.cell_file))
 
     @property
     def data_dir(self) -> Path:

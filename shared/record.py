@@ -209,10 +209,10 @@ class Recorder:
         self._view_ready = True
         try:
             from services.foxglove import view
-            from shared.cell import load_cell
+            from shared.cell import load_cell, process_cell
 
             self._v = view
-            self._cell = load_cell(self._cell_file)
+            self._cell = load_cell(self._cell_file) if self._cell_file is not None else process_cell()
             self._arm = view.ArmFrames(self._cell)
             self._img = view.ImageView()
             now = time.time_ns()

@@ -42,6 +42,8 @@ class CellConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     name: str = Field(default="sim", description="cell name; the second segment of every key expression")
     data_dir: Path = Field(default=Path("var/sim"), description="where models, demonstrations and jobs live")
+    file: Path | None = Field(default=None, description="the cell description every process of the deployment "
+                              "reads (default: the shipped deploy/cell.toml); relative to the deployment file")
 
     @field_validator("name")
     @classmethod
@@ -276,6 +278,18 @@ class Deployment(BaseSettings):
             if p.name == name:
                 return p
         raise ConfigError(f"no process named {name!r}; the deployment has {[p.name for p in self.process]}")
+
+    @property
+    def cell_file(self) -> Path:
+        """The cell description of this deployment: ``[cell] file`` against the file's folder, else the shipped one."""
+        from shared.cell import DEFAULT_CELL_PATH
+
+        f = self.cell.file
+        if f is None:
+            return DEFAULT_CELL_PATH
+        if not f.is_absolute() and self.source is not None:
+            f = self.source.parent / f
+        return f.resolve()
 
     @property
     def data_dir(self) -> Path:

@@ -8,28 +8,19 @@ from (:meth:`drivers.sim.world.World.render_posed`): for a camera on the flange 
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
 from drivers.camera.base import Camera, CameraFeatures
-from drivers.sim.hub import shared_world
-from drivers.sim.world import World
-from shared.cell import load_cell
+from drivers.sim.hub import SimBacked
 from shared.errors import ConfigError
 
 
-class SimCamera(Camera):
+class SimCamera(SimBacked, Camera):
     address_form = "sim://camera/<left|right|depth|hand_left|hand_right>[?fps=15]"
-
-    def __init__(self, address: Any, world: World | None = None, **kwargs: Any) -> None:
-        self._world_arg = world
-        self.world: World | None = None
-        super().__init__(address, **kwargs)
 
     def _features(self) -> CameraFeatures:
         seg = self.address.segments
-        cell = self._world_arg.cell if self._world_arg is not None else load_cell()
+        cell = self.sim_cell
         if len(seg) != 2 or seg[1] not in cell.cameras:
             raise ConfigError(f"{self.address}: expected {self.address_form} with a camera of the cell "
                               f"({sorted(cell.cameras)})")
@@ -37,11 +28,8 @@ class SimCamera(Camera):
         return CameraFeatures(spec.name, spec.width, spec.height, True, True, self.options["fps"])
 
     def _connect(self) -> None:
-        self.world = self._world_arg or shared_world()
+        super()._connect()
         self._spec = self.world.camera_spec(self.features.name)
-
-    def _close(self) -> None:
-        pass
 
     def _grab(self, depth: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         w = self.world

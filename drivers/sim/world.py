@@ -34,7 +34,7 @@ from drivers.sim.plant import ArmServo
 from drivers.sim.scene import JOINT_NAMES, build_model
 from drivers.sim.tools import ToolRig
 from drivers.sim.wire import Post, Wire
-from shared.cell import CameraSpec, Cell, load_cell, make_pose, stator_slot_poses
+from shared.cell import CameraSpec, Cell, make_pose, process_cell, stator_slot_poses
 from shared.errors import NotFound, ValidationFailed
 
 OBJECT_NAMES_DOC = ("door, module, screw_1..3, coil_frame_<motor>, stator, person, winding_stage, tool_<tool>, "
@@ -121,7 +121,7 @@ class World:
     """The simulated cell: one MuJoCo model + data, the arm servo, tools, wire and person."""
 
     def __init__(self, cell: Cell | None = None, seed: int = 0, realtime: bool = False) -> None:
-        self.cell = cell or load_cell()
+        self.cell = cell or process_cell()
         self.seed = seed
         self.rng = np.random.default_rng(seed)
         self.realtime = realtime

@@ -69,9 +69,9 @@ class ModbusTension(ModbusBackend, TensionSensor):
         self._broken = False
 
     def _features(self) -> TensionFeatures:
-        from shared.cell import load_cell
+        from shared.cell import process_cell
 
-        wire = load_cell().wire
+        wire = process_cell().wire  # the driver process's cell (its deployment's [cell] file)
         bl = self.options["breaking_load_n"] or wire.breaking_load_n
         lo, hi = wire.default_range_n
         if hi >= bl:

@@ -5,32 +5,17 @@ Commands are applied under the world lock between physics steps (weld switches v
 
 from __future__ import annotations
 
-from typing import Any
-
-from drivers.sim.hub import shared_world
-from drivers.sim.world import World
+from drivers.sim.hub import SimBacked
 from drivers.toolchanger.base import ToolChanger, ToolChangerFeatures, ToolChangerStatus
-from shared.cell import load_cell
 
 
-class SimToolChanger(ToolChanger):
+class SimToolChanger(SimBacked, ToolChanger):
     address_form = "sim://toolchanger"
 
-    def __init__(self, address: Any, world: World | None = None, **kwargs: Any) -> None:
-        self._world_arg = world
-        self.world: World | None = None
-        super().__init__(address, **kwargs)
-
     def _features(self) -> ToolChangerFeatures:
-        cell = self._world_arg.cell if self._world_arg is not None else load_cell()
+        cell = self.sim_cell
         return ToolChangerFeatures(tools=tuple(cell.tools),
                                    screwdriver_max_torque_nm=cell.tools["screwdriver"].extra["max_torque_nm"])
-
-    def _connect(self) -> None:
-        self.world = self._world_arg or shared_world()
-
-    def _close(self) -> None:
-        pass
 
     def _read_state(self) -> ToolChangerStatus:
         w = self.world

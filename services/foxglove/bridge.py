@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from services.foxglove import view
+from shared.cell import Cell
 from shared.errors import ConfigError, DecodeError
 from shared.messages import keys
 from shared.settings import Deployment
@@ -46,7 +47,7 @@ class FoxgloveBridge:
     """Serve one cell's bus on a Foxglove WebSocket server (``start`` / ``stop``)."""
 
     def __init__(self, bus: Any, dep: Deployment, *, host: str = "127.0.0.1", port: int = 8765,
-                 cell_file: str | Path | None = None, log_dir: str | Path | None = None, tf_hz: float = 30.0,
+                 cell: Cell | None = None, log_dir: str | Path | None = None, tf_hz: float = 30.0,
                  jpeg_quality: int = 80, scene_period_s: float = 5.0, name: str | None = None) -> None:
         if not 0 <= int(port) < 65536:
             raise ConfigError(f"foxglove: expected a TCP port 0..65535, got {port!r}")
@@ -56,7 +57,7 @@ class FoxgloveBridge:
             raise ConfigError(f"foxglove: expected jpeg_quality 1..100, got {jpeg_quality!r}")
         self.bus, self.dep = bus, dep
         self.host, self.port_wanted = host, int(port)
-        self.cell_file = cell_file
+        self._cell_arg = cell  # the process's cell; else the deployment's, read at start
         self.log_dir = Path(log_dir) if log_dir is not None else dep.data_dir / "logs"
         self.tf_period = 1.0 / float(tf_hz)
         self.scene_period_s = float(scene_period_s)
@@ -95,7 +96,7 @@ class FoxgloveBridge:
 
         from shared.cell import load_cell
 
-        self.cell = load_cell(self.cell_file)
+        self.cell = self._cell_arg or load_cell(self.dep.cell_file)
         self.arm = view.ArmFrames(self.cell)
         self.ctx = foxglove.Context()
         c = self.ctx

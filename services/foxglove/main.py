@@ -1,12 +1,12 @@
 """Process kind ``foxglove``: the Foxglove live view of the cell (see :mod:`services.foxglove.bridge`).
 
+The 3D scene is the process's cell description (the deployment's ``[cell] file``).
 Deployment options (``[[process]] kind = "foxglove"``)::
 
     host = "127.0.0.1"     # where the WebSocket server listens (loopback by default)
     port = 8765            # Foxglove's default port
     tf_hz = 30             # rate of the arm's frame transforms (the arm state itself goes at full rate)
     jpeg_quality = 80      # RGB frames are sent to Foxglove as JPEG
-    cell = "deploy/cell.toml"   # the cell description shown as the 3D scene (default: the packaged one)
     log_dir = "var/sim/logs"    # process log files shown on /log (default <data_dir>/logs)
 """
 
@@ -26,7 +26,6 @@ class FoxgloveOptions(BaseModel):
     port: int = Field(default=8765, ge=0, lt=65536)
     tf_hz: float = Field(default=30.0, gt=0)
     jpeg_quality: int = Field(default=80, ge=1, le=100)
-    cell: Path | None = None
     log_dir: Path | None = None
     scene_period_s: float = Field(default=5.0, gt=0)
 
@@ -45,7 +44,7 @@ def run(ctx: ProcessContext) -> None:
 
     opt = options(ctx)
     assert ctx.bus is not None
-    bridge = FoxgloveBridge(ctx.bus, ctx.deployment, host=opt.host, port=opt.port, cell_file=opt.cell,
+    bridge = FoxgloveBridge(ctx.bus, ctx.deployment, host=opt.host, port=opt.port, cell=ctx.cell_description,
                             log_dir=opt.log_dir, tf_hz=opt.tf_hz, jpeg_quality=opt.jpeg_quality,
                             scene_period_s=opt.scene_period_s, name=ctx.process.name)
     with bridge:

@@ -7,8 +7,8 @@ publishes :class:`services.planning.api.ExecuteProgress` on ``api.progress_key(c
 ``move_camera`` (``services.vision.api.MoveCameraRequest`` -> ``Ack``) moves a flange-mounted camera by a
 displacement in its own frame for vision's PBVS loop (:mod:`services.planning.camera_motion`).
 
-Options (the process's table in the deployment file): ``cell`` - path of the cell description
-(default deploy/cell.toml), ``margin_m`` - obstacle inflation for joint plans (default 0.01),
+The cell description is the process's (the deployment's ``[cell] file``). Options (the process's table in
+the deployment file): ``margin_m`` - obstacle inflation for joint plans (default 0.01),
 ``camera_speed_scale`` (default 1.0) and ``camera_settle_tol_rad`` (default 5e-5) for move_camera.
 """
 
@@ -23,7 +23,7 @@ from services.planning.api import (
 )
 from services.planning.camera_motion import CameraMover
 from services.planning.service import PlanningService
-from shared.cell import load_cell
+from shared.errors import ConfigError
 from shared.messages import ArmState, SafetyState, keys
 from shared.processes import ProcessContext
 
@@ -70,7 +70,10 @@ def run(ctx: ProcessContext) -> None:
     bus = ctx.bus
     if bus is None:
         raise RuntimeError("the planning process needs a bus")
-    cell = load_cell(ctx.options.get("cell"))
+    if "cell" in ctx.options:
+        raise ConfigError("planning: the option 'cell' is gone: name the cell description once for every process "
+                          "in the deployment's [cell] file = \"...\"")
+    cell = ctx.cell_description
     svc = PlanningService(
         cell,
         margin=float(ctx.options.get("margin_m", 0.01)),

@@ -266,9 +266,7 @@ class PlanningService:
 
         layout = req.layout
         if layout is None and req.motor is not None:
-            from shared.cell import load_cell
-
-            m = load_cell().winding.motors.get(req.motor)
+            m = self.cell.winding.motors.get(req.motor)
             layout = m.layout if m is not None else None
         layout = layout or "orthogonal"
         spec = coil_spec(req.motor, layout=layout) if req.motor is not None else None

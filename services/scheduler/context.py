@@ -19,12 +19,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from shared.cell import process_cell
 from shared.errors import FlexcellError
 
 if TYPE_CHECKING:
     from services.scheduler.clients import Clients
     from services.scheduler.jobs.base import JobParams
     from services.scheduler.queue import JobQueue
+    from shared.cell import Cell
 
 
 class PauseRequested(FlexcellError):
@@ -72,7 +74,7 @@ class JobContext:
                  step_index: int, step_name: str, n_steps: int, queue: JobQueue, control: JobControl,
                  clients: Clients, publish_progress: Callable[[float, str], None], checkpoint: dict[str, Any],
                  data_dir: Path, log: logging.Logger | None = None, time_scale: float = 1.0,
-                 reset_safety: Callable[[], tuple[bool | None, str]] | None = None) -> None:
+                 reset_safety: Callable[[], tuple[bool | None, str]] | None = None, cell: Cell | None = None) -> None:
         self.job_id = job_id
         self.kind = kind
         self.params = params
@@ -89,6 +91,12 @@ class JobContext:
         self._publish_progress = publish_progress
         self._checkpoint = dict(checkpoint)
         self._reset_safety = reset_safety
+        self._cell = cell
+
+    @property
+    def cell(self) -> Cell:
+        """The scheduler process's cell description (its deployment's ``[cell] file``)."""
+        return self._cell if self._cell is not None else process_cell()
 
     # ------------------------------------------------------------------------------------------ control
 

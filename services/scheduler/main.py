@@ -102,7 +102,7 @@ def run(ctx: ProcessContext) -> None:
 
     sched = Scheduler(JobQueue(db), clients=clients, reset_safety=reset_safety,
                       publish=lambda ev: bus.publish(keys.job_events(ctx.cell), ev),
-                      data_dir=ctx.data_dir, poll_s=float(ctx.options.get("poll_s", 0.2)), logger=ctx.log)
+                      data_dir=ctx.data_dir, cell=ctx.cell_description, poll_s=float(ctx.options.get("poll_s", 0.2)), logger=ctx.log)
     if sched.interrupted_at_start:
         ctx.log.warning("jobs %s were running when the scheduler stopped: shown as interrupted; "
                         "`flexcell job resume ID` or `flexcell job abort ID`", sched.interrupted_at_start)

@@ -147,9 +147,7 @@ def lift_straight_up(ctx: JobContext, what: str, dz: float = 0.10, speed: float 
     kept: the way out of the peg field or a coil's window for a tool that points down into it."""
     from services.planning.ik_ur import UrAnalyticIK
     from services.planning.kinematics import Kinematics
-    from shared.cell import load_cell
-
-    cell = load_cell()
+    cell = ctx.cell
     kin = Kinematics(world_T_base=cell.robot_base)
     ik = UrAnalyticIK(kin)
     qs = [np.asarray(arm_q(ctx), dtype=float)]
@@ -172,9 +170,7 @@ def move_joints(ctx: JobContext, q: Any, what: str, speed: float = 1.0) -> dict[
 
 def home(ctx: JobContext, tol_rad: float = 0.02) -> dict[str, Any]:
     """Move to the cell's home configuration (planned, collision-checked) unless already there."""
-    from shared.cell import load_cell
-
-    q_home = [float(v) for v in load_cell().home_q]
+    q_home = [float(v) for v in ctx.cell.home_q]
     if max(abs(a - b) for a, b in zip(arm_q(ctx), q_home)) <= tol_rad:
         return {"motion_s": 0.0}
     return move_joints(ctx, q_home, "to the home configuration")
@@ -213,16 +209,14 @@ def mat(v: Any) -> np.ndarray:
     return np.asarray(v, dtype=float).reshape(4, 4)
 
 
-def winding_start(t: Any, q: Any, start_xyz: Any, tool: str = "winding_nozzle", tol_m: float = 0.003) -> int:
+def winding_start(cell: Any, t: Any, q: Any, start_xyz: Any, tool: str = "winding_nozzle", tol_m: float = 0.003) -> int:
     """Index of the first trajectory sample whose tool tip is at ``start_xyz`` (where the winding begins).
 
     Planning's winding trajectories first travel to the start (RRT, then straight down); the wire must be
     clamped there, at the nozzle, so that no slack is left between the clamp and the nozzle.
     """
     from services.planning.kinematics import Kinematics
-    from shared.cell import load_cell
 
-    cell = load_cell()
     kin = Kinematics(world_T_base=cell.robot_base)
     tcp = cell.tools[tool].flange_T_tcp
     target = np.asarray(start_xyz, dtype=float)

@@ -18,6 +18,7 @@ from services.scheduler import queue as q
 from services.scheduler.clients import Clients
 from services.scheduler.context import JobCancelled, JobContext, JobControl, OperatorNeeded, PauseRequested
 from services.scheduler.jobs import job_class
+from shared.cell import Cell
 from shared.errors import FlexcellError, SafetyStop, ValidationFailed
 from shared.messages import JobEvent, SafetyState
 
@@ -30,8 +31,9 @@ class Scheduler:
     def __init__(self, queue: q.JobQueue, clients: Clients | None = None,
                  publish: Callable[[JobEvent], None] | None = None, data_dir: Path | None = None,
                  poll_s: float = 0.2, logger: logging.Logger | None = None,
-                 reset_safety: Callable[[], tuple[bool | None, str]] | None = None) -> None:
+                 reset_safety: Callable[[], tuple[bool | None, str]] | None = None, cell: Cell | None = None) -> None:
         self.queue = queue
+        self.cell = cell  # handed to every step (JobContext.cell); None: the process's
         self.clients = clients or Clients(None, "sim")
         self._publish = publish
         self.data_dir = data_dir or queue.path.parent
@@ -231,7 +233,7 @@ class Scheduler:
                 n_steps=len(steps), queue=self.queue, control=control, clients=self.clients,
                 publish_progress=lambda f, m, i=idx, n=step.name: self._emit_progress(job, i, n, len(steps), f, m),
                 checkpoint=self.queue.load_checkpoint(job.id, idx), data_dir=self.data_dir, log=self.log,
-                reset_safety=self._reset_hook,
+                reset_safety=self._reset_hook, cell=self.cell,
             )
             t0 = time.monotonic()
             try:

@@ -116,8 +116,8 @@ class VisionService:
         if self.use_arm_filter and self._kin is None:
             try:
                 from services.planning.kinematics import Kinematics
-                from shared.cell import load_cell
-                cell = load_cell()
+                from shared.cell import process_cell
+                cell = process_cell()  # the process's (ProcessContext.cell_description)
                 self._kin = Kinematics(world_T_base=cell.robot_base)
                 self._tools = dict(cell.tools)
             except Exception as exc:  # noqa: BLE001 - without the model the filter is off, and we say so
@@ -460,15 +460,11 @@ class VisionService:
                     xy = tracker.project_to_plane(p)
                     self.track_rows.append((stamp, float(xy[0]), float(xy[1])))
 
-def _zone(options: dict[str, Any]) -> Zone | None:
+def _zone(options: dict[str, Any], cell: Any) -> Zone | None:
     if "zone_radius_m" in options:
         c = options.get("zone_center_xy", [0.0, 0.0])
         return Zone(np.asarray(c, float), float(options["zone_radius_m"]))
-    try:
-        from shared.cell import load_cell
-        return Zone.from_cell(load_cell().danger_zone)
-    except Exception:  # noqa: BLE001 - the service still serves RPCs without a zone
-        return None
+    return Zone.from_cell(cell.danger_zone)
 
 
 def wire(bus: Any, service: VisionService) -> None:
@@ -491,7 +487,8 @@ def run(ctx: Any) -> None:
     import cv2
 
     cv2.setNumThreads(int(ctx.options.get("opencv_threads", 1)))  # small images: pool hand-offs cost more
-    service = VisionService(ctx.bus, ctx.data_dir, dict(ctx.options), _zone(dict(ctx.options)), ctx.log)
+    service = VisionService(ctx.bus, ctx.data_dir, dict(ctx.options), _zone(dict(ctx.options), ctx.cell_description),
+                            ctx.log)
     service.preload()
     worker = service.start_worker(ctx.stop)
     wire(ctx.bus, service)

@@ -154,7 +154,8 @@ def record_cmd(
     bus = m._client(dep, "record")
     stop = _stop_on_signals()
     try:
-        stats = record(bus, out, exprs, duration=duration, view=view, stop=stop, progress=not as_json)
+        stats = record(bus, out, exprs, duration=duration, view=view, stop=stop, progress=not as_json,
+                       cell_file=dep.cell_file)
     except FlexcellError as exc:
         bus.close()
         m.fail(str(exc))

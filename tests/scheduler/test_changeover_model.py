@@ -37,7 +37,7 @@ def test_bad_handling_keys_are_named() -> None:
 
     data = tomllib.loads(load_cell().source.read_text())
     data["person"]["handling"]["walk_fast"] = 2.0
-    with pytest.raises(ConfigError, match="person.handling: expected only the keys"):
+    with pytest.raises(ConfigError, match="person.handling.walk_fast: unexpected key"):
         parse_cell(data)
     data["person"]["handling"].pop("walk_fast")
     data["person"]["handling"]["grasp_s"] = -1.0

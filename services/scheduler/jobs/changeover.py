@@ -60,12 +60,10 @@ class ChangeoverParams(JobParams):
         return self
 
 
-def _plan() -> Any:
+def _plan(cell: Any) -> Any:
     """The operator's swap as the model times it (from the cell's operator start position)."""
-    from shared.cell import load_cell
     from shared.operator_model import handling_model, swap_plan
 
-    cell = load_cell()
     return swap_plan(cell, cell.person.start_xy, handling_model(cell))
 
 
@@ -117,10 +115,10 @@ class ChangeoverJob(Job):
 
     def check_reach(self, ctx: JobContext) -> dict[str, Any]:
         """The new coil frame's winding start and the new stator's slots are reachable (planning.ik)."""
-        from shared.cell import load_cell, stator_slot_poses
+        from shared.cell import stator_slot_poses
 
         def reach() -> dict[str, Any]:
-            cell = load_cell()
+            cell = ctx.cell
             targets = {"stage": cell.winding.stage_pose[:3, 3] + [0.0, 0.0, 0.02]}
             slots = stator_slot_poses(cell.winding.motors[self.p.to_motor], cell.winding.stator_pose)
             if slots:
@@ -138,7 +136,7 @@ class ChangeoverJob(Job):
         """The operator walks in, changes the stator motion by motion (shared/operator_model.py) and leaves (a
         person in the danger zone is expected here: the arm is parked and its driver holds it stopped); once
         the zone is clear the latched safety stop is reset."""
-        plan = _plan()
+        plan = _plan(ctx.cell)
         handling = plan.breakdown["handling_s"] if self.p.operator_handling_s is None else self.p.operator_handling_s
         rep = call(ctx, "operator", "swap_stator", timeout=3 * (plan.total_s + handling) + 120, motor=self.p.to_motor,
                    handling_s=handling)
@@ -167,7 +165,9 @@ class ChangeoverJob(Job):
             return out
         robot_s = float(sum(p for p in prep if p is not None))
         if operator_s > 0:
-            plan = _plan()
+            from shared.cell import process_cell
+
+            plan = _plan(process_cell())  # a summary has no step context: the scheduler process's cell
             outside_in, outside_out = plan.walk_in_outside_zone_s, plan.walk_out_outside_zone_s
             in_zone = max(0.0, float(operator_s) - outside_in - outside_out)
             breakdown = {"park_arm_s": park, "robot_tool_change_s": prep[0], "robot_new_program_s": prep[1],

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import difflib
 import time
-from functools import lru_cache
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -12,12 +11,13 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from services.scheduler.context import JobContext
 
 
-@lru_cache(maxsize=1)
 def motor_names() -> tuple[str, ...]:
-    """Motor types of the cell description (deploy/cell.toml, Table 1 of the paper: M1..M5)."""
-    from shared.cell import load_cell
+    """Motor types of the scheduler's cell description (deploy/cell.toml, Table 1 of the paper: M1..M5).
 
-    return tuple(load_cell().winding.motors)
+    Job parameters are checked where no step context exists: against the process's cell."""
+    from shared.cell import process_cell
+
+    return tuple(process_cell().winding.motors)
 
 
 def check_motor(name: str) -> str:
@@ -69,11 +69,11 @@ class CoilParams(BaseModel):
 def coil_for_motor(motor: str) -> CoilParams:
     """The coil of a motor type, from shared.motors.coil_spec (Table 1 + the documented derivation)."""
     from shared import motors
-    from shared.cell import load_cell
+    from shared.cell import process_cell
 
     # wound with the cell's own wire: turns and tension range follow its diameter (shared.motors.coil_spec)
     # and in the motor's layer layout (deploy/cell.toml [winding.motors.<M>] layout)
-    cell = load_cell()
+    cell = process_cell()
     spec = motors.coil_spec(motor, wire_diameter=cell.wire.diameter_mm / 1000.0, layout=cell.winding.motors[motor].layout)
     return CoilParams(height_mm=spec.height * 1e3, width_mm=spec.width * 1e3, depth_mm=spec.depth * 1e3,
                       tooth_width_mm=spec.tooth_width * 1e3, turns=spec.turns,

@@ -108,9 +108,9 @@ class DoorAssemblyJob(Job):
 
     @staticmethod
     def _cell():
-        from shared.cell import load_cell
+        from shared.cell import process_cell
 
-        return load_cell()
+        return process_cell()  # the scheduler process's cell (ProcessContext.cell_description)
 
     def _part_key(self, name: str) -> str:
         return "module" if name == self.p.module else "door"

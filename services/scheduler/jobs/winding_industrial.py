@@ -116,9 +116,9 @@ class WindingIndustrialJob(Job):
 
     @staticmethod
     def _cell():
-        from shared.cell import load_cell
+        from shared.cell import process_cell
 
-        return load_cell()
+        return process_cell()  # the scheduler process's cell (ProcessContext.cell_description)
 
     def _frame_half(self) -> np.ndarray:
         return self._cell().winding.motors[self.p.frame_name].coil_size

@@ -106,10 +106,8 @@ class WindingLabJob(Job):
                 Step("plan", self.plan), Step("wind", self.wind), Step("verify", self.verify)]
 
     def demonstrate(self, ctx: JobContext) -> dict[str, Any]:
-        from shared.cell import load_cell
-
         motions.home(ctx)  # an arm left parked over the grid by the previous job hides the tool from the cameras
-        call(ctx, "vision", "track_demonstration", timeout=30, action="start", plane_z=load_cell().peg_grid.plane_z)
+        call(ctx, "vision", "track_demonstration", timeout=30, action="start", plane_z=ctx.cell.peg_grid.plane_z)
         rep = call(ctx, "operator", "demonstrate_winding", timeout=self.p.duration_s * 4 + 60,
                    poles=self.p.sequence(), duration_s=self.p.duration_s, seed=self.p.seed)
         out_dir = ctx.data_dir / "lab"
@@ -163,12 +161,10 @@ class WindingLabJob(Job):
         return {"file": str(path), "duration_s": tr.duration_s, "planning_time_s": tr.planning_time_s}
 
     def wind(self, ctx: JobContext) -> dict[str, Any]:
-        from shared.cell import load_cell
-
         plan = np.load(ctx.results["plan"]["file"])
         t, q = plan["t"], plan["q"]
-        z_wind = float(load_cell().peg_grid.plane_z) + WIND_HEIGHT_M
-        k = motions.winding_start(t, q, [float(plan["xy"][0][0]), float(plan["xy"][0][1]), z_wind])
+        z_wind = float(ctx.cell.peg_grid.plane_z) + WIND_HEIGHT_M
+        k = motions.winding_start(ctx.cell, t, q, [float(plan["xy"][0][0]), float(plan["xy"][0][1]), z_wind])
         if "clamped" not in ctx.checkpoint_data:
             motions.play_open_loop(ctx, t[: k + 1], q[: k + 1], "to the winding start")
             call(ctx, "toolchanger", "clamp_wire", timeout=30)  # at the nozzle: no slack to the clamp
