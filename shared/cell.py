@@ -204,6 +204,15 @@ class Motor:
     act_length_mm: float
     poles: int
     layout: str = "orthogonal"  # the coil's layer layout: "orthogonal" | "orthocyclic" (shared/motors.py)
+    # the rest of the motor's column of Table 1 (datasheet values; optional in deploy/cell.toml)
+    rated_power_w: float | None = None
+    cont_torque_nm: float | None = None
+    peak_torque_nm: float | None = None
+    rated_speed_rpm: float | None = None
+    noload_speed_rpm: float | None = None
+    inertia_kgm2: float | None = None
+    weight_kg: float | None = None
+    phase_connection: str | None = None
 
     @property
     def coil_size(self) -> np.ndarray:
@@ -242,6 +251,21 @@ class WindingStation:
     spool_eyelet: np.ndarray
     tensioner: str = "braked_spool"  # TENSIONERS: the [wire] braked spool, or the servo dancer
     servo_dancer: ServoDancerSpec = field(default_factory=ServoDancerSpec)
+
+    def motor(self, name: str) -> Motor:
+        """A motor type of the cell by name ("M3", case-insensitive); unknown names name the closest one."""
+        if name in self.motors:
+            return self.motors[name]
+        key = str(name).strip().upper()
+        if key in self.motors:
+            return self.motors[key]
+        import difflib
+
+        from shared.errors import NotFound
+
+        close = difflib.get_close_matches(key, list(self.motors), n=1, cutoff=0.0)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise NotFound(f"unknown motor type {name!r}: expected one of {sorted(self.motors)}{hint}", name=str(name))
 
     @property
     def dancer(self) -> ServoDancerSpec | None:
@@ -533,6 +557,14 @@ class MotorTable(_Table):
     act_length_mm: Pos
     poles: PosInt
     layout: Literal["orthogonal", "orthocyclic"] = "orthogonal"
+    rated_power_w: Pos | None = None
+    cont_torque_nm: Pos | None = None
+    peak_torque_nm: Pos | None = None
+    rated_speed_rpm: Pos | None = None
+    noload_speed_rpm: Pos | None = None
+    inertia_kgm2: Pos | None = None
+    weight_kg: Pos | None = None
+    phase_connection: Literal["Y", "D"] | None = None
 
     @field_validator("inner_diam_mm")
     @classmethod

@@ -1,8 +1,9 @@
 """The five outer-rotor frameless motors of the paper's industrial scenario (Table 1) and the coil each
 stator needs.
 
-Table 1 is kept verbatim as data (:data:`TABLE_1`, :class:`MotorSpec`). The coil parameters are not in
-the paper; :func:`coil_spec` derives them from the table as follows (all documented assumptions):
+Table 1 lives in the cell description, verbatim (deploy/cell.toml ``[winding.motors.<M>]``, read into
+:class:`shared.cell.Motor`): the one motor table. The coil parameters are not in the paper; :func:`coil_spec`
+derives them from a motor's row as follows (all documented assumptions):
 
 - **slots**: a three-phase concentrated (tooth) winding with the classic slot/pole combination for
   the pole count: 12 slots for 14 poles, 18 slots for 20 poles (winding factors 0.933 and 0.945);
@@ -41,42 +42,14 @@ the paper; :func:`coil_spec` derives them from the table as follows (all documen
 
 from __future__ import annotations
 
-import difflib
 import math
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 
-from shared.errors import NotFound, ValidationFailed
-
-
-@dataclass(frozen=True)
-class MotorSpec:
-    """One column of Table 1 (units as in the paper: mm, W, N m, rpm, kg m^2, kg)."""
-
-    name: str
-    ext_diam_mm: float
-    inner_diam_mm: float
-    act_length_mm: float
-    rated_power_w: float
-    cont_torque_nm: float
-    peak_torque_nm: float
-    rated_speed_rpm: float
-    noload_speed_rpm: float
-    inertia_kgm2: float
-    weight_kg: float
-    phase_connection: str
-    poles: int
-
-
-TABLE_1: dict[str, MotorSpec] = {
-    "M1": MotorSpec("M1", 128, 80, 30, 1600, 13, 30, 1200, 1500, 0.09, 3.7, "Y", 14),
-    "M2": MotorSpec("M2", 178, 120, 20, 2400, 24, 53, 1000, 1350, 0.03, 5.65, "Y", 20),
-    "M3": MotorSpec("M3", 178, 120, 30, 3100, 30, 69, 1000, 1200, 0.032, 6.65, "Y", 20),
-    "M4": MotorSpec("M4", 252, 160, 30, 3000, 36, 82, 800, 900, 0.055, 8.5, "Y", 20),
-    "M5": MotorSpec("M5", 252, 160, 50, 4500, 54, 124, 800, 850, 0.06, 10.0, "Y", 20),
-}
+from shared.cell import Motor, process_cell
+from shared.errors import ValidationFailed
 
 IEC_WIRE_MM = (0.2, 0.25, 0.315, 0.355, 0.4, 0.45, 0.5, 0.56, 0.63, 0.71, 0.8, 0.9, 1.0)
 COPPER_YIELD_PA = 70e6
@@ -184,16 +157,6 @@ class CoilSpec:
         return self.turns * self.wire_area / (self.width * self.height)
 
 
-def motor(name: str) -> MotorSpec:
-    """Table 1 entry by name ("M1".."M5"); unknown names raise NotFound with the closest match."""
-    key = str(name).strip().upper()
-    if key in TABLE_1:
-        return TABLE_1[key]
-    close = difflib.get_close_matches(key, list(TABLE_1), n=1, cutoff=0.0)
-    hint = f"; did you mean {close[0]!r}?" if close else ""
-    raise NotFound(f"unknown motor type {name!r}: expected one of {sorted(TABLE_1)}{hint}", name=str(name))
-
-
 def slots_for_poles(poles: int) -> int:
     """Slot count of a three-phase concentrated winding for ``poles`` magnet poles."""
     if poles < 2 or poles % 2:
@@ -204,13 +167,14 @@ def slots_for_poles(poles: int) -> int:
     return max(3, 3 * round(0.9 * poles / 3))
 
 
-def coil_spec(name: str, wire_diameter: float | None = None, layout: str = "orthogonal") -> CoilSpec:
-    """The coil of motor ``name``'s stator, derived from Table 1 as the module docstring explains.
+def coil_spec(motor: Motor | str, wire_diameter: float | None = None, layout: str = "orthogonal") -> CoilSpec:
+    """The coil of ``motor``'s stator, derived from its row of Table 1 as the module docstring explains.
 
-    ``wire_diameter`` [m]: wind it with this wire (the one on the cell's spool) instead of the slot's
+    ``motor``: a :class:`shared.cell.Motor` of the cell (``cell.winding.motor("M3")``), or its name, looked up
+    in the process's cell (:func:`shared.cell.process_cell`). ``wire_diameter`` [m]: wind it with this wire (the one on the cell's spool) instead of the slot's
     preferred IEC size; turns and tension range follow that wire. It must fit at least one layer of two
     turns in the coil section, else ValidationFailed."""
-    m = motor(name)
+    m = process_cell().winding.motor(motor) if isinstance(motor, str) else motor
     q = slots_for_poles(m.poles)
     d_in = m.inner_diam_mm / 1000.0
     h = 0.6 * (m.ext_diam_mm - m.inner_diam_mm) / 2000.0

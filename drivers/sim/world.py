@@ -222,7 +222,7 @@ class World:
             size = motor.coil_size
             try:  # turns per layer and layer pitch of the motor's layout (orthocyclic: alternate layers one
                 # turn shorter, layers d sqrt(3)/2 apart; the post grows by the mean turns per layer)
-                h = motors.coil_spec(name, wire_diameter=d, layout=motor.layout).height
+                h = motors.coil_spec(motor, wire_diameter=d, layout=motor.layout).height
                 per_layer = 0.5 * sum(motors.layer_capacities(h, d, motor.layout))
                 step = motors.layer_pitch(d, motor.layout)
             except ValidationFailed:  # a wire that does not fit this coil: no layer build-up

@@ -85,6 +85,7 @@ def run(ctx: ProcessContext) -> None:
 
     if ctx.bus is None:
         raise RuntimeError("the console process needs a bus")
+    ctx.cell_description  # noqa: B018 - read once: the reports' coils per stator are this deployment's motors
     opts, _hub, app = build(ctx)
     ssl = {}
     if opts.tls_cert and opts.tls_key:

@@ -264,12 +264,9 @@ class PlanningService:
         from services.planning.winding import CoilGeometry, coil_plan
         from shared.motors import coil_spec
 
-        layout = req.layout
-        if layout is None and req.motor is not None:
-            m = self.cell.winding.motors.get(req.motor)
-            layout = m.layout if m is not None else None
-        layout = layout or "orthogonal"
-        spec = coil_spec(req.motor, layout=layout) if req.motor is not None else None
+        motor = self.cell.winding.motor(req.motor) if req.motor is not None else None  # NotFound names the closest
+        layout = req.layout or (motor.layout if motor is not None else "orthogonal")
+        spec = coil_spec(motor, layout=layout) if motor is not None else None
         vals: dict = {}
         for f in ("height", "width", "depth", "tooth_width", "turns", "wire_diameter"):
             v = getattr(req, f)

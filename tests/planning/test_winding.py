@@ -15,8 +15,11 @@ from services.planning.winding import (
     coil_plan,
     pole_winding_path,
 )
+from shared.cell import load_cell
 from shared.errors import NotFound, ValidationFailed
-from shared.motors import TABLE_1, CoilSpec, coil_spec, motor
+from shared.motors import CoilSpec, coil_spec
+
+MOTORS = load_cell().winding
 
 
 def _swept_turns(xy, c):
@@ -98,19 +101,22 @@ def test_coil_layers_and_cff():
 
 
 def test_table1_and_motor_lookup():
-    assert set(TABLE_1) == {"M1", "M2", "M3", "M4", "M5"}
-    m3 = motor("m3")
+    """Table 1 is the cell's motor table (deploy/cell.toml [winding.motors])."""
+    assert set(MOTORS.motors) == {"M1", "M2", "M3", "M4", "M5"}
+    m3 = MOTORS.motor("m3")
     assert (m3.ext_diam_mm, m3.inner_diam_mm, m3.act_length_mm, m3.rated_power_w, m3.poles) == (178, 120, 30, 3100, 20)
-    assert motor("M1").inertia_kgm2 == 0.09 and motor("M5").weight_kg == 10
+    assert MOTORS.motor("M1").inertia_kgm2 == 0.09 and MOTORS.motor("M5").weight_kg == 10
     with pytest.raises(NotFound, match="did you mean 'M3'"):
-        motor("M33")
+        MOTORS.motor("M33")
+    with pytest.raises(NotFound, match="did you mean 'M3'"):
+        coil_spec("M33")  # a name is looked up in the process's cell
 
 
-@pytest.mark.parametrize("name", list(TABLE_1))
+@pytest.mark.parametrize("name", list(MOTORS.motors))
 def test_coil_specs_are_windable(name):
-    c = coil_spec(name)
-    assert c.slots == (12 if motor(name).poles == 14 else 18)
-    assert c.depth == pytest.approx(motor(name).act_length_mm / 1000)
+    c = coil_spec(MOTORS.motor(name))
+    assert c.slots == (12 if MOTORS.motor(name).poles == 14 else 18)
+    assert c.depth == pytest.approx(MOTORS.motor(name).act_length_mm / 1000)
     assert 0.3 < c.cff <= 0.5
     plan = coil_plan(CoilGeometry(c.height, c.width, c.depth, c.turns, c.wire_diameter, c.tooth_width))
     assert plan.cff == pytest.approx(c.cff)

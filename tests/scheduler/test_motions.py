@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import types
 
 import numpy as np
 import pytest
@@ -25,8 +26,8 @@ class Ctx:
 
     def __init__(self, arm: FakeArm) -> None:
         self.arm = arm
-        self.clients = self
-        self.cell = "test"
+        self.clients = types.SimpleNamespace(latest=self.latest, call=self.call, cell="test")  # keys: the name
+        self.cell = load_cell()  # JobContext.cell: the cell description
         self.safety_stop = False
         self.heal = False  # the arm follows again after the first execution
 

@@ -74,7 +74,8 @@ def coil_for_motor(motor: str) -> CoilParams:
     # wound with the cell's own wire: turns and tension range follow its diameter (shared.motors.coil_spec)
     # and in the motor's layer layout (deploy/cell.toml [winding.motors.<M>] layout)
     cell = process_cell()
-    spec = motors.coil_spec(motor, wire_diameter=cell.wire.diameter_mm / 1000.0, layout=cell.winding.motors[motor].layout)
+    m = cell.winding.motor(motor)
+    spec = motors.coil_spec(m, wire_diameter=cell.wire.diameter_mm / 1000.0, layout=m.layout)
     return CoilParams(height_mm=spec.height * 1e3, width_mm=spec.width * 1e3, depth_mm=spec.depth * 1e3,
                       tooth_width_mm=spec.tooth_width * 1e3, turns=spec.turns,
                       wire_diameter_mm=spec.wire_diameter * 1e3, tension_min_n=spec.tension_min_n,
