@@ -126,7 +126,8 @@ def emulate_ur(host: str = typer.Option("127.0.0.1", help="a loopback address (1
     """A UR10 controller: RTDE, script interfaces (30001-30003), Dashboard server. Prints its rtde:// address."""
     import argparse
 
-    from drivers.arm.ur_emulator.emulator import CONTROLLERS, run
+    from drivers.arm.ur_emulator.cli import run
+    from drivers.arm.ur_emulator.emulator import CONTROLLERS
 
     if controller not in CONTROLLERS:
         _fail(f"--controller: expected one of {', '.join(sorted(CONTROLLERS))}, got {controller!r}")

@@ -1,12 +1,16 @@
 """A real UR10 over its own protocols (``rtde://<host>[?rtde_port=30004&script_port=30002&dashboard_port=29999&...]``).
 
+The backend composes three clients: the RTDE session (:mod:`drivers.arm.rtde_client`), the Dashboard server
+(:mod:`drivers.arm.ur_dashboard`) and the URScript control program with the script interface
+(:mod:`drivers.arm.ur_script`); this module holds what makes them an :class:`~drivers.arm.base.Arm`.
+
 - **Controller**: the RTDE controller version tells a CB3 (URControl 3.x, RTDE at most 125 Hz) from an
   e-Series (5.x, 500 Hz); the stream runs at the controller's rate unless the address gives ``rate_hz``
   (asking a CB3 for 500 Hz is refused with an error that says so).
 - **State** comes over RTDE (TCP 30004, protocol v2, :mod:`drivers.arm.rtde_protocol`), decoded in a reader
   thread. A malformed packet is counted (``decode_errors``), logged and kept in ``recent_errors``; the reader
   goes on with the next packet.
-- **Commands** follow ur_rtde's design: one URScript control program (:func:`control_script`) is uploaded
+- **Commands** follow ur_rtde's design: one URScript control program (:func:`drivers.arm.ur_script.control_script`) is uploaded
   over the script interface (TCP 30002) at connect. It loops once per controller cycle, reads a command
   from ``input_int_register_B`` and a joint target from ``input_double_register_B..B+5`` (acceleration and
   velocity in B+6 and B+7), and runs ``servoj``, ``stopj``, ``movej`` (in a thread of its own, since movej
@@ -36,7 +40,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import secrets
-import socket
 import threading
 import time
 from collections import deque
@@ -48,23 +51,28 @@ from scipy.spatial.transform import Rotation
 
 from drivers.arm import rtde_protocol as rp
 from drivers.arm.base import Arm, ArmStateData
+from drivers.arm.rtde_client import RtdeClient
 from drivers.arm.trajectory import BRAKE
+from drivers.arm.ur_dashboard import Dashboard
+from drivers.arm.ur_script import (  # noqa: F401 - CMD_NAMES, DBL_REG: the script's register map, named here too
+    CMD_FREEDRIVE,
+    CMD_IDLE,
+    CMD_MOVEJ,
+    CMD_NAMES,
+    CMD_PROTECTIVE,
+    CMD_SERVO,
+    CMD_STOP,
+    DBL_REG,
+    INT_REG,
+    STOP_ACCEL,
+    control_script,
+    send_script,
+)
 from drivers.base import Option
-from shared.errors import ConfigError, DecodeError, DeviceError, LimitViolation, SafetyStop, ValidationFailed
+from shared.errors import ConfigError, DeviceError, LimitViolation, SafetyStop, ValidationFailed
 
 log = logging.getLogger(__name__)
 
-# command codes of the control script (input_int_register_0)
-CMD_IDLE, CMD_SERVO, CMD_STOP, CMD_MOVEJ, CMD_FREEDRIVE, CMD_PROTECTIVE = 0, 1, 2, 3, 4, 5
-CMD_NAMES = {CMD_IDLE: "idle", CMD_SERVO: "servo", CMD_STOP: "stop", CMD_MOVEJ: "movej", CMD_FREEDRIVE: "freedrive",
-             CMD_PROTECTIVE: "protective_stop"}
-# The registers of the control program, from the address's ``registers`` range (default 24-47, the upper
-# range: fieldbus adapters -- EtherNet/IP, PROFINET, MODBUS -- own 0-23). With base B:
-#   input_int_register_B: command; output_int_register_B: its echo; output_int_register_B+1: session token
-#   input_double_register_B..B+5: joint target, B+6: acceleration (rad/s^2), B+7: velocity (rad/s)
-INT_REG = 24
-DBL_REG = 24
-STOP_ACCEL = 4.0  # rad/s^2 on the leading axis (stopj)
 SETTLE_S = 0.1  # servo on the final point of a trajectory this long before going idle
 BASE_LINK_T_BASE = np.diag([-1.0, -1.0, 1.0, 1.0])  # URDF base_link <- controller base: Rz(pi)
 
@@ -85,84 +93,6 @@ def cmd_inputs(reg: int = INT_REG) -> list[str]:
 OUTPUTS = outputs()
 CMD_INPUTS = cmd_inputs()
 SLIDER_INPUTS = ["speed_slider_mask", "speed_slider_fraction"]
-
-
-def control_script(rate_hz: float, lookahead_s: float, gain: float, token: int, reg: int = INT_REG) -> str:
-    """The URScript control program: one loop iteration per controller cycle, dispatching on the command.
-
-    ``movej`` blocks the thread that runs it until the move is done (as on every UR controller), so it runs
-    in its own thread: the loop goes on reading commands, and a stop (or a servo target, or a new movej
-    target) kills that thread. ``last`` and ``mq`` tell a new movej command from the one already running.
-    """
-    q = "[" + ", ".join(f"read_input_float_register({reg + i})" for i in range(6)) + "]"
-    acc, vel = f"read_input_float_register({reg + 6})", f"read_input_float_register({reg + 7})"
-    echo = f"write_output_integer_register({reg}, "
-    changed = " or ".join(f"q[{i}] != mq[{i}]" for i in range(6))
-    return "\n".join([
-        "def flexcell_control():",
-        "  # flexcell rtde:// control program (drivers/arm/arm_rtde.py): command in",
-        f"  # input_int_register_{reg}, joint target in input_double_register_{reg}..{reg + 5}",
-        "  global moving = False",
-        "  global move_thrd = 0",
-        "  global mq = [0, 0, 0, 0, 0, 0]",
-        "  global ma = 1.0",
-        "  global mv = 1.0",
-        "  global last = -1",
-        "  thread move_thread():",
-        "    movej(mq, a=ma, v=mv)",
-        "    moving = False",
-        "  end",
-        f"  write_output_integer_register({reg + 1}, {token})",
-        '  textmsg("flexcell_control started")',
-        "  while True:",
-        f"    cmd = read_input_integer_register({reg})",
-        f"    if cmd != {CMD_MOVEJ} and moving:",
-        "      kill move_thrd",
-        "      moving = False",
-        f"      if cmd != {CMD_SERVO}:",
-        f"        stopj({STOP_ACCEL})",
-        "      end",
-        "    end",
-        f"    if cmd == {CMD_SERVO}:",
-        f"      q = {q}",
-        f"      {echo}{CMD_SERVO})",
-        f"      servoj(q, 0, 0, {1.0 / rate_hz:.6f}, {lookahead_s:.4f}, {gain:.1f})",
-        f"    elif cmd == {CMD_STOP}:",
-        f"      {echo}{CMD_STOP})",
-        "      end_freedrive_mode()",
-        f"      stopj({acc})",
-        "      sync()",
-        f"    elif cmd == {CMD_MOVEJ}:",
-        f"      q = {q}",
-        f"      {echo}{CMD_MOVEJ})",
-        f"      if last != {CMD_MOVEJ} or {changed}:",
-        "        if moving:",
-        "          kill move_thrd",
-        "        end",
-        "        mq = q",
-        f"        ma = {acc}",
-        f"        mv = {vel}",
-        "        moving = True",
-        "        move_thrd = run move_thread()",
-        "      end",
-        "      sync()",
-        f"    elif cmd == {CMD_FREEDRIVE}:",
-        f"      {echo}{CMD_FREEDRIVE})",
-        "      freedrive_mode()",
-        "      sync()",
-        f"    elif cmd == {CMD_PROTECTIVE}:",
-        f"      {echo}{CMD_PROTECTIVE})",
-        "      protective_stop()",
-        "    else:",
-        f"      {echo}{CMD_IDLE})",
-        "      end_freedrive_mode()",
-        "      sync()",
-        "    end",
-        "    last = cmd",
-        "  end",
-        "end",
-        "",
-    ])
 
 
 def _register_range(text: str) -> tuple[int, int]:
@@ -196,63 +126,6 @@ def _ranged(lo: float, hi: float) -> Any:
     return parse
 
 
-class _Dashboard:
-    """A line-based Dashboard server connection: one command, one reply line."""
-
-    BANNER = "Connected: Universal Robots Dashboard Server"
-
-    def __init__(self, host: str, port: int, timeout: float, where: str) -> None:
-        self.where = f"{where} dashboard server {host}:{port}"
-        self.lock = threading.Lock()
-        self.sock = _open(host, port, timeout, f"{where} dashboard server")
-        self.file = self.sock.makefile("rb")
-        banner = self._line()
-        if not banner.startswith(self.BANNER):
-            self.close()
-            raise DeviceError(f"{self.where}: expected the banner {self.BANNER!r}, got {banner!r}")
-
-    def _line(self) -> str:
-        try:
-            raw = self.file.readline()
-        except TimeoutError as exc:
-            raise DeviceError(f"{self.where}: no reply within {self.sock.gettimeout():.1f} s") from exc
-        except OSError as exc:
-            raise DeviceError(f"{self.where}: link dropped: {exc}") from exc
-        if not raw:
-            raise DeviceError(f"{self.where}: connection closed by the robot")
-        return raw.decode("utf-8", errors="replace").strip()
-
-    def command(self, text: str) -> str:
-        with self.lock:
-            try:
-                self.sock.sendall(text.encode() + b"\n")
-            except OSError as exc:
-                raise DeviceError(f"{self.where}: could not send {text!r}: {exc}") from exc
-            return self._line()
-
-    def close(self) -> None:
-        try:
-            self.file.close()
-            self.sock.close()
-        except OSError:
-            pass
-
-
-def _open(host: str, port: int, timeout: float, what: str) -> socket.socket:
-    """A TCP connection, with errors that name the interface, host and port."""
-    try:
-        s = socket.create_connection((host, port), timeout=timeout)
-    except ConnectionRefusedError as exc:
-        raise DeviceError(f"{what} {host}:{port}: connection refused (is the robot on, in remote control, and "
-                          "is this its address?)", host=host, port=port) from exc
-    except TimeoutError as exc:
-        raise DeviceError(f"{what} {host}:{port}: no answer within {timeout:.1f} s", host=host, port=port) from exc
-    except OSError as exc:
-        raise DeviceError(f"{what} {host}:{port}: {exc}", host=host, port=port) from exc
-    s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    return s
-
-
 class RtdeArm(Arm):
     """A UR10 (CB3 at 125 Hz or e-Series at 500 Hz) over RTDE + URScript + Dashboard; see the module doc."""
 
@@ -284,17 +157,10 @@ class RtdeArm(Arm):
         self._reg = int(self.options["registers"][0])
         self._rate_explicit = "rate_hz" in self.address.options
         self.controller_kind: str | None = None  # "e-series" | "cb3", from the controller version at connect
-        self._rtde: socket.socket | None = None
-        self._dash: _Dashboard | None = None
-        self._reader: threading.Thread | None = None
-        self._closing = threading.Event()
-        self._send_lock = threading.Lock()
-        self._out: rp.Recipe | None = None
+        self._rtde = RtdeClient(host, int(self.options["rtde_port"]), self.timeout_s, str(self.address), self._on_data)
+        self._dash: Dashboard | None = None
         self._cmd_recipe: rp.Recipe | None = None
         self._slider_recipe: rp.Recipe | None = None
-        self._latest: dict[str, Any] | None = None
-        self._latest_t = 0.0
-        self._link_error: DeviceError | None = None
         self._last_safety: int | None = None
         self._token = 0
         self._cmd = CMD_IDLE
@@ -305,29 +171,39 @@ class RtdeArm(Arm):
         self._movej_goal: np.ndarray | None = None
         self._ps_requested = False
         self.controller_version: tuple[int, int, int, int] | None = None
-        self.packages = 0
-        self.decode_errors = 0
-        self.recent_errors: deque[str] = deque(maxlen=50)
-        self.messages: deque[rp.TextMessage] = deque(maxlen=100)
+
+    # the RTDE session's counters and the robot's text messages (kept across reconnects)
+    @property
+    def packages(self) -> int:
+        return self._rtde.packages
+
+    @property
+    def decode_errors(self) -> int:
+        return self._rtde.decode_errors
+
+    @property
+    def recent_errors(self) -> deque[str]:
+        return self._rtde.recent_errors
+
+    @property
+    def messages(self) -> deque[rp.TextMessage]:
+        return self._rtde.messages
 
     # ------------------------------------------------------------------------------------ lifecycle
     def _where(self, port_name: str) -> str:
         return f"{self.address}: {port_name} {self.host}:{self.options[port_name + '_port']}"
 
     def _connect(self) -> None:
-        self._closing.clear()
-        self._link_error, self._latest, self._last_safety = None, None, None
+        self._last_safety = None
         self._protective = self._freedrive = self._servo_active = False
         o = self.options
         try:
-            self._rtde = _open(self.host, o["rtde_port"], self.timeout_s, f"{self.address}: RTDE")
+            self._rtde.open()
             self._setup_rtde()
-            self._reader = threading.Thread(target=self._read_loop, name=f"rtde-reader-{self.host}", daemon=True)
-            self._reader.start()
-            self._wait(lambda: self._latest is not None or self._link_error is not None, None,
+            self._wait(lambda: self._rtde.latest is not None or self._rtde.link_error is not None, None,
                        f"the first RTDE data package from {self.host}:{o['rtde_port']}")
             self._check_link()
-            self._dash = _Dashboard(self.host, o["dashboard_port"], self.timeout_s, str(self.address))
+            self._dash = Dashboard(self.host, o["dashboard_port"], self.timeout_s, str(self.address))
             self._power_on()
             self._write_slider(self._speed_scaling)
             if self._value("safety_mode") in (rp.SafetyMode.NORMAL, rp.SafetyMode.REDUCED):
@@ -340,22 +216,12 @@ class RtdeArm(Arm):
             raise
 
     def _setup_rtde(self) -> None:
-        T = rp.PacketType
-        if not rp.decode_accepted(self._request(T.REQUEST_PROTOCOL_VERSION, rp.encode_protocol_version(2)),
-                                  "REQUEST_PROTOCOL_VERSION"):
-            raise DeviceError(f"{self._where('rtde')}: the controller refused RTDE protocol version 2 "
-                              "(expected a CB3 >= 3.5 or an e-Series controller)")
-        self.controller_version = rp.decode_urcontrol_version(self._request(T.GET_URCONTROL_VERSION))
+        self.controller_version = self._rtde.negotiate()
         self._detect_controller(self.controller_version)
-        names = outputs(self._reg, e_series=self.controller_kind == "e-series")
-        rid, types = rp.decode_setup_reply(
-            self._request(T.CONTROL_PACKAGE_SETUP_OUTPUTS, rp.encode_setup_outputs(self.features.rate_hz, names)),
-            "CONTROL_PACKAGE_SETUP_OUTPUTS")
-        self._out = self._recipe(rid, names, types, "output")
-        self._cmd_recipe = self._setup_inputs(cmd_inputs(self._reg))
-        self._slider_recipe = self._setup_inputs(SLIDER_INPUTS)
-        if not rp.decode_accepted(self._request(T.CONTROL_PACKAGE_START), "CONTROL_PACKAGE_START"):
-            raise DeviceError(f"{self._where('rtde')}: the controller refused to start the RTDE stream")
+        self._rtde.setup_outputs(self.features.rate_hz, outputs(self._reg, e_series=self.controller_kind == "e-series"))
+        self._cmd_recipe = self._rtde.setup_inputs(cmd_inputs(self._reg))
+        self._slider_recipe = self._rtde.setup_inputs(SLIDER_INPUTS)
+        self._rtde.start(self.features.rate_hz)
 
     def _detect_controller(self, version: tuple[int, int, int, int]) -> None:
         """CB3 (URControl 3.x, RTDE at most 125 Hz) or e-Series (5.x, 500 Hz): the stream's rate follows it
@@ -400,45 +266,6 @@ class RtdeArm(Arm):
                        "the brakes to release (robot mode RUNNING)")
         log.info("%s: powered on and brakes released", self.address)
 
-    def _setup_inputs(self, names: list[str]) -> rp.Recipe:
-        rid, types = rp.decode_setup_reply(
-            self._request(rp.PacketType.CONTROL_PACKAGE_SETUP_INPUTS, rp.encode_setup_inputs(names)),
-            "CONTROL_PACKAGE_SETUP_INPUTS")
-        return self._recipe(rid, names, types, "input")
-
-    def _recipe(self, rid: int, names: list[str], types: list[str], what: str) -> rp.Recipe:
-        if len(types) != len(names):
-            raise DecodeError(f"{self._where('rtde')}: {what} setup reply: expected {len(names)} types, got {types}")
-        missing = [n for n, t in zip(names, types) if t == "NOT_FOUND"]
-        in_use = [n for n, t in zip(names, types) if t == "IN_USE"]
-        if in_use:
-            raise DeviceError(f"{self._where('rtde')}: RTDE inputs {in_use} are in use by another client (another "
-                              "RTDE program, or a fieldbus adapter such as EtherNet/IP or PROFINET)")
-        if missing or rid == 0:
-            raise DeviceError(f"{self._where('rtde')}: the controller does not provide the {what}s {missing or names} "
-                              f"(recipe id {rid}); expected a controller with these RTDE variables")
-        return rp.Recipe(rid, tuple(names), tuple(types))
-
-    def _request(self, ptype: int, payload: bytes = b"") -> bytes:
-        """Send a setup request and return the payload of its reply (text messages in between are kept)."""
-        assert self._rtde is not None
-        try:
-            self._rtde.sendall(rp.pack(ptype, payload))
-            while True:
-                rtype, reply = rp.read_packet(self._rtde)
-                if rtype == ptype:
-                    return reply
-                if rtype == rp.PacketType.TEXT_MESSAGE:
-                    self._text(reply)
-                    continue
-                raise DecodeError(f"{self._where('rtde')}: expected the reply to {rp.type_name(ptype)}, got "
-                                  f"{rp.type_name(rtype)}")
-        except TimeoutError as exc:
-            raise DeviceError(f"{self._where('rtde')}: no reply to {rp.type_name(ptype)} within "
-                              f"{self.timeout_s:.1f} s") from exc
-        except OSError as exc:
-            raise DeviceError(f"{self._where('rtde')}: link dropped during setup: {exc}") from exc
-
     def _upload_control(self) -> None:
         """Send the control program and wait until it runs (it writes this session's token).
 
@@ -462,102 +289,32 @@ class RtdeArm(Arm):
             raise DeviceError(f"{exc}; the robot said: {said}" if said else str(exc)) from exc
 
     def _send_script(self, text: str) -> None:
-        s = _open(self.host, self.options["script_port"], self.timeout_s, f"{self.address}: script interface")
-        try:
-            s.sendall(text.encode())
-        except OSError as exc:
-            raise DeviceError(f"{self._where('script')}: could not send the program: {exc}") from exc
-        finally:
-            s.close()
+        send_script(self.host, self.options["script_port"], self.timeout_s, text, str(self.address))
 
     def _close(self) -> None:
         self._stop_stream()
-        if self._link_error is None and self._latest is not None:
+        if self._rtde.link_error is None and self._rtde.latest is not None:
             try:
                 self._write_cmd(CMD_STOP, self._q_now())
                 if self._value("safety_mode") == rp.SafetyMode.NORMAL:
                     self._send_script(f"stopj({STOP_ACCEL})\n")  # replaces (ends) the control program
                     # wait until it has: a late stopj must not replace the next session's program
                     self._wait(lambda: self._value("runtime_state") == rp.RuntimeState.STOPPED
-                               or self._link_error is not None, None, "the control program to end")
+                               or self._rtde.link_error is not None, None, "the control program to end")
             except Exception as exc:  # noqa: BLE001 - closing must not fail on a dead link
                 log.warning("%s: stopping the robot on close failed: %s", self.address, exc)
         self._teardown()
 
     def _teardown(self) -> None:
-        """Pause and end the RTDE session, waiting until the robot has closed its side (so that it has
-        released our input registers before the next client asks for them)."""
-        self._closing.set()
         self._stop_stream()
-        sock, reader = self._rtde, self._reader
-        if sock is not None:
-            try:
-                sock.sendall(rp.pack(rp.PacketType.CONTROL_PACKAGE_PAUSE))
-                sock.shutdown(socket.SHUT_WR)
-            except OSError:
-                pass
-            if reader is not None and reader.is_alive() and reader is not threading.current_thread():
-                reader.join(timeout=max(self.timeout_s, 1.0))  # it reads on until the robot's EOF
-            else:
-                try:
-                    sock.settimeout(0.5)
-                    while sock.recv(65536):
-                        pass
-                except OSError:
-                    pass
-            sock.close()
-        self._rtde = self._reader = None
+        self._rtde.close()
         if self._dash is not None:
             self._dash.close()
             self._dash = None
 
     # -------------------------------------------------------------------------------------- reader
-    def _read_loop(self) -> None:
-        sock, recipe = self._rtde, self._out
-        assert sock is not None and recipe is not None
-        sock.settimeout(max(self.timeout_s, 20.0 / self.features.rate_hz))
-        while not self._closing.is_set():
-            try:
-                ptype, payload = rp.read_packet(sock)
-                if ptype == rp.PacketType.DATA_PACKAGE:
-                    self._on_data(recipe.decode(payload))
-                elif ptype == rp.PacketType.TEXT_MESSAGE:
-                    self._text(payload)
-                elif ptype == rp.PacketType.CONTROL_PACKAGE_PAUSE:
-                    pass  # the reply to our pause on close
-                else:
-                    raise DecodeError(f"RTDE stream: expected DATA_PACKAGE or TEXT_MESSAGE after start, got "
-                                      f"{rp.type_name(ptype)}")
-            except DecodeError as exc:
-                self._decode_error(exc)
-            except (OSError, ValueError) as exc:
-                if not self._closing.is_set():
-                    what = "no data" if isinstance(exc, TimeoutError) else "link dropped"
-                    self._link_error = DeviceError(f"{self._where('rtde')}: {what}: {exc or type(exc).__name__}; "
-                                                   "reconnect the arm", host=self.host,
-                                                   port=self.options["rtde_port"])
-                    log.error("%s", self._link_error)
-                return
-
-    def _decode_error(self, exc: DecodeError) -> None:
-        self.decode_errors += 1
-        self.recent_errors.append(str(exc))
-        if self.decode_errors <= 10 or self.decode_errors % 100 == 0:
-            log.warning("%s: bad RTDE packet #%d: %s", self.address, self.decode_errors, exc)
-
-    def _text(self, payload: bytes) -> None:
-        try:
-            m = rp.decode_text_message(payload)
-        except DecodeError as exc:
-            self._decode_error(exc)
-            return
-        self.messages.append(m)
-        level = logging.WARNING if m.level <= rp.MessageLevel.WARNING else logging.INFO
-        log.log(level, "%s: robot says [%s] %s", self.address, m.source, m.message)
-
     def _on_data(self, values: dict[str, Any]) -> None:
-        self._latest, self._latest_t = values, time.monotonic()
-        self.packages += 1
+        """Each RTDE data package (the reader thread): latch a stop the robot entered, step the goal."""
         sm = int(values["safety_mode"])
         ok = (rp.SafetyMode.NORMAL, rp.SafetyMode.REDUCED)
         if sm not in ok and (self._last_safety is None or self._last_safety in ok):
@@ -594,18 +351,16 @@ class RtdeArm(Arm):
             log.error("%s: trajectory goal stopped: %s", self.address, exc)
 
     def _value(self, name: str) -> Any:
-        v = self._latest
-        return None if v is None else v.get(name)
+        return self._rtde.value(name)
 
     def rtde_values(self) -> dict[str, Any]:
         """The latest decoded RTDE data package (raw controller values), for diagnostics."""
         self._require()
         self._check_link()
-        return dict(self._latest or {})
+        return dict(self._rtde.latest or {})
 
     def _check_link(self) -> None:
-        if self._link_error is not None:
-            raise self._link_error
+        self._rtde.check_link()
 
     def _require_program(self, what: str) -> None:
         """Motion needs our control program running (a pendant stop or a fault ends it)."""
@@ -625,10 +380,10 @@ class RtdeArm(Arm):
     # ------------------------------------------------------------------------------------------ state
     def _read_state(self) -> ArmStateData:
         self._check_link()
-        v = self._latest
+        v = self._rtde.latest
         if v is None:
             raise DeviceError(f"{self._where('rtde')}: no state received yet")
-        age = time.monotonic() - self._latest_t
+        age = time.monotonic() - self._rtde.latest_t
         if age > max(self.timeout_s, 20.0 / self.features.rate_hz):
             raise DeviceError(f"{self._where('rtde')}: the last state is {age:.2f} s old; the stream stopped")
         q, dq = np.array(v["actual_q"]), np.array(v["actual_qd"])
@@ -665,16 +420,6 @@ class RtdeArm(Arm):
         return "moving" if np.abs(dq).max() > 1e-3 else "idle"
 
     # --------------------------------------------------------------------------------------- inputs
-    def _write(self, recipe: rp.Recipe | None, values: dict[str, Any]) -> None:
-        self._check_link()
-        if self._rtde is None or recipe is None:
-            raise DeviceError(f"{self._where('rtde')}: not connected")
-        try:
-            self._rtde.sendall(rp.pack(rp.PacketType.DATA_PACKAGE, recipe.encode(values)))
-        except OSError as exc:
-            self._link_error = DeviceError(f"{self._where('rtde')}: link dropped while sending: {exc}")
-            raise self._link_error from exc
-
     def _write_cmd(self, cmd: int, q: np.ndarray, a: float = STOP_ACCEL, v: float = 1.0,
                    cancel: threading.Event | None = None) -> bool:
         """Write the command registers in one package; False when ``cancel`` was set first (a stale stream)."""
@@ -682,16 +427,16 @@ class RtdeArm(Arm):
         regs = [*np.asarray(q, dtype=float).tolist(), float(a), float(v)]
         for i, x in enumerate(regs):
             vals[f"input_double_register_{self._reg + i}"] = x
-        with self._send_lock:
+        with self._rtde.send_lock:
             if cancel is not None and cancel.is_set():
                 return False
-            self._write(self._cmd_recipe, vals)
+            self._rtde.write(self._cmd_recipe, vals)
             self._cmd = cmd
         return True
 
     def _write_slider(self, s: float) -> None:
-        with self._send_lock:
-            self._write(self._slider_recipe, {"speed_slider_mask": 1, "speed_slider_fraction": float(s)})
+        with self._rtde.send_lock:
+            self._rtde.write(self._slider_recipe, {"speed_slider_mask": 1, "speed_slider_fraction": float(s)})
 
     # --------------------------------------------------------------------------------------- commands
     def _stop_stream(self) -> None:
@@ -756,7 +501,7 @@ class RtdeArm(Arm):
     def _send_stop(self) -> None:
         self._stop_stream()
         self._movej_goal = None
-        if self._latest is not None and self._link_error is None:
+        if self._rtde.latest is not None and self._rtde.link_error is None:
             self._write_cmd(CMD_STOP, self._q_now(), a=STOP_ACCEL)
 
     def _send_protective_stop(self) -> None:

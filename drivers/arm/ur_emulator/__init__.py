@@ -31,7 +31,8 @@ Command line (loopback only): ``flexcell emulate ur [--host H] [--port-base N] [
 or ``python -m drivers.arm.ur_emulator`` with the same options.
 """
 
-from drivers.arm.ur_emulator.emulator import CONTROLLERS, PORT_OFFSETS, UrEmulator, main
+from drivers.arm.ur_emulator.cli import main
+from drivers.arm.ur_emulator.emulator import CONTROLLERS, PORT_OFFSETS, UrEmulator
 from drivers.arm.ur_emulator.plant import HOME_Q, Ur10Model, pose_vector, ur10_fk
 from drivers.arm.ur_emulator.urscript import (
            Program,

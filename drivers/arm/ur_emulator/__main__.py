@@ -1,5 +1,5 @@
 """``python -m drivers.arm.ur_emulator``: the UR10 controller emulator on loopback."""
 
-from drivers.arm.ur_emulator.emulator import main
+from drivers.arm.ur_emulator.cli import main
 
 main()

@@ -1,13 +1,15 @@
-"""The UR10 controller emulator: servers, control loop, and the URScript functions it provides."""
+"""The UR10 controller emulator: its state, the script interfaces and the control loop.
+
+The RTDE server (:mod:`.rtde_server`), the Dashboard server (:mod:`.dashboard`) and URScript's built-in
+functions (:mod:`.builtins`) are mixins of :class:`UrEmulator`; the plant is :mod:`.plant`, the language
+:mod:`.urscript`, the command line :mod:`.cli`.
+"""
 
 from __future__ import annotations
 
-import argparse
 import logging
-import math
 import socket
 import struct
-import sys
 import threading
 import time
 from collections import deque
@@ -17,6 +19,7 @@ from typing import Any, Self
 import numpy as np
 
 from drivers.arm import rtde_protocol as rp
+from drivers.arm.ur_emulator.builtins import ScriptBuiltins
 from drivers.arm.ur_emulator.dashboard import DashboardServer
 from drivers.arm.ur_emulator.plant import (
     HOME_Q,
@@ -25,12 +28,9 @@ from drivers.arm.ur_emulator.plant import (
     SimPlant,
     Ur10Model,
     _Dynamics,
-    matrix_from_pose,
-    pose_vector,
-    ur10_fk,
 )
 from drivers.arm.ur_emulator.rtde_server import RtdeServer, _RtdeClient
-from drivers.arm.ur_emulator.urscript import Program, ScriptError, Wait, parse, program_complete
+from drivers.arm.ur_emulator.urscript import Program, ScriptError, parse, program_complete
 from shared.errors import ConfigError
 
 log = logging.getLogger("drivers.arm.ur_emulator")
@@ -45,7 +45,7 @@ def _is_loopback(host: str) -> bool:
     return host == "localhost" or (host.startswith("127.") and host.count(".") == 3)
 
 
-class UrEmulator(RtdeServer, DashboardServer):
+class UrEmulator(RtdeServer, DashboardServer, ScriptBuiltins):
     """A UR10 controller on loopback: RTDE, script interfaces and Dashboard server (see the package doc)."""
 
     def __init__(self, host: str = "127.0.0.1", rtde_port: int = 0, script_port: int = 0, dashboard_port: int = 0,
@@ -332,169 +332,3 @@ class UrEmulator(RtdeServer, DashboardServer):
         self._stream(t)
 
     # ------------------------------------------------------------------ URScript functions (ScriptHost)
-    def _cycles(self, seconds: float) -> Wait:
-        """A wait of ``seconds`` of controller time (at least one cycle)."""
-        end = self.cycle + max(1, math.ceil(float(seconds) / self.dt - 1e-9))
-        return lambda: self.cycle >= end
-
-    def call(self, fn: str, args: list[Any], kw: dict[str, Any], line: int) -> Wait | None:
-        def arg(i: int, name: str, default: Any = None) -> Any:
-            if name in kw:
-                return kw[name]
-            if i < len(args):
-                return args[i]
-            if default is None:
-                raise ScriptError(f"line {line}: {fn}() needs its argument {name!r}")
-            return default
-
-        motion_ok = self.safety_mode == rp.SafetyMode.NORMAL and self.robot_mode == rp.RobotMode.RUNNING
-        m = self.model
-        if fn == "write_output_integer_register":
-            self.int_out[self._reg(arg(0, "address"), 48, line)] = int(arg(1, "value"))
-        elif fn == "write_output_float_register":
-            self.double_out[self._reg(arg(0, "address"), 48, line)] = float(arg(1, "value"))
-        elif fn == "write_output_boolean_register":
-            self.bit_out[self._reg(arg(0, "address"), 128, line)] = bool(arg(1, "value"))
-        elif fn == "textmsg":
-            self.messages.append("".join(str(a) for a in args))
-        elif fn == "sleep":
-            return self._cycles(float(arg(0, "t")))
-        elif fn == "servoj":
-            q = self._joint_vector(arg(0, "q"), line)
-            t = float(arg(3, "t", 0.002))
-            if motion_ok and m.mode != "freedrive":
-                m.servo(q, t)
-            return self._cycles(t)  # servoj blocks its thread for t
-        elif fn == "movej":
-            q = self._joint_vector(arg(0, "q"), line)
-            if motion_ok and m.mode != "freedrive":
-                m.movej(q, float(arg(1, "a", 1.4)), float(arg(2, "v", 1.05)))
-                return lambda: m.mode != "movej"  # movej blocks its thread until the move is done
-        elif fn == "stopj":
-            m.stop(float(arg(0, "a")))
-            return lambda: m.mode != "stopping"
-        elif fn == "freedrive_mode":
-            if motion_ok:
-                m.freedrive(True)
-        elif fn == "end_freedrive_mode":
-            m.freedrive(False)
-        elif fn == "protective_stop":
-            self.trigger_protective_stop("protective_stop() called by the program")
-            return lambda: False  # the program has ended
-        elif fn == "set_tcp":
-            self.tcp_offset = [float(x) for x in self._vector(arg(0, "pose"), 6, line)]
-            self.tcp_T = matrix_from_pose(self.tcp_offset)
-        elif fn == "set_payload":
-            self.payload_kg = float(arg(0, "m"))
-            if len(args) > 1 or "cog" in kw:
-                self.payload_cog = [float(x) for x in self._vector(arg(1, "cog"), 3, line)]
-        elif fn in ("enter_critical", "exit_critical"):
-            pass
-        else:  # the parser only lets known functions through
-            raise ScriptError(f"line {line}: unknown function {fn}()")
-        return None
-
-    def value(self, fn: str, args: list[Any], line: int) -> Any:
-        if fn in ("read_input_integer_register", "read_input_float_register", "read_input_boolean_register"):
-            if len(args) != 1:
-                raise ScriptError(f"line {line}: {fn}() takes one register address")
-            if fn == "read_input_boolean_register":
-                return bool(self.bit_in[self._reg(args[0], 128, line)])
-            i = self._reg(args[0], 48, line)
-            return int(self.int_in[i]) if fn == "read_input_integer_register" else float(self.double_in[i])
-        if fn == "get_actual_joint_positions":
-            return [float(x) for x in self.model.actual_q]
-        if fn == "get_target_joint_positions":
-            return [float(x) for x in self.model.q]
-        if fn == "get_actual_tcp_pose":
-            return pose_vector(ur10_fk(self.model.actual_q) @ self.tcp_T)
-        raise ScriptError(f"line {line}: unknown function {fn}()")
-
-    @staticmethod
-    def _reg(i: Any, n: int, line: int) -> int:
-        i = int(i)
-        if not 0 <= i < n:
-            raise ScriptError(f"line {line}: register {i} out of range 0-{n - 1}")
-        return i
-
-    @staticmethod
-    def _vector(v: Any, n: int, line: int) -> list[float]:
-        if not isinstance(v, list) or len(v) != n:
-            raise ScriptError(f"line {line}: expected a list of {n} numbers, got {v!r}")
-        return v
-
-    @staticmethod
-    def _joint_vector(v: Any, line: int) -> np.ndarray:
-        q = np.asarray(v, dtype=float)
-        if q.shape != (6,) or not np.all(np.isfinite(q)):
-            raise ScriptError(f"line {line}: expected 6 finite joint positions, got {v!r}")
-        return q
-
-
-# ------------------------------------------------------------------------------------------- command line
-
-
-def add_arguments(ap: argparse.ArgumentParser) -> None:
-    ap.add_argument("--host", default="127.0.0.1", help="a loopback address (127.x.y.z)")
-    ap.add_argument("--port-base", type=int, default=30000,
-                    help="dashboard BASE-1, primary BASE+1, secondary BASE+2, realtime BASE+3, RTDE BASE+4 "
-                         "(default 30000: the controller's own ports); 0 picks free ports")
-    ap.add_argument("--controller", choices=sorted(CONTROLLERS), default="e-series",
-                    help="e-series (RTDE up to 500 Hz, URSoftware 5.11) or cb3 (125 Hz, 3.15)")
-    ap.add_argument("--rate-hz", type=float, default=None, help=argparse.SUPPRESS)  # old spelling of --controller
-    ap.add_argument("--unlock-delay-s", type=float, default=5.0, help="time before a protective stop can be unlocked")
-    ap.add_argument("--power-off", action="store_true", help="start powered off with the brakes on, as after boot")
-    ap.add_argument("--local-control", action="store_true", help="in local control: load/play/stop are refused")
-    ap.add_argument("--program-dir", default=None, help="directory of programs for the dashboard's 'load'")
-    ap.add_argument("--sim", action="store_true", help="drive the MuJoCo cell's UR10 (the digital twin)")
-
-
-def run(a: argparse.Namespace) -> int:
-    controller = a.controller
-    if a.rate_hz is not None:
-        if a.rate_hz not in (125.0, 500.0):
-            print(f"error: --rate-hz: expected 125 (CB3) or 500 (e-Series), got {a.rate_hz:g}", file=sys.stderr)
-            return 2
-        controller = "cb3" if a.rate_hz == 125.0 else "e-series"
-    kw: dict[str, Any] = {"host": a.host, "controller": controller, "unlock_delay_s": a.unlock_delay_s,
-                          "powered": not a.power_off, "remote_control": not a.local_control,
-                          "program_dir": a.program_dir}
-    world = None
-    if getattr(a, "sim", False):
-        from drivers.sim.world import World
-
-        world = kw["world"] = World(seed=0)
-    try:
-        emu = UrEmulator.at_port_base(a.port_base, **kw) if a.port_base else UrEmulator(**kw)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:
-        print(f"error: cannot listen on {a.host} (port base {a.port_base}): {exc.strerror or exc}", file=sys.stderr)
-        return 2
-    with emu:
-        p = emu.ports
-        if world is not None:
-            print(f"# backed by the MuJoCo cell: the world steps with the controller ({emu.rate_hz:g} Hz)",
-                  file=sys.stderr, flush=True)
-        print(f"{emu.address}\nUR10 emulator ({controller}, {emu.rate_hz:g} Hz) on {emu.host}: RTDE {p['rtde']}, "
-              f"primary {p['primary']}, secondary {p['script']}, realtime {p['realtime']}, dashboard "
-              f"{p['dashboard']}; Ctrl-C to stop", flush=True)
-        try:
-            while True:
-                time.sleep(1.0)
-        except KeyboardInterrupt:
-            pass
-    if world is not None:
-        world.close()
-    return 0
-
-
-def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="python -m drivers.arm.ur_emulator",
-                                 description="A UR10 controller emulator on loopback (RTDE, script interfaces, "
-                                             "dashboard).")
-    add_arguments(ap)
-    a = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
-    raise SystemExit(run(a))
