@@ -7,9 +7,10 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import tomllib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -159,3 +160,49 @@ def _answers(bus: Any, key: str, req: Any, reply: Any) -> bool:
         return True
     except Exception:  # noqa: BLE001 - still starting
         return False
+
+
+def rpc_caller(service: str, methods: dict[str, tuple[Any, Any]], timeout: float = 10.0) -> Callable[..., Any]:
+    """``call(bus, method, req, timeout=...)`` for one service's RPCs on the bus's cell (``methods``: the
+    service's ``api.RPC_METHODS``, which names each method's reply type)."""
+    from shared.messages import keys
+
+    def call(bus: Any, method: str, req: Any, timeout: float = timeout) -> Any:
+        return bus.call(keys.rpc(bus.cell, service, method), req, methods[method][1], timeout=timeout)
+
+    return call
+
+
+@contextmanager
+def in_process(deploy: Path, name: str) -> Iterator[Any]:
+    """The deployment's process ``name`` run in a thread of this process, on a bus session of its own:
+    enough for a test of a service's wiring (its RPCs and streams over the router), without an interpreter
+    start and the imports of a new process. Yields its ProcessContext; stops it (``ctx.stop``) on exit and
+    raises what its ``run`` raised."""
+    from shared.bus import Bus
+    from shared.processes import ProcessContext, resolve_kind
+    from shared.settings import load_deployment
+
+    dep = load_deployment(deploy)
+    proc = dep.process_named(name)
+    run = resolve_kind(proc.kind)
+    bus = Bus.open(dep.zenoh, cell=dep.cell.name, process=proc.name)
+    ctx = ProcessContext(deployment=dep, process=proc, bus=bus)
+    failed: list[BaseException] = []
+
+    def target() -> None:
+        try:
+            run(ctx)
+        except BaseException as exc:  # noqa: BLE001 - handed to the test below
+            failed.append(exc)
+
+    th = threading.Thread(target=target, name=f"in-process-{name}", daemon=True)
+    th.start()
+    try:
+        yield ctx
+    finally:
+        ctx.stop.set()
+        th.join(timeout=30.0)
+        bus.close()
+    if failed:
+        raise failed[0]

@@ -26,7 +26,15 @@ from shared.launcher import ensure_pki
 from shared.messages import Ack, ArmState, CameraFrame, Ping, SafetyState, ServoTarget, keys
 from shared.pki import Pki
 from shared.settings import ZenohConfig, load_deployment
-from shared.testing_bus import REPO, free_port, start_process, stop_process, wait_until, write_deployment
+from shared.testing_bus import (
+    REPO,
+    free_port,
+    rpc_caller,
+    start_process,
+    stop_process,
+    wait_until,
+    write_deployment,
+)
 
 CELL = "sec"
 
@@ -87,8 +95,7 @@ def endpoint(path: Path) -> str:
     return load_deployment(path).zenoh.connect[0]
 
 
-def _call(bus: Bus, method: str, req, timeout: float = 5.0):
-    return bus.call(keys.rpc(CELL, "scheduler", method), req, api.RPC_METHODS[method][1], timeout=timeout)
+_call = rpc_caller("scheduler", api.RPC_METHODS, timeout=5.0)
 
 
 # ------------------------------------------------------------------------------------ the handshake
@@ -194,9 +201,8 @@ def test_dashboard_reads_but_its_puts_and_queries_go_nowhere(cell: Path, tmp_pat
 
 
 def test_dashboard_bus_call_is_refused_with_identity_and_endpoint(cell: Path) -> None:
-    with as_identity(cell, "dashboard", alive=False) as dash:
-        with pytest.raises(AccessDenied) as err:
-            _call(dash, "submit", api.SubmitRequest(kind="wait"))
+    with as_identity(cell, "dashboard", alive=False) as dash, pytest.raises(AccessDenied) as err:
+        _call(dash, "submit", api.SubmitRequest(kind="wait"))
     msg = str(err.value)
     assert "identity 'dashboard' (role dashboard) may not call flexcell/sec/scheduler/rpc/submit" in msg
     assert endpoint(cell) in msg
@@ -303,7 +309,7 @@ def test_mutating_scheduler_rpcs_on_one_job_are_serialised(zcfg: ZenohConfig) ->
     lock = threading.Lock()
 
     class FakeSched:
-        class queue:  # noqa: N801 - what serve() reads
+        class queue:
             @staticmethod
             def get(job_id: int) -> JobRecord:
                 return record(job_id)
@@ -320,10 +326,10 @@ def test_mutating_scheduler_rpcs_on_one_job_are_serialised(zcfg: ZenohConfig) ->
                 order.append(name)
             return record(job_id)
 
-        cancel = lambda self, j: self._mutate("cancel", j)  # noqa: E731
-        pause = lambda self, j: self._mutate("pause", j)  # noqa: E731
-        resume = lambda self, j: self._mutate("resume", j)  # noqa: E731
-        abort = lambda self, j: self._mutate("abort", j)  # noqa: E731
+        cancel = lambda self, j: self._mutate("cancel", j)
+        pause = lambda self, j: self._mutate("pause", j)
+        resume = lambda self, j: self._mutate("resume", j)
+        abort = lambda self, j: self._mutate("abort", j)
 
     def record(job_id: int) -> JobRecord:
         return JobRecord(id=job_id, kind="wait", params={}, state="running", step_index=0, n_steps=1, batch=None,

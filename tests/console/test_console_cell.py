@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import sys
 import time
 from pathlib import Path
 
@@ -17,9 +16,7 @@ from shared.bus import Bus
 from shared.messages import TensionReading, keys
 from shared.settings import load_deployment
 from tests.console.conftest import console_processes, login
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scheduler"))
-from cellrig import DEVICES, PROCESSES
+from tests.scheduler.cellrig import DEVICES, PROCESSES
 
 pytestmark = pytest.mark.slow
 DOCS = Path(__file__).resolve().parents[2] / "docs"

@@ -16,16 +16,10 @@ from shared.bus import Bus
 from shared.errors import NotFound, ValidationFailed
 from shared.messages import ModelEvent, keys
 from shared.settings import load_deployment
-from shared.testing_bus import (
-    free_port,
-    router_process,
-    start_process,
-    stop_process,
-    wait_until,
-    write_deployment,
-)
+from shared.testing_bus import rpc_caller, start_process, stop_process, wait_until
 
 CELL = "learntest"
+_call = rpc_caller("learning", api.RPC_METHODS, timeout=30.0)
 
 
 def _add_all(svc_call, demos, task="pick_and_insert"):
@@ -82,16 +76,9 @@ def test_service_logic_persists_across_restart(tmp_path: Path):
 
 
 @pytest.fixture
-def deployment(tmp_path: Path):
-    port = free_port()
-    path = write_deployment(tmp_path / "deploy.toml", port, [{"name": "learning", "kind": "learning"}],
-                            cell=CELL, data_dir=tmp_path / "data")
-    with router_process(port):
-        yield path
-
-
-def _call(bus: Bus, method: str, req, timeout: float = 30.0):
-    return bus.call(keys.rpc(CELL, "learning", method), req, api.RPC_METHODS[method][1], timeout=timeout)
+def deployment(deployment_with) -> Path:
+    # a real process (a crash is a SIGKILL) on the session's router
+    return deployment_with([{"name": "learning", "kind": "learning"}], cell=CELL, shared_router=True)
 
 
 def _up(bus: Bus) -> bool:

@@ -1,6 +1,6 @@
 """The whole simulated cell as real processes over a real router, for the end-to-end job tests and runs.
 
-usage (manual): python tests/scheduler/cellrig.py DIR [PORT]  -> writes DIR/deploy.toml, starts every
+usage (manual, from the repository root): python -m tests.scheduler.cellrig DIR [PORT]  -> writes DIR/deploy.toml, starts every
 process, prints 'ready', runs until killed.
 """
 
@@ -11,8 +11,6 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from shared.testing_bus import free_port, router_process, start_process, stop_process, write_deployment
 

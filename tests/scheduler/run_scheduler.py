@@ -1,6 +1,6 @@
 """A scheduler without a bus, as a real process for the kill/restart tests.
 
-usage: python tests/scheduler/run_scheduler.py DB [--submit KIND JSON_PARAMS]... ; prints 'ready' then runs
+usage (from the repository root): python -m tests.scheduler.run_scheduler DB [--submit KIND JSON_PARAMS]... ; prints 'ready' then runs
 until killed, printing one line per job event.
 """
 
@@ -9,9 +9,6 @@ from __future__ import annotations
 import json
 import sys
 import time
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from services.scheduler.queue import JobQueue
 from services.scheduler.runner import Scheduler

@@ -6,7 +6,6 @@ key exactly as the monitor publishes it, and the arm driver obeys it (protective
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
@@ -14,13 +13,11 @@ import pytest
 
 from services.scheduler import api
 from shared.bus import Bus
+from shared.cell import load_cell as load_cell_
 from shared.errors import SafetyStop
 from shared.messages import ArmState, SafetyState, keys
-from shared.cell import load_cell as load_cell_
 from shared.settings import load_deployment
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from cellrig import cell
+from tests.scheduler.cellrig import cell
 
 pytestmark = pytest.mark.slow
 

@@ -5,7 +5,7 @@ options as in deploy/sim.toml). The first job teaches module and door on the spo
 gets a new randomized episode (sim.randomize_episode), servoes the hand pair to each part (PBVS, 1 mm /
 0.2 deg), locates it, picks and inserts the module, drives the screws and inspects.
 
-Run by hand for the figures: ``python tests/scheduler/test_door_cell.py [N_EPISODES]``.
+Run by hand for the figures (from the repository root): ``python -m tests.scheduler.test_door_cell [N_EPISODES]``.
 """
 
 from __future__ import annotations
@@ -18,21 +18,17 @@ from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-
-from cellrig import cell
-
 from services.scheduler import api
 from shared.bus import Bus
 from shared.messages import keys
 from shared.settings import load_deployment
+from shared.testing_bus import rpc_caller
+from tests.scheduler.cellrig import cell
 
 pytestmark = pytest.mark.slow
 
 
-def _call(bus: Bus, method: str, req, timeout: float = 10.0):
-    return bus.call(keys.rpc(bus.cell, "scheduler", method), req, api.RPC_METHODS[method][1], timeout=timeout)
+_call = rpc_caller("scheduler", api.RPC_METHODS, timeout=10.0)
 
 
 def _wait_up(bus: Bus, timeout: float = 120.0) -> None:

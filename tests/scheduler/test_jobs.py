@@ -80,9 +80,8 @@ def test_stator_batch_is_a_job_per_coil(sched: Scheduler) -> None:
 
 def test_motor_coils_come_from_the_motor_table() -> None:
     from services.scheduler.jobs.common import coil_for_motor
-    from shared.motors import coil_spec
-
     from shared.cell import load_cell
+    from shared.motors import coil_spec
 
     cell = load_cell()
     wire = cell.wire.diameter_mm / 1000.0

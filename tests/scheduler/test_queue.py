@@ -170,7 +170,7 @@ def test_operator_pause_and_cancel_of_running_job(tmp_path: Path) -> None:
 
 def _spawn(db: Path, *submit: str) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
-    return subprocess.Popen([PY, str(ROOT / "tests/scheduler/run_scheduler.py"), str(db), *submit],
+    return subprocess.Popen([PY, "-m", "tests.scheduler.run_scheduler", str(db), *submit], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
 

@@ -16,30 +16,19 @@ from shared.bus import Bus
 from shared.errors import NotFound, SafetyStop, ValidationFailed
 from shared.messages import JobEvent, SafetyState, keys
 from shared.settings import load_deployment
-from shared.testing_bus import (
-    free_port,
-    router_process,
-    start_process,
-    stop_process,
-    wait_until,
-    write_deployment,
-)
+from shared.testing_bus import rpc_caller, start_process, stop_process, wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 CELL = "schedtest"
 
 
+call = rpc_caller("scheduler", api.RPC_METHODS, timeout=5.0)
+
+
 @pytest.fixture
-def deployment(tmp_path: Path):
-    port = free_port()
-    path = write_deployment(tmp_path / "deploy.toml", port, [{"name": "scheduler", "kind": "scheduler", "poll_s": 0.05}],
-                            cell=CELL, data_dir=tmp_path / "data")
-    with router_process(port):
-        yield path
-
-
-def call(bus: Bus, method: str, req, timeout: float = 5.0):
-    return bus.call(keys.rpc(CELL, "scheduler", method), req, api.RPC_METHODS[method][1], timeout=timeout)
+def deployment(deployment_with) -> Path:
+    # real processes (killed and restarted) on the session's router: the test restarts the scheduler, not it
+    return deployment_with([{"name": "scheduler", "kind": "scheduler", "poll_s": 0.05}], cell=CELL, shared_router=True)
 
 
 def wait_state(bus: Bus, job_id: int, state: str, timeout: float = 20.0) -> api.JobInfo:

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
-
 import pytest
 
 from services.scheduler.grasp import Footprint, Gripper, choose_grasp, tcp_at
 from services.scheduler.jobs.winding_industrial import WindingIndustrialJob, WindingIndustrialParams
-from shared.errors import Unreachable
 from shared.cell import load_cell
+from shared.errors import Unreachable
 
 
 def test_a_motor_coil_is_wound_with_the_spools_wire_and_its_range() -> None:

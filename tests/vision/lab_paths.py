@@ -1,7 +1,7 @@
 """Run the paper's 5 lab winding paths through the scheduler against the simulated cell rig (all processes
 real) and print, per path, the selected vs shown poles, the tracking error and whether the job is correct.
 
-usage: OMP_NUM_THREADS=1 .venv/bin/python tests/vision/lab_paths.py [DIR] [--duration 30] [--paths 1,2,3,4,5] [--safety]
+usage (from the repository root): OMP_NUM_THREADS=1 .venv/bin/python -m tests.vision.lab_paths [DIR] [--duration 30] [--paths 1,2,3,4,5] [--safety]
 
 ``--safety`` runs vision's safety monitor on the depth camera (the rig has it off): a false stop pauses
 the job and is reported with the monitor's reason.
@@ -15,15 +15,11 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scheduler"))
-
-import cellrig  # noqa: E402
-
-from services.scheduler import api  # noqa: E402
-from shared.bus import Bus  # noqa: E402
-from shared.messages import ArmState, SafetyState, keys  # noqa: E402
-from shared.settings import load_deployment  # noqa: E402
+from services.scheduler import api
+from shared.bus import Bus
+from shared.messages import ArmState, SafetyState, keys
+from shared.settings import load_deployment
+from tests.scheduler import cellrig
 
 
 def call(bus: Bus, method: str, req, timeout: float = 10.0):
