@@ -204,15 +204,8 @@ class Motor:
     act_length_mm: float
     poles: int
     layout: str = "orthogonal"  # the coil's layer layout: "orthogonal" | "orthocyclic" (shared/motors.py)
-    # the rest of the motor's column of Table 1 (datasheet values; optional in deploy/cell.toml)
-    rated_power_w: float | None = None
-    cont_torque_nm: float | None = None
-    peak_torque_nm: float | None = None
-    rated_speed_rpm: float | None = None
-    noload_speed_rpm: float | None = None
-    inertia_kgm2: float | None = None
-    weight_kg: float | None = None
-    phase_connection: str | None = None
+    # the rest of the motor's column of Table 1, as given (rated_power_w, cont_torque_nm, ... MotorTable)
+    datasheet: dict[str, Any] = field(default_factory=dict)
 
     @property
     def coil_size(self) -> np.ndarray:
@@ -557,6 +550,7 @@ class MotorTable(_Table):
     act_length_mm: Pos
     poles: PosInt
     layout: Literal["orthogonal", "orthocyclic"] = "orthogonal"
+    # the datasheet columns of Table 1 (optional): Motor.datasheet
     rated_power_w: Pos | None = None
     cont_torque_nm: Pos | None = None
     peak_torque_nm: Pos | None = None
@@ -607,7 +601,9 @@ class WindingTable(_Table):
         return v
 
     def build(self) -> WindingStation:
-        motors = {n: Motor(n, **m.model_dump()) for n, m in self.motors.items()}
+        core = ("ext_diam_mm", "inner_diam_mm", "act_length_mm", "poles", "layout")
+        motors = {n: Motor(n, **m.model_dump(include=set(core)),
+                           datasheet=m.model_dump(exclude=set(core), exclude_none=True)) for n, m in self.motors.items()}
         hub, n = self.hub_frame.T, len(motors)
         slots = {name: hub @ make_pose([(i - (n - 1) / 2) * self.hub_pitch_m, 0.0, 0.0]) for i, name in enumerate(motors)}
         stator = self.stator_pose.T
@@ -747,17 +743,15 @@ def _expected(err: Any) -> str:
     }
     if t in words:
         return words[t]
-    if t == "greater_than":
-        return "a positive number" if ctx["gt"] == 0 else f"a number above {ctx['gt']}"
-    if t in ("greater_than_equal", "less_than", "less_than_equal"):
-        op, key = {"greater_than_equal": (">=", "ge"), "less_than": ("<", "lt"), "less_than_equal": ("<=", "le")}[t]
-        return f"a number {op} {ctx[key]}"
-    if t == "literal_error":
-        return f"one of {ctx['expected']}"
-    if t == "too_short":
-        return f"at least {ctx['min_length']} items"
-    if t == "too_long":
-        return f"at most {ctx['max_length']} items"
+    if t == "greater_than" and ctx["gt"] == 0:
+        return "a positive number"
+    limits = {"greater_than": ("a number above {}", "gt"), "greater_than_equal": ("a number >= {}", "ge"),
+              "less_than": ("a number < {}", "lt"), "less_than_equal": ("a number <= {}", "le"),
+              "literal_error": ("one of {}", "expected"), "too_short": ("at least {} items", "min_length"),
+              "too_long": ("at most {} items", "max_length")}
+    if t in limits:
+        form, key = limits[t]
+        return form.format(ctx[key])
     msg = str(err["msg"])
     return msg.removeprefix("Value error, ").removeprefix("expected ")
 

@@ -11,14 +11,7 @@ from typing import Any
 
 import pytest
 
-from shared.testing_bus import (
-    free_port,
-    router_process,
-    start_process,
-    stop_process,
-    wait_until,
-    write_deployment,
-)
+from shared import testing_bus
 
 CHROMIUM = os.environ.get("FLEXCELL_CHROMIUM", "/usr/bin/chromium")
 USERS = Path(__file__).resolve().parents[2] / "services" / "console" / "sim_users.toml"  # viewer/viewer, operator/operator
@@ -51,19 +44,19 @@ def http_up(url: str) -> bool:
 def console_processes(tmp: Path, processes: list[dict[str, Any]], *, cell: str, devices: dict[str, str] | None = None,
                       console_options: dict[str, Any] | None = None, scheme: str = "http") -> Iterator[Console]:
     """Router + the given processes + a console on a free port, each a real OS process."""
-    port, http = free_port(), free_port()
+    port, http = testing_bus.free_port(), testing_bus.free_port()
     procs_cfg = [*processes, {"name": "console", "kind": "console", "port": http, "users": str(USERS),
                               **(console_options or {})}]
-    dep = write_deployment(tmp / "deploy.toml", port, procs_cfg, cell=cell, devices=devices, data_dir=tmp / "data")
+    dep = testing_bus.write_deployment(tmp / "deploy.toml", port, procs_cfg, cell=cell, devices=devices, data_dir=tmp / "data")
     url = f"{scheme}://127.0.0.1:{http}"
-    with router_process(port):
-        procs = [start_process(dep, p["name"], env={"OMP_NUM_THREADS": "1"}) for p in procs_cfg]
+    with testing_bus.router_process(port):
+        procs = [testing_bus.start_process(dep, p["name"], env={"OMP_NUM_THREADS": "1"}) for p in procs_cfg]
         try:
-            assert wait_until(lambda: http_up(url), 40, 0.2), (tmp / "console.log").read_text()
+            assert testing_bus.wait_until(lambda: http_up(url), 40, 0.2), (tmp / "console.log").read_text()
             yield Console(url=url, deploy=dep, cell=cell, tmp=tmp)
         finally:
             for p in reversed(procs):
-                stop_process(p, timeout=8.0)
+                testing_bus.stop_process(p, timeout=8.0)
 
 
 @pytest.fixture(scope="module")

@@ -17,6 +17,7 @@ from drivers.arm.arm_rtde import CMD_INPUTS, RtdeArm
 from drivers.arm.ur_emulator import ScriptError, UrEmulator, parse_program, program_complete
 from drivers.testing import check_backend
 from shared.errors import ConfigError, DecodeError, DeviceError, LimitViolation, SafetyStop
+from shared.testing_bus import free_port
 
 RTDE_BACKEND = registry.Backend("arm", "rtde", "drivers.arm.arm_rtde:RtdeArm",
                                 "rtde://<host>[?rtde_port=30004&script_port=30002&dashboard_port=29999&rate_hz=500]")
@@ -49,14 +50,6 @@ def _until(pred, timeout: float = 2.0, what: str = "condition") -> None:
         if time.monotonic() > end:
             raise AssertionError(f"timed out waiting for {what}")
         time.sleep(0.005)
-
-
-def _free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
 
 
 # --------------------------------------------------------------------------------------- conformance
@@ -257,7 +250,7 @@ def test_dropped_link_is_a_device_error_naming_host_and_port(arm: RtdeArm, emu: 
 
 
 def test_connection_refused_names_host_and_port() -> None:
-    port = _free_port()
+    port = free_port()
     arm = RtdeArm(f"rtde://127.0.0.1?rtde_port={port}", timeout_s=0.5)
     with pytest.raises(DeviceError, match=f"RTDE 127.0.0.1:{port}: connection refused"):
         arm.connect()
@@ -265,7 +258,7 @@ def test_connection_refused_names_host_and_port() -> None:
 
 
 def test_dashboard_refused_fails_connect_cleanly(emu: UrEmulator) -> None:
-    port = _free_port()
+    port = free_port()
     addr = emu.address.replace(f"dashboard_port={emu.ports['dashboard']}", f"dashboard_port={port}")
     with pytest.raises(DeviceError, match=f"dashboard server 127.0.0.1:{port}: connection refused"):
         RtdeArm(addr, timeout_s=0.5).connect()

@@ -3,12 +3,12 @@ and one clean error line (no traceback) for an address it cannot reach."""
 
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
 
 import pytest
 
+from shared.testing_bus import free_port
 from tests.drivers.emulators import ENV, ROOT, EmulatorProcess
 
 
@@ -63,17 +63,9 @@ def test_check_rtde_against_the_emulator() -> None:
         e.close()
 
 
-def _free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
-
-
 @pytest.mark.parametrize("address, says", [
     ("can://virtual/cell0?node=0x21", "no answer from node 0x21 to an SDO read of the identity object 0x1018"),
-    (f"rtde://127.0.0.1?rtde_port={_free_port()}", "connection refused"),
+    (f"rtde://127.0.0.1?rtde_port={free_port()}", "connection refused"),
     ("robotiq-ft://dev/flexcell-no-such-port", "cannot open serial port /dev/flexcell-no-such-port"),
     ("modbus-tension://dev/flexcell-no-such-port?type=int64", "type"),
     ("sm://ur10", "did you mean"),

@@ -10,36 +10,29 @@ import pytest
 
 from services.planning import api
 from services.planning.service import tool_down_pose
+from shared import testing_bus
 from shared.bus import Bus
 from shared.messages import ArmState, keys
 from shared.settings import load_deployment
-from shared.testing_bus import (
-    free_port,
-    router_process,
-    start_process,
-    stop_process,
-    wait_until,
-    write_deployment,
-)
 
 CELL = "plansim"
 
 
 @pytest.mark.slow
 def test_plan_and_execute_on_the_sim_arm(tmp_path: Path):
-    port = free_port()
-    dep_path = write_deployment(tmp_path / "deploy.toml", port,
+    port = testing_bus.free_port()
+    dep_path = testing_bus.write_deployment(tmp_path / "deploy.toml", port,
                                 [{"name": "drivers", "kind": "drivers", "devices": ["arm"]},
                                  {"name": "planning", "kind": "planning"}],
                                 cell=CELL, devices={"arm": "sim://ur10"}, data_dir=tmp_path / "data")
-    with router_process(port):
+    with testing_bus.router_process(port):
         dep = load_deployment(dep_path)
-        procs = [start_process(dep_path, "drivers"), start_process(dep_path, "planning")]
+        procs = [testing_bus.start_process(dep_path, "drivers"), testing_bus.start_process(dep_path, "planning")]
         try:
             with Bus.open(dep.zenoh, cell=CELL, process="tester", alive=False) as bus:
                 states: list[ArmState] = []
                 bus.subscribe(keys.arm_state(CELL), ArmState, states.append)
-                assert wait_until(lambda: len(states) > 10, 90, 0.2), "no arm state from the sim"
+                assert testing_bus.wait_until(lambda: len(states) > 10, 90, 0.2), "no arm state from the sim"
 
                 def call(method, req, timeout=30.0):
                     return bus.call(keys.rpc(CELL, "planning", method), req, api.RPC_METHODS[method][1], timeout=timeout)
@@ -51,7 +44,7 @@ def test_plan_and_execute_on_the_sim_arm(tmp_path: Path):
                     except Exception:  # noqa: BLE001 - not up yet
                         return False
 
-                assert wait_until(up, 90, 0.3), "planning process did not come up"
+                assert testing_bus.wait_until(up, 90, 0.3), "planning process did not come up"
                 q0 = np.array(states[-1].q)
                 goal = call("ik", api.IkRequest(pose=tool_down_pose(0.55, -0.25, 1.05), q_seed=q0.tolist())).q
                 plan = call("plan", api.PlanRequest(q_start=q0.tolist(), q_goal=goal))
@@ -63,4 +56,4 @@ def test_plan_and_execute_on_the_sim_arm(tmp_path: Path):
                 assert err < 0.02, f"arm ended {err:.4f} rad from the goal"
         finally:
             for p in procs:
-                stop_process(p)
+                testing_bus.stop_process(p)

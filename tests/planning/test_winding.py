@@ -104,8 +104,9 @@ def test_table1_and_motor_lookup():
     """Table 1 is the cell's motor table (deploy/cell.toml [winding.motors])."""
     assert set(MOTORS.motors) == {"M1", "M2", "M3", "M4", "M5"}
     m3 = MOTORS.motor("m3")
-    assert (m3.ext_diam_mm, m3.inner_diam_mm, m3.act_length_mm, m3.rated_power_w, m3.poles) == (178, 120, 30, 3100, 20)
-    assert MOTORS.motor("M1").inertia_kgm2 == 0.09 and MOTORS.motor("M5").weight_kg == 10
+    assert (m3.ext_diam_mm, m3.inner_diam_mm, m3.act_length_mm, m3.datasheet["rated_power_w"], m3.poles) == (
+        178, 120, 30, 3100, 20)
+    assert MOTORS.motor("M1").datasheet["inertia_kgm2"] == 0.09 and MOTORS.motor("M5").datasheet["weight_kg"] == 10
     with pytest.raises(NotFound, match="did you mean 'M3'"):
         MOTORS.motor("M33")
     with pytest.raises(NotFound, match="did you mean 'M3'"):

@@ -7,6 +7,7 @@ import pytest
 
 from drivers.camera.camera_sim import SimCamera
 from drivers.sim.world import World
+from tests.sim.markers import marker_pixel
 
 
 @pytest.fixture(scope="module")
@@ -14,16 +15,6 @@ def world():
     w = World(seed=3)
     yield w
     w.close()
-
-
-def _marker_pixel(img: np.ndarray, background: np.ndarray) -> np.ndarray:
-    """Centroid of the red marker: pixels that turned red against the frame without it."""
-    diff = np.abs(img.astype(int) - background.astype(int)).sum(axis=2)
-    r, g, b = (img[..., i].astype(int) for i in range(3))
-    mask = (diff > 60) & (r > g + 60) & (r > b + 60)
-    assert mask.sum() > 3, "marker not visible"
-    v, u = np.nonzero(mask)
-    return np.array([u.mean() + 0.5, v.mean() + 0.5])  # pixel centres, OpenCV convention
 
 
 @pytest.mark.parametrize("camera", ["left", "right", "depth"])
@@ -40,7 +31,7 @@ def test_marker_at_predicted_pixel(world: World, camera: str) -> None:
         world.set_object_pose("marker", T)
         fr = cam.read()
         predicted = spec.project(np.array(p))
-        seen = _marker_pixel(fr.data, background)
+        seen = marker_pixel(fr.data, background, offset=0.5)  # pixel centres, OpenCV convention
         assert np.linalg.norm(seen - predicted) < 2.0, (camera, p, seen, predicted)
         assert np.allclose(fr.K, spec.K) and np.allclose(fr.world_T_camera, spec.world_T_camera, atol=1e-6)
     cam.close()

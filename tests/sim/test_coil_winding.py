@@ -9,17 +9,22 @@ import numpy as np
 from drivers.sim.motion import go_linear, go_to
 
 
-def test_nozzle_winds_wire_round_a_coil_frame_on_the_stage(rig) -> None:  # noqa: ANN001
+def _frame_on_stage(rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The M3 coil frame set on the stage and the nozzle mounted: (flange_T_tcp, frame centre, half size)."""
     w = rig.world
-    stage = w.cell.winding.stage_pose
-    half = w.cell.winding.motors["M3"].coil_size[2]
-    T = stage.copy()
-    T[2, 3] += half
+    size = w.cell.winding.motors["M3"].coil_size
+    T = w.cell.winding.stage_pose.copy()
+    T[2, 3] += size[2]
     w.set_object_pose("coil_frame_M3", T)
     w.advance(0.2)
     rig.mount("winding_nozzle")
-    tcp = w.cell.tools["winding_nozzle"].flange_T_tcp
-    c = w.object_pose("coil_frame_M3")[:3, 3]
+    return w.cell.tools["winding_nozzle"].flange_T_tcp, w.object_pose("coil_frame_M3")[:3, 3], size
+
+
+def test_nozzle_winds_wire_round_a_coil_frame_on_the_stage(rig) -> None:
+    w = rig.world
+    tcp, c, size = _frame_on_stage(rig)
+    half = size[2]
     z = c[2] + 0.3 * half  # below the frame's top: the wire catches on it
     r = 0.04
 
@@ -65,19 +70,12 @@ def _rectangle_turns(c: np.ndarray, a: float, b: float, z0: float, pitch: float,
     return np.array(pts)
 
 
-def test_nozzle_close_round_the_core_tensions_the_wire_and_leaves_the_frame_in_place(rig) -> None:  # noqa: ANN001
+def test_nozzle_close_round_the_core_tensions_the_wire_and_leaves_the_frame_in_place(rig) -> None:
     """The industrial path runs ~1 mm from the core: the nozzle must not shove the frame off the stage
     (it runs in the winding window), and wrapping round the core pays wire off the braked spool."""
     w = rig.world
     stage = w.cell.winding.stage_pose
-    hx, hy, hz = w.cell.winding.motors["M3"].coil_size
-    T = stage.copy()
-    T[2, 3] += hz
-    w.set_object_pose("coil_frame_M3", T)
-    w.advance(0.2)
-    rig.mount("winding_nozzle")
-    tcp = w.cell.tools["winding_nozzle"].flange_T_tcp
-    c = w.object_pose("coil_frame_M3")[:3, 3]
+    tcp, c, (hx, hy, hz) = _frame_on_stage(rig)
     pts = _rectangle_turns(c, hx + 0.001, hy + 0.001, stage[2, 3] + 0.006, 0.001, 4)
 
     def flange(x: np.ndarray) -> np.ndarray:
@@ -103,7 +101,7 @@ def test_nozzle_close_round_the_core_tensions_the_wire_and_leaves_the_frame_in_p
     for _ in range(int(t[-1] / 0.05)):
         w.advance(0.05)
         tensions.append(w.wire.tension)
-    moved = np.linalg.norm(w.object_pose("coil_frame_M3")[:3, 3] - T[:3, 3])
+    moved = np.linalg.norm(w.object_pose("coil_frame_M3")[:3, 3] - (stage[:3, 3] + [0.0, 0.0, hz]))  # where it was set
     assert moved < 0.001, f"the frame was pushed {moved * 1000:.1f} mm"
     wraps = dict(w.wire.status().wraps)
     assert 3.0 < abs(wraps.get("coil_frame_M3", 0.0)) < 4.2, wraps

@@ -13,6 +13,7 @@ from services.planning.ik_ur import UrAnalyticIK
 from services.planning.kinematics import Kinematics
 from shared.cell import load_cell, make_pose
 from shared.errors import ConfigError
+from tests.sim.markers import marker_pixel
 
 
 @pytest.fixture(scope="module")
@@ -20,16 +21,6 @@ def world():
     w = World(seed=5)
     yield w
     w.close()
-
-
-def _marker_pixel(img: np.ndarray, background: np.ndarray) -> np.ndarray:
-    """Centroid of the red marker in OpenCV pixel coordinates (pixel centres at integers)."""
-    diff = np.abs(img.astype(int) - background.astype(int)).sum(axis=2)
-    r, g, b = (img[..., i].astype(int) for i in range(3))
-    mask = (diff > 60) & (r > g + 60) & (r > b + 60)
-    assert mask.sum() > 3, "marker not visible"
-    v, u = np.nonzero(mask)
-    return np.array([u.mean(), v.mean()])
 
 
 def _poses(world: World) -> list[np.ndarray]:
@@ -74,7 +65,7 @@ def test_marker_at_predicted_pixel_at_two_arm_poses(world: World, camera: str) -
             p = T_c[:3, :3] @ offset + T_c[:3, 3]
             world.set_object_pose("marker", make_pose(p))
             fr = cam.read()
-            seen = _marker_pixel(fr.data, background)
+            seen = marker_pixel(fr.data, background)  # OpenCV pixel coordinates
             predicted = posed.project(p)
             assert np.linalg.norm(seen - predicted) < 2.0, (camera, offset, seen, predicted)
             assert np.allclose(fr.K, spec.K)

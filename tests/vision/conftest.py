@@ -22,19 +22,20 @@ def fresh(scene):
     scene.reset()
 
 
-@pytest.fixture(scope="session")
-def door_model(scene):
+def _trained(scene, name: str):
+    """A model of ``name`` taught in the nominal scene (which is reset before and after)."""
     from services.vision.scenarios import train_in_scene
     scene.reset()
-    m = train_in_scene(scene, "door")
+    m = train_in_scene(scene, name)
     scene.reset()
     return m
+
+
+@pytest.fixture(scope="session")
+def door_model(scene):
+    return _trained(scene, "door")
 
 
 @pytest.fixture(scope="session")
 def module_model(scene):
-    from services.vision.scenarios import train_in_scene
-    scene.reset()
-    m = train_in_scene(scene, "module")
-    scene.reset()
-    return m
+    return _trained(scene, "module")

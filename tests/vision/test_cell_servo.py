@@ -16,19 +16,12 @@ from services.planning.ik_ur import UrAnalyticIK
 from services.planning.kinematics import Kinematics
 from services.vision import api, se3
 from services.vision.stereo_model import roi_of_points
+from shared import testing_bus
 from shared.bus import Bus
 from shared.cell import load_cell, make_pose
 from shared.errors import NotFound, ValidationFailed
 from shared.messages import Ack, ArmState, keys
 from shared.settings import load_deployment
-from shared.testing_bus import (
-    free_port,
-    router_process,
-    start_process,
-    stop_process,
-    wait_until,
-    write_deployment,
-)
 
 CELL = "servocell"
 DEVICES = {"arm": "sim://ur10", "camera_hand_left": "sim://camera/hand_left",
@@ -64,7 +57,7 @@ def _train_and_servo(call, truth, states, kin, mount, cell, name, height, displa
     F = make_pose(obj0[:3, 3] + [0.0, 0.11, height], [180.0, 0.0, 0.0])
     q_train = UrAnalyticIK(kin).solve_world(F, np.asarray(states[-1].q), np.eye(4))
     call("sim", "set_arm_q", SetArmQRequest(q=q_train.tolist()), Ack)
-    assert wait_until(lambda: np.abs(np.asarray(states[-1].q) - q_train).max() < 1e-4, 10)
+    assert testing_bus.wait_until(lambda: np.abs(np.asarray(states[-1].q) - q_train).max() < 1e-4, 10)
     posed = cell.cameras["hand_left"].posed(kin.fk_world(q_train))
     hx, hy, _ = cell.door.door_size if name == "door" else cell.door.module_size
     corners = np.array([(obj0 @ [sx * hx, sy * hy, 0.0, 1.0])[:3] for sx in (-1, 1) for sy in (-1, 1)])
@@ -96,17 +89,17 @@ def test_servo_to_door_and_module_with_the_hand_pair(tmp_path: Path) -> None:
     cell = load_cell()
     kin = Kinematics(world_T_base=cell.robot_base)
     mount = cell.cameras["hand_left"].flange_T_camera
-    port = free_port()
-    path = write_deployment(tmp_path / "deploy.toml", port, PROCESSES, cell=CELL, devices=DEVICES,
+    port = testing_bus.free_port()
+    path = testing_bus.write_deployment(tmp_path / "deploy.toml", port, PROCESSES, cell=CELL, devices=DEVICES,
                             data_dir=tmp_path / "data")
-    with router_process(port):
+    with testing_bus.router_process(port):
         dep = load_deployment(path)
-        procs = [start_process(path, p["name"], env={"OMP_NUM_THREADS": "1"}) for p in PROCESSES]
+        procs = [testing_bus.start_process(path, p["name"], env={"OMP_NUM_THREADS": "1"}) for p in PROCESSES]
         try:
             with Bus.open(dep.zenoh, cell=CELL, process="tester", alive=False) as bus:
                 states: list[ArmState] = []
                 bus.subscribe(keys.arm_state(CELL), ArmState, lambda m: (states.append(m), states[:-50].clear()))
-                assert wait_until(lambda: len(states) > 5, 90, 0.2), "no arm state from the sim"
+                assert testing_bus.wait_until(lambda: len(states) > 5, 90, 0.2), "no arm state from the sim"
 
                 def call(service: str, method: str, req, reply, timeout: float = 30.0):
                     return bus.call(keys.rpc(CELL, service, method), req, reply, timeout=timeout)
@@ -136,8 +129,8 @@ def test_servo_to_door_and_module_with_the_hand_pair(tmp_path: Path) -> None:
                         return False
                     return False
 
-                assert wait_until(planning_up, 90, 0.5), "planning did not come up (or moved a fixed camera)"
-                assert wait_until(vision_up, 90, 0.5), "vision did not come up"
+                assert testing_bus.wait_until(planning_up, 90, 0.5), "planning did not come up (or moved a fixed camera)"
+                assert testing_bus.wait_until(vision_up, 90, 0.5), "vision did not come up"
 
                 report = []
                 for name, (height, displacements) in OBJECTS.items():
@@ -148,4 +141,4 @@ def test_servo_to_door_and_module_with_the_hand_pair(tmp_path: Path) -> None:
                           f"{[round(r, 2) for r in row[3]]}, true {row[4]:.3f} mm / {row[5]:.3f} deg, {row[6]:.1f} s")
         finally:
             for p in reversed(procs):
-                stop_process(p, timeout=8.0)
+                testing_bus.stop_process(p, timeout=8.0)

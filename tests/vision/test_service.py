@@ -16,18 +16,11 @@ from services.vision.main import run
 from services.vision.scenarios import displace_object
 from services.vision.scene import top_corners, view_pose
 from services.vision.stereo_model import roi_of_points
+from shared import testing_bus
 from shared.bus import Bus
 from shared.errors import NotFound, Unreachable, ValidationFailed
 from shared.messages import Ack, CameraFrame, SafetyState, keys
 from shared.settings import load_deployment
-from shared.testing_bus import (
-    free_port,
-    router_process,
-    start_process,
-    stop_process,
-    wait_until,
-    write_deployment,
-)
 
 CELL = "visiontest"
 
@@ -86,7 +79,7 @@ def test_rpcs_over_the_bus(service: Bus, fresh):
     bus, scene = service, fresh
     states: list[SafetyState] = []
     bus.subscribe(keys.safety(CELL), SafetyState, states.append)
-    assert wait_until(lambda: len(states) > 0, 10), "no SafetyState published"
+    assert testing_bus.wait_until(lambda: len(states) > 0, 10), "no SafetyState published"
     assert states[-1].reason == "waiting for depth frames" and not states[-1].stop
 
     with pytest.raises(NotFound, match="frame from camera 'left'"):
@@ -149,18 +142,18 @@ def test_safety_and_tracking_over_the_bus(service: Bus, fresh):
     states: list[SafetyState] = []
     bus.subscribe(keys.safety(CELL), SafetyState, states.append)
     with Cameras(bus, scene):
-        assert wait_until(lambda: any(s.source_frame_stamp_ns for s in states), 5)  # reference taken
+        assert testing_bus.wait_until(lambda: any(s.source_frame_stamp_ns for s in states), 5)  # reference taken
         scene.set_object_pose("person", se3.make_T(np.eye(3), [0.6, 0.2, 0.0]))
         t0 = time.perf_counter()
-        assert wait_until(lambda: states[-1].stop, 5), "no stop with a person in the zone"
+        assert testing_bus.wait_until(lambda: states[-1].stop, 5), "no stop with a person in the zone"
         assert time.perf_counter() - t0 < 1.0
         nack = call(bus, "resume_safety", api.ResumeSafetyRequest(), Ack)
         assert not nack.ok
         scene.hide("person")
-        assert wait_until(lambda: states[-1].zone_clear, 5)
+        assert testing_bus.wait_until(lambda: states[-1].zone_clear, 5)
         assert states[-1].stop  # latched until the operator resumes
         assert call(bus, "resume_safety", api.ResumeSafetyRequest(operator="ann"), Ack).ok
-        assert wait_until(lambda: not states[-1].stop, 5)
+        assert testing_bus.wait_until(lambda: not states[-1].stop, 5)
 
         # tracking: start on the empty grid, stream a short demonstration, stop
         from services.vision.scene import winding_demo_path
@@ -199,7 +192,7 @@ def test_frames_are_taken_by_capture_stamp_not_arrival(service: Bus, fresh):
     bus, scene = service, fresh
     states: list[SafetyState] = []
     bus.subscribe(keys.safety(CELL), SafetyState, states.append)
-    assert wait_until(lambda: len(states) > 0, 10), "the vision service did not come up"
+    assert testing_bus.wait_until(lambda: len(states) > 0, 10), "the vision service did not come up"
     scene.set_rig_pose(view_pose("door"))
     roi = list(roi_of_points(scene.camera("left"), top_corners(scene, "door"), 6))
     with LaggingCameras(bus, scene) as cams:
@@ -227,16 +220,16 @@ def test_servo_without_a_mover_is_unreachable(zcfg, tmp_path):
 
 
 def test_vision_process_starts_and_publishes_safety(tmp_path: Path):
-    port = free_port()
-    path = write_deployment(tmp_path / "deploy.toml", port, [{"name": "vision", "kind": "vision"}], cell=CELL,
+    port = testing_bus.free_port()
+    path = testing_bus.write_deployment(tmp_path / "deploy.toml", port, [{"name": "vision", "kind": "vision"}], cell=CELL,
                             data_dir=tmp_path / "data")
-    with router_process(port):
+    with testing_bus.router_process(port):
         dep = load_deployment(path)
-        proc = start_process(path, "vision")
+        proc = testing_bus.start_process(path, "vision")
         try:
             with Bus.open(dep.zenoh, cell=CELL, process="probe", alive=False) as bus:
                 states: list[SafetyState] = []
                 bus.subscribe(keys.safety(CELL), SafetyState, states.append)
-                assert wait_until(lambda: len(states) >= 2, 60), "the vision process published no SafetyState"
+                assert testing_bus.wait_until(lambda: len(states) >= 2, 60), "the vision process published no SafetyState"
         finally:
-            stop_process(proc)
+            testing_bus.stop_process(proc)
