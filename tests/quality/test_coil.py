@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import threading
 import time
 
 import numpy as np
@@ -155,43 +154,30 @@ def test_batch_report_figures(tmp_path) -> None:
     store.close()
 
 
-def test_quality_service_over_router(router, zcfg, tmp_path) -> None:
+def test_quality_service_over_router(deployment_with) -> None:
+    """Wiring: the service in this process (shared.testing_bus.in_process) on the session's router."""
     from services.quality import api
-    from services.quality.main import run
     from shared.bus import Bus
     from shared.messages import QualityVerdict, keys
-    from shared.processes import ProcessContext
     from shared.settings import load_deployment
+    from shared.testing_bus import in_process, rpc_caller, wait_until
 
-    dep = load_deployment(None, cell={"name": "qt", "data_dir": str(tmp_path)}, zenoh=zcfg.model_dump())
+    call = rpc_caller("quality", api.RPC_METHODS, timeout=5.0)
+    deploy = deployment_with([{"name": "quality", "kind": "quality"}], cell="qt", shared_router=True)
     got: list[QualityVerdict] = []
-    with Bus.open(dep.zenoh, cell="qt", process="quality") as sbus, Bus.open(dep.zenoh, cell="qt", process="t") as bus:
-        from shared.settings import ProcessConfig
-
-        pctx = ProcessContext(deployment=dep, process=ProcessConfig(name="quality", kind="quality"), bus=sbus)
-        th = threading.Thread(target=run, args=(pctx,), daemon=True)
-        th.start()
+    with in_process(deploy, "quality"), Bus.open(load_deployment(deploy).zenoh, cell="qt", process="t") as bus:
         bus.subscribe(keys.quality("qt"), QualityVerdict, got.append)
         time.sleep(0.5)
         s = spec()
         path, t, f = synthetic_coil(s)
-        rep = bus.call(keys.rpc("qt", "quality", "inspect_coil"),
-                       api.InspectCoilRequest(item_id="coil-1", batch="b", spec=s, path=path, t=t, tension=f,
-                                              extra={"cycle_s": 60.0}), api.InspectCoilReply, timeout=5)
+        rep = call(bus, "inspect_coil", api.InspectCoilRequest(item_id="coil-1", batch="b", spec=s, path=path, t=t,
+                                                               tension=f, extra={"cycle_s": 60.0}))
         assert rep.passed and rep.metrics["turns"] == 40
         with pytest.raises(ValidationFailed):
-            bus.call(keys.rpc("qt", "quality", "inspect_coil"),
-                     api.InspectCoilRequest(item_id="coil-2", spec=s, path=path[:, :2], t=t, tension=f),
-                     api.InspectCoilReply, timeout=5)
-        r = bus.call(keys.rpc("qt", "quality", "report"), api.ReportRequest(batch="b", coils_per_stator=20),
-                     api.ReportReply, timeout=5)
+            call(bus, "inspect_coil", api.InspectCoilRequest(item_id="coil-2", spec=s, path=path[:, :2], t=t, tension=f))
+        r = call(bus, "report", api.ReportRequest(batch="b", coils_per_stator=20))
         assert r.report["coils"] == 1 and r.report["stators_per_8h"] == pytest.approx(28800 / 1200)
-        deadline = time.monotonic() + 3
-        while not got and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert got and got[0].item_id == "coil-1" and got[0].passed
-        pctx.stop.set()
-        th.join(5)
+        assert wait_until(lambda: bool(got), 3.0) and got[0].item_id == "coil-1" and got[0].passed
 
 
 @pytest.mark.parametrize("motor", ["M1", "M3", "M5"])
