@@ -9,12 +9,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from shared.acl import Grants, RoleContext, own_liveliness
 from shared.cli.registry import SubCommand
 from shared.messages import keys
-from shared.processes import ProcessKind
+from shared.processes import ProcessKind, moved_cell_option
 
 
 class DriversOptions(BaseModel):
@@ -23,8 +23,6 @@ class DriversOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
     devices: list[str] | None = Field(default=None, description="names of [devices] entries this process "
                                       "opens and serves (default: every device of the deployment)")
-    cell_file: Path | None = Field(default=None, description="the cell description of the simulated world "
-                                   "(default: the packaged deploy/cell.toml)")
     seed: int = Field(default=0, description="seed of the simulated world's randomness")
     realtime_factor: float = Field(default=1.0, description="simulated seconds per wall second; <= 0 runs "
                                    "as fast as it can")
@@ -36,6 +34,11 @@ class DriversOptions(BaseModel):
                                      "fps= address option (default: the backend's)")
     render_on_demand: bool = Field(default=True, description="a simulated camera renders only while someone "
                                    "subscribes")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _cell_is_the_deployments(cls, v: Any) -> Any:
+        return moved_cell_option(v, "cell_file")
 
 
 # streams a device may publish under its own name (``keys.topic(cell, <device>, <stream>)``): never

@@ -185,12 +185,13 @@ class Periodic(threading.Thread):
 class DriverNode:
     """Opens the devices of a deployment and serves them over one bus."""
 
-    def __init__(self, bus: Any, deployment: Any, options: DriversOptions | dict[str, Any]) -> None:
+    def __init__(self, bus: Any, deployment: Any, options: DriversOptions | dict[str, Any], cell: Any = None) -> None:
         self.bus = bus
         self.cell_name = bus.cell
         self.deployment = deployment
         # typed at load; a dict (benches, tests) is validated here the same way
         self.options = options if isinstance(options, DriversOptions) else DriversOptions.model_validate(options)
+        self._cell_desc = cell  # shared.cell.Cell: the process's (ProcessContext.cell_description)
         self.devices: dict[str, Driver] = {}
         self.kinds: dict[str, str] = {}
         self.world = None
@@ -224,10 +225,7 @@ class DriverNode:
             from drivers.sim.hub import set_shared_world
             from drivers.sim.runner import WorldRunner
             from drivers.sim.world import World
-            from shared.cell import load_cell
-
-            cell = load_cell(self.options.cell_file)
-            self.world = World(cell=cell, seed=self.options.seed)
+            self.world = World(cell=self._cell(), seed=self.options.seed)
             set_shared_world(self.world)
             rtf = self.options.realtime_factor
             self.runner = WorldRunner(self.world, rtf=None if rtf <= 0 else rtf)
@@ -627,9 +625,11 @@ class DriverNode:
     def _cell(self) -> Any:
         if self.world is not None:
             return self.world.cell
-        from shared.cell import load_cell
+        if self._cell_desc is None:  # a node made outside a process (a bench, a test): its deployment's cell
+            from shared.cell import load_cell, use_cell
 
-        return load_cell(self.options.cell_file)
+            self._cell_desc = use_cell(load_cell(self.deployment.cell_file))
+        return self._cell_desc
 
     def _need_world(self, what: str) -> Any:
         if self.world is None:
@@ -745,7 +745,7 @@ class DriverNode:
 
 def run(ctx: Any) -> None:
     """Process entry point (``kind = "drivers"``): serve the devices until ``ctx.stop`` is set."""
-    node = DriverNode(ctx.bus, ctx.deployment, ctx.options)
+    node = DriverNode(ctx.bus, ctx.deployment, ctx.options, cell=ctx.cell_description)
     try:
         node.start()
         ctx.log.info("drivers: serving %s", ", ".join(f"{n} ({k})" for n, k in node.kinds.items()))

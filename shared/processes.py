@@ -30,6 +30,7 @@ import logging
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from importlib.metadata import entry_points
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -41,6 +42,7 @@ from shared.plugins import import_target
 
 if TYPE_CHECKING:
     from shared.acl import Grants, RoleContext
+    from shared.cell import Cell
     from shared.bus import Bus
     from shared.settings import Deployment, ProcessConfig
 
@@ -78,6 +80,14 @@ class ProcessKind:
         if not callable(fn):
             raise ConfigError(f"process kind entry {self.run}: expected a function run(ctx)")
         return fn
+
+
+def moved_cell_option(values: Any, name: str) -> Any:
+    """An options model's check that the cell description is not named per process any more."""
+    if isinstance(values, dict) and name in values:
+        raise ValueError(f"the option {name!r} is gone: name the cell description once for every process in the "
+                         "deployment's [cell] file = \"...\"")
+    return values
 
 
 @functools.cache
@@ -134,6 +144,14 @@ class ProcessContext:
     @property
     def cell(self) -> str:
         return self.deployment.cell.name
+
+    @cached_property
+    def cell_description(self) -> Cell:
+        """The cell description (deploy/cell.toml or the deployment's ``[cell] file``), read once per process:
+        every part of the process takes it from here, so the sim, planning and vision see one world."""
+        from shared.cell import load_cell, use_cell
+
+        return use_cell(load_cell(self.deployment.cell_file))
 
     @property
     def data_dir(self) -> Path:

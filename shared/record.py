@@ -223,10 +223,10 @@ class Recorder:
     def _init_view(self) -> None:
         self._view_ready = True
         try:
-            from shared.cell import load_cell
+            from shared.cell import load_cell, process_cell
 
             self._v = view = view_module()
-            self._cell = load_cell(self._cell_file)
+            self._cell = load_cell(self._cell_file) if self._cell_file is not None else process_cell()
             self._arm = view.ArmFrames(self._cell)
             self._img = view.ImageView()
             now = time.time_ns()

@@ -34,7 +34,7 @@ from drivers.sim.plant import ArmServo
 from drivers.sim.scene import JOINT_NAMES, build_model
 from drivers.sim.tools import ToolRig
 from drivers.sim.wire import Post, Wire
-from shared.cell import CameraSpec, Cell, load_cell, make_pose, stator_slot_poses
+from shared.cell import CameraSpec, Cell, make_pose, process_cell, stator_slot_poses
 from shared.errors import NotFound, ValidationFailed
 
 OBJECT_NAMES_DOC = ("door, module, screw_1..3, coil_frame_<motor>, stator, person, winding_stage, tool_<tool>, "
@@ -121,7 +121,7 @@ class World:
     """The simulated cell: one MuJoCo model + data, the arm servo, tools, wire and person."""
 
     def __init__(self, cell: Cell | None = None, seed: int = 0, realtime: bool = False) -> None:
-        self.cell = cell or load_cell()
+        self.cell = cell or process_cell()
         self.seed = seed
         self.rng = np.random.default_rng(seed)
         self.realtime = realtime
@@ -222,7 +222,7 @@ class World:
             size = motor.coil_size
             try:  # turns per layer and layer pitch of the motor's layout (orthocyclic: alternate layers one
                 # turn shorter, layers d sqrt(3)/2 apart; the post grows by the mean turns per layer)
-                h = motors.coil_spec(name, wire_diameter=d, layout=motor.layout).height
+                h = motors.coil_spec(motor, wire_diameter=d, layout=motor.layout).height
                 per_layer = 0.5 * sum(motors.layer_capacities(h, d, motor.layout))
                 step = motors.layer_pitch(d, motor.layout)
             except ValidationFailed:  # a wire that does not fit this coil: no layer build-up

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from shared.acl import Grants, RoleContext, own_liveliness
 from shared.cli.registry import SubCommand
 from shared.messages import keys
-from shared.processes import ProcessKind
+from shared.processes import ProcessKind, moved_cell_option
 
 # the arm driver's trajectory goals, which planning's execute forwards (its controller runs in the driver)
 _GOAL_CALLS = ("follow_trajectory", "trajectory_result", "pause_trajectory", "resume_trajectory", "cancel_trajectory")
@@ -17,13 +18,16 @@ _GOAL_CALLS = ("follow_trajectory", "trajectory_result", "pause_trajectory", "re
 
 class PlanningOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    cell: Path | None = Field(default=None, description="the cell description planned in (default: the "
-                              "packaged deploy/cell.toml)")
     margin_m: float = Field(default=0.01, ge=0, description="clearance kept from every obstacle")
     camera_speed_scale: float = Field(default=1.0, gt=0, description="speed of move_camera's motions, "
                                       "as a fraction of the planner's limits")
     camera_settle_tol_rad: float = Field(default=5e-5, gt=0, description="joint error below which a camera "
                                          "move counts as settled")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _cell_is_the_deployments(cls, v: Any) -> Any:
+        return moved_cell_option(v, "cell")
 
 
 def _grants(ctx: RoleContext) -> Grants:

@@ -117,8 +117,8 @@ class VisionService:
         if self.use_arm_filter and self._kin is None:
             try:
                 from services.planning.kinematics import Kinematics
-                from shared.cell import load_cell
-                cell = load_cell()
+                from shared.cell import process_cell
+                cell = process_cell()  # the process's (ProcessContext.cell_description)
                 self._kin = Kinematics(world_T_base=cell.robot_base)
                 self._tools = dict(cell.tools)
             except Exception as exc:  # noqa: BLE001 - without the model the filter is off, and we say so
@@ -461,14 +461,10 @@ class VisionService:
                     xy = tracker.project_to_plane(p)
                     self.track_rows.append((stamp, float(xy[0]), float(xy[1])))
 
-def _zone(options: VisionOptions) -> Zone | None:
+def _zone(options: VisionOptions, cell: Any) -> Zone | None:
     if options.zone_radius_m is not None:
         return Zone(np.asarray(options.zone_center_xy, float), options.zone_radius_m)
-    try:
-        from shared.cell import load_cell
-        return Zone.from_cell(load_cell().danger_zone)
-    except Exception:  # noqa: BLE001 - the service still serves RPCs without a zone
-        return None
+    return Zone.from_cell(cell.danger_zone)
 
 
 def wire(bus: Any, service: VisionService) -> None:
@@ -491,7 +487,7 @@ def run(ctx: Any) -> None:
     import cv2
 
     cv2.setNumThreads(ctx.options.opencv_threads)  # small images: pool hand-offs cost more
-    service = VisionService(ctx.bus, ctx.data_dir, ctx.options, _zone(ctx.options), ctx.log)
+    service = VisionService(ctx.bus, ctx.data_dir, ctx.options, _zone(ctx.options, ctx.cell_description), ctx.log)
     service.preload()
     worker = service.start_worker(ctx.stop)
     wire(ctx.bus, service)
