@@ -170,7 +170,7 @@ class ArmFrames:
     def __init__(self, cell: Any | None) -> None:
         import pinocchio as pin
 
-        from services.planning.kinematics import load_robot
+        from shared.robot import load_robot
 
         self._pin = pin
         robot = load_robot(cell.robot_model if cell is not None else "ur10")

@@ -1,7 +1,8 @@
 """RPC request/reply models of the planning service.
 
 Keys: ``keys.rpc(cell, "planning", method)`` for the methods in :data:`RPC_METHODS` (ik, plan, plan_winding,
-select_poles, coil_layout, execute) and :data:`CAMERA_RPC_METHODS` (move_camera: vision's
+select_poles, coil_layout, execute), :data:`TOOL_RPC_METHODS` (fk, lift, plan_coil, insertion_segment: the
+tool motions of the scheduler's jobs), ``door_motion`` and :data:`CAMERA_RPC_METHODS` (move_camera: vision's
 ``MoveCameraRequest`` -> ``Ack``, moves an eye-in-hand camera by a displacement in its own frame, replies once
 the arm rests at the goal; see :mod:`services.planning.camera_motion`); execution progress
 is published as :class:`ExecuteProgress` on :func:`progress_key`. Poses are 4x4 homogeneous matrices in
@@ -99,6 +100,9 @@ class PlanWindingReply(Message):
     schema_name: ClassVar[str] = "flexcell.planning.PlanWindingReply"
     trajectory: TrajectoryMsg
     xy: NDArray = Field(description="(n, 2) the TCP path over the grid, world frame")
+    start_index: int = Field(default=0, description="first trajectory sample whose TCP is at the winding's start "
+                             "(within 3 mm): the trajectory travels there first (RRT, then straight down), and "
+                             "the wire is clamped there, at the nozzle, so that no slack is left")
 
 
 class SelectPolesRequest(Message):
@@ -240,3 +244,91 @@ class DoorMotionReply(PlanReply):
 
 DOOR_RPC_METHODS: dict[str, tuple[type[Message], type[Message]]] = {
     "door_motion": (DoorMotionRequest, DoorMotionReply)}
+
+
+class FkRequest(Message):
+    """World poses of the TCP of ``tool`` (or of the flange, ``tool=None``) at joint configurations ``q``
+    ((6,) or (n, 6) radians): where the arm is, from its joints, in the cell's one kinematic model."""
+
+    schema_name: ClassVar[str] = "flexcell.planning.FkRequest"
+    q: NDArray
+    tool: str | None = Field(default=None, description="tool whose TCP is meant; None: the flange")
+
+
+class FkReply(Message):
+    schema_name: ClassVar[str] = "flexcell.planning.FkReply"
+    poses: NDArray = Field(description="(n, 4, 4) world_T_tcp (or world_T_flange) per configuration")
+
+
+class LiftRequest(Message):
+    """A straight vertical line of the flange (so of every point of the tool) from ``q_start``, orientation
+    kept, timed from rest to rest (minimum jerk, peak speed ``speed_mps``): the way out of the peg field or a
+    coil's window for a tool that points down into it, for the arm's trajectory goal (not collision-checked:
+    the tool leaves the obstacle it is in)."""
+
+    schema_name: ClassVar[str] = "flexcell.planning.LiftRequest"
+    q_start: Joints
+    dz_m: float = Field(default=0.10, gt=0, le=0.5)
+    speed_mps: float = Field(default=0.03, gt=0, le=0.5)
+    step_m: float = Field(default=0.005, gt=0, le=0.05, description="IK sample spacing along the line")
+    max_jump_rad: float = Field(default=0.2, gt=0, description="largest joint step between samples")
+
+
+class TimedJointsReply(Message):
+    """A timed joint path for one trajectory goal of the arm (``arm/rpc/follow_trajectory``)."""
+
+    schema_name: ClassVar[str] = "flexcell.planning.TimedJointsReply"
+    t: NDArray = Field(description="(n,) seconds from the start")
+    q: NDArray = Field(description="(n, 6) joint positions [rad]")
+
+
+class PlanCoilRequest(Message):
+    """The winding of one coil (Sec. 4.1.3): ``coil_layout`` of ``coil``, its tool path placed at
+    ``world_T_coil`` (x across the tooth, y along the depth, z up the winding height), the tool pointing down,
+    solved by the analytic IK sample by sample from ``q_start``, and timed: as fast as the UR10's joint
+    velocity and acceleration limits allow along the path, each scaled by ``limit_margin`` (headroom for the
+    driver's tension loop, which may speed the path up), or at the constant ``nozzle_speed_mps``."""
+
+    schema_name: ClassVar[str] = "flexcell.planning.PlanCoilRequest"
+    q_start: Joints
+    coil: CoilLayoutRequest
+    world_T_coil: NDArray = Field(description="4x4 pose of the coil frame on the winding stage")
+    tool: str = "winding_nozzle"
+    nozzle_speed_mps: float | None = Field(default=None, gt=0, le=0.5)
+    limit_margin: float = Field(default=1.0, gt=0, le=1.0)
+    max_jump_rad: float = Field(default=0.2, gt=0, description="largest joint step between path samples")
+
+
+class PlanCoilReply(CoilLayoutReply):
+    """The layout (as ``coil_layout``), the tool path in the world and its timed joint solution (the first
+    sample is ``q_start``)."""
+
+    schema_name: ClassVar[str] = "flexcell.planning.PlanCoilReply"
+    world_path: NDArray = Field(description="(m, 3) tool path in the world frame [m]")
+    t: NDArray = Field(description="(m + 1,) seconds from the start")
+    q: NDArray = Field(description="(m + 1, 6) joint positions [rad]")
+    speed: dict[str, float] = Field(description="mean/min/max path speed [m/s] and duration [s] as timed")
+
+
+class InsertionSegmentRequest(Message):
+    """The insertion of a taught pick-and-insert motion (:func:`services.planning.door.insertion_segment`):
+    the descent that ends the motion's last low point, from the GMR mean of the whole task ``q_demo``."""
+
+    schema_name: ClassVar[str] = "flexcell.planning.InsertionSegmentRequest"
+    q_demo: NDArray = Field(description="(N >= 4, 6) the taught motion's joints over normalised time")
+    tool: str = "vacuum_gripper"
+
+
+class InsertionSegmentReply(Message):
+    schema_name: ClassVar[str] = "flexcell.planning.InsertionSegmentReply"
+    q_segment: NDArray = Field(description="(k, 6) joint samples of the descent")
+    world_T_end: NDArray = Field(description="4x4 TCP pose where the descent ends (where the module was seated)")
+
+
+TOOL_RPC_METHODS: dict[str, tuple[type[Message], type[Message]]] = {
+    "fk": (FkRequest, FkReply),
+    "lift": (LiftRequest, TimedJointsReply),
+    "plan_coil": (PlanCoilRequest, PlanCoilReply),
+    "insertion_segment": (InsertionSegmentRequest, InsertionSegmentReply),
+}
+"""Tool motions the scheduler's jobs ask for (:mod:`services.planning.tool_motion`)."""

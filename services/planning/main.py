@@ -1,4 +1,5 @@
-"""The planning process: RPCs ik, plan, plan_winding, select_poles, coil_layout, execute on
+"""The planning process: RPCs ik, plan, plan_winding, select_poles, coil_layout, execute, and the jobs' tool
+motions fk, lift, plan_coil, insertion_segment (:mod:`services.planning.tool_motion`), on
 ``keys.rpc(cell, "planning", method)``; execution sends the plan to the arm driver as one trajectory goal (``arm/rpc/follow_trajectory``) and
 publishes :class:`services.planning.api.ExecuteProgress` on ``api.progress_key(cell)``; the arm's state
 (``keys.arm_state(cell)``) tells it where the arm is and which tool it holds; a SafetyState with
@@ -17,12 +18,14 @@ from __future__ import annotations
 from services.planning.api import (
     CAMERA_RPC_METHODS,
     RPC_METHODS,
+    TOOL_RPC_METHODS,
     DoorMotionReply,
     DoorMotionRequest,
     progress_key,
 )
 from services.planning.camera_motion import CameraMover
 from services.planning.service import PlanningService
+from services.planning.tool_motion import ToolMotion
 from shared.cell import load_cell
 from shared.messages import ArmState, SafetyState, keys
 from shared.processes import ProcessContext
@@ -84,8 +87,9 @@ def run(ctx: ProcessContext) -> None:
     mover = CameraMover(svc, speed_scale=float(ctx.options.get("camera_speed_scale", 1.0)),
                         settle_tol_rad=float(ctx.options.get("camera_settle_tol_rad", 5e-5)))
     bus.serve_methods("planning", CAMERA_RPC_METHODS, mover)
+    bus.serve_methods("planning", TOOL_RPC_METHODS, ToolMotion(svc))
     bus.serve(keys.rpc(ctx.cell, "planning", "door_motion"), DoorMotionRequest, lambda req: door_motion(svc, req))
-    ctx.log.info("planning: serving %s", sorted(RPC_METHODS) + sorted(CAMERA_RPC_METHODS))
+    ctx.log.info("planning: serving %s", sorted(RPC_METHODS) + sorted(CAMERA_RPC_METHODS) + sorted(TOOL_RPC_METHODS))
     try:
         ctx.stop.wait()
     finally:

@@ -248,7 +248,17 @@ class PlanningService:
         pieces = [wind[i:j + 1] for i, j in itertools.pairwise(sorted(set(cuts))) if j > i]
         traj = self._traj_msg([to_start, down, *pieces, up], time.perf_counter() - t0,
                               [0.05, 0.01, *[0.004] * len(pieces), 0.01])
-        return api.PlanWindingReply(trajectory=traj, xy=wp.xy)
+        start = self.first_at(traj.q, [*wp.xy[0], z_wind], tcp)
+        return api.PlanWindingReply(trajectory=traj, xy=wp.xy, start_index=start)
+
+    def first_at(self, q: np.ndarray, xyz: Any, tcp: np.ndarray, tol_m: float = 0.003) -> int:
+        """Index of the first joint sample whose TCP is within ``tol_m`` of ``xyz``."""
+        target = np.asarray(xyz, dtype=float)
+        for i, qi in enumerate(np.asarray(q, dtype=float)):
+            if np.linalg.norm(self.kin.fk_world(qi, tcp)[:3, 3] - target) < tol_m:
+                return i
+        raise Unreachable(f"the winding trajectory never reaches its start point {target.round(4).tolist()} "
+                          f"(within {tol_m * 1000:.0f} mm)", residual=tol_m)
 
     def select_poles(self, req: api.SelectPolesRequest) -> api.SelectPolesReply:
         g = self.grid

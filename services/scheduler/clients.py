@@ -5,7 +5,7 @@ Request/reply models are not hard-coded here: they are looked up in the service'
 and gets the typed reply. A method the service does not offer yet fails with :class:`ServiceMissing`
 ("service planning has no method plan_winding yet ...") instead of a made-up result.
 
-Lookup order in the API module: a table ``RPC_METHODS``/``METHODS``/``RPCS`` = ``{method: (Req, Reply)}``
+Lookup order in the API module: a table ``RPC_METHODS``/``METHODS``/``RPCS``/``*_RPC_METHODS`` = ``{method: (Req, Reply)}``
 if the module has one, else the classes ``<Method>Request`` and ``<Method>Reply`` (CamelCase of the
 method name); a method with a request model but no reply model replies :class:`shared.messages.Ack`.
 """
@@ -47,7 +47,9 @@ def resolve(service: str, method: str) -> tuple[type[Message], type[Message]]:
             raise ServiceMissing(f"service {service} has no API yet ({module} does not exist), "
                                  f"so it has no method {method}") from None
         raise
-    for table_name in ("RPC_METHODS", "METHODS", "RPCS"):
+    # RPC_METHODS first, then a service's other tables of the same form (planning's TOOL_RPC_METHODS...)
+    names = ["RPC_METHODS", "METHODS", "RPCS", *sorted(n for n in vars(mod) if n.endswith("_RPC_METHODS"))]
+    for table_name in names:
         table = getattr(mod, table_name, None)
         if isinstance(table, dict) and method in table:
             entry = table[method]

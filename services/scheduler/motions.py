@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from services.scheduler.context import JobContext
-from shared.errors import DeviceError, InCollision, SafetyStop
+from shared.errors import DeviceError, InCollision, SafetyStop, Unreachable
 from shared.messages import ArmState, keys
 
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z pointing down, x along world x
@@ -143,26 +143,14 @@ def _plan(ctx: JobContext, fields: dict[str, Any], what: str) -> Any:
 
 
 def lift_straight_up(ctx: JobContext, what: str, dz: float = 0.10, speed: float = 0.03) -> dict[str, Any]:
-    """Move the flange (so every point of the tool) straight up by ``dz`` on the servo stream, orientation
-    kept: the way out of the peg field or a coil's window for a tool that points down into it."""
-    from services.planning.ik_ur import UrAnalyticIK
-    from services.planning.kinematics import Kinematics
-    from shared.cell import load_cell
-
-    cell = load_cell()
-    kin = Kinematics(world_T_base=cell.robot_base)
-    ik = UrAnalyticIK(kin)
-    qs = [np.asarray(arm_q(ctx), dtype=float)]
-    F0 = kin.fk_world(qs[0])
-    n = max(2, int(np.ceil(dz / 0.005)))
-    for s in np.linspace(0.0, 1.0, n + 1)[1:]:
-        F = F0.copy()
-        F[2, 3] += dz * (10 * s**3 - 15 * s**4 + 6 * s**5)  # min-jerk: from rest to rest
-        q = ik.solve_world(F, qs[-1], np.eye(4))
-        if np.max(np.abs(q - qs[-1])) > 0.2:
-            raise DeviceError(f"{what}: lifting straight up needs a joint jump of {np.max(np.abs(q - qs[-1])):.2f} rad")
-        qs.append(q)
-    return play_open_loop(ctx, np.linspace(0.0, 1.875 * dz / speed, n + 1), np.array(qs), what)  # peak = speed
+    """Move the flange (so every point of the tool) straight up by ``dz`` on one trajectory goal, orientation
+    kept (planning.lift solves the line): the way out of the peg field or a coil's window for a tool that
+    points down into it."""
+    try:
+        line = ctx.call("planning", "lift", timeout=30, q_start=arm_q(ctx), dz_m=dz, speed_mps=speed)
+    except Unreachable as exc:
+        raise DeviceError(f"{what}: {exc}") from None
+    return play_open_loop(ctx, line.t, line.q, what)
 
 
 def move_joints(ctx: JobContext, q: Any, what: str, speed: float = 1.0) -> dict[str, Any]:
@@ -211,27 +199,6 @@ def sim_time(ctx: JobContext) -> float | None:
 def mat(v: Any) -> np.ndarray:
     """A 4x4 pose from 16 row-major floats or a nested list/array."""
     return np.asarray(v, dtype=float).reshape(4, 4)
-
-
-def winding_start(t: Any, q: Any, start_xyz: Any, tool: str = "winding_nozzle", tol_m: float = 0.003) -> int:
-    """Index of the first trajectory sample whose tool tip is at ``start_xyz`` (where the winding begins).
-
-    Planning's winding trajectories first travel to the start (RRT, then straight down); the wire must be
-    clamped there, at the nozzle, so that no slack is left between the clamp and the nozzle.
-    """
-    from services.planning.kinematics import Kinematics
-    from shared.cell import load_cell
-
-    cell = load_cell()
-    kin = Kinematics(world_T_base=cell.robot_base)
-    tcp = cell.tools[tool].flange_T_tcp
-    target = np.asarray(start_xyz, dtype=float)
-    qs = np.asarray(q, dtype=float)
-    for i, qi in enumerate(qs):
-        if np.linalg.norm(kin.fk_world(qi, tcp)[:3, 3] - target) < tol_m:
-            return i
-    raise DeviceError(f"the winding trajectory never reaches its start point {target.round(4).tolist()} "
-                      f"(within {tol_m * 1000:.0f} mm)")
 
 
 def strictly_timed(t: Any, q: Any) -> tuple[np.ndarray, np.ndarray]:

@@ -54,6 +54,8 @@ class LocateObjectReply(Message):
     n_inliers: int
     rms_px: float
     template_score: float
+    world_T_part: Pose16 | None = Field(default=None, description="the part's own frame, for an object taught "
+                                        "with teach_object (world_T_object @ model_T_part); else None")
 
 
 class ServoToObjectRequest(Message):
@@ -138,3 +140,64 @@ class MoveCameraRequest(Message):
     schema_name: ClassVar[str] = "flexcell.vision.MoveCameraRequest"
     camera: str
     c_T_target: Pose16
+
+
+class TeachObjectRequest(Message):
+    """Teach an unknown part on the spot (Sec. 3.2.2, training phase) from the servo pair as it looks now:
+    train ``name`` on the part's top face (the rectangle of half extents ``half_size_m`` about the part's
+    frame, z up, projected into the left camera, or ``roi``), locate it, and keep the part's frame in the
+    model's frame (vision's frame is built from triangulated points; the part's pose now, ``world_T_part``,
+    is its reference: a known pose). ``view`` (e.g. the flange pose the pair looked from) is kept with it
+    and given back by ``object_reference``; later ``locate_object`` replies carry ``world_T_part``."""
+
+    schema_name: ClassVar[str] = "flexcell.vision.TeachObjectRequest"
+    name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")
+    world_T_part: NDArray = Field(description="4x4 reference pose of the part's frame now")
+    half_size_m: list[float] = Field(min_length=2, max_length=2, description="half extents of the top face (x, y)")
+    roi: Roi | None = Field(default=None, description="image region to train on instead of the projected face")
+    margin_px: int = Field(default=10, ge=0, le=100, description="the projected face shrunk by this much")
+    view: NDArray | None = Field(default=None, description="4x4 pose kept with the reference (the caller's view)")
+
+
+class ObjectReferenceRequest(Message):
+    schema_name: ClassVar[str] = "flexcell.vision.ObjectReferenceRequest"
+    name: str
+
+
+class ObjectReferenceReply(Message):
+    """A taught part: its frame in the model's frame, the view it was taught from, what it was trained on."""
+
+    schema_name: ClassVar[str] = "flexcell.vision.ObjectReferenceReply"
+    name: str
+    model_T_part: NDArray
+    view: NDArray | None = None
+    roi: Roi
+    n_points: int
+    vvs_rms_px: float = 0.0
+
+
+class FindHolesRequest(Message):
+    """Round features (screw heads, holes) at predicted places, by 2D template matching in ``camera``'s
+    newest frame: a drawn disc of ``radius_m`` at the camera's distance from the plane (polarity ``(disc,
+    face)`` grey levels, each in turn until every point is found), hits placed on the plane; each predicted
+    point takes the nearest hit within ``match_tol_m``."""
+
+    schema_name: ClassVar[str] = "flexcell.vision.FindHolesRequest"
+    camera: str = "left"
+    predicted: NDArray = Field(description="(n, 3) world positions where the model puts the features")
+    plane_point: list[float] = Field(min_length=3, max_length=3)
+    plane_normal: list[float] = Field(min_length=3, max_length=3)
+    radius_m: float = Field(gt=0, le=0.1)
+    polarities: list[Annotated[list[int], Field(min_length=2, max_length=2)]] = Field(
+        default_factory=lambda: [[15, 215]], min_length=1, description="(disc, face) grey levels to try in order")
+    threshold: float = Field(default=0.5, gt=0, lt=1, description="NCC a hit needs")
+    size_factor: float = Field(default=1.4, gt=1, le=4, description="template side / disc diameter")
+    match_tol_m: float = Field(default=0.006, gt=0, le=0.05)
+
+
+class FindHolesReply(Message):
+    schema_name: ClassVar[str] = "flexcell.vision.FindHolesReply"
+    points: list[list[float] | None] = Field(description="per predicted point: the hit on the plane, or None")
+    offsets_mm: list[float | None] = Field(description="per predicted point: the hit's distance from it")
+    notes: list[str] = Field(default_factory=list, description="what each template found")
+    view_distance_m: float = Field(description="the camera's distance from the plane")

@@ -153,7 +153,7 @@ def bench_safety(scene: VisionScene, walks: int) -> Figure:
                 for _ in range(6):  # empty frames, then the operator resumes
                     send(empty)
                     time.sleep(1 / 30)
-                svc.monitor.resume()  # type: ignore[union-attr]
+                svc.safety.monitor.resume()  # type: ignore[union-attr]
                 time.sleep(0.05)
                 got.clear()
                 t_first = None

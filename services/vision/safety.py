@@ -200,7 +200,7 @@ def arm_filter(kinematics: object, q: np.ndarray, radius_m: float = 0.2, spacing
     (a ``shared.cell.Tool``: the mounted tool) spheres covering its geometry grown by ``margin_m``, and
     with ``held_radius_m`` > 0 a sphere of that radius around its TCP (a held part).
 
-    ``kinematics`` is ``services.planning.kinematics.Kinematics`` (Pinocchio model + world_T_base).
+    ``kinematics`` is ``shared.robot.Kinematics`` (Pinocchio model + world_T_base).
     """
     import pinocchio as pin
 

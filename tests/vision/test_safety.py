@@ -114,7 +114,7 @@ def test_a_depth_frame_is_masked_with_the_arm_where_it_was_at_capture(tmp_path):
     from shared.messages import ArmState
 
     cell = load_cell()
-    svc = VisionService(None, tmp_path, {}, None, logging.getLogger("t"))
+    svc = VisionService(None, tmp_path, {}, None, logging.getLogger("t")).safety
     q_then = cell.home_q.copy()
     q_now = q_then + [1.2, 0.0, 0.0, 0.0, 0.0, 0.0]  # the shoulder swung the arm far round since
     t0 = 1_000_000_000
@@ -141,7 +141,7 @@ def test_a_silent_depth_stream_stops_but_a_late_tick_waits_one_tick_for_the_fram
     from services.vision.main import VisionService
     from shared.messages import SafetyState
 
-    svc = VisionService(None, tmp_path, {"safety_hz": 10.0, "stale_stop_s": 1.0}, None, logging.getLogger("t"))
+    svc = VisionService(None, tmp_path, {"safety_hz": 10.0, "stale_stop_s": 1.0}, None, logging.getLogger("t")).safety
     published = []
     svc.publish_safety = published.append
     svc.monitor = SimpleNamespace(stopped=False)

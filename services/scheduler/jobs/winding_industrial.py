@@ -10,13 +10,14 @@ Steps:
                        wire's free end clamped there (no slack between clamp and nozzle).
 4. ``wind``            planning.coil_layout gives the turn/layer layout and the tool path in the coil frame
                        (x across the tooth, y along the depth, z along the winding height) around the core of
-                       the frame actually on the stage (its tooth width and depth); placed on the
-                       stage, solved by the analytic UR IK (services.planning.ik_ur) sample by sample, timed
-                       as fast as the UR10's joint velocity and acceleration limits allow along the path
-                       (or at ``nozzle_speed_mps``), the tension station programmed with the coil's range
-                       (tension.set_range), and sent to the arm as one winding goal: its
+                       the frame actually on the stage (its tooth width and depth); planning.plan_coil places
+                       it on the stage, solves it with its IK sample by sample and times it as fast as the
+                       UR10's joint velocity and acceleration limits allow along the path (or at
+                       ``nozzle_speed_mps``); the tension station is programmed with the coil's range
+                       (tension.set_range), and the path sent to the arm as one winding goal: its
                        closed-loop tension control runs in the driver process (drivers/arm/trajectory.py).
-                       The arm's joint stream is recorded and turned into the nozzle path (forward kinematics) for the inspection.
+                       The joints the driver measured are turned into the nozzle path (planning.fk) for the
+                       inspection.
 5. ``cut``             the wire cut at the stage.
 6. ``inspect``         quality.inspect_coil on the wound path and tension trace: turns, tension in range and
                        peaks, round distribution, CFF (the verdict is stored and published by quality).
@@ -257,12 +258,16 @@ class WindingIndustrialJob(Job):
         return self._pick_place(ctx, self._hub_top(), self._stage_top(), "coil frame to the stage",
                                 self._hub_neighbours(), [])
 
-    def _layout(self, ctx: JobContext) -> Any:
+    def _coil(self) -> dict[str, Any]:
+        """planning.CoilLayoutRequest fields of this coil (metres)."""
         c = self.p.coil_params()
         half = self._frame_half()  # the wire goes round the frame's core on the stage: its section is the core
-        return call(ctx, "planning", "coil_layout", timeout=60, height=c.height_mm / 1e3, width=c.width_mm / 1e3,
-                    depth=2.0 * float(half[1]), tooth_width=2.0 * float(half[0]),
-                    turns=c.turns, wire_diameter=c.wire_diameter_mm / 1e3, samples_per_turn=48, layout=c.layout)
+        return {"height": c.height_mm / 1e3, "width": c.width_mm / 1e3, "depth": 2.0 * float(half[1]),
+                "tooth_width": 2.0 * float(half[0]), "turns": c.turns, "wire_diameter": c.wire_diameter_mm / 1e3,
+                "samples_per_turn": 48, "layout": c.layout}
+
+    def _layout(self, ctx: JobContext) -> Any:
+        return call(ctx, "planning", "coil_layout", timeout=60, **self._coil())
 
     def _world_path(self, layout: Any) -> np.ndarray:
         W = self._coil_frame()
@@ -277,37 +282,14 @@ class WindingIndustrialJob(Job):
         return {"clamp_at": [float(v) for v in start]}
 
     def wind(self, ctx: JobContext) -> dict[str, Any]:
-        from services.planning.ik_ur import UrAnalyticIK
-        from services.planning.kinematics import Kinematics
-
-        cell = self._cell()
-        layout = self._layout(ctx)
-        pts = self._world_path(layout)
-        kin = Kinematics(world_T_base=cell.robot_base)
-        ik = UrAnalyticIK(kin)
-        tcp = cell.tools[NOZZLE].flange_T_tcp
-        q = [np.asarray(motions.arm_q(ctx))]
-        for x in pts:
-            qi = ik.solve_world(motions.down_at(x), q[-1], tcp)
-            if np.max(np.abs(qi - q[-1])) > 0.2:
-                raise DeviceError(f"the coil path needs a joint jump of {np.max(np.abs(qi - q[-1])):.2f} rad near "
-                                  f"{np.round(x, 4).tolist()}")
-            q.append(qi)
-        qs = np.array(q)
-        way = np.vstack([kin.fk_world(qs[0], tcp)[:3, 3], pts])
-        if self.p.nozzle_speed_mps is None:  # the joints' limits along this path set the speed
-            from services.planning.winding import limit_timed
-            from shared.robot import limits
-
-            lim = limits()
-            # the driver's tension loop may speed the path up to TensionLoop.max_scale (1.5): timed at 1/1.5 of
-            # each limit, the joints stay within them whatever the loop does (measured on an M3 coil with the
-            # servo dancer: the loop ran it at 1.21x on average)
-            t, speed = limit_timed(way, qs, lim.max_velocity, lim.max_acceleration, margin=1.0 / TENSION_MAX_SCALE)
-        else:
-            seg = np.r_[0.0, np.linalg.norm(np.diff(way, axis=0), axis=1)]
-            t = np.cumsum(seg) / self.p.nozzle_speed_mps
-            speed = {"mean_speed_mps": self.p.nozzle_speed_mps, "duration_s": float(t[-1])}
+        # planning.plan_coil: the layout round the frame's core (as _layout), placed on the stage, solved by its
+        # IK and timed at the joints' limits; the driver's tension loop may speed the path up to
+        # TensionLoop.max_scale (1.5): timed at 1/1.5 of each limit, the joints stay within them whatever the
+        # loop does (measured on an M3 coil with the servo dancer: the loop ran it at 1.21x on average)
+        layout = call(ctx, "planning", "plan_coil", timeout=120, q_start=motions.arm_q(ctx), coil=self._coil(),
+                      world_T_coil=self._coil_frame(), tool=NOZZLE, nozzle_speed_mps=self.p.nozzle_speed_mps,
+                      limit_margin=1.0 / TENSION_MAX_SCALE)
+        t, qs, speed = np.asarray(layout.t), np.asarray(layout.q), layout.speed
         lo, hi, why = self._tension_range()
         # the tension station is programmed with the coil's range (a servo tensioner takes its set point from it)
         call(ctx, "tension", "set_range", timeout=10, low_n=float(lo), high_n=float(hi))
@@ -318,7 +300,8 @@ class WindingIndustrialJob(Job):
         if len(q_meas) < 10:
             raise DeviceError(f"the winding goal returned {len(q_meas)} joint samples; expected its trace")
         W_inv = np.linalg.inv(self._coil_frame())
-        nozzle = np.array([kin.fk_world(np.asarray(qm[:6]), tcp)[:3, 3] for qm in q_meas])
+        poses = call(ctx, "planning", "fk", timeout=60, q=np.asarray(q_meas, dtype=float)[:, :6], tool=NOZZLE).poses
+        nozzle = np.asarray(poses)[:, :3, 3]
         path = nozzle @ W_inv[:3, :3].T + W_inv[:3, 3]
         out_dir = ctx.data_dir / "coils"
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -328,7 +311,7 @@ class WindingIndustrialJob(Job):
         np.savez_compressed(trace, path=path, path_t=path_t, t=out.pop("trace_t"), tension=out.pop("trace_f"))
         return {**out, "trace": str(trace), "tension_range_n": [lo, hi], "tension_note": why,
                 "planned_cff": float(layout.cff), "layers": int(layout.layers), "layout": layout.layout,
-                "planned_wire_length_m": float(layout.wire_length_m), "path_samples": len(pts),
+                "planned_wire_length_m": float(layout.wire_length_m), "path_samples": len(layout.world_path),
                 "nominal_speed": {k: round(float(v), 4) for k, v in speed.items()}}
 
     def _lift_nozzle(self, ctx: JobContext, dz: float = 0.03, speed: float = 0.05) -> None:

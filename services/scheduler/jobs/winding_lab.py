@@ -48,9 +48,6 @@ PAPER_PATHS: dict[int, list[int]] = {
 }
 
 
-WIND_HEIGHT_M = -0.015  # planning.plan_winding's default TCP height relative to the peg tops
-
-
 class WindingLabParams(JobParams):
     path: int | None = Field(default=None, ge=1, le=len(PAPER_PATHS), description="one of the 5 lab paths")
     poles: list[int] | None = Field(default=None, min_length=1, max_length=25, description="explicit pole sequence")
@@ -160,15 +157,13 @@ class WindingLabJob(Job):
         out_dir.mkdir(parents=True, exist_ok=True)
         path = out_dir / f"job{ctx.job_id}_plan.npz"
         np.savez_compressed(path, t=np.asarray(tr.t), q=np.asarray(tr.q), xy=np.asarray(rep.xy))
-        return {"file": str(path), "duration_s": tr.duration_s, "planning_time_s": tr.planning_time_s}
+        return {"file": str(path), "duration_s": tr.duration_s, "planning_time_s": tr.planning_time_s,
+                "start_index": int(rep.start_index)}
 
     def wind(self, ctx: JobContext) -> dict[str, Any]:
-        from shared.cell import load_cell
-
         plan = np.load(ctx.results["plan"]["file"])
         t, q = plan["t"], plan["q"]
-        z_wind = float(load_cell().peg_grid.plane_z) + WIND_HEIGHT_M
-        k = motions.winding_start(t, q, [float(plan["xy"][0][0]), float(plan["xy"][0][1]), z_wind])
+        k = int(ctx.results["plan"]["start_index"])  # where planning's trajectory reaches the winding's start
         if "clamped" not in ctx.checkpoint_data:
             motions.play_open_loop(ctx, t[: k + 1], q[: k + 1], "to the winding start")
             call(ctx, "toolchanger", "clamp_wire", timeout=30)  # at the nozzle: no slack to the clamp
