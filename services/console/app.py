@@ -22,10 +22,10 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field
 from sse_starlette.sse import EventSourceResponse
 
+import services.scheduler.api as sched_api
 from services.console import forms
 from services.console.auth import Session, Sessions
 from services.console.hub import Hub, _jsonable
-from services.scheduler import api as sched_api
 from shared.errors import FlexcellError, NotFound, RpcTimeout, SafetyStop, ValidationFailed
 from shared.messages import Ack
 
@@ -160,12 +160,12 @@ def make_app(hub: Hub, sessions: Sessions, *, secure_cookie: bool = False, camer
     def state(s: Viewer) -> dict[str, Any]:
         try:
             jobs = hub.refresh_jobs()
-            sched_error = None
+            offered, sched_error = forms.job_forms(hub), None
         except FlexcellError as exc:
-            jobs, sched_error = hub.job_rows(), str(exc)
+            jobs, offered, sched_error = hub.job_rows(), [], str(exc)
         return {"me": {"user": s.user, "role": s.role}, "cell": hub.cell, "jobs": jobs, "scheduler_error": sched_error,
                 "safety": hub.safety_view(), "tension": hub.tension_view(), "verdicts": list(hub.verdicts),
-                "models": list(hub.models), "cameras": sorted(hub.cameras), "forms": forms.job_forms()}
+                "models": list(hub.models), "cameras": sorted(hub.cameras), "forms": offered}
 
     @app.get("/api/events")
     async def events(request: Request, _s: Viewer) -> EventSourceResponse:
@@ -184,15 +184,15 @@ def make_app(hub: Hub, sessions: Sessions, *, secure_cookie: bool = False, camer
     # ------------------------------------------------------------------ jobs
 
     @app.get("/api/forms")
-    async def job_forms(_s: Viewer) -> list[dict[str, Any]]:
-        return forms.job_forms()
+    def job_forms(_s: Viewer) -> list[dict[str, Any]]:
+        return forms.job_forms(hub)
 
     @app.post("/api/jobs")
     def submit(body: SubmitBody, s: Operator) -> dict[str, Any]:
         try:
-            params = forms.validate(body.kind, body.params)
+            params = forms.validate(hub, body.kind, body.params)
         except ValidationFailed as exc:
-            raise HTTPException(422, str(exc)) from None  # refused here: nothing reaches the scheduler
+            raise HTTPException(422, str(exc)) from None  # refused by the scheduler's model: nothing submitted
         rep = hub.sched("submit", sched_api.SubmitRequest(kind=body.kind, params=params))
         log.info("console: %s submitted %s %s -> jobs %s", s.user, body.kind, params, rep.job_ids)
         return {"job_ids": rep.job_ids}
@@ -308,7 +308,7 @@ def make_app(hub: Hub, sessions: Sessions, *, secure_cookie: bool = False, camer
         out: dict[str, Any] = {"decision": rec}
         if not body.accept:  # rejected: one more demonstration of the same task updates the model again
             params = {k: v for k, v in job.params.items() if k in ("task", "subject", "duration_s", "min_correlation")}
-            out["job_ids"] = hub.sched("submit", sched_api.SubmitRequest(kind="teach", params=forms.validate("teach", params))).job_ids
+            out["job_ids"] = hub.sched("submit", sched_api.SubmitRequest(kind="teach", params=forms.validate(hub, "teach", params))).job_ids
         log.info("console: %s %s the model of teach job %d", s.user, "accepted" if body.accept else "rejected", job_id)
         return out
 
@@ -343,8 +343,7 @@ def _jpeg(f: Any, width: int) -> bytes:
 
 def batch_report(hub: Hub, batch: str | None) -> dict[str, Any]:
     """Table 2 (lab metrics, from the jobs' results) and Table 3 (the quality service's stator report)."""
-    from services.quality.api import ReportReply, ReportRequest
-    from services.quality.report import PAPER_TABLE2
+    from services.quality.api import PAPER_TABLE2, ReportReply, ReportRequest
 
     rows = hub.job_rows()
     done = [r for r in rows if r["state"] == "done"]
@@ -381,15 +380,20 @@ def batch_report(hub: Hub, batch: str | None) -> dict[str, Any]:
 def teach_reproduction(hub: Hub, job_id: int) -> dict[str, Any]:
     """The learned model's GMR reproduction against the job's demonstrations, per joint, over normalised
     time (what the teach job's check_model compared)."""
-    from services.learning.api import GetModelReply, GetModelRequest, PredictReply, PredictRequest
-    from services.learning.preprocess import PreprocessConfig, prepare_trial
+    from services.learning.api import (
+        GetModelReply,
+        GetModelRequest,
+        PredictReply,
+        PredictRequest,
+        ReproduceReply,
+        ReproduceRequest,
+    )
 
     job = hub.sched("show", sched_api.JobRequest(job_id=job_id)).job
     if job.kind != "teach":
         raise HTTPException(409, f"job {job_id} is a {job.kind} job, not a teach job")
     task = str(job.params.get("task", "pick_insert"))
     model = hub.call("learning", "get_model", GetModelRequest(model_id=task), GetModelReply, timeout=10.0)
-    config = PreprocessConfig.from_dict(model.meta.get("preprocess", {}) or {})
     files = sorted(glob.glob(str(hub.data_dir / "demos" / f"job{job_id}_*.npz")))
     demos = []
     n = 200
@@ -398,7 +402,10 @@ def teach_reproduction(hub: Hub, job_id: int) -> dict[str, Any]:
             t, q = np.asarray(d["t"], float), np.asarray(d["q"], float)
         if t.size < 10:
             continue
-        trial, _ = prepare_trial(q, float((len(t) - 1) / (t[-1] - t[0])), config)
+        rep = hub.call("learning", "reproduce", ReproduceRequest(  # preprocessed as the model's demonstrations
+            model_id=task, version=model.model.version, data=q, rate_hz=float((len(t) - 1) / (t[-1] - t[0])),
+            channels=JOINTS[:q.shape[1]]), ReproduceReply, timeout=10.0)
+        trial = np.asarray(rep.trial)
         idx = np.linspace(0, trial.shape[0] - 1, n).round().astype(int)
         demos.append({"file": Path(fpath).name, "q": np.round(trial[idx], 4).T.tolist()})
     grid = np.linspace(0.0, 1.0, n)

@@ -1,17 +1,16 @@
 """The job forms of the console, from the scheduler's own parameter models.
 
-The browser gets each kind's fields (from ``Job.Params``'s JSON Schema) and posts the values it collected;
-the console parses them with the same pydantic model the scheduler validates with
-(``services.scheduler.jobs.job_class(kind).validate``). A refusal names each bad field and nothing goes to
-the scheduler.
+The browser gets each kind's fields (from the JSON Schema of the kind's parameter model, the scheduler's
+``kinds`` RPC) and posts the values it collected; the scheduler's ``validate`` RPC parses them with the
+model ``submit`` uses. A refusal names each bad field and nothing is submitted.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from services.scheduler.jobs import JOB_KINDS, job_class
-from services.scheduler.jobs.common import motor_names
+import services.scheduler.api as sched_api
+from shared.errors import ValidationFailed
 
 #: the kinds the console offers, in the order of the paper's production cases (``wait`` is the scheduler's
 #: no-motion job for maintenance and deployment checks)
@@ -45,30 +44,37 @@ def _field(name: str, prop: dict[str, Any], required: bool, defs: dict[str, Any]
     else:
         out["input"] = "text"
         if name in MOTOR_FIELDS:
-            out["suggest"] = list(motor_names())
+            out["suggest"] = list(_motor_names())
     return out
 
 
-def job_forms() -> list[dict[str, Any]]:
+def _motor_names() -> list[str]:
+    """Motor types of the cell description (deploy/cell.toml, Table 1 of the paper: M1..M5)."""
+    from shared.cell import load_cell
+
+    return list(load_cell().winding.motors)
+
+
+def job_forms(hub: Any) -> list[dict[str, Any]]:
+    """The forms of the kinds the console offers that the scheduler knows (``hub.job_kinds()``)."""
+    kinds = hub.job_kinds()
     forms = []
     for kind in FORM_KINDS:
-        if kind not in JOB_KINDS:
+        if kind not in kinds:
             continue
-        cls = job_class(kind)
-        schema = cls.Params.model_json_schema()
+        schema = kinds[kind]["params"]
         req = set(schema.get("required", []))
         defs = schema.get("$defs", {})
         fields = [_field(n, p, n in req, defs) for n, p in schema.get("properties", {}).items()]
-        forms.append({"kind": kind, "description": cls.description, "fields": fields})
+        forms.append({"kind": kind, "description": kinds[kind]["description"], "fields": fields})
     return forms
 
 
-def validate(kind: str, params: dict[str, Any]) -> dict[str, Any]:
-    """The parameters as the scheduler will see them, or ValidationFailed (one line naming each bad field).
-
-    Unknown kinds raise ValidationFailed too ("did you mean"). Returned: the submitted fields only, so the
-    scheduler applies its own defaults.
-    """
-    cls = job_class(kind)
-    model = cls.validate(params)
-    return model.model_dump(mode="json", exclude_unset=True)
+def validate(hub: Any, kind: str, params: dict[str, Any]) -> dict[str, Any]:
+    """The parameters as the scheduler will see them, or ValidationFailed (one line naming each bad field;
+    unknown kinds too, with "did you mean"). Returned: the submitted fields only, so the scheduler applies
+    its own defaults."""
+    rep = hub.sched("validate", sched_api.ValidateRequest(kind=kind, params=params))
+    if rep.kind != kind:
+        raise ValidationFailed(f"the scheduler validated a {rep.kind} job, expected {kind}")
+    return dict(rep.params)

@@ -22,12 +22,13 @@ from typing import Any
 
 import numpy as np
 
-from services.scheduler import api as sched_api
+import services.scheduler.api as sched_api
 from shared.bus import Bus, Subscription
 from shared.errors import FlexcellError
 from shared.messages import (
     ArmState,
     CameraFrame,
+    Empty,
     JobEvent,
     ModelEvent,
     QualityVerdict,
@@ -60,9 +61,13 @@ def _jsonable(v: Any) -> Any:
 def _motor_turns(motor: str) -> int | None:
     """The turns a coil of ``motor`` should have (the job's own rule, the cell's wire)."""
     try:
-        from services.scheduler.jobs.common import coil_for_motor
+        from shared import motors
+        from shared.cell import load_cell
 
-        return coil_for_motor(motor).turns
+        # the scheduler's rule (its coil_for_motor): the motor's coil wound with the cell's wire, in its layout
+        cell = load_cell()
+        return motors.coil_spec(motor, wire_diameter=cell.wire.diameter_mm / 1000.0,
+                                layout=cell.winding.motors[motor].layout).turns
     except Exception:  # noqa: BLE001 - an unknown motor in an old job: no expectation shown
         return None
 
@@ -136,6 +141,7 @@ class Hub:
         self.loop: asyncio.AbstractEventLoop | None = None
         self._wake: asyncio.Event | None = None
         self.scheduler_ok = False
+        self._kinds: dict[str, dict[str, Any]] | None = None
 
     # ------------------------------------------------------------------ bus wiring
 
@@ -153,6 +159,12 @@ class Hub:
 
     def sched(self, method: str, request: Any, timeout: float = 5.0) -> Any:
         return self.call("scheduler", method, request, sched_api.RPC_METHODS[method][1], timeout=timeout)
+
+    def job_kinds(self) -> dict[str, dict[str, Any]]:
+        """The scheduler's job kinds (description, params JSON Schema), asked once (they change with its code)."""
+        if self._kinds is None:
+            self._kinds = dict(self.sched("kinds", Empty()).kinds)
+        return self._kinds
 
     def refresh_jobs(self, limit: int = 200) -> list[dict[str, Any]]:
         """The scheduler's list RPC (the table's ground truth; events keep it live in between)."""

@@ -150,6 +150,31 @@ class GetModelReply(Message):
     meta: dict[str, Any] = Field(default_factory=dict)
 
 
+class ReproduceRequest(Message):
+    """How well a model reproduces one recorded trial: the trial preprocessed as the model's demonstrations
+    were (the model's stored preprocessing: smoothing, still periods removed, resampled) and the model's
+    GMR mean over normalised time on the same grid, compared channel by channel (Eq. 10 correlation)."""
+
+    schema_name: ClassVar[str] = "flexcell.learning.ReproduceRequest"
+    model_id: str
+    version: int | None = None
+    data: NDArray = Field(description="(n, c) the trial in recorded units, one column per channel")
+    rate_hz: float = Field(gt=0, description="the trial's sampling rate")
+    channels: list[str] = Field(min_length=1, description="the model outputs the trial's columns are")
+
+
+class ReproduceReply(Message):
+    schema_name: ClassVar[str] = "flexcell.learning.ReproduceReply"
+    model_id: str
+    version: int
+    channels: list[str]
+    trial: NDArray = Field(description="(T, c) the preprocessed trial")
+    mean: NDArray = Field(description="(T, c) the model's GMR mean at the same normalised times")
+    correlation: list[float] = Field(description="per channel, Eq. 10")
+    correlation_weighted: float = Field(description="the channels' correlations weighted by each channel's variance "
+                                        "in the trial (a channel that hardly moves is mostly noise)")
+
+
 RPC_METHODS: dict[str, tuple[type[Message], type[Message]]] = {
     "add_demonstration": (AddDemonstrationRequest, AddDemonstrationReply),
     "fit": (FitRequest, FitReply),
@@ -157,4 +182,5 @@ RPC_METHODS: dict[str, tuple[type[Message], type[Message]]] = {
     "predict": (PredictRequest, PredictReply),
     "list_models": (ListModelsRequest, ListModelsReply),
     "get_model": (GetModelRequest, GetModelReply),
+    "reproduce": (ReproduceRequest, ReproduceReply),
 }

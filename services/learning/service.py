@@ -14,12 +14,12 @@ import numpy as np
 
 from services.learning import api, pipeline
 from services.learning.demos import DemonstrationSet
+from services.learning.metrics import correlation
 from services.learning.model_io import LearnedModel
-from services.learning.preprocess import PreprocessConfig
+from services.learning.preprocess import PreprocessConfig, prepare_trial
 from services.learning.store import LearningStore, ModelRow, check_id
 from shared.errors import NotFound, ValidationFailed
 from shared.messages import ModelEvent
-
 
 UNORDERED_DEFAULTS = {"smoothing": "none", "remove_still": False, "n_samples": None, "time_channel": None}
 
@@ -154,6 +154,27 @@ class LearningService:
             cov = cov * np.outer(fout, fout)[None]
         return api.PredictReply(model_id=row.model_id, version=row.version, inputs=ins, outputs=outs, mean=mean,
                                 cov=cov)
+
+    def reproduce(self, req: api.ReproduceRequest) -> api.ReproduceReply:
+        row = self.store.model_row(check_id(req.model_id), req.version)
+        model = self._model(row)
+        data = np.asarray(req.data, dtype=np.float64)
+        if data.ndim != 2 or data.shape[1] != len(req.channels) or data.shape[0] < 4:
+            raise ValidationFailed(f"expected data of shape (n >= 4, {len(req.channels)}) for channels "
+                                   f"{req.channels}, got {data.shape}")
+        missing = [c for c in req.channels if c not in model.outputs]
+        if missing:
+            raise ValidationFailed(f"the {row.model_id} model outputs {model.outputs}, expected the channels "
+                                   f"{req.channels} (missing {missing})")
+        trial, _ = prepare_trial(data, req.rate_hz, model.preprocess)  # as the model's demonstrations were
+        pred = self.predict(api.PredictRequest(model_id=row.model_id, version=row.version,
+                                               x=np.linspace(0.0, 1.0, trial.shape[0])[:, None], return_cov=False))
+        mean = np.asarray(pred.mean)[:, [pred.outputs.index(c) for c in req.channels]]
+        r = np.asarray(correlation(trial, mean), dtype=float)
+        w = trial.var(axis=0)  # channels that hardly move carry mostly noise: weight by how much each moves
+        weighted = float(np.sum(w * r) / np.sum(w)) if np.sum(w) > 0 else float(np.mean(r))
+        return api.ReproduceReply(model_id=row.model_id, version=row.version, channels=list(req.channels),
+                                  trial=trial, mean=mean, correlation=r.tolist(), correlation_weighted=weighted)
 
     def list_models(self, req: api.ListModelsRequest) -> api.ListModelsReply:
         return api.ListModelsReply(models=[self._info(r, self._model(r)) for r in self.store.latest_models(req.task)])

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any, ClassVar
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from services.quality.assembly import AssemblySpec, ScrewResult
 from services.quality.coil import CoilSpec
@@ -44,13 +44,27 @@ class InspectCoilReply(VerdictReply):
 
 
 class InspectAssemblyRequest(Message):
+    """An assembled door: how the module sits on its pins, either as measured poses of door and module
+    (vision's, from camera images: quality computes each pin's offset from its slot with the cell's door
+    model, combined with the module's height above its mount) or as pin offsets measured otherwise; and the
+    screws as the screwdriver reported them."""
+
     schema_name: ClassVar[str] = "flexcell.quality.InspectAssemblyRequest"
     item_id: str = Field(min_length=1)
     batch: str | None = None
     spec: AssemblySpec = Field(default_factory=AssemblySpec)
-    pin_offsets_mm: list[float]
+    pin_offsets_mm: list[float] | None = Field(default=None, description="per pin: distance from its seat [mm]")
+    world_T_door: NDArray | None = Field(default=None, description="4x4 measured pose of the door (top face)")
+    world_T_module: NDArray | None = Field(default=None, description="4x4 measured pose of the module (top face)")
     screws: list[ScrewResult]
     extra: dict[str, Any] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _one_measurement(self) -> InspectAssemblyRequest:
+        poses = (self.world_T_door is not None, self.world_T_module is not None)
+        if (self.pin_offsets_mm is not None) == any(poses) or (any(poses) and not all(poses)):
+            raise ValueError("expected either pin_offsets_mm or both world_T_door and world_T_module")
+        return self
 
 
 class InspectAssemblyReply(VerdictReply):
@@ -68,6 +82,23 @@ class ReportReply(Message):
     schema_name: ClassVar[str] = "flexcell.quality.ReportReply"
     report: dict[str, Any]
     table3: list[list[str]] = Field(description="rows: metric, manufacturer, paper's cell, this run")
+
+
+PAPER_TABLE2 = {"metric1_s": 56.24, "metric2_s": 2.20, "metric3_demos": 0.0}
+"""The paper's Table 2 (lab scenario): Metric I trajectory extraction [s], Metric II model update [s],
+Metric III additional demonstrations."""
+
+
+def report_lines(rep: dict[str, Any]) -> list[str]:
+    """The lines that sum up a batch report (``ReportReply.report``) below its Table 3."""
+    lines = [f"coils {rep['coils']} ({rep['coils_correct']} correct), stators {rep['stators']:.2f}, "
+             f"cell time {rep['cell_time_s']:.0f} s, failures {rep['failure_reasons'] or 'none'}"]
+    if rep.get("electrical_tested"):
+        lines.append(f"electrical: {rep['electrical_passed']} of {rep['coils']} coils pass resistance, inductance and "
+                     f"high voltage (resistance {rep['resistance_mean_ohm']:.3f} ohm, design "
+                     f"{rep['resistance_design_ohm']:.3f}; inductance {rep['inductance_mean_mh']:.3f} mH, design "
+                     f"{rep['inductance_design_mh']:.3f})")
+    return lines
 
 
 RPC_METHODS: dict[str, tuple[type[Message], type[Message]]] = {

@@ -2,8 +2,9 @@
 
 Inputs are measurements the cell makes at the end of the job:
 
-- per coupling pin, the residual offset [mm] between the module's pin and its seat in the door (from the
-  simulated world's ground truth, or the vision service's pose of the module against the door model);
+- per coupling pin, the residual offset [mm] between the module's pin and its seat in the door: from the
+  vision service's poses of module and door (:func:`pin_offsets`, with the cell's door model), or measured
+  otherwise;
 - per screw, what the screwdriver reported: final torque [N m], turns driven, and whether it stopped on
   torque (the driver's clutch) rather than on a timeout.
 """
@@ -11,7 +12,9 @@ Inputs are measurements the cell makes at the end of the job:
 from __future__ import annotations
 
 import math
+from typing import Any
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from services.quality.coil import Verdict
@@ -40,6 +43,24 @@ class AssemblySpec(BaseModel):
             raise ValueError(f"torque tolerance {self.torque_tolerance_nm} N m must be below the target "
                              f"torque {self.torque_nm} N m")
         return self
+
+
+def pin_offsets(door: Any, world_T_door: np.ndarray, world_T_module: np.ndarray) -> tuple[list[float], float]:
+    """Each coupling pin's distance [mm] from its seat in the door, and the module's height [mm] above its
+    mounted height, from measured poses of door and module (top faces) and the cell's door model
+    (``shared.cell`` door: ``module_pins`` in the module frame, ``slots`` in the door frame,
+    ``door_T_module_mount``). A pin's distance combines its in-plane offset from its slot with the module's
+    height above its mount (a module resting on its pins but not down on them is not seated)."""
+    for name, T in (("world_T_door", world_T_door), ("world_T_module", world_T_module)):
+        if np.asarray(T).shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValidationFailed(f"{name}: expected a finite 4x4 pose, got shape {np.asarray(T).shape}")
+    rel = np.linalg.inv(world_T_door) @ world_T_module
+    height_mm = 1000.0 * float(rel[2, 3] - door.door_T_module_mount[2, 3])
+    offsets = []
+    for (px, py), (sx, sy) in zip(door.module_pins, door.slots, strict=True):
+        p = rel @ np.array([px, py, 0.0, 1.0])
+        offsets.append(float(np.hypot(1000.0 * float(np.hypot(p[0] - sx, p[1] - sy)), height_mm)))
+    return offsets, height_mm
 
 
 def inspect_assembly(spec: AssemblySpec, pin_offsets_mm: list[float], screws: list[ScrewResult]) -> Verdict:

@@ -9,6 +9,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from services.quality.api import report_lines
 from shared.errors import FlexcellError
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
@@ -23,13 +24,8 @@ def print_report(rep: dict, table3: list[list[str]], title: str = "coil winding 
     for row in table3:
         t.add_row(*row)
     console.print(t)
-    console.print(f"coils {rep['coils']} ({rep['coils_correct']} correct), stators {rep['stators']:.2f}, "
-                  f"cell time {rep['cell_time_s']:.0f} s, failures {rep['failure_reasons'] or 'none'}")
-    if rep.get("electrical_tested"):
-        console.print(f"electrical: {rep['electrical_passed']} of {rep['coils']} coils pass resistance, inductance and "
-                      f"high voltage (resistance {rep['resistance_mean_ohm']:.3f} ohm, design "
-                      f"{rep['resistance_design_ohm']:.3f}; inductance {rep['inductance_mean_mh']:.3f} mH, design "
-                      f"{rep['inductance_design_mh']:.3f})")
+    for line in report_lines(rep):
+        console.print(line)
 
 
 @app.command()

@@ -42,7 +42,6 @@ PAPER_TABLE3_ELECTRICAL = {  # test -> (manufacturer, paper's robotic cell): Tab
     "resistance_pass_rate": ("Pass", "Pass"),
     "inductance_pass_rate": ("-", "-"),  # compared with the manufacturer's standards (Sec. 4.3.2), no figure
 }
-PAPER_TABLE2 = {"metric1_s": 56.24, "metric2_s": 2.20, "metric3_demos": 0.0}
 
 EIGHT_HOURS_S = 8 * 3600.0
 

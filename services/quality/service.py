@@ -5,8 +5,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+
 from services.quality import api
-from services.quality.assembly import inspect_assembly
+from services.quality.assembly import inspect_assembly, pin_offsets
 from services.quality.coil import Verdict, inspect_coil
 from services.quality.report import batch_report
 from services.quality.store import VerdictStore
@@ -32,7 +34,15 @@ class QualityService:
                                     reasons=v.reasons, metrics=v.metrics)
 
     def inspect_assembly(self, req: api.InspectAssemblyRequest) -> api.InspectAssemblyReply:
-        v = inspect_assembly(req.spec, req.pin_offsets_mm, req.screws)
+        offsets, measured = req.pin_offsets_mm, {}
+        if offsets is None:  # measured poses: the door model says where each pin's slot is
+            from shared.cell import load_cell
+
+            offsets, height_mm = pin_offsets(load_cell().door, np.asarray(req.world_T_door, dtype=float),
+                                             np.asarray(req.world_T_module, dtype=float))
+            measured = {"module_height_mm": height_mm}
+        v = inspect_assembly(req.spec, offsets, req.screws)
+        v.metrics.update(measured)
         vid = self._record(req.item_id, "assembly", req.batch, v, req.extra)
         return api.InspectAssemblyReply(verdict_id=vid, item_id=req.item_id, kind="assembly", passed=v.passed,
                                         reasons=v.reasons, metrics=v.metrics)

@@ -1,7 +1,7 @@
 """RPC request/reply models of the scheduler (``flexcell/<cell>/scheduler/rpc/<method>``).
 
 Methods (table :data:`RPC_METHODS`): ``submit``, ``list``, ``show``, ``cancel``, ``pause``, ``resume``,
-``abort``, ``kinds``. Job progress is published as :class:`shared.messages.JobEvent` on
+``abort``, ``kinds``, ``validate``. Job progress is published as :class:`shared.messages.JobEvent` on
 ``keys.job_events(cell)`` for every state change and progress report.
 """
 
@@ -84,6 +84,21 @@ class KindsReply(Message):
     kinds: dict[str, dict[str, Any]] = Field(description="kind -> {description, params JSON Schema}")
 
 
+class ValidateRequest(Message):
+    """Parse job parameters with the kind's model, as ``submit`` would, without submitting anything."""
+
+    schema_name: ClassVar[str] = "flexcell.scheduler.ValidateRequest"
+    kind: str
+    params: dict[str, Any] = Field(default_factory=dict)
+
+
+class ValidateReply(Message):
+    schema_name: ClassVar[str] = "flexcell.scheduler.ValidateReply"
+    kind: str
+    params: dict[str, Any] = Field(description="the fields given, as the model parsed them (defaults left to "
+                                   "the scheduler)")
+
+
 RPC_METHODS: dict[str, tuple[type[Message], type[Message]]] = {
     "submit": (SubmitRequest, SubmitReply),
     "list": (ListRequest, ListReply),
@@ -93,4 +108,5 @@ RPC_METHODS: dict[str, tuple[type[Message], type[Message]]] = {
     "resume": (JobRequest, JobReply),
     "abort": (JobRequest, JobReply),
     "kinds": (Empty, KindsReply),
+    "validate": (ValidateRequest, ValidateReply),
 }

@@ -19,7 +19,7 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from services.quality.report import PAPER_TABLE2
+from services.quality.api import PAPER_TABLE2, report_lines
 from services.scheduler.demo_operator import OperatorOnDuty, Resume
 from services.scheduler.session import CellSession, Submitted, job_results, safe
 from services.scheduler.watch import live_until
@@ -127,13 +127,18 @@ def print_summary(console: Console, out: Outcome) -> None:
     t.add_row("lab paths reproduced", "5/5", f"{s['lab_paths_correct']}/{s['lab_paths']}")
     t.add_row("changeover [s]", "~900", fmt(s["changeover_s"], ".1f"))
     console.print(t)
-    from services.quality.cli import print_report
-
     for stator, rep in out.reports.items():
         if "error" in rep:
             console.print(f"[red]stator {stator}: no report ({rep['error']})[/red]")
-        else:
-            print_report(rep["report"], rep["table3"], title=f"stator {stator} (paper's Table 3)")
+            continue
+        t3 = Table(title=f"stator {stator} (paper's Table 3)")  # quality.report's table3 rows
+        for c in ("metric", "manufacturer", "paper's cell", "this run"):
+            t3.add_column(c)
+        for row in rep["table3"]:
+            t3.add_row(*row)
+        console.print(t3)
+        for line in report_lines(rep["report"]):
+            console.print(line)
     for r in out.operator_resumes:
         console.print(f"[yellow]the operator on duty resumed job {r.job_id} after {r.paused_s:.0f} s "
                       f"({r.attempts} attempt(s)): {r.reason}[/yellow]")

@@ -42,6 +42,10 @@ def serve(bus, sched: Scheduler) -> None:
             out[kind] = {"description": cls.description, "params": cls.Params.model_json_schema()}
         return api.KindsReply(kinds=out)
 
+    def validate(req: api.ValidateRequest) -> api.ValidateReply:  # ValidationFailed names each bad field
+        model = job_class(req.kind).validate(req.params)
+        return api.ValidateReply(kind=req.kind, params=model.model_dump(mode="json", exclude_unset=True))
+
     # mutating RPCs on one job run one at a time (the bus serves RPCs on a thread pool): a pause racing an
     # abort left a job "running" once; different jobs still proceed in parallel
     job_locks: dict[int, threading.Lock] = {}
@@ -55,7 +59,7 @@ def serve(bus, sched: Scheduler) -> None:
                 return fn(job_id)
         return run_one
 
-    handlers = {"kinds": kinds, "submit": submit, "list": list_, "show": one(sched.queue.get),
+    handlers = {"kinds": kinds, "validate": validate, "submit": submit, "list": list_, "show": one(sched.queue.get),
                 "cancel": one(serial(sched.cancel)), "pause": one(serial(sched.pause)),
                 "resume": one(serial(sched.resume)), "abort": one(serial(sched.abort))}
     bus.serve_methods("scheduler", api.RPC_METHODS, handlers)

@@ -94,3 +94,35 @@ def test_planning_process_over_the_bus(deployment: Path):
             arm.close()
     finally:
         stop_process(proc)
+
+
+def test_the_jobs_tool_motions_are_served_over_the_bus(deployment: Path):
+    """fk and lift as the scheduler calls them (its clients resolve planning's TOOL_RPC_METHODS)."""
+    from services.scheduler.clients import resolve
+
+    dep = load_deployment(deployment)
+    cell = load_cell()
+    proc = start_process(deployment, "planning")
+    try:
+        with Bus.open(dep.zenoh, cell=CELL, process="job", alive=False) as bus:
+            def call(method: str, **fields):
+                req, rep = resolve("planning", method)
+                return bus.call(keys.rpc(CELL, "planning", method), req(**fields), rep, timeout=30.0)
+
+            assert wait_until(lambda: _answers(lambda: call("fk", q=cell.home_q.tolist())), 60, 0.5)
+            T = call("fk", q=cell.home_q.tolist(), tool="winding_nozzle").poses[0]
+            assert T.shape == (4, 4) and abs(T[3, 3] - 1.0) < 1e-12
+            line = call("lift", q_start=cell.home_q.tolist(), dz_m=0.05)
+            assert line.q.shape[1] == 6 and line.t[-1] > 0
+            with pytest.raises(ValidationFailed, match="unknown tool"):
+                call("fk", q=cell.home_q.tolist(), tool="hammer")
+    finally:
+        stop_process(proc)
+
+
+def _answers(fn) -> bool:
+    try:
+        fn()
+        return True
+    except Exception:  # noqa: BLE001 - not up yet
+        return False

@@ -9,7 +9,9 @@ import pytest
 
 from services.planning import api
 from services.planning.service import PlanningService
+from services.planning.tool_motion import ToolMotion
 from services.scheduler import motions
+from services.scheduler.clients import resolve
 from shared.cell import load_cell
 from shared.errors import SafetyStop
 from shared.messages import SafetyState
@@ -45,14 +47,14 @@ class Ctx:
             fn, req = FakeArm.METHODS[method]
             return getattr(self.arm, fn)(req(**fields))
         assert service == "planning"
-        if method == "plan":
-            return svc.plan(api.PlanRequest(**fields))
         if method == "execute":
             rep = svc.execute(api.ExecuteRequest(**fields))
             if self.heal:
                 self.arm.refuse_after = None
             return rep
-        raise AssertionError(method)
+        req, _ = resolve("planning", method)  # plan, lift, ...: the service's handlers, as the bus serves them
+        handler = getattr(svc, method, None) or getattr(ToolMotion(svc), method)
+        return handler(req(**fields))
 
 
 svc: PlanningService

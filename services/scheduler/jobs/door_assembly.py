@@ -5,10 +5,9 @@ Steps:
                          (sim.randomize_episode); the ground truth is kept only to report vision's error.
 2. ``locate``            per part (module, then door), with the eye-in-hand stereo pair (vision models
                          ``<name>.hand``): teach once (or with ``teach_new``): the flange to F, the pair
-                         0.30 m (module) / 0.45 m (door) above the part looking down, vision.train_object on
-                         the part's top face in hand_left, and the part's frame in vision's model frame stored
-                         with F (``vision_refs/<name>.hand.json``; vision's frame is built from triangulated
-                         points, the part's pose when taught is the reference). Every part: back to F,
+                         0.30 m (module) / 0.45 m (door) above the part looking down, vision.teach_object on
+                         the part's top face in hand_left (vision keeps the part's frame in its model frame
+                         and F; the part's pose when taught is the reference). Every part: back to F,
                          vision.servo_to_object (PBVS, Eq. 16-17, 1 mm / 0.2 deg; iterations and residuals in
                          the result), vision.locate_object -> the part's world pose.
 3. ``mount_gripper``     the vacuum gripper from the rack (tool changer).
@@ -20,20 +19,20 @@ Steps:
                          the pins (the result says which, and why). An arm held up by contact close to the
                          mount counts as seated. Suction off, straight back up.
 6. ``mount_screwdriver`` gripper back to the rack, screwdriver on.
-7. ``find_screws``       2D template matching (vision.find_templates, hand_left 0.30 m above): a drawn disc
+7. ``find_screws``       2D template matching (vision.find_holes, hand_left 0.30 m above): a drawn disc
                          of the screw head over the feeder, of the hole over the inserted module; each hit is
                          placed on its plane and taken for the screw/hole the cell model puts within 6 mm.
                          One not found falls back to the model (feeder fixture; door model + vision's door
                          pose), with the reason recorded.
 8. ``drive_screws``      per screw: the magnetic bit onto the screw head, to the hole mouth, drive to torque.
-9. ``inspect``           quality.inspect_assembly: the module seated on all pins (sim.module_pin_offsets:
-                         each pin's in-plane offset combined with the module's height above its mount),
-                         three screws driven to torque (the screwdriver's reports).
+9. ``inspect``           the hand pair over the seat, vision.locate_object measures the module; then
+                         quality.inspect_assembly judges the module against the door vision located (each
+                         pin's in-plane offset from its slot combined with the module's height above its
+                         mount) and the three screws (the screwdriver's reports).
 """
 
 from __future__ import annotations
 
-import json
 import time
 from typing import Any, Literal
 
@@ -122,17 +121,9 @@ class DoorAssemblyJob(Job):
     def _model(self, name: str) -> str:
         return f"{name}{HAND_SUFFIX}"
 
-    def _corners(self, name: str, world_T_part: np.ndarray) -> np.ndarray:
-        d = self._cell().door
-        half = d.module_size if self._part_key(name) == "module" else d.door_size
-        corners = np.array([[sx * half[0], sy * half[1], 0.0] for sx in (-1, 1) for sy in (-1, 1)])
-        return corners @ world_T_part[:3, :3].T + world_T_part[:3, 3]
-
-    def _flange_pose(self, ctx: JobContext) -> np.ndarray:
-        """world_T_flange of the arm now (the arm's joints through the cell's kinematics)."""
-        from services.planning.kinematics import Kinematics
-
-        return Kinematics(world_T_base=self._cell().robot_base).fk_world(np.asarray(motions.arm_q(ctx)))
+    def _flange_pose(self, ctx: JobContext, tool: str | None = None) -> np.ndarray:
+        """world_T_flange (or world_T_tcp of ``tool``) of the arm now: its joints through planning.fk."""
+        return np.asarray(call(ctx, "planning", "fk", timeout=10, q=motions.arm_q(ctx), tool=tool).poses)[0]
 
     def _move_flange(self, ctx: JobContext, F: np.ndarray, what: str) -> dict[str, Any]:
         """Plan + execute to the flange pose ``F`` (planning's goal is the mounted tool's TCP at F)."""
@@ -147,38 +138,35 @@ class DoorAssemblyJob(Job):
                 time.sleep(0.1)
             return {**motions.move_to(ctx, F @ tcp, what, speed=0.5), "replanned_after": str(exc)}
 
-    def _ref_file(self, ctx: JobContext, name: str):
-        return ctx.data_dir / "vision_refs" / f"{self._model(name)}.json"
+    def _reference(self, ctx: JobContext, name: str) -> Any:
+        """vision.object_reference of the part's model (its frame in the model's frame, the teach view), or
+        None when vision has not been taught the part."""
+        try:
+            return call(ctx, "vision", "object_reference", timeout=10, name=self._model(name))
+        except NotFound:
+            return None
+
+    def _teach_view(self, world_T_part: np.ndarray, name: str) -> np.ndarray:
+        """The flange pose that puts the hand pair ``_hand_height`` above the part, looking down."""
+        return make_pose(world_T_part[:3, 3] + [0.0, HAND_OFFSET_Y_M, self._hand_height(name)], [180.0, 0.0, 0.0])
 
     def _train(self, ctx: JobContext, name: str) -> dict[str, Any]:
-        """Teach ``name`` on the spot with the eye-in-hand pair (Sec. 3.2.2 training phase): the flange goes to
-        F, the pair ``_hand_height`` above the part looking down; vision trains ``<name>.hand`` on the part's
-        top face in hand_left. The part's pose now is its reference (a known pose); vision's model frame is
-        built from triangulated points, so the part's frame in the model frame is stored with F."""
+        """Teach ``name`` on the spot with the eye-in-hand pair (Sec. 3.2.2 training phase): the flange to the
+        teach view F, then vision.teach_object on the part's top face at its reference pose (a known pose: the
+        part as it stands now), with F kept as the view to come back to."""
         gt = motions.ground_truth(ctx)
         key = self._part_key(name)
         if key not in gt.poses:
             raise NotFound(f"teaching {name} needs its reference pose; the cell reports poses of {sorted(gt.poses)}")
         ref = motions.mat(gt.poses[key])
-        F = make_pose(ref[:3, 3] + [0.0, HAND_OFFSET_Y_M, self._hand_height(name)], [180.0, 0.0, 0.0])
+        F = self._teach_view(ref, name)
         mv = self._move_flange(ctx, F, f"to the teach pose over the {key}")
-        F_now = self._flange_pose(ctx)
-        if name in self.p.rois:
-            roi = list(self.p.rois[name])
-        else:
-            from services.vision.stereo_model import roi_of_points
-
-            cam = self._cell().cameras[HAND_CAMERA].posed(F_now)
-            roi = [int(v) for v in roi_of_points(cam, self._corners(name, ref), margin_px=10)]
-        tr = call(ctx, "vision", "train_object", timeout=120, name=self._model(name), roi=roi)
-        loc = call(ctx, "vision", "locate_object", timeout=60, name=self._model(name))
-        model_T_part = np.linalg.inv(motions.mat(loc.world_T_object)) @ ref
-        f = self._ref_file(ctx, name)
-        f.parent.mkdir(parents=True, exist_ok=True)
-        f.write_text(json.dumps({"model_T_part": model_T_part.tolist(), "world_T_flange": F.tolist(),
-                                 "n_points": tr.n_points, "roi": roi}))
-        return {"trained": True, "n_points": tr.n_points, "vvs_rms_px": tr.vvs_rms_px, "roi": roi,
-                "teach_motion_s": mv["motion_s"]}
+        d = self._cell().door
+        half = d.module_size if key == "module" else d.door_size
+        taught = call(ctx, "vision", "teach_object", timeout=180, name=self._model(name), world_T_part=ref,
+                      half_size_m=[float(half[0]), float(half[1])], roi=self.p.rois.get(name), view=F)
+        return {"trained": True, "n_points": taught.n_points, "vvs_rms_px": taught.vvs_rms_px,
+                "roi": list(taught.roi), "teach_motion_s": mv["motion_s"]}
 
     def _servo(self, ctx: JobContext, name: str, info: dict[str, Any]) -> None:
         """vision.servo_to_object (Eq. 16-17; vision moves the arm through planning/move_camera)."""
@@ -207,16 +195,17 @@ class DoorAssemblyJob(Job):
             if name in out:
                 continue
             info: dict[str, Any] = {"model": self._model(name)}
-            if self.p.teach_new or not self._ref_file(ctx, name).exists():
+            ref = None if self.p.teach_new else self._reference(ctx, name)
+            if ref is None or ref.view is None:
                 info.update(self._train(ctx, name))
-            ref = json.loads(self._ref_file(ctx, name).read_text())
-            F = np.asarray(ref["world_T_flange"])
+                ref = self._reference(ctx, name)
+            F = np.asarray(ref.view)
             if np.linalg.norm(self._flange_pose(ctx)[:3, 3] - F[:3, 3]) > 0.002:
                 self._move_flange(ctx, F, f"to the view of the {self._part_key(name)}")
             if self.p.servo:
                 self._servo(ctx, name, info)
             loc = call(ctx, "vision", "locate_object", timeout=60, name=self._model(name))
-            T = motions.mat(loc.world_T_object) @ np.asarray(ref["model_T_part"])
+            T = motions.mat(loc.world_T_part)
             info.update(pose=T.tolist(), n_inliers=loc.n_inliers, rms_px=loc.rms_px,
                         residual_mm=loc.residual_mm, residual_deg=loc.residual_deg,
                         world_T_flange=self._flange_pose(ctx).tolist())
@@ -249,9 +238,7 @@ class DoorAssemblyJob(Job):
 
     def _tcp_error(self, ctx: JobContext, goal: np.ndarray) -> tuple[float, float]:
         """How far the mounted tool's TCP is from ``goal`` now (mm, deg), from the arm's joints."""
-        tool = motions.arm_state(ctx).tool
-        tcp = np.eye(4) if tool is None else self._cell().tools[tool].flange_T_tcp
-        T = self._flange_pose(ctx) @ tcp
+        T = self._flange_pose(ctx, motions.arm_state(ctx).tool)
         cosang = (np.trace(T[:3, :3].T @ goal[:3, :3]) - 1) / 2
         return float(np.linalg.norm(T[:3, 3] - goal[:3, 3]) * 1e3), float(np.degrees(np.arccos(np.clip(cosang, -1, 1))))
 
@@ -267,12 +254,9 @@ class DoorAssemblyJob(Job):
             time.sleep(0.05)
 
     def _learned_insertion(self, ctx: JobContext) -> tuple[np.ndarray, np.ndarray] | str:
-        """The taught insertion: the final descent of the ``task`` model's GMR mean (planning.door
+        """The taught insertion: the final descent of the ``task`` model's GMR mean (planning
         .insertion_segment) and the TCP pose where it ends; or why there is none (then the job inserts
         straight and says so)."""
-        from services.planning.door import insertion_segment
-        from services.planning.kinematics import Kinematics
-
         try:
             pred = call(ctx, "learning", "predict", model_id=self.p.task, x=np.linspace(0.0, 1.0, 200)[:, None],
                         return_cov=False)
@@ -282,13 +266,12 @@ class DoorAssemblyJob(Job):
         joints = [f"q{i}" for i in range(1, 7)]
         if any(j not in names for j in joints):
             return f"the {self.p.task!r} model outputs {names}, expected the joints {joints}"
-        cell = self._cell()
         q = np.asarray(pred.mean, dtype=float)[:, [names.index(j) for j in joints]]
         try:
-            return insertion_segment(Kinematics(world_T_base=cell.robot_base), q,
-                                     cell.tools["vacuum_gripper"].flange_T_tcp)
+            seg = call(ctx, "planning", "insertion_segment", timeout=30, q_demo=q, tool="vacuum_gripper")
         except NotConverged as exc:
             return str(exc)
+        return np.asarray(seg.q_segment), np.asarray(seg.world_T_end)
 
     def _insert_learned(self, ctx: JobContext, seat: np.ndarray, q_seg: np.ndarray, taught_end: np.ndarray
                         ) -> dict[str, Any]:
@@ -331,9 +314,9 @@ class DoorAssemblyJob(Job):
         up = mount.copy()
         up[2, 3] += 0.10
         b = motions.move_to(ctx, up, "retract from the module", speed=0.5)
-        pins = call(ctx, "sim", "module_pin_offsets", timeout=10)
-        return {"mounted": pins.mounted, "pin_offsets_mm": list(pins.offsets_mm), "height_mm": pins.height_mm,
-                "motion_s": a["duration_s"] + b["duration_s"], **how, **contact,
+        # inserted (seated, or held up by contact within the tolerance): whether it sits on its pins is the
+        # inspection's question, from what vision measures
+        return {"mounted": True, "motion_s": a["duration_s"] + b["duration_s"], **how, **contact,
                 **({"learned_samples": a["learned_samples"]} if "learned_samples" in a else {})}
 
     def mount_screwdriver(self, ctx: JobContext) -> dict[str, Any]:
@@ -341,46 +324,18 @@ class DoorAssemblyJob(Job):
 
     def _find(self, ctx: JobContext, what: str, view_xyz: np.ndarray, predicted: np.ndarray, plane_point: np.ndarray,
               plane_normal: np.ndarray, radius_m: float, polarities: tuple[tuple[int, int], ...]) -> dict[str, Any]:
-        """2D template matching with the hand pair (vision.find_templates on hand_left): the flange over
-        ``view_xyz`` looking down, a drawn disc of ``radius_m`` at the camera's distance (each polarity
-        (disc, face) in turn until every point is found), hits placed on the plane; each predicted point
-        takes the nearest hit within ``MATCH_TOL_M``. Returns per point the hit (or None) and its offset from
-        the prediction, and what each template found."""
-        from services.vision.templates import hole_template
-
-        cam = self._cell().cameras[HAND_CAMERA]
+        """The flange over ``view_xyz`` looking down, then vision.find_holes in hand_left: drawn discs of
+        ``radius_m`` (each polarity (disc, face) in turn), hits on the plane, each predicted point taking the
+        nearest hit within ``MATCH_TOL_M``."""
         F = make_pose(np.asarray(view_xyz) + [0.0, HAND_OFFSET_Y_M, VIEW_HEIGHT_M], [180.0, 0.0, 0.0])
         self._move_flange(ctx, F, f"to the view of the {what}")
         time.sleep(0.3)  # a frame of the arm at rest
-        dist = float(np.dot(cam.posed(self._flange_pose(ctx)).world_T_camera[:3, 3] - plane_point, plane_normal))
-        r_px = cam.fy * radius_m / max(dist, 1e-3)
-        points: list[list[float] | None] = [None] * len(predicted)
-        offsets: list[float | None] = [None] * len(predicted)
-        notes = []
-        for disc, face in polarities:
-            tmpl = hole_template(r_px, hole=disc, face=face, size_factor=TEMPLATE_SIZE_FACTOR)
-            try:
-                rep = call(ctx, "vision", "find_templates", timeout=60, camera=HAND_CAMERA, template=tmpl,
-                           threshold=TEMPLATE_THRESHOLD, plane_point=[float(v) for v in plane_point],
-                           plane_normal=[float(v) for v in plane_normal])
-            except NotFound as exc:
-                notes.append(f"template {disc}/{face}: {exc}")
-                continue
-            xyz = np.array([h.xyz for h in rep.hits if h.xyz is not None]).reshape(-1, 3)
-            nearest = []
-            for i, p in enumerate(predicted):
-                if len(xyz) == 0:
-                    break
-                dd = np.linalg.norm(xyz - p, axis=1)
-                k = int(np.argmin(dd))
-                nearest.append(round(float(dd[k]) * 1e3, 1))
-                if dd[k] <= MATCH_TOL_M and points[i] is None:
-                    points[i], offsets[i] = xyz[k].tolist(), float(dd[k]) * 1e3
-            notes.append(f"template {disc}/{face} (r {r_px:.1f} px): {len(rep.hits)} hits >= {TEMPLATE_THRESHOLD}, "
-                         f"nearest to each predicted {what[:-1]} at {nearest} mm")
-            if all(pt is not None for pt in points):
-                break
-        return {"points": points, "offsets_mm": offsets, "notes": notes, "view_height_m": dist}
+        rep = call(ctx, "vision", "find_holes", timeout=60, camera=HAND_CAMERA, predicted=predicted,
+                   plane_point=[float(v) for v in plane_point], plane_normal=[float(v) for v in plane_normal],
+                   radius_m=radius_m, polarities=[list(p) for p in polarities], threshold=TEMPLATE_THRESHOLD,
+                   size_factor=TEMPLATE_SIZE_FACTOR, match_tol_m=MATCH_TOL_M)
+        return {"points": list(rep.points), "offsets_mm": list(rep.offsets_mm), "notes": list(rep.notes),
+                "view_height_m": rep.view_distance_m}
 
     def find_screws(self, ctx: JobContext) -> dict[str, Any]:
         """Screws in the feeder and holes in the module by 2D template matching with the hand pair; a screw
@@ -447,17 +402,25 @@ class DoorAssemblyJob(Job):
         return {"screws": done}
 
     def inspect(self, ctx: JobContext) -> dict[str, Any]:
-        pins = call(ctx, "sim", "module_pin_offsets", timeout=10)
+        """The module's pose measured by vision from above its seat (the hand pair where the module's teach
+        view puts it over the seat vision found), judged by quality.inspect_assembly against the door vision
+        located (each pin's offset from its slot, the module's height above its mount), with the screws as
+        the screwdriver reported them."""
+        D = np.asarray(ctx.results["locate"][self.p.door]["pose"])
+        seat = D @ self._cell().door.door_T_module_mount
+        self._move_flange(ctx, self._teach_view(seat, self.p.module), "to the view of the inserted module")
+        time.sleep(0.3)  # a frame of the arm at rest
+        loc = call(ctx, "vision", "locate_object", timeout=60, name=self._model(self.p.module))
+        M = motions.mat(loc.world_T_part)
         screws = [{"torque_nm": s["torque_nm"], "turns": s["turns"],
                    "stopped_on_torque": bool(s["stopped_on_torque"] and s.get("engaged_hole") is not None)}
                   for s in ctx.results["drive_screws"]["screws"]]
-        # a pin's distance from its seat: the in-plane offset and the module's height above its mount
-        offsets = [float(np.hypot(o, pins.height_mm)) for o in pins.offsets_mm]
         rep = call(ctx, "quality", "inspect_assembly", item_id=self.p.item_id or f"door-job{ctx.job_id}",
-                   spec={"n_pins": len(pins.offsets_mm), "n_screws": self.p.screws, "torque_nm": self.p.torque_nm,
-                         "torque_tolerance_nm": 0.3, "min_turns": 1.0},
-                   pin_offsets_mm=offsets, screws=screws, extra={"job_id": ctx.job_id, "module_height_mm": pins.height_mm})
-        return {"passed": rep.passed, "reasons": rep.reasons, "metrics": rep.metrics}
+                   spec={"n_pins": len(self._cell().door.module_pins), "n_screws": self.p.screws,
+                         "torque_nm": self.p.torque_nm, "torque_tolerance_nm": 0.3, "min_turns": 1.0},
+                   world_T_door=D, world_T_module=M, screws=screws,
+                   extra={"job_id": ctx.job_id, "module_n_inliers": loc.n_inliers, "module_rms_px": loc.rms_px})
+        return {"passed": rep.passed, "reasons": rep.reasons, "metrics": rep.metrics, "module_pose": M.tolist()}
 
     def summarize(self, results: dict[str, dict[str, Any]]) -> dict[str, Any]:
         ins = results.get("inspect", {})

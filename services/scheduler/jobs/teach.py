@@ -31,7 +31,7 @@ from pydantic import Field
 from services.scheduler.context import JobContext
 from services.scheduler.jobs.base import Job, JobParams, Step
 from services.scheduler.jobs.common import call, reply_dict
-from shared.errors import DeviceError, NotConverged
+from shared.errors import DeviceError
 
 JOINTS = ["q1", "q2", "q3", "q4", "q5", "q6"]
 
@@ -130,24 +130,12 @@ class TeachJob(Job):
 
     def reproduction(self, ctx: JobContext, demo_file: str) -> float:
         """Correlation (Eq. 10) between the model's GMR output and the preprocessed trial, averaged over the
-        joints weighted by each joint's variance in the trial (a joint that hardly moves is mostly noise)."""
-        from services.learning.metrics import correlation
-        from services.learning.preprocess import PreprocessConfig, prepare_trial
-
-        model = call(ctx, "learning", "get_model", model_id=self.p.task)
-        config = PreprocessConfig.from_dict(model.meta.get("preprocess", {}) or {})
+        joints weighted by each joint's variance in the trial (learning.reproduce)."""
         d = np.load(demo_file)
         rate = float((len(d["t"]) - 1) / (d["t"][-1] - d["t"][0]))
-        trial, _ = prepare_trial(d["q"], rate, config)
-        tgrid = np.linspace(0.0, 1.0, trial.shape[0])
-        pred = call(ctx, "learning", "predict", model_id=self.p.task, x=tgrid[:, None], return_cov=False)
-        names = list(pred.outputs)
-        cols = [names.index(j) for j in JOINTS if j in names]
-        if len(cols) != len(JOINTS):
-            raise NotConverged(f"the {self.p.task} model outputs {names}, expected the joints {JOINTS}")
-        r = np.asarray(correlation(trial, np.asarray(pred.mean)[:, cols]), dtype=float)
-        w = trial.var(axis=0)  # joints that hardly move carry mostly noise: weight by how much each moves
-        return float(np.sum(w * r) / np.sum(w)) if np.sum(w) > 0 else float(np.mean(r))
+        rep = call(ctx, "learning", "reproduce", timeout=60, model_id=self.p.task, data=d["q"], rate_hz=rate,
+                   channels=JOINTS)
+        return float(rep.correlation_weighted)
 
     def check_model(self, ctx: JobContext) -> dict[str, Any]:
         extra = int(ctx.checkpoint_data.get("extra_demos", 0))
