@@ -93,6 +93,8 @@ def summary(job: api.JobInfo) -> dict:
         out["find_screws"] = {k: v for k, v in fs.items() if k.endswith(("_source", "_reason", "_offset_mm"))}
     if "drive_screws" in steps and steps["drive_screws"].result:
         out["screws"] = steps["drive_screws"].result.get("screws")
+    if "inspect" in steps and steps["inspect"].result:
+        out["inspect"] = {k: v for k, v in steps["inspect"].result.items() if k != "module_pose"}
     if "insert_module" in steps and steps["insert_module"].result:
         out["insert"] = {k: v for k, v in steps["insert_module"].result.items() if k != "motion_s"}
     return out
@@ -121,6 +123,7 @@ def run_episodes(n: int, directory: Path) -> list[dict]:
                 t0 = time.monotonic()
                 job = _run_job(bus, {"teach_new": i == 0, "new_episode": True})
                 row = summary(job)
+                row["truth_pins"] = _true_pin_offsets(bus)
                 row["episode"] = i
                 row["wall_s"] = round(time.monotonic() - t0, 1)
                 rows.append(row)
@@ -128,11 +131,26 @@ def run_episodes(n: int, directory: Path) -> list[dict]:
     return rows
 
 
+def _true_pin_offsets(bus: Bus) -> list[float]:
+    """The sim's ground truth of how the module sits on its pins (each pin's in-plane offset from its slot
+    combined with the module's height above its mount): what the job's inspection is judged against, never
+    its input (the job measures the module with vision)."""
+    import numpy as np
+
+    from drivers.api import ModulePinOffsetsReply, ModulePinOffsetsRequest
+
+    pins = bus.call(keys.rpc(bus.cell, "sim", "module_pin_offsets"), ModulePinOffsetsRequest(), ModulePinOffsetsReply,
+                    timeout=10)
+    return [float(np.hypot(o, pins.height_mm)) for o in pins.offsets_mm]
+
+
 def test_door_assembly_with_pbvs_on_new_episodes(tmp_path: Path) -> None:
     rows = run_episodes(2, tmp_path)
     for r in rows:
         assert r["state"] == "done", r
         assert r["result"]["passed"], r
+        measured = r["inspect"]["metrics"]["pin_offset_max_mm"]  # from vision's view of the module
+        assert abs(measured - max(r["truth_pins"])) < 0.5, (measured, r["truth_pins"])
         assert r["insert"]["motion"] == "learned", r["insert"]
         assert r["insert"]["mounted"], r["insert"]
         for part, v in r["parts"].items():

@@ -143,6 +143,36 @@ def _rpcs_with_cameras(bus: Bus, scene) -> None:
     with pytest.raises(ValidationFailed, match="plane_point"):
         call(bus, "find_templates", api.FindTemplatesRequest(template=tmpl), api.FindTemplatesReply)
 
+    # find_holes: drawn discs at the camera's distance, each predicted hole (2 mm off) takes its hit
+    from services.vision.scene import HOLE_INNER_R
+    fh = call(bus, "find_holes", api.FindHolesRequest(predicted=truth + [0.002, 0.0, 0.0], plane_point=p0.tolist(),
+                                                      plane_normal=n.tolist(), radius_m=HOLE_INNER_R,
+                                                      polarities=[[15, 120], [15, 215]]), api.FindHolesReply)
+    assert all(pt is not None for pt in fh.points), fh.notes
+    assert np.linalg.norm(np.array(fh.points) - truth, axis=1).max() < 0.002
+    assert abs(fh.view_distance_m - np.dot(cam.world_T_camera[:3, 3] - p0, n)) < 1e-9
+
+    # teach_object: the door's top face at its pose now is the reference; locate gives the part's frame back
+    part = base.copy()
+    part[:3, 3] = p0
+    half = np.abs((top_corners(scene, "door") - p0) @ base[:3, :3]).max(axis=0)[:2]
+    with pytest.raises(NotFound, match="taught with teach_object"):
+        call(bus, "object_reference", api.ObjectReferenceRequest(name="door.part"), api.ObjectReferenceReply)
+    view = np.eye(4)
+    view[:3, 3] = [0.1, 0.2, 0.3]
+    ref = call(bus, "teach_object", api.TeachObjectRequest(name="door.part", world_T_part=part,
+                                                           half_size_m=half.tolist(), margin_px=6, view=view),
+               api.ObjectReferenceReply, timeout=60)
+    assert ref.n_points > 300 and np.allclose(ref.view, view)
+    again = call(bus, "object_reference", api.ObjectReferenceRequest(name="door.part"), api.ObjectReferenceReply)
+    assert np.allclose(again.model_T_part, ref.model_T_part) and again.roi == ref.roi
+    displace_object(scene, "door", se3.from_rvec(np.radians([0, 0, 2.0]), [0.01, 0.015, 0.0]), base)
+    time.sleep(0.2)
+    loc = call(bus, "locate_object", api.LocateObjectRequest(name="door.part"), api.LocateObjectReply)
+    moved_part = scene.object_pose("door") @ se3.inv(base) @ part
+    te, re = se3.pose_error(np.array(loc.world_T_part).reshape(4, 4), moved_part)
+    assert te < 0.002 and re < 0.5, (te, re)
+
 
 def test_safety_and_tracking_over_the_bus(service: Bus, fresh):
     bus, scene = service, fresh
