@@ -185,7 +185,10 @@ def make_app(hub: Hub, sessions: Sessions, *, secure_cookie: bool = False, camer
 
     @app.get("/api/forms")
     def job_forms(_s: Viewer) -> list[dict[str, Any]]:
-        return forms.job_forms(hub)
+        try:
+            return forms.job_forms(hub)
+        except FlexcellError:  # the forms are the scheduler's: none while it does not answer
+            return []
 
     @app.post("/api/jobs")
     def submit(body: SubmitBody, s: Operator) -> dict[str, Any]:

@@ -196,6 +196,10 @@ function buildSubmitForm() {
   sel.replaceChildren(...S.forms.map(f => el("option", { value: f.kind }, f.kind)));
   sel.onchange = () => {
     const f = S.forms.find(x => x.kind === sel.value);
+    if (!f) {  // the forms come from the scheduler: none while it does not answer
+      $("#submit-description").textContent = "no job forms: the scheduler does not answer (reload when it is up)";
+      $("#submit-form").replaceChildren(); return;
+    }
     $("#submit-description").textContent = f.description;
     $("#submit-form").replaceChildren(...f.fields.map(x => fieldInput(x, "p")));
     $("#submit-error").textContent = ""; $("#submit-ok").textContent = "";
