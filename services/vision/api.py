@@ -176,6 +176,12 @@ class ObjectReferenceReply(Message):
     vvs_rms_px: float = 0.0
 
 
+class TeachObjectReply(ObjectReferenceReply):
+    """What ``teach_object`` taught (as ``object_reference`` gives it back later)."""
+
+    schema_name: ClassVar[str] = "flexcell.vision.TeachObjectReply"
+
+
 class FindHolesRequest(Message):
     """Round features (screw heads, holes) at predicted places, by 2D template matching in ``camera``'s
     newest frame: a drawn disc of ``radius_m`` at the camera's distance from the plane (polarity ``(disc,

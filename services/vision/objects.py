@@ -92,7 +92,7 @@ class ObjectService:
         return api.TrainObjectReply(name=req.name, n_points=len(model.points_o), cd_T_o=_flat(model.cd_T_o),
                                     world_T_cd=_flat(model.world_T_cd), vvs_rms_px=model.vvs_rms_px)
 
-    def teach(self, req: api.TeachObjectRequest) -> api.ObjectReferenceReply:
+    def teach(self, req: api.TeachObjectRequest) -> api.TeachObjectReply:
         """Train on the part's top face as the servo pair sees it now, locate it, keep the part's frame in
         the model's frame (the part's pose now is the reference)."""
         ref = _mat(req.world_T_part)
@@ -110,7 +110,9 @@ class ObjectService:
                   "vvs_rms_px": tr.vvs_rms_px, "view": None if req.view is None else _mat(req.view).tolist()}
         self.model_dir.joinpath(f"{req.name}.ref.json").write_text(json.dumps(stored))
         self.refs[req.name] = stored
-        return self.reference(api.ObjectReferenceRequest(name=req.name))
+        ref = self.reference(api.ObjectReferenceRequest(name=req.name))
+        return api.TeachObjectReply(**{k: getattr(ref, k) for k in api.ObjectReferenceReply.model_fields
+                                       if k not in ("stamp_ns", "seq")})
 
     def reference(self, req: api.ObjectReferenceRequest) -> api.ObjectReferenceReply:
         r = self.refs.get(req.name)

@@ -162,7 +162,7 @@ def _rpcs_with_cameras(bus: Bus, scene) -> None:
     view[:3, 3] = [0.1, 0.2, 0.3]
     ref = call(bus, "teach_object", api.TeachObjectRequest(name="door.part", world_T_part=part,
                                                            half_size_m=half.tolist(), margin_px=6, view=view),
-               api.ObjectReferenceReply, timeout=60)
+               api.TeachObjectReply, timeout=60)
     assert ref.n_points > 300 and np.allclose(ref.view, view)
     again = call(bus, "object_reference", api.ObjectReferenceRequest(name="door.part"), api.ObjectReferenceReply)
     assert np.allclose(again.model_T_part, ref.model_T_part) and again.roi == ref.roi
