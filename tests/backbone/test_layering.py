@@ -1,10 +1,14 @@
-"""shared/ and drivers/ know no service (issue 19 item 1): no import of services, no "services.x" module
-path in a string table; each service registers its process kind, commands, API and benches by entry point."""
+"""The layering: services -> drivers -> shared. A service imports another service's ``api.py`` models only
+(it calls the other service's RPCs for its work); shared/ and drivers/ import no service.
+
+Every module is parsed with ``ast`` (function-level imports count: they run too).
+"""
 
 from __future__ import annotations
 
 import ast
 from importlib.metadata import entry_points
+from pathlib import Path
 
 from shared.testing_bus import REPO
 
@@ -58,3 +62,66 @@ def test_every_process_kind_has_an_options_model_that_forbids_unknown_options():
         assert kind.options.model_config.get("extra") == "forbid", name
         undocumented = [f for f, info in kind.options.model_fields.items() if not info.description]
         assert not undocumented, f"kind {name}: options without a description: {undocumented}"
+
+
+ROOT = REPO
+#: files the registry/entry-point work moves (issue 19 item 1, another branch): the cell bench runs the
+#: console's browser load and reads quality's report module in-process
+EXCLUDED = {"services/scheduler/bench.py"}
+
+
+def _imports(path: Path) -> list[tuple[int, str, str | None]]:
+    """(line, module, imported name or None) of every absolute import in the file."""
+    out: list[tuple[int, str, str | None]] = []
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name, None) for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            out += [(node.lineno, node.module, a.name) for a in node.names]
+    return out
+
+
+def _service_of(module: str, name: str | None) -> tuple[str, bool] | None:
+    """(service, is its api) of an imported module under services/, or None for anything else."""
+    parts = module.split(".")
+    if parts[0] != "services" or len(parts) < 2:
+        return None
+    if len(parts) == 2:  # from services.X import api / import services.X
+        return parts[1], name == "api"
+    return parts[1], parts[2] == "api"
+
+
+def _violations(top: str) -> list[str]:
+    bad = []
+    for path in sorted((ROOT / top).rglob("*.py")):
+        rel = path.relative_to(ROOT).as_posix()
+        if rel in EXCLUDED:
+            continue
+        own = rel.split("/")[1] if top == "services" else None
+        for line, module, name in _imports(path):
+            target = _service_of(module, name)
+            if target is None:
+                continue
+            service, is_api = target
+            if top != "services":
+                bad.append(f"{rel}:{line} imports {module} ({top}/ must import no service)")
+            elif service != own and not is_api:
+                bad.append(f"{rel}:{line} imports {module}{'.' + name if name else ''} (services.{own} may use "
+                           f"services.{service}.api only)")
+    return bad
+
+
+def test_services_import_only_other_services_api_models() -> None:
+    bad = _violations("services")
+    assert not bad, "service -> other service imports:\n" + "\n".join(bad)
+
+
+def test_the_check_sees_a_violation(tmp_path: Path) -> None:
+    """The parser catches the forms a violation takes (a test that cannot fail proves nothing)."""
+    src = tmp_path / "m.py"
+    src.write_text("import services.planning.ik_ur\nfrom services.vision import templates\n"
+                   "def f():\n    from services.learning.preprocess import prepare_trial\n"
+                   "from services.quality import api\nfrom services.quality.api import X\n")
+    found = [_service_of(m, n) for _, m, n in sorted(_imports(src))]
+    assert found == [("planning", False), ("vision", False), ("learning", False), ("quality", True),
+                     ("quality", True)]
