@@ -50,9 +50,9 @@ def _field(name: str, prop: dict[str, Any], required: bool, defs: dict[str, Any]
 
 def _motor_names() -> list[str]:
     """Motor types of the cell description (deploy/cell.toml, Table 1 of the paper: M1..M5)."""
-    from shared.cell import load_cell
+    from shared.cell import process_cell
 
-    return list(load_cell().winding.motors)
+    return list(process_cell().winding.motors)
 
 
 def job_forms(hub: Any) -> list[dict[str, Any]]:

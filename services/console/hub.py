@@ -62,10 +62,10 @@ def _motor_turns(motor: str) -> int | None:
     """The turns a coil of ``motor`` should have (the job's own rule, the cell's wire)."""
     try:
         from shared import motors
-        from shared.cell import load_cell
+        from shared.cell import process_cell
 
         # the scheduler's rule (its coil_for_motor): the motor's coil wound with the cell's wire, in its layout
-        cell = load_cell()
+        cell = process_cell()
         return motors.coil_spec(motor, wire_diameter=cell.wire.diameter_mm / 1000.0,
                                 layout=cell.winding.motors[motor].layout).turns
     except Exception:  # noqa: BLE001 - an unknown motor in an old job: no expectation shown

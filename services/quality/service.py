@@ -36,9 +36,9 @@ class QualityService:
     def inspect_assembly(self, req: api.InspectAssemblyRequest) -> api.InspectAssemblyReply:
         offsets, measured = req.pin_offsets_mm, {}
         if offsets is None:  # measured poses: the door model says where each pin's slot is
-            from shared.cell import load_cell
+            from shared.cell import process_cell
 
-            offsets, height_mm = pin_offsets(load_cell().door, np.asarray(req.world_T_door, dtype=float),
+            offsets, height_mm = pin_offsets(process_cell().door, np.asarray(req.world_T_door, dtype=float),
                                              np.asarray(req.world_T_module, dtype=float))
             measured = {"module_height_mm": height_mm}
         v = inspect_assembly(req.spec, offsets, req.screws)

@@ -63,9 +63,9 @@ class SafetyLoop:
         """Load the arm model now, so the first safety decision does not wait for Pinocchio."""
         if self.use_arm_filter and self._kin is None:
             try:
-                from shared.cell import load_cell
+                from shared.cell import process_cell
                 from shared.robot import Kinematics
-                cell = load_cell()
+                cell = process_cell()  # the process's (ProcessContext.cell_description)
                 self._kin = Kinematics(world_T_base=cell.robot_base)
                 self._tools = dict(cell.tools)
             except Exception as exc:  # noqa: BLE001 - without the model the filter is off, and we say so
