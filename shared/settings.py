@@ -2,7 +2,7 @@
 
 A deployment file (see deploy/sim.toml) has these tables::
 
-    [cell]    name, data_dir
+    [cell]    name, data_dir, file (the cell description, default the shipped deploy/cell.toml)
     [zenoh]   mode, connect, listen, multicast_scouting
     [router]  listen                       (the process of kind "router" listens here)
     [security] tls, pki_dir, auto_init, acl, identities, clients, default_identity  (mutual TLS + ACL)

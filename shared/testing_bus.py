@@ -112,6 +112,19 @@ def stop_process(p: subprocess.Popen[Any], timeout: float = 5.0) -> int | None:
     return p.returncode
 
 
+def until_answers(fn: Callable[[], Any], timeout: float, period: float = 1.0) -> Any:
+    """``fn()`` again every ``period`` s until it returns (services still starting raise); after ``timeout``
+    its last error is raised."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return fn()
+        except Exception:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(period)
+
+
 def wait_until(pred: Any, timeout: float = 10.0, period: float = 0.05) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

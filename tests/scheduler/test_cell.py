@@ -17,6 +17,7 @@ from shared.cell import load_cell as load_cell_
 from shared.errors import SafetyStop
 from shared.messages import ArmState, SafetyState, keys
 from shared.settings import load_deployment
+from shared.testing_bus import until_answers
 from tests.scheduler.cellrig import cell
 
 pytestmark = pytest.mark.slow
@@ -27,16 +28,9 @@ def rig(tmp_path_factory):
     with cell(tmp_path_factory.mktemp("cell")) as dep_path:
         dep = load_deployment(dep_path)
         with Bus.open(dep.zenoh, cell=dep.cell.name, process="e2e-test", alive=False) as bus:
-            deadline = time.monotonic() + 90
-            while True:
-                try:
-                    call(bus, "list", api.ListRequest(limit=1), timeout=2)
-                    bus.call(keys.rpc(bus.cell, "planning", "select_poles"), _poles_req(), _poles_reply(), timeout=5)
-                    break
-                except Exception:
-                    if time.monotonic() > deadline:
-                        raise
-                    time.sleep(1)
+            until_answers(lambda: (call(bus, "list", api.ListRequest(limit=1), timeout=2),
+                                   bus.call(keys.rpc(bus.cell, "planning", "select_poles"), _poles_req(), _poles_reply(),
+                                            timeout=5)), 90)
             yield bus, dep_path
 
 

@@ -65,9 +65,15 @@ def _pick_module(rig):
     M = w.object_pose("module") @ np.diag([1.0, -1.0, -1.0, 1.0])  # TCP z down onto the module top
     touch = M @ np.linalg.inv(tcp)
     touch[2, 3] -= 0.002
+    return _suck_from_above(rig, touch, 0.10, 2.0)
+
+
+def _suck_from_above(rig, touch, rise: float, to_above_s: float):
+    """To ``rise`` above the flange pose ``touch``, straight down onto it, vacuum on; returns the pose above."""
+    w = rig.world
     above = touch.copy()
-    above[2, 3] += 0.10
-    go_to(w, rig.arm, above, 2.0, kin=rig.kin)
+    above[2, 3] += rise
+    go_to(w, rig.arm, above, to_above_s, kin=rig.kin)
     go_linear(w, rig.arm, touch, 1.5, kin=rig.kin)
     rig.tc.vacuum(True)
     w.advance(0.5)
@@ -201,12 +207,7 @@ def test_vacuum_picks_a_coil_frame_with_one_cup(rig) -> None:  # noqa: ANN001
     T[:3, :3] = np.diag([1.0, -1.0, -1.0])
     T[:3, 3] = top[:3] - [0, 0, 0.002]
     touch = T @ np.linalg.inv(flange_T_cup)
-    above = touch.copy()
-    above[2, 3] += 0.08
-    go_to(w, rig.arm, above, 2.5, kin=rig.kin)
-    go_linear(w, rig.arm, touch, 1.5, kin=rig.kin)
-    rig.tc.vacuum(True)
-    w.advance(0.5)
+    above = _suck_from_above(rig, touch, 0.08, 2.5)
     assert w.tools.held_part == "coil_frame_M5"
     z0 = w.object_pose("coil_frame_M5")[2, 3]
     go_linear(w, rig.arm, above, 1.5, kin=rig.kin)

@@ -19,6 +19,7 @@ from services.scheduler import api
 from shared.bus import Bus
 from shared.messages import ArmState, SafetyState, keys
 from shared.settings import load_deployment
+from shared.testing_bus import until_answers
 from tests.scheduler import cellrig
 
 
@@ -64,15 +65,7 @@ def main() -> int:
     with cellrig.cell(Path(a.dir)) as dep_path:
         dep = load_deployment(dep_path)
         with Bus.open(dep.zenoh, cell=dep.cell.name, process="lab-paths", alive=False) as bus:
-            deadline = time.monotonic() + 120
-            while True:
-                try:
-                    call(bus, "list", api.ListRequest(limit=1), timeout=2)
-                    break
-                except Exception:
-                    if time.monotonic() > deadline:
-                        raise
-                    time.sleep(1)
+            until_answers(lambda: call(bus, "list", api.ListRequest(limit=1), timeout=2), 120)
             time.sleep(5)
             for p in paths:
                 if a.home_between:
