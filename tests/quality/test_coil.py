@@ -154,30 +154,26 @@ def test_batch_report_figures(tmp_path) -> None:
     store.close()
 
 
-def test_quality_service_over_router(deployment_with) -> None:
-    """Wiring: the service in this process (shared.testing_bus.in_process) on the session's router."""
+def test_quality_service_over_router(quality_bus) -> None:
     from services.quality import api
-    from shared.bus import Bus
     from shared.messages import QualityVerdict, keys
-    from shared.settings import load_deployment
-    from shared.testing_bus import in_process, rpc_caller, wait_until
+    from shared.testing_bus import rpc_caller, wait_until
 
     call = rpc_caller("quality", api.RPC_METHODS, timeout=5.0)
-    deploy = deployment_with([{"name": "quality", "kind": "quality"}], cell="qt", shared_router=True)
     got: list[QualityVerdict] = []
-    with in_process(deploy, "quality"), Bus.open(load_deployment(deploy).zenoh, cell="qt", process="t") as bus:
-        bus.subscribe(keys.quality("qt"), QualityVerdict, got.append)
-        time.sleep(0.5)
-        s = spec()
-        path, t, f = synthetic_coil(s)
-        rep = call(bus, "inspect_coil", api.InspectCoilRequest(item_id="coil-1", batch="b", spec=s, path=path, t=t,
-                                                               tension=f, extra={"cycle_s": 60.0}))
-        assert rep.passed and rep.metrics["turns"] == 40
-        with pytest.raises(ValidationFailed):
-            call(bus, "inspect_coil", api.InspectCoilRequest(item_id="coil-2", spec=s, path=path[:, :2], t=t, tension=f))
-        r = call(bus, "report", api.ReportRequest(batch="b", coils_per_stator=20))
-        assert r.report["coils"] == 1 and r.report["stators_per_8h"] == pytest.approx(28800 / 1200)
-        assert wait_until(lambda: bool(got), 3.0) and got[0].item_id == "coil-1" and got[0].passed
+    bus = quality_bus
+    bus.subscribe(keys.quality(bus.cell), QualityVerdict, got.append)
+    time.sleep(0.2)
+    s = spec()
+    path, t, f = synthetic_coil(s)
+    rep = call(bus, "inspect_coil", api.InspectCoilRequest(item_id="coil-1", batch="b", spec=s, path=path, t=t,
+                                                           tension=f, extra={"cycle_s": 60.0}))
+    assert rep.passed and rep.metrics["turns"] == 40
+    with pytest.raises(ValidationFailed):
+        call(bus, "inspect_coil", api.InspectCoilRequest(item_id="coil-2", spec=s, path=path[:, :2], t=t, tension=f))
+    r = call(bus, "report", api.ReportRequest(batch="b", coils_per_stator=20))
+    assert r.report["coils"] == 1 and r.report["stators_per_8h"] == pytest.approx(28800 / 1200)
+    assert wait_until(lambda: bool(got), 3.0) and got[0].item_id == "coil-1" and got[0].passed
 
 
 @pytest.mark.parametrize("motor", ["M1", "M3", "M5"])

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -144,28 +143,24 @@ def test_planned_coil_passes_the_electrical_tests(motor: str, layout: str) -> No
     assert v.metrics["electrical_pass"] == 1.0
 
 
-def test_report_over_the_router_carries_the_electrical_rows(deployment_with) -> None:
+def test_report_over_the_router_carries_the_electrical_rows(quality_bus) -> None:
     from rich.console import Console
 
     from services.quality import api, cli
-    from shared.bus import Bus
-    from shared.settings import load_deployment
-    from shared.testing_bus import in_process, rpc_caller
+    from shared.testing_bus import rpc_caller
 
     call = rpc_caller("quality", api.RPC_METHODS, timeout=10.0)
-    deploy = deployment_with([{"name": "quality", "kind": "quality"}], cell="qe", shared_router=True)
-    with in_process(deploy, "quality"), Bus.open(load_deployment(deploy).zenoh, cell="qe", process="t") as bus:
-        time.sleep(0.5)
-        s = m3()
-        path, t, f = synthetic_coil(s)
-        rep = call(bus, "inspect_coil", api.InspectCoilRequest(item_id="coil-1", batch="b", spec=s, path=path, t=t,
-                                                               tension=f, extra={"cycle_s": 60.0}))
-        assert rep.passed and rep.metrics["electrical_pass"] == 1.0
-        r = call(bus, "report", api.ReportRequest(batch="b", coils_per_stator=18))
-        assert electrical_pass_rate(r.report) == 1.0
-        names = [row[0] for row in r.table3]
-        assert names[-3:] == ["High voltage", "Resistance", "Inductance"]
-        cli.console = Console(record=True, width=160)
-        cli.print_report(r.report, r.table3)
-        out = cli.console.export_text()
-        assert "High voltage" in out and "Pass (1/1" in out and "electrical" in out
+    bus = quality_bus
+    s = m3()
+    path, t, f = synthetic_coil(s)
+    rep = call(bus, "inspect_coil", api.InspectCoilRequest(item_id="coil-1", batch="b", spec=s, path=path, t=t,
+                                                           tension=f, extra={"cycle_s": 60.0}))
+    assert rep.passed and rep.metrics["electrical_pass"] == 1.0
+    r = call(bus, "report", api.ReportRequest(batch="b", coils_per_stator=18))
+    assert electrical_pass_rate(r.report) == 1.0
+    names = [row[0] for row in r.table3]
+    assert names[-3:] == ["High voltage", "Resistance", "Inductance"]
+    cli.console = Console(record=True, width=160)
+    cli.print_report(r.report, r.table3)
+    out = cli.console.export_text()
+    assert "High voltage" in out and "Pass (1/1" in out and "electrical" in out
