@@ -156,3 +156,38 @@ def test_unordered_samples_fit_without_time(tmp_path: Path):
     upd = svc.update(api.UpdateRequest(model_id="winding", demo_ids=[1]))
     assert upd.method == "direct"
     svc.close()
+
+
+def test_reproduce_compares_a_trial_preprocessed_as_the_models_demonstrations(tmp_path: Path):
+    """learning.reproduce: what the teach job's check and the console's plot compare (Eq. 10 per channel,
+    weighted by each channel's variance in the trial), computed where the preprocessing lives."""
+    from services.learning.metrics import correlation
+    from services.learning.preprocess import prepare_trial
+
+    svc = LearningService(tmp_path / "learning")
+    try:
+        demos = pick_and_insert(n_subjects=5, seed=4)
+        _add_all(lambda m, r: getattr(svc, m)(r), demos)
+        svc.fit(api.FitRequest(task="pick_and_insert", n_components=6, preprocess={"n_samples": 120}))
+        model = svc.get_model(api.GetModelRequest(model_id="pick_and_insert"))
+        outs = [c for c in demos.channels if c != "t"]
+        cols = [demos.channels.index(c) for c in outs]
+        trial = np.asarray(demos.trials[0])[:, cols]
+        rep = svc.reproduce(api.ReproduceRequest(model_id="pick_and_insert", data=trial, rate_hz=demos.rate_hz,
+                                                 channels=outs))
+        config = type(svc._model(svc.store.model_row("pick_and_insert", None)).preprocess)
+        want, _ = prepare_trial(trial, demos.rate_hz, config.from_dict(model.meta["preprocess"]))
+        assert rep.trial.shape == rep.mean.shape == want.shape == (120, len(outs))
+        np.testing.assert_allclose(rep.trial, want)
+        np.testing.assert_allclose(rep.correlation, correlation(want, rep.mean))
+        w = want.var(axis=0)
+        assert abs(rep.correlation_weighted - float(np.sum(w * rep.correlation) / np.sum(w))) < 1e-12
+        assert rep.correlation_weighted > 0.9, "a demonstration of the model's own task is reproduced"
+        with pytest.raises(ValidationFailed, match="missing"):
+            svc.reproduce(api.ReproduceRequest(model_id="pick_and_insert", data=trial, rate_hz=demos.rate_hz,
+                                               channels=[*outs[:-1], "nope"]))
+        with pytest.raises(ValidationFailed, match="expected data of shape"):
+            svc.reproduce(api.ReproduceRequest(model_id="pick_and_insert", data=trial[:, :2], rate_hz=demos.rate_hz,
+                                               channels=outs))
+    finally:
+        svc.close()
