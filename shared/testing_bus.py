@@ -47,15 +47,28 @@ def write_deployment(
     cell: str = "test",
     devices: dict[str, str] | None = None,
     data_dir: Path | None = None,
+    address: str = "127.0.0.1",
+    security: dict[str, Any] | None = None,
+    clients: list[dict[str, str]] | None = None,
+    header: str = "",
 ) -> Path:
-    """Write a deployment TOML for tests: a router on 127.0.0.1:port, the given processes."""
-    ep = f"tcp/127.0.0.1:{port}"
-    lines = [
+    """Write a deployment TOML for tests: a router on address:port (tls/ when ``security`` turns tls on; its
+    ``[security]`` table and ``clients``), the given processes; ``header`` is written first as # comments."""
+    scheme = "tls" if (security or {}).get("tls") else "tcp"
+    ep = f"{scheme}/{address}:{port}"
+    lines = [f"# {line}".rstrip() for line in header.splitlines()]
+    lines += [
         "[cell]", f"name = {_toml_value(cell)}", f"data_dir = {_toml_value(str(data_dir or path.parent / 'data'))}",
         "[zenoh]", 'mode = "client"', f"connect = [{_toml_value(ep)}]", "multicast_scouting = false",
         "[router]", f"listen = [{_toml_value(ep)}]",
-        "[devices]",
     ]
+    if security is not None:
+        lines.append("[security]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in security.items()]
+        for c in clients or []:
+            lines.append("[[security.clients]]")
+            lines += [f"{k} = {_toml_value(v)}" for k, v in c.items()]
+    lines.append("[devices]")
     lines += [f"{k} = {_toml_value(v)}" for k, v in (devices or {}).items()]
     for p in processes:
         lines.append("[[process]]")
