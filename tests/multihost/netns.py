@@ -129,7 +129,7 @@ class NetnsCell:
         ip("-n", self.ns[host], "link", "set", "eth0", "up" if up else "down")
 
     def routes(self, host: str) -> list[str]:
-        return [r for r in ip("-n", self.ns[host], "route", "show").stdout.splitlines() if r.strip()]
+        return [r.strip() for r in ip("-n", self.ns[host], "route", "show").stdout.splitlines() if r.strip()]
 
     def log_tail(self, host: str, lines: int = 40) -> str:
         text = self.logs[host].read_text(errors="replace") if self.logs[host].exists() else ""
@@ -165,11 +165,12 @@ class NetnsCell:
             p.wait(30)
         finally:
             stop_process(p)
-        if final is None:
+        following = submit is not None or job_id is not None
+        if final is None and (following or p.returncode != 0):
             err = p.stderr.read() if p.stderr else ""
             raise AssertionError(f"the job client ended with {p.returncode} and no job: {err[-2000:]}\n"
                                  f"{self.all_logs()}")
-        return final
+        return final or {}
 
     def wait_ready(self, timeout: float = 240.0) -> float:
         """Seconds until the scheduler, the sim, planning and vision all answer from the router's host."""
