@@ -8,7 +8,7 @@ export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 1
 export OPENBLAS_NUM_THREADS ?= 1
 
-.PHONY: demo test test-all bench lint schema clean
+.PHONY: demo test test-all test-multihost bench lint schema clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -22,8 +22,13 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -m "not slow" -q
 
+# every suite, the slow ones too; among them tests/multihost (the cell on three network namespaces: needs
+# root and iproute2, and says so when it skips)
 test-all: $(STAMP)
 	$(PY) -m pytest -q
+
+test-multihost: $(STAMP)
+	$(PY) -m pytest tests/multihost -q -rs
 
 bench: $(STAMP)
 	for a in bus learning planning vision sim; do $(VENV)/bin/flexcell bench $$a; done

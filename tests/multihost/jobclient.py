@@ -21,13 +21,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scheduler"))
 
-from test_door_cell import _wait_up  # noqa: E402 - the same readiness probes as the one-host door test
+from test_door_cell import _wait_up
 
-from services.scheduler.queue import FINAL_STATES  # noqa: E402
-from services.scheduler.session import CellSession  # noqa: E402
-from shared.bus import Bus  # noqa: E402
-from shared.errors import FlexcellError  # noqa: E402
-from shared.settings import load_deployment  # noqa: E402
+from services.scheduler.queue import FINAL_STATES
+from services.scheduler.session import CellSession
+from shared.bus import Bus
+from shared.errors import FlexcellError
+from shared.settings import load_deployment
 
 
 def emit(obj: object) -> None:

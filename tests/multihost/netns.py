@@ -21,12 +21,12 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import secrets
 import shutil
 import signal
 import subprocess
 import sys
-import time
 import tomllib
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -39,7 +39,7 @@ import pytest
 from shared.testing_bus import REPO, stop_process, write_deployment
 
 sys.path.insert(0, str(REPO / "tests" / "scheduler"))
-from cellrig import DEVICES, PROCESSES  # noqa: E402 - the one-host rig's sim devices and process options
+from cellrig import DEVICES, PROCESSES
 
 NS_PREFIX = "fcmh"
 ROUTER_HOST = "cell-pc"
@@ -49,7 +49,7 @@ JOBCLIENT = Path(__file__).resolve().parent / "jobclient.py"
 
 
 def ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
-    r = subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30)
+    r = subprocess.run(["ip", *args], check=False, capture_output=True, text=True, timeout=30)
     if check and r.returncode != 0:
         raise RuntimeError(f"ip {' '.join(args)}: {r.stderr.strip()}")
     return r
@@ -116,13 +116,16 @@ class NetnsCell:
     launchers: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
     logs: dict[str, Path] = field(default_factory=dict)
 
-    def exec(self, host: str, *cmd: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
-        """A command on ``host`` (in its namespace), with the repository's Python environment."""
-        return subprocess.run(["ip", "netns", "exec", self.ns[host], *cmd], cwd=REPO, capture_output=True,
-                              text=True, timeout=timeout, env=_env())
+    def exec(self, host: str, *cmd: str, timeout: float = 60.0,
+             env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+        """A command on ``host`` (in its namespace), with the repository's Python environment (+ ``env``)."""
+        return subprocess.run(["ip", "netns", "exec", self.ns[host], *cmd], check=False, cwd=REPO,
+                              capture_output=True, text=True, timeout=timeout, env={**_env(), **(env or {})})
 
-    def flexcell(self, host: str, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
-        return self.exec(host, sys.executable, "-m", "shared.cli.main", *args, timeout=timeout)
+    def flexcell(self, host: str, *args: str, timeout: float = 60.0,
+                 env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+        """`flexcell ARGS` on ``host``, as its operator types it there."""
+        return self.exec(host, sys.executable, "-m", "shared.cli.main", *args, timeout=timeout, env=env)
 
     def set_link(self, host: str, up: bool) -> None:
         """The host's own interface administratively down (its routes go with it) or up again."""
@@ -242,8 +245,8 @@ def netns_cell_up(directory: Path, secure: bool = False) -> Iterator[NetnsCell]:
         dep = write_lab_deployment(directory / "lab-netns.toml", secure)
         cell = NetnsCell(dep, ns, hub, secure)
         if secure:  # the CA and every identity made on purpose first, as deploy/lab.toml says
-            r = subprocess.run([sys.executable, "-m", "shared.cli.main", "pki", "init", "-d", str(dep)], cwd=REPO,
-                               capture_output=True, text=True, timeout=120, env=_env())
+            r = subprocess.run([sys.executable, "-m", "shared.cli.main", "pki", "init", "-d", str(dep)],
+                               check=False, cwd=REPO, capture_output=True, text=True, timeout=120, env=_env())
             if r.returncode != 0:
                 raise RuntimeError(f"flexcell pki init: {r.stdout}{r.stderr}")
         # the router's host first, as an operator would: the other hosts' clients then find the router
@@ -262,3 +265,38 @@ def netns_cell_up(directory: Path, secure: bool = False) -> Iterator[NetnsCell]:
                 stop_process(p, timeout=20.0)  # the launcher stops its services, then the router
         for name in made:
             _kill_namespace(name)
+
+
+PROBE = ("import errno, socket, sys\n"
+         "s = socket.socket(); s.settimeout(3)\n"
+         "try:\n    s.connect((sys.argv[1], int(sys.argv[2]))); print('connected')\n"
+         "except OSError as e:\n    print(errno.errorcode.get(e.errno, str(e)))\n")
+
+
+def connect(cell: NetnsCell, host: str, addr: str, port: int) -> str:
+    """'connected', or the errno name a TCP connect from ``host`` to addr:port ends with."""
+    return cell.exec(host, sys.executable, "-c", PROBE, addr, str(port), timeout=30).stdout.strip()
+
+
+def established(cell: NetnsCell, host: str) -> set[tuple[str, str]]:
+    """(local, peer) of every established TCP connection on ``host``."""
+    rows = cell.exec(host, "ss", "-Htn", "state", "established").stdout.splitlines()
+    return {(r.split()[-2], r.split()[-1]) for r in rows if r.strip()}
+
+
+def lab_winding_via_cli(cell: NetnsCell, path: int, on_event: Any = None) -> dict[str, Any]:
+    """`flexcell job submit winding_lab` on the router's host, as an operator types it; then follow the job."""
+    r = cell.flexcell(ROUTER_HOST, "job", "submit", "winding_lab", "-p", f"path={path}", "-p", "duration_s=20",
+                      "--deploy", str(cell.deploy))
+    assert r.returncode == 0, r.stdout + r.stderr
+    m = re.search(r"queued winding_lab: job (\d+)", r.stdout)
+    assert m, r.stdout
+    return cell.job(on_event, job_id=int(m.group(1)), timeout=600)
+
+
+def assert_lab_winding_done(job: dict[str, Any], cell: NetnsCell) -> None:
+    assert job["state"] == "done", f"{job['state']}: {job['error']}\n{cell.all_logs()}"
+    steps = {s["name"]: s for s in job["steps"]}
+    assert steps["track"]["result"]["n_tracked"] > 10
+    assert steps["wind"]["result"]["completed"] is True
+    assert isinstance(job["result"]["correct"], bool)

@@ -4,29 +4,27 @@ assembly, and the drivers host cut off for 3 s in the middle of a winding (slow:
 from __future__ import annotations
 
 import json
-import re
 import threading
 import time
 from typing import Any
 
 import pytest
 
-from tests.multihost.netns import ADDRESSES, PORT, ROUTER_HOST, NetnsCell, lab_hosts
+from tests.multihost.netns import (
+    ADDRESSES,
+    PORT,
+    ROUTER_HOST,
+    NetnsCell,
+    assert_lab_winding_done,
+    connect,
+    established,
+    lab_hosts,
+    lab_winding_via_cli,
+)
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
 ROUTER_IP = ADDRESSES[ROUTER_HOST]
-PROBE = ("import errno, socket, sys\n"
-         "s = socket.socket(); s.settimeout(3)\n"
-         "try:\n    s.connect((sys.argv[1], int(sys.argv[2]))); print('connected')\n"
-         "except OSError as e:\n    print(errno.errorcode.get(e.errno, str(e)))\n")
-
-
-def connect(cell: NetnsCell, host: str, addr: str, port: int) -> str:
-    """'connected', or the errno name a TCP connect from ``host`` to addr:port ends with."""
-    import sys
-
-    return cell.exec(host, sys.executable, "-c", PROBE, addr, str(port), timeout=30).stdout.strip()
 
 
 def test_each_host_reaches_only_the_router(netns_cell: NetnsCell) -> None:
@@ -49,24 +47,6 @@ def test_each_host_reaches_only_the_router(netns_cell: NetnsCell) -> None:
     assert {k: v for k, v in alive.items() if k in lab_hosts()} == lab_hosts(), alive
 
 
-def lab_winding_via_cli(cell: NetnsCell, path: int, on_event: Any = None) -> dict[str, Any]:
-    """`flexcell job submit winding_lab` on the router's host, as an operator types it; then follow the job."""
-    r = cell.flexcell(ROUTER_HOST, "job", "submit", "winding_lab", "-p", f"path={path}", "-p", "duration_s=20",
-                      "--deploy", str(cell.deploy))
-    assert r.returncode == 0, r.stdout + r.stderr
-    m = re.search(r"queued winding_lab: job (\d+)", r.stdout)
-    assert m, r.stdout
-    return cell.job(on_event, job_id=int(m.group(1)), timeout=600)
-
-
-def assert_lab_winding_done(job: dict[str, Any], cell: NetnsCell) -> None:
-    assert job["state"] == "done", f"{job['state']}: {job['error']}\n{cell.all_logs()}"
-    steps = {s["name"]: s for s in job["steps"]}
-    assert steps["track"]["result"]["n_tracked"] > 10
-    assert steps["wind"]["result"]["completed"] is True
-    assert isinstance(job["result"]["correct"], bool)
-
-
 def test_lab_winding_across_hosts(netns_cell: NetnsCell) -> None:
     t0 = time.monotonic()
     job = lab_winding_via_cli(netns_cell, 1)
@@ -83,13 +63,23 @@ def test_door_assembly_across_hosts(netns_cell: NetnsCell) -> None:
 
 
 def test_drivers_host_cut_off_for_3_s_mid_winding(netns_cell: NetnsCell) -> None:
-    """The drivers host's interface down for 3 s once the winding step runs, then up: the job still ends done."""
+    """The drivers host's interface down for 3 s while the driver runs the winding's tension loop, then up:
+    the job still ends done."""
     cell = netns_cell
     cut: dict[str, float] = {}
     events: list[tuple[float, dict[str, Any]]] = []
+    log = cell.logs["robot-pc"]
+    loops_before = log.read_text(errors="replace").count("tension loop)")
+    before = established(cell, "robot-pc")
 
     def cut_link() -> None:
-        time.sleep(0.5)
+        # the driver logs each goal it accepts: cut 1 s into the winding goal (the tension loop), not the approach
+        deadline = time.monotonic() + 120
+        while log.read_text(errors="replace").count("tension loop)") == loops_before:
+            if time.monotonic() > deadline:
+                return
+            time.sleep(0.1)
+        time.sleep(1.0)
         cell.set_link("robot-pc", False)
         cut["down"] = time.monotonic()
         time.sleep(3.0)
@@ -107,12 +97,16 @@ def test_drivers_host_cut_off_for_3_s_mid_winding(netns_cell: NetnsCell) -> None
         job = lab_winding_via_cli(cell, 2, on_event)
     finally:
         if cutter.is_alive():
-            cutter.join(10)
+            cutter.join(130)
         cell.set_link("robot-pc", True)  # never leave the host cut off for the tests after this one
     t_down = cut.get("down", 0.0)
-    story = [(round(t - t_down, 2), ev) for t, ev in events]
-    assert "up" in cut, f"the link was never cut (the job never reached its winding step): {story}"
+    story = [(round(t - t_down, 2), {k: v for k, v in ev.items() if k != "final"}) for t, ev in events]
+    assert "up" in cut, f"the link was never cut (the driver never started the tension loop): {story}"
     assert cut["up"] - cut["down"] >= 3.0
     assert cell.routes("robot-pc") == [f"{ROUTER_IP} dev eth0 proto kernel scope link src {ADDRESSES['robot-pc']}"]
+    after = established(cell, "robot-pc")
     print("events, s after the cut:", json.dumps(story, default=str))
+    print(f"robot-pc connections before the cut {sorted(before)}, after {sorted(after)} "
+          f"({'the same: no reconnect' if before == after else 'reconnected'})")
     assert_lab_winding_done(job, cell)
+    assert job["result"]["tension_in_range"] >= 0.99, job["result"]
