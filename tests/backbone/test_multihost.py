@@ -50,9 +50,7 @@ def test_processes_on_two_hosts_find_each_other_through_the_router(two_hosts, tm
         {"name": "router", "kind": "router", "host": "a"},
         {"name": "hb_a", "kind": "heartbeat", "host": "a", "period_s": 0.2},
         {"name": "hb_b", "kind": "heartbeat", "host": "b", "period_s": 0.2},
-    ], cell="lab")
-    text = dep.read_text().replace("127.0.0.1", A_IP)
-    dep.write_text(text)
+    ], cell="lab", address=A_IP)
     ups = [subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "shared.cli.main", "up", str(dep),
                              "--host", host], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             start_new_session=True)
