@@ -107,6 +107,6 @@ def test_drivers_host_cut_off_for_3_s_mid_winding(netns_cell: NetnsCell) -> None
     after = established(cell, "robot-pc")
     print("events, s after the cut:", json.dumps(story, default=str))
     print(f"robot-pc connections before the cut {sorted(before)}, after {sorted(after)} "
-          f"({'the same: no reconnect' if before == after else 'reconnected'})")
+          f"({'the same: no reconnect' if before == after else 'reconnected'}); result {job['result']}")
     assert_lab_winding_done(job, cell)
     assert job["result"]["tension_in_range"] >= 0.99, job["result"]
