@@ -143,9 +143,10 @@ class NetnsCell:
 
     def job(self, on_event: Callable[[dict[str, Any]], None] | None = None, *, submit: str | None = None,
             params: dict[str, Any] | None = None, job_id: int | None = None, timeout: float = 900.0,
-            ready_timeout: float = 0.0) -> dict[str, Any]:
+            ready_timeout: float = 0.0, identity: str | None = None) -> dict[str, Any]:
         """Submit (or follow) a job from the router's host; ``on_event`` sees each JSON line of
-        tests/multihost/jobclient.py as it comes. Returns the final JobInfo as a dict."""
+        tests/multihost/jobclient.py as it comes. Returns the final JobInfo as a dict. With TLS the client
+        connects as the deployment's default identity (the operator), or as ``identity``."""
         cmd = ["ip", "netns", "exec", self.ns[ROUTER_HOST], sys.executable, str(JOBCLIENT), str(self.deploy),
                "--timeout", str(timeout), "--ready-timeout", str(ready_timeout)]
         if submit is not None:
@@ -153,7 +154,8 @@ class NetnsCell:
         elif job_id is not None:
             cmd += ["--job", str(job_id)]
         p = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                             env=_env(), start_new_session=True)
+                             env={**_env(), **({"FLEXCELL_IDENTITY": identity} if identity else {})},
+                             start_new_session=True)
         final: dict[str, Any] | None = None
         try:
             assert p.stdout is not None
@@ -178,7 +180,9 @@ class NetnsCell:
     def wait_ready(self, timeout: float = 240.0) -> float:
         """Seconds until the scheduler, the sim, planning and vision all answer from the router's host."""
         t: list[float] = []
-        self.job(lambda ev: t.append(ev["ready"]) if "ready" in ev else None, ready_timeout=timeout)
+        # the probes call the sim, planning and vision, which the ACL lets the scheduler do, not the operator
+        self.job(lambda ev: t.append(ev["ready"]) if "ready" in ev else None, ready_timeout=timeout,
+                 identity="scheduler" if self.secure else None)
         return t[0]
 
 
