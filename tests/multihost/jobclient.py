@@ -18,16 +18,14 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scheduler"))
-
-from test_door_cell import _wait_up
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # run as a script: the repository first
 
 from services.scheduler.queue import FINAL_STATES
 from services.scheduler.session import CellSession
 from shared.bus import Bus
 from shared.errors import FlexcellError
 from shared.settings import load_deployment
+from tests.scheduler.test_door_cell import _wait_up  # the same readiness probes as the one-host door test
 
 
 def emit(obj: object) -> None:

@@ -37,9 +37,7 @@ from typing import Any
 import pytest
 
 from shared.testing_bus import REPO, stop_process, write_deployment
-
-sys.path.insert(0, str(REPO / "tests" / "scheduler"))
-from cellrig import DEVICES, PROCESSES
+from tests.scheduler.cellrig import DEVICES, PROCESSES  # the one-host rig's sim devices and process options
 
 NS_PREFIX = "fcmh"
 ROUTER_HOST = "cell-pc"
