@@ -21,7 +21,7 @@ from scipy.interpolate import CubicSpline
 
 from drivers.arm.trajectory import Goal, Result, TensionSample, TrajectoryController
 from drivers.base import Driver, Option
-from shared.errors import FlexcellError, LimitViolation, SafetyStop, ValidationFailed
+from shared.errors import DeviceError, FlexcellError, LimitViolation, SafetyStop, ValidationFailed
 from shared.robot import limits as robot_limits
 
 _UR10 = robot_limits("ur10")  # the one model of the robot (its URDF, in Pinocchio)
@@ -347,7 +347,23 @@ class Arm(Driver):
         return False
 
     def wait_until_idle(self, timeout: float | None = None) -> None:
-        self._wait(lambda: self.read_state().robot_mode != "moving", timeout, "the arm to finish its motion")
+        """Until the arm stops moving. ``timeout`` counts on the arm's own clock (:meth:`_now`): a real arm's
+        wall clock, the sim's simulated time, so that a sim a loaded machine runs slower than real time does not
+        have its motions cut short (a 2.5 s tool-change move timed out at 12.5 s wall with the cell spread over
+        three hosts on a 2-core machine). Ten times as long on the wall clock stops the wait on a clock that
+        stopped."""
+        limit = self.timeout_s if timeout is None else timeout
+        start = self._now()
+
+        def idle() -> bool:
+            if self.read_state().robot_mode != "moving":
+                return True
+            if self._now() - start > limit:
+                raise DeviceError(f"{self.kind} {self.address}: timed out after {limit:.2f} s (arm clock) waiting for "
+                                  "the arm to finish its motion")
+            return False
+
+        self._wait(idle, 10.0 * limit, "the arm to finish its motion (its clock stopped)")
 
     # -------------------------------------------------------------------------------------- backends
     def _now(self) -> float:
