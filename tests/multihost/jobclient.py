@@ -24,12 +24,25 @@ from services.scheduler.queue import FINAL_STATES
 from services.scheduler.session import CellSession
 from shared.bus import Bus
 from shared.errors import FlexcellError
-from shared.settings import load_deployment
+from shared.settings import Deployment, load_deployment
 from tests.scheduler.test_door_cell import _wait_up  # the same readiness probes as the one-host door test
 
 
 def emit(obj: object) -> None:
     print(json.dumps(obj, default=str), flush=True)
+
+
+def open_bus(dep: Deployment, wait_s: float) -> Bus:
+    """A session with the router; while the cell starts (``wait_s`` > 0) the router may not listen yet, or
+    its TLS handshake not finish within one attempt on a loaded machine: try again until ``wait_s`` passed."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            return Bus.open(dep.zenoh, cell=dep.cell.name, process="multihost-operator", alive=False)
+        except FlexcellError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(1.0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -43,10 +56,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout", type=float, default=900.0, help="how long the job may take")
     args = ap.parse_args(argv)
     dep = load_deployment(args.deploy)
-    with Bus.open(dep.zenoh, cell=dep.cell.name, process="multihost-operator", alive=False) as bus:
+    t0 = time.monotonic()
+    with open_bus(dep, args.ready_timeout) as bus:
         session = CellSession(bus)
         if args.ready_timeout > 0:
-            t0 = time.monotonic()
             session.wait_ready(args.ready_timeout)
             _wait_up(bus, max(1.0, args.ready_timeout - (time.monotonic() - t0)))
             emit({"ready": round(time.monotonic() - t0, 1)})
