@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, Generic, TypeVar
 
 from pydantic import BaseModel, ConfigDict, ValidationError
 
@@ -51,15 +51,23 @@ def format_validation(kind: str, exc: ValidationError) -> str:
     return f"bad parameters for a {kind} job: " + "; ".join(parts)
 
 
-class Job:
-    """Base class of a job kind. Subclasses set ``kind``, ``Params`` and implement :meth:`steps`."""
+P = TypeVar("P", bound="JobParams")
+
+
+class Job(Generic[P]):
+    """Base class of a job kind. Subclasses (``class X(Job[XParams])``) set ``kind``, ``Params`` and
+    implement :meth:`steps`; ``self.p`` is the job's parameters as their model."""
 
     kind: ClassVar[str] = "job"
     Params: ClassVar[type[JobParams]] = JobParams
     description: ClassVar[str] = ""
 
-    def __init__(self, params: JobParams) -> None:
+    def __init__(self, params: P) -> None:
         self.params = params
+
+    @property
+    def p(self) -> P:
+        return self.params
 
     @classmethod
     def validate(cls, params: dict[str, Any] | None) -> JobParams:
@@ -78,8 +86,15 @@ class Job:
     def batch_id(cls, params: JobParams) -> str | None:
         return None
 
+    #: the job's steps in order, each a method of the same name (or override :meth:`steps`)
+    step_order: ClassVar[tuple[str, ...]] = ()
+    #: steps during which a person is expected in the danger zone (see :class:`Step`)
+    collaborative_steps: ClassVar[frozenset[str]] = frozenset()
+
     def steps(self) -> list[Step]:
-        raise NotImplementedError(f"{type(self).__name__} defines no steps")
+        if not self.step_order:
+            raise NotImplementedError(f"{type(self).__name__} defines no steps")
+        return [Step(n, getattr(self, n), collaborative=n in self.collaborative_steps) for n in self.step_order]
 
     def summarize(self, results: dict[str, dict[str, Any]]) -> dict[str, Any]:
         """The job's result from its steps' results (default: the last step's result)."""

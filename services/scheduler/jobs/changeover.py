@@ -34,7 +34,7 @@ from pydantic import Field, field_validator, model_validator
 
 from services.scheduler import motions
 from services.scheduler.context import JobContext
-from services.scheduler.jobs.base import Job, JobParams, Step
+from services.scheduler.jobs.base import Job, JobParams
 from services.scheduler.jobs.common import call, check_motor, coil_for_motor, coils_per_stator
 
 
@@ -67,19 +67,13 @@ def _plan(cell: Any) -> Any:
     return swap_plan(cell, cell.person.start_xy, handling_model(cell))
 
 
-class ChangeoverJob(Job):
+class ChangeoverJob(Job[ChangeoverParams]):
     kind = "changeover"
     Params = ChangeoverParams
     description = "switch production to another motor type; reports the changeover time and its breakdown"
 
-    @property
-    def p(self) -> ChangeoverParams:
-        return self.params  # type: ignore[return-value]
-
-    def steps(self) -> list[Step]:
-        return [Step("park_arm", self.park_arm), Step("change_tool", self.change_tool),
-                Step("new_program", self.new_program), Step("check_reach", self.check_reach),
-                Step("swap_stator", self.swap_stator, collaborative=True)]
+    step_order = ("park_arm", "change_tool", "new_program", "check_reach", "swap_stator")
+    collaborative_steps = frozenset({"swap_stator"})
 
     @staticmethod
     def _timed(ctx: JobContext, fn: Any) -> dict[str, Any]:

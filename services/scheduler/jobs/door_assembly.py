@@ -41,7 +41,7 @@ from pydantic import Field, model_validator
 
 from services.scheduler import motions
 from services.scheduler.context import JobContext
-from services.scheduler.jobs.base import Job, JobParams, Step
+from services.scheduler.jobs.base import Job, JobParams
 from services.scheduler.jobs.common import call
 from shared.cell import make_pose
 from shared.errors import DeviceError, NotConverged, NotFound, ValidationFailed
@@ -87,21 +87,13 @@ class DoorAssemblyParams(JobParams):
         return self
 
 
-class DoorAssemblyJob(Job):
+class DoorAssemblyJob(Job[DoorAssemblyParams]):
     kind = "door_assembly"
     Params = DoorAssemblyParams
     description = "identify module and door, pick and insert the module, drive three screws, inspect"
 
-    @property
-    def p(self) -> DoorAssemblyParams:
-        return self.params  # type: ignore[return-value]
-
-    def steps(self) -> list[Step]:
-        return [Step("new_part", self.new_part), Step("locate", self.locate),
-                Step("mount_gripper", self.mount_gripper), Step("pick_module", self.pick_module),
-                Step("insert_module", self.insert_module), Step("mount_screwdriver", self.mount_screwdriver),
-                Step("find_screws", self.find_screws), Step("drive_screws", self.drive_screws),
-                Step("inspect", self.inspect)]
+    step_order = ("new_part", "locate", "mount_gripper", "pick_module", "insert_module", "mount_screwdriver",
+                  "find_screws", "drive_screws", "inspect")
 
     # ------------------------------------------------------------------------------------------ helpers
 

@@ -29,7 +29,7 @@ import numpy as np
 from pydantic import Field
 
 from services.scheduler.context import JobContext
-from services.scheduler.jobs.base import Job, JobParams, Step
+from services.scheduler.jobs.base import Job, JobParams
 from services.scheduler.jobs.common import call, reply_dict
 from shared.errors import DeviceError
 
@@ -46,21 +46,16 @@ class TeachParams(JobParams):
     seed: int | None = None
 
 
-class TeachJob(Job):
+class TeachJob(Job[TeachParams]):
     kind = "teach"
     Params = TeachParams
     description = "record a kinesthetic demonstration, update the model (IGMM), check it reproduces the task"
 
-    def steps(self) -> list[Step]:
-        # the operator is in the danger zone guiding the arm from freedrive on to freedrive off: every step
-        # is collaborative (a safety stop does not pause the job; the arm driver refuses commanded motion)
-        names = ["freedrive_on", "initial_model", "demonstrate", "store_demo", "update_model", "check_model",
-                 "freedrive_off"]
-        return [Step(n, getattr(self, n), collaborative=True) for n in names]
-
-    @property
-    def p(self) -> TeachParams:
-        return self.params  # type: ignore[return-value]
+    step_order = ("freedrive_on", "initial_model", "demonstrate", "store_demo", "update_model", "check_model",
+                  "freedrive_off")
+    # the operator is in the danger zone guiding the arm from freedrive on to freedrive off: every step
+    # is collaborative (a safety stop does not pause the job; the arm driver refuses commanded motion)
+    collaborative_steps = frozenset(step_order)
 
     def freedrive_on(self, ctx: JobContext) -> dict[str, Any]:
         call(ctx, "arm", "freedrive", enable=True)

@@ -99,19 +99,12 @@ class WindingIndustrialParams(JobParams):
         return self.frame or self.motor or ""
 
 
-class WindingIndustrialJob(Job):
+class WindingIndustrialJob(Job[WindingIndustrialParams]):
     kind = "winding_industrial"
     Params = WindingIndustrialParams
     description = "pick a coil frame, wind it with tension control, cut, inspect, place it in the stator"
 
-    @property
-    def p(self) -> WindingIndustrialParams:
-        return self.params  # type: ignore[return-value]
-
-    def steps(self) -> list[Step]:
-        return [Step("pick_frame", self.pick_frame), Step("place_on_stage", self.place_on_stage),
-                Step("clamp_wire", self.clamp_wire), Step("wind", self.wind), Step("cut", self.cut),
-                Step("inspect", self.inspect), Step("place_in_stator", self.place_in_stator)]
+    step_order = ("pick_frame", "place_on_stage", "clamp_wire", "wind", "cut", "inspect", "place_in_stator")
 
     # ------------------------------------------------------------------------------------------ geometry
 

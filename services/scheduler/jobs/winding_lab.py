@@ -33,7 +33,7 @@ from pydantic import Field, field_validator, model_validator
 
 from services.scheduler import motions
 from services.scheduler.context import JobContext
-from services.scheduler.jobs.base import Job, JobParams, Step
+from services.scheduler.jobs.base import Job, JobParams
 from services.scheduler.jobs.common import call
 from shared.errors import ValidationFailed
 
@@ -88,19 +88,12 @@ class WindingLabParams(JobParams):
         return self
 
 
-class WindingLabJob(Job):
+class WindingLabJob(Job[WindingLabParams]):
     kind = "winding_lab"
     Params = WindingLabParams
     description = "learn a winding path from a demonstration seen by the cameras and wind it"
 
-    @property
-    def p(self) -> WindingLabParams:
-        return self.params  # type: ignore[return-value]
-
-    def steps(self) -> list[Step]:
-        return [Step("demonstrate", self.demonstrate), Step("track", self.track),
-                Step("select_poles", self.select_poles), Step("mount_nozzle", self.mount_nozzle),
-                Step("plan", self.plan), Step("wind", self.wind), Step("verify", self.verify)]
+    step_order = ("demonstrate", "track", "select_poles", "mount_nozzle", "plan", "wind", "verify")
 
     def demonstrate(self, ctx: JobContext) -> dict[str, Any]:
         motions.home(ctx)  # an arm left parked over the grid by the previous job hides the tool from the cameras
