@@ -206,6 +206,8 @@ class DriverNode:
         self._latest_tension: dict[str, tuple[Any, float, Callable[[], float]]] = {}
         self._lease: tuple[str, str, float] | None = None  # holder, token, expiry (monotonic)
         self._lease_lock = threading.Lock()
+        self._loss_stops = 0  # motions stopped because a job process died (a waiting move_joints then fails)
+        self._loss_reason = ""
         self.operator = None
         self._open()
 
@@ -228,6 +230,7 @@ class DriverNode:
 
             cell = load_cell(self.options.get("cell_file"))
             self.world = World(cell=cell, seed=int(self.options.get("seed", 0)))
+            self._restore_world()
             set_shared_world(self.world)
             rtf = float(self.options.get("realtime_factor", 1.0))
             self.runner = WorldRunner(self.world, rtf=None if rtf <= 0 else rtf)
@@ -254,8 +257,12 @@ class DriverNode:
         self.bus.subscribe(keys.safety(self.cell_name), SafetyState, self._on_safety)
         if "arm" in self.kinds.values():
             self._every("safety-watchdog", 20.0, self._safety_watchdog)
+            self.bus.watch_alive(self._on_alive)
         if self.world is not None:
             self._serve_sim()
+            period = float(self.options.get("world_checkpoint_s", 0.25))
+            if period > 0:
+                self._every("world-checkpoint", 1.0 / period, self._save_world)
         for t in self.threads:
             t.start()
         if self.world is not None:
@@ -316,9 +323,12 @@ class DriverNode:
             if self.safety_stop:
                 raise SafetyStop(f"the safety stop is latched ({self.safety_reason}); motion refused until a reset")
             self._check_lease("", "move_joints")
+            stops = self._loss_stops
             dur = arm.move_joints(r.times, r.waypoints)
             if r.wait:
                 arm.wait_until_idle(timeout=dur + 10.0)
+                if self._loss_stops != stops:  # the caller must not take the stopped arm as arrived
+                    raise DeviceError(f"move_joints stopped short: {self._loss_reason}")
                 return MoveJointsReply(duration_s=dur, q_final=arm.read_state().q.tolist())
             return MoveJointsReply(duration_s=dur)
 
@@ -478,6 +488,56 @@ class DriverNode:
                 if not arm.in_protective_stop:  # type: ignore[attr-defined]
                     arm.protective_stop(reason)  # type: ignore[attr-defined]
                     log.warning("%s: protective stop (%s)", n, reason)
+
+    def _job_processes(self) -> set[str]:
+        """The processes whose death stops the arm: those of the deployment that take part in jobs (the
+        option ``stop_on_loss`` names them; default every process but this one and the browser front ends)."""
+        names = self.options.get("stop_on_loss")
+        if names is None:
+            me = self.bus.process
+            names = [p.name for p in self.deployment.process
+                     if p.name != me and p.kind not in ("drivers", "foxglove", "console", "router")]
+        return set(names)
+
+    def _on_alive(self, process: str, alive: bool) -> None:
+        """A job process that dies mid-motion leaves a goal nobody watches (or a job that no longer knows
+        where the arm is): the arm's own watchdog ends the goal at once, braking to a standstill. The job
+        then pauses on the lost process and re-runs the step from where the arm stopped."""
+        if alive or process not in self._job_processes():
+            return
+        for n, k in self.kinds.items():
+            if k != "arm":
+                continue
+            arm = self.devices[n]
+            t0 = time.monotonic()
+            fb = arm.controller.feedback()  # type: ignore[attr-defined]
+            goal = fb is not None and fb.state in ("active", "paused")
+            state = arm.read_state()  # type: ignore[attr-defined]
+            if goal or state.robot_mode == "moving" or float(np.max(np.abs(state.dq))) > 0.01:
+                self._loss_reason = f"process {process} was lost mid-motion"
+                self._loss_stops += 1
+                arm.stop()  # type: ignore[attr-defined]  # ends a goal, a move or a servo stream
+                # braking at the protective stop's rate, latched: the job's resume resets it (a person looks
+                # at nothing here, but no motion may start from this arm until the job says where it is)
+                self._latch(self._loss_reason)
+                log.warning("%s: stopped (%s): process %s was lost mid-motion", n,
+                            f"goal {fb.goal_id}" if goal and fb is not None else "move", process)
+                threading.Thread(target=self._report_rest, args=(n, arm, process, t0), daemon=True).start()
+            with self._lease_lock:
+                if self._lease is not None and self._lease[0].split()[0] == process:
+                    self._lease = None  # a servo stream's holder is gone (its watchdog stopped the arm)
+
+    @staticmethod
+    def _report_rest(name: str, arm: Arm, process: str, t0: float, rest_rad_s: float = 0.01) -> None:
+        """Log when the arm stopped by a lost process is at rest (the fault bench reads it even while the
+        bus is down, e.g. with the router gone)."""
+        while time.monotonic() - t0 < 5.0:
+            if float(np.max(np.abs(arm.read_state().dq))) < rest_rad_s:
+                log.warning("%s: at rest %.0f ms after process %s was lost", name, 1e3 * (time.monotonic() - t0),
+                            process)
+                return
+            time.sleep(0.002)
+        log.error("%s: still moving 5 s after process %s was lost", name, process)
 
     def _safety_watchdog(self) -> None:
         """The safety stream is part of the arm's watchdog: once heard, its silence stops the arm."""
@@ -713,6 +773,45 @@ class DriverNode:
 
         self._rpc("operator", "swap_stator", SwapStatorRequest, swap)
 
+    # ------------------------------------------------------------------------------- world checkpoint
+    @property
+    def _world_file(self) -> Any:
+        return self.deployment.data_dir / "sim" / f"{self.bus.process}-world.ckpt"
+
+    def _save_world(self) -> None:
+        """The simulated world under the data dir, a few times a second: a drivers process killed and
+        restarted comes back to the cell as it was (objects, tool, wire, a coil half wound), not a new one."""
+        import os
+        import pickle
+
+        assert self.world is not None
+        data = pickle.dumps(self.world.checkpoint(), protocol=pickle.HIGHEST_PROTOCOL)
+        path = self._world_file
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_bytes(data)
+        os.replace(tmp, path)  # a reader (the next start) sees the old file or the new one, never half
+
+    def _restore_world(self) -> None:
+        """Restore the world a crash left behind: a checkpoint younger than ``world_restore_max_age_s``
+        (default 120 s; a clean stop removes it, so a cell started the next day starts new)."""
+        import pickle
+
+        assert self.world is not None
+        path = self._world_file
+        if not path.exists():
+            return
+        age = time.time() - path.stat().st_mtime
+        if age > float(self.options.get("world_restore_max_age_s", 120.0)):
+            log.info("world checkpoint %s is %.0f s old: starting a new world", path, age)
+            return
+        try:
+            self.world.restore(pickle.loads(path.read_bytes()))
+        except (FlexcellError, pickle.UnpicklingError, EOFError, KeyError) as exc:
+            log.warning("world checkpoint %s not restored (%s): starting a new world", path, exc)
+            return
+        log.warning("world restored from %s (%.1f s old, sim time %.1f s)", path, age, self.world.time)
+
     # -------------------------------------------------------------------------------------- closing
     def close(self) -> None:
         if self.world is not None:
@@ -739,6 +838,7 @@ class DriverNode:
         if self.world is not None:
             from drivers.sim.hub import set_shared_world
 
+            self._world_file.unlink(missing_ok=True)  # a clean stop: the next start is a new world
             self.world.close()
             set_shared_world(None)
 

@@ -26,6 +26,7 @@ BENCH_AREAS: dict[str, str] = {
     "sim": "drivers.sim.bench:run",
     "cell": "services.scheduler.bench:run",
     "console": "services.console.bench:run",
+    "faults": "shared.faults.bench:run",
 }
 
 

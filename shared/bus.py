@@ -7,8 +7,9 @@
         reply = bus.call(keys.rpc(bus.cell, "learning", "fit"), FitRequest(...), FitReply, timeout=30)
 
 - Messages are :class:`shared.messages.Message` models encoded with msgpack.
-- A payload that does not decode is counted (``bus.stats``), logged once per key, and dropped; a callback
-  that raises is logged and counted too. Nothing raises into zenoh's threads.
+- A payload that does not decode (bytes, envelope, schema, or a non-finite number where a finite one is
+  expected) is counted (``bus.stats``), logged once per key per minute, and dropped; a callback that raises
+  is logged and counted too. Nothing raises into zenoh's threads.
 - RPC handlers run on a small thread pool (not on zenoh's callback threads), so a long fit does not
   stall the process's subscriptions. A handler raising a FlexcellError sends an ``RpcError`` reply and
   ``call`` re-raises the same class on the caller side.
@@ -41,10 +42,13 @@ from shared.errors import (
     ValidationFailed,
     error_from_code,
 )
-from shared.messages import Message, RpcError, keys
+from shared.messages import Message, RpcError, keys, require_finite
 from shared.settings import TlsFiles, ZenohConfig
 
 log = logging.getLogger("flexcell.bus")
+
+#: a key's malformed payloads are logged at most once in this long [s] (all are counted)
+BAD_PAYLOAD_LOG_S = 60.0
 
 M = TypeVar("M", bound=Message)
 R = TypeVar("R", bound=Message)
@@ -206,6 +210,7 @@ class Bus:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._seq: Counter[str] = Counter()
         self._warned: set[str] = set()
+        self._bad_logged: dict[str, float] = {}  # key -> when a malformed payload on it was last logged
         self._lock = threading.Lock()
         self._entities: list[Any] = []
         self._pool = ThreadPoolExecutor(max_workers=rpc_workers, thread_name_prefix=f"rpc-{process}")
@@ -341,10 +346,15 @@ class Bus:
         self._publisher(key, reliable).put(payload)
 
     def _bad_payload(self, key: str, err: Exception) -> None:
+        """Count a payload that does not decode; log it once per key per minute (a flood of bad messages
+        must not become a flood of log lines), with how many were dropped on that key so far."""
         self.stats.dropped[key] += 1
-        if key not in self._warned:
-            self._warned.add(key)
-            log.warning("dropping malformed payload on %s: %s (further ones on this key are counted only)", key, err)
+        now = time.monotonic()
+        last = self._bad_logged.get(key)
+        if last is None or now - last >= BAD_PAYLOAD_LOG_S:
+            self._bad_logged[key] = now
+            log.warning("dropping malformed payload on %s: %s (%d dropped on this key so far; logged at most once "
+                        "a minute)", key, err, self.stats.dropped[key])
 
     def subscribe(self, key: str, msg_type: type[M], callback: Callable[[M], None]) -> Subscription:
         """Call ``callback(msg)`` for every message of ``msg_type`` on ``key`` (a key expression)."""
@@ -352,7 +362,7 @@ class Bus:
         def on_sample(sample: zenoh.Sample) -> None:
             k = str(sample.key_expr)
             try:
-                msg = msg_type.decode(sample.payload.to_bytes(), expected=msg_type)
+                msg = require_finite(msg_type.decode(sample.payload.to_bytes(), expected=msg_type))
             except DecodeError as exc:
                 self._bad_payload(k, exc)
                 return
@@ -394,7 +404,7 @@ class Bus:
                 payload = query.payload
                 if payload is None:
                     raise DecodeError(f"expected a {request_type.schema_name} request payload, got none")
-                req = request_type.decode(payload.to_bytes(), expected=request_type)
+                req = require_finite(request_type.decode(payload.to_bytes(), expected=request_type))
                 reply = handler(req)
                 if not isinstance(reply, Message):
                     raise TypeError(f"handler for {key} returned {type(reply).__name__}, expected a Message")

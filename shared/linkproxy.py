@@ -69,6 +69,8 @@ class DelayProxy:
         self._thread: threading.Thread | None = None
         self._ready = threading.Event()
         self._error: BaseException | None = None
+        self._writers: set[asyncio.StreamWriter] = set()
+        self._cut_until = 0.0
 
     def __enter__(self) -> Self:
         self.start()
@@ -108,18 +110,40 @@ class DelayProxy:
             pending = asyncio.all_tasks(loop)
             for t in pending:
                 t.cancel()
-            loop.run_until_complete(asyncio.gather(*pending, return_exceptions=True))
+            if pending:  # gather() of nothing asks for this thread's current loop, which it has none of
+                loop.run_until_complete(asyncio.gather(*pending, return_exceptions=True))
             loop.run_until_complete(self._server.wait_closed())
             loop.close()
 
+    def cut(self, seconds: float) -> None:
+        """The cable pulled for ``seconds``: every open connection is closed now and new ones are refused
+        (accepted and closed at once) until the time is up."""
+        loop = self._loop
+        if loop is None:
+            raise ConfigError("linkproxy: cut() before start()")
+        self._cut_until = time.monotonic() + seconds
+
+        def close_all() -> None:
+            for w in list(self._writers):
+                w.transport.abort()  # a reset, not an orderly close: as the link going away looks to TCP
+
+        loop.call_soon_threadsafe(close_all)
+
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        if time.monotonic() < self._cut_until:
+            writer.transport.abort()
+            return
         try:
             up_r, up_w = await asyncio.open_connection(*self.to)
         except OSError:
             writer.close()
             return
         self.stats.connections += 1
-        await asyncio.gather(self._pump(reader, up_w), self._pump(up_r, writer), return_exceptions=True)
+        self._writers.update((writer, up_w))
+        try:
+            await asyncio.gather(self._pump(reader, up_w), self._pump(up_r, writer), return_exceptions=True)
+        finally:
+            self._writers.difference_update((writer, up_w))
 
     async def _pump(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         queue: asyncio.Queue[tuple[float, bytes]] = asyncio.Queue()

@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import json
+import math
 import time
 from dataclasses import dataclass
 from enum import Enum
@@ -174,6 +175,43 @@ def _short(exc: ValidationError) -> str:
         parts.append(f"{loc}: {err['msg']}")
     more = "" if len(exc.errors()) <= 3 else f" (+{len(exc.errors()) - 3} more)"
     return "; ".join(parts) + more
+
+
+def _nonfinite(value: Any, where: str) -> str | None:
+    """The path of the first NaN/inf in a float or a (nested) list of floats; models are searched, free-form
+    dicts and arrays (images, trajectories: their consumers check them) are not."""
+    if isinstance(value, float):
+        return None if math.isfinite(value) else where
+    if isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            bad = _nonfinite(v, f"{where}.{i}")
+            if bad is not None:
+                return bad
+        return None
+    if isinstance(value, BaseModel):
+        skip = getattr(type(value), "nonfinite_ok", frozenset())
+        for name in type(value).model_fields:
+            if name not in skip:
+                bad = _nonfinite(getattr(value, name), f"{where}.{name}" if where else name)
+                if bad is not None:
+                    return bad
+    return None
+
+
+def require_finite(msg: M) -> M:
+    """``msg`` if every number in its fields is finite, else DecodeError naming the field: what arrives on a
+    subscription or as an RPC request must not carry a NaN joint or an infinite tension into a process.
+    A message type lists the fields where NaN means "none" in ``nonfinite_ok``."""
+    bad = _nonfinite(msg, "")
+    if bad is not None:
+        raise DecodeError(f"bad {msg.schema_name} body: {bad}: expected a finite number, got {getattr_path(msg, bad)}")
+    return msg
+
+
+def getattr_path(obj: Any, path: str) -> Any:
+    for part in path.split("."):
+        obj = obj[int(part)] if part.isdigit() else getattr(obj, part)
+    return obj
 
 
 def decode_any(payload: bytes | bytearray | memoryview) -> Message:

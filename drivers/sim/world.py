@@ -25,6 +25,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -377,6 +378,58 @@ class World:
             self.stator_motor = motor
             mujoco.mj_forward(model, self.data)
         return prev
+
+    # ------------------------------------------------------------------------------ checkpoint / restore
+
+    #: the parts of the world with state beside MuJoCo's (their plain attributes are saved)
+    _STATEFUL = ("arm", "tools", "person", "wire")
+    #: attributes that are the world's structure, not its state
+    _STRUCTURE = frozenset({"world", "cell", "model", "data", "spec", "posts", "dancer"})
+
+    def checkpoint(self) -> dict[str, Any]:
+        """The whole simulated state: MuJoCo's integration state (positions, velocities, actuators, mocap
+        bodies, welds on or off, time) and the plain state of the arm servo, tool rig, person and wire (a
+        coil half wound stays half wound). Picklable; :meth:`restore` puts it back."""
+        import pickle
+
+        with self.lock:
+            spec = mujoco.mjtState.mjSTATE_INTEGRATION
+            state = np.empty(mujoco.mj_stateSize(self.model, spec))
+            mujoco.mj_getState(self.model, self.data, state, spec)
+            parts: dict[str, dict[str, Any]] = {}
+            for name in self._STATEFUL:
+                keep: dict[str, Any] = {}
+                for k, v in vars(getattr(self, name)).items():
+                    if k in self._STRUCTURE or callable(v) or isinstance(v, (World, mujoco.MjModel, mujoco.MjData)):
+                        continue
+                    try:
+                        keep[k] = pickle.loads(pickle.dumps(v))  # a copy, and proof it can be saved
+                    except Exception:  # noqa: BLE001 - a lock, a renderer: not state
+                        continue
+                parts[name] = keep
+            return {"format": 1, "seed": self.seed, "mj_state": state, "steps": self.steps,
+                    "stator_motor": self.stator_motor, "rng": self.rng.bit_generator.state, "parts": parts}
+
+    def restore(self, ckpt: dict[str, Any]) -> None:
+        """Put back a :meth:`checkpoint` of a world of the same cell."""
+        if ckpt.get("format") != 1:
+            raise ValidationFailed(f"expected a world checkpoint of format 1, got {ckpt.get('format')!r}")
+        with self.lock:
+            if ckpt["stator_motor"] != self.stator_motor:
+                self.swap_stator(ckpt["stator_motor"])
+            spec = mujoco.mjtState.mjSTATE_INTEGRATION
+            state = np.asarray(ckpt["mj_state"], dtype=float)
+            if state.size != mujoco.mj_stateSize(self.model, spec):
+                raise ValidationFailed(f"the world checkpoint has {state.size} state values, this model "
+                                       f"{mujoco.mj_stateSize(self.model, spec)}: made for another cell")
+            mujoco.mj_setState(self.model, self.data, state, spec)
+            for name, attrs in ckpt["parts"].items():
+                part = getattr(self, name)
+                for k, v in attrs.items():
+                    setattr(part, k, v)
+            self.steps = int(ckpt["steps"])
+            self.rng.bit_generator.state = ckpt["rng"]
+            mujoco.mj_forward(self.model, self.data)
 
     def stator_slots(self) -> list[np.ndarray]:
         """World poses of the slots of the stator on the stand (x radially outward, z up)."""

@@ -73,6 +73,55 @@ class Clients:
         self._latest: dict[str, tuple[Message, float]] = {}
         self._latest_subs: dict[str, Any] = {}
         self._latest_cv = threading.Condition()
+        self._watched: set[str] = set()
+        self._alive: set[str] = set()
+        self._lost_at: dict[str, float] = {}
+        self._back_at: dict[str, float] = {}
+
+    # ------------------------------------------------------------------------------- process presence
+
+    def watch_processes(self, names: list[str]) -> None:
+        """Follow the liveliness tokens of the cell's own processes ``names`` (the deployment's), so a job
+        step that failed because one of them died can be told apart from a step that failed on its own."""
+        self._watched = set(names)
+        if self.bus is None:
+            return
+
+        def cb(name: str, alive: bool) -> None:
+            if name not in self._watched:
+                return
+            now = time.monotonic()
+            with self._latest_cv:
+                if alive:
+                    self._alive.add(name)
+                    self._back_at[name] = now
+                else:
+                    self._alive.discard(name)
+                    self._lost_at[name] = now
+
+        self.bus.watch_alive(cb)
+
+    @property
+    def watched(self) -> set[str]:
+        return set(self._watched)
+
+    def lost_since(self, t: float) -> list[str]:
+        """Watched processes whose token disappeared after monotonic time ``t`` (back or not)."""
+        with self._latest_cv:
+            return sorted(n for n, at in self._lost_at.items() if at >= t)
+
+    def missing(self, names: list[str] | None = None) -> list[str]:
+        """Watched processes (or ``names``) without a liveliness token now."""
+        with self._latest_cv:
+            want = set(names) if names is not None else self._watched
+            return sorted(want - self._alive)
+
+    def back_for(self, name: str) -> float:
+        """Seconds since ``name``'s token came back (0 while it is missing)."""
+        with self._latest_cv:
+            if name not in self._alive:
+                return 0.0
+            return time.monotonic() - self._back_at.get(name, time.monotonic())
 
     def latest(self, key: str, msg_type: type[Message], timeout: float = 3.0) -> Any:
         """The most recent ``msg_type`` on ``key`` (subscribing on first use, waiting up to ``timeout``)."""

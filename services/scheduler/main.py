@@ -1,7 +1,9 @@
 """The scheduler process: the job queue, the worker, RPCs and job events on the bus.
 
 Options (the process's table in the deployment file): ``db`` (file name under the data directory,
-default ``jobs.db``), ``poll_s`` (worker poll period, default 0.2).
+default ``jobs.db``), ``poll_s`` (worker poll period, default 0.2), ``auto_resume`` (default true: a job
+whose step broke because another process of the cell died, or that was running when this process died,
+resumes by itself once every process is back; after a drivers process restarted an operator resumes it).
 """
 
 from __future__ import annotations
@@ -68,6 +70,9 @@ def run(ctx: ProcessContext) -> None:
         raise RuntimeError("the scheduler process needs a bus")
     db = ctx.data_dir / str(ctx.options.get("db", "jobs.db"))
     clients = Clients(bus, ctx.cell)
+    # the cell's own processes (not CLIs or dashboards): a job broken by one of them dying pauses and resumes
+    others = [p for p in ctx.deployment.process if p.name != ctx.process.name and p.kind != "router"]
+    clients.watch_processes([p.name for p in others])
 
     def reset_safety() -> tuple[bool | None, str]:
         """The operator's resume resets the vision monitor's latched stop, then the arm's protective stop.
@@ -102,7 +107,9 @@ def run(ctx: ProcessContext) -> None:
 
     sched = Scheduler(JobQueue(db), clients=clients, reset_safety=reset_safety,
                       publish=lambda ev: bus.publish(keys.job_events(ctx.cell), ev),
-                      data_dir=ctx.data_dir, poll_s=float(ctx.options.get("poll_s", 0.2)), logger=ctx.log)
+                      data_dir=ctx.data_dir, poll_s=float(ctx.options.get("poll_s", 0.2)), logger=ctx.log,
+                      needs_operator=[p.name for p in others if p.kind == "drivers"],
+                      auto_resume=bool(ctx.options.get("auto_resume", True)))
     if sched.interrupted_at_start:
         ctx.log.warning("jobs %s were running when the scheduler stopped: shown as interrupted; "
                         "`flexcell job resume ID` or `flexcell job abort ID`", sched.interrupted_at_start)

@@ -413,7 +413,7 @@ class JobQueue:
             db.execute("UPDATE jobs SET state=?, updated_ns=?, message=? WHERE id=?", (PAUSED, _now(), reason, job_id))
         return self.get(job_id)
 
-    def resume(self, job_id: int) -> JobRecord:
+    def resume(self, job_id: int, by: str = "operator") -> JobRecord:
         """Queue a paused, waiting or interrupted job again; it restarts at the step it stopped in."""
         with self._tx() as db:
             row = self._transition(job_id, (PAUSED, WAITING_OPERATOR, INTERRUPTED), "resume")
@@ -426,7 +426,7 @@ class JobQueue:
                     db.execute("UPDATE steps SET checkpoint=? WHERE job_id=? AND idx=?",
                                (json.dumps(cp), job_id, row["step_index"]))
             db.execute("UPDATE jobs SET state=?, updated_ns=?, message=? WHERE id=?",
-                       (QUEUED, _now(), "resumed by operator", job_id))
+                       (QUEUED, _now(), f"resumed by {by}", job_id))
         return self.get(job_id)
 
 

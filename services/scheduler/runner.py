@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +23,15 @@ from shared.messages import JobEvent, SafetyState
 
 log = logging.getLogger("flexcell.scheduler")
 
+#: the words in a held job's message that say the scheduler resumes it by itself (kept across restarts)
+AUTO_RESUME = "resumes by itself once every process of the cell is back"
+#: a step that breaks this long after a process of the cell died is taken as broken by that death [s]
+LOSS_WINDOW_S = 30.0
+#: resumes by itself of one job within RESUME_MEMORY_S (each waiting twice as long as the one before) before
+#: an operator must look
+MAX_AUTO_RESUMES = 5
+RESUME_MEMORY_S = 60.0
+
 
 class Scheduler:
     """Owns the queue and the single worker thread that runs jobs."""
@@ -30,7 +39,8 @@ class Scheduler:
     def __init__(self, queue: q.JobQueue, clients: Clients | None = None,
                  publish: Callable[[JobEvent], None] | None = None, data_dir: Path | None = None,
                  poll_s: float = 0.2, logger: logging.Logger | None = None,
-                 reset_safety: Callable[[], tuple[bool | None, str]] | None = None) -> None:
+                 reset_safety: Callable[[], tuple[bool | None, str]] | None = None,
+                 needs_operator: Collection[str] = (), auto_resume: bool = True, settle_s: float = 3.0) -> None:
         self.queue = queue
         self.clients = clients or Clients(None, "sim")
         self._publish = publish
@@ -44,9 +54,22 @@ class Scheduler:
         self._lock = threading.Lock()
         self._running: tuple[int, JobControl] | None = None
         self._safety: SafetyState | None = None
+        # a job held because a process of the cell died: job id -> when it was held; resumed by the worker
+        # once every process is back (for ``settle_s``), unless a process in ``needs_operator`` (a drivers
+        # host: the cell's devices may be where nobody expects them) was among the lost
+        self.needs_operator = set(needs_operator)
+        self.auto_resume = auto_resume
+        self.settle_s = settle_s
+        self.auto_resumes: dict[int, list[float]] = {}  # job -> when it was resumed by itself (monotonic)
+        self._held_by_loss: dict[int, float] = {}
+        self._started_at = time.monotonic()
         self.interrupted_at_start = self.queue.recover()
         for job_id in self.interrupted_at_start:
             self._emit(self.queue.get(job_id))
+        if auto_resume:
+            held = [j.id for j in self.queue.list(states=[q.PAUSED, q.INTERRUPTED]) if AUTO_RESUME in j.message
+                    or j.id in self.interrupted_at_start]
+            self._held_by_loss.update((job_id, time.monotonic()) for job_id in held)
 
     # ----------------------------------------------------------------------------------------- lifecycle
 
@@ -116,7 +139,7 @@ class Scheduler:
         self._emit(job)
         return job
 
-    def resume(self, job_id: int) -> q.JobRecord:
+    def resume(self, job_id: int, by: str = "operator") -> q.JobRecord:
         """Queue a paused/waiting/interrupted job again; refused while the danger zone is not clear."""
         safety = self._safety
         if self._reset_safety is not None:
@@ -134,7 +157,8 @@ class Scheduler:
             if self._running and self._running[0] == job_id:
                 raise ValidationFailed(f"job {job_id} is still stopping the step it was in; resume it once "
                                        "`flexcell job show` says paused and no step is running")
-        job = self.queue.resume(job_id)
+        job = self.queue.resume(job_id, by=by)
+        self._held_by_loss.pop(job_id, None)
         self._emit(job)
         self._wake.set()
         return job
@@ -174,8 +198,66 @@ class Scheduler:
 
     # ------------------------------------------------------------------------------------------ worker
 
+    def _lost_processes(self, since: float) -> list[str]:
+        """Processes of the cell that died since ``since`` (monotonic) or are missing now; this one too while
+        it is new (restarted: its session may not know every service of the cell yet)."""
+        lost = set(self.clients.lost_since(since)) | set(self.clients.missing())
+        if time.monotonic() - self._started_at < LOSS_WINDOW_S and self.clients.watched:
+            lost.add("scheduler (restarted)")
+        return sorted(lost)
+
+    def _hold_for_loss(self, job_id: int, idx: int, step: str, lost: list[str], detail: str) -> None:
+        """Pause a job whose step broke because ``lost`` died: resumed by itself when they are back, or by an
+        operator when one of them is a drivers process (the devices must be looked at first)."""
+        human = sorted(set(lost) & self.needs_operator)
+        if human or not self.auto_resume:
+            why = (f"{', '.join(human)} restarted: look at the cell, then `flexcell job resume {job_id}`" if human
+                   else f"`flexcell job resume {job_id}` once they are back")
+            reason = f"process {', '.join(lost)} lost during step {step} ({detail}); {why}"
+        else:
+            reason = f"process {', '.join(lost)} lost during step {step} ({detail}); {AUTO_RESUME}"
+            self._held_by_loss[job_id] = time.monotonic()
+        self.log.warning("job %d paused: %s", job_id, reason)
+        self._hold(job_id, idx, q.PAUSED, reason)
+
+    def _resume_held(self) -> None:
+        """Resume the jobs held by a lost process once every process of the cell has been back ``settle_s``
+        (doubling with each resume of the same step: a process answers a while after its token is back)."""
+        if self.clients.missing():
+            return
+        watched = self.clients.watched
+        for job_id, held_at in list(self._held_by_loss.items()):
+            job = self.queue.get(job_id)
+            if job.state not in (q.PAUSED, q.INTERRUPTED):
+                self._held_by_loss.pop(job_id, None)  # an operator resumed or aborted it meanwhile
+                continue
+            # resumes that broke again soon after: each waits twice as long as the one before
+            recent = [t for t in self.auto_resumes.get(job_id, []) if time.monotonic() - t < RESUME_MEMORY_S]
+            wait = self.settle_s * 2 ** len(recent)
+            if any(self.clients.back_for(n) < wait for n in watched) or time.monotonic() - held_at < wait:
+                continue
+            if len(recent) >= MAX_AUTO_RESUMES:
+                self._held_by_loss.pop(job_id, None)
+                self.queue.set_state(job_id, q.PAUSED, f"{job.message}; resumed {MAX_AUTO_RESUMES} times by "
+                                     f"itself and broken again: `flexcell job resume {job_id}` after a look")
+                self._emit(self.queue.get(job_id))
+                continue
+            try:
+                self.resume(job_id, by="itself: every process of the cell is back")
+            except FlexcellError as exc:  # e.g. the danger zone is not clear: try again on the next poll
+                self.log.info("job %d not resumed yet: %s", job_id, exc)
+                return
+            self.auto_resumes[job_id] = [*recent, time.monotonic()]
+            self._held_by_loss.pop(job_id, None)
+            self.log.warning("job %d resumed by itself (every process of the cell is back)", job_id)
+
     def _loop(self) -> None:
         while not self._stop.is_set():
+            if self._held_by_loss:
+                try:
+                    self._resume_held()
+                except Exception:  # noqa: BLE001 - a broken database must not kill the worker
+                    self.log.exception("resuming held jobs failed")
             try:
                 job = self.queue.claim_next()
             except Exception:  # a broken database must not kill the process silently
@@ -235,7 +317,19 @@ class Scheduler:
             )
             t0 = time.monotonic()
             try:
-                out = step.fn(ctx)
+                try:
+                    out = step.fn(ctx)
+                except (JobCancelled, OperatorNeeded):
+                    raise
+                except Exception as exc:
+                    # a step broken by a process that died (its RPC unanswered, its goal stopped by the arm's
+                    # watchdog) pauses the job instead of failing it: re-run once the process is back
+                    lost = self._lost_processes(t0 - LOSS_WINDOW_S)
+                    if not lost or (isinstance(exc, PauseRequested) and control.pause_reason is not None):
+                        raise
+                    self._hold_for_loss(job.id, idx, step.name, lost, str(exc) if isinstance(exc, FlexcellError)
+                                        else f"{type(exc).__name__}: {exc}")
+                    return
                 if out is None:
                     out = {}
                 if not isinstance(out, dict):
