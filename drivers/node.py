@@ -509,7 +509,7 @@ class DriverNode:
             if k != "arm":
                 continue
             arm = self.devices[n]
-            t0 = time.monotonic()
+            t0, c0 = time.monotonic(), arm._now()  # type: ignore[attr-defined]  # wall clock, the arm's clock
             fb = arm.controller.feedback()  # type: ignore[attr-defined]
             goal = fb is not None and fb.state in ("active", "paused")
             state = arm.read_state()  # type: ignore[attr-defined]
@@ -522,19 +522,20 @@ class DriverNode:
                 self._latch(self._loss_reason)
                 log.warning("%s: stopped (%s): process %s was lost mid-motion", n,
                             f"goal {fb.goal_id}" if goal and fb is not None else "move", process)
-                threading.Thread(target=self._report_rest, args=(n, arm, process, t0), daemon=True).start()
+                threading.Thread(target=self._report_rest, args=(n, arm, process, t0, c0), daemon=True).start()
             with self._lease_lock:
                 if self._lease is not None and self._lease[0].split()[0] == process:
                     self._lease = None  # a servo stream's holder is gone (its watchdog stopped the arm)
 
     @staticmethod
-    def _report_rest(name: str, arm: Arm, process: str, t0: float, rest_rad_s: float = 0.01) -> None:
-        """Log when the arm stopped by a lost process is at rest (the fault bench reads it even while the
-        bus is down, e.g. with the router gone)."""
+    def _report_rest(name: str, arm: Arm, process: str, t0: float, c0: float, rest_rad_s: float = 0.01) -> None:
+        """Log when the arm stopped by a lost process is at rest, on the wall clock and on the arm's own (a
+        simulated arm's clock runs slower than the wall on a loaded machine); the fault bench reads it even
+        while the bus is down (the router gone)."""
         while time.monotonic() - t0 < 5.0:
             if float(np.max(np.abs(arm.read_state().dq))) < rest_rad_s:
-                log.warning("%s: at rest %.0f ms after process %s was lost", name, 1e3 * (time.monotonic() - t0),
-                            process)
+                log.warning("%s: at rest %.0f ms after process %s was lost (%.0f ms on the arm's clock)", name,
+                            1e3 * (time.monotonic() - t0), process, 1e3 * (arm._now() - c0))  # noqa: SLF001
                 return
             time.sleep(0.002)
         log.error("%s: still moving 5 s after process %s was lost", name, process)

@@ -66,7 +66,7 @@ class Scheduler:
         self.interrupted_at_start = self.queue.recover()
         for job_id in self.interrupted_at_start:
             self._emit(self.queue.get(job_id))
-        if auto_resume:
+        if auto_resume and self.clients.watched:  # a cell to wait for (a scheduler alone waits for an operator)
             held = [j.id for j in self.queue.list(states=[q.PAUSED, q.INTERRUPTED]) if AUTO_RESUME in j.message
                     or j.id in self.interrupted_at_start]
             self._held_by_loss.update((job_id, time.monotonic()) for job_id in held)
@@ -199,11 +199,11 @@ class Scheduler:
     # ------------------------------------------------------------------------------------------ worker
 
     def _lost_processes(self, since: float) -> list[str]:
-        """Processes of the cell that died since ``since`` (monotonic) or are missing now; this one too while
-        it is new (restarted: its session may not know every service of the cell yet)."""
+        """Processes of the cell that died since ``since`` (monotonic) or are missing now; this one too for a
+        while after it restarted from a crash (its new session may not know every service of the cell yet)."""
         lost = set(self.clients.lost_since(since)) | set(self.clients.missing())
-        if time.monotonic() - self._started_at < LOSS_WINDOW_S and self.clients.watched:
-            lost.add("scheduler (restarted)")
+        if self.interrupted_at_start and time.monotonic() - self._started_at < LOSS_WINDOW_S:
+            lost.add("scheduler")
         return sorted(lost)
 
     def _hold_for_loss(self, job_id: int, idx: int, step: str, lost: list[str], detail: str) -> None:

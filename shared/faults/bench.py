@@ -182,12 +182,16 @@ class FaultBench:
         restarts0 = child.restarts
         moving = self.arm.speed_at(time.monotonic())
         t0, wall = time.monotonic(), time.time()
+        notes: list[str] = []
         if f.process is not None:
-            assert child.popen is not None
-            os.kill(child.popen.pid, signal.SIGKILL)
+            popen = child.popen
+            assert popen is not None
+            os.kill(popen.pid, signal.SIGKILL)
+            while popen.poll() is None and time.monotonic() - t0 < 5.0:
+                time.sleep(0.002)
+            notes.append(f"process gone {1e3 * (time.monotonic() - t0):.0f} ms after the kill")
         else:
             self.proxy.cut(3.0)
-        notes: list[str] = []
         # the arm: a driver killed takes the simulated arm with it; otherwise its watchdog stops it
         if f.kind == "drivers":
             ms, how = self.arm.rest_after(t0, timeout=1.0)

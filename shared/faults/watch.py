@@ -23,7 +23,7 @@ from shared.messages import ArmState, JobEvent, keys
 #: the arm counts as moving above this joint speed, at rest below REST [rad/s]
 MOVING_RAD_S = 0.05
 REST_RAD_S = 0.01
-_AT_REST = re.compile(r"at rest (\d+) ms after process (\S+) was lost")
+_AT_REST = re.compile(r"at rest (\d+) ms after process (\S+) was lost \((\d+) ms on the arm's clock\)")
 _STAMP = re.compile(r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3})")
 
 
@@ -140,18 +140,31 @@ def rest_line(cell: TempCell, t: float, wall: float, timeout: float = 3.0) -> tu
     """ms from the fault (monotonic ``t``, wall clock ``wall``) until the arm was at rest, by the time stamp
     of the driver's log line saying so (the record's own time: how long the line takes to be relayed to
     this process does not count)."""
-    from datetime import datetime
-
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         for line in _lines_since(cell, t):
             if _AT_REST.search(line.text):
                 stamp = _STAMP.search(line.text)
-                at = datetime.strptime(stamp.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp() if stamp else None
-                ms = 1e3 * (at - wall) if at is not None else 1e3 * (line.at - t)
-                return ms, f"driver: {line.text.split(': ', 1)[-1]}"
+                at = _wall(stamp.group(1)) if stamp else None
+                wall_ms = 1e3 * (at - wall) if at is not None else 1e3 * (line.at - t)
+                seen = next((ln for ln in _lines_since(cell, t) if "was lost mid-motion" in ln.text), None)
+                stamp = _STAMP.search(seen.text) if seen is not None else None
+                if stamp is None:
+                    return wall_ms, f"driver: {line.text.split(': ', 1)[-1]}"
+                saw = 1e3 * (_wall(stamp.group(1)) - wall)
+                brake = float(_AT_REST.search(line.text).group(3))  # type: ignore[union-attr]
+                # the fault reaches the driver in wall time; the arm brakes in its own (simulated) time
+                return saw + brake, (f"the driver saw the loss {saw:.0f} ms after the fault, the arm was at rest "
+                                     f"{brake:.0f} ms later on its clock ({wall_ms:.0f} ms on the wall clock)")
         time.sleep(0.05)
     return None, "the driver logged no stop"
+
+
+def _wall(stamp: str) -> float:
+    """A logging time stamp (local time, ms) as time.time()."""
+    from datetime import datetime
+
+    return datetime.strptime(stamp, "%Y-%m-%d %H:%M:%S,%f").timestamp()
 
 
 def _lines_since(cell: TempCell, t: float) -> list[LogLine]:

@@ -6,7 +6,7 @@ import time
 import pytest
 
 from shared.bus import Bus
-from shared.errors import NotFound, RemoteError, RpcTimeout
+from shared.errors import DecodeError, NotFound, RemoteError, RpcTimeout
 from shared.messages import Ack, ArmState, Ping, keys
 from shared.testing_bus import REPO, stop_process, wait_until
 
@@ -88,6 +88,31 @@ def test_malformed_payloads_are_counted_and_dropped(zcfg):
         assert got[0].q[0] == 7.0
         assert sub.stats.dropped[key] == 4
         assert sub.stats.received[key] == 1
+
+
+def test_out_of_range_values_are_refused_and_logged_once_a_minute(zcfg, caplog):
+    """A NaN joint on a subscription or in an RPC request is a malformed message: dropped, counted, and a
+    flood of them on one key is one log line a minute."""
+    key = keys.arm_state(CELL)
+    rpc = keys.rpc(CELL, "svc", "echo")
+    with Bus.open(zcfg, cell=CELL, process="sub") as sub, Bus.open(zcfg, cell=CELL, process="pub") as pub:
+        got: list[ArmState] = []
+        sub.subscribe(key, ArmState, got.append)
+        sub.serve(rpc, ArmState, lambda m: Ack(detail="moved"))
+        time.sleep(0.3)
+        bad = state(0.0)
+        bad.q[2] = float("nan")
+        with caplog.at_level("WARNING", logger="flexcell.bus"):
+            for _ in range(50):
+                pub.publish(key, bad)
+            pub.publish(key, state(1.0))
+            assert wait_until(lambda: len(got) == 1, 5)
+            with pytest.raises(DecodeError, match=r"q\.2: expected a finite number, got nan"):
+                pub.call(rpc, bad, Ack, timeout=5)
+        assert got[0].q[0] == 1.0
+        assert sub.stats.dropped[key] == 50
+        lines = [r.getMessage() for r in caplog.records if key in r.getMessage()]
+        assert len(lines) == 1 and "q.2: expected a finite number" in lines[0] and "1 dropped" in lines[0]
 
 
 def test_callback_exception_does_not_kill_subscription(zcfg):

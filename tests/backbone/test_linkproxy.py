@@ -66,6 +66,37 @@ def test_every_chunk_is_delayed_and_order_is_kept() -> None:
         stop.set()
 
 
+def test_a_cut_resets_the_connections_and_refuses_new_ones_until_it_is_over() -> None:
+    """The cable pulled for a while: an open connection is reset at once, a new one is closed while the cut
+    lasts, and after it a connection goes through again."""
+    up, mid = free_port(), free_port()
+    stop = threading.Event()
+    _echo_server(up, stop)
+    try:
+        with DelayProxy(f"127.0.0.1:{mid}", f"127.0.0.1:{up}", delay_ms=0.0, jitter_ms=0.0) as proxy:
+            s = socket.create_connection(("127.0.0.1", mid))
+            s.sendall(b"ping")
+            assert s.recv(4) == b"ping"
+            t0 = time.monotonic()
+            proxy.cut(1.0)
+            s.settimeout(2.0)
+            with pytest.raises((ConnectionError, OSError)):
+                while s.recv(64):
+                    pass
+                raise ConnectionResetError("closed")  # an orderly close counts as the link gone too
+            assert time.monotonic() - t0 < 0.5
+            r = socket.create_connection(("127.0.0.1", mid))
+            r.settimeout(2.0)
+            assert r.recv(64) == b"", "a connection during the cut is closed at once"
+            time.sleep(max(0.0, 1.1 - (time.monotonic() - t0)))
+            a = socket.create_connection(("127.0.0.1", mid))
+            a.sendall(b"back")
+            assert a.recv(4) == b"back"
+            a.close()
+    finally:
+        stop.set()
+
+
 def test_bad_options_say_what_is_expected() -> None:
     with pytest.raises(ValueError, match="expected host:port"):
         LinkProxyOptions(listen="nowhere", to="127.0.0.1:7447")

@@ -33,7 +33,7 @@ from shared.messages import (
     Wrench,
     keys,
 )
-from shared.testing_bus import drivers_node
+from shared.testing_bus import drivers_node, wait_until
 
 DEVICES = {"arm": "sim://ur10", "ft": "sim://ft", "tension": "sim://tension", "toolchanger": "sim://toolchanger",
            "camera_depth": "sim://camera/depth"}
@@ -218,3 +218,41 @@ def test_operator_demonstration_over_the_bus(node: Bus) -> None:
               MoveJointsRequest(times=[3.0], waypoints=[[0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0]], wait=True),
               MoveJointsReply, timeout=30)
     assert st.robot_mode != "freedrive"
+
+
+def test_the_arm_stops_when_a_job_process_dies_mid_motion(tmp_path) -> None:
+    """A process named in ``stop_on_loss`` losing its liveliness token mid-motion stops the arm (latched:
+    the job's resume resets it), and the move it was waiting for fails instead of passing for arrived."""
+    from drivers.api import FollowTrajectoryReply, FollowTrajectoryRequest
+
+    with drivers_node(tmp_path, {"arm": "sim://ur10"}, {"safety_timeout_s": 0.0, "stop_on_loss": ["planner"]}) as bus:
+        planner = Bus.open(bus_cfg(bus), cell="test", process="planner")
+        st = bus.call(keys.rpc("test", "arm", "state"), GetStateRequest(), ArmState, timeout=5)
+        q0 = np.array(st.q)
+        t = np.linspace(0.0, 4.0, 41)
+        q = q0 + np.outer(t / 4.0, [0.6, -0.3, 0.3, 0.0, 0.3, 0.5])
+        planner.call(keys.rpc("test", "arm", "follow_trajectory"), FollowTrajectoryRequest(t=t, q=q, holder="planner"),
+                     FollowTrajectoryReply, timeout=5)
+        speeds: list[tuple[float, float]] = []
+        bus.subscribe(keys.arm_state("test"), ArmState, lambda m: speeds.append((time.monotonic(), max(map(abs, m.dq)))))
+        assert wait_until(lambda: bool(speeds) and speeds[-1][1] > 0.05, 5.0, 0.01), "the goal never moved the arm"
+        t_lost = time.monotonic()
+        planner.close()  # its token goes, as a killed process's does
+        assert wait_until(lambda: speeds[-1][0] > t_lost and speeds[-1][1] < 0.01, 3.0, 0.01), "the arm kept moving"
+        st = bus.call(keys.rpc("test", "arm", "state"), GetStateRequest(), ArmState, timeout=5)
+        assert st.safety_mode == "protective_stop"
+        assert np.abs(np.array(st.q) - q[-1]).max() > 0.05, "stopped short of the goal's end"
+        with pytest.raises(SafetyStop, match="planner was lost mid-motion"):
+            bus.call(keys.rpc("test", "arm", "move_joints"), MoveJointsRequest(times=[1.0], waypoints=[q0.tolist()]),
+                     MoveJointsReply, timeout=5)
+        bus.call(keys.rpc("test", "arm", "reset_protective_stop"), ResetProtectiveStopRequest(), Ack, timeout=5)
+        rep = bus.call(keys.rpc("test", "arm", "move_joints"),
+                       MoveJointsRequest(times=[2.0], waypoints=[q0.tolist()], wait=True), MoveJointsReply, timeout=20)
+        assert np.abs(np.array(rep.q_final) - q0).max() < 2e-3
+
+
+def bus_cfg(bus: Bus):
+    from shared.settings import ZenohConfig
+
+    return ZenohConfig(mode="client", connect=bus.endpoints, multicast_scouting=False)
+
