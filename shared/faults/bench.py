@@ -117,6 +117,11 @@ class FaultBench:
         from services.scheduler.session import CellSession
 
         self.session = CellSession(self.bus)
+        from services.scheduler.demo_operator import OperatorOnDuty
+
+        # the operator on duty of the demonstration: resumes a job a safety stop paused (a depth stream that
+        # went silent for a second on a loaded machine) once the zone is clear; its resumes are reported
+        self.duty = OperatorOnDuty(self.session, [], note=lambda m: None).__enter__()
 
     # ------------------------------------------------------------------------------------------ setup
 
@@ -145,6 +150,7 @@ class FaultBench:
             sub = self.session.submit(f"{tag} coil {k + 1}", "winding_industrial", {
                 "coil": SMALL_COIL, "frame": "M3", "slot": k % 18, "stator_id": tag, "handle_frames": False})
             ids += sub.job_ids
+        self.duty.ids += ids
         return ids
 
     # ------------------------------------------------------------------------------------------ faults
@@ -266,6 +272,7 @@ class FaultBench:
         return "resumed by the operator (the bench)"
 
     def close(self) -> None:
+        self.duty.__exit__(None, None, None)
         self.jobs.stop()
         self.cell.stop()  # the cell first: a bus that hangs closing must not leave processes behind
         self.proxy.stop()
@@ -330,6 +337,7 @@ def run(quick: bool = False) -> dict[str, Figure]:
         after = store_counts(bench.dep.data_dir)
         jobs_lost, recs_lost, rec_notes = records_lost(before, after, ids)
         rec_notes["job_states"] = {j: v.state for j, v in final.items()}
+        rec_notes["safety_resumes_by_the_operator_on_duty"] = [asdict(r) for r in bench.duty.resumes]
         soak_fig = soak(bench, soak_s)
         fz = fuzz_cell(bench)
         rows.extend(fz.rows)

@@ -190,7 +190,11 @@ def fuzz_cell(bench: FaultBench, seed: int = 0) -> FuzzResult:
     bench.wait_idle()
     children0 = {c.cfg.name: (c.restarts, c.popen.pid if c.popen else None) for c in bench.cell.sup.children}
     rpcs = rpc_keys(bench.bus, cell)
-    subs = {k: p for k, p in subscribed_keys(bench).items() if bench.bus.has_subscribers(k)}
+    heard = subscribed_keys(bench)
+    for k in heard:
+        bench.bus.has_subscribers(k)  # declares the publisher: its matching status arrives a moment later
+    time.sleep(1.5)
+    subs = {k: p for k, p in heard.items() if bench.bus.has_subscribers(k)}
     t0 = time.monotonic()
     q0 = bench.arm.last()
     sent: dict[str, int] = dict.fromkeys(VARIANTS, 0)
@@ -224,7 +228,7 @@ def fuzz_cell(bench: FaultBench, seed: int = 0) -> FuzzResult:
     flooded = {f"{p} {k}": n for (p, k), n in logged.items() if n > minutes}
     refused_sub = [k for k in subs if k in keys_logged]
     refused_rpc = [k for k in rpcs if k in keys_logged]
-    res.notes = {"subscribed_keys": len(subs), "rpc_keys": len(rpcs), "sent": sent, "crashed": crashed,
+    res.notes = {"subscribed_keys": sorted(subs), "rpc_keys": len(rpcs), "sent": sent, "crashed": crashed,
                  "arm_moved_rad": moved, "rpc_answered_bad_request": rpc_ok, "log_lines_over_once_a_minute": flooded,
                  "subscribed_keys_logged": len(refused_sub), "rpc_keys_logged": len(refused_rpc),
                  "subscribed_keys_not_logged": sorted(set(subs) - keys_logged)}
