@@ -389,7 +389,8 @@ class World:
     def checkpoint(self) -> dict[str, Any]:
         """The whole simulated state: MuJoCo's integration state (positions, velocities, actuators, mocap
         bodies, welds on or off, time) and the plain state of the arm servo, tool rig, person and wire (a
-        coil half wound stays half wound). Picklable; :meth:`restore` puts it back."""
+        coil half wound stays half wound), each attribute pickled while the lock is held (well under a
+        millisecond: the physics waits for it). Picklable; :meth:`restore` puts it back."""
         import pickle
 
         with self.lock:
@@ -403,7 +404,7 @@ class World:
                     if k in self._STRUCTURE or callable(v) or isinstance(v, (World, mujoco.MjModel, mujoco.MjData)):
                         continue
                     try:
-                        keep[k] = pickle.loads(pickle.dumps(v))  # a copy, and proof it can be saved
+                        keep[k] = pickle.dumps(v, protocol=pickle.HIGHEST_PROTOCOL)  # a copy, taken fast
                     except Exception:  # noqa: BLE001 - a lock, a renderer: not state
                         continue
                 parts[name] = keep
@@ -412,6 +413,8 @@ class World:
 
     def restore(self, ckpt: dict[str, Any]) -> None:
         """Put back a :meth:`checkpoint` of a world of the same cell."""
+        import pickle
+
         if ckpt.get("format") != 1:
             raise ValidationFailed(f"expected a world checkpoint of format 1, got {ckpt.get('format')!r}")
         with self.lock:
@@ -426,7 +429,7 @@ class World:
             for name, attrs in ckpt["parts"].items():
                 part = getattr(self, name)
                 for k, v in attrs.items():
-                    setattr(part, k, v)
+                    setattr(part, k, pickle.loads(v))
             self.steps = int(ckpt["steps"])
             self.rng.bit_generator.state = ckpt["rng"]
             mujoco.mj_forward(self.model, self.data)
