@@ -23,7 +23,7 @@ from pydantic import ValidationError
 
 from services.scheduler.context import ServiceMissing
 from shared.errors import Unreachable, ValidationFailed
-from shared.messages import Ack, Message, keys
+from shared.messages import Ack, Message, ProcessStatus, keys
 
 #: services whose models live in drivers/api.py (the key's service segment is the device name)
 DEVICES = ("arm", "ft", "tension", "toolchanger", "camera_left", "camera_right", "camera_depth", "sim", "operator")
@@ -77,6 +77,8 @@ class Clients:
         self._alive: set[str] = set()
         self._lost_at: dict[str, float] = {}
         self._back_at: dict[str, float] = {}
+        self._restarts: dict[str, int] = {}  # process -> restart count its launcher reported last
+        self._restarted_at: dict[str, float] = {}
 
     # ------------------------------------------------------------------------------- process presence
 
@@ -101,6 +103,17 @@ class Clients:
 
         self.bus.watch_alive(cb)
 
+        def on_status(st: ProcessStatus) -> None:
+            # the launcher's restart count tells a process that restarted from one that was only unreachable
+            # (its host's link cut): the first may have lost what it held, the second did not
+            if st.process in self._watched:
+                with self._latest_cv:
+                    if st.process in self._restarts and st.restarts != self._restarts[st.process]:
+                        self._restarted_at[st.process] = time.monotonic()
+                    self._restarts[st.process] = st.restarts
+
+        self.bus.subscribe(keys.process_status_all(self.cell), ProcessStatus, on_status)
+
     @property
     def watched(self) -> set[str]:
         return set(self._watched)
@@ -109,6 +122,14 @@ class Clients:
         """Watched processes whose token disappeared after monotonic time ``t`` (back or not)."""
         with self._latest_cv:
             return sorted(n for n, at in self._lost_at.items() if at >= t)
+
+    def restarted_since(self, name: str, t: float) -> bool | None:
+        """Whether ``name`` was restarted by its launcher after monotonic time ``t`` (None: no launcher
+        reports it, so nobody can tell)."""
+        with self._latest_cv:
+            if name not in self._restarts:
+                return None
+            return self._restarted_at.get(name, -1.0) >= t
 
     def missing(self, names: list[str] | None = None) -> list[str]:
         """Watched processes (or ``names``) without a liveliness token now."""

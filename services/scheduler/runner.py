@@ -62,6 +62,7 @@ class Scheduler:
         self.settle_s = settle_s
         self.auto_resumes: dict[int, list[float]] = {}  # job -> when it was resumed by itself (monotonic)
         self._held_by_loss: dict[int, float] = {}
+        self._lost_of: dict[int, list[str]] = {}  # job -> the processes whose loss held it
         self._started_at = time.monotonic()
         self.interrupted_at_start = self.queue.recover()
         for job_id in self.interrupted_at_start:
@@ -209,16 +210,22 @@ class Scheduler:
     def _hold_for_loss(self, job_id: int, idx: int, step: str, lost: list[str], detail: str) -> None:
         """Pause a job whose step broke because ``lost`` died: resumed by itself when they are back, or by an
         operator when one of them is a drivers process (the devices must be looked at first)."""
-        human = sorted(set(lost) & self.needs_operator)
-        if human or not self.auto_resume:
-            why = (f"{', '.join(human)} restarted: look at the cell, then `flexcell job resume {job_id}`" if human
-                   else f"`flexcell job resume {job_id}` once they are back")
-            reason = f"process {', '.join(lost)} lost during step {step} ({detail}); {why}"
+        if not self.auto_resume:
+            reason = f"process {', '.join(lost)} lost during step {step} ({detail}); `flexcell job resume {job_id}` " \
+                     "once they are back"
         else:
             reason = f"process {', '.join(lost)} lost during step {step} ({detail}); {AUTO_RESUME}"
             self._held_by_loss[job_id] = time.monotonic()
+            self._lost_of[job_id] = list(lost)
         self.log.warning("job %d paused: %s", job_id, reason)
         self._hold(job_id, idx, q.PAUSED, reason)
+
+    def _operator_must_look(self, job_id: int, held_at: float) -> list[str]:
+        """The lost processes of ``needs_operator`` that restarted (or of which nobody can tell): their
+        devices may not be where the job left them. One only cut off (its link) holds them still."""
+        lost = self._lost_of.get(job_id, sorted(self.needs_operator))
+        return [n for n in lost if n in self.needs_operator
+                and self.clients.restarted_since(n, held_at - LOSS_WINDOW_S) is not False]
 
     def _resume_held(self) -> None:
         """Resume the jobs held by a lost process once every process of the cell has been back ``settle_s``
@@ -235,6 +242,14 @@ class Scheduler:
             recent = [t for t in self.auto_resumes.get(job_id, []) if time.monotonic() - t < RESUME_MEMORY_S]
             wait = self.settle_s * 2 ** len(recent)
             if any(self.clients.back_for(n) < wait for n in watched) or time.monotonic() - held_at < wait:
+                continue
+            human = self._operator_must_look(job_id, held_at)
+            if human:
+                self._held_by_loss.pop(job_id, None)
+                self.queue.set_state(job_id, q.PAUSED, f"{job.message.replace(AUTO_RESUME, '').rstrip('; ')}; "
+                                     f"{', '.join(human)} restarted: look at the cell, then `flexcell job resume "
+                                     f"{job_id}`")
+                self._emit(self.queue.get(job_id))
                 continue
             if len(recent) >= MAX_AUTO_RESUMES:
                 self._held_by_loss.pop(job_id, None)

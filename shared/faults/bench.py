@@ -44,6 +44,8 @@ RECOVER_S = 150.0
 HELD = ("paused", "interrupted", "waiting_operator")
 #: the job step the faults are injected in
 FAULT_STEP = "wind"
+#: the cell runs this long between two faults (so that a job's pause names the one fault that caused it)
+BETWEEN_FAULTS_S = 10.0
 #: the coil the bench winds: M3's section (shared.motors) with few turns
 SMALL_COIL_TURNS = 12
 SMALL_COIL = {"height_mm": 17.4, "width_mm": 5.236, "depth_mm": 30.0, "tooth_width_mm": 10.47,
@@ -83,7 +85,7 @@ def plan(cell: TempCell, quick: bool) -> list[Fault]:
         out.append(Fault(f"kill -9 {name}", name, kind, f"arm at rest < {ARM_STOP_MS:.0f} ms; {name} restarted; job "
                          f"{held}; done"))
     out.append(Fault("drivers link cut 3 s", None, "link", f"arm at rest < {ARM_STOP_MS:.0f} ms; no restart; job "
-                     "paused, resumed by itself once the drivers are back; done"))
+                     "paused, resumed by itself once the drivers are back (they did not restart); done"))
     if "drivers" in by_kind:
         name = by_kind["drivers"]
         out.append(Fault(f"kill -9 {name}", name, "drivers", f"simulated arm gone with its process; {name} restarted "
@@ -227,7 +229,11 @@ class FaultBench:
             notes.append(f"not running again within {RECOVER_S:.0f} s")
         row.observed = "; ".join(notes)
         ok_restart = (restarted is None) if f.kind == "link" else (restarted is not None)
-        row.passed = bool(ms is not None and ms < ARM_STOP_MS and ok_restart and held and resumed is not None)
+        # who resumed it: an operator after a drivers restart (the devices may have moved), else the scheduler
+        ok_by = ("operator" in by) if f.kind == "drivers" else (by == "by itself")
+        row.passed = bool(ms is not None and ms < ARM_STOP_MS and ok_restart and held and resumed is not None
+                          and ok_by)
+        time.sleep(BETWEEN_FAULTS_S)
         return row
 
     def _wait_restart(self, child: Any, restarts0: int, expect: bool) -> float | None:

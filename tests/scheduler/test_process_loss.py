@@ -59,7 +59,10 @@ def cell(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
         yield path
 
 
-def test_a_step_broken_by_a_killed_process_pauses_and_resumes_by_itself(cell: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("operator", [False, True], ids=["by-itself", "drivers-like: by the operator"])
+def test_a_step_broken_by_a_killed_process_pauses_and_resumes(cell: Path, tmp_path: Path, operator: bool) -> None:
+    """By itself; or, for a process whose restart may have moved the devices (a drivers process) and whose
+    launcher cannot say it did not restart, once the operator resumes it."""
     dep = load_deployment(cell)
     proc = start_process(cell, "quality", env={"OMP_NUM_THREADS": "1"})
     events: list[JobEvent] = []
@@ -67,7 +70,7 @@ def test_a_step_broken_by_a_killed_process_pauses_and_resumes_by_itself(cell: Pa
         clients = Clients(bus, CELL)
         clients.watch_processes(["quality"])
         sched = Scheduler(q.JobQueue(tmp_path / "jobs.db"), clients=clients, publish=events.append, poll_s=0.05,
-                          settle_s=1.0).start()
+                          settle_s=1.0, needs_operator=["quality"] if operator else []).start()
         try:
             assert wait_until(lambda: not clients.missing(), 60, 0.1), "the quality process did not come up"
             time.sleep(1.0)  # its RPCs are declared a moment after its token
@@ -83,10 +86,14 @@ def test_a_step_broken_by_a_killed_process_pauses_and_resumes_by_itself(cell: Pa
             time.sleep(2.0)
             assert sched.queue.get(job_id).state == q.PAUSED, "no resume while quality is down"
             proc = start_process(cell, "quality", env={"OMP_NUM_THREADS": "1"})
+            if operator:
+                assert wait_until(lambda: "look at the cell" in sched.queue.get(job_id).message, 60, 0.1)
+                assert sched.queue.get(job_id).state == q.PAUSED and "flexcell job resume" in sched.queue.get(job_id).message
+                sched.resume(job_id)
             assert wait_until(lambda: sched.queue.get(job_id).state == q.DONE, 90, 0.1), sched.queue.get(job_id)
             done = sched.queue.get(job_id)
             assert done.steps[1].attempts >= 2 and done.results["calls"]["calls"] == 40
-            assert "resumed by itself" in " ".join(e.message for e in events)
+            assert ("resumed by operator" if operator else "resumed by itself") in " ".join(e.message for e in events)
             assert len(sched.queue.list()) == 1, "nothing queued twice"
         finally:
             sched.stop()
