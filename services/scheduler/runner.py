@@ -56,7 +56,7 @@ class Scheduler:
         self._safety: SafetyState | None = None
         # a job held because a process of the cell died: job id -> when it was held; resumed by the worker
         # once every process is back (for ``settle_s``), unless a process in ``needs_operator`` (a drivers
-        # host: the cell's devices may be where nobody expects them) was among the lost
+        # process: the cell's devices may be where nobody expects them) was among the lost and restarted
         self.needs_operator = set(needs_operator)
         self.auto_resume = auto_resume
         self.settle_s = settle_s
@@ -209,7 +209,8 @@ class Scheduler:
 
     def _hold_for_loss(self, job_id: int, idx: int, step: str, lost: list[str], detail: str) -> None:
         """Pause a job whose step broke because ``lost`` died: resumed by itself when they are back, or by an
-        operator when one of them is a drivers process (the devices must be looked at first)."""
+        operator when one of them is a drivers process that restarted (the devices must be looked at first;
+        see :meth:`_operator_must_look`)."""
         if not self.auto_resume:
             reason = f"process {', '.join(lost)} lost during step {step} ({detail}); `flexcell job resume {job_id}` " \
                      "once they are back"
