@@ -27,6 +27,8 @@ log = logging.getLogger("flexcell.scheduler")
 AUTO_RESUME = "resumes by itself once every process of the cell is back"
 #: a step that breaks this long after a process of the cell died is taken as broken by that death [s]
 LOSS_WINDOW_S = 30.0
+#: how long a failed step waits for the liveliness events of an outage before it fails [s]
+LOSS_SETTLE_S = 1.5
 #: resumes by itself of one job within RESUME_MEMORY_S (each waiting twice as long as the one before) before
 #: an operator must look
 MAX_AUTO_RESUMES = 5
@@ -341,6 +343,11 @@ class Scheduler:
                     # a step broken by a process that died (its RPC unanswered, its goal stopped by the arm's
                     # watchdog) pauses the job instead of failing it: re-run once the process is back
                     lost = self._lost_processes(t0 - LOSS_WINDOW_S)
+                    if not lost and not isinstance(exc, PauseRequested):
+                        # the call may fail before the liveliness events of the same outage arrive (the
+                        # router gone): look again a moment later before calling it the step's own failure
+                        self._stop.wait(LOSS_SETTLE_S)
+                        lost = self._lost_processes(t0 - LOSS_WINDOW_S)
                     if not lost or (isinstance(exc, PauseRequested) and control.pause_reason is not None):
                         raise
                     self._hold_for_loss(job.id, idx, step.name, lost, str(exc) if isinstance(exc, FlexcellError)

@@ -124,6 +124,7 @@ class FaultBench:
         # the operator on duty of the demonstration: resumes a job a safety stop paused (a depth stream that
         # went silent for a second on a loaded machine) once the zone is clear; its resumes are reported
         self.duty = OperatorOnDuty(self.session, [], note=lambda m: None).__enter__()
+        self.ids: list[int] = []  # the coils the faults land in
 
     # ------------------------------------------------------------------------------------------ setup
 
@@ -162,6 +163,8 @@ class FaultBench:
         winding: the middle of a coil, the goal a job resumes from where it stopped."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
+            if not self.jobs.rows("SELECT 1 FROM jobs WHERE state NOT IN ('done', 'failed', 'cancelled') LIMIT 1"):
+                self.ids += self.submit_coils(1, f"faults-more-{time.strftime('%H%M%S')}")  # a coil to break
             job = self.jobs.running(FAULT_STEP)
             if job is not None and self.arm.moving():
                 return job
@@ -335,10 +338,11 @@ def run(quick: bool = False) -> dict[str, Figure]:
         bench.wait_up()
         faults = plan(bench.cell, quick)
         before = store_counts(bench.dep.data_dir)
-        ids = bench.submit_coils(max(2, len(faults) // 3), f"faults-{time.strftime('%H%M%S')}")
+        bench.ids = bench.submit_coils(max(2, len(faults) // 3), f"faults-{time.strftime('%H%M%S')}")
         for f in faults:
             rows.append(bench.inject(f))
             print_table(rows[-1:])
+        ids = bench.ids
         final = bench.session.wait_all(ids, timeout=3600.0)
         after = store_counts(bench.dep.data_dir)
         jobs_lost, recs_lost, rec_notes = records_lost(before, after, ids)
