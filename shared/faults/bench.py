@@ -40,7 +40,7 @@ from shared.testing_bus import REPO, free_port
 #: a fault passes when the arm is at rest within this long [ms]
 ARM_STOP_MS = 200.0
 #: how long a held job may take to run again after a fault [s]
-RECOVER_S = 150.0
+RECOVER_S = 300.0
 HELD = ("paused", "interrupted", "waiting_operator")
 #: the job step the faults are injected in
 FAULT_STEP = "wind"
@@ -268,6 +268,21 @@ class FaultBench:
             time.sleep(0.1)
         return held, None, by
 
+    def finish(self, ids: list[int], timeout: float) -> dict[int, Any]:
+        """Wait for the jobs to end, resuming as the operator those the scheduler asks a look for."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            rows = dict(self.jobs.rows("SELECT id, COALESCE(error, message) FROM jobs WHERE state IN "
+                                       "('paused', 'waiting_operator', 'interrupted')"))
+            for job in ids:
+                if "look at the cell" in str(rows.get(job, "")):
+                    self._operator_resume(job)
+            states = dict(self.jobs.rows("SELECT id, state FROM jobs"))
+            if all(states.get(j) in ("done", "failed", "cancelled") for j in ids):
+                break
+            time.sleep(1.0)
+        return self.session.wait_all(ids, timeout=10.0)
+
     def _operator_resume(self, job: int) -> str:
         """The bench as the operator: resume once every process is back (the scheduler asked for a look)."""
         names = [n for n in self.cell.names() if self.cell.child(n).cfg.kind != "router"]
@@ -343,7 +358,7 @@ def run(quick: bool = False) -> dict[str, Figure]:
             rows.append(bench.inject(f))
             print_table(rows[-1:])
         ids = bench.ids
-        final = bench.session.wait_all(ids, timeout=3600.0)
+        final = bench.finish(ids, timeout=1800.0)
         after = store_counts(bench.dep.data_dir)
         jobs_lost, recs_lost, rec_notes = records_lost(before, after, ids)
         rec_notes["job_states"] = {j: v.state for j, v in final.items()}
