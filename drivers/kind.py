@@ -6,7 +6,6 @@ Light on purpose: imported whenever a deployment is loaded; :mod:`drivers.node` 
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -34,6 +33,12 @@ class DriversOptions(BaseModel):
                                      "fps= address option (default: the backend's)")
     render_on_demand: bool = Field(default=True, description="a simulated camera renders only while someone "
                                    "subscribes")
+    world_checkpoint_s: float = Field(default=0.25, ge=0, description="how often the simulated world is "
+                                      "checkpointed under the data dir (0: never)")
+    world_restore_max_age_s: float = Field(default=120.0, gt=0, description="a restarted drivers process "
+                                           "restores a world checkpoint younger than this")
+    stop_on_loss: list[str] | None = Field(default=None, description="processes whose loss mid-motion stops "
+                                           "the arm (default: every process of the cell but the drivers)")
 
     @model_validator(mode="before")
     @classmethod

@@ -23,7 +23,7 @@ from pydantic import ValidationError
 
 from services.scheduler.context import ServiceMissing
 from shared.errors import Unreachable, ValidationFailed
-from shared.messages import Ack, Message, keys
+from shared.messages import Ack, Message, ProcessStatus, keys
 
 #: services whose models live in drivers/api.py (the key's service segment is the device name)
 DEVICES = ("arm", "ft", "tension", "toolchanger", "camera_left", "camera_right", "camera_depth", "sim", "operator")
@@ -75,6 +75,76 @@ class Clients:
         self._latest: dict[str, tuple[Message, float]] = {}
         self._latest_subs: dict[str, Any] = {}
         self._latest_cv = threading.Condition()
+        self._watched: set[str] = set()
+        self._alive: set[str] = set()
+        self._lost_at: dict[str, float] = {}
+        self._back_at: dict[str, float] = {}
+        self._restarts: dict[str, int] = {}  # process -> restart count its launcher reported last
+        self._restarted_at: dict[str, float] = {}
+
+    # ------------------------------------------------------------------------------- process presence
+
+    def watch_processes(self, names: list[str]) -> None:
+        """Follow the liveliness tokens of the cell's own processes ``names`` (the deployment's), so a job
+        step that failed because one of them died can be told apart from a step that failed on its own."""
+        self._watched = set(names)
+        if self.bus is None:
+            return
+
+        def cb(name: str, alive: bool) -> None:
+            if name not in self._watched:
+                return
+            now = time.monotonic()
+            with self._latest_cv:
+                if alive:
+                    self._alive.add(name)
+                    self._back_at[name] = now
+                else:
+                    self._alive.discard(name)
+                    self._lost_at[name] = now
+
+        self.bus.watch_alive(cb)
+
+        def on_status(st: ProcessStatus) -> None:
+            # the launcher's restart count tells a process that restarted from one that was only unreachable
+            # (its host's link cut): the first may have lost what it held, the second did not
+            if st.process in self._watched:
+                with self._latest_cv:
+                    if st.process in self._restarts and st.restarts != self._restarts[st.process]:
+                        self._restarted_at[st.process] = time.monotonic()
+                    self._restarts[st.process] = st.restarts
+
+        self.bus.subscribe(keys.process_status_all(self.cell), ProcessStatus, on_status)
+
+    @property
+    def watched(self) -> set[str]:
+        return set(self._watched)
+
+    def lost_since(self, t: float) -> list[str]:
+        """Watched processes whose token disappeared after monotonic time ``t`` (back or not)."""
+        with self._latest_cv:
+            return sorted(n for n, at in self._lost_at.items() if at >= t)
+
+    def restarted_since(self, name: str, t: float) -> bool | None:
+        """Whether ``name`` was restarted by its launcher after monotonic time ``t`` (None: no launcher
+        reports it, so nobody can tell)."""
+        with self._latest_cv:
+            if name not in self._restarts:
+                return None
+            return self._restarted_at.get(name, -1.0) >= t
+
+    def missing(self, names: list[str] | None = None) -> list[str]:
+        """Watched processes (or ``names``) without a liveliness token now."""
+        with self._latest_cv:
+            want = set(names) if names is not None else self._watched
+            return sorted(want - self._alive)
+
+    def back_for(self, name: str) -> float:
+        """Seconds since ``name``'s token came back (0 while it is missing)."""
+        with self._latest_cv:
+            if name not in self._alive:
+                return 0.0
+            return time.monotonic() - self._back_at.get(name, time.monotonic())
 
     def latest(self, key: str, msg_type: type[Message], timeout: float = 3.0) -> Any:
         """The most recent ``msg_type`` on ``key`` (subscribing on first use, waiting up to ``timeout``)."""

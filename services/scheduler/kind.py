@@ -14,6 +14,8 @@ class SchedulerOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
     db: str = Field(default="jobs.db", description="the job queue's SQLite file, in the cell's data directory")
     poll_s: float = Field(default=0.2, gt=0, description="how often the runner looks for the next queued job")
+    auto_resume: bool = Field(default=True, description="a job a lost process paused resumes by itself once "
+                              "every process is back")
 
 
 def _grants(ctx: RoleContext) -> Grants:
