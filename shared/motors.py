@@ -24,8 +24,8 @@ derives them from a motor's row as follows (all documented assumptions):
   cross section, the usual magnet-wire winding guidance (lower: loose turns; higher: necking).
   The range always belongs to the wire the coil is wound with: 16.5-33 N for the 1.0 mm wire the slot
   prefers, 4.1-8.2 N for 0.5 mm.
-- **the wire on the spool**: a cell has one spool (deploy/cell.toml ``[wire]``, 0.5 mm in the simulated
-  cell, breaking at 30 N). ``coil_spec(name, wire_diameter=...)`` derives the coil for *that* wire: the
+- **the wire on the spool**: a cell has one spool (deploy/cell.toml ``[wire]``: the 1.0 mm wire the five
+  motors' slots call for in the simulated cell, breaking at 120 N). ``coil_spec(name, wire_diameter=...)`` derives the coil for *that* wire: the
   same section (b, h), the turns for the same 0.45 fill with that wire, and the tension range of that
   wire, so the range never exceeds what the spool's wire holds. Without ``wire_diameter`` the slot's
   preferred IEC wire is used (the coil a production line would order its wire for).
