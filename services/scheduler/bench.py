@@ -32,15 +32,15 @@ A slow link between the drivers and the router: ``flexcell up deploy/sim-delayed
 
 from __future__ import annotations
 
+import importlib
 import os
 import time
 from typing import Any
 
-from shared.benchmark import Figure
+from shared.benchmark import Figure, bench_area
 
 
 def run(quick: bool = False) -> dict[str, Figure]:
-    from services.quality.report import electrical_pass_rate
     from services.scheduler.demo import run_sequence, sequence, summary
     from services.scheduler.session import CellSession
     from shared.bus import Bus
@@ -58,8 +58,8 @@ def run(quick: bool = False) -> dict[str, Figure]:
         bus.subscribe(keys.arm_result(dep.cell.name), TrajectoryResult, goals.append)
         session = CellSession(bus)
         session.wait_ready(timeout=10.0)
-        from services.console.bench import console_load
-
+        # the console's own benchmark module (registered as bench area "console") measures its load
+        console_load = importlib.import_module(bench_area("console").module).console_load
         with console_load(dep) as console:  # one browser on the console's winding page (NaN without one)
             out = run_sequence(session, steps)
         console_fig = console.figure()
@@ -95,7 +95,9 @@ def run(quick: bool = False) -> dict[str, Figure]:
                                             notes={"goals": len(goals), "outcomes": figs["outcomes"]}),
         "tracking_error_max_rad": Figure(figs["tracking_error_max_rad"], "rad"),
         "door_assembly_passed": Figure(figs["door_assembly_passed"], "", goal="1"),
-        "electrical_pass_rate": Figure(electrical_pass_rate(rep) if rep else nan, "share", goal=">= 0.95",
+        # the quality service's report reply; a batch without coils has no rate
+        "electrical_pass_rate": Figure(val(rep.get("electrical_pass_rate")) if rep.get("coils") else nan, "share",
+                                       goal=">= 0.95",
                                        notes={"resistance": rep.get("resistance_pass_rate"),
                                               "inductance": rep.get("inductance_pass_rate"),
                                               "hv": rep.get("hv_pass_rate")}),

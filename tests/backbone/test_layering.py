@@ -65,9 +65,6 @@ def test_every_process_kind_has_an_options_model_that_forbids_unknown_options():
 
 
 ROOT = REPO
-#: files the registry/entry-point work moves (issue 19 item 1, another branch): the cell bench runs the
-#: console's browser load and reads quality's report module in-process
-EXCLUDED = {"services/scheduler/bench.py"}
 
 
 def _imports(path: Path) -> list[tuple[int, str, str | None]]:
@@ -95,8 +92,6 @@ def _violations(top: str) -> list[str]:
     bad = []
     for path in sorted((ROOT / top).rglob("*.py")):
         rel = path.relative_to(ROOT).as_posix()
-        if rel in EXCLUDED:
-            continue
         own = rel.split("/")[1] if top == "services" else None
         for line, module, name in _imports(path):
             target = _service_of(module, name)
