@@ -25,8 +25,8 @@ class DriversOptions(BaseModel):
     seed: int = Field(default=0, description="seed of the simulated world's randomness")
     realtime_factor: float = Field(default=1.0, description="simulated seconds per wall second; <= 0 runs "
                                    "as fast as it can")
-    safety_timeout_s: float = Field(default=2.0, gt=0, description="the arm stops when no SafetyState came "
-                                    "for this long")
+    safety_timeout_s: float = Field(default=2.0, ge=0, description="the arm stops when no SafetyState came "
+                                    "for this long (0: no watchdog, for a cell without a safety monitor)")
     depth_cameras: list[str] = Field(default_factory=lambda: ["camera_depth"],
                                      description="camera devices that also publish depth")
     camera_fps: float | None = Field(default=None, gt=0, description="frame rate of every camera without an "

@@ -53,7 +53,7 @@ def test_camera_projection_centre() -> None:
     (("obstacles", 1, "size"), [0.1, -0.2, 0.1], "obstacles[1].size"),
     (("cameras", "left", "fovy_deg"), 179.0, "cameras.left.fovy_deg"),
     (("door", "nominal_pose"), {"xyz": [3.0, 0.0, 0.8]}, "door.nominal_pose"),
-    (("wire", "default_range_n"), [1.0, 99.0], "wire.default_range_n"),
+    (("wire", "default_range_n"), [1.0, 999.0], "wire.default_range_n"),
     (("winding", "stator_motor"), "M9", "winding.stator_motor"),
 ])
 def test_bad_field_is_named(raw: dict, path: tuple, value: object, field: str) -> None:

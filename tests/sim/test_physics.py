@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from drivers.sim.motion import go_linear, go_to
@@ -122,6 +124,9 @@ def test_ft_sees_the_tool_weight(rig) -> None:
 def test_tension_rises_when_nozzle_pulls_and_wire_breaks(rig) -> None:
     w = rig.world
     w.wire.dancer = None  # the braked spool's physics (the cell's station has the servo dancer)
+    s = w.wire.spec  # a 0.5 mm wire (30 N): the 1.0 mm wire of the shipped cell holds 120 N, beyond this pull
+    upd = {"diameter_mm": 0.5, "breaking_load_n": 30.0}
+    w.wire.spec = dataclasses.replace(s, **upd) if dataclasses.is_dataclass(s) else s.model_copy(update=upd)
     _mount(rig, "winding_nozzle")
     w.wire_clamp()
     assert rig.tension.read().state == "slack"
@@ -146,6 +151,9 @@ def test_tension_rises_when_nozzle_pulls_and_wire_breaks(rig) -> None:
 def test_fast_pull_breaks_the_wire(rig) -> None:
     w = rig.world
     w.wire.dancer = None  # the braked spool's physics (the cell's station has the servo dancer)
+    s = w.wire.spec  # a 0.5 mm wire (30 N): the 1.0 mm wire of the shipped cell holds 120 N, beyond this pull
+    upd = {"diameter_mm": 0.5, "breaking_load_n": 30.0}
+    w.wire.spec = dataclasses.replace(s, **upd) if dataclasses.is_dataclass(s) else s.model_copy(update=upd)
     _mount(rig, "winding_nozzle")
     w.wire_clamp()
     T = w.flange_pose()

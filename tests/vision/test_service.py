@@ -19,6 +19,7 @@ from services.vision.scene import top_corners, view_pose
 from services.vision.stereo_model import roi_of_points
 from shared import testing_bus
 from shared.bus import Bus
+from shared.cell import load_cell
 from shared.errors import NotFound, Unreachable, ValidationFailed
 from shared.messages import Ack, CameraFrame, SafetyState, keys
 from shared.settings import load_deployment
@@ -62,7 +63,7 @@ class Cameras:
 def service(zcfg, tmp_path: Path):
     """run(ctx) of the vision service in a thread, with a servo-move RPC served by the test."""
     with Bus.open(zcfg, cell=CELL, process="vision") as vbus, Bus.open(zcfg, cell=CELL, process="tester") as tbus:
-        ctx = SimpleNamespace(bus=vbus, data_dir=tmp_path, log=logging.getLogger("vision-test"), stop=threading.Event(),
+        ctx = SimpleNamespace(bus=vbus, data_dir=tmp_path, cell_description=load_cell(), log=logging.getLogger("vision-test"), stop=threading.Event(),
                               options=VisionOptions(zone_radius_m=0.9, servo_move_rpc="tester/move_camera", safety_hz=20))
         th = threading.Thread(target=run, args=(ctx,), daemon=True)
         th.start()
@@ -237,7 +238,7 @@ def test_frames_are_taken_by_capture_stamp_not_arrival(service: Bus, fresh):
 
 def test_servo_without_a_mover_is_unreachable(zcfg, tmp_path):
     with Bus.open(zcfg, cell=CELL, process="vision") as vbus, Bus.open(zcfg, cell=CELL, process="tester") as tbus:
-        ctx = SimpleNamespace(bus=vbus, data_dir=tmp_path, log=logging.getLogger("t"), stop=threading.Event(),
+        ctx = SimpleNamespace(bus=vbus, data_dir=tmp_path, cell_description=load_cell(), log=logging.getLogger("t"), stop=threading.Event(),
                               options=VisionOptions(zone_radius_m=0.9))
         th = threading.Thread(target=run, args=(ctx,), daemon=True)
         th.start()
