@@ -170,6 +170,7 @@ def test_a_process_with_a_configuration_error_is_not_restarted(tmp_path):
         sup.stop()
 
 
+@pytest.mark.slow
 def test_a_router_that_is_not_there_yet_is_worth_a_restart(tmp_path):
     """No router at the endpoint is no mistake in the file: the process exits with 2, which the launcher
     restarts (a router restarting, a host coming up later), not with 78."""

@@ -44,6 +44,7 @@ def test_check_tension_against_the_emulator_with_a_float_map() -> None:
         e.close()
 
 
+@pytest.mark.slow
 def test_check_toolchanger_over_slcan_against_the_emulator() -> None:
     e = EmulatorProcess("toolchanger", "--pty", "--node", "0x21")
     try:

@@ -59,6 +59,7 @@ def cell(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
         yield path
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("operator", [False, True], ids=["by-itself", "drivers-like: by the operator"])
 def test_a_step_broken_by_a_killed_process_pauses_and_resumes(cell: Path, tmp_path: Path, operator: bool) -> None:
     """By itself; or, for a process whose restart may have moved the devices (a drivers process) and whose

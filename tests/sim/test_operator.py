@@ -81,6 +81,7 @@ def test_bad_poles_refused(op) -> None:
         op.demonstrate(task="juggle", step=True)
 
 
+@pytest.mark.slow
 def test_the_stator_swap_takes_the_modelled_motions(rig, op) -> None:
     """The operator walks the route in the world and spends each handling motion's modelled time; the sim time
     of the swap is the model's total, and the stator changes on the stand."""

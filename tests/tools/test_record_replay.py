@@ -222,6 +222,7 @@ def test_the_demo_records_every_stream_but_the_cameras(tmp_path, router, zcfg):
     assert "--no-record" in r.stdout
 
 
+@pytest.mark.slow
 def test_replay_leaves_device_commands_out_unless_asked(tmp_path, router, zcfg):
     """A replayed ServoTarget stream would move a live arm: it is replayed only with --commands."""
     from shared.messages import ServoTarget, TensionReading, keys
@@ -256,6 +257,7 @@ def test_replay_leaves_device_commands_out_unless_asked(tmp_path, router, zcfg):
         assert stats["skipped_commands"] == ([] if servo_expected else ["flexcell/rec/arm/servo"])
 
 
+@pytest.mark.slow
 def test_record_until_ctrl_c_leaves_a_complete_file(tmp_path, router, zcfg):
     import signal
 
