@@ -90,20 +90,22 @@ def run_sequence(session: CellSession, steps: list[Step], console: Console | Non
     change_s = _mean(change) or 0.0
     for s in submitted:
         if s.kind == "stator":
-            overhead = stator_overhead_s(job_results({i: jobs[i] for i in s.job_ids if i in jobs}), change_s)
-            rep, err = safe(session.quality_report, s.params["stator_id"], coil_spec(s.params["motor"]).slots,
-                            overhead["overhead_s"])
+            slots = coil_spec(s.params["motor"]).slots
+            overhead = stator_overhead_s(job_results({i: jobs[i] for i in s.job_ids if i in jobs}), change_s, slots)
+            rep, err = safe(session.quality_report, s.params["stator_id"], slots, overhead["overhead_s"])
             out.reports[s.params["stator_id"]] = ({**rep, "overhead": overhead} if rep is not None
                                                   else {"error": err})
     return out
 
 
-def stator_overhead_s(coils: list[dict[str, Any]], changeover_s: float) -> dict[str, Any]:
+def stator_overhead_s(coils: list[dict[str, Any]], changeover_s: float, coils_per_stator: int) -> dict[str, Any]:
     """Cell time of a stator outside its coils' inspected cycles (pick -> inspect): each coil's placing
-    into the stator, and one changeover (the stator swap at least) per stator."""
+    into the stator, and one changeover (the stator swap at least) per stator of ``coils_per_stator``
+    coils, charged pro rata to a batch that winds fewer (the quick benchmark's 2 coils carry 2/18 of it)."""
     place = [float(r["place_s"]) for r in coils if isinstance(r.get("place_s"), (int, float))]
-    return {"overhead_s": float(sum(place)) + float(changeover_s), "place_s_total": float(sum(place)),
-            "coils_placed": len(place), "changeover_s": float(changeover_s)}
+    share = min(1.0, len(coils) / coils_per_stator) if coils_per_stator > 0 else 1.0
+    return {"overhead_s": float(sum(place)) + share * float(changeover_s), "place_s_total": float(sum(place)),
+            "coils_placed": len(place), "changeover_s": float(changeover_s), "changeover_share": share}
 
 
 def summary(out: Outcome) -> dict[str, Any]:
