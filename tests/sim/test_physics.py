@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 
 from drivers.sim.motion import go_linear, go_to
 
@@ -121,12 +122,21 @@ def test_ft_sees_the_tool_weight(rig) -> None:
     assert abs(np.linalg.norm(rig.ft.read().force) - m * 9.81) / (m * 9.81) < 0.05
 
 
-def test_tension_rises_when_nozzle_pulls_and_wire_breaks(rig) -> None:
+@pytest.fixture
+def thin_wire(rig):  # noqa: ANN201
+    """The wire made 0.5 mm (breaking at 30 N) for the test, then the cell's again: the 1.0 mm wire of the
+    shipped cell holds 120 N, beyond what these pulls reach."""
+    w = rig.world.wire
+    s = w.spec
+    upd = {"diameter_mm": 0.5, "breaking_load_n": 30.0}
+    w.spec = dataclasses.replace(s, **upd) if dataclasses.is_dataclass(s) else s.model_copy(update=upd)
+    yield w.spec
+    w.spec = s
+
+
+def test_tension_rises_when_nozzle_pulls_and_wire_breaks(rig, thin_wire) -> None:
     w = rig.world
     w.wire.dancer = None  # the braked spool's physics (the cell's station has the servo dancer)
-    s = w.wire.spec  # a 0.5 mm wire (30 N): the 1.0 mm wire of the shipped cell holds 120 N, beyond this pull
-    upd = {"diameter_mm": 0.5, "breaking_load_n": 30.0}
-    w.wire.spec = dataclasses.replace(s, **upd) if dataclasses.is_dataclass(s) else s.model_copy(update=upd)
     _mount(rig, "winding_nozzle")
     w.wire_clamp()
     assert rig.tension.read().state == "slack"
@@ -135,7 +145,7 @@ def test_tension_rises_when_nozzle_pulls_and_wire_breaks(rig) -> None:
     go_linear(w, rig.arm, T, 2.0, n=20, kin=rig.kin, settle=0.0)
     slow_max = w.wire.max_tension
     brake = w.cell.wire.brake_tension_n
-    assert brake < slow_max < w.cell.wire.breaking_load_n
+    assert brake < slow_max < thin_wire.breaking_load_n
     w.advance(10.0 * w.cell.wire.viscous_n_s_per_m / w.cell.wire.compliance_n_per_m)  # 10 time constants c/k
     assert rig.tension.read().tension_n <= brake + 0.01  # brake holds the settled wire at <= brake tension
     T[:3, 3] += [0.0, 0.0, -0.05]  # move back: the wire goes slack
@@ -145,15 +155,12 @@ def test_tension_rises_when_nozzle_pulls_and_wire_breaks(rig) -> None:
     T[:3, 3] += [0.0, 0.0, w.cell.wire.dancer_travel_m + 0.08]
     go_linear(w, rig.arm, T, 2.0, kin=rig.kin)
     r = rig.tension.read()
-    assert r.state == "broken" and w.wire.max_tension > w.cell.wire.breaking_load_n
+    assert r.state == "broken" and w.wire.max_tension > thin_wire.breaking_load_n
 
 
-def test_fast_pull_breaks_the_wire(rig) -> None:
+def test_fast_pull_breaks_the_wire(rig, thin_wire) -> None:
     w = rig.world
     w.wire.dancer = None  # the braked spool's physics (the cell's station has the servo dancer)
-    s = w.wire.spec  # a 0.5 mm wire (30 N): the 1.0 mm wire of the shipped cell holds 120 N, beyond this pull
-    upd = {"diameter_mm": 0.5, "breaking_load_n": 30.0}
-    w.wire.spec = dataclasses.replace(s, **upd) if dataclasses.is_dataclass(s) else s.model_copy(update=upd)
     _mount(rig, "winding_nozzle")
     w.wire_clamp()
     T = w.flange_pose()
