@@ -104,6 +104,7 @@ def test_a_bad_device_option_is_refused_by_check_not_by_every_load(tmp_path):
     assert "devices.arm" in r.stderr and "unknown option 'watchdg_s'" in r.stderr and "did you mean 'watchdog_s'?" in r.stderr
 
 
+@pytest.mark.slow
 def test_check_shows_what_each_host_runs(tmp_path):
     port = free_port()
     path = write_deployment(tmp_path / "two.toml", port, [
@@ -126,6 +127,7 @@ def test_check_shows_what_each_host_runs(tmp_path):
     assert r.returncode == EXIT_CONFIG and "did you mean 'robot-pc'?" in r.stderr
 
 
+@pytest.mark.slow
 def test_shipped_deployments_pass_check():
     for name in ("sim.toml", "sim-secure.toml", "sim-delayed.toml", "lab.toml"):
         r = _cli(["check", f"deploy/{name}", "--json"], {})

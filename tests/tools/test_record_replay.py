@@ -89,6 +89,7 @@ def test_record_has_schemas_and_the_subscribers_messages(tmp_path, router, zcfg)
     assert len(got["flexcell/rec/arm/state"]) > 3 * 125 * 0.8
 
 
+@pytest.mark.slow
 def test_replay_same_payloads_and_timing(tmp_path, router, zcfg):
     dep = _deploy(tmp_path, router)
     out = tmp_path / "run.mcap"

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from drivers.api import GetGroundTruthRequest, GroundTruthReply, SetArmQRequest, SetObjectPoseRequest
 from services.planning.ik_ur import UrAnalyticIK
@@ -85,6 +86,7 @@ def _train_and_servo(call, truth, states, kin, mount, cell, name, height, displa
     return rows
 
 
+@pytest.mark.slow
 def test_servo_to_door_and_module_with_the_hand_pair(tmp_path: Path) -> None:
     cell = load_cell()
     kin = Kinematics(world_T_base=cell.robot_base)
