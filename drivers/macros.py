@@ -62,8 +62,7 @@ def _move(arm: Arm, kin: ArmKinematics, target: np.ndarray, duration: float | No
         straight = float(np.linalg.norm(target[:3, 3] - T0[:3, 3])) if n > 1 else 0.0
         duration = limit_timed_duration(q_start, np.array(qs), straight, DOCK_SPEED_MPS if n > 1 else None)
     arm.move_joints([duration * f for f in fr], qs)
-    # the wait is on the wall clock: a simulated arm on a loaded machine runs slower than real time
-    arm.wait_until_idle(timeout=3.0 * duration / arm.speed_scaling + 20.0)
+    arm.wait_until_idle(timeout=duration / arm.speed_scaling + 10.0)  # on the arm's own clock
 
 
 def _above(cell: Cell, tool: str) -> tuple[np.ndarray, np.ndarray]:
