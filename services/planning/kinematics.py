@@ -11,9 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from shared.robot import ACC_LIMITS, FLANGE_FRAME, HOME_Q, MOTION_ACC_SCALING, Kinematics, load_robot  # noqa: F401 - re-exported
-
-UR10_ACC_LIMITS = ACC_LIMITS["ur10"] * MOTION_ACC_SCALING  # planned motions (shared.robot.Kinematics)
+from shared.robot import ACC_LIMITS, FLANGE_FRAME, HOME_Q, Kinematics, load_robot  # noqa: F401 - re-exported
 
 
 def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:

@@ -355,7 +355,7 @@ class WindingIndustrialJob(Job[WindingIndustrialParams]):
         t1 = motions.sim_time(ctx)
         # the coil's verdict (inspect) is stored before it is placed: the batch report adds this step's time
         # to the stator's cell time (services.scheduler.demo), so that every step of the cycle counts
-        return {**out, "place_s": (t1 - t0) if (t0 is not None and t1 is not None) else out.get("step_s")}
+        return {**out, "place_s": (t1 - t0) if (t0 is not None and t1 is not None) else None}
 
     def _place_in_stator(self, ctx: JobContext) -> dict[str, Any]:
         tops = self._stator_slot_tops()
