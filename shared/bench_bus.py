@@ -260,20 +260,12 @@ def _rpc_rtt(a: tuple[str, tuple[dict, dict]], b: tuple[str, tuple[dict, dict]],
     peers = [_Peer(ep, "flexcell", "rpc", ids[1]) for ep, ids in (a, b)]
     buses = [Bus.open(_cfg(ep, ids[0]), cell=CELL, process="bench-caller", alive=False) for ep, ids in (a, b)]
     key, msg = keys.rpc(CELL, "scheduler", "ping"), _state()
-    out: tuple[list[float], list[float]] = ([], [])
-    try:
-        for i in range(n + 50):
-            for j in (0, 1) if i % 2 == 0 else (1, 0):
-                t0 = time.perf_counter()
-                buses[j].call(key, msg, ArmState, timeout=5.0)
-                if i >= 50:
-                    out[j].append((time.perf_counter() - t0) * 1e6)
-    finally:
-        for bus in buses:
-            bus.close()
-        for peer in peers:
-            peer.finish()
-    return out
+    events = [threading.Event(), threading.Event()]  # a call's reply is in when call() returns
+
+    def send(j: int) -> None:
+        buses[j].call(key, msg, ArmState, timeout=5.0)
+        events[j].set()
+    return _alternate(buses, peers, events, send, n)
 
 
 def _throughput_tls(endpoint: str, tls: tuple[dict, dict] | None, n: int) -> float:
