@@ -285,21 +285,30 @@ function renderVerdicts() {
 function buildCameras() {
   $("#camera-grid").replaceChildren(...S.cameras.map(name => el("figure", {}, el("img", { id: `cam-${name}`, alt: name, "data-frame": "-1" }), el("figcaption", {}, name, el("span", { id: `cam-${name}-fps`, class: "help" })))));
 }
-// each camera asks for its next frame when it has shown the last one: the frame rate adapts to the client
+// each camera asks for its next frame when it has shown the last one: the frame rate adapts to the client.
+// A frame is decoded off the page and then put in place of the shown one, so the page never holds a
+// half-loaded image (no blank between frames) and data-frame names the frame that is on screen.
 function cameraLoop(name) {
-  const img = document.getElementById(`cam-${name}`);
   let t0 = performance.now(), n = 0;
   const next = () => {
     if (!S.camOn) return;
-    const after = img.dataset.frame;
-    fetch(`/api/cameras/${name}.jpg?after=${after}`, { credentials: "same-origin" }).then(async r => {
+    const shown = document.getElementById(`cam-${name}`);
+    if (!shown) return;
+    fetch(`/api/cameras/${name}.jpg?after=${shown.dataset.frame}`, { credentials: "same-origin" }).then(async r => {
       if (!r.ok) throw new Error(r.statusText);
-      img.dataset.frame = r.headers.get("X-Frame-Index") || "-1";
+      const index = r.headers.get("X-Frame-Index") || "-1";
       const url = URL.createObjectURL(await r.blob());
-      img.onload = () => { URL.revokeObjectURL(url); n++; const dt = (performance.now() - t0) / 1000;
-        if (dt > 2) { document.getElementById(`cam-${name}-fps`).textContent = ` ${(n / dt).toFixed(1)} fps`; t0 = performance.now(); n = 0; }
-        next(); };
-      img.src = url;
+      const staged = new Image();
+      staged.src = url;
+      try { await staged.decode(); } catch (e) { URL.revokeObjectURL(url); throw e; }
+      staged.id = shown.id; staged.alt = shown.alt; staged.dataset.frame = index;
+      const old = shown.src;
+      shown.replaceWith(staged);
+      if (old.startsWith("blob:")) URL.revokeObjectURL(old);
+      n++;
+      const dt = (performance.now() - t0) / 1000;
+      if (dt > 2) { document.getElementById(`cam-${name}-fps`).textContent = ` ${(n / dt).toFixed(1)} fps`; t0 = performance.now(); n = 0; }
+      next();
     }).catch(() => setTimeout(next, 2000));
   };
   next();
