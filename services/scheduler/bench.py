@@ -105,9 +105,14 @@ def run(quick: bool = False) -> dict[str, Figure]:
         "cff_mean": Figure(val(rep.get("cff_mean")), "", anchor="paper Table 3", anchor_value=0.5,
                            goal=">= 0.45 (standard production 0.2)"),
         "changeover_s": Figure(val(s["changeover_s"]), "s", anchor="paper Sec. 4.3.2 (about 15 min)",
-                               anchor_value=900.0, goal="<= 900 s"),
+                               anchor_value=900.0, goal="<= 900 s",
+                               notes={"breakdown": [r.get("breakdown") for r in out.results_of("changeover")
+                                                    if r.get("state") == "done"]}),
         "stators_per_8h": Figure(val(rep.get("stators_per_8h")), "stators", anchor="paper Table 3 (our system)",
-                                 anchor_value=15.0, goal=">= 15 (manufacturer 7)"),
+                                 anchor_value=15.0, goal=">= 15 (manufacturer 7)",
+                                 notes={"coils": rep.get("coils"), "cell_time_s": rep.get("cell_time_s"),
+                                        "overhead": stator.get("overhead") if stator else None,
+                                        "table3": stator.get("table3") if stator else None}),
     }
 
 
