@@ -67,6 +67,8 @@ class Scheduler:
         self.auto_resumes: dict[int, list[float]] = {}  # job -> when it was resumed by itself (monotonic)
         self._held_by_loss: dict[int, float] = {}
         self._lost_of: dict[int, list[str]] = {}  # job -> the processes whose loss held it
+        # job -> when an operator last resumed it: a drivers restart before that has been looked at
+        self._looked_at: dict[int, float] = {}
         self._started_at = time.monotonic()
         self.interrupted_at_start = self.queue.recover()
         for job_id in self.interrupted_at_start:
@@ -164,6 +166,8 @@ class Scheduler:
                                        "`flexcell job show` says paused and no step is running")
         job = self.queue.resume(job_id, by=by)
         self._held_by_loss.pop(job_id, None)
+        if by == "operator":
+            self._looked_at[job_id] = time.monotonic()
         self._emit(job)
         self._wake.set()
         return job
@@ -227,10 +231,12 @@ class Scheduler:
 
     def _operator_must_look(self, job_id: int, held_at: float) -> list[str]:
         """The lost processes of ``needs_operator`` that restarted (or of which nobody can tell): their
-        devices may not be where the job left them. One only cut off (its link) holds them still."""
+        devices may not be where the job left them. One only cut off (its link) holds them still, and a
+        restart from before an operator last resumed this job was looked at then."""
         lost = self._lost_of.get(job_id, sorted(self.needs_operator))
+        since = max(held_at - LOSS_WINDOW_S, self._looked_at.get(job_id, float("-inf")))
         return [n for n in lost if n in self.needs_operator
-                and self.clients.restarted_since(n, held_at - LOSS_WINDOW_S) is not False]
+                and self.clients.restarted_since(n, since) is not False]
 
     def _resume_held(self) -> None:
         """Resume the jobs held by a lost process once every process of the cell has been back ``settle_s``

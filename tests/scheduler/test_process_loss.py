@@ -113,3 +113,23 @@ def test_a_step_that_fails_on_its_own_still_fails(cell: Path, tmp_path: Path) ->
             assert wait_until(lambda: sched.queue.get(job_id).state == q.FAILED, 20, 0.05), sched.queue.get(job_id)
         finally:
             sched.stop()
+
+
+def test_a_drivers_restart_is_looked_at_once(tmp_path: Path) -> None:
+    """A drivers process restarted while a job ran holds the job for the operator; once the operator has
+    resumed it, a later loss of another process (planning) in the same job resumes by itself: the restart
+    was looked at already."""
+    clients = Clients(None, CELL)
+    sched = Scheduler(q.JobQueue(tmp_path / "jobs.db"), clients=clients, needs_operator=["sim"])
+    [job_id] = sched.submit("wait", {"steps": 2, "seconds": 0.1})
+    clients._restarts["sim"] = 1
+    clients._restarted_at["sim"] = time.monotonic()  # the launcher said: sim restarted
+    sched._lost_of[job_id] = ["sim"]
+    assert sched._operator_must_look(job_id, time.monotonic()) == ["sim"]
+    sched.queue.set_state(job_id, q.PAUSED, "process sim lost during step 1")
+    sched.resume(job_id)  # the operator, after a look at the cell
+    time.sleep(0.01)
+    sched._lost_of[job_id] = ["planning", "sim"]  # planning killed later in the same job, sim's loss in the window
+    assert sched._operator_must_look(job_id, time.monotonic()) == []
+    clients._restarted_at["sim"] = time.monotonic()  # sim restarted again after the operator's resume
+    assert sched._operator_must_look(job_id, time.monotonic()) == ["sim"]
