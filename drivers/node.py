@@ -508,6 +508,8 @@ class DriverNode:
                 continue
             arm = self.devices[n]
             t0, c0 = time.monotonic(), arm._now()  # type: ignore[attr-defined]  # wall clock, the arm's clock
+            # brake first, then look: what follows takes the arm's and the world's locks
+            arm.request_stop()  # type: ignore[attr-defined]
             fb = arm.controller.feedback()  # type: ignore[attr-defined]
             goal = fb is not None and fb.state in ("active", "paused")
             state = arm.read_state()  # type: ignore[attr-defined]

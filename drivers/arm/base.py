@@ -217,6 +217,12 @@ class Arm(Driver):
             self._last_servo_stamp = stamp_s
             self._send_servo(qa, dqa)
 
+    def request_stop(self) -> None:
+        """Start braking at the device's next control cycle without waiting for this object's locks: the
+        first thing a watchdog does, followed by :meth:`stop` (which ends the goal) and, where it latches,
+        :meth:`protective_stop`. An arm without such a path (a real UR: its stop is one RTDE write) brakes
+        in :meth:`stop`."""
+
     def stop(self) -> None:
         """Decelerate to a standstill (UR stopj) and end any trajectory or servo stream."""
         self._require()

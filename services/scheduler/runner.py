@@ -67,7 +67,8 @@ class Scheduler:
         self.auto_resumes: dict[int, list[float]] = {}  # job -> when it was resumed by itself (monotonic)
         self._held_by_loss: dict[int, float] = {}
         self._lost_of: dict[int, list[str]] = {}  # job -> the processes whose loss held it
-        # job -> when an operator last resumed it: a drivers restart before that has been looked at
+        # job -> when an operator last resumed it, or when it began in this process: a drivers restart before
+        # that has been looked at (or the job began with the devices as the restart left them)
         self._looked_at: dict[int, float] = {}
         self._started_at = time.monotonic()
         self.interrupted_at_start = self.queue.recover()
@@ -304,6 +305,7 @@ class Scheduler:
                     self._running = None
 
     def _run(self, job: q.JobRecord) -> None:
+        self._looked_at.setdefault(job.id, time.monotonic())
         control = JobControl()  # an active safety stop is applied before each non-collaborative step
         with self._lock:
             self._running = (job.id, control)

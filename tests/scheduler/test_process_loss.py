@@ -133,3 +133,21 @@ def test_a_drivers_restart_is_looked_at_once(tmp_path: Path) -> None:
     assert sched._operator_must_look(job_id, time.monotonic()) == []
     clients._restarted_at["sim"] = time.monotonic()  # sim restarted again after the operator's resume
     assert sched._operator_must_look(job_id, time.monotonic()) == ["sim"]
+
+
+def test_a_job_begun_after_a_drivers_restart_needs_no_look_for_it(tmp_path: Path) -> None:
+    """The next job of the queue began with the devices as the restart left them: a loss of another process
+    in it (its window reaching back past the restart) resumes by itself."""
+    clients = Clients(None, CELL)
+    sched = Scheduler(q.JobQueue(tmp_path / "jobs.db"), clients=clients, needs_operator=["sim"], poll_s=0.05)
+    clients._restarts["sim"] = 1
+    clients._restarted_at["sim"] = time.monotonic()
+    time.sleep(0.01)
+    sched.start()
+    try:
+        [job_id] = sched.submit("wait", {"steps": 1, "seconds": 0.05})
+        assert wait_until(lambda: sched.queue.get(job_id).state == q.DONE, 20, 0.05), sched.queue.get(job_id)
+    finally:
+        sched.stop()
+    sched._lost_of[job_id] = ["planning", "sim"]
+    assert sched._operator_must_look(job_id, time.monotonic()) == []
