@@ -38,7 +38,7 @@ def test_a_requested_stop_brakes_from_the_next_physics_step() -> None:
         release.set()
         th.join(5.0)
         world.step(1)
-        assert arm._mode == "braking"  # noqa: SLF001
+        assert arm._mode == "braking"
         # at rest within the protective stop's braking time plus the joint servo's settling
         brake_s = v0 / float(np.min(PROTECTIVE_DECEL))
         world.step(int((brake_s + 0.08) / world.dt))
