@@ -55,6 +55,13 @@ from shared.errors import DeviceError, ValidationFailed
 NOZZLE = "winding_nozzle"
 TENSION_MAX_SCALE = 1.5  # drivers/arm/trajectory.py TensionLoop.max_scale: the fastest the tension loop runs a path
 FLANGE_CLEARANCE_M = 0.006  # bottom flange of the frame plus the nozzle's clearance above it
+#: the hub, the stage and the stator are this close to each other (deploy/cell.toml [winding]): an arm whose
+#: flange is within this of one of them goes to the next directly; from anywhere else (the tool rack, where
+#: the nearest IK solution of a station is the arm reaching back over its shoulder) it goes via home
+STATION_RADIUS_M = 0.45
+#: share of the planned motions' speed for the gripper's moves. A coil frame with its copper is < 0.1 kg; the
+#: cup holds ~40 N at the sim's vacuum, against ~1 N of gravity and inertia at the timed motions' acceleration
+GRIPPER_SPEED = 1.0
 
 
 class WindingIndustrialParams(JobParams):
@@ -205,9 +212,11 @@ class WindingIndustrialJob(Job[WindingIndustrialParams]):
         grasp = choose_grasp(gripper, [(top_from, neighbours_from), (top_to, neighbours_to)])
         touch = tcp_at(top_from, grasp, gripper)
         touch[2, 3] -= 0.002
-        # from home: the tool changer leaves the arm over the rack, from where the nearest IK solution of the
-        # frame's pose is the arm reaching back over its shoulder (the carry then hit the stage)
-        motions.home(ctx)
+        # from home unless the arm is at the winding stations: the tool changer leaves the arm over the rack, from
+        # where the nearest IK solution of the frame's pose is the arm reaching back over its shoulder (the carry
+        # then hit the stage)
+        if not self._at_station(ctx):
+            motions.home(ctx)
         motions.move_to(ctx, touch, f"{what}: approach", approach_m=0.10)
         st = motions.vacuum(ctx, True, wait_s=0.5)
         if not st.part_held:
@@ -215,16 +224,24 @@ class WindingIndustrialJob(Job[WindingIndustrialParams]):
         held = [self._held_frame(touch, top_from)]
         up = touch.copy()
         up[2, 3] += 0.12
-        motions.move_to(ctx, up, f"{what}: lift", speed=0.5, held=held)
+        motions.move_to(ctx, up, f"{what}: lift", speed=GRIPPER_SPEED, held=held)
         put = tcp_at(top_to, grasp, gripper)
         put[2, 3] += 0.001
-        motions.move_to(ctx, put, f"{what}: put down", approach_m=0.08, speed=0.5, held=held)
+        motions.move_to(ctx, put, f"{what}: put down", approach_m=0.08, speed=GRIPPER_SPEED, held=held)
         motions.vacuum(ctx, False, wait_s=0.3)
         away = put.copy()
         away[2, 3] += 0.10
-        motions.move_to(ctx, away, f"{what}: retract", speed=0.5)
+        motions.move_to(ctx, away, f"{what}: retract", speed=GRIPPER_SPEED)
         return {"vacuum_level": float(st.vacuum_level), "grasp_cup": grasp.cup + 1,
                 "grasp_yaw_deg": round(float(np.degrees(grasp.yaw)), 1), "grasp_clearance_mm": grasp.clearance_m * 1e3}
+
+    def _at_station(self, ctx: JobContext) -> bool:
+        """The flange is above the hub, the stage or the stator (within STATION_RADIUS_M, horizontally)."""
+        w = self._cell().winding
+        st = motions.arm_state(ctx)
+        at = (self._cell().robot_base @ np.r_[np.asarray(st.tcp_pose[:3], dtype=float), 1.0])[:2]
+        stations = [w.stage_pose, w.stator_pose, *w.coil_slots.values()]
+        return min(float(np.linalg.norm(at - T[:2, 3])) for T in stations) < STATION_RADIUS_M
 
     # -------------------------------------------------------------------------------------------- steps
 
@@ -247,7 +264,9 @@ class WindingIndustrialJob(Job[WindingIndustrialParams]):
             ctx.log.debug("no ground truth, hub not checked: %s", exc)
         if not self.p.handle_frames:
             return {"frame": self.p.frame_name, "restocked": restocked, "sim_t0": t0, "by": "operator"}
-        motions.mount(ctx, "vacuum_gripper")
+        # the gripper stays on from the last coil's placing: the arm then goes from the stator to the hub at once
+        if motions.arm_state(ctx).tool != "vacuum_gripper":
+            motions.mount(ctx, "vacuum_gripper")
         return {"frame": self.p.frame_name, "restocked": restocked, "sim_t0": t0, "by": "robot"}
 
     def _operator_moves_frame(self, ctx: JobContext, top: np.ndarray) -> dict[str, Any]:
@@ -368,8 +387,9 @@ class WindingIndustrialJob(Job[WindingIndustrialParams]):
             return {"placed": True, "slot": k, **self._operator_moves_frame(ctx, slot)}
         motions.mount(ctx, "vacuum_gripper")
         others = [Footprint.of(T, self._frame_half()[:2], float(T[2, 3])) for j, T in enumerate(tops) if j != k]
+        # the arm stays above the stator, gripper on: the next coil's pick goes from there to the hub, and a
+        # changeover parks the arm first
         out = self._pick_place(ctx, self._stage_top(), slot, f"coil to stator slot {k}", [], others)
-        motions.home(ctx)
         return {"placed": True, "slot": k, **out}
 
     def summarize(self, results: dict[str, dict[str, Any]]) -> dict[str, Any]:
