@@ -47,7 +47,7 @@ class SimArm(Arm):
         self._brake_v = np.zeros(6)
         self._brake_a = STOP_DECEL
         self._pending_freedrive: bool | None = None
-        self._brake_request: np.ndarray | None = None  # set by request_stop, applied by the next physics step
+        self._stop_requested = False  # set by request_stop, applied by the next physics step
         self.watchdog_fired = 0
 
     # ------------------------------------------------------------------------------------- lifecycle
@@ -112,7 +112,7 @@ class SimArm(Arm):
         """Brake at the protective stop's rate from the next physics step on. One attribute store, no lock:
         the physics thread may hold the world's lock step after step while it catches up with the wall
         clock, and a watchdog must not wait for it."""
-        self._brake_request = PROTECTIVE_DECEL
+        self._stop_requested = True
 
     def _start_goal(self) -> None:
         self._mode = "goal"
@@ -139,10 +139,9 @@ class SimArm(Arm):
             on, self._pending_freedrive = self._pending_freedrive, None
             w.arm.set_freedrive(on)
             self._mode = "freedrive" if on else "idle"
-        if self._brake_request is not None:
-            decel, self._brake_request = self._brake_request, None
-            if self._mode in ("trajectory", "servo", "braking", "goal"):
-                self._start_brake(decel)
+        if self._stop_requested:
+            self._stop_requested = False
+            self._send_protective_stop()
         if self._mode == "servo":
             self.watchdog_tick()
             if self._mode == "servo":

@@ -232,8 +232,9 @@ class Scheduler:
 
     def _operator_must_look(self, job_id: int, held_at: float) -> list[str]:
         """The lost processes of ``needs_operator`` that restarted (or of which nobody can tell): their
-        devices may not be where the job left them. One only cut off (its link) holds them still, and a
-        restart from before an operator last resumed this job was looked at then."""
+        devices may not be where the job left them. One only cut off (its link) holds them still; a restart
+        from before an operator last resumed this job was looked at then, one from before it began is what it
+        began with."""
         lost = self._lost_of.get(job_id, sorted(self.needs_operator))
         since = max(held_at - LOSS_WINDOW_S, self._looked_at.get(job_id, float("-inf")))
         return [n for n in lost if n in self.needs_operator
