@@ -3,6 +3,13 @@
 - ``record_frames_dropped``: camera frames lost while `flexcell record` (a real CLI process) records every
   camera of deploy/sim.toml (5 RGB + the depth stream, 640x480, at the drivers' ``camera_fps``) for 30 s:
   frames the publisher sent minus raw frames in the MCAP file, read back with the `mcap` library. Goal 0.
+- ``replay_interval_error_ms``: how closely `flexcell replay` keeps the recorded timing, as a subscriber sees
+  it. The synthetic cell's arm (125 Hz) and tension (100 Hz) streams are recorded for 10 s by `flexcell
+  record`, replayed by `flexcell replay` under another cell, and received by a bare zenoh subscriber: the
+  median over both streams of |interval at the subscriber - recorded interval|. The anchor is the same
+  quantity for the live bus in the same run (the recorder's receive times against the capture stamps):
+  what zenoh on this machine adds to a stream anyway. The notes have the replayer's own lateness against
+  its schedule, the span and the error of 10-message intervals.
 - ``foxglove_cpu_pct``: CPU of the Foxglove bridge process (kind ``foxglove`` under ``shared.runner``)
   while it serves the whole cell (arm 125 Hz, wrench and tension 100 Hz, tool changer, jobs, every camera)
   to one WebSocket client subscribed to every channel; percent of one core, psutil over the window.
@@ -193,6 +200,106 @@ def _foxglove_cpu(ep: str, tmp: Path, seconds: float, fps: float) -> tuple[float
                                       "channels_with_data": len(rec)}
 
 
+# a bare zenoh-python subscriber: receive time (perf_counter) of every replayed message, by key and seq
+_RECEIVER = """
+import json, sys, time, zenoh, msgpack
+from collections import defaultdict
+c = zenoh.Config()
+c.insert_json5("mode", '"client"')
+c.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+c.insert_json5("scouting/multicast/enabled", "false")
+s = zenoh.open(c)
+got = defaultdict(dict)
+def on(smp):
+    got[str(smp.key_expr)][msgpack.unpackb(smp.payload.to_bytes())["body"]["seq"]] = time.perf_counter()
+s.declare_subscriber(sys.argv[2], on)
+print("ready", flush=True)
+sys.stdin.readline()
+print(json.dumps(got), flush=True)
+"""
+
+
+def _replay_timing(ep: str, tmp: Path, seconds: float) -> tuple[float, float, dict]:
+    """(median interval error at the subscriber, the live bus' own, notes), in ms; see the module doc."""
+    import numpy as np
+    from mcap.reader import make_reader
+
+    port = int(ep.rsplit(":", 1)[1])
+    dep = write_deployment(tmp / "replay.toml", port, [], cell=CELL)
+    out = tmp / "replay.mcap"
+    pub = subprocess.Popen([sys.executable, "-m", "shared.synthetic_cell", ep, CELL, str(seconds + 6.0), "15", "{}"],
+                           cwd=REPO, stdout=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        assert pub.stdout is not None
+        if "ready" not in pub.stdout.readline():
+            raise RuntimeError("synthetic cell did not start")
+        r = subprocess.run([sys.executable, "-m", "shared.cli.main", "record", str(out), "--duration", str(seconds),
+                            "--keys", f"flexcell/{CELL}/arm/**,flexcell/{CELL}/tension/**", "--deploy", str(dep),
+                            "--json"], cwd=REPO, capture_output=True, text=True, timeout=seconds + 120)
+        if r.returncode != 0:
+            raise RuntimeError(f"flexcell record failed: {r.stderr.strip()[-500:]}")
+    finally:
+        stop_process(pub)
+    recorded: dict[str, list[tuple[int, int, int]]] = {}  # rest of key -> (seq, log_time, publish_time)
+    with open(out, "rb") as f:
+        for _s, ch, m in make_reader(f).iter_messages(log_time_order=True):
+            if ch.message_encoding == "msgpack":
+                import msgpack
+
+                seq = msgpack.unpackb(m.data)["body"]["seq"]
+                recorded.setdefault(ch.topic.split("/", 2)[2], []).append((seq, m.log_time, m.publish_time))
+    rx = subprocess.Popen([sys.executable, "-c", _RECEIVER, ep, "flexcell/again/**"], cwd=REPO, stdin=subprocess.PIPE,
+                          stdout=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        assert rx.stdout is not None and rx.stdin is not None
+        rx.stdout.readline()  # "ready"
+        time.sleep(0.5)
+        p = subprocess.run([sys.executable, "-m", "shared.cli.main", "replay", str(out), "--cell", "again",
+                            "--deploy", str(dep), "--json"], cwd=REPO, capture_output=True, text=True,
+                           timeout=seconds + 120)
+        if p.returncode != 0:
+            raise RuntimeError(f"flexcell replay failed: {p.stderr.strip()[-500:]}")
+        time.sleep(0.5)
+        rx.stdin.write("done\n")
+        rx.stdin.flush()
+        got = json.loads(rx.stdout.readline())
+    finally:
+        stop_process(rx)
+    out.unlink()
+    stats = json.loads(p.stdout.strip().splitlines()[-1])
+    errs: list[np.ndarray] = []
+    lives: list[np.ndarray] = []
+    notes: dict = {"seconds": seconds, "replay_late_median_ms": round(stats["late_median_ms"], 3),
+                   "replay_late_max_ms": round(stats["late_max_ms"], 1)}
+    for rest in ("arm/state", "tension/reading"):
+        rec = recorded.get(rest, [])
+        seen = got.get(f"flexcell/again/{rest}", {})
+        if len(rec) < 100:
+            raise RuntimeError(f"{rest}: only {len(rec)} messages recorded in {seconds} s")
+        missing = [q for q, _l, _p in rec if str(q) not in seen]
+        t_rec = np.array([lt for _q, lt, _p in rec], dtype=float) / 1e9
+        t_live = np.array([pt for _q, _l, pt in rec], dtype=float) / 1e9
+        t_got = np.array([seen.get(str(q), np.nan) for q, _l, _p in rec], dtype=float)
+        d_rec, d_got, d_live = np.diff(t_rec), np.diff(t_got), np.diff(t_live)
+        ok = ~np.isnan(d_got)
+        errs.append(np.abs(d_got[ok] - d_rec[ok]))
+        lives.append(np.abs(d_live - d_rec))
+        w = 10
+        w_rec, w_got = t_rec[w:] - t_rec[:-w], t_got[w:] - t_got[:-w]
+        ok_w = ~np.isnan(w_got)
+        notes[rest] = {"messages": len(rec), "missing_at_subscriber": len(missing),
+                       "interval_ms": round(float(np.median(d_rec)) * 1e3, 2),
+                       "interval_error_median_ms": round(float(np.median(errs[-1])) * 1e3, 3),
+                       "live_jitter_median_ms": round(float(np.median(lives[-1])) * 1e3, 3),
+                       "window10_error_median_pct": round(100 * float(np.median(
+                           np.abs(w_got[ok_w] - w_rec[ok_w]) / w_rec[ok_w])), 2),
+                       "span_error_pct": round(100 * abs((np.nanmax(t_got) - np.nanmin(t_got)) /
+                                                         (t_rec[-1] - t_rec[0]) - 1), 2)}
+    err = float(np.median(np.concatenate(errs))) * 1e3
+    live = float(np.median(np.concatenate(lives))) * 1e3
+    return err, live, notes
+
+
 def machine_starvation(cpu_s: float = 0.2) -> float:
     """Wall time over CPU time of a busy loop in this process: 1.0 on a machine with a core to spare; the
     machines these figures are taken on are shared, and at 3-10 no real-time figure means much."""
@@ -214,10 +321,17 @@ def run_record_figures(quick: bool = False) -> dict[str, Figure]:
         notes["loadavg_1min_before"] = round(load[1], 1)
         cpu, fnotes = _foxglove_cpu(ep, tmp, 10.0 if quick else 30.0, fps)
         fnotes["loadavg_1min_after"] = round(os.getloadavg()[0], 1)
+        s0 = machine_starvation()
+        rerr, rlive, rnotes = _replay_timing(ep, tmp, 3.0 if quick else 10.0)
+        rnotes["machine_starvation_before_after"] = [s0, machine_starvation()]
     return {
         "record_frames_dropped": Figure(dropped, "frames", goal=f"0 of 6 camera streams @ {fps:g} fps, {seconds:g} s",
                                         notes=notes),
         "foxglove_cpu_pct": Figure(cpu, "% of a core", goal="the whole cell to one client", notes=fnotes),
+        "replay_interval_error_ms": Figure(round(rerr, 3), "ms", anchor="the live bus (recorder's receive times)",
+                                           anchor_value=round(rlive, 3),
+                                           goal="within 5 % of an interval (0.4 ms at 125 Hz) beyond the live bus",
+                                           notes=rnotes),
     }
 
 
