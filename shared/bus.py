@@ -188,7 +188,7 @@ class BusStats:
 
 
 class Subscription:
-    def __init__(self, bus: "Bus", key: str, sub: Any) -> None:
+    def __init__(self, bus: Bus, key: str, sub: Any) -> None:
         self.bus, self.key, self._sub = bus, key, sub
 
     def close(self) -> None:
@@ -235,7 +235,7 @@ class Bus:
         listen: list[str] | None = None,
         timeout: float | None = None,
         extra: dict[str, Any] | None = None,
-    ) -> "Bus":
+    ) -> Bus:
         """Open a session, retrying until the router answers or ``timeout`` (default cfg.timeout_s).
 
         With ``cfg.tls`` the session is mutual TLS as that identity; ``extra`` are further zenoh config
@@ -264,7 +264,7 @@ class Bus:
             bus._token = session.liveliness().declare_token(keys.alive(cell, process))
         return bus
 
-    def __enter__(self) -> "Bus":
+    def __enter__(self) -> Bus:
         return self
 
     def __exit__(self, *exc: object) -> None:

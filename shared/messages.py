@@ -26,7 +26,15 @@ from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
 import msgpack
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PlainSerializer, PlainValidator, ValidationError, WithJsonSchema
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PlainSerializer,
+    PlainValidator,
+    ValidationError,
+    WithJsonSchema,
+)
 
 from shared.errors import DecodeError
 
@@ -92,7 +100,7 @@ NDArray = Annotated[
 
 # --------------------------------------------------------------------------------------------- the base
 
-_REGISTRY: dict[str, type["Message"]] = {}
+_REGISTRY: dict[str, type[Message]] = {}
 
 M = TypeVar("M", bound="Message")
 
@@ -320,7 +328,7 @@ class Wrench(Message):
     frame: str = "ft_sensor"
 
 
-class WireState(str, Enum):
+class WireState(str, Enum):  # noqa: UP042 - str() of a member stays "WireState.x" (StrEnum would change it)
     slack = "slack"
     in_range = "in_range"
     over_limit = "over_limit"

@@ -42,8 +42,8 @@ from shared.plugins import import_target
 
 if TYPE_CHECKING:
     from shared.acl import Grants, RoleContext
-    from shared.cell import Cell
     from shared.bus import Bus
+    from shared.cell import Cell
     from shared.settings import Deployment, ProcessConfig
 
 ENTRY_POINT_GROUP = "flexcell.processes"

@@ -238,7 +238,7 @@ class Deployment(BaseSettings):
         return (env_settings, init_settings)  # the environment overrides the file
 
     @model_validator(mode="after")
-    def _unique_names(self) -> "Deployment":
+    def _unique_names(self) -> Deployment:
         seen: set[str] = set()
         for p in self.process:
             if p.name in seen:
@@ -280,7 +280,7 @@ class Deployment(BaseSettings):
                 raise ConfigError(f"{self.source or '<settings>'}: {exc}") from None
 
     @model_validator(mode="after")
-    def _tls_endpoints(self) -> "Deployment":
+    def _tls_endpoints(self) -> Deployment:
         if self.security.tls:
             for where, eps in (("zenoh.connect", self.zenoh.connect), ("router.listen", self.router.listen)):
                 bad = [e for e in eps if not e.startswith("tls/")]
@@ -338,7 +338,7 @@ class Deployment(BaseSettings):
                                         process=process.name if process else None,
                                         options=process.options if process else None, devices=devices))
 
-    def use_identity(self, identity: str | None) -> "Deployment":
+    def use_identity(self, identity: str | None) -> Deployment:
         """Make ``self.zenoh`` connect as ``identity`` (a no-op without TLS). Unknown names fail here."""
         if not self.security.tls:
             return self

@@ -27,8 +27,19 @@ import numpy as np
 from shared.errors import DecodeError
 
 if TYPE_CHECKING:  # foxglove is imported where used: `flexcell record --no-view` never loads it
-    from foxglove.messages import (CameraCalibration, Color, CompressedImage, FrameTransform, FrameTransforms, Log,
-                                   Pose, RawImage, SceneUpdate, Timestamp, Vector3)
+    from foxglove.messages import (
+        CameraCalibration,
+        Color,
+        CompressedImage,
+        FrameTransform,
+        FrameTransforms,
+        Log,
+        Pose,
+        RawImage,
+        SceneUpdate,
+        Timestamp,
+        Vector3,
+    )
 
 CAMERA_PREFIX = "camera_"
 WORLD = "world"
@@ -294,7 +305,7 @@ def cell_scene(cell: Any, stamp_ns: int) -> SceneUpdate:
     dz[2, 3] = 0.002
     _primitive(groups.setdefault("danger_zone", entity()), "cylinder", np.array([cell.danger_zone.radius, 0.001]), dz,
                _color(0.9, 0.1, 0.1, 0.25))
-    for name, cam in cell.cameras.items():
+    for cam in cell.cameras.values():
         if cam.mount != "world":
             continue
         _primitive(groups.setdefault("cameras", entity()), "box", np.array([0.03, 0.02, 0.02]), cam.world_T_camera,

@@ -142,7 +142,7 @@ def direct_update(
     prev_ll = None
     it = 0
     idx = np.arange(d)
-    for it in range(1, max_iter + 1):
+    for it in range(1, max_iter + 1):  # noqa: B007 - the count of iterations run is returned
         lp = cur.log_prob_components(x)
         norm = np.logaddexp.reduce(lp, axis=1)
         ll = float(norm.sum())

@@ -52,9 +52,9 @@ def silence_nanobind_leak_report() -> None:
 
 silence_nanobind_leak_report()
 
-from ompl import base as ob
-from ompl import geometric as og
-from ompl import util as ou
+from ompl import base as ob  # noqa: E402 - after the leak report is silenced
+from ompl import geometric as og  # noqa: E402
+from ompl import util as ou  # noqa: E402
 
 ou.setLogLevel(ou.LogLevel.LOG_WARN)
 _SEEDED = False

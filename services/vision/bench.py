@@ -69,7 +69,7 @@ def bench_tracking(scene: VisionScene, duration_s: float) -> Figure:
     mogs = (cv2.createBackgroundSubtractorMOG2(detectShadows=False), cv2.createBackgroundSubtractorMOG2(detectShadows=False))
     n = tracked = 0
     errs = []
-    for t, left, right, truth in demo_frames(scene, [7, 13, 19, 9, 17], duration_s, 30.0, seed=3):
+    for _t, left, right, truth in demo_frames(scene, [7, 13, 19, 9, 17], duration_s, 30.0, seed=3):
         t0, c0 = time.perf_counter(), time.process_time()
         p = tracker.locate(left, right)
         xy = tracker.project_to_plane(p) if p is not None else None
@@ -143,7 +143,7 @@ def bench_safety(scene: VisionScene, walks: int) -> Figure:
             send(empty)
             time.sleep(0.5)
             rng = np.random.default_rng(11)
-            for w in range(walks):
+            for _ in range(walks):
                 ang = rng.uniform(0, 2 * np.pi)
                 # render a walk-in: the frames from outside up to the first one inside the zone (0.9 + 0.2)
                 frames = []
@@ -234,7 +234,7 @@ def bench_cell_arm_stop(walks: int) -> Figure:
                         n_s, n_a = len(states), len(arm)
                         inside = c + 0.3 * np.array([np.cos(a), np.sin(a)])
                         bus.call(rpc("sim", "person_move"), PersonMoveRequest(x=inside[0], y=inside[1], speed_mps=1.5), Ack)
-                        if not wait_until(lambda: any(a_.safety_mode == "protective_stop" for _, a_ in arm[n_a:]), 15):
+                        if not wait_until(lambda n_a=n_a: any(a_.safety_mode == "protective_stop" for _, a_ in arm[n_a:]), 15):
                             continue
                         t_state, first = next((t, s) for t, s in states[n_s:] if s.stop and s.source_frame_stamp_ns)
                         t_arm = next(t for t, a_ in arm[n_a:] if a_.safety_mode == "protective_stop")

@@ -11,7 +11,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import typer
 from rich.console import Console
@@ -74,7 +74,7 @@ def router(
     listen: list[str] = typer.Option([], "--listen", "-l", help="endpoint(s) to listen on (default "
                                      "tcp/127.0.0.1:7447, or the deployment's [router] listen)"),
     cell: str = typer.Option("sim", help="cell name (for the router's liveliness token)"),
-    deploy: Optional[str] = typer.Option(None, "--deploy", "-d", help="run this deployment's router: its "
+    deploy: str | None = typer.Option(None, "--deploy", "-d", help="run this deployment's router: its "
                                          "endpoints, and with [security] tls its mutual TLS and access control"),
 ) -> None:
     """Run a Zenoh router (a zenoh session in router mode) until Ctrl-C."""
@@ -119,7 +119,7 @@ def router(
 @app.command()
 def up(
     deploy: Path = typer.Argument(Path(DEFAULT_DEPLOY), help="deployment file"),
-    host: Optional[str] = typer.Option(None, help="which host of the deployment this machine is"),
+    host: str | None = typer.Option(None, help="which host of the deployment this machine is"),
     grace: float = typer.Option(5.0, help="seconds a process gets to stop before it is killed"),
     no_restart: bool = typer.Option(False, "--no-restart", help="restart no process: when one ends, stop them "
                                     "all and exit with its status (for a supervisor above that restarts the host)"),

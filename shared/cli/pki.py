@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.console import Console
@@ -21,7 +20,7 @@ DeployOpt = typer.Option(None, "--deploy", "-d", help="deployment file: the PKI 
 DirOpt = typer.Option(None, "--dir", help="a PKI directory (instead of -d DEPLOY)")
 
 
-def _where(deploy: Optional[Path], directory: Optional[Path]):  # noqa: ANN202
+def _where(deploy: Path | None, directory: Path | None):  # noqa: ANN202
     from shared.pki import Pki
     from shared.settings import load_deployment
 
@@ -35,7 +34,7 @@ def _where(deploy: Optional[Path], directory: Optional[Path]):  # noqa: ANN202
 
 @app.command()
 @clean_errors
-def init(deploy: Optional[Path] = DeployOpt, directory: Optional[Path] = DirOpt,
+def init(deploy: Path | None = DeployOpt, directory: Path | None = DirOpt,
          cell: str = typer.Option("sim", help="cell name for the CA's name (with --dir)")) -> None:
     """Make the cell CA (kept if there is one); with -d also issue every identity the deployment names."""
     from shared.launcher import ensure_pki
@@ -57,7 +56,7 @@ def issue(name: str = typer.Argument(..., help="the identity: the certificate's 
           role: str = typer.Option(..., "--role", help="its role (see README: what each role may do)"),
           host: list[str] = typer.Option([], "--host", help="an address or DNS name to put in the certificate "
                                          "(a router's: where clients dial it)"),
-          deploy: Optional[Path] = DeployOpt, directory: Optional[Path] = DirOpt) -> None:
+          deploy: Path | None = DeployOpt, directory: Path | None = DirOpt) -> None:
     """Issue (or re-issue) the certificate and key of one identity."""
     from shared.acl import roles
     from shared.launcher import router_hosts
@@ -78,7 +77,7 @@ def issue(name: str = typer.Argument(..., help="the identity: the certificate's 
 
 @app.command("list")
 @clean_errors
-def list_(deploy: Optional[Path] = DeployOpt, directory: Optional[Path] = DirOpt) -> None:
+def list_(deploy: Path | None = DeployOpt, directory: Path | None = DirOpt) -> None:
     """The identities with a certificate in the PKI directory, and those the deployment still lacks."""
     dep, pki = _where(deploy, directory)
     have = pki.identities()
@@ -96,7 +95,7 @@ def list_(deploy: Optional[Path] = DeployOpt, directory: Optional[Path] = DirOpt
 def client_config(name: str = typer.Argument(..., help="the identity the configuration connects as"),
                   out: Path = typer.Option(..., "--out", "-o", help="the JSON5 file to write"),
                   connect: list[str] = typer.Option([], "--connect", help="the router's endpoint (default: the deployment's)"),
-                  deploy: Optional[Path] = DeployOpt, directory: Optional[Path] = DirOpt) -> None:
+                  deploy: Path | None = DeployOpt, directory: Path | None = DirOpt) -> None:
     """Write a plain zenoh client configuration for NAME (TLS paths, the router's endpoint, scouting off),
     loadable by any zenoh binding: `zenoh.Config.from_file(FILE)`."""
     from shared.settings import check_endpoint

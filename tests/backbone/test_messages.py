@@ -7,8 +7,16 @@ import pytest
 
 from shared.errors import DecodeError
 from shared.messages import (
-    ArmState, CameraFrame, Message, TensionReading, WireState, all_message_types, decode_any, envelope_schema,
-    export_schemas, keys,
+    ArmState,
+    CameraFrame,
+    Message,
+    TensionReading,
+    WireState,
+    all_message_types,
+    decode_any,
+    envelope_schema,
+    export_schemas,
+    keys,
 )
 
 

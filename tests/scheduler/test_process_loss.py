@@ -21,7 +21,14 @@ from services.scheduler.runner import AUTO_RESUME, Scheduler
 from shared.bus import Bus
 from shared.messages import JobEvent
 from shared.settings import load_deployment
-from shared.testing_bus import free_port, router_process, start_process, stop_process, wait_until, write_deployment
+from shared.testing_bus import (
+    free_port,
+    router_process,
+    start_process,
+    stop_process,
+    wait_until,
+    write_deployment,
+)
 
 CELL = "losstest"
 

@@ -98,7 +98,7 @@ def test_winding_round_a_pole_pays_out_wire_and_counts_turns() -> None:
     w.clamp(np.array([0.0, 0.0, 0.02]), np.array([0.0, 0.0, 0.02]))
     r, omega = 0.02, 2 * math.pi * 0.5  # circle the pole at 2 cm, 0.5 rev/s
     p = np.array([0.0, 0.0, 0.02])
-    for i in range(int(0.5 / DT)):  # go to the far side of the pole, past it
+    for _ in range(int(0.5 / DT)):  # go to the far side of the pole, past it
         p = p + np.array([(0.1 + r) / 0.5, 0.0, 0.0]) * DT
         w.update(p, DT)
     assert w.status().wraps and w.status().wraps[0][0] == "pole"

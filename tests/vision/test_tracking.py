@@ -8,7 +8,7 @@ from shared.errors import NotFound, ValidationFailed
 def test_tool_trajectory_of_a_winding_demo_within_5mm(fresh):
     tracker = make_tracker(fresh)
     frames = list(demo_frames(fresh, poles=[7, 13, 19, 9], duration_s=12.0, fps=10.0, seed=1))
-    rows = tracker.track((t, l, r) for t, l, r, _ in frames)
+    rows = tracker.track((t, lf, rf) for t, lf, rf, _ in frames)
     truth = {round(t, 6): p[:2] for t, _, _, p in frames}
     assert rows.shape[1] == 3 and len(rows) >= 0.95 * len(frames)
     err = np.array([np.linalg.norm(truth[round(t, 6)] - xy) for t, *xy in rows])
@@ -75,7 +75,7 @@ def test_something_else_changed_since_the_background_is_not_the_tool(fresh):
         out[h - 30:h - 10, w // 2 - 10:w // 2 + 10] = (250, 20, 200)
         return out
 
-    rows = tracker.track((t, spoil(l), spoil(r)) for t, l, r, _ in frames)
+    rows = tracker.track((t, spoil(lf), spoil(rf)) for t, lf, rf, _ in frames)
     truth = {round(t, 6): p[:2] for t, _, _, p in frames}
     err = np.array([np.linalg.norm(truth[round(t, 6)] - xy) for t, *xy in rows])
     assert len(rows) >= 0.9 * len(frames) and np.median(err) < 0.003, (len(rows), np.median(err))
