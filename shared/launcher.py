@@ -49,6 +49,7 @@ class Child:
     restarts: int = 0
     last_exit: int | None = None
     started_at: float = 0.0
+    started_ns: int | None = None  # wall clock of the spawn, for the ProcessStatus
     next_start: float = 0.0
     backoff: float = 0.5
     threads: list[threading.Thread] = field(default_factory=list)
@@ -210,6 +211,7 @@ class Supervisor:
             cwd=str(Path(__file__).resolve().parent.parent),
         )
         child.started_at = time.monotonic()
+        child.started_ns = time.time_ns()
         child.state = "running"
         t = threading.Thread(target=self._pump, args=(child, child.popen.stdout), daemon=True)
         t.start()
@@ -284,7 +286,8 @@ class Supervisor:
                     keys.process_status(self.dep.cell.name, child.cfg.name),
                     ProcessStatus(process=child.cfg.name, kind=child.cfg.kind, host=self.host or "local",
                                   pid=p.pid if p and p.poll() is None else None, state=child.state,  # type: ignore[arg-type]
-                                  restarts=child.restarts, last_exit=child.last_exit),
+                                  restarts=child.restarts, last_exit=child.last_exit,
+                                  started_ns=child.started_ns if p and p.poll() is None else None),
                 )
             except Exception:  # noqa: BLE001
                 pass

@@ -427,6 +427,9 @@ class ProcessStatus(Message):
     state: Literal["starting", "running", "backoff", "stopped", "failed"]
     restarts: int = 0
     last_exit: int | None = None
+    # wall clock (ns) when the running incarnation was spawned: a supervisor that restarted (a host's whole
+    # launcher, `flexcell up` again) reports restarts=0 for processes that are new all the same
+    started_ns: int | None = None
 
 
 class Ping(Message):

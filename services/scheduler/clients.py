@@ -81,6 +81,7 @@ class Clients:
         self._back_at: dict[str, float] = {}
         self._restarts: dict[str, int] = {}  # process -> restart count its launcher reported last
         self._restarted_at: dict[str, float] = {}
+        self._started_ns: dict[str, int] = {}  # process -> wall clock its launcher spawned it at
 
     # ------------------------------------------------------------------------------- process presence
 
@@ -113,6 +114,8 @@ class Clients:
                     if st.process in self._restarts and st.restarts != self._restarts[st.process]:
                         self._restarted_at[st.process] = time.monotonic()
                     self._restarts[st.process] = st.restarts
+                    if st.started_ns is not None:
+                        self._started_ns[st.process] = st.started_ns
 
         self.bus.subscribe(keys.process_status_all(self.cell), ProcessStatus, on_status)
 
@@ -132,6 +135,12 @@ class Clients:
             if name not in self._restarts:
                 return None
             return self._restarted_at.get(name, -1.0) >= t
+
+    def started_after(self, name: str, wall_ns: int) -> bool | None:
+        """Whether the running ``name`` was spawned after wall-clock ``wall_ns`` (None: no launcher says)."""
+        with self._latest_cv:
+            at = self._started_ns.get(name)
+            return None if at is None else at > wall_ns
 
     def missing(self, names: list[str] | None = None) -> list[str]:
         """Watched processes (or ``names``) without a liveliness token now."""

@@ -237,8 +237,17 @@ class Scheduler:
         began with."""
         lost = self._lost_of.get(job_id, sorted(self.needs_operator))
         since = max(held_at - LOSS_WINDOW_S, self._looked_at.get(job_id, float("-inf")))
-        return [n for n in lost if n in self.needs_operator
-                and self.clients.restarted_since(n, since) is not False]
+        look = [n for n in lost if n in self.needs_operator and self.clients.restarted_since(n, since) is not False]
+        if job_id in self.interrupted_at_start and job_id not in self._looked_at:
+            # this scheduler began after the job stopped: restart counts began with it too (a whole cell or
+            # host brought up again reports 0 restarts), so the spawn time says whether a drivers process is
+            # newer than the attempt of the step the job stopped in
+            job = self.queue.get(job_id)
+            step = job.steps[job.step_index] if job.step_index < len(job.steps) else None
+            began = (step.started_ns if step is not None else None) or job.started_ns or 0
+            look += [n for n in sorted(self.needs_operator) if n not in look
+                     and self.clients.started_after(n, began) is not False]
+        return sorted(look)
 
     def _resume_held(self) -> None:
         """Resume the jobs held by a lost process once every process of the cell has been back ``settle_s``

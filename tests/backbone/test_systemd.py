@@ -10,6 +10,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -101,7 +102,10 @@ def test_no_restart_stops_everything_when_a_process_ends_and_notifies_systemd(tm
         status: dict[str, ProcessStatus] = {}
         with Bus.open(ZenohConfig(connect=[f"tcp/127.0.0.1:{port}"]), cell="sdnotify", process="t", timeout=20) as bus:
             bus.subscribe(keys.process_status_all("sdnotify"), ProcessStatus, lambda m: status.__setitem__(m.process, m))
+            t_up = time.time_ns()
             assert wait_until(lambda: "hb" in status and status["hb"].pid, 30)
+            # the spawn's wall clock, so a scheduler brought up again can tell the process is new
+            assert status["hb"].started_ns is not None and status["hb"].started_ns <= t_up
             os.kill(status["hb"].pid, signal.SIGKILL)
             assert sock.recv(4096).decode() == "STOPPING=1"
         up.wait(30)

@@ -158,3 +158,27 @@ def test_a_job_begun_after_a_drivers_restart_needs_no_look_for_it(tmp_path: Path
         sched.stop()
     sched._lost_of[job_id] = ["planning", "sim"]
     assert sched._operator_must_look(job_id, time.monotonic()) == []
+
+
+def test_a_job_found_interrupted_waits_for_a_look_when_the_drivers_are_newer(tmp_path: Path) -> None:
+    """The scheduler restarted (a whole `flexcell up` again, say) and found a job interrupted: restart counts
+    began anew with the launcher, so what tells a drivers process that was spawned after the job's step began
+    (its devices may be anywhere, a simulated world new) from one that ran through it is the spawn time."""
+    db = tmp_path / "jobs.db"
+    first = q.JobQueue(db)
+    [job_id] = Scheduler(first, clients=Clients(None, CELL)).submit("wait", {"steps": 2, "seconds": 0.1})
+    assert first.claim_next() is not None
+    before = time.time_ns()
+    time.sleep(0.01)
+    first.step_started(job_id, 0)
+    time.sleep(0.01)
+    after = time.time_ns()
+    for spawned, look in ((None, ["sim"]), (after, ["sim"]), (before, [])):
+        clients = Clients(None, CELL)
+        if spawned is not None:
+            clients._restarts["sim"] = 0  # a launcher reports it, with no restart of its own
+            clients._started_ns["sim"] = spawned
+        sched = Scheduler(q.JobQueue(db), clients=clients, needs_operator=["sim"])
+        assert sched.interrupted_at_start == [job_id]
+        assert sched._operator_must_look(job_id, time.monotonic()) == look, spawned
+        sched.queue.set_state(job_id, q.RUNNING, "")  # found running again by the next scheduler
