@@ -48,20 +48,28 @@ def _sim_camera_fps() -> float:
     return 15.0
 
 
-# a bare zenoh-python subscriber (no flexcell code) counting frames per key: the transport's own losses
-_CONTROL = """
-import json, sys, zenoh
-from collections import Counter
+# a bare zenoh-python subscriber (no flexcell code) on KEYEXPR until a line on stdin, then one JSON line:
+# `count` -> messages per key (the record figure: the transport's own losses), `times` -> key -> seq ->
+# receive time (perf_counter; the replay figure)
+_BARE = """
+import json, sys, time, zenoh, msgpack
+from collections import Counter, defaultdict
+endpoint, expr, mode = sys.argv[1:4]
 c = zenoh.Config()
 c.insert_json5("mode", '"client"')
-c.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+c.insert_json5("connect/endpoints", json.dumps([endpoint]))
 c.insert_json5("scouting/multicast/enabled", "false")
 s = zenoh.open(c)
-n = Counter()
-s.declare_subscriber("flexcell/bench/camera_$*/**", lambda smp: n.update([str(smp.key_expr)]))
+n, got = Counter(), defaultdict(dict)
+def on(smp):
+    if mode == "count":
+        n.update([str(smp.key_expr)])
+    else:
+        got[str(smp.key_expr)][msgpack.unpackb(smp.payload.to_bytes())["body"]["seq"]] = time.perf_counter()
+s.declare_subscriber(expr, on)
 print("ready", flush=True)
 sys.stdin.readline()
-print(json.dumps(dict(n)), flush=True)
+print(json.dumps(dict(n) if mode == "count" else got), flush=True)
 """
 
 
@@ -91,8 +99,9 @@ def _record_dropped(ep: str, tmp: Path, seconds: float, fps: float) -> tuple[flo
     import psutil
 
     proc = psutil.Process(rec.pid)
-    control = subprocess.Popen([sys.executable, "-c", _CONTROL, ep], cwd=REPO, stdin=subprocess.PIPE,
-                               stdout=subprocess.PIPE, text=True, start_new_session=True)
+    control = subprocess.Popen([sys.executable, "-c", _BARE, ep, f"flexcell/{CELL}/camera_$*/**", "count"], cwd=REPO,
+                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                               start_new_session=True)
     assert control.stdout is not None and control.stdin is not None
     control.stdout.readline()  # "ready"
     pub = _publisher(ep, seconds, fps, only_cameras=True)
@@ -200,25 +209,6 @@ def _foxglove_cpu(ep: str, tmp: Path, seconds: float, fps: float) -> tuple[float
                                       "channels_with_data": len(rec)}
 
 
-# a bare zenoh-python subscriber: receive time (perf_counter) of every replayed message, by key and seq
-_RECEIVER = """
-import json, sys, time, zenoh, msgpack
-from collections import defaultdict
-c = zenoh.Config()
-c.insert_json5("mode", '"client"')
-c.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
-c.insert_json5("scouting/multicast/enabled", "false")
-s = zenoh.open(c)
-got = defaultdict(dict)
-def on(smp):
-    got[str(smp.key_expr)][msgpack.unpackb(smp.payload.to_bytes())["body"]["seq"]] = time.perf_counter()
-s.declare_subscriber(sys.argv[2], on)
-print("ready", flush=True)
-sys.stdin.readline()
-print(json.dumps(got), flush=True)
-"""
-
-
 def _replay_timing(ep: str, tmp: Path, seconds: float) -> tuple[float, float, dict]:
     """(median interval error at the subscriber, the live bus' own, notes), in ms; see the module doc."""
     import numpy as np
@@ -248,8 +238,9 @@ def _replay_timing(ep: str, tmp: Path, seconds: float) -> tuple[float, float, di
 
                 seq = msgpack.unpackb(m.data)["body"]["seq"]
                 recorded.setdefault(ch.topic.split("/", 2)[2], []).append((seq, m.log_time, m.publish_time))
-    rx = subprocess.Popen([sys.executable, "-c", _RECEIVER, ep, "flexcell/again/**"], cwd=REPO, stdin=subprocess.PIPE,
-                          stdout=subprocess.PIPE, text=True, start_new_session=True)
+    rx = subprocess.Popen([sys.executable, "-c", _BARE, ep, "flexcell/again/**", "times"], cwd=REPO,
+                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                          start_new_session=True)
     try:
         assert rx.stdout is not None and rx.stdin is not None
         rx.stdout.readline()  # "ready"
