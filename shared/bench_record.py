@@ -73,9 +73,10 @@ print(json.dumps(dict(n) if mode == "count" else got), flush=True)
 """
 
 
-def _publisher(ep: str, seconds: float, fps: float, only_cameras: bool) -> subprocess.Popen[str]:
+def _publisher(ep: str, seconds: float, fps: float, only_cameras: bool,
+               cams: dict[str, str] = CAMS) -> subprocess.Popen[str]:
     p = subprocess.Popen([sys.executable, "-m", "shared.synthetic_cell", ep, CELL, str(seconds), str(fps),
-                          json.dumps(CAMS), "cameras" if only_cameras else "all"],
+                          json.dumps(cams), "cameras" if only_cameras else "all"],
                          cwd=REPO, stdout=subprocess.PIPE, text=True, start_new_session=True)
     assert p.stdout is not None
     if "ready" not in p.stdout.readline():
@@ -211,18 +212,15 @@ def _foxglove_cpu(ep: str, tmp: Path, seconds: float, fps: float) -> tuple[float
 
 def _replay_timing(ep: str, tmp: Path, seconds: float) -> tuple[float, float, dict]:
     """(median interval error at the subscriber, the live bus' own, notes), in ms; see the module doc."""
+    import msgpack
     import numpy as np
     from mcap.reader import make_reader
 
     port = int(ep.rsplit(":", 1)[1])
     dep = write_deployment(tmp / "replay.toml", port, [], cell=CELL)
     out = tmp / "replay.mcap"
-    pub = subprocess.Popen([sys.executable, "-m", "shared.synthetic_cell", ep, CELL, str(seconds + 6.0), "15", "{}"],
-                           cwd=REPO, stdout=subprocess.PIPE, text=True, start_new_session=True)
+    pub = _publisher(ep, seconds + 6.0, 15.0, only_cameras=False, cams={})  # the arm and sensor streams only
     try:
-        assert pub.stdout is not None
-        if "ready" not in pub.stdout.readline():
-            raise RuntimeError("synthetic cell did not start")
         r = subprocess.run([sys.executable, "-m", "shared.cli.main", "record", str(out), "--duration", str(seconds),
                             "--keys", f"flexcell/{CELL}/arm/**,flexcell/{CELL}/tension/**", "--deploy", str(dep),
                             "--json"], cwd=REPO, capture_output=True, text=True, timeout=seconds + 120)
@@ -234,8 +232,6 @@ def _replay_timing(ep: str, tmp: Path, seconds: float) -> tuple[float, float, di
     with open(out, "rb") as f:
         for _s, ch, m in make_reader(f).iter_messages(log_time_order=True):
             if ch.message_encoding == "msgpack":
-                import msgpack
-
                 seq = msgpack.unpackb(m.data)["body"]["seq"]
                 recorded.setdefault(ch.topic.split("/", 2)[2], []).append((seq, m.log_time, m.publish_time))
     rx = subprocess.Popen([sys.executable, "-c", _BARE, ep, "flexcell/again/**", "times"], cwd=REPO,
@@ -267,7 +263,6 @@ def _replay_timing(ep: str, tmp: Path, seconds: float) -> tuple[float, float, di
         seen = got.get(f"flexcell/again/{rest}", {})
         if len(rec) < 100:
             raise RuntimeError(f"{rest}: only {len(rec)} messages recorded in {seconds} s")
-        missing = [q for q, _l, _p in rec if str(q) not in seen]
         t_rec = np.array([lt for _q, lt, _p in rec], dtype=float) / 1e9
         t_live = np.array([pt for _q, _l, pt in rec], dtype=float) / 1e9
         t_got = np.array([seen.get(str(q), np.nan) for q, _l, _p in rec], dtype=float)
@@ -278,7 +273,7 @@ def _replay_timing(ep: str, tmp: Path, seconds: float) -> tuple[float, float, di
         w = 10
         w_rec, w_got = t_rec[w:] - t_rec[:-w], t_got[w:] - t_got[:-w]
         ok_w = ~np.isnan(w_got)
-        notes[rest] = {"messages": len(rec), "missing_at_subscriber": len(missing),
+        notes[rest] = {"messages": len(rec), "missing_at_subscriber": int(np.isnan(t_got).sum()),
                        "interval_ms": round(float(np.median(d_rec)) * 1e3, 2),
                        "interval_error_median_ms": round(float(np.median(errs[-1])) * 1e3, 3),
                        "live_jitter_median_ms": round(float(np.median(lives[-1])) * 1e3, 3),

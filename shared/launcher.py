@@ -281,13 +281,14 @@ class Supervisor:
             return
         for child in self.children:
             p = child.popen
+            pid = p.pid if p is not None and p.poll() is None else None  # None: not running now
             try:
                 self._bus.publish(
                     keys.process_status(self.dep.cell.name, child.cfg.name),
                     ProcessStatus(process=child.cfg.name, kind=child.cfg.kind, host=self.host or "local",
-                                  pid=p.pid if p and p.poll() is None else None, state=child.state,  # type: ignore[arg-type]
+                                  pid=pid, state=child.state,  # type: ignore[arg-type]
                                   restarts=child.restarts, last_exit=child.last_exit,
-                                  started_ns=child.started_ns if p and p.poll() is None else None),
+                                  started_ns=child.started_ns if pid is not None else None),
                 )
             except Exception:  # noqa: BLE001
                 pass
